@@ -1,0 +1,293 @@
+"""Command line interface: ``hkmu <command> [MACHINE] [options]``.
+
+Every command reads the shipped reference machine unless a machine file is given.
+Angles on the command line are degrees, lengths metres.  ``--json`` prints one JSON
+document on stdout (progress and warnings go to stderr).  Bad input (a machine file, a
+pose, an option value) prints one line ``hkmu: error: ...`` and exits with code 2,
+without writing any output file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .machine import MachineFileError, load_machine
+
+EXIT_USAGE = 2
+
+
+class UsageError(Exception):
+    """Bad input from the command line; printed as one line, exit code 2."""
+
+
+# ---------------------------------------------------------------------------------------
+# helpers
+# ---------------------------------------------------------------------------------------
+
+
+def _stderr_console():
+    from rich.console import Console
+
+    return Console(stderr=True)
+
+
+def _stdout_console():
+    from rich.console import Console
+
+    return Console()
+
+
+@contextlib.contextmanager
+def progress_bar(description: str, enabled: bool = True):
+    """Context manager yielding a callback ``update(done, total)`` drawing a bar on stderr."""
+    if not enabled:
+        yield lambda done, total: None
+        return
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
+                  TimeElapsedColumn(), console=_stderr_console(), transient=True) as prog:
+        task = prog.add_task(description, total=None)
+
+        def update(done, total):
+            prog.update(task, completed=done, total=total)
+
+        yield update
+
+
+def parse_pose(text: str) -> np.ndarray:
+    """``"psi,theta,x,y,z"`` (deg, deg, m, m, m) -> array (5,) in rad, rad, m, m, m."""
+    parts = [p.strip() for p in text.split(",")]
+    if len(parts) != 5:
+        raise UsageError(f"--pose: expected 5 comma-separated numbers psi,theta,x,y,z (deg, deg, m, m, m), "
+                         f"got {text!r}")
+    try:
+        vals = [float(p) for p in parts]
+    except ValueError:
+        raise UsageError(f"--pose: not a number in {text!r} (expected psi,theta,x,y,z)") from None
+    if not all(math.isfinite(v) for v in vals):
+        raise UsageError(f"--pose: values must be finite, got {text!r}")
+    if abs(vals[0]) >= 90 or abs(vals[1]) >= 90:
+        raise UsageError(f"--pose: |psi| and |theta| must be below 90 deg, got psi={vals[0]:g}, theta={vals[1]:g}")
+    return np.array([math.radians(vals[0]), math.radians(vals[1]), vals[2], vals[3], vals[4]])
+
+
+def _join_negative_values(argv: list[str], options=("--pose",)) -> list[str]:
+    """Let ``--pose -10,20,...`` work: argparse would take ``-10,...`` for an option."""
+    out = []
+    i = 0
+    while i < len(argv):
+        a = argv[i]
+        if a in options and i + 1 < len(argv) and argv[i + 1].startswith("-") and len(argv[i + 1]) > 1 \
+                and (argv[i + 1][1].isdigit() or argv[i + 1][1] == "."):
+            out.append(f"{a}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(a)
+        i += 1
+    return out
+
+
+def _print_json(obj) -> None:
+    sys.stdout.write(json.dumps(obj, indent=2, allow_nan=False, default=_json_default) + "\n")
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def _finite_or_none(x):
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _out_dir(path: str | None, default: str) -> Path:
+    return Path(path) if path else Path(default)
+
+
+# ---------------------------------------------------------------------------------------
+# commands
+# ---------------------------------------------------------------------------------------
+
+
+def cmd_info(args) -> int:
+    machine = load_machine(args.machine)
+    data = machine.to_dict()
+    if args.json:
+        _print_json(data)
+        return 0
+    from rich.table import Table
+
+    con = _stdout_console()
+    con.print(f"[bold]{machine.name}[/bold]  ({machine.source})")
+    if machine.notes:
+        con.print(machine.notes)
+    t = Table(title="Parallel limbs (fixed frame, m)")
+    for col in ("limb", "joints", "A_i (m)", "B_i platform (m)", "slider", "R axis", "link a (m)", "stroke (m)"):
+        t.add_column(col)
+    for lb in machine.limbs:
+        t.add_row(lb.name, lb.joints, _vec(lb.base_point), _vec(lb.platform_point), _vec(lb.slider_axis),
+                  _vec(lb.revolute_axis), f"{lb.link_length:.4f}", f"[{lb.stroke[0]:g}, {lb.stroke[1]:g}]")
+    con.print(t)
+    t = Table(title="Serial module (ISO 841: +d moves the tool along +direction, the table by -d)")
+    for col in ("axis", "direction", "point (m)", "stroke (m)"):
+        t.add_column(col)
+    for a in machine.serial_axes:
+        t.add_row(a.name, _vec(a.direction), _vec(a.point), f"[{a.stroke[0]:g}, {a.stroke[1]:g}]")
+    con.print(t)
+    jl = data["joint_limits"]
+    con.print(f"Joint limits (deg, from home): R {jl['revolute_deg']:g}, U {jl['universal_deg']}, "
+              f"S {jl['spherical_deg']:g};  base height {machine.base_height:g} m;  "
+              f"tool offset {machine.tool_offset:g} m")
+    if "derived" in data:
+        d = data["derived"]
+        con.print(f"Paper layout: r_a = {d['r_a_m']:g} m, r_b = {d['r_b_m']:g} m, a = {d['a_m']:g} m")
+    return 0
+
+
+def _vec(v) -> str:
+    return "(" + ", ".join(f"{x:g}" for x in np.asarray(v)) + ")"
+
+
+def cmd_ik(args) -> int:
+    from .kinematics import explain, inverse_kinematics
+
+    machine = load_machine(args.machine)
+    pose = parse_pose(args.pose)
+    res = inverse_kinematics(machine, pose)
+    reachable = bool(res.reachable)
+    reason = explain(machine, res)
+    d = [_finite_or_none(v) for v in res.d]
+    if args.json:
+        angles = {k: [_finite_or_none(math.degrees(x)) if math.isfinite(x) else None for x in v]
+                  for k, v in res.joint_angles.items()}
+        _print_json({
+            "pose": {"psi_deg": math.degrees(pose[0]), "theta_deg": math.degrees(pose[1]),
+                     "x_m": pose[2], "y_m": pose[3], "z_m": pose[4]},
+            "d": d,
+            "actuators": list(machine.actuator_names),
+            "reachable": reachable,
+            "reason": reason or None,
+            "joint_angles_deg": angles,
+            "platform_fixed_frame": {"x_m": float(res.state.p[0]), "y_m": float(res.state.p[1]),
+                                     "z_m": float(res.state.p[2])},
+        })
+        return 0
+    con = _stdout_console()
+    con.print("Actuator values (m): " + ", ".join(
+        f"{n} = {v:.6f}" if v is not None else f"{n} = n/a" for n, v in zip(machine.actuator_names, d)))
+    if reachable:
+        con.print("[green]reachable[/green]")
+    else:
+        con.print(f"[red]not reachable:[/red] {reason}")
+    return 0
+
+
+def cmd_workspace(args) -> int:
+    from .workspace import PAPER_RANGES, scan_workspace, summary
+
+    machine = load_machine(args.machine)
+    if args.step_deg <= 0 or args.step_m <= 0:
+        raise UsageError("--step-deg and --step-m must be > 0")
+    with progress_bar("workspace grid", enabled=not args.quiet) as update:
+        scan = scan_workspace(machine, step_deg=args.step_deg, step_m=args.step_m, progress=update)
+    if not scan.reachable.any():
+        raise UsageError(f"{machine.source}: no reachable pose on the scanned grid")
+    out = summary(machine, scan)
+    if not args.no_plot:
+        from .plots import plot_workspace
+
+        out_dir = _out_dir(args.out, "hkmu-out")
+        out["figure"] = str(plot_workspace(machine, scan, out_dir / "workspace.png"))
+    if args.json:
+        _print_json(out)
+        return 0
+    from rich.table import Table
+
+    t = Table(title=f"Reachable workspace of {machine.name}")
+    for col in ("coordinate", "computed min", "computed max", "paper min", "paper max"):
+        t.add_column(col, justify="right")
+    for key, label in (("psi_deg", "psi (deg)"), ("theta_deg", "theta (deg)"), ("x_m", "x0 (m)"),
+                       ("y_m", "y0 (m)"), ("z_m", "z0 (m)")):
+        lo, hi = scan.ranges[key]
+        plo, phi = PAPER_RANGES[key]
+        t.add_row(label, f"{lo:.3f}", f"{hi:.3f}", f"{plo:g}", f"{phi:g}")
+    con = _stdout_console()
+    con.print(t)
+    cov = out["orientation_grid_coverage"]
+    con.print("Reachable share of the paper's orientation grid (|psi|, |theta| <= 40 deg): "
+              + ", ".join(f"z0 = {k} m: {100 * v:.1f}%" for k, v in cov.items()))
+    if scan.at_grid_edge:
+        con.print(f"[yellow]warning:[/yellow] ranges at the edge of the scanned grid: {', '.join(scan.at_grid_edge)}")
+    if "figure" in out:
+        con.print(f"Figure: {out['figure']}")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------
+# parser
+# ---------------------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="hkmu",
+        description="Geometric accuracy of serial-parallel hybrid kinematic machining units "
+                    "(the paper's 2PRU-PRS + XY unit is shipped as the default machine).",
+    )
+    parser.add_argument("--version", action="version", version=f"hkmu {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    def add(name, func, help_text):
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        p.add_argument("machine", nargs="?", default=None, metavar="MACHINE",
+                       help="machine file (TOML); default: the shipped reference machine")
+        p.add_argument("--json", action="store_true", help="print JSON on stdout")
+        p.set_defaults(func=func)
+        return p
+
+    add("info", cmd_info, "summary of the machine's parameters")
+    p = add("ik", cmd_ik, "inverse kinematics d1..d5 of one pose")
+    p.add_argument("--pose", required=True,
+                   help="psi,theta,x,y,z in the worktable frame (deg, deg, m, m, m), e.g. 10,20,0.05,0.07,0.26")
+    p = add("workspace", cmd_workspace, "reachable workspace: ranges of psi, theta, x, y, z and a figure")
+    p.add_argument("--out", help="output folder for the figure (default: ./hkmu-out)")
+    p.add_argument("--step-deg", type=float, default=1.0, help="grid step of psi and theta, deg (default 1)")
+    p.add_argument("--step-m", type=float, default=0.02, help="grid step of z0, m (default 0.02)")
+    p.add_argument("--no-plot", action="store_true", help="do not write the figure")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser()
+    args = parser.parse_args(_join_negative_values(argv))
+    if args.command is None:
+        parser.print_help()
+        return EXIT_USAGE
+    try:
+        return int(args.func(args) or 0)
+    except (MachineFileError, UsageError) as exc:
+        print(f"hkmu: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except BrokenPipeError:  # e.g. piped into head
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

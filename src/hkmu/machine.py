@@ -1,0 +1,594 @@
+"""Machine description: the TOML machine file, its validation, and the :class:`Machine` dataclass.
+
+The class of machines covered: a parallel module of three limbs, each "actuated slider
+(P), revolute joint (R), then a universal (U) or spherical (S) joint at the platform",
+with a link of fixed length between the R and the U/S joint (2PRU-PRS and 3PRS spindle
+heads), over a serial module of two horizontal prismatic axes that carry the worktable
+(XY sliding gantries).  The independent coordinates of the parallel module are
+``(z, psi, theta)``; ``(x, y, phi)`` are its parasitic motion.
+
+Frames and conventions (see ``DESIGN.md`` section 2):
+
+* ``O-xyz`` is fixed to the base, ``z`` normal to the base plane and pointing **up**
+  (away from the worktable); the platform hangs below the base, so its ``z`` is negative.
+* ``O'-uvw`` is fixed to the platform; its orientation is
+  ``R = Rx(psi) Ry(theta) Rz(phi)`` (Eq A3).
+* ``P-x0y0z0`` is fixed to the worktable, parallel to ``O-xyz`` at every pose; at zero
+  gantry displacement ``P`` lies ``base_height_m`` straight below ``O`` (the constant
+  0.85 of Eq 2).
+* Serial axes follow ISO 841: ``+d`` moves the tool in ``+direction`` relative to the
+  workpiece, so the worktable itself moves by ``-d * direction``.  This is the reading
+  under which Eq (1) ``d4 = y0 + r_b sin(theta) sin(psi)``, ``d5 = x0`` holds.
+
+Units: every length in metres, every angle in the file in degrees (SI rad inside).
+Field names carry their unit (``_m``, ``_deg``).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+COMPONENTS = ("x", "y", "z", "psi", "theta", "phi")
+"""Components of a source error in the paper's order (Eq 12): position, then orientation."""
+
+SUPPORTED_JOINTS = ("PRU", "PRS")
+JOINT_LETTERS = "PRUS"
+REFERENCE_MACHINE = "hkmu_2pru_prs_xy.toml"
+
+
+class MachineFileError(ValueError):
+    """A machine (or tolerance) file that cannot be used; the message is one line.
+
+    Attributes
+    ----------
+    source : str
+        The file (or ``"<dict>"``).
+    field : str
+        Dotted path of the offending field, e.g. ``"limbs[2].link_length_m"``.
+    """
+
+    def __init__(self, source: str, field: str, message: str):
+        self.source = source
+        self.field = field
+        super().__init__(f"{source}: {field}: {message}")
+
+
+@dataclass(frozen=True, eq=False)
+class Limb:
+    """One limb of the parallel module (all vectors unit length unless they are points).
+
+    Attributes
+    ----------
+    name : str
+        Limb number as used in error names (``dx_<name>_<frame>``).
+    joints : str
+        ``"PRU"`` or ``"PRS"``; the first joint (P) is the actuated one.
+    base_point : ndarray (3,)
+        ``A_i``, start of the slider axis, m, fixed frame.
+    slider_axis : ndarray (3,)
+        Direction of ``+d_i`` (carriage displacement ``M_i = A_i + d_i s``), fixed frame.
+    revolute_axis : ndarray (3,)
+        Axis of the R joint at ``M_i`` (constant in the fixed frame: the carriage only
+        translates); also the first U axis.
+    platform_point : ndarray (3,)
+        ``B_i``, centre of the U/S joint, m, platform frame.
+    platform_axis : ndarray (3,)
+        Platform-fixed joint axis at ``B_i``: the second U axis, or the third of the three
+        axes an S joint is split into (platform frame).
+    last_frame_x : ndarray (3,)
+        Platform-frame vector whose part normal to the last joint axis is the ``x`` axis
+        of the last joint frame (the rules of Sec 2.2 leave it free).
+    link_length : float
+        ``a``, distance ``M_i B_i``, m.
+    stroke : tuple of float
+        Allowed ``d_i`` range, m.
+    errors : tuple of tuple of str or None
+        Source-error components kept per local frame (the paper's lists, Eqs 13-14), or
+        ``None`` to use the elimination rules of Sec 2.2.
+    """
+
+    name: str
+    joints: str
+    base_point: np.ndarray
+    slider_axis: np.ndarray
+    revolute_axis: np.ndarray
+    platform_point: np.ndarray
+    platform_axis: np.ndarray
+    last_frame_x: np.ndarray
+    link_length: float
+    stroke: tuple[float, float]
+    errors: tuple[tuple[str, ...], ...] | None = None
+
+    @property
+    def n_joints(self) -> int:
+        """Number of one-DOF joints (U = 2 R, S = 3 R): 4 for PRU, 5 for PRS."""
+        return 4 if self.joints == "PRU" else 5
+
+
+@dataclass(frozen=True, eq=False)
+class SerialAxis:
+    """One prismatic axis of the serial module (a sliding gantry).
+
+    Attributes
+    ----------
+    name : str
+        Actuator name, e.g. ``"d4"``.
+    direction : ndarray (3,)
+        Unit direction of tool motion relative to the workpiece for ``+d`` (ISO 841);
+        the worktable moves by ``-d * direction``.  Fixed frame, horizontal.
+    point : ndarray (3,)
+        A point of the axis line at zero displacement, m, fixed frame (``P1`` for the
+        first axis: the centre of the gantry).
+    stroke : tuple of float
+        Allowed ``d`` range, m.
+    """
+
+    name: str
+    direction: np.ndarray
+    point: np.ndarray
+    stroke: tuple[float, float]
+
+
+@dataclass(frozen=True, eq=False)
+class JointLimits:
+    """Joint deflection limits, rad, each measured from the home pose (psi = theta = 0).
+
+    ``revolute``: rotation of the link about the R axis; ``universal``: the two U
+    rotations (first axis, second axis); ``spherical``: cone angle between the link
+    direction seen from the platform and its home direction.
+    """
+
+    revolute: float
+    universal: tuple[float, float]
+    spherical: float
+
+
+@dataclass(frozen=True, eq=False)
+class Tolerances:
+    """Tolerances (full width, the paper's ``tol``; the standard deviation is tol/6).
+
+    ``position`` (m) and ``angle`` (rad) are the defaults by kind for the source errors
+    of each module; ``zero_offset`` (m) for the actuators; ``overrides`` by error name in
+    SI units (m or rad).
+    """
+
+    position: dict[str, float]
+    angle: dict[str, float]
+    zero_offset: float
+    overrides: dict[str, float] = field(default_factory=dict)
+    sigma_fraction: float = 1.0 / 6.0
+
+
+@dataclass(frozen=True, eq=False)
+class Machine:
+    """A hybrid kinematic machining unit: parallel head over an XY serial module.
+
+    Build it with :func:`load_machine`.  Lengths in m, angles in rad.
+    """
+
+    name: str
+    source: str
+    limbs: tuple[Limb, ...]
+    serial_axes: tuple[SerialAxis, ...]
+    serial_last_frame_x: np.ndarray
+    serial_errors: tuple[tuple[str, ...], ...] | None
+    base_height: float
+    spindle_axis: np.ndarray
+    tool_offset: float
+    joint_limits: JointLimits
+    tolerances: Tolerances
+    notes: str = ""
+    raw: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def actuator_names(self) -> tuple[str, ...]:
+        """``d1 .. d5``: parallel limbs in order, then the serial axes from the base."""
+        return tuple(f"d{i + 1}" for i in range(len(self.limbs))) + tuple(a.name for a in self.serial_axes)
+
+    @property
+    def strokes(self) -> np.ndarray:
+        """Actuator ranges, shape (5, 2), m, in the order of :attr:`actuator_names`."""
+        return np.array([lb.stroke for lb in self.limbs] + [a.stroke for a in self.serial_axes])
+
+    @property
+    def home_table_origin(self) -> np.ndarray:
+        """Worktable origin ``P`` at zero gantry displacement, fixed frame, m."""
+        return np.array([0.0, 0.0, -self.base_height])
+
+    def reference_dimensions(self) -> dict[str, float] | None:
+        """``{"r_a", "r_b", "a"}`` when the layout is the paper's 2PRU-PRS, else ``None``.
+
+        The paper's layout: ``A = (0, +-r_a, 0), (r_a, 0, 0)``, ``B`` likewise with
+        ``r_b`` in the platform frame, vertical sliders, R axes along x, x, y, U axes
+        along the platform's v axis, equal links.  The closed forms (Eqs 1-2, A5) hold
+        only for it.
+        """
+        if len(self.limbs) != 3 or tuple(lb.joints for lb in self.limbs) != ("PRU", "PRU", "PRS"):
+            return None
+        l1, l2, l3 = self.limbs
+        r_a, r_b, a = l1.base_point[1], l1.platform_point[1], l1.link_length
+        ex, ey, ez = np.eye(3)
+        expected = [
+            (l1.base_point, [0, r_a, 0]), (l2.base_point, [0, -r_a, 0]), (l3.base_point, [r_a, 0, 0]),
+            (l1.platform_point, [0, r_b, 0]), (l2.platform_point, [0, -r_b, 0]),
+            (l3.platform_point, [r_b, 0, 0]),
+            (l1.revolute_axis, ex), (l2.revolute_axis, ex), (l3.revolute_axis, ey),
+            (l1.platform_axis, ey), (l2.platform_axis, ey),
+            (l1.slider_axis, -ez), (l2.slider_axis, -ez), (l3.slider_axis, -ez),
+        ]
+        ok = all(np.allclose(u, v, atol=1e-12) for u, v in expected)
+        ok = ok and np.isclose(l2.link_length, a) and np.isclose(l3.link_length, a) and r_a > 0 and r_b > 0
+        return {"r_a": float(r_a), "r_b": float(r_b), "a": float(a)} if ok else None
+
+    def to_dict(self) -> dict[str, Any]:
+        """The machine's parameters by the names of the machine file (lengths in m, angles in deg)."""
+        limbs = []
+        for lb in self.limbs:
+            d = {
+                "name": lb.name,
+                "joints": lb.joints,
+                "base_point_m": lb.base_point.tolist(),
+                "slider_axis": lb.slider_axis.tolist(),
+                "revolute_axis": lb.revolute_axis.tolist(),
+                "platform_point_m": lb.platform_point.tolist(),
+                "platform_axis": lb.platform_axis.tolist(),
+                "last_frame_x": lb.last_frame_x.tolist(),
+                "link_length_m": lb.link_length,
+                "stroke_m": list(lb.stroke),
+            }
+            if lb.errors is not None:
+                d["errors"] = [" ".join(c) for c in lb.errors]
+            limbs.append(d)
+        serial = {
+            "base_height_m": self.base_height,
+            "last_frame_x": self.serial_last_frame_x.tolist(),
+            "axes": [
+                {"name": a.name, "direction": a.direction.tolist(), "point_m": a.point.tolist(),
+                 "stroke_m": list(a.stroke)}
+                for a in self.serial_axes
+            ],
+        }
+        if self.serial_errors is not None:
+            serial["errors"] = [" ".join(c) for c in self.serial_errors]
+        tol = self.tolerances
+        out = {
+            "machine": {"name": self.name, "source": self.source},
+            "platform": {"spindle_axis": self.spindle_axis.tolist(), "tool_offset_m": self.tool_offset},
+            "limbs": limbs,
+            "joint_limits": {
+                "revolute_deg": math.degrees(self.joint_limits.revolute),
+                "universal_deg": [math.degrees(v) for v in self.joint_limits.universal],
+                "spherical_deg": math.degrees(self.joint_limits.spherical),
+            },
+            "serial": serial,
+            "tolerances": {
+                "position_m": dict(tol.position),
+                "angle_deg": {k: math.degrees(v) for k, v in tol.angle.items()},
+                "zero_offset_m": tol.zero_offset,
+                "sigma_fraction": tol.sigma_fraction,
+                "overrides": dict(tol.overrides),
+            },
+        }
+        dims = self.reference_dimensions()
+        if dims is not None:
+            out["derived"] = {"r_a_m": dims["r_a"], "r_b_m": dims["r_b"], "a_m": dims["a"]}
+        return out
+
+
+# ---------------------------------------------------------------------------------------
+# Loading and validation
+# ---------------------------------------------------------------------------------------
+
+
+class _Reader:
+    """Typed access to one TOML table with errors that name file and field."""
+
+    def __init__(self, source: str, table: Any, where: str, allowed: set[str]):
+        self.source = source
+        self.where = where
+        if not isinstance(table, dict):
+            self.fail("", f"must be a table, got {type(table).__name__}")
+        unknown = sorted(set(table) - allowed)
+        if unknown:
+            self.fail(unknown[0], f"unknown key (allowed: {', '.join(sorted(allowed))})")
+        self.table = table
+
+    def path(self, key: str) -> str:
+        if not key:
+            return self.where or "<top>"
+        return f"{self.where}.{key}" if self.where else key
+
+    def fail(self, key: str, message: str):
+        raise MachineFileError(self.source, self.path(key), message)
+
+    def has(self, key: str) -> bool:
+        return key in self.table
+
+    def string(self, key: str, default: str | None = None) -> str:
+        if key not in self.table:
+            if default is None:
+                self.fail(key, "missing (a string)")
+            return default
+        v = self.table[key]
+        if not isinstance(v, str):
+            self.fail(key, f"must be a string, got {type(v).__name__} {v!r}")
+        return v
+
+    def number(self, key: str, default: float | None = None, *, positive: bool = False,
+               nonnegative: bool = False, low: float | None = None, high: float | None = None,
+               unit: str = "") -> float:
+        if key not in self.table:
+            if default is None:
+                self.fail(key, f"missing (a number{', ' + unit if unit else ''})")
+            return float(default)
+        v = self.table[key]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            self.fail(key, f"must be a finite number{' in ' + unit if unit else ''}, got {v!r}")
+        v = float(v)
+        u = f" {unit}" if unit else ""
+        if positive and v <= 0:
+            self.fail(key, f"must be > 0{u}, got {v:g}")
+        if nonnegative and v < 0:
+            self.fail(key, f"must be >= 0{u}, got {v:g}")
+        if low is not None and high is not None and not (low <= v <= high):
+            self.fail(key, f"must be in [{low:g}, {high:g}]{u}, got {v:g}")
+        return v
+
+    def vector(self, key: str, default=None, *, unit_length: bool = False) -> np.ndarray:
+        if key not in self.table:
+            if default is None:
+                self.fail(key, "missing (a list of 3 numbers)")
+            v = default
+        else:
+            v = self.table[key]
+        if (not isinstance(v, (list, tuple)) or len(v) != 3
+                or any(isinstance(c, bool) or not isinstance(c, (int, float)) or not math.isfinite(c) for c in v)):
+            self.fail(key, f"must be a list of 3 finite numbers, got {v!r}")
+        arr = np.array(v, dtype=float)
+        if unit_length:
+            n = np.linalg.norm(arr)
+            if n < 1e-12:
+                self.fail(key, "must be a non-zero direction, got [0, 0, 0]")
+            arr = arr / n
+        return arr
+
+    def interval(self, key: str, *, unit: str, low: float | None = None, high: float | None = None
+                 ) -> tuple[float, float]:
+        if key not in self.table:
+            self.fail(key, f"missing ([min, max] in {unit})")
+        v = self.table[key]
+        if (not isinstance(v, (list, tuple)) or len(v) != 2
+                or any(isinstance(c, bool) or not isinstance(c, (int, float)) or not math.isfinite(c) for c in v)):
+            self.fail(key, f"must be [min, max] in {unit}, got {v!r}")
+        lo, hi = float(v[0]), float(v[1])
+        if not lo < hi:
+            self.fail(key, f"inverted or empty range [{lo:g}, {hi:g}] {unit}: min must be < max")
+        if low is not None and lo < low:
+            self.fail(key, f"min must be >= {low:g} {unit}, got {lo:g}")
+        if high is not None and hi > high:
+            self.fail(key, f"max must be <= {high:g} {unit}, got {hi:g}")
+        return lo, hi
+
+    def sub(self, key: str, allowed: set[str], *, required: bool = True) -> "_Reader | None":
+        if key not in self.table:
+            if required:
+                self.fail(key, "missing table")
+            return None
+        return _Reader(self.source, self.table[key], self.path(key), allowed)
+
+    def array_of_tables(self, key: str) -> list:
+        v = self.table.get(key)
+        if not isinstance(v, list) or not all(isinstance(t, dict) for t in v):
+            self.fail(key, "missing or not an array of tables ([[...]])")
+        return v
+
+
+def _parse_error_lists(r: _Reader, key: str, n_frames: int) -> tuple[tuple[str, ...], ...] | None:
+    if not r.has(key):
+        return None
+    v = r.table[key]
+    if not isinstance(v, list) or not all(isinstance(s, str) for s in v):
+        r.fail(key, "must be a list of strings, one per local frame, e.g. \"x z psi\"")
+    if len(v) != n_frames:
+        r.fail(key, f"must list {n_frames} frames (one string each), got {len(v)}")
+    out = []
+    for k, s in enumerate(v):
+        comps = tuple(s.split())
+        bad = [c for c in comps if c not in COMPONENTS]
+        if bad:
+            r.fail(f"{key}[{k}]", f"unknown component {bad[0]!r} (allowed: {' '.join(COMPONENTS)})")
+        if len(set(comps)) != len(comps):
+            r.fail(f"{key}[{k}]", f"repeated component in {s!r}")
+        out.append(tuple(c for c in COMPONENTS if c in comps))
+    return tuple(out)
+
+
+_LIMB_KEYS = {"name", "joints", "base_point_m", "slider_axis", "revolute_axis", "platform_point_m",
+              "platform_axis", "last_frame_x", "link_length_m", "stroke_m", "errors"}
+
+
+def _parse_limb(source: str, table: Any, index: int) -> Limb:
+    r = _Reader(source, table, f"limbs[{index}]", _LIMB_KEYS)
+    joints = r.string("joints")
+    bad = [c for c in joints if c not in JOINT_LETTERS]
+    if bad:
+        r.fail("joints", f"unknown joint letter {bad[0]!r} in {joints!r} (allowed letters: P, R, U, S)")
+    if joints not in SUPPORTED_JOINTS:
+        r.fail("joints", f"joint sequence {joints!r} is not supported (supported: {', '.join(SUPPORTED_JOINTS)})")
+    slider = r.vector("slider_axis", unit_length=True)
+    rev = r.vector("revolute_axis", unit_length=True)
+    if abs(slider @ rev) > 1e-9:
+        r.fail("revolute_axis", f"must be normal to slider_axis (cosine {slider @ rev:.3g}): the class of "
+                                "limbs needs the R axis normal to the slider")
+    paxis = r.vector("platform_axis", unit_length=True)
+    if joints == "PRU" and abs(paxis @ rev) > 1e-9:
+        r.fail("platform_axis", "second U axis must be normal to the first (revolute_axis) at the home pose")
+    last_x = r.vector("last_frame_x", default=[1.0, 0.0, 0.0], unit_length=True)
+    if np.linalg.norm(np.cross(last_x, paxis)) < 1e-6:
+        r.fail("last_frame_x", "must not be parallel to platform_axis")
+    limb = Limb(
+        name=r.string("name", default=str(index + 1)),
+        joints=joints,
+        base_point=r.vector("base_point_m"),
+        slider_axis=slider,
+        revolute_axis=rev,
+        platform_point=r.vector("platform_point_m"),
+        platform_axis=paxis,
+        last_frame_x=last_x,
+        link_length=r.number("link_length_m", positive=True, unit="m"),
+        stroke=r.interval("stroke_m", unit="m"),
+        errors=None,
+    )
+    errors = _parse_error_lists(r, "errors", limb.n_joints + 1)
+    if not re.fullmatch(r"[A-Za-z0-9]+", limb.name):
+        r.fail("name", f"must be letters and digits (it is part of error names), got {limb.name!r}")
+    return Limb(**{**limb.__dict__, "errors": errors})
+
+
+def _parse_serial(source: str, r: _Reader) -> tuple:
+    s = r.sub("serial", {"base_height_m", "last_frame_x", "axes", "errors"})
+    axes_t = s.array_of_tables("axes")
+    if len(axes_t) != 2:
+        s.fail("axes", f"the serial module must have exactly 2 prismatic axes (XY gantries), got {len(axes_t)}")
+    axes = []
+    for k, t in enumerate(axes_t):
+        a = _Reader(source, t, f"serial.axes[{k}]", {"name", "direction", "point_m", "stroke_m"})
+        direction = a.vector("direction", unit_length=True)
+        if abs(direction[2]) > 1e-9:
+            a.fail("direction", f"must be horizontal (z component 0), got {direction.tolist()}")
+        axes.append(SerialAxis(name=a.string("name", default=f"d{4 + k}"), direction=direction,
+                               point=a.vector("point_m"), stroke=a.interval("stroke_m", unit="m")))
+    if abs(np.cross(axes[0].direction, axes[1].direction)[2]) < 1e-6:
+        s.fail("axes", "the two axis directions must be independent")
+    last_x = s.vector("last_frame_x", default=[0.0, 0.0, 1.0], unit_length=True)
+    if np.linalg.norm(np.cross(last_x, axes[-1].direction)) < 1e-6:
+        s.fail("last_frame_x", "must not be parallel to the last axis direction")
+    errors = _parse_error_lists(s, "errors", len(axes) + 1)
+    return tuple(axes), last_x, errors, s.number("base_height_m", positive=True, unit="m")
+
+
+_ERROR_NAME = re.compile(r"^(d(x|y|z|psi|theta|phi)_[A-Za-z0-9]+_\d+|dw_[A-Za-z0-9]+_\d+)$")
+
+
+def _parse_tolerances(source: str, r: _Reader) -> Tolerances:
+    t = r.sub("tolerances", {"position_m", "angle_deg", "zero_offset_m", "sigma_fraction", "errors"})
+
+    def by_module(key: str, unit: str) -> dict[str, float]:
+        v = t.table.get(key)
+        if isinstance(v, dict):
+            sub = _Reader(source, v, t.path(key), {"parallel", "serial"})
+            return {m: sub.number(m, nonnegative=True, unit=unit) for m in ("parallel", "serial")}
+        x = t.number(key, nonnegative=True, unit=unit)
+        return {"parallel": x, "serial": x}
+
+    position = by_module("position_m", "m")
+    angle = {k: math.radians(v) for k, v in by_module("angle_deg", "deg").items()}
+    overrides = {}
+    if t.has("errors"):
+        e = t.table["errors"]
+        if not isinstance(e, dict):
+            t.fail("errors", "must be a table of error name = tolerance")
+        for name, v in e.items():
+            if not _ERROR_NAME.match(name):
+                t.fail(f"errors.{name}", "not an error name (expected e.g. dx_1_1, dpsi_4_2, dw_3_1)")
+            sub = _Reader(source, e, t.path("errors"), set(e))
+            is_angle = name.startswith(("dpsi", "dtheta", "dphi"))
+            val = sub.number(name, nonnegative=True, unit="deg" if is_angle else "m")
+            overrides[name] = math.radians(val) if is_angle else val
+    return Tolerances(
+        position=position,
+        angle=angle,
+        zero_offset=t.number("zero_offset_m", nonnegative=True, unit="m"),
+        overrides=overrides,
+        sigma_fraction=t.number("sigma_fraction", default=1.0 / 6.0, positive=True, unit=""),
+    )
+
+
+def machine_from_dict(data: dict, source: str = "<dict>") -> Machine:
+    """Build and validate a :class:`Machine` from the parsed TOML tables.
+
+    Raises
+    ------
+    MachineFileError
+        With one line naming ``source``, the field and the allowed values.
+    """
+    top = _Reader(source, data, "", {"machine", "platform", "limbs", "joint_limits", "serial", "tolerances"})
+    m = top.sub("machine", {"name", "notes", "format"})
+    fmt = m.number("format", default=1, unit="")
+    if fmt != 1:
+        m.fail("format", f"unsupported format {fmt:g} (this version reads format 1)")
+    p = top.sub("platform", {"spindle_axis", "tool_offset_m"})
+    limbs_t = top.array_of_tables("limbs")
+    if len(limbs_t) != 3:
+        top.fail("limbs", f"the parallel module must have exactly 3 limbs (z, psi, theta), got {len(limbs_t)}")
+    limbs = tuple(_parse_limb(source, t, k) for k, t in enumerate(limbs_t))
+    names = [lb.name for lb in limbs]
+    if len(set(names)) != len(names):
+        top.fail("limbs", f"limb names must differ, got {names}")
+    jl = top.sub("joint_limits", {"revolute_deg", "universal_deg", "spherical_deg"})
+    u = jl.table.get("universal_deg")
+    if isinstance(u, (int, float)) and not isinstance(u, bool):
+        u_lim = (jl.number("universal_deg", low=0, high=180, unit="deg"),) * 2
+    else:
+        if not isinstance(u, list) or len(u) != 2 or any(
+                isinstance(c, bool) or not isinstance(c, (int, float)) or not (0 < c <= 180) for c in u):
+            jl.fail("universal_deg", f"must be a number or [first_axis, second_axis] in (0, 180] deg, got {u!r}")
+        u_lim = (float(u[0]), float(u[1]))
+    joint_limits = JointLimits(
+        revolute=math.radians(jl.number("revolute_deg", low=0, high=180, unit="deg")),
+        universal=(math.radians(u_lim[0]), math.radians(u_lim[1])),
+        spherical=math.radians(jl.number("spherical_deg", low=0, high=180, unit="deg")),
+    )
+    axes, serial_last_x, serial_errors, base_height = _parse_serial(source, top)
+    spindle = p.vector("spindle_axis", default=[0.0, 0.0, -1.0], unit_length=True)
+    return Machine(
+        name=m.string("name"),
+        source=source,
+        limbs=limbs,
+        serial_axes=axes,
+        serial_last_frame_x=serial_last_x,
+        serial_errors=serial_errors,
+        base_height=base_height,
+        spindle_axis=spindle,
+        tool_offset=p.number("tool_offset_m", default=0.0, nonnegative=True, unit="m"),
+        joint_limits=joint_limits,
+        tolerances=_parse_tolerances(source, top),
+        notes=m.string("notes", default=""),
+        raw=data,
+    )
+
+
+def reference_machine_path() -> Path:
+    """Path of the shipped reference machine file (the paper's unit)."""
+    return Path(str(resources.files("hkmu") / "machines" / REFERENCE_MACHINE))
+
+
+def load_machine(path: str | Path | None = None) -> Machine:
+    """Read and validate a machine file; ``None`` gives the shipped reference machine.
+
+    Raises
+    ------
+    MachineFileError
+        When the file is missing, is not TOML, or a field is invalid.
+    """
+    p = reference_machine_path() if path is None else Path(path)
+    source = str(path) if path is not None else f"<shipped>/{REFERENCE_MACHINE}"
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise MachineFileError(source, "<file>", "no such file") from None
+    except OSError as exc:
+        raise MachineFileError(source, "<file>", f"cannot read ({exc.strerror})") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise MachineFileError(source, "<toml>", f"not valid TOML ({exc})") from None
+    return machine_from_dict(data, source)

@@ -1,0 +1,112 @@
+"""Figures (PNG, matplotlib with the Agg backend): analogues of the paper's figures.
+
+Each function takes computed results (arrays in, a file out) and returns the path it
+wrote.  Files are written to a temporary name first and renamed, so an interrupted run
+never leaves a half-written figure.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from .machine import Machine  # noqa: E402
+from .workspace import ORIENTATION_PLANES_M, PAPER_RANGES, WorkspaceScan, orientation_slice, serial_corners  # noqa: E402
+
+
+def save_figure(fig, path: str | Path, dpi: int = 130) -> Path:
+    """Save ``fig`` atomically to ``path`` (PNG) and close it."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}.png")
+    try:
+        fig.savefig(tmp, dpi=dpi, bbox_inches="tight")
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
+def plot_workspace(machine: Machine, scan: WorkspaceScan, path: str | Path,
+                   planes=ORIENTATION_PLANES_M + (0.45, 0.52)) -> Path:
+    """Figure 3 analogue: orientation workspace slices, extents against height, position workspace.
+
+    (a) reachable (psi, theta) region at several heights z0 with the paper's ranges;
+    (b) extreme psi and theta against z0; (c) reachable (x0, y0) region, level platform
+    and union over all reachable orientations.
+    """
+    fig, axes = plt.subplots(1, 3, figsize=(16, 5.2))
+    ax = axes[0]
+    cmap = plt.get_cmap("viridis")
+    styles = ["-", "--", "-.", ":", (0, (1, 3))]
+    for k, z in enumerate(planes):
+        psi, theta, ok = orientation_slice(machine, z)
+        color = cmap(k / max(len(planes) - 1, 1))
+        if ok.any():
+            ax.contourf(psi, theta, ok.T.astype(float), levels=[0.5, 1.5], colors=[color], alpha=0.08)
+            ax.contour(psi, theta, ok.T.astype(float), levels=[0.5], colors=[color],
+                       linewidths=3.0 - 0.45 * k, linestyles=[styles[k % len(styles)]])
+            ax.plot([], [], color=color, ls=styles[k % len(styles)], lw=3.0 - 0.45 * k, label=f"z0 = {z:.2f} m")
+    p, t = PAPER_RANGES["psi_deg"], PAPER_RANGES["theta_deg"]
+    ax.plot([p[0], p[1], p[1], p[0], p[0]], [t[0], t[0], t[1], t[1], t[0]], "k--", lw=1, label="paper's ranges")
+    ax.plot([-40, 40, 40, -40, -40], [-40, -40, 40, 40, -40], ":", color="gray", lw=1, label="paper's accuracy grid")
+    ax.set_xlabel("psi (deg)")
+    ax.set_ylabel("theta (deg)")
+    ax.set_title("(a) reachable orientations (boundary)")
+    ax.set_aspect("equal")
+    ax.legend(fontsize=8, loc="upper right")
+    ax.grid(alpha=0.3)
+
+    ax = axes[1]
+    R = scan.reachable
+    psi_d, th_d = np.degrees(scan.psi), np.degrees(scan.theta)
+    any_z = R.any(axis=(0, 1))
+    z = scan.z0[any_z]
+    psi_max = np.array([psi_d[R[:, :, k].any(axis=1)].max() for k in np.flatnonzero(any_z)])
+    psi_min = np.array([psi_d[R[:, :, k].any(axis=1)].min() for k in np.flatnonzero(any_z)])
+    th_max = np.array([th_d[R[:, :, k].any(axis=0)].max() for k in np.flatnonzero(any_z)])
+    th_min = np.array([th_d[R[:, :, k].any(axis=0)].min() for k in np.flatnonzero(any_z)])
+    ax.fill_betweenx(z, psi_min, psi_max, alpha=0.25, color="C0", label="psi extent")
+    ax.fill_betweenx(z, th_min, th_max, alpha=0.2, color="C1", label="theta extent")
+    for v in PAPER_RANGES["psi_deg"]:
+        ax.axvline(v, color="C0", ls="--", lw=1)
+    for v in PAPER_RANGES["theta_deg"]:
+        ax.axvline(v, color="C1", ls="--", lw=1)
+    for v in PAPER_RANGES["z_m"]:
+        ax.axhline(v, color="k", ls=":", lw=1)
+    ax.set_xlabel("angle (deg); dashed: paper's ranges")
+    ax.set_ylabel("z0 (m)")
+    ax.set_title("(b) tilt extents against height")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+
+    ax = axes[2]
+    corners = serial_corners(machine)
+    hull = corners[[0, 1, 3, 2, 0]]
+    ax.fill(hull[:, 0], hull[:, 1], alpha=0.35, color="C2", label="level platform (psi = theta = 0)")
+    xy = scan.parasitic_xy[R]
+    lo, hi = xy.min(axis=0), xy.max(axis=0)
+    env = np.array([[corners[:, 0].min() + lo[0], corners[:, 1].min() + lo[1]],
+                    [corners[:, 0].max() + hi[0], corners[:, 1].min() + lo[1]],
+                    [corners[:, 0].max() + hi[0], corners[:, 1].max() + hi[1]],
+                    [corners[:, 0].min() + lo[0], corners[:, 1].max() + hi[1]]])
+    env = np.vstack([env, env[:1]])
+    ax.plot(env[:, 0], env[:, 1], color="C2", lw=2, label="any reachable orientation")
+    x, y = PAPER_RANGES["x_m"], PAPER_RANGES["y_m"]
+    ax.plot([x[0], x[1], x[1], x[0], x[0]], [y[0], y[0], y[1], y[1], y[0]], "k--", lw=1, label="paper's ranges")
+    ax.set_xlabel("x0 (m)")
+    ax.set_ylabel("y0 (m)")
+    ax.set_title(f"(c) position workspace, z0 {scan.ranges['z_m'][0]:.3f}..{scan.ranges['z_m'][1]:.3f} m")
+    ax.set_aspect("equal")
+    ax.legend(fontsize=8, loc="upper right")
+    ax.grid(alpha=0.3)
+    fig.suptitle(f"Workspace of {machine.name}", fontsize=11)
+    return save_figure(fig, path)

@@ -1,0 +1,51 @@
+"""Shared fixtures: the shipped machine, a general (non-paper) machine, pose strategies."""
+
+import copy
+
+import numpy as np
+import pytest
+from hypothesis import settings
+from hypothesis import strategies as st
+
+from hkmu.machine import load_machine, machine_from_dict
+
+settings.register_profile("ci", max_examples=40, deadline=None, derandomize=True)
+settings.load_profile("ci")
+
+
+@pytest.fixture(scope="session")
+def machine():
+    return load_machine()
+
+
+def three_prs_machine():
+    """A 3-PRS head at 120 deg (the family the kinematics also covers), on the same gantries."""
+    base = load_machine()
+    raw = copy.deepcopy(base.raw)
+    r_a, r_b = 0.22, 0.13
+    limbs = []
+    for k in range(3):
+        ang = np.radians(90.0 + 120.0 * k)
+        c, s = np.cos(ang), np.sin(ang)
+        radial = [c, s, 0.0]
+        tangent = [-s, c, 0.0]
+        limbs.append({
+            "name": str(k + 1), "joints": "PRS",
+            "base_point_m": [r_a * c, r_a * s, 0.0], "slider_axis": [0.0, 0.0, -1.0],
+            "revolute_axis": tangent, "platform_point_m": [r_b * c, r_b * s, 0.0],
+            "platform_axis": tangent, "last_frame_x": radial,
+            "link_length_m": 0.33, "stroke_m": [0.0, 0.49],
+        })
+    raw["limbs"] = limbs
+    return machine_from_dict(raw, "<3prs>")
+
+
+@pytest.fixture(scope="session")
+def prs3_machine():
+    return three_prs_machine()
+
+
+def pose_strategy(max_tilt_deg=30.0, z=(0.18, 0.40)):
+    """Poses (psi, theta, x0, y0, z0), rad and m, well inside the reference workspace."""
+    ang = st.floats(-np.radians(max_tilt_deg), np.radians(max_tilt_deg))
+    return st.tuples(ang, ang, st.floats(-0.08, 0.08), st.floats(-0.08, 0.08), st.floats(*z)).map(np.array)

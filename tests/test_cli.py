@@ -1,0 +1,60 @@
+"""The command line: output contracts, exit codes, one-line errors."""
+
+import json
+
+import pytest
+
+from hkmu.cli import main
+from hkmu.machine import reference_machine_path
+
+
+def run(capsys, *argv):
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_ik_json_contract(capsys):
+    code, out, _ = run(capsys, "ik", "--pose", "10,20,0.05,0.07,0.26", "--json")
+    assert code == 0
+    data = json.loads(out)
+    assert len(data["d"]) == 5 and data["reachable"] is True and data["reason"] is None
+    assert data["d"][4] == pytest.approx(0.05)
+
+
+def test_ik_negative_angle_and_unreachable(capsys):
+    code, out, _ = run(capsys, "ik", "--pose", "-60,0,0,0,0.25", "--json")
+    data = json.loads(out)
+    assert code == 0 and data["reachable"] is False and "U (first axis)" in data["reason"]
+
+
+def test_workspace_json_contract(capsys, tmp_path):
+    code, out, _ = run(capsys, "workspace", "--json", "--out", str(tmp_path), "--step-deg", "3", "--quiet")
+    assert code == 0
+    data = json.loads(out)
+    for key in ("psi_deg", "theta_deg", "x_m", "y_m", "z_m"):
+        assert len(data[key]) == 2 and data[key][0] < data[key][1]
+    assert (tmp_path / "workspace.png").stat().st_size > 10_000
+
+
+def test_info_json(capsys):
+    code, out, _ = run(capsys, "info", "--json")
+    data = json.loads(out)
+    assert code == 0 and data["limbs"][2]["joints"] == "PRS" and data["serial"]["base_height_m"] == 0.85
+
+
+def test_bad_machine_file_exit_2_one_line(capsys, tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(reference_machine_path().read_text().replace("link_length_m = 0.316", "link_length_m = 0", 1))
+    code, out, err = run(capsys, "workspace", str(bad), "--out", str(tmp_path / "o"), "--quiet")
+    assert code == 2 and out == ""
+    assert err.strip().count("\n") == 0
+    assert "bad.toml: limbs[0].link_length_m: must be > 0 m" in err
+    assert not (tmp_path / "o").exists()  # no partial output
+
+
+@pytest.mark.parametrize("pose,msg", [("1,2,3", "expected 5 comma-separated"), ("a,b,c,d,e", "not a number"),
+                                      ("95,0,0,0,0.3", "below 90 deg")])
+def test_bad_pose(capsys, pose, msg):
+    code, _, err = run(capsys, "ik", "--pose", pose)
+    assert code == 2 and msg in err and "Traceback" not in err

@@ -1,0 +1,144 @@
+"""Machine files: the shipped machine and one clear error per kind of bad input."""
+
+import copy
+import math
+import tomllib
+
+import numpy as np
+import pytest
+
+from hkmu import paper
+from hkmu.machine import MachineFileError, load_machine, machine_from_dict, reference_machine_path
+
+
+@pytest.fixture()
+def raw():
+    return tomllib.loads(reference_machine_path().read_text())
+
+
+def test_shipped_machine_is_the_paper_layout(machine):
+    dims = machine.reference_dimensions()
+    assert dims is not None
+    assert dims["r_b"] == pytest.approx(0.14)
+    assert machine.base_height == paper.BASE_HEIGHT_M
+    assert machine.actuator_names == ("d1", "d2", "d3", "d4", "d5")
+    assert [lb.joints for lb in machine.limbs] == ["PRU", "PRU", "PRS"]
+    assert machine.strokes.shape == (5, 2)
+
+
+def test_to_dict_uses_file_names_and_metres(machine):
+    d = machine.to_dict()
+    assert d["limbs"][0]["link_length_m"] == pytest.approx(0.316)
+    assert d["serial"]["base_height_m"] == pytest.approx(0.85)
+    assert d["joint_limits"]["universal_deg"][1] == pytest.approx(52.0)
+    assert d["tolerances"]["angle_deg"]["parallel"] == pytest.approx(0.01)
+
+
+def _fails(raw, match, source="bad.toml"):
+    with pytest.raises(MachineFileError, match=match) as exc:
+        machine_from_dict(raw, source)
+    msg = str(exc.value)
+    assert msg.startswith(f"{source}: ") and "\n" not in msg
+    return exc.value
+
+
+def test_unknown_key(raw):
+    raw["limbs"][1]["colour"] = "red"
+    err = _fails(raw, r"limbs\[1\]\.colour: unknown key")
+    assert err.field == "limbs[1].colour"
+
+
+def test_unknown_top_level_table(raw):
+    raw["extras"] = {}
+    _fails(raw, r"extras: unknown key")
+
+
+def test_wrong_type(raw):
+    raw["limbs"][0]["link_length_m"] = "long"
+    _fails(raw, r"limbs\[0\]\.link_length_m: must be a finite number in m, got 'long'")
+
+
+def test_non_positive_length(raw):
+    raw["limbs"][2]["link_length_m"] = -0.3
+    _fails(raw, r"limbs\[2\]\.link_length_m: must be > 0 m, got -0\.3")
+
+
+def test_inverted_range(raw):
+    raw["serial"]["axes"][0]["stroke_m"] = [0.1, -0.1]
+    _fails(raw, r"serial\.axes\[0\]\.stroke_m: inverted or empty range \[0\.1, -0\.1\] m")
+
+
+def test_unknown_joint_letter(raw):
+    raw["limbs"][0]["joints"] = "PRX"
+    _fails(raw, r"limbs\[0\]\.joints: unknown joint letter 'X' in 'PRX' \(allowed letters: P, R, U, S\)")
+
+
+def test_unsupported_joint_sequence(raw):
+    raw["limbs"][0]["joints"] = "PUR"
+    _fails(raw, r"joint sequence 'PUR' is not supported \(supported: PRU, PRS\)")
+
+
+def test_bad_vector(raw):
+    raw["limbs"][0]["slider_axis"] = [0, 0]
+    _fails(raw, r"limbs\[0\]\.slider_axis: must be a list of 3 finite numbers")
+    raw["limbs"][0]["slider_axis"] = [0, 0, 0]
+    _fails(raw, r"must be a non-zero direction")
+
+
+def test_geometry_checks(raw):
+    r = copy.deepcopy(raw)
+    r["limbs"][0]["revolute_axis"] = [0, 0, 1]
+    _fails(r, r"revolute_axis: must be normal to slider_axis")
+    r = copy.deepcopy(raw)
+    r["serial"]["axes"][1]["direction"] = [0, 1, 0]
+    _fails(r, r"serial\.axes: the two axis directions must be independent")
+
+
+def test_error_lists(raw):
+    r = copy.deepcopy(raw)
+    r["limbs"][0]["errors"][1] = "x q"
+    _fails(r, r"limbs\[0\]\.errors\[1\]: unknown component 'q'")
+    r = copy.deepcopy(raw)
+    r["limbs"][0]["errors"] = r["limbs"][0]["errors"][:3]
+    _fails(r, r"limbs\[0\]\.errors: must list 5 frames")
+
+
+def test_tolerance_errors(raw):
+    r = copy.deepcopy(raw)
+    r["tolerances"]["errors"] = {"dq_1_1": 1e-5}
+    _fails(r, r"tolerances\.errors\.dq_1_1: not an error name")
+    r = copy.deepcopy(raw)
+    r["tolerances"]["angle_deg"] = -1
+    _fails(r, r"tolerances\.angle_deg: must be >= 0 deg")
+
+
+def test_joint_limit_range(raw):
+    raw["joint_limits"]["spherical_deg"] = 200
+    _fails(raw, r"joint_limits\.spherical_deg: must be in \[0, 180\] deg, got 200")
+
+
+def test_missing_field(raw):
+    del raw["limbs"][0]["stroke_m"]
+    _fails(raw, r"limbs\[0\]\.stroke_m: missing")
+
+
+def test_file_level_errors(tmp_path):
+    with pytest.raises(MachineFileError, match=r"nope\.toml: <file>: no such file"):
+        load_machine(tmp_path / "nope.toml")
+    bad = tmp_path / "broken.toml"
+    bad.write_text("[machine\nname = 1")
+    with pytest.raises(MachineFileError, match=r"broken\.toml: <toml>: not valid TOML"):
+        load_machine(bad)
+
+
+def test_tolerance_overrides_in_si(raw):
+    raw["tolerances"]["errors"] = {"dpsi_1_1": 0.02, "dx_1_1": 3e-5}
+    m = machine_from_dict(raw)
+    assert m.tolerances.overrides["dpsi_1_1"] == pytest.approx(math.radians(0.02))
+    assert m.tolerances.overrides["dx_1_1"] == pytest.approx(3e-5)
+
+
+def test_vectors_are_normalised(raw):
+    raw["limbs"][0]["slider_axis"] = [0, 0, -2.0]
+    m = machine_from_dict(raw)
+    np.testing.assert_allclose(m.limbs[0].slider_axis, [0, 0, -1.0])

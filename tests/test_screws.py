@@ -1,0 +1,98 @@
+"""Screw algebra identities (hkmu.screws)."""
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from hkmu import screws as S
+
+vec = st.tuples(*[st.floats(-2, 2)] * 3).map(np.array)
+small_vec = st.tuples(*[st.floats(-1.5, 1.5)] * 3).map(np.array)
+
+
+def random_transform(rng):
+    return S.transform(S.so3_exp(rng.normal(size=3)), rng.normal(size=3))
+
+
+def test_skew_is_cross_product():
+    rng = np.random.default_rng(0)
+    w, x = rng.normal(size=(2, 10, 3))
+    np.testing.assert_allclose(np.einsum("...ij,...j->...i", S.skew(w), x), np.cross(w, x), atol=1e-15)
+    np.testing.assert_allclose(S.unskew(S.skew(w)), w, atol=1e-15)
+
+
+@given(small_vec)
+def test_so3_exp_log_roundtrip(w):
+    R = S.so3_exp(w)
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+    assert np.linalg.det(R) == pytest.approx(1.0)
+    np.testing.assert_allclose(S.so3_log(R), w, atol=1e-9)
+
+
+def test_so3_log_small_angles_exact():
+    w = np.array([1e-9, -2e-9, 3e-10])
+    np.testing.assert_allclose(S.so3_log(S.so3_exp(w)), w, rtol=1e-12, atol=0)
+
+
+def test_rotation_xyz_matches_eq_a3():
+    psi, theta, phi = 0.3, -0.5, 0.2
+    cps, sps, ct, s_t, cph, sph = np.cos(psi), np.sin(psi), np.cos(theta), np.sin(theta), np.cos(phi), np.sin(phi)
+    eq_a3 = np.array([
+        [cph * ct, -sph * ct, s_t],
+        [sph * cps + cph * s_t * sps, -sph * s_t * sps + cph * cps, -sps * ct],
+        [sph * sps - cph * s_t * cps, sph * s_t * cps + cph * sps, ct * cps],
+    ])
+    np.testing.assert_allclose(S.rotation_xyz(psi, theta, phi), eq_a3, atol=1e-15)
+    np.testing.assert_allclose(S.angles_xyz(eq_a3), [psi, theta, phi], atol=1e-14)
+
+
+def test_adjoint_is_a_homomorphism():
+    rng = np.random.default_rng(1)
+    T1, T2 = random_transform(rng), random_transform(rng)
+    np.testing.assert_allclose(S.adjoint(T1 @ T2), S.adjoint(T1) @ S.adjoint(T2), atol=1e-12)
+    np.testing.assert_allclose(S.adjoint(S.transform_inverse(T1)), np.linalg.inv(S.adjoint(T1)), atol=1e-12)
+
+
+def test_reciprocal_product_is_frame_invariant():
+    rng = np.random.default_rng(2)
+    T = random_transform(rng)
+    V, F = rng.normal(size=(2, 6))
+    lhs = S.reciprocal_product(S.adjoint_wrench(T) @ F, S.adjoint(T) @ V)
+    assert lhs == pytest.approx(S.reciprocal_product(F, V), rel=1e-12)
+
+
+def test_force_is_reciprocal_to_rotation_about_intersecting_axis():
+    rng = np.random.default_rng(3)
+    p, f, s = rng.normal(size=(3, 3))
+    F = S.force_wrench(f / np.linalg.norm(f), p)
+    V = S.revolute_twist(s / np.linalg.norm(s), p)  # axis through the same point
+    assert abs(S.reciprocal_product(F, V)) < 1e-14
+    couple = S.couple_wrench(np.cross(f, s))
+    assert abs(S.reciprocal_product(couple, S.revolute_twist(f, p))) < 1e-14
+    assert abs(S.reciprocal_product(couple, S.prismatic_twist(s))) < 1e-14
+
+
+def test_shift_twist_is_velocity_of_point():
+    rng = np.random.default_rng(4)
+    V, r = rng.normal(size=6), rng.normal(size=3)
+    # velocity of point r of a body with twist V about the origin: v + w x r
+    np.testing.assert_allclose(S.shift_twist(V, r)[3:], V[3:] + np.cross(V[:3], r))
+    # the same through the adjoint of a pure translation to r
+    T = S.transform(np.eye(3), r)
+    np.testing.assert_allclose(S.shift_twist(V, r), S.adjoint(S.transform_inverse(T)) @ V, atol=1e-14)
+
+
+def test_paper_order_roundtrip():
+    V = np.arange(6.0)
+    np.testing.assert_array_equal(S.to_paper_order(V), [3, 4, 5, 0, 1, 2])
+    np.testing.assert_array_equal(S.from_paper_order(S.to_paper_order(V)), V)
+
+
+def test_validators_name_the_shape():
+    with pytest.raises(ValueError, match=r"twist: expected shape \(\.\.\., 6\), got \(5,\)"):
+        S.check_twist(np.zeros(5))
+    with pytest.raises(ValueError, match=r"expected shape \(\.\.\., 3, 3\)"):
+        S.check_rotation(np.zeros((2, 3)))
+    with pytest.raises(ValueError, match="not a rotation matrix"):
+        S.check_rotation(np.diag([1.0, 1.0, -1.0]))

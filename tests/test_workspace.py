@@ -1,0 +1,51 @@
+"""Reachable workspace of the shipped machine against the paper's stated ranges."""
+
+import numpy as np
+import pytest
+
+from hkmu import paper
+from hkmu.workspace import orientation_slice, scan_workspace, serial_corners
+
+RANGE_TOLERANCE = 0.10  # the issue's acceptance: within 10 % of the paper's ranges
+
+
+@pytest.fixture(scope="module")
+def scan(machine):
+    return scan_workspace(machine, step_deg=2.0, step_m=0.02)
+
+
+@pytest.mark.parametrize("key", list(paper.WORKSPACE_RANGES))
+def test_ranges_within_ten_percent_of_paper(scan, key):
+    lo, hi = scan.ranges[key]
+    plo, phi = paper.WORKSPACE_RANGES[key]
+    assert lo == pytest.approx(plo, rel=RANGE_TOLERANCE), (key, lo, plo)
+    assert hi == pytest.approx(phi, rel=RANGE_TOLERANCE), (key, hi, phi)
+    assert not scan.at_grid_edge
+
+
+def test_z_range_is_the_stroke_range(scan, machine):
+    """z0 spans exactly the slider stroke at the home orientation: [0.85 - l_p - L, 0.85 - L]."""
+    a, H = 0.316, 0.20 - 0.14
+    L = np.sqrt(a**2 - H**2)
+    lo, hi = machine.limbs[0].stroke
+    assert scan.ranges["z_m"][1] == pytest.approx(0.85 - lo - L, abs=1e-6)
+    assert scan.ranges["z_m"][0] == pytest.approx(0.85 - hi - L, abs=1e-6)
+
+
+def test_workspace_symmetric_about_psi_zero(scan):
+    assert scan.psi[0] == pytest.approx(-scan.psi[-1])
+    np.testing.assert_array_equal(scan.reachable, scan.reachable[::-1, :, :])
+    assert scan.ranges["psi_deg"][0] == pytest.approx(-scan.ranges["psi_deg"][1], abs=1e-9)
+
+
+def test_workspace_symmetric_about_x_zero(scan, machine):
+    assert scan.ranges["x_m"][0] == pytest.approx(-scan.ranges["x_m"][1], abs=1e-12)
+    assert np.abs(scan.parasitic_xy[..., 0]).max() < 1e-15  # Eq A5: x = 0
+    corners = serial_corners(machine)
+    assert corners[:, 0].min() == pytest.approx(-corners[:, 0].max())
+
+
+def test_orientation_slice_mirror(machine):
+    psi, theta, ok = orientation_slice(machine, 0.25, step_deg=2.0)
+    np.testing.assert_array_equal(ok, ok[::-1, :])
+    assert ok[np.argmin(np.abs(psi)), np.argmin(np.abs(theta))]
