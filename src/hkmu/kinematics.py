@@ -618,3 +618,214 @@ def pose_from_coordinates(machine: Machine, coords, d_serial) -> np.ndarray:
     P = table_origin(machine, d_serial)
     pos = coords[..., :3] - P
     return np.concatenate([coords[..., 3:5], pos], axis=-1)
+
+
+# ---------------------------------------------------------------------------------------
+# Joint screw systems (paper Sec 2.1, Eqs 3-11)
+# ---------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class JointAxes:
+    """The one-DOF joints of a chain at a batch of poses (fixed frame).
+
+    A U joint is split into two revolute axes and an S joint into three (Sec 2.1).
+
+    Attributes
+    ----------
+    kinds : str
+        ``"P"`` or ``"R"`` per joint, e.g. ``"PRRR"`` for a PRU limb.
+    axes : ndarray (..., n, 3)
+        Unit axis directions.
+    points : ndarray (..., n, 3)
+        A point of each axis line, m (for P joints the line is only a reference: the
+        slider axis through ``A_i``, the gantry axis through its given point).
+    origin : ndarray (..., 3)
+        Origin of the first local frame (``A_i``, or ``P1`` for the serial module).
+    end_R, end_p : ndarray (..., 3, 3), (..., 3)
+        The chain's last frame: the platform ``O'`` or the worktable ``P``.
+    last_x : ndarray (..., 3)
+        Fixed-frame direction whose part normal to the last axis is the last joint
+        frame's x axis (from ``last_frame_x`` of the machine file).
+    sign : ndarray (n,)
+        Displacement of the chain per unit joint variable: +1, or -1 for gantries (the
+        table moves by -d, ISO 841).
+    """
+
+    kinds: str
+    axes: np.ndarray
+    points: np.ndarray
+    origin: np.ndarray
+    end_R: np.ndarray
+    end_p: np.ndarray
+    last_x: np.ndarray
+    sign: np.ndarray
+
+
+def limb_joint_axes(machine: Machine, state: LimbState) -> list[JointAxes]:
+    """Joint axes of every parallel limb at the poses of ``state`` (Eqs 4, 7).
+
+    PRU: slider ``s`` at ``A``; R axis ``s_R`` at ``M``; U first axis ``s_R`` at ``B``;
+    U second axis ``R u`` at ``B`` (platform-fixed).  PRS: slider; R; S split into the link
+    direction ``p`` (a line through ``M`` and ``B``, so it meets the R axis), the normal
+    ``(R u) x p`` and the platform-fixed ``R u``, all at ``B``.
+    """
+    L = _limb_arrays(machine)
+    out = []
+    batch = state.p.shape[:-1]
+    for k, limb in enumerate(machine.limbs):
+        A = np.broadcast_to(L["A"][k], batch + (3,))
+        s = np.broadcast_to(L["s"][k], batch + (3,))
+        sR = np.broadcast_to(L["sR"][k], batch + (3,))
+        B = state.B[..., k, :]
+        M = state.M[..., k, :]
+        u_w = np.einsum("...ij,j->...i", state.R, L["u"][k])
+        if limb.joints == "PRU":
+            axes = np.stack([s, sR, sR, u_w], axis=-2)
+            points = np.stack([A, M, B, B], axis=-2)
+            kinds = "PRRR"
+        else:
+            p = state.link[..., k, :]
+            s2 = np.cross(u_w, p)
+            s2 = s2 / np.linalg.norm(s2, axis=-1, keepdims=True)
+            axes = np.stack([s, sR, p, s2, u_w], axis=-2)
+            points = np.stack([A, M, B, B, B], axis=-2)
+            kinds = "PRRRR"
+        out.append(JointAxes(kinds=kinds, axes=axes, points=points, origin=A, end_R=state.R, end_p=state.p,
+                             last_x=np.einsum("...ij,j->...i", state.R, limb.last_frame_x),
+                             sign=np.ones(len(kinds))))
+    return out
+
+
+def serial_joint_axes(machine: Machine, d_serial) -> JointAxes:
+    """Gantry axes at displacements ``d_serial`` (..., 2), chain order from the base.
+
+    The guide of the first axis is fixed to the base; the guide of the second rides on
+    the first carriage, which has moved by ``-d_1 s_1`` (ISO 841); the worktable frame
+    ``P`` is at ``P_home - sum_k d_k s_k`` with the fixed frame's orientation.
+    """
+    d = np.asarray(d_serial, float)
+    batch = d.shape[:-1]
+    axes_list = machine.serial_axes
+    dirs = np.array([a.direction for a in axes_list])
+    pts = np.array([a.point for a in axes_list])
+    shift = -np.einsum("...k,ki->...ki", d, dirs)  # each carriage's own displacement
+    upstream = np.cumsum(np.concatenate([np.zeros(batch + (1, 3)), shift[..., :-1, :]], axis=-2), axis=-2)
+    points = pts + upstream
+    axes = np.broadcast_to(dirs, batch + dirs.shape)
+    end_p = table_origin(machine, d)
+    end_R = np.broadcast_to(np.eye(3), batch + (3, 3))
+    return JointAxes(kinds="P" * len(axes_list), axes=axes, points=points, origin=points[..., 0, :],
+                     end_R=end_R, end_p=end_p,
+                     last_x=np.broadcast_to(machine.serial_last_frame_x, batch + (3,)),
+                     sign=-np.ones(len(axes_list)))
+
+
+def joint_twists(chain: JointAxes) -> np.ndarray:
+    r"""Unit joint twists ``(omega, v)`` in the fixed frame (Eqs 4, 7, 10), shape (..., n, 6).
+
+    Revolute: :math:`(s, r \times s)`; prismatic: :math:`(0, \pm s)` with the sign of
+    :attr:`JointAxes.sign` (gantries move the table by ``-d``).
+    """
+    s = chain.axes
+    is_r = np.array([c == "R" for c in chain.kinds])[:, None]
+    w = np.where(is_r, s, 0.0)
+    v = np.where(is_r, np.cross(chain.points, s), s * chain.sign[:, None])
+    return np.concatenate([w, v], axis=-1)
+
+
+def _null_space(rows: np.ndarray, dim: int) -> np.ndarray:
+    """Orthonormal basis (..., dim, 6) of the wrenches reciprocal to ``rows`` (..., k, 6)."""
+    _, _, vh = np.linalg.svd(rows, full_matrices=True)
+    return vh[..., -dim:, :]
+
+
+def _moment_about(W: np.ndarray, point: np.ndarray) -> np.ndarray:
+    """Moment part of wrenches (..., m, 6) taken about ``point`` (..., 3)."""
+    return W[..., :3] - np.cross(point[..., None, :], W[..., 3:])
+
+
+def _smallest_combination(A: np.ndarray) -> np.ndarray:
+    """Unit c minimising |A c| for A (..., r, k): the last right singular vector, (..., k)."""
+    _, _, vh = np.linalg.svd(A)
+    return vh[..., -1, :]
+
+
+def limb_wrenches(machine: Machine, state: LimbState) -> list[dict[str, np.ndarray]]:
+    r"""Actuation and constraint wrenches of every limb by reciprocity (Eqs 5, 6, 8, 9).
+
+    The constraint wrenches span the wrenches reciprocal to *all* joint twists of the limb;
+    the actuation wrench is reciprocal to the passive joints only.  Both spaces are
+    computed by SVD from :func:`joint_twists` and then written in the paper's basis:
+
+    * ``constraint_forces`` (..., 1, 6): the unit force through ``B_i`` in the constraint
+      space (Eq 5 second line, Eq 8: along the R axis);
+    * ``constraint_couples`` (..., c, 6): the unit couple in it, PRU only (Eq 5 first line:
+      along ``s_{i,3} x s_{i,4}``); ``c = 0`` for PRS;
+    * ``actuation`` (..., 6): the unit force through ``B_i`` reciprocal to the passive
+      joints and normal to the constraint force (Eqs 6, 9: along the link ``p_i``).
+
+    Signs: forces along ``+s_R`` and the link direction, couples along ``s_R x (R u)``.
+    """
+    out = []
+    for k, (limb, chain) in enumerate(zip(machine.limbs, limb_joint_axes(machine, state))):
+        xi = joint_twists(chain)
+        B = state.B[..., k, :]
+        n = len(chain.kinds)
+        cons = _null_space(xi, 6 - n)  # (..., 6-n, 6)
+        # the force through B: the combination with no moment about B
+        c = _smallest_combination(np.swapaxes(_moment_about(cons, B), -1, -2))
+        force = np.einsum("...k,...ki->...i", c, cons)
+        force = force / np.linalg.norm(force[..., 3:], axis=-1, keepdims=True)
+        sR = limb.revolute_axis
+        force = force * np.sign(np.einsum("...i,i->...", force[..., 3:], sR))[..., None]
+        couples = []
+        if limb.joints == "PRU":
+            cc = _smallest_combination(np.swapaxes(cons[..., 3:], -1, -2))
+            couple = np.einsum("...k,...ki->...i", cc, cons)
+            couple = couple / np.linalg.norm(couple[..., :3], axis=-1, keepdims=True)
+            ref = np.cross(chain.axes[..., 2, :], chain.axes[..., 3, :])
+            couple = couple * np.sign(np.einsum("...i,...i->...", couple[..., :3], ref))[..., None]
+            couples.append(couple)
+        # actuation: reciprocal to the passive joints, a force through B, normal to the constraint force
+        pas = _null_space(xi[..., 1:, :], 7 - n)  # (..., 7-n, 6)
+        mB = np.swapaxes(_moment_about(pas, B), -1, -2)  # (..., 3, 7-n)
+        _, _, vh = np.linalg.svd(mB)
+        forces = np.einsum("...jk,...ki->...ji", vh[..., -2:, :], pas)  # two forces through B
+        f = forces[..., 3:]
+        fc = force[..., 3:]
+        normal = np.cross(f[..., 0, :], f[..., 1, :])
+        a_dir = np.cross(fc, normal)
+        a_dir = a_dir / np.linalg.norm(a_dir, axis=-1, keepdims=True)
+        a_dir = a_dir * np.sign(np.einsum("...i,...i->...", a_dir, state.link[..., k, :]))[..., None]
+        actuation = np.concatenate([np.cross(B, a_dir), a_dir], axis=-1)
+        out.append({
+            "actuation": actuation,
+            "constraint_forces": force[..., None, :],
+            "constraint_couples": np.stack(couples, axis=-2) if couples else np.zeros(force.shape[:-1] + (0, 6)),
+        })
+    return out
+
+
+def serial_wrenches(machine: Machine, d_serial) -> dict[str, np.ndarray]:
+    r"""Driving and constraint wrenches of the serial module (Eqs 10-11), fixed frame.
+
+    ``actuation`` (..., 2, 6): unit forces along each gantry direction through its guide
+    point (Eq 10).  ``constraint_forces`` (..., 1, 6): the unit force along
+    ``s_1 x s_2`` through the first guide point; ``constraint_couples`` (..., 3, 6): unit
+    couples along x, y, z (Eq 11).  Both computed by reciprocity to the gantry twists.
+    """
+    chain = serial_joint_axes(machine, d_serial)
+    xi = joint_twists(chain)
+    cons = _null_space(xi, 6 - len(chain.kinds))  # (..., 4, 6): f normal to both axes, any couple
+    P1 = chain.points[..., 0, :]
+    c = _smallest_combination(np.swapaxes(_moment_about(cons, P1), -1, -2))
+    force = np.einsum("...k,...ki->...i", c, cons)
+    force = force / np.linalg.norm(force[..., 3:], axis=-1, keepdims=True)
+    normal = np.cross(chain.axes[..., 0, :], chain.axes[..., 1, :])
+    force = force * np.sign(np.einsum("...i,...i->...", force[..., 3:], normal))[..., None]
+    # pure moments are reciprocal to any prismatic twist: the constraint space holds all three
+    batch = xi.shape[:-2]
+    couples = np.broadcast_to(np.concatenate([np.eye(3), np.zeros((3, 3))], axis=-1), batch + (3, 6))
+    act = np.concatenate([np.cross(chain.points, chain.axes), chain.axes], axis=-1)
+    return {"actuation": act, "constraint_forces": force[..., None, :], "constraint_couples": np.array(couples)}
