@@ -238,6 +238,177 @@ def cmd_workspace(args) -> int:
     return 0
 
 
+def _paper_symbol(e) -> str:
+    if e.kind == "zero_offset":
+        return f"δω_{{{e.limb},{e.frame}}}"
+    sym = {"x": "δx", "y": "δy", "z": "δz", "psi": "δψ", "theta": "δθ", "phi": "δφ"}[e.component]
+    return f"{sym}_{{{e.limb},{e.frame}}}"
+
+
+def cmd_errors(args) -> int:
+    from .errors import error_directions, rule_differences, source_errors
+
+    machine = load_machine(args.machine)
+    errors = source_errors(machine)
+    dirs = error_directions(machine)
+    diff = rule_differences(machine)
+    rows = []
+    for e in errors:
+        rows.append({
+            "name": e.name, "paper": _paper_symbol(e), "module": e.module, "limb": e.limb, "frame": e.frame,
+            "component": e.component, "kind": e.kind, "unit": e.unit, "tolerance": e.tolerance,
+            "tolerance_display": (f"{math.degrees(e.tolerance):.4g} deg" if e.unit == "rad"
+                                  else f"{e.tolerance * 1e6:.4g} um"),
+            "direction": dirs[e.name]["direction"], "point": dirs[e.name]["point"], "actuator": e.actuator,
+        })
+    if args.json:
+        _print_json(rows)
+        return 0
+    from rich.table import Table
+
+    t = Table(title=f"Source errors and zero offsets of {machine.name} (directions: fixed frame, home pose)")
+    for col in ("name", "paper", "module", "kind", "tolerance", "direction", "about point (m)"):
+        t.add_column(col)
+    for r in rows:
+        t.add_row(r["name"], r["paper"], r["module"], r["kind"] + (f" ({r['actuator']})" if r["actuator"] else ""),
+                  r["tolerance_display"], _vec(r["direction"]), _vec(r["point"]) if r["point"] else "")
+    con = _stdout_console()
+    con.print(t)
+    n_src = sum(e.kind == "source" for e in errors)
+    con.print(f"{n_src} source errors and {len(errors) - n_src} zero offsets.")
+    if diff["rules_only"] or diff["file_only"]:
+        con.print("The machine file's lists differ from the elimination rules of Sec 2.2: rules also keep "
+                  f"{', '.join(diff['rules_only']) or 'nothing'}; the file also keeps "
+                  f"{', '.join(diff['file_only']) or 'nothing'}.")
+    return 0
+
+
+def _model_poses(args, machine):
+    from .kinematics import explain, inverse_kinematics
+
+    pose = parse_pose(args.pose)
+    res = inverse_kinematics(machine, pose)
+    if not bool(res.reachable) and not args.allow_unreachable:
+        raise UsageError(f"--pose {args.pose}: outside the workspace ({explain(machine, res)}); "
+                         "use --allow-unreachable to compute anyway")
+    return pose, res
+
+
+def cmd_model(args) -> int:
+    from .errors import ErrorModel
+
+    machine = load_machine(args.machine)
+    pose, res = _model_poses(args, machine)
+    if args.save and Path(args.save).suffix.lower() not in (".npy", ".csv", ".mat"):
+        raise UsageError(f"--save: unsupported file type {Path(args.save).suffix!r} (use .npy, .csv or .mat)")
+    model = ErrorModel(machine, closure=args.closure, tool_offset=args.tool_offset)
+    emap = model(pose)
+    J = emap.paper_order()
+    cond = float(emap.condition)
+    rows = ["dx", "dy", "dz", "dpsi", "dtheta", "dphi"]
+    out = {
+        "pose": {"psi_deg": math.degrees(pose[0]), "theta_deg": math.degrees(pose[1]), "x_m": pose[2],
+                 "y_m": pose[3], "z_m": pose[4]},
+        "closure": args.closure, "tool_offset_m": model.tool_offset,
+        "rows": rows, "names": model.names, "J": J.tolist(),
+        "units": "rows dx, dy, dz in m and dpsi, dtheta, dphi in rad, per unit error (m or rad)",
+        "reachable": bool(res.reachable), "condition_number": cond,
+    }
+    if args.save:
+        _save_matrix(Path(args.save), J, model.names, rows)
+        out["saved"] = args.save
+    if cond > SINGULAR_CONDITION:
+        print(f"hkmu: warning: near a singularity (condition number {cond:.3g})", file=sys.stderr)
+    if args.json:
+        _print_json(out)
+        return 0
+    from rich.table import Table
+
+    t = Table(title=f"Error mapping at psi={math.degrees(pose[0]):g} deg, theta={math.degrees(pose[1]):g} deg, "
+                    f"x0={pose[2]:g}, y0={pose[3]:g}, z0={pose[4]:g} m ({args.closure}); "
+                    "dx..dz in um, dpsi..dphi in mdeg, per unit-tolerance error")
+    t.add_column("error")
+    for r in rows:
+        t.add_column(r, justify="right")
+    sig = model.tolerances
+    for k, name in enumerate(model.names):
+        col = J[:, k] * sig[k]
+        t.add_row(name, *[f"{col[i] * 1e6:.2f}" for i in range(3)], *[f"{math.degrees(col[i]) * 1e3:.3f}"
+                                                                        for i in range(3, 6)])
+    con = _stdout_console()
+    con.print(t)
+    con.print(f"condition number of J_e: {cond:.3g}" + (f"; saved to {args.save}" if args.save else ""))
+    return 0
+
+
+SINGULAR_CONDITION = 1e3
+"""Condition number of J_e above which a pose is reported as near a singularity."""
+
+
+def _save_matrix(path: Path, J, names, rows) -> None:
+    from .report import atomic_write
+
+    suffix = path.suffix.lower()
+    if suffix == ".npy":
+        atomic_write(path, lambda f: np.save(f, J), binary=True)
+    elif suffix == ".csv":
+        lines = ["row," + ",".join(names)] + [r + "," + ",".join(f"{v:.17g}" for v in J[i]) for i, r in enumerate(rows)]
+        atomic_write(path, lambda f: f.write("\n".join(lines) + "\n"))
+    else:
+        from scipy.io import savemat
+
+        atomic_write(path, lambda f: savemat(f, {"J": J, "names": np.array(names, dtype=object),
+                                                 "rows": np.array(rows, dtype=object)}), binary=True)
+
+
+def cmd_validate(args) -> int:
+    from .errors import ErrorModel, minimality
+    from .validation import random_reachable_poses, tolerance_check, validate
+
+    machine = load_machine(args.machine)
+    if args.poses < 1:
+        raise UsageError("--poses must be >= 1")
+    model = ErrorModel(machine)
+    poses = random_reachable_poses(machine, args.poses, seed=args.seed)
+    with progress_bar("validating against the exact model", enabled=not args.quiet) as update:
+        update(0, 3)
+        out = validate(model, poses)
+        update(1, 3)
+        out["tolerance_sized"] = tolerance_check(model, poses, seed=args.seed)
+        update(2, 3)
+        out["minimality"] = {cl: minimality(ErrorModel(machine, cl), random_reachable_poses(machine, 200, seed=1))
+                             for cl in ("paper", "lstsq")}
+        update(3, 3)
+    ratios = [out["max_rel_disagreement"][k] / out["max_rel_disagreement"][k + 1]
+              for k in range(len(out["sizes"]) - 1)]
+    out["ratio_per_decade"] = [1.0 / r if r else None for r in ratios]
+    if args.json:
+        _print_json(out)
+        return 0
+    from rich.table import Table
+
+    con = _stdout_console()
+    t = Table(title=f"Linear model vs exact nonlinear model ({out['n_poses']} random reachable poses, paper closure)")
+    t.add_column("error size (m or rad)", justify="right")
+    t.add_column("worst relative disagreement", justify="right")
+    for s, v in zip(out["sizes"], out["max_rel_disagreement"]):
+        t.add_row(f"{s:.0e}", f"{v:.3e}")
+    con.print(t)
+    con.print("Ratio per decade: " + ", ".join(f"{r:.2f}" for r in out["ratio_per_decade"])
+              + " (first order: 10)")
+    ts = out["tolerance_sized"]
+    con.print(f"At tolerance size: worst single error {ts['max_rel_single']:.2e}, all errors at once "
+              f"(random, sigma = tol/6) {ts['max_rel_combined']:.2e}")
+    worst = sorted(((v[-1], k) for k, v in out["per_error"].items() if v is not None), reverse=True)[:5]
+    con.print("Largest at 1e-4: " + ", ".join(f"{k} {v:.2e}" for v, k in worst))
+    con.print(f"No first-order effect (paper closure): {', '.join(out['no_first_order_effect'])}")
+    for cl, mm in out["minimality"].items():
+        con.print(f"Minimality ({cl}): rank {mm['rank']} of {mm['n_errors']} errors "
+                  f"(parallel {mm['rank_by_module']['parallel']}, serial {mm['rank_by_module']['serial']}); "
+                  f"{len(mm['no_effect'])} without effect")
+    return 0
+
+
 # ---------------------------------------------------------------------------------------
 # parser
 # ---------------------------------------------------------------------------------------
@@ -269,6 +440,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--step-deg", type=float, default=1.0, help="grid step of psi and theta, deg (default 1)")
     p.add_argument("--step-m", type=float, default=0.02, help="grid step of z0, m (default 0.02)")
     p.add_argument("--no-plot", action="store_true", help="do not write the figure")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add("errors", cmd_errors, "list the source errors and zero offsets with their meaning")
+    p = add("model", cmd_model, "the error mapping J (6 x 94) at one pose")
+    p.add_argument("--pose", required=True, help="psi,theta,x,y,z (deg, deg, m, m, m)")
+    p.add_argument("--closure", choices=("paper", "lstsq"), default="paper",
+                   help="overconstraint: paper (one constraint force per limb) or lstsq (all, least squares)")
+    p.add_argument("--tool-offset", type=float, default=None, help="tool point below O' along the spindle, m")
+    p.add_argument("--save", help="also write J to FILE (.npy, .csv or .mat)")
+    p.add_argument("--allow-unreachable", action="store_true", help="compute even outside the workspace")
+    p = add("validate", cmd_validate, "check the linear error model against the exact nonlinear model")
+    p.add_argument("--poses", type=int, default=12, help="random reachable poses (default 12)")
+    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
 

@@ -42,6 +42,7 @@ from .kinematics import (
     serial_joint_axes,
 )
 from .machine import COMPONENTS, Machine
+from .screws import cross
 
 CLOSURES = ("paper", "lstsq")
 _ROT = {"psi": 0, "theta": 1, "phi": 2}
@@ -125,7 +126,7 @@ def common_normal(p1, d1, p2, d2, ref1=None, eps: float = 1e-9):
         Distance between the lines, m.
     """
     ref1 = p1 if ref1 is None else ref1
-    c = np.cross(d1, d2)
+    c = cross(d1, d2)
     nc = np.linalg.norm(c, axis=-1)
     parallel = nc < eps
     w = p2 - p1
@@ -182,7 +183,7 @@ def chain_frames(chain: JointAxes) -> tuple[np.ndarray, np.ndarray]:
             x = _unit(lx - _dot(lx, z[..., j, :])[..., None] * z[..., j, :])
         xs.append(x)
     x = np.stack(xs, axis=-2)
-    y = np.cross(z, x)
+    y = cross(z, x)
     R_joints = np.stack([x, y, z], axis=-1)  # (..., n, 3, 3) columns x, y, z
     R = np.concatenate([np.broadcast_to(np.eye(3), batch + (1, 3, 3)), R_joints,
                         np.broadcast_to(chain.end_R, batch + (3, 3))[..., None, :, :]], axis=-3)
@@ -362,7 +363,7 @@ def error_twists(R: np.ndarray, O: np.ndarray, comps: tuple[tuple[str, ...], ...
     cols = np.swapaxes(R, -1, -2)[..., prev, axis, :]  # (..., n_err, 3) = R_{j-1} e_k
     pts = O[..., origin, :]
     w = np.where(rot[:, None], cols, 0.0)
-    v = np.where(rot[:, None], np.cross(pts, cols), cols)
+    v = np.where(rot[:, None], cross(pts, cols), cols)
     return np.concatenate([w, v], axis=-1)
 
 
@@ -383,15 +384,13 @@ class ErrorMap:
     errors : tuple of SourceError
     closure : str
         ``"paper"`` or ``"lstsq"``.
-    platform : ndarray (..., 6, n)
-        Platform error twist about the fixed origin (parallel module only, Eq 21).
-    table : ndarray (..., 6, n)
-        Worktable error twist about the fixed origin (serial module, Eq 22).
     incompatibility : ndarray (..., r, n)
         ``lstsq`` only: residual of the stacked wrench equations (m), the part of an
         error the overconstrained head cannot follow; zeros for ``paper``.
-    condition : ndarray (...)
-        Condition number of ``J_e`` with rotations scaled by the couple length.
+    Je : ndarray (..., r, 6)
+        The stacked wrenches (Eq 20; unit forces, couples times ``couple_length``).
+    couple_length : float
+        m.
     tool_point : ndarray (..., 3)
         The point whose displacement the linear rows give, fixed frame, m.
     """
@@ -399,11 +398,17 @@ class ErrorMap:
     J: np.ndarray
     errors: tuple
     closure: str
-    platform: np.ndarray
-    table: np.ndarray
     incompatibility: np.ndarray
-    condition: np.ndarray
+    Je: np.ndarray
+    couple_length: float
     tool_point: np.ndarray
+
+    @cached_property
+    def condition(self) -> np.ndarray:
+        """Condition number of ``J_e`` with rotations scaled by the couple length, shape (...)."""
+        L = self.couple_length
+        sv = np.linalg.svd(self.Je / np.array([L, L, L, 1.0, 1.0, 1.0]), compute_uv=False)
+        return sv[..., 0] / sv[..., -1]
 
     @property
     def names(self) -> list[str]:
@@ -493,76 +498,87 @@ class ErrorModel:
         state = ik.state
         batch = state.p.shape[:-1]
         n_limbs = len(m.limbs)
-        errors = self.errors
-        n = len(errors)
-        col_of = {e.name: k for k, e in enumerate(errors)}
-        chains = limb_joint_axes(m, state)
-        wrenches = limb_wrenches(m, state)
+        n = len(self.errors)
         L = self.couple_length
-
-        # ---- parallel module: stacked wrench equations  J_e $ = D dw + E eps  (Eqs 18-20)
-        act_rows, force_rows, couple_rows = [], [], []
-        rhs_act, rhs_force, rhs_couple = [], [], []
-        for k, (limb, chain, W) in enumerate(zip(m.limbs, chains, wrenches)):
-            R, O = chain_frames(chain)
-            G = error_twists(R, O, self.components[k])  # (..., n_err_k, 6)
-            xi = joint_twists(chain)
-            cols = [col_of[f"d{c}_{limb.name}_{j}"] for j, cs in enumerate(self.components[k], start=1) for c in cs]
-            wa = W["actuation"] / np.einsum("...i,...i->...", W["actuation"], xi[..., 0, :])[..., None]
-
-            def rhs_for(rows, G=G, cols=cols, k=k, xi=xi):
-                # rows (..., r, 6) -> right-hand sides (..., r, n) for this limb's errors
-                out = np.zeros(batch + (rows.shape[-2], n))
-                out[..., cols] = np.einsum("...ri,...ei->...re", rows, G)
-                zcol = col_of[f"dw_{limb.name}_1"]
-                out[..., zcol] = np.einsum("...ri,...i->...r", rows, xi[..., 0, :])
-                return out
-
-            act_rows.append(wa[..., None, :])
-            rhs_act.append(rhs_for(wa[..., None, :]))
-            force_rows.append(W["constraint_forces"])
-            rhs_force.append(rhs_for(W["constraint_forces"]))
-            if W["constraint_couples"].shape[-2]:
-                cpl = W["constraint_couples"] * L
-                couple_rows.append(cpl)
-                rhs_couple.append(rhs_for(cpl))
-        rows = act_rows + force_rows + (couple_rows if self.closure == "lstsq" else [])
-        rhss = rhs_act + rhs_force + (rhs_couple if self.closure == "lstsq" else [])
-        Je = np.concatenate(rows, axis=-2)  # (..., r, 6)
-        rhs = np.concatenate(rhss, axis=-2)  # (..., r, n)
-        scale = np.array([L, L, L, 1.0, 1.0, 1.0])
-        sv = np.linalg.svd(Je / scale, compute_uv=False)
-        condition = sv[..., 0] / sv[..., -1]
-        if self.closure == "paper":
-            platform = np.linalg.solve(Je, rhs)  # Eq 21
-            incompat = np.zeros(batch + (0, n))
-        else:
-            JtJ = np.einsum("...ri,...rj->...ij", Je, Je)
-            platform = np.linalg.solve(JtJ, np.einsum("...ri,...rn->...in", Je, rhs))
-            incompat = rhs - np.einsum("...ri,...in->...rn", Je, platform)
-
-        # ---- serial module: worktable error twist (Eq 22)
-        d_serial = ik.d[..., n_limbs:]
-        schain = serial_joint_axes(m, d_serial)
-        R, O = chain_frames(schain)
-        G = error_twists(R, O, self.components[n_limbs])
-        serial_name = str(n_limbs + 1)
-        table = np.zeros(batch + (6, n))
-        scols = [col_of[f"d{c}_{serial_name}_{j}"] for j, cs in enumerate(self.components[n_limbs], start=1)
-                 for c in cs]
-        table[..., scols] = np.swapaxes(G, -1, -2)
-        sxi = joint_twists(schain)  # table motion per unit d: (0, -s)
-        for k in range(len(m.serial_axes)):
-            table[..., col_of[f"dw_{serial_name}_{k + 1}"]] = sxi[..., k, :]
-
-        # ---- terminal twist of the tool point relative to the worktable (Eqs 23-24)
+        lstsq = self.closure == "lstsq"
         tool = self.tool_point(state.R, state.p)
-        rel = platform - table
-        w = rel[..., :3, :]
-        v = rel[..., 3:, :] + np.cross(w, tool[..., :, None], axisa=-2, axisb=-2, axisc=-2)
-        J = np.concatenate([w, v], axis=-2)
-        return ErrorMap(J=J, errors=errors, closure=self.closure, platform=platform, table=table,
-                        incompatibility=incompat, condition=condition, tool_point=tool)
+        J = np.empty(batch + (6, n))
+
+        def terminal(twists, sign):
+            # (..., 6, k) twists about the origin -> motion of the tool point, times sign
+            w = twists[..., :3, :]
+            return sign * np.concatenate([w, twists[..., 3:, :] + cross(w, tool[..., :, None], axis=-2)], axis=-2)
+
+        # ---- parallel module (Eqs 16-21): per limb the projections of its errors' twists on
+        # its actuation wrench (normalised so that W . xi_actuated = 1, Eq 18) and on its
+        # constraint wrenches (Eq 19); J_e stacks the wrenches.
+        act, forces, couples, proj = [], [], [], []
+        for k, (chain, W) in enumerate(zip(limb_joint_axes(m, state), limb_wrenches(m, state))):
+            R, O = chain_frames(chain)
+            G = error_twists(R, O, self.components[k])  # (..., n_k, 6)
+            xi0 = joint_twists(chain)[..., 0, :]
+            wa = W["actuation"] / np.einsum("...i,...i->...", W["actuation"], xi0)[..., None]
+            limb_rows = [wa, W["constraint_forces"][..., 0, :]]
+            act.append(wa)
+            forces.append(limb_rows[1])
+            wc = [W["constraint_couples"][..., c, :] * L for c in range(W["constraint_couples"].shape[-2])]
+            couples.extend(wc)
+            if lstsq:
+                limb_rows += wc
+            proj.append(np.einsum("...ri,...ei->...re", np.stack(limb_rows, axis=-2), G))  # (..., r_k, n_k)
+        rows = act + forces + (couples if lstsq else [])
+        Je = np.stack(rows, axis=-2)  # (..., r, 6)
+        if lstsq:
+            Jinv = np.linalg.solve(np.einsum("...ri,...rj->...ij", Je, Je), np.swapaxes(Je, -1, -2))  # J_e^+
+        else:
+            Jinv = np.linalg.inv(Je)  # Eq 21: J_e^-1
+        r_total = Je.shape[-2]
+        incompat = np.zeros(batch + ((r_total if lstsq else 0), n))
+        next_couple = 2 * n_limbs
+        for k in range(n_limbs):
+            idx = [k, n_limbs + k]
+            if lstsq:
+                n_c = proj[k].shape[-2] - 2
+                idx += list(range(next_couple, next_couple + n_c))
+                next_couple += n_c
+            sl = self._cols[k]
+            block = np.einsum("...ir,...re->...ie", Jinv[..., :, idx], proj[k])  # (..., 6, n_k)
+            J[..., sl] = terminal(block, 1.0)
+            zero = Jinv[..., :, k, None]  # zero offset: right-hand side 1 on the actuation row
+            J[..., self._zero_col[k]] = terminal(zero, 1.0)[..., 0]
+            if lstsq:
+                rhs = np.zeros(batch + (r_total, sl.stop - sl.start))
+                rhs[..., idx, :] = proj[k]
+                incompat[..., sl] = rhs - np.einsum("...ri,...ie->...re", Je, block)
+                e = np.zeros(r_total)
+                e[k] = 1.0
+                incompat[..., self._zero_col[k]] = e - np.einsum("...ri,...i->...r", Je, zero[..., 0])
+
+        # ---- serial module: worktable error twist (Eq 22), entering the terminal twist
+        # with a minus sign (Eq 23: the platform relative to the worktable)
+        schain = serial_joint_axes(m, ik.d[..., n_limbs:])
+        R, O = chain_frames(schain)
+        J[..., self._cols[n_limbs]] = terminal(np.swapaxes(error_twists(R, O, self.components[n_limbs]), -1, -2), -1.0)
+        J[..., self._zero_col[n_limbs:]] = terminal(np.swapaxes(joint_twists(schain), -1, -2), -1.0)  # (0, -s)
+        return ErrorMap(J=J, errors=self.errors, closure=self.closure, incompatibility=incompat, Je=Je,
+                        couple_length=L, tool_point=tool)
+
+    @cached_property
+    def _cols(self) -> list[slice]:
+        """Columns of each chain's source errors (limbs, then the serial module)."""
+        col_of = {e.name: k for k, e in enumerate(self.errors)}
+        names = [lb.name for lb in self.machine.limbs] + [str(len(self.machine.limbs) + 1)]
+        out = []
+        for limb, comps in zip(names, self.components):
+            cols = [col_of[f"d{c}_{limb}_{j}"] for j, cs in enumerate(comps, start=1) for c in cs]
+            assert cols == list(range(cols[0], cols[-1] + 1)), "errors of a chain are contiguous"
+            out.append(slice(cols[0], cols[-1] + 1))
+        return out
+
+    @cached_property
+    def _zero_col(self) -> np.ndarray:
+        """Columns of the zero offsets: one per limb, then one per serial axis."""
+        return np.array([k for k, e in enumerate(self.errors) if e.kind == "zero_offset"])
 
 
 def error_directions(machine: Machine) -> dict[str, dict]:
@@ -598,3 +614,46 @@ def error_directions(machine: Machine) -> dict[str, dict]:
 def _clean(v) -> list[float]:
     v = np.asarray(v, float)
     return [float(round(x, 12)) + 0.0 for x in v]
+
+
+def minimality(model: ErrorModel, poses) -> dict:
+    """Identifiability of the error parameters: singular values of ``J`` stacked over poses.
+
+    Rows are weighted ``(L, L, L, 1, 1, 1)`` (``L`` the couple length) so that rotations
+    count as lengths; each column is scaled to unit norm.  An error whose column vanishes
+    at every pose has no first-order effect; the rank counts the independent combinations
+    of the rest (a minimal model would have rank equal to its number of errors).
+
+    Returns
+    -------
+    dict
+        ``rank``, ``n_errors``, ``no_effect`` (names), ``rank_by_module``,
+        ``singular_values`` (descending, relative to the largest), ``n_poses``.
+    """
+    emap = model(poses)
+    L = model.couple_length
+    w = np.array([L, L, L, 1.0, 1.0, 1.0])
+    A = (emap.J * w[:, None]).reshape(-1, len(model.errors))
+    norm = np.linalg.norm(A, axis=0)
+    effect = norm > 1e-9 * norm.max()
+
+    def rank(cols):
+        B = A[:, cols & effect]
+        if B.shape[1] == 0:
+            return 0, np.zeros(0)
+        B = B / np.linalg.norm(B, axis=0)
+        s = np.linalg.svd(B, compute_uv=False)
+        return int((s > 1e-9 * s[0]).sum()), s / s[0]
+
+    everything = np.ones(len(model.errors), bool)
+    r, s = rank(everything)
+    modules = np.array([e.module for e in model.errors])
+    return {
+        "closure": model.closure,
+        "n_errors": len(model.errors),
+        "n_poses": int(np.asarray(poses).reshape(-1, 5).shape[0]),
+        "rank": r,
+        "no_effect": [e.name for e, ok in zip(model.errors, effect) if not ok],
+        "rank_by_module": {mod: rank(modules == mod)[0] for mod in ("parallel", "serial")},
+        "singular_values": [float(x) for x in s],
+    }

@@ -35,7 +35,7 @@ from functools import lru_cache
 import numpy as np
 
 from .machine import Machine
-from .screws import rotation_xyz
+from .screws import cross, rotation_xyz
 
 # Reachability reasons, as bit flags so that a batch carries them in one int array.
 REASON_CLOSURE = 1
@@ -396,7 +396,7 @@ def _unit_or_nan(a) -> np.ndarray:
 
 def _signed_angle(a, b, axis) -> np.ndarray:
     """Signed angle from a to b about axis (all (..., 3)), rad."""
-    return np.arctan2(np.einsum("...i,...i->...", np.cross(a, b), axis), np.einsum("...i,...i->...", a, b))
+    return np.arctan2(np.einsum("...i,...i->...", cross(a, b), axis), np.einsum("...i,...i->...", a, b))
 
 
 @lru_cache(maxsize=32)
@@ -421,7 +421,7 @@ def _home_reference(machine: Machine) -> dict[str, np.ndarray]:
     z = brentq(lambda t: float(d1(np.array(t)) - target), zs[k], zs[k + 1], xtol=1e-14)
     R0, p0, _, _ = platform_pose(machine, z, 0.0, 0.0)
     st = limb_state(machine, R0, p0)
-    n_w = _unit_or_nan(np.cross(L["sR"], np.einsum("ij,kj->ki", R0, L["u"])))
+    n_w = _unit_or_nan(cross(L["sR"], np.einsum("ij,kj->ki", R0, L["u"])))
     return {
         "z": np.asarray(z),
         "link": st.link,  # (n, 3) fixed frame
@@ -448,7 +448,7 @@ def joint_angles(machine: Machine, state: LimbState) -> dict[str, np.ndarray]:
     sR = np.broadcast_to(L["sR"], state.link.shape)
     revolute = _signed_angle(home["link"], state.link, sR)
     u_w = np.einsum("...ij,kj->...ki", state.R, L["u"])
-    n_w = _unit_or_nan(np.cross(sR, u_w))
+    n_w = _unit_or_nan(cross(sR, u_w))
     u1 = _signed_angle(state.link, -n_w, sR) - home["cross_link_angle"]
     n0_w = np.einsum("...ij,kj->...ki", state.R, home["cross_platform"])
     u2 = _signed_angle(n0_w, n_w, u_w)
@@ -686,7 +686,7 @@ def limb_joint_axes(machine: Machine, state: LimbState) -> list[JointAxes]:
             kinds = "PRRR"
         else:
             p = state.link[..., k, :]
-            s2 = np.cross(u_w, p)
+            s2 = cross(u_w, p)
             s2 = s2 / np.linalg.norm(s2, axis=-1, keepdims=True)
             axes = np.stack([s, sR, p, s2, u_w], axis=-2)
             points = np.stack([A, M, B, B, B], axis=-2)
@@ -730,79 +730,72 @@ def joint_twists(chain: JointAxes) -> np.ndarray:
     s = chain.axes
     is_r = np.array([c == "R" for c in chain.kinds])[:, None]
     w = np.where(is_r, s, 0.0)
-    v = np.where(is_r, np.cross(chain.points, s), s * chain.sign[:, None])
+    v = np.where(is_r, cross(chain.points, s), s * chain.sign[:, None])
     return np.concatenate([w, v], axis=-1)
 
 
-def _null_space(rows: np.ndarray, dim: int) -> np.ndarray:
-    """Orthonormal basis (..., dim, 6) of the wrenches reciprocal to ``rows`` (..., k, 6)."""
+def null_space(rows: np.ndarray, dim: int) -> np.ndarray:
+    """Orthonormal basis (..., dim, 6) of the 6-vectors orthogonal to ``rows`` (..., k, 6), by SVD.
+
+    With twists as rows this is the space of reciprocal wrenches (the plain dot product is
+    the reciprocal product in the (omega, v) / (m, f) convention).
+    """
     _, _, vh = np.linalg.svd(rows, full_matrices=True)
     return vh[..., -dim:, :]
 
 
-def _moment_about(W: np.ndarray, point: np.ndarray) -> np.ndarray:
-    """Moment part of wrenches (..., m, 6) taken about ``point`` (..., 3)."""
-    return W[..., :3] - np.cross(point[..., None, :], W[..., 3:])
+def _complement(vectors: np.ndarray, dim: int) -> np.ndarray:
+    """Orthonormal basis (..., dim, 3) of the directions orthogonal to all ``vectors`` (..., k, 3).
+
+    Eigenvectors of the Gram matrix ``sum v v^T`` for its ``dim`` smallest eigenvalues.
+    """
+    gram = np.einsum("...ki,...kj->...ij", vectors, vectors)
+    _, vecs = np.linalg.eigh(gram)
+    return np.swapaxes(vecs[..., :, :dim], -1, -2)
 
 
-def _smallest_combination(A: np.ndarray) -> np.ndarray:
-    """Unit c minimising |A c| for A (..., r, k): the last right singular vector, (..., k)."""
-    _, _, vh = np.linalg.svd(A)
-    return vh[..., -1, :]
+def _oriented(v: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    """``v`` with its sign flipped where it points against ``ref`` (both (..., 3))."""
+    return v * np.where(np.einsum("...i,...i->...", v, ref) < 0, -1.0, 1.0)[..., None]
 
 
 def limb_wrenches(machine: Machine, state: LimbState) -> list[dict[str, np.ndarray]]:
     r"""Actuation and constraint wrenches of every limb by reciprocity (Eqs 5, 6, 8, 9).
 
-    The constraint wrenches span the wrenches reciprocal to *all* joint twists of the limb;
-    the actuation wrench is reciprocal to the passive joints only.  Both spaces are
-    computed by SVD from :func:`joint_twists` and then written in the paper's basis:
+    The limb ends in a U or S joint at ``B_i``, so a wrench reciprocal to its rotations is
+    a force through ``B_i`` plus, for a U, a couple along the normal of its two axes.  A
+    force ``f`` through ``B_i`` is reciprocal to a twist exactly when ``f`` is normal to the
+    velocity that twist gives the point ``B_i``; a couple ``c`` when it is normal to the
+    twist's angular velocity.  So, from the joint twists of :func:`joint_twists`:
 
-    * ``constraint_forces`` (..., 1, 6): the unit force through ``B_i`` in the constraint
-      space (Eq 5 second line, Eq 8: along the R axis);
-    * ``constraint_couples`` (..., c, 6): the unit couple in it, PRU only (Eq 5 first line:
-      along ``s_{i,3} x s_{i,4}``); ``c = 0`` for PRS;
+    * ``constraint_forces`` (..., 1, 6): the unit force through ``B_i`` normal to the
+      velocities of ``B_i`` of all joints (Eq 5 second line, Eq 8: along the R axis);
+    * ``constraint_couples`` (..., c, 6): unit couples normal to all joint rotation axes
+      (Eq 5 first line: along ``s_{i,3} x s_{i,4}``; none for an S joint);
     * ``actuation`` (..., 6): the unit force through ``B_i`` reciprocal to the passive
       joints and normal to the constraint force (Eqs 6, 9: along the link ``p_i``).
 
-    Signs: forces along ``+s_R`` and the link direction, couples along ``s_R x (R u)``.
+    Signs: forces along ``+s_R`` and along the link from ``M_i`` to ``B_i``; couples along
+    ``s_R x (R u)``.  (The tests check these against the SVD null space of the twists.)
     """
     out = []
     for k, (limb, chain) in enumerate(zip(machine.limbs, limb_joint_axes(machine, state))):
         xi = joint_twists(chain)
         B = state.B[..., k, :]
-        n = len(chain.kinds)
-        cons = _null_space(xi, 6 - n)  # (..., 6-n, 6)
-        # the force through B: the combination with no moment about B
-        c = _smallest_combination(np.swapaxes(_moment_about(cons, B), -1, -2))
-        force = np.einsum("...k,...ki->...i", c, cons)
-        force = force / np.linalg.norm(force[..., 3:], axis=-1, keepdims=True)
-        sR = limb.revolute_axis
-        force = force * np.sign(np.einsum("...i,i->...", force[..., 3:], sR))[..., None]
-        couples = []
+        vB = xi[..., 3:] + cross(xi[..., :3], B[..., None, :])  # velocity of B per joint
+        fc = _oriented(_complement(vB, 1)[..., 0, :], limb.revolute_axis)
+        plane = _complement(vB[..., 1:, :], 2)  # forces through B reciprocal to the passive joints
+        a = cross(fc, cross(plane[..., 0, :], plane[..., 1, :]))
+        a = _oriented(a / np.linalg.norm(a, axis=-1, keepdims=True), state.link[..., k, :])
+        zeros = np.zeros_like(B)
+        couples = np.zeros(B.shape[:-1] + (0, 6))
         if limb.joints == "PRU":
-            cc = _smallest_combination(np.swapaxes(cons[..., 3:], -1, -2))
-            couple = np.einsum("...k,...ki->...i", cc, cons)
-            couple = couple / np.linalg.norm(couple[..., :3], axis=-1, keepdims=True)
-            ref = np.cross(chain.axes[..., 2, :], chain.axes[..., 3, :])
-            couple = couple * np.sign(np.einsum("...i,...i->...", couple[..., :3], ref))[..., None]
-            couples.append(couple)
-        # actuation: reciprocal to the passive joints, a force through B, normal to the constraint force
-        pas = _null_space(xi[..., 1:, :], 7 - n)  # (..., 7-n, 6)
-        mB = np.swapaxes(_moment_about(pas, B), -1, -2)  # (..., 3, 7-n)
-        _, _, vh = np.linalg.svd(mB)
-        forces = np.einsum("...jk,...ki->...ji", vh[..., -2:, :], pas)  # two forces through B
-        f = forces[..., 3:]
-        fc = force[..., 3:]
-        normal = np.cross(f[..., 0, :], f[..., 1, :])
-        a_dir = np.cross(fc, normal)
-        a_dir = a_dir / np.linalg.norm(a_dir, axis=-1, keepdims=True)
-        a_dir = a_dir * np.sign(np.einsum("...i,...i->...", a_dir, state.link[..., k, :]))[..., None]
-        actuation = np.concatenate([np.cross(B, a_dir), a_dir], axis=-1)
+            c = _oriented(_complement(xi[..., :3], 1)[..., 0, :], cross(chain.axes[..., 2, :], chain.axes[..., 3, :]))
+            couples = np.concatenate([c, zeros], axis=-1)[..., None, :]
         out.append({
-            "actuation": actuation,
-            "constraint_forces": force[..., None, :],
-            "constraint_couples": np.stack(couples, axis=-2) if couples else np.zeros(force.shape[:-1] + (0, 6)),
+            "actuation": np.concatenate([cross(B, a), a], axis=-1),
+            "constraint_forces": np.concatenate([cross(B, fc), fc], axis=-1)[..., None, :],
+            "constraint_couples": couples,
         })
     return out
 
@@ -817,15 +810,13 @@ def serial_wrenches(machine: Machine, d_serial) -> dict[str, np.ndarray]:
     """
     chain = serial_joint_axes(machine, d_serial)
     xi = joint_twists(chain)
-    cons = _null_space(xi, 6 - len(chain.kinds))  # (..., 4, 6): f normal to both axes, any couple
     P1 = chain.points[..., 0, :]
-    c = _smallest_combination(np.swapaxes(_moment_about(cons, P1), -1, -2))
-    force = np.einsum("...k,...ki->...i", c, cons)
-    force = force / np.linalg.norm(force[..., 3:], axis=-1, keepdims=True)
-    normal = np.cross(chain.axes[..., 0, :], chain.axes[..., 1, :])
-    force = force * np.sign(np.einsum("...i,...i->...", force[..., 3:], normal))[..., None]
+    vP = xi[..., 3:] + cross(xi[..., :3], P1[..., None, :])  # velocity of P1 per joint
+    normal = cross(chain.axes[..., 0, :], chain.axes[..., 1, :])
+    f = _oriented(_complement(vP, 1)[..., 0, :], normal)
+    force = np.concatenate([cross(P1, f), f], axis=-1)
     # pure moments are reciprocal to any prismatic twist: the constraint space holds all three
     batch = xi.shape[:-2]
     couples = np.broadcast_to(np.concatenate([np.eye(3), np.zeros((3, 3))], axis=-1), batch + (3, 6))
-    act = np.concatenate([np.cross(chain.points, chain.axes), chain.axes], axis=-1)
+    act = np.concatenate([cross(chain.points, chain.axes), chain.axes], axis=-1)
     return {"actuation": act, "constraint_forces": force[..., None, :], "constraint_couples": np.array(couples)}

@@ -295,3 +295,37 @@ def validate(model: ErrorModel, poses: np.ndarray, sizes=VALIDATION_SIZES, scale
         "scale_length_m": L,
         "max_closure_residual": float(residual.max()),
     }
+
+
+def tolerance_check(model: ErrorModel, poses: np.ndarray, seed: int = 0, samples_per_pose: int = 16) -> dict:
+    """Linear vs exact model at tolerance-sized errors.
+
+    * single: every error alone at its full tolerance (m or rad);
+    * combined: all errors at once, drawn from ``N(0, sigma^2)`` with ``sigma = tol/6``.
+
+    Returns ``max_rel_single``, ``max_rel_combined`` and the worst single error's name.
+    """
+    L = model.couple_length
+    w = np.array([L, L, L, 1.0, 1.0, 1.0])
+    n_err, P = len(model.errors), len(poses)
+    J = model(poses).J
+    tol = model.tolerances
+    col_norm = np.linalg.norm(J * w[:, None], axis=-2).max(axis=0)
+    effect = col_norm > 1e-9 * col_norm.max()
+    idx = np.flatnonzero(effect)
+    err_idx = np.repeat(idx, P)
+    pose_idx = np.tile(np.arange(P), len(idx))
+    delta = np.zeros((len(err_idx), n_err))
+    delta[np.arange(len(err_idx)), err_idx] = tol[err_idx]
+    exact, _ = terminal_error(model, poses[pose_idx], delta)
+    lin = np.einsum("nij,nj->ni", J[pose_idx], delta)
+    rel = np.linalg.norm((exact - lin) * w, axis=-1) / np.linalg.norm(lin * w, axis=-1)
+    worst = int(np.argmax(rel))
+    rng = np.random.default_rng(seed)
+    pose_c = np.repeat(np.arange(P), samples_per_pose)
+    delta_c = rng.normal(size=(len(pose_c), n_err)) * model.sigmas
+    exact_c, _ = terminal_error(model, poses[pose_c], delta_c)
+    lin_c = np.einsum("nij,nj->ni", J[pose_c], delta_c)
+    rel_c = np.linalg.norm((exact_c - lin_c) * w, axis=-1) / np.linalg.norm(lin_c * w, axis=-1)
+    return {"max_rel_single": float(rel.max()), "worst_single": model.names[err_idx[worst]],
+            "max_rel_combined": float(rel_c.max()), "n_combined": int(len(pose_c))}

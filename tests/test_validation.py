@@ -1,0 +1,71 @@
+"""The linear error model against the exact nonlinear model (hkmu.validation)."""
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from conftest import pose_strategy
+from hkmu.errors import ErrorModel
+from hkmu.machine import load_machine
+from hkmu.validation import random_reachable_poses, terminal_error, tolerance_check, validate
+
+_M = {}
+
+
+def model():
+    if "m" not in _M:
+        _M["m"] = ErrorModel(load_machine())
+    return _M["m"]
+
+
+def test_first_order_agreement_for_every_error():
+    poses = random_reachable_poses(model().machine, 4, seed=11)
+    out = validate(model(), poses)
+    rel = out["max_rel_disagreement"]
+    assert out["max_closure_residual"] < 1e-13
+    assert rel[0] < 1e-3
+    for a, b in zip(rel, rel[1:]):
+        assert 8.0 < b / a < 12.0  # shrinks linearly: about 10x per decade
+    assert len(out["per_error"]) == 94
+    # errors without first-order effect have (at most) a second-order one
+    for name, eff in out["no_first_order_effect"].items():
+        assert eff[-1] < 1e-2, name
+
+
+@given(st.integers(0, 93), pose_strategy(max_tilt_deg=30), st.sampled_from([-1.0, 1.0]))
+def test_linear_model_is_the_derivative_of_the_exact_one(k, pose, sign):
+    m = model()
+    J = m(pose).J[:, k]
+    size = 1e-6 * sign
+    delta = np.zeros((2, 94))
+    delta[0, k], delta[1, k] = size, 10 * size
+    exact, residual = terminal_error(m, pose, delta)
+    assert residual.max() < 1e-13
+    L = m.couple_length
+    w = np.array([L, L, L, 1, 1, 1])
+    scale = np.linalg.norm(J * w)
+    if scale < 1e-9:
+        assert np.linalg.norm(exact[0] * w) < 1e-9 * abs(size)  # no first-order effect
+        return
+    e1 = np.linalg.norm((exact[0] - J * size) * w) / (scale * abs(size))
+    e10 = np.linalg.norm((exact[1] - J * 10 * size) * w) / (scale * 10 * abs(size))
+    assert e1 < 1e-3
+    assert e10 == pytest.approx(10 * e1, rel=0.15, abs=1e-9)
+
+
+def test_tolerance_sized_errors_below_one_percent():
+    out = tolerance_check(model(), random_reachable_poses(model().machine, 4, seed=12), samples_per_pose=8)
+    assert out["max_rel_single"] < 0.01
+    assert out["max_rel_combined"] < 0.01
+
+
+def test_exact_model_without_errors_is_the_nominal_machine():
+    poses = random_reachable_poses(model().machine, 5, seed=13)
+    exact, residual = terminal_error(model(), poses, np.zeros((5, 94)))
+    assert np.abs(exact).max() < 1e-14 and residual.max() < 1e-14
+
+
+def test_exact_model_needs_paper_closure():
+    with pytest.raises(ValueError, match="paper closure"):
+        terminal_error(ErrorModel(load_machine(), "lstsq"), np.array([0, 0, 0, 0, 0.3]), np.zeros((1, 94)))
