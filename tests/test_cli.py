@@ -58,3 +58,36 @@ def test_bad_machine_file_exit_2_one_line(capsys, tmp_path):
 def test_bad_pose(capsys, pose, msg):
     code, _, err = run(capsys, "ik", "--pose", pose)
     assert code == 2 and msg in err and "Traceback" not in err
+
+
+def test_errors_json_contract(capsys):
+    code, out, _ = run(capsys, "errors", "--json")
+    rows = json.loads(out)
+    assert code == 0 and len(rows) == 94
+    keys = {"name", "module", "limb", "frame", "component", "kind", "tolerance", "direction"}
+    assert all(keys <= set(r) for r in rows)
+    assert {r["module"] for r in rows} == {"parallel", "serial"}
+    assert sum(r["kind"] == "zero_offset" for r in rows) == 5
+    assert all(len(r["direction"]) == 3 for r in rows)
+
+
+def test_model_json_and_save(capsys, tmp_path):
+    target = tmp_path / "J.csv"
+    code, out, _ = run(capsys, "model", "--pose", "10,20,0.05,0.07,0.26", "--json", "--save", str(target))
+    data = json.loads(out)
+    assert code == 0 and len(data["names"]) == 94 and len(data["J"]) == 6 and len(data["J"][0]) == 94
+    assert data["rows"] == ["dx", "dy", "dz", "dpsi", "dtheta", "dphi"]
+    assert target.read_text().splitlines()[0].startswith("row,dx_1_1,")
+
+
+def test_model_refuses_unreachable_pose(capsys):
+    code, _, err = run(capsys, "model", "--pose", "0,0,0,0,0.7")
+    assert code == 2 and "outside the workspace" in err
+
+
+def test_validate_json_contract(capsys):
+    code, out, _ = run(capsys, "validate", "--json", "--poses", "2", "--quiet")
+    data = json.loads(out)
+    assert code == 0 and data["sizes"] == [1e-6, 1e-5, 1e-4]
+    assert len(data["max_rel_disagreement"]) == 3 and len(data["per_error"]) == 94
+    assert data["max_rel_disagreement"][2] / data["max_rel_disagreement"][0] == pytest.approx(100, rel=0.2)
