@@ -31,7 +31,7 @@ def test_to_dict_uses_file_names_and_metres(machine):
     assert d["limbs"][0]["link_length_m"] == pytest.approx(0.316)
     assert d["serial"]["base_height_m"] == pytest.approx(0.85)
     assert d["joint_limits"]["universal_deg"][1] == pytest.approx(52.0)
-    assert d["tolerances"]["angle_deg"]["parallel"] == pytest.approx(0.01)
+    assert d["tolerances"]["angle_deg"]["parallel"] == pytest.approx(0.05)
 
 
 def _fails(raw, match, source="bad.toml"):

@@ -409,6 +409,95 @@ def cmd_validate(args) -> int:
     return 0
 
 
+def _machine_with_tolerances(args):
+    from .machine import load_tolerances
+
+    machine = load_machine(args.machine)
+    if getattr(args, "tolerances", None):
+        machine = load_tolerances(machine, args.tolerances)
+    return machine
+
+
+def accuracy_csv(result) -> str:
+    """The per-pose statistics of an accuracy study as CSV text (um and deg)."""
+    g = result.grid
+    st = result.stats
+    keys = [k for k in ("mean", "rms", "p", "max", "sem") if k in st["sigma_T"]]
+    label = {"p": "p9973"}
+    head = ["z0_m", "psi_deg", "theta_deg", "x0_m", "y0_m", "reachable"]
+    head += [f"sigma_T_{label.get(k, k)}_um" for k in keys] + [f"sigma_R_{label.get(k, k)}_deg" for k in keys]
+    lines = [",".join(head)]
+    for idx in np.ndindex(g.shape):
+        pose = g.poses[idx]
+        row = [f"{pose[4]:.6g}", f"{math.degrees(pose[0]):.6g}", f"{math.degrees(pose[1]):.6g}", f"{pose[2]:.6g}",
+               f"{pose[3]:.6g}", str(int(g.reachable[idx]))]
+        row += [("" if not np.isfinite(st["sigma_T"][k][idx]) else f"{st['sigma_T'][k][idx] * 1e6:.6g}") for k in keys]
+        row += [("" if not np.isfinite(st["sigma_R"][k][idx]) else f"{math.degrees(st['sigma_R'][k][idx]):.6g}")
+                for k in keys]
+        lines.append(",".join(row))
+    return "\n".join(lines) + "\n"
+
+
+def cmd_accuracy(args) -> int:
+    from .accuracy import MAX_SAMPLES, accuracy_study
+    from .errors import ErrorModel
+    from .plots import plot_accuracy_maps, plot_contributions
+    from .report import atomic_write
+
+    if args.grid < 2:
+        raise UsageError(f"--grid must be >= 2, got {args.grid}")
+    if not 1 <= args.samples <= MAX_SAMPLES:
+        raise UsageError(f"--samples must be in [1, {MAX_SAMPLES}], got {args.samples} "
+                         "(--method exact gives exact statistics without sampling)")
+    if args.chunk < 1:
+        raise UsageError(f"--chunk must be >= 1, got {args.chunk}")
+    machine = _machine_with_tolerances(args)
+    model = ErrorModel(machine, closure=args.closure, tool_offset=args.tool_offset)
+    with progress_bar(f"{args.workspace} workspace, {args.method}", enabled=not args.quiet) as update:
+        result = accuracy_study(model, args.workspace, method=args.method, samples=args.samples, seed=args.seed,
+                                n=args.grid, chunk=args.chunk, progress=update)
+    summary = result.summary()
+    out_dir = _out_dir(args.out, f"hkmu-out/accuracy-{args.workspace}")
+    files = {
+        "maps": plot_accuracy_maps(result, out_dir / f"{args.workspace}_cei_maps.png"),
+        "contributions": plot_contributions(result, out_dir / f"{args.workspace}_contributions.png"),
+        "csv": atomic_write(out_dir / f"{args.workspace}_grid.csv", lambda f: f.write(accuracy_csv(result))),
+    }
+    summary["files"] = {k: str(v) for k, v in files.items()}
+    atomic_write(out_dir / f"{args.workspace}_summary.json",
+                 lambda f: f.write(json.dumps(summary, indent=2, default=_json_default)))
+    if args.json:
+        _print_json(summary)
+        return 0
+    from rich.table import Table
+
+    ref = summary["paper"]
+    t = Table(title=f"Composite error indices, {args.workspace} workspace ({args.method}"
+                    + (f", {args.samples:,} machines" if args.method == "mc" else "") + "): per-pose mean, "
+                    "average and maximum over the grid")
+    for col in ("plane z0 (m)", "sigma_T avg (um)", "sigma_T max (um)", "sigma_R avg (deg)", "sigma_R max (deg)"):
+        t.add_column(col, justify="right")
+    for z, b in summary["planes"].items():
+        if b["sigma_T_um"] is None:
+            t.add_row(z, "-", "-", "-", "-")
+            continue
+        t.add_row(z, f"{b['sigma_T_um']['mean']:.1f}", f"{b['sigma_T_um']['max']:.1f}",
+                  f"{b['sigma_R_deg']['mean']:.4f}", f"{b['sigma_R_deg']['max']:.4f}")
+    t.add_row("all", f"{summary['sigma_T_um']['mean']:.1f}", f"{summary['sigma_T_um']['max']:.1f}",
+              f"{summary['sigma_R_deg']['mean']:.4f}", f"{summary['sigma_R_deg']['max']:.4f}", style="bold")
+    t.add_row("paper", f"{ref['sigma_T_um']['mean']:g}", f"{ref['sigma_T_um']['max']:g}",
+              f"{ref['sigma_R_deg']['mean']:g}", f"{ref['sigma_R_deg']['max']:g}", style="dim")
+    con = _stdout_console()
+    con.print(t)
+    c = summary["contributions"]
+    con.print(f"Share of E sigma_T^2: parallel module {100 * c['parallel']:.1f}%, serial {100 * c['serial']:.1f}%; "
+              f"of E sigma_R^2: parallel {100 * c['sigma_R']['parallel']:.1f}%")
+    con.print("Largest contributors to sigma_T: " + ", ".join(f"{n} {100 * v:.1f}%" for n, v in c["top"][:6]))
+    con.print(f"{summary['masked']} of {summary['masked'] + summary['evaluated']} grid poses are unreachable "
+              "(masked).  Files: " + ", ".join(summary["files"].values()))
+    return 0
+
+
 # ---------------------------------------------------------------------------------------
 # parser
 # ---------------------------------------------------------------------------------------
@@ -452,6 +541,19 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("validate", cmd_validate, "check the linear error model against the exact nonlinear model")
     p.add_argument("--poses", type=int, default=12, help="random reachable poses (default 12)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p = add("accuracy", cmd_accuracy, "composite error indices over the orientation or position workspace")
+    p.add_argument("--workspace", choices=("orientation", "position"), required=True)
+    p.add_argument("--method", choices=("mc", "exact"), default="mc",
+                   help="mc: Monte Carlo over built machines; exact: Gaussian statistics without sampling")
+    p.add_argument("--samples", type=int, default=100_000, help="Monte Carlo machines (default 100000)")
+    p.add_argument("--grid", type=int, default=21, help="points per axis of each plane (default 21)")
+    p.add_argument("--seed", type=int, default=0, help="Monte Carlo seed (default 0)")
+    p.add_argument("--chunk", type=int, default=32, help="poses per matrix product (results do not depend on it)")
+    p.add_argument("--tolerances", help="TOML ([tolerances] table) or CSV (name,tolerance) overriding the machine's")
+    p.add_argument("--closure", choices=("paper", "lstsq"), default="paper")
+    p.add_argument("--tool-offset", type=float, default=None, help="tool point below O' along the spindle, m")
+    p.add_argument("--out", help="output folder (default ./hkmu-out/accuracy-WORKSPACE)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
 

@@ -592,3 +592,57 @@ def load_machine(path: str | Path | None = None) -> Machine:
     except tomllib.TOMLDecodeError as exc:
         raise MachineFileError(source, "<toml>", f"not valid TOML ({exc})") from None
     return machine_from_dict(data, source)
+
+
+def load_tolerances(machine: Machine, path: str | Path) -> Machine:
+    """The machine with its tolerances replaced from a TOML or CSV file.
+
+    * TOML: a ``[tolerances]`` table as in the machine file (any key omitted keeps the
+      machine's value).
+    * CSV: rows ``name,tolerance`` (header optional), m for positions and zero offsets,
+      degrees for orientations; they override single errors.
+
+    Raises
+    ------
+    MachineFileError
+        Naming the file, the field (or line) and the allowed values.
+    """
+    import csv
+    from dataclasses import replace
+
+    p = Path(path)
+    source = str(path)
+    if not p.exists():
+        raise MachineFileError(source, "<file>", "no such file")
+    if p.suffix.lower() == ".csv":
+        overrides = dict(machine.tolerances.overrides)
+        with p.open(newline="", encoding="utf-8") as f:
+            for lineno, row in enumerate(csv.reader(f), start=1):
+                if not row or row[0].strip().startswith("#") or (lineno == 1 and row[0].strip() == "name"):
+                    continue
+                where = f"line {lineno}"
+                if len(row) != 2:
+                    raise MachineFileError(source, where, f"expected 'name,tolerance', got {','.join(row)!r}")
+                name, val = row[0].strip(), row[1].strip()
+                if not _ERROR_NAME.match(name):
+                    raise MachineFileError(source, where, f"{name!r} is not an error name (e.g. dx_1_1, dw_4_1)")
+                try:
+                    x = float(val)
+                except ValueError:
+                    raise MachineFileError(source, where, f"tolerance {val!r} is not a number") from None
+                if not (math.isfinite(x) and x >= 0):
+                    raise MachineFileError(source, where, f"tolerance must be >= 0, got {val}")
+                is_angle = name.startswith(("dpsi", "dtheta", "dphi"))
+                overrides[name] = math.radians(x) if is_angle else x
+        return replace(machine, tolerances=replace(machine.tolerances, overrides=overrides))
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise MachineFileError(source, "<toml>", f"not valid TOML ({exc})") from None
+    top = _Reader(source, data, "", {"tolerances"})
+    merged = dict(machine.raw.get("tolerances", {}))
+    if not isinstance(top.table.get("tolerances"), dict):
+        top.fail("tolerances", "missing table")
+    merged.update(top.table["tolerances"])
+    return replace(machine, tolerances=_parse_tolerances(source, _Reader(source, {"tolerances": merged}, "",
+                                                                           {"tolerances"})))

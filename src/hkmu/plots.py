@@ -110,3 +110,72 @@ def plot_workspace(machine: Machine, scan: WorkspaceScan, path: str | Path,
     ax.grid(alpha=0.3)
     fig.suptitle(f"Workspace of {machine.name}", fontsize=11)
     return save_figure(fig, path)
+
+
+def plot_accuracy_maps(result, path: str | Path, key: str = "mean") -> Path:
+    """Figures 4-5 analogue: sigma_T (um) and sigma_R (deg) over each plane of a workspace grid.
+
+    Masked (unreachable) poses are left blank; each row shares one colour scale.
+    """
+    g = result.grid
+    n_planes = len(g.planes)
+    fig, axes = plt.subplots(2, n_planes, figsize=(4.8 * n_planes, 8.6), squeeze=False, layout="constrained")
+    rows = (("sigma_T", 1e6, "sigma_T (um)"), ("sigma_R", 180.0 / np.pi, "sigma_R (deg)"))
+    label = {"mean": "mean", "rms": "RMS", "p": "99.73th percentile"}[key]
+    for r, (name, scale, title) in enumerate(rows):
+        data = result.stats[name][key] * scale
+        vmin, vmax = np.nanmin(data), np.nanmax(data)
+        for c in range(n_planes):
+            ax = axes[r, c]
+            im = ax.pcolormesh(g.a, g.b, np.ma.masked_invalid(data[c]).T, shading="nearest", cmap="viridis",
+                               vmin=vmin, vmax=vmax)
+            plane = data[c][np.isfinite(data[c])]
+            if plane.size and np.ptp(plane) > 1e-9 * max(abs(plane).max(), 1e-300):
+                cs = ax.contour(g.a, g.b, np.ma.masked_invalid(data[c]).T, levels=6, colors="w", linewidths=0.6)
+                ax.clabel(cs, fontsize=7, fmt="%.3g")
+            elif plane.size:
+                ax.text(0.5, 0.5, f"{plane.mean():.4g} (uniform)", transform=ax.transAxes, ha="center", color="w")
+            ax.set_title(f"{title}, z0 = {g.planes[c]:.2f} m")
+            ax.set_xlabel(g.a_label)
+            ax.set_ylabel(g.b_label)
+            if g.workspace == "orientation":
+                ax.set_aspect("equal")
+        fig.colorbar(im, ax=axes[r, :].tolist(), shrink=0.9, label=f"{title}, {label}")
+    how = f"Monte Carlo, {result.samples:,} machines" if result.method == "mc" else "exact Gaussian statistics"
+    fig.suptitle(f"{label} of the composite error indices over the {g.workspace} workspace ({how}); "
+                 f"blank: unreachable ({int((~g.reachable).sum())} of {g.reachable.size})", fontsize=11)
+    return save_figure(fig, path)
+
+
+def plot_contributions(result, path: str | Path, top: int = 15) -> Path:
+    """Bar charts of the largest contributors to E sigma_T^2 and E sigma_R^2 over a grid, with limb shares."""
+    from .accuracy import grouped_shares
+
+    fig, axes = plt.subplots(1, 3, figsize=(16, 5.5), gridspec_kw={"width_ratios": [3, 3, 1.6]}, layout="constrained")
+    colors = {"1": "C0", "2": "C1", "3": "C2", "4": "C3"}
+    limb_of = {e.name: e.limb for e in result.errors}
+    for ax, name, title in ((axes[0], "sigma_T", "share of E sigma_T^2"), (axes[1], "sigma_R", "share of E sigma_R^2")):
+        s = result.shares[name]
+        order = np.argsort(s)[::-1][:top][::-1]
+        names = [result.names[k] for k in order]
+        ax.barh(names, s[order] * 100, color=[colors.get(limb_of[n], "C7") for n in names])
+        ax.set_xlabel(f"{title} (%)")
+        ax.set_title(f"largest {top} contributors ({result.grid.workspace} workspace)")
+        ax.grid(axis="x", alpha=0.3)
+    ax = axes[2]
+    limbs = sorted({e.limb for e in result.errors})
+    width = 0.38
+    for k, name in enumerate(("sigma_T", "sigma_R")):
+        g = grouped_shares(result.errors, result.shares[name])["limb"]
+        ax.bar(np.arange(len(limbs)) + (k - 0.5) * width, [100 * g.get(lb, 0.0) for lb in limbs], width,
+               label=name)
+    ax.set_xticks(np.arange(len(limbs)), [f"limb {lb}" if lb != limbs[-1] else "gantries" for lb in limbs])
+    ax.set_ylabel("share of the variance (%)")
+    ax.set_title("by limb / module")
+    ax.legend()
+    ax.grid(axis="y", alpha=0.3)
+    from matplotlib.patches import Patch
+
+    handles = [Patch(color=c, label=f"limb {lb}" if lb != "4" else "gantries") for lb, c in colors.items()]
+    axes[0].legend(handles=handles, fontsize=8, loc="lower right")
+    return save_figure(fig, path)

@@ -1,0 +1,184 @@
+"""Composite error indices, exact and Monte Carlo statistics, variance shares (hkmu.accuracy)."""
+
+import copy
+import json
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from scipy.integrate import quad
+
+from hkmu.accuracy import (
+    accuracy_study,
+    cei,
+    exact_norm_stats,
+    exact_stats,
+    monte_carlo,
+    study_grid,
+    variance_shares,
+)
+from hkmu.cli import main
+from hkmu.errors import ErrorModel
+from hkmu.machine import MachineFileError, load_machine, load_tolerances, machine_from_dict
+
+_M = {}
+
+
+def model():
+    if "m" not in _M:
+        _M["m"] = ErrorModel(load_machine())
+    return _M["m"]
+
+
+def small_maps(n=5, workspace="orientation"):
+    g = study_grid(model().machine, workspace, n)
+    return g, model()(g.poses[g.reachable]).J
+
+
+def test_cei_is_eq_25():
+    t = np.array([0.3, 0.4, 0.0, 3.0, 4.0, 12.0])  # (omega, v)
+    sT, sR = cei(t)
+    assert sT == pytest.approx(13.0) and sR == pytest.approx(0.5)
+
+
+def _mean_1d(lam):
+    """E|x| by the 1-D integral of DESIGN.md section 5 (independent of the sphere rule)."""
+    f = lambda s: (1 - np.prod([(1 + 2 * s * x) ** -0.5 for x in lam])) * s**-1.5  # noqa: E731
+    return quad(f, 0, np.inf, limit=400)[0] / (2 * np.sqrt(np.pi))
+
+
+@given(st.lists(st.floats(0.0, 1.0), min_size=3, max_size=3).filter(lambda v: max(v) > 1e-3),
+       st.integers(0, 2**31))
+def test_exact_mean_matches_the_1d_integral(lam, seed):
+    Q = np.linalg.qr(np.random.default_rng(seed).normal(size=(3, 3)))[0]
+    C = Q @ np.diag(lam) @ Q.T
+    assert float(exact_norm_stats(C)["mean"]) == pytest.approx(_mean_1d(lam), rel=1e-6)
+
+
+@pytest.mark.parametrize("lam", [[1, 1, 1], [0, 0, 1], [1, 0.1, 0.01], [0, 1, 1]])
+def test_exact_percentile_against_sampling(lam):
+    x = np.random.default_rng(3).normal(size=(2_000_000, 3)) * np.sqrt(lam)
+    q = np.quantile(np.linalg.norm(x, axis=1), 0.9973)
+    assert float(exact_norm_stats(np.diag(lam).astype(float))["p"]) == pytest.approx(q, rel=0.01)
+    if lam == [0, 0, 1]:  # |N(0,1)|: the 99.73 % point is 3 sigma
+        assert float(exact_norm_stats(np.diag([0.0, 0.0, 1.0]))["p"]) == pytest.approx(3.0, abs=2e-4)
+
+
+def test_monte_carlo_agrees_with_exact_within_standard_error():
+    _, J = small_maps()
+    mc = monte_carlo(J, model().sigmas, 50_000, seed=1)
+    ex = exact_stats(J, model().sigmas)
+    for name in ("sigma_T", "sigma_R"):
+        z = (mc[name]["mean"] - ex[name]["mean"]) / mc[name]["sem"]
+        assert np.abs(z).max() < 4.5
+        np.testing.assert_allclose(mc[name]["rms"], ex[name]["rms"], rtol=0.02)
+        np.testing.assert_allclose(mc[name]["p"], ex[name]["p"], rtol=0.04)
+        assert np.all(mc[name]["max"] >= mc[name]["p"])
+
+
+def test_results_do_not_depend_on_chunk_size_or_threads():
+    _, J = small_maps()
+    for n in (3000, 30_000):  # full partition and tail-selection paths
+        a = monte_carlo(J, model().sigmas, n, seed=7, chunk=3, workers=2)
+        b = monte_carlo(J, model().sigmas, n, seed=7, chunk=50, workers=1)
+        for name in a:
+            for key in a[name]:
+                np.testing.assert_allclose(a[name][key], b[name][key], rtol=1e-12, atol=0)
+
+
+def test_tail_selected_percentile_is_the_sample_quantile():
+    from hkmu.accuracy import draw_samples
+
+    _, J = small_maps(3)
+    n = 30_000
+    mc = monte_carlo(J, model().sigmas, n, seed=2)
+    D = draw_samples(model().sigmas, n, seed=2)
+    t = np.einsum("pij,nj->pni", J, D)
+    np.testing.assert_allclose(mc["sigma_T"]["p"], np.quantile(np.linalg.norm(t[..., 3:], axis=-1), 0.9973, axis=1),
+                               rtol=1e-12)
+
+
+@pytest.mark.parametrize("workspace", ["orientation", "position"])
+def test_maps_are_symmetric(workspace):
+    """Orientation maps mirror about psi = 0, position maps about x0 = 0 (the first grid axis)."""
+    res = accuracy_study(model(), workspace, method="exact", n=9)
+    np.testing.assert_array_equal(res.grid.reachable, res.grid.reachable[:, ::-1, :])
+    for name in ("sigma_T", "sigma_R"):
+        for key in ("mean", "p"):
+            a = res.stats[name][key]
+            np.testing.assert_allclose(a, a[:, ::-1, :], rtol=1e-9, equal_nan=True)
+
+
+def test_sigma_scales_with_a_common_tolerance_factor():
+    raw = copy.deepcopy(model().machine.raw)
+    tol = raw["tolerances"]
+    for key in ("position_m", "angle_deg"):
+        tol[key] = {k: 2.5 * v for k, v in tol[key].items()}
+    tol["zero_offset_m"] *= 2.5
+    scaled = ErrorModel(machine_from_dict(raw))
+    _, J = small_maps(4)
+    a = monte_carlo(J, model().sigmas, 2000, seed=5)
+    b = monte_carlo(J, scaled.sigmas, 2000, seed=5)
+    for name in a:
+        np.testing.assert_allclose(b[name]["mean"], 2.5 * a[name]["mean"], rtol=1e-12)
+    ea, eb = exact_stats(J, model().sigmas), exact_stats(J, scaled.sigmas)
+    np.testing.assert_allclose(eb["sigma_T"]["p"], 2.5 * ea["sigma_T"]["p"], rtol=1e-9)
+
+
+def test_variance_shares_sum_to_one():
+    _, J = small_maps(4)
+    sh = variance_shares(J, model().sigmas)
+    np.testing.assert_allclose(sh["sigma_T"].sum(-1), 1.0, rtol=1e-12)
+    np.testing.assert_allclose(sh["sigma_R"].sum(-1), 1.0, rtol=1e-12)
+    ex = exact_stats(J, model().sigmas)
+    np.testing.assert_allclose(np.sqrt(sh["var_T"]), ex["sigma_T"]["rms"], rtol=1e-12)
+    res = accuracy_study(model(), "position", method="exact", n=4)
+    c = res.summary()["contributions"]
+    assert c["parallel"] + c["serial"] == pytest.approx(1.0)
+    assert sum(res.shares["sigma_R"]) == pytest.approx(1.0)
+
+
+def test_unreachable_poses_are_masked_and_counted():
+    res = accuracy_study(model(), "position", method="exact", n=9)
+    s = res.summary()
+    assert s["masked"] == int((~res.grid.reachable).sum()) > 0  # |y0| > 0.10 m exceeds the gantry stroke
+    assert s["masked"] + s["evaluated"] == res.grid.reachable.size
+    assert np.all(np.isnan(res.stats["sigma_T"]["mean"][~res.grid.reachable]))
+
+
+def test_tolerance_files(tmp_path):
+    m = model().machine
+    f = tmp_path / "tol.toml"
+    f.write_text("[tolerances]\nangle_deg = 0.1\n")
+    m2 = load_tolerances(m, f)
+    assert m2.tolerances.angle["serial"] == pytest.approx(np.radians(0.1))
+    assert m2.tolerances.position == m.tolerances.position
+    c = tmp_path / "tol.csv"
+    c.write_text("name,tolerance\ndpsi_3_1,0.2\ndx_1_1,1e-4\n")
+    m3 = load_tolerances(m, c)
+    em = ErrorModel(m3)
+    assert em.tolerances[em.names.index("dpsi_3_1")] == pytest.approx(np.radians(0.2))
+    assert em.tolerances[em.names.index("dx_1_1")] == pytest.approx(1e-4)
+    c.write_text("dq_1_1,1\n")
+    with pytest.raises(MachineFileError, match=r"tol\.csv: line 1: 'dq_1_1' is not an error name"):
+        load_tolerances(m, c)
+
+
+def test_accuracy_cli_contract(capsys, tmp_path):
+    code = main(["accuracy", "--workspace", "orientation", "--samples", "2000", "--grid", "5", "--json",
+                 "--out", str(tmp_path), "--quiet"])
+    out = json.loads(capsys.readouterr().out)
+    assert code == 0
+    for key in ("workspace", "method", "samples", "sigma_T_um", "sigma_R_deg", "planes", "masked", "evaluated",
+                "contributions"):
+        assert key in out
+    assert set(out["planes"]) == {"0.15", "0.25", "0.35"}
+    assert {"mean", "max"} <= set(out["sigma_T_um"]) and {"parallel", "serial", "top"} <= set(out["contributions"])
+    assert (tmp_path / "orientation_cei_maps.png").exists() and (tmp_path / "orientation_grid.csv").exists()
+
+
+def test_accuracy_cli_bad_input(capsys, tmp_path):
+    code = main(["accuracy", "--workspace", "position", "--samples", "0", "--out", str(tmp_path / "x")])
+    err = capsys.readouterr().err
+    assert code == 2 and "--samples must be in" in err and not (tmp_path / "x").exists()
