@@ -145,8 +145,11 @@ def test_zero_offsets_move_the_tool_along_each_actuator(machine):
     """d4, d5 zero offsets translate the tool by +1 along the gantry (ISO 841); a slider's is a platform motion."""
     emap = model()(np.array([0.1, 0.2, 0.0, 0.0, 0.3]))
     names = model().names
-    np.testing.assert_allclose(emap.J[:, names.index("dw_4_1")], [0, 0, 0, 0, 1, 0], atol=1e-15)
-    np.testing.assert_allclose(emap.J[:, names.index("dw_4_2")], [0, 0, 0, 1, 0, 0], atol=1e-15)
+    cols = dict(zip(machine.actuator_names, model().actuator_columns))
+    np.testing.assert_allclose(emap.J[:, cols["d4"]], [0, 0, 0, 0, 1, 0], atol=1e-15)  # y gantry
+    np.testing.assert_allclose(emap.J[:, cols["d5"]], [0, 0, 0, 1, 0, 0], atol=1e-15)  # x gantry
+    errs = {e.name: e for e in model().errors}
+    assert errs["dw_4_1"].actuator == "d5" and errs["dw_4_2"].actuator == "d4"  # the x gantry is first
     # the three slider offsets together with the platform's freedoms: z, psi, theta span
     Jw = emap.J[:, [names.index(f"dw_{k}_1") for k in "123"]]
     assert np.linalg.matrix_rank(Jw) == 3

@@ -498,6 +498,114 @@ def cmd_accuracy(args) -> int:
     return 0
 
 
+def tables_markdown(tables: dict) -> str:
+    """Tables V-VII analogues as Markdown."""
+    titles = {"V": "Table V analogue: gantry errors compensated through the parallel module",
+              "VI": "Table VI analogue: single limb errors", "VII": "Table VII analogue: pairs of limb errors"}
+    out = ["# Actuator corrections at the typical pose (psi 10 deg, theta 20 deg, x 0.05, y 0.07, z 0.26 m)", "",
+           "dd in um from the corrected pose (Eq 27) and the inverse kinematics; 'residual' is the exact terminal "
+           "error left after applying them, relative to the uncompensated error (nonlinear model).", ""]
+    for key in ("V", "VI", "VII"):
+        out += [f"## {titles[key]}", ""]
+        rows = tables[key]
+        if not rows:
+            out += ["(no transformable error of this kind)", ""]
+            continue
+        out += ["| error | level | dd1 | dd2 | dd3 | dd4 | dd5 | residual |", "|---|---|---|---|---|---|---|---|"]
+        for r in rows:
+            out.append(f"| {r['error']} | {r['level']} | " + " | ".join(f"{r[f'dd{k}_um']:.2f}" for k in range(1, 6))
+                       + f" | {r['residual_after_correction']:.1e} |")
+        out.append("")
+    return "\n".join(out)
+
+
+def tables_csv(tables: dict) -> str:
+    lines = ["table,error,via,level,dd1_um,dd2_um,dd3_um,dd4_um,dd5_um,phi_needed_deg,residual_after_correction"]
+    for key, rows in tables.items():
+        for r in rows:
+            lines.append(",".join([key, r["error"], r["via"], r["level"]] + [f"{r[f'dd{k}_um']:.6g}" for k in range(1, 6)]
+                                  + [f"{r['phi_needed_deg']:.3g}", f"{r['residual_after_correction']:.3g}"]))
+    return "\n".join(lines) + "\n"
+
+
+def cmd_identify(args) -> int:
+    from .errors import ErrorModel
+    from .identification import compare_with_paper, correction_tables, identify, modified_projection_method
+    from .report import atomic_write
+
+    machine = _machine_with_tolerances(args)
+    model = ErrorModel(machine, closure=args.closure)
+    with progress_bar(f"identification ({args.method})", enabled=not args.quiet) as update:
+        update(0, 2)
+        result = identify(model, args.method, parallel_rule=args.parallel_rule)
+        update(1, 2)
+        out = result.to_dict()
+        if args.method in ("projection", "modified"):
+            out["paper_comparison"] = compare_with_paper(model, result)
+        tables = None
+        if args.tables:
+            mod = result if args.method == "modified" else modified_projection_method(
+                model, parallel_rule=args.parallel_rule)
+            tables = correction_tables(model, mod)
+        update(2, 2)
+    out["zero_offsets"] = {"compensable": [e.name for e in model.errors if e.kind == "zero_offset"],
+                           "note": "actuator zero offsets are compensable by calibration by definition"}
+    out_dir = _out_dir(args.out, "hkmu-out/identify")
+    if args.out or args.tables:
+        atomic_write(out_dir / f"identify_{args.method}.json",
+                     lambda f: f.write(json.dumps(out, indent=2, default=_json_default)))
+        if "paper_comparison" in out:
+            rows = out["paper_comparison"]["rows"]
+            atomic_write(out_dir / f"identify_{args.method}_vs_paper.csv", lambda f: f.write(
+                "name,ours,paper,agree,kind,direction_home,reason\n" + "".join(
+                    f"{r['name']},{r['ours']},{r['paper']},{int(r['agree'])},{r['kind']},"
+                    f"\"{' '.join(f'{v:g}' for v in r['direction_home'])}\",\"{r['reason']}\"\n" for r in rows)))
+    if tables is not None:
+        out["tables"] = {k: str(atomic_write(out_dir / f"table_{k}.csv", lambda f, k=k: f.write(
+            tables_csv({k: tables[k]})))) for k in tables}
+        out["tables"]["markdown"] = str(atomic_write(out_dir / "tables_V_VII.md",
+                                                     lambda f: f.write(tables_markdown(tables))))
+    if args.json:
+        _print_json(out)
+        return 0
+    con = _stdout_console()
+    c = out["counts"]
+    con.print(f"[bold]{args.method}[/bold] ({model.closure} closure, {out.get('n_poses', '?')} sampled poses): "
+              f"{c['compensable']} compensable, {c['noncompensable']} noncompensable source errors")
+    if "paper_comparison" in out:
+        pc = out["paper_comparison"]
+        cp = pc["counts_paper"]
+        con.print(f"Paper ({pc['equation']}): {cp['compensable']} compensable, {cp['noncompensable']} noncompensable; "
+                  f"same class for {pc['n_agree']} of {pc['n_errors']} errors.")
+        from rich.table import Table
+
+        t = Table(title="Differences from the paper")
+        for col in ("error", "ours", "paper", "reason"):
+            t.add_column(col)
+        for r in pc["rows"]:
+            if not r["agree"]:
+                t.add_row(r["name"], r["ours"], r["paper"], r["reason"])
+        con.print(t)
+    if args.method == "modified":
+        tr = out["transformable"]
+        con.print(f"Transformable ({len(tr)}, rule for limb errors: {out['parallel_rule']}): " + ", ".join(
+            f"{k} via {v['via']}" + (f" with {v['partner']} -> {v['combined_noncompensable']}" if v["via"] == "partner"
+                                     else "") for k, v in tr.items()))
+    if args.method == "machine":
+        con.print(f"Compensable to first order with the five actuators and the spindle roll: {c['compensable']} "
+                  f"(without straining the head: {len(out['compensable_without_strain'])}).")
+        con.print(f"Strain the overconstrained head ({len(out['strain_inducing'])}): "
+                  + ", ".join(out["strain_inducing"]))
+        con.print(f"No first-order effect ({len(out['no_effect'])}); not identifiable one by one from terminal "
+                  f"measurements: {len(out['not_identifiable'])}")
+        worst = sorted(out["stroke_limited"].items(), key=lambda kv: -kv[1])[:5]
+        con.print("Largest share of sampled poses where a tolerance-sized correction runs out of stroke: "
+                  + ", ".join(f"{k} {100 * v:.0f}%" for k, v in worst))
+    if tables is not None:
+        con.print("Tables V-VII analogues: " + out["tables"]["markdown"])
+    return 0
+
+
 # ---------------------------------------------------------------------------------------
 # parser
 # ---------------------------------------------------------------------------------------
@@ -554,6 +662,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--closure", choices=("paper", "lstsq"), default="paper")
     p.add_argument("--tool-offset", type=float, default=None, help="tool point below O' along the spindle, m")
     p.add_argument("--out", help="output folder (default ./hkmu-out/accuracy-WORKSPACE)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p = add("identify", cmd_identify, "sort the source errors into compensable and noncompensable ones")
+    p.add_argument("--method", choices=("projection", "modified", "machine"), default="modified")
+    p.add_argument("--parallel-rule", choices=("gantries", "actuators"), default="gantries",
+                   help="modified method: a single limb error is transformable along the gantries' driving "
+                        "directions (default) or along all five actuators'")
+    p.add_argument("--closure", choices=("paper", "lstsq"), default="paper")
+    p.add_argument("--tables", action="store_true", help="write the Tables V-VII analogues (CSV and Markdown)")
+    p.add_argument("--tolerances", help="TOML or CSV tolerance file overriding the machine's")
+    p.add_argument("--out", help="output folder (default ./hkmu-out/identify); files are written with --out or --tables")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
 

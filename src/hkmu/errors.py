@@ -316,11 +316,11 @@ def source_errors(machine: Machine) -> tuple[SourceError, ...]:
         out.append(SourceError(name=name, kind="zero_offset", module="parallel", limb=lb.name, frame=1,
                                component="w", unit="m", tolerance=_tolerance(machine, name, "parallel", "w"),
                                actuator=act[k]))
-    for k, _ in enumerate(machine.serial_axes):
+    for k, axis in enumerate(machine.serial_chain_axes):  # dw_4_k: the k-th gantry from the base
         name = f"dw_{serial_name}_{k + 1}"
         out.append(SourceError(name=name, kind="zero_offset", module="serial", limb=serial_name, frame=k + 1,
                                component="w", unit="m", tolerance=_tolerance(machine, name, "serial", "w"),
-                               actuator=act[n_limbs + k]))
+                               actuator=axis.name))
     return tuple(out)
 
 
@@ -576,6 +576,13 @@ class ErrorModel:
         return out
 
     @cached_property
+    def actuator_columns(self) -> np.ndarray:
+        """Columns of the zero offsets in actuator order d1..d5 (the terminal twist per unit
+        displacement of each actuator), shape (n_actuators,)."""
+        col = {e.actuator: k for k, e in enumerate(self.errors) if e.kind == "zero_offset"}
+        return np.array([col[a] for a in self.machine.actuator_names])
+
+    @cached_property
     def _zero_col(self) -> np.ndarray:
         """Columns of the zero offsets: one per limb, then one per serial axis."""
         return np.array([k for k, e in enumerate(self.errors) if e.kind == "zero_offset"])
@@ -606,7 +613,7 @@ def error_directions(machine: Machine) -> dict[str, dict]:
                                            "point": _clean(O[j]) if c in _ROT else None}
     for lb in machine.limbs:
         out[f"dw_{lb.name}_1"] = {"direction": _clean(lb.slider_axis), "point": None}
-    for k, a in enumerate(machine.serial_axes):
+    for k, a in enumerate(machine.serial_chain_axes):
         out[f"dw_{names[-1]}_{k + 1}"] = {"direction": _clean(a.direction), "point": None}
     return out
 

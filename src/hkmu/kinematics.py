@@ -698,22 +698,23 @@ def limb_joint_axes(machine: Machine, state: LimbState) -> list[JointAxes]:
 
 
 def serial_joint_axes(machine: Machine, d_serial) -> JointAxes:
-    """Gantry axes at displacements ``d_serial`` (..., 2), chain order from the base.
+    """Gantry axes at displacements ``d_serial`` (..., 2) given in actuator order (d4, d5).
 
-    The guide of the first axis is fixed to the base; the guide of the second rides on
+    The axes come in chain order, from the base (``Machine.serial_chain``).  The guide of the first axis is fixed to the base; the guide of the second rides on
     the first carriage, which has moved by ``-d_1 s_1`` (ISO 841); the worktable frame
     ``P`` is at ``P_home - sum_k d_k s_k`` with the fixed frame's orientation.
     """
-    d = np.asarray(d_serial, float)
+    d_act = np.asarray(d_serial, float)
+    d = d_act[..., list(machine.serial_chain)]  # actuator order -> chain order
     batch = d.shape[:-1]
-    axes_list = machine.serial_axes
+    axes_list = machine.serial_chain_axes
     dirs = np.array([a.direction for a in axes_list])
     pts = np.array([a.point for a in axes_list])
     shift = -np.einsum("...k,ki->...ki", d, dirs)  # each carriage's own displacement
     upstream = np.cumsum(np.concatenate([np.zeros(batch + (1, 3)), shift[..., :-1, :]], axis=-2), axis=-2)
     points = pts + upstream
     axes = np.broadcast_to(dirs, batch + dirs.shape)
-    end_p = table_origin(machine, d)
+    end_p = table_origin(machine, d_act)
     end_R = np.broadcast_to(np.eye(3), batch + (3, 3))
     return JointAxes(kinds="P" * len(axes_list), axes=axes, points=points, origin=points[..., 0, :],
                      end_R=end_R, end_p=end_p,
@@ -804,7 +805,7 @@ def serial_wrenches(machine: Machine, d_serial) -> dict[str, np.ndarray]:
     r"""Driving and constraint wrenches of the serial module (Eqs 10-11), fixed frame.
 
     ``actuation`` (..., 2, 6): unit forces along each gantry direction through its guide
-    point (Eq 10).  ``constraint_forces`` (..., 1, 6): the unit force along
+    point (Eq 10), in actuator order (d4, d5).  ``constraint_forces`` (..., 1, 6): the unit force along
     ``s_1 x s_2`` through the first guide point; ``constraint_couples`` (..., 3, 6): unit
     couples along x, y, z (Eq 11).  Both computed by reciprocity to the gantry twists.
     """
@@ -819,4 +820,5 @@ def serial_wrenches(machine: Machine, d_serial) -> dict[str, np.ndarray]:
     batch = xi.shape[:-2]
     couples = np.broadcast_to(np.concatenate([np.eye(3), np.zeros((3, 3))], axis=-1), batch + (3, 6))
     act = np.concatenate([cross(chain.points, chain.axes), chain.axes], axis=-1)
+    act = act[..., np.argsort(machine.serial_chain), :]  # chain order -> actuator order
     return {"actuation": act, "constraint_forces": force[..., None, :], "constraint_couples": np.array(couples)}

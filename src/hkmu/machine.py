@@ -178,6 +178,7 @@ class Machine:
     source: str
     limbs: tuple[Limb, ...]
     serial_axes: tuple[SerialAxis, ...]
+    serial_chain: tuple[int, ...]
     serial_last_frame_x: np.ndarray
     serial_errors: tuple[tuple[str, ...], ...] | None
     base_height: float
@@ -190,8 +191,13 @@ class Machine:
 
     @property
     def actuator_names(self) -> tuple[str, ...]:
-        """``d1 .. d5``: parallel limbs in order, then the serial axes from the base."""
+        """``d1 .. d5``: parallel limbs in order, then the serial axes in the file's order."""
         return tuple(f"d{i + 1}" for i in range(len(self.limbs))) + tuple(a.name for a in self.serial_axes)
+
+    @property
+    def serial_chain_axes(self) -> tuple[SerialAxis, ...]:
+        """The serial axes in chain order, from the base to the worktable (frames 1, 2 of limb 4)."""
+        return tuple(self.serial_axes[k] for k in self.serial_chain)
 
     @property
     def strokes(self) -> np.ndarray:
@@ -454,7 +460,7 @@ def _parse_limb(source: str, table: Any, index: int) -> Limb:
 
 
 def _parse_serial(source: str, r: _Reader) -> tuple:
-    s = r.sub("serial", {"base_height_m", "last_frame_x", "axes", "errors"})
+    s = r.sub("serial", {"base_height_m", "last_frame_x", "axes", "errors", "chain_order"})
     axes_t = s.array_of_tables("axes")
     if len(axes_t) != 2:
         s.fail("axes", f"the serial module must have exactly 2 prismatic axes (XY gantries), got {len(axes_t)}")
@@ -468,11 +474,18 @@ def _parse_serial(source: str, r: _Reader) -> tuple:
                                point=a.vector("point_m"), stroke=a.interval("stroke_m", unit="m")))
     if abs(np.cross(axes[0].direction, axes[1].direction)[2]) < 1e-6:
         s.fail("axes", "the two axis directions must be independent")
+    names = [a.name for a in axes]
+    if len(set(names)) != len(names) or any(n in ("d1", "d2", "d3") for n in names):
+        s.fail("axes", f"axis names must differ from each other and from d1..d3, got {names}")
+    order = s.table.get("chain_order", names)
+    if not isinstance(order, list) or sorted(order) != sorted(names) or len(order) != len(names):
+        s.fail("chain_order", f"must list the axis names {names} from the base up, got {order!r}")
+    chain = tuple(names.index(n) for n in order)
     last_x = s.vector("last_frame_x", default=[0.0, 0.0, 1.0], unit_length=True)
-    if np.linalg.norm(np.cross(last_x, axes[-1].direction)) < 1e-6:
+    if np.linalg.norm(np.cross(last_x, axes[chain[-1]].direction)) < 1e-6:
         s.fail("last_frame_x", "must not be parallel to the last axis direction")
     errors = _parse_error_lists(s, "errors", len(axes) + 1)
-    return tuple(axes), last_x, errors, s.number("base_height_m", positive=True, unit="m")
+    return tuple(axes), chain, last_x, errors, s.number("base_height_m", positive=True, unit="m")
 
 
 _ERROR_NAME = re.compile(r"^(d(x|y|z|psi|theta|phi)_[A-Za-z0-9]+_\d+|dw_[A-Za-z0-9]+_\d+)$")
@@ -547,13 +560,14 @@ def machine_from_dict(data: dict, source: str = "<dict>") -> Machine:
         universal=(math.radians(u_lim[0]), math.radians(u_lim[1])),
         spherical=math.radians(jl.number("spherical_deg", low=0, high=180, unit="deg")),
     )
-    axes, serial_last_x, serial_errors, base_height = _parse_serial(source, top)
+    axes, serial_chain, serial_last_x, serial_errors, base_height = _parse_serial(source, top)
     spindle = p.vector("spindle_axis", default=[0.0, 0.0, -1.0], unit_length=True)
     return Machine(
         name=m.string("name"),
         source=source,
         limbs=limbs,
         serial_axes=axes,
+        serial_chain=serial_chain,
         serial_last_frame_x=serial_last_x,
         serial_errors=serial_errors,
         base_height=base_height,

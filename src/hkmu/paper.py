@@ -104,6 +104,23 @@ PARTNER_TRANSFORMABLE = _names("dx_1_1 dz_1_3 dz_1_4 dx_1_5 dz_1_5")
 """Sec 4.2: limb-1 errors made compensable, leaving the difference with limb 2 noncompensable."""
 
 
+KNOWN_INCONSISTENCIES = {
+    ("projection", "dpsi_1_5"): "dpsi_1_5 / dtheta_1_5 swap classes between Eq 26 and Eq 28",
+    ("projection", "dtheta_1_5"): "dpsi_1_5 / dtheta_1_5 swap classes between Eq 26 and Eq 28",
+    ("modified", "dpsi_1_5"): "dpsi_1_5 / dtheta_1_5 swap classes between Eq 26 and Eq 28",
+    ("modified", "dtheta_1_5"): "dpsi_1_5 / dtheta_1_5 swap classes between Eq 26 and Eq 28",
+    ("projection", "dy_2_5"): "limb 2's compensable dy_2_5, dtheta_2_5 of Eq 26 become dz_2_5, dpsi_2_5 in Eq 28",
+    ("projection", "dtheta_2_5"): "limb 2's compensable dy_2_5, dtheta_2_5 of Eq 26 become dz_2_5, dpsi_2_5 in Eq 28",
+    ("modified", "dz_2_5"): "limb 2's compensable dy_2_5, dtheta_2_5 of Eq 26 become dz_2_5, dpsi_2_5 in Eq 28",
+    ("modified", "dy_2_5"): "Eq 28 omits dy_2_5 and lists dz_2_5 twice (compensable, and inside dz'_5)",
+    ("modified", "dpsi_2_5"): "limb 2's compensable dy_2_5, dtheta_2_5 of Eq 26 become dz_2_5, dpsi_2_5 in Eq 28",
+    ("modified", "dpsi_3_6"): "dpsi_3_6 is compensable in Eq 26 and noncompensable in Eq 28, though no step removes "
+                              "a compensable error",
+    ("modified", "dz_3_5"): "Sec 4.2 names dy_3_5, which Eq 14 does not have (dz_3_5 fits the count of 18)",
+}
+"""Inconsistencies of the paper's own lists (DESIGN.md section 6), keyed by (method, error)."""
+
+
 def deg(x: float) -> float:
     """Degrees to radians (helper for tests)."""
     return math.radians(x)
