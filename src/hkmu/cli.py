@@ -606,6 +606,93 @@ def cmd_identify(args) -> int:
     return 0
 
 
+def cmd_reproduce(args) -> int:
+    from .report import STAGES, StudySettings, reproduce
+
+    if args.samples is not None and not 1 <= args.samples <= 2_000_000:
+        raise UsageError(f"--samples must be in [1, 2000000], got {args.samples}")
+    settings = StudySettings.quick(args.samples) if args.quick else StudySettings(
+        **({"samples": args.samples} if args.samples else {}))
+    settings.seed = args.seed
+    out_dir = _out_dir(args.out, "hkmu-out/reproduce")
+    con = _stderr_console()
+    if args.quiet:
+        summary = reproduce(args.machine, out_dir, settings)
+    else:
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+        with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                      TimeElapsedColumn(), console=con, transient=True) as prog:
+            task = prog.add_task("study", total=len(STAGES))
+
+            def update(name, k, n):
+                prog.update(task, completed=k, description=f"stage: {name}")
+
+            summary = reproduce(args.machine, out_dir, settings, progress=update)
+    if args.json:
+        _print_json(summary)
+        return 0
+    out = _stdout_console()
+    comp = summary["compensation"]
+    out.print(f"[bold]Study written to {out_dir}/report.html[/bold] (and report.md, figures/, tables/, summary.json)")
+    acc = summary["accuracy"]
+    for ws in ("orientation", "position"):
+        sm = acc[ws]["mc"]
+        out.print(f"{ws:11s}: sigma_T {sm['sigma_T_um']['mean']:.1f} / {sm['sigma_T_um']['max']:.1f} um, sigma_R "
+                  f"{sm['sigma_R_deg']['mean']:.4f} / {sm['sigma_R_deg']['max']:.4f} deg (mean / max; paper "
+                  f"{sm['paper']['sigma_T_um']['mean']} / {sm['paper']['sigma_T_um']['max']} um, "
+                  f"{sm['paper']['sigma_R_deg']['mean']} / {sm['paper']['sigma_R_deg']['max']} deg)")
+    c = summary["counts"]
+    out.print(f"identification (compensable / noncompensable): projection {c['projection']['compensable']} / "
+              f"{c['projection']['noncompensable']} (paper 32 / 57), modified {c['modified']['compensable']} / "
+              f"{c['modified']['noncompensable']} (paper 50 / 39), whole machine {c['machine']['compensable']} / "
+              f"{c['machine']['noncompensable']}")
+    for m in ("none", "projection", "modified", "machine"):
+        o = comp[m]["orientation"]
+        out.print(f"compensation {m:10s}: orientation sigma_T {o['sigma_T_um']['mean']:.2f} / "
+                  f"{o['sigma_T_um']['max']:.2f} um")
+    out.print("timings (s): " + ", ".join(f"{k} {v:.1f}" for k, v in summary["timings_s"].items()))
+    return 0
+
+
+def cmd_compensate(args) -> int:
+    from .compensation import compensation_study
+    from .errors import ErrorModel
+    from .identification import modified_projection_method, projection_method
+
+    if not 1 <= args.samples <= 2_000_000:
+        raise UsageError(f"--samples must be in [1, 2000000], got {args.samples}")
+    if args.grid < 2:
+        raise UsageError(f"--grid must be >= 2, got {args.grid}")
+    machine = _machine_with_tolerances(args)
+    model = ErrorModel(machine)
+    with progress_bar(f"compensation, {args.workspace} workspace", enabled=not args.quiet) as update:
+        proj = projection_method(model)
+        ident = {"projection": proj, "modified": modified_projection_method(model, projection=proj,
+                                                                            parallel_rule=args.parallel_rule)}
+        res = compensation_study(model, ident, args.workspace, method=args.method, samples=args.samples,
+                                 seed=args.seed, n=args.grid, zero_offsets=not args.no_zero_offsets, progress=update)
+    tab = res.table()
+    out = {"workspace": args.workspace, "method": args.method, "samples": res.samples, "seed": args.seed,
+           "parallel_rule": args.parallel_rule, "zero_offsets_compensated": not args.no_zero_offsets, "methods": tab}
+    if args.json:
+        _print_json(out)
+        return 0
+    from rich.table import Table
+
+    t = Table(title=f"Residual after compensation, {args.workspace} workspace ({args.method})")
+    for col in ("method", "sigma_T avg (um)", "sigma_T max (um)", "sigma_R avg (deg)", "sigma_R max (deg)",
+                "T avg vs projection", "stroke-limited poses"):
+        t.add_column(col, justify="right")
+    for m, row in tab.items():
+        imp = row["sigma_T_um"].get("improvement_over_projection_mean_pct")
+        t.add_row(m, f"{row['sigma_T_um']['mean']:.2f}", f"{row['sigma_T_um']['max']:.2f}",
+                  f"{row['sigma_R_deg']['mean']:.5f}", f"{row['sigma_R_deg']['max']:.5f}",
+                  "-" if imp is None else f"{imp:.1f}%", str(row["stroke_limited_poses"]))
+    _stdout_console().print(t)
+    return 0
+
+
 # ---------------------------------------------------------------------------------------
 # parser
 # ---------------------------------------------------------------------------------------
@@ -673,6 +760,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tolerances", help="TOML or CSV tolerance file overriding the machine's")
     p.add_argument("--out", help="output folder (default ./hkmu-out/identify); files are written with --out or --tables")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p = add("compensate", cmd_compensate, "residual errors after compensating each method's compensable set")
+    p.add_argument("--workspace", choices=("orientation", "position"), required=True)
+    p.add_argument("--method", choices=("mc", "exact"), default="mc")
+    p.add_argument("--samples", type=int, default=100_000)
+    p.add_argument("--grid", type=int, default=21)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--parallel-rule", choices=("gantries", "actuators"), default="gantries")
+    p.add_argument("--no-zero-offsets", action="store_true", help="do not count the zero offsets as calibrated")
+    p.add_argument("--tolerances", help="TOML or CSV tolerance file overriding the machine's")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p = add("reproduce", cmd_reproduce, "the whole study of the paper into one report (HTML, Markdown, PNG, CSV, JSON)")
+    p.add_argument("--out", help="output folder (default ./hkmu-out/reproduce)")
+    p.add_argument("--samples", type=int, default=None, help="Monte Carlo machines (default 100000; quick 10000)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--quick", action="store_true", help="coarse grids and 10^4 samples (seconds)")
+    p.add_argument("--quiet", action="store_true", help="no progress display")
     return parser
 
 

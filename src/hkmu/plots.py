@@ -179,3 +179,120 @@ def plot_contributions(result, path: str | Path, top: int = 15) -> Path:
     handles = [Patch(color=c, label=f"limb {lb}" if lb != "4" else "gantries") for lb, c in colors.items()]
     axes[0].legend(handles=handles, fontsize=8, loc="lower right")
     return save_figure(fig, path)
+
+
+def plot_validation(result: dict, path: str | Path) -> Path:
+    """Linear vs exact model: worst relative disagreement per error against the error size (log-log)."""
+    sizes = np.array(result["sizes"])
+    fig, ax = plt.subplots(figsize=(6.4, 4.6), layout="constrained")
+    for name, vals in result["per_error"].items():
+        if vals is not None:
+            ax.loglog(sizes, vals, color="C0", alpha=0.25, lw=0.8)
+    ax.loglog(sizes, result["max_rel_disagreement"], "o-", color="C3", lw=2, label="worst over all errors")
+    ref = result["max_rel_disagreement"][0] * sizes / sizes[0]
+    ax.loglog(sizes, ref, "k--", lw=1, label="slope 1 (first order)")
+    ax.set_xlabel("error size (m or rad)")
+    ax.set_ylabel("relative disagreement |t_exact - J delta| / |J delta|")
+    ax.set_title(f"Linear error model vs exact nonlinear model ({result['n_poses']} poses)")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend()
+    return save_figure(fig, path)
+
+
+def plot_identification(counts: dict, path: str | Path, paper_counts: dict | None = None) -> Path:
+    """Figures 6-7 analogue: how many of the source errors each step finds compensable."""
+    fig, ax = plt.subplots(figsize=(9, 4.2), layout="constrained")
+    labels = list(counts)
+    comp = [counts[k]["compensable"] for k in labels]
+    non = [counts[k]["noncompensable"] for k in labels]
+    x = np.arange(len(labels))
+    ax.bar(x, comp, color="C2", label="compensable")
+    ax.bar(x, non, bottom=comp, color="C3", alpha=0.75, label="noncompensable")
+    for k, c in enumerate(comp):
+        ax.text(k, c / 2, str(c), ha="center", va="center", color="w", fontweight="bold")
+        ax.text(k, c + non[k] / 2, str(non[k]), ha="center", va="center", color="w")
+    if paper_counts:
+        for k, lab in enumerate(labels):
+            if lab in paper_counts:
+                ax.plot([k - 0.4, k + 0.4], [paper_counts[lab]] * 2, "k--", lw=1.5)
+        ax.plot([], [], "k--", label="paper's compensable count")
+    ax.set_xticks(x, labels)
+    ax.set_ylabel("source errors")
+    ax.set_title("Source error identification: compensable / noncompensable by method")
+    ax.legend(loc="upper left", fontsize=8)
+    return save_figure(fig, path)
+
+
+def plot_compensation(tables: dict, path: str | Path) -> Path:
+    """Tables VIII-IX analogue: residual sigma_T and sigma_R (mean and max over the grid) per method."""
+    workspaces = list(tables)
+    fig, axes = plt.subplots(1, 2 * len(workspaces), figsize=(4.2 * 2 * len(workspaces), 4.4), layout="constrained")
+    axes = np.atleast_1d(axes)
+    for w, ws in enumerate(workspaces):
+        methods = list(tables[ws])
+        for j, (key, unit) in enumerate((("sigma_T_um", "um"), ("sigma_R_deg", "deg"))):
+            ax = axes[2 * w + j]
+            mean = [tables[ws][m][key]["mean"] for m in methods]
+            mx = [tables[ws][m][key]["max"] for m in methods]
+            x = np.arange(len(methods))
+            ax.bar(x - 0.2, mean, 0.4, label="average", color="C0")
+            ax.bar(x + 0.2, mx, 0.4, label="maximum", color="C1")
+            ax.set_xticks(x, methods, rotation=20)
+            ax.set_ylabel(f"{key.split('_')[0]}_{key.split('_')[1]} after compensation ({unit})")
+            ax.set_title(f"{ws} workspace")
+            ax.grid(axis="y", alpha=0.3)
+            if w == 0 and j == 0:
+                ax.legend(fontsize=8)
+    fig.suptitle("Residual composite error indices after compensating each method's compensable errors")
+    return save_figure(fig, path)
+
+
+def plot_machine(machine, path: str | Path, pose=None) -> Path:
+    """Figures 1-2 analogue: the unit at a pose with the local frames of limb 1, limb 3 and the gantries."""
+    from .errors import chain_frames
+    from .kinematics import inverse_kinematics, limb_joint_axes, serial_joint_axes
+
+    pose = np.array([0.0, 0.0, 0.0, 0.0, 0.3]) if pose is None else np.asarray(pose, float)
+    ik = inverse_kinematics(machine, pose, check=False)
+    st = ik.state
+    fig = plt.figure(figsize=(9, 8), layout="constrained")
+    ax = fig.add_subplot(projection="3d")
+    A = np.array([lb.base_point for lb in machine.limbs])
+    B = st.B
+    M = st.M
+    for k in range(len(machine.limbs)):
+        ax.plot(*np.c_[A[k], A[k] + machine.limbs[k].slider_axis * machine.limbs[k].stroke[1]], color="0.6", lw=3)
+        ax.plot(*np.c_[M[k], B[k]], color="C0", lw=3)
+        ax.text(*A[k], f" A{machine.limbs[k].name}", fontsize=8)
+        ax.text(*B[k], f" B{machine.limbs[k].name}", fontsize=8)
+    tri = np.vstack([B, B[:1]])
+    ax.plot(*tri.T, color="C1", lw=2)
+    table = st.p - pose[2:5]
+    sq = np.array([[-0.15, -0.2, 0], [0.15, -0.2, 0], [0.15, 0.2, 0], [-0.15, 0.2, 0], [-0.15, -0.2, 0]]) + table
+    ax.plot(*sq.T, color="C2", lw=2)
+    ax.text(*table, " P (worktable)", fontsize=8)
+    colors = ("r", "g", "b")
+    chains = limb_joint_axes(machine, st)
+    scale = 0.05
+    for k in (0, 2):
+        R, O = chain_frames(chains[k])
+        for j in range(1, R.shape[0] - 1):
+            for a in range(3):
+                ax.quiver(*O[j], *(R[j][:, a] * scale), color=colors[a], lw=1)
+            ax.text(*(O[j] + 0.01), f"{machine.limbs[k].name},{j}", fontsize=6)
+    schain = serial_joint_axes(machine, ik.d[len(machine.limbs):])
+    R, O = chain_frames(schain)
+    for j in range(1, R.shape[0]):
+        for a in range(3):
+            ax.quiver(*O[j], *(R[j][:, a] * scale), color=colors[a], lw=1)
+        ax.text(*(O[j] + 0.01), f"4,{j}", fontsize=6)
+    for a, lab in enumerate("xyz"):
+        ax.quiver(0, 0, 0, *(np.eye(3)[a] * 0.08), color=colors[a], lw=2)
+    ax.text(0, 0, 0.02, " O", fontsize=9)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_zlabel("z (m)")
+    ax.set_box_aspect((1, 1, 1.4))
+    ax.set_title("The unit at psi = theta = 0, z0 = 0.30 m; local frames (x red, y green, z blue)\n"
+                 "labelled limb,frame: error d*_i_j is frame j relative to frame j-1", fontsize=9)
+    return save_figure(fig, path)
