@@ -209,8 +209,10 @@ def plot_identification(counts: dict, path: str | Path, paper_counts: dict | Non
     ax.bar(x, comp, color="C2", label="compensable")
     ax.bar(x, non, bottom=comp, color="C3", alpha=0.75, label="noncompensable")
     for k, c in enumerate(comp):
-        ax.text(k, c / 2, str(c), ha="center", va="center", color="w", fontweight="bold")
-        ax.text(k, c + non[k] / 2, str(non[k]), ha="center", va="center", color="w")
+        if c:
+            ax.text(k, c / 2, str(c), ha="center", va="center", color="w", fontweight="bold")
+        if non[k]:
+            ax.text(k, c + non[k] / 2, str(non[k]), ha="center", va="center", color="w")
     if paper_counts:
         for k, lab in enumerate(labels):
             if lab in paper_counts:
@@ -235,8 +237,12 @@ def plot_compensation(tables: dict, path: str | Path) -> Path:
             mean = [tables[ws][m][key]["mean"] for m in methods]
             mx = [tables[ws][m][key]["max"] for m in methods]
             x = np.arange(len(methods))
-            ax.bar(x - 0.2, mean, 0.4, label="average", color="C0")
-            ax.bar(x + 0.2, mx, 0.4, label="maximum", color="C1")
+            b1 = ax.bar(x - 0.2, mean, 0.4, label="average", color="C0")
+            b2 = ax.bar(x + 0.2, mx, 0.4, label="maximum", color="C1")
+            top = max(max(mean), max(mx), 1e-300)
+            for bars, vals in ((b1, mean), (b2, mx)):
+                ax.bar_label(bars, labels=["~0" if v < 1e-6 * top else f"{v:.3g}" for v in vals], fontsize=7,
+                             padding=1)
             ax.set_xticks(x, methods, rotation=20)
             ax.set_ylabel(f"{key.split('_')[0]}_{key.split('_')[1]} after compensation ({unit})")
             ax.set_title(f"{ws} workspace")
