@@ -20,6 +20,7 @@ import numpy as np
 
 from . import __version__
 from .machine import MachineFileError, load_machine
+from .report import jsonable
 
 EXIT_USAGE = 2
 
@@ -97,17 +98,7 @@ def _join_negative_values(argv: list[str], options=("--pose",)) -> list[str]:
 
 
 def _print_json(obj) -> None:
-    sys.stdout.write(json.dumps(obj, indent=2, allow_nan=False, default=_json_default) + "\n")
-
-
-def _json_default(o):
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+    sys.stdout.write(json.dumps(obj, indent=2, allow_nan=False, default=jsonable) + "\n")
 
 
 def _finite_or_none(x):
@@ -465,7 +456,7 @@ def cmd_accuracy(args) -> int:
     }
     summary["files"] = {k: str(v) for k, v in files.items()}
     atomic_write(out_dir / f"{args.workspace}_summary.json",
-                 lambda f: f.write(json.dumps(summary, indent=2, default=_json_default)))
+                 lambda f: f.write(json.dumps(summary, indent=2, default=jsonable)))
     if args.json:
         _print_json(summary)
         return 0
@@ -553,7 +544,7 @@ def cmd_identify(args) -> int:
     out_dir = _out_dir(args.out, "hkmu-out/identify")
     if args.out or args.tables:
         atomic_write(out_dir / f"identify_{args.method}.json",
-                     lambda f: f.write(json.dumps(out, indent=2, default=_json_default)))
+                     lambda f: f.write(json.dumps(out, indent=2, default=jsonable)))
         if "paper_comparison" in out:
             rows = out["paper_comparison"]["rows"]
             atomic_write(out_dir / f"identify_{args.method}_vs_paper.csv", lambda f: f.write(

@@ -449,7 +449,7 @@ def _run_study(machine, out: Path, s: StudySettings, progress, paper) -> dict:  
           f"{len(mach.extra['not_identifiable'])} cannot be identified one by one from terminal measurements.")
     for res in (proj, mod, mach):
         atomic_write(out / "tables" / f"identify_{res.method}.json",
-                     lambda f, res=res: f.write(json.dumps(res.to_dict(), indent=1, default=_jsonable)))
+                     lambda f, res=res: f.write(json.dumps(res.to_dict(), indent=1, default=jsonable)))
     timings["identification"] = time.perf_counter() - t
 
     # ---- 6. compensation (Tables VIII-IX) -------------------------------------------
@@ -536,7 +536,7 @@ def _run_study(machine, out: Path, s: StudySettings, progress, paper) -> dict:  
     atomic_write(out / "report.md", lambda f: f.write(rep.markdown(out)))
     atomic_write(out / "report.html", lambda f: f.write(rep.html()))
     timings["report"] = time.perf_counter() - t
-    atomic_write(out / "summary.json", lambda f: f.write(json.dumps(summary, indent=2, default=_jsonable)))
+    atomic_write(out / "summary.json", lambda f: f.write(json.dumps(summary, indent=2, default=jsonable)))
     return summary
 
 
@@ -550,7 +550,8 @@ def _link_tilt_spread(machine, psi_deg: float = 40.0, theta_deg: float = 52.0) -
     return float(np.degrees(np.nanmax(r) - np.nanmin(r)))
 
 
-def _jsonable(o):
+def jsonable(o):
+    """``json.dumps`` default for numpy scalars and arrays and paths."""
     if isinstance(o, np.generic):
         return o.item()
     if isinstance(o, np.ndarray):

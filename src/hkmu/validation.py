@@ -27,26 +27,18 @@ import numpy as np
 from .errors import ErrorModel, chain_frames
 from .kinematics import check_poses, inverse_kinematics, limb_joint_axes, serial_joint_axes
 from .machine import COMPONENTS, Machine
-from .screws import so3_exp, so3_log, transform, transform_inverse
+from .screws import rot_x, rot_z, so3_exp, so3_log, transform, transform_inverse
 
 VALIDATION_SIZES = (1e-6, 1e-5, 1e-4)
 """Error sizes of ``hkmu validate`` (m for translations and zero offsets, rad for rotations)."""
 
 
 def _rot_z(q):
-    c, s = np.cos(q), np.sin(q)
-    T = np.zeros(q.shape + (4, 4))
-    T[..., 0, 0], T[..., 0, 1], T[..., 1, 0], T[..., 1, 1] = c, -s, s, c
-    T[..., 2, 2] = T[..., 3, 3] = 1.0
-    return T
+    return transform(rot_z(q), np.zeros(np.shape(q) + (3,)))
 
 
 def _rot_x(q):
-    c, s = np.cos(q), np.sin(q)
-    T = np.zeros(q.shape + (4, 4))
-    T[..., 1, 1], T[..., 1, 2], T[..., 2, 1], T[..., 2, 2] = c, -s, s, c
-    T[..., 0, 0] = T[..., 3, 3] = 1.0
-    return T
+    return transform(rot_x(q), np.zeros(np.shape(q) + (3,)))
 
 
 def _trans_z(q):
