@@ -20,6 +20,7 @@ def test_ik_json_contract(capsys):
     data = json.loads(out)
     assert len(data["d"]) == 5 and data["reachable"] is True and data["reason"] is None
     assert data["d"][4] == pytest.approx(0.05)
+    assert 1 < data["condition_number"] < 1e3 and data["near_singular"] is False
 
 
 def test_ik_negative_angle_and_unreachable(capsys):

@@ -163,6 +163,12 @@ def cmd_ik(args) -> int:
     reachable = bool(res.reachable)
     reason = explain(machine, res)
     d = [_finite_or_none(v) for v in res.d]
+    cond = None
+    if all(v is not None for v in d):
+        from .errors import ErrorModel
+
+        cond = float(ErrorModel(machine).from_state(res).condition)
+    near_singular = cond is not None and cond > SINGULAR_CONDITION
     if args.json:
         angles = {k: [_finite_or_none(math.degrees(x)) if math.isfinite(x) else None for x in v]
                   for k, v in res.joint_angles.items()}
@@ -176,6 +182,7 @@ def cmd_ik(args) -> int:
             "joint_angles_deg": angles,
             "platform_fixed_frame": {"x_m": float(res.state.p[0]), "y_m": float(res.state.p[1]),
                                      "z_m": float(res.state.p[2])},
+            "condition_number": cond, "near_singular": near_singular,
         })
         return 0
     con = _stdout_console()
@@ -185,6 +192,8 @@ def cmd_ik(args) -> int:
         con.print("[green]reachable[/green]")
     else:
         con.print(f"[red]not reachable:[/red] {reason}")
+    if cond is not None:
+        con.print(f"condition number of J_e: {cond:.3g}" + (" [red](near a singularity)[/red]" if near_singular else ""))
     return 0
 
 
@@ -779,7 +788,7 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE
     try:
         return int(args.func(args) or 0)
-    except (MachineFileError, UsageError) as exc:
+    except (MachineFileError, UsageError, ValueError) as exc:
         print(f"hkmu: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except BrokenPipeError:  # e.g. piped into head
