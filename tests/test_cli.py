@@ -92,3 +92,38 @@ def test_validate_json_contract(capsys):
     assert code == 0 and data["sizes"] == [1e-6, 1e-5, 1e-4]
     assert len(data["max_rel_disagreement"]) == 3 and len(data["per_error"]) == 94
     assert data["max_rel_disagreement"][2] / data["max_rel_disagreement"][0] == pytest.approx(100, rel=0.2)
+
+
+@pytest.mark.parametrize("argv,msg", [
+    (["model", "--pose", "10,20,0.05,0.07,0.26", "--tool-offset", "nan"], "tool offset must be a finite distance"),
+    (["workspace", "--step-deg", "0.001", "--quiet"], "too fine"),
+    (["accuracy", "--workspace", "orientation", "--seed", "-1"], "--seed"),
+    (["accuracy", "--workspace", "orientation", "--grid", "1000"], "--grid must be in [2, 401]"),
+])
+def test_more_bad_input(capsys, tmp_path, argv, msg):
+    with pytest.raises(SystemExit) if "--seed" in argv else _nullcontext():
+        code = main(argv + ["--out", str(tmp_path / "o")] if argv[0] in ("workspace", "accuracy") else argv)
+        assert code == 2
+    err = capsys.readouterr().err
+    assert msg in err and "Traceback" not in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_unreachable_grid_is_an_error_not_a_traceback(capsys, tmp_path):
+    bad = tmp_path / "high.toml"
+    bad.write_text(reference_machine_path().read_text().replace("stroke_m = [0.0, 0.49]", "stroke_m = [0.6, 0.9]"))
+    code = main(["accuracy", str(bad), "--workspace", "orientation", "--method", "exact", "--grid", "3",
+                 "--out", str(tmp_path / "o"), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and "no pose of the orientation grid is reachable" in err
+    assert not (tmp_path / "o").exists()
+    code = main(["validate", str(bad), "--poses", "2", "--quiet"])
+    assert code == 2 and "reachable poses found" in capsys.readouterr().err
+
+
+class _nullcontext:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False

@@ -142,3 +142,36 @@ def test_vectors_are_normalised(raw):
     raw["limbs"][0]["slider_axis"] = [0, 0, -2.0]
     m = machine_from_dict(raw)
     np.testing.assert_allclose(m.limbs[0].slider_axis, [0, 0, -1.0])
+
+
+def test_joint_limits_must_be_positive(raw):
+    raw["joint_limits"]["revolute_deg"] = 0
+    _fails(raw, r"joint_limits\.revolute_deg: must be > 0 deg, got 0")
+
+
+def test_collinear_platform_points(raw):
+    raw["limbs"][2]["platform_point_m"] = [0.0, 0.0, 0.0]
+    _fails(raw, r"limbs\[\*\]\.platform_point_m: the three points must not be collinear")
+
+
+def test_tolerance_file_problems(tmp_path, machine):
+    from hkmu.errors import source_errors
+    from hkmu.machine import load_tolerances
+
+    with pytest.raises(MachineFileError, match=r"cannot read"):
+        load_tolerances(machine, tmp_path)  # a directory
+    f = tmp_path / "t.csv"
+    f.write_bytes(b"dx_1_1,\xff\xfe\n")
+    with pytest.raises(MachineFileError, match=r"t\.csv: <file>: cannot read"):
+        load_tolerances(machine, f)
+    f.write_text("dx_9_9,1e-5\n")
+    m = load_tolerances(machine, f)
+    with pytest.raises(MachineFileError, match=r"t\.csv: tolerances\.errors\.dx_9_9: not an error of this machine"):
+        source_errors(m)
+
+
+def test_info_reports_chain_order_and_overrides_in_degrees(raw):
+    raw["tolerances"]["errors"] = {"dpsi_1_1": 0.02}
+    d = machine_from_dict(raw).to_dict()
+    assert d["serial"]["chain_order"] == ["d5", "d4"]
+    assert d["tolerances"]["errors"]["dpsi_1_1"] == pytest.approx(0.02)

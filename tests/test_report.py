@@ -94,3 +94,17 @@ def test_docs_tour_runs(capsys):
     runpy.run_path(str(ROOT / "docs" / "tour.py"), run_name="__main__")
     out = capsys.readouterr().out
     assert "d1..d5" in out and "residual sigma_T" in out
+
+
+def test_reproduce_a_3prs_head(tmp_path):
+    """Machines of the same class work end to end, e.g. a 3-PRS head (no PRU limb, no strain)."""
+    from conftest import three_prs_machine
+
+    from hkmu.errors import source_errors
+
+    machine = three_prs_machine()
+    n_source = sum(e.kind == "source" for e in source_errors(machine))
+    assert n_source == 3 * 26 + 16  # the rules of Sec 2.2 keep dy after each slider
+    s = report.reproduce(machine, tmp_path / "prs", report.StudySettings.quick(2000))
+    assert s["counts"]["machine"]["compensable"] + s["counts"]["machine"]["noncompensable"] == n_source
+    assert (tmp_path / "prs" / "report.html").exists()

@@ -86,8 +86,8 @@ class Grid:
 def study_grid(machine, workspace: str, n: int = 21, planes=paper.WORKING_PLANES_M) -> Grid:
     """The paper's grids: orientation psi, theta in [-40, 40] deg, or position x0 in [-0.10, 0.10],
     y0 in [-0.17, 0.17] m, each at the planes z0 = 0.15, 0.25, 0.35 m, ``n x n`` points."""
-    if n < 2:
-        raise ValueError(f"grid resolution must be >= 2, got {n}")
+    if not 2 <= n <= 401:
+        raise ValueError(f"grid resolution must be in [2, 401] points per axis, got {n}")
     planes = np.asarray(planes, float)
     if workspace == "orientation":
         lim = paper.ORIENTATION_GRID_DEG
@@ -475,6 +475,8 @@ def accuracy_study(model: ErrorModel, workspace: str, *, method: str = "mc", sam
         raise ValueError(f"method must be mc or exact, got {method!r}")
     t0 = time.perf_counter()
     g = grid if grid is not None else study_grid(model.machine, workspace, n, planes)
+    if not g.reachable.any():
+        raise ValueError(f"{model.machine.source}: no pose of the {workspace} grid is reachable")
     poses = g.poses[g.reachable]
     J = model(poses).J
     t1 = time.perf_counter()

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
+from .accuracy import MAX_SAMPLES
 from .machine import MachineFileError, load_machine
 from .report import jsonable
 
@@ -439,13 +440,13 @@ def accuracy_csv(result) -> str:
 
 
 def cmd_accuracy(args) -> int:
-    from .accuracy import MAX_SAMPLES, accuracy_study
+    from .accuracy import accuracy_study
     from .errors import ErrorModel
     from .plots import plot_accuracy_maps, plot_contributions
     from .report import atomic_write
 
-    if args.grid < 2:
-        raise UsageError(f"--grid must be >= 2, got {args.grid}")
+    if not 2 <= args.grid <= 401:
+        raise UsageError(f"--grid must be in [2, 401], got {args.grid}")
     if not 1 <= args.samples <= MAX_SAMPLES:
         raise UsageError(f"--samples must be in [1, {MAX_SAMPLES}], got {args.samples} "
                          "(--method exact gives exact statistics without sampling)")
@@ -543,10 +544,11 @@ def cmd_identify(args) -> int:
         if args.method in ("projection", "modified"):
             out["paper_comparison"] = compare_with_paper(model, result)
         tables = None
-        if args.tables:
-            mod = result if args.method == "modified" else modified_projection_method(
-                model, parallel_rule=args.parallel_rule)
-            tables = correction_tables(model, mod)
+        if args.tables:  # the exact check of the corrections uses the paper closure
+            paper_model = model if model.closure == "paper" else ErrorModel(machine, closure="paper")
+            mod = result if (args.method == "modified" and model.closure == "paper") else modified_projection_method(
+                paper_model, parallel_rule=args.parallel_rule)
+            tables = correction_tables(paper_model, mod)
         update(2, 2)
     out["zero_offsets"] = {"compensable": [e.name for e in model.errors if e.kind == "zero_offset"],
                            "note": "actuator zero offsets are compensable by calibration by definition"}
@@ -609,8 +611,8 @@ def cmd_identify(args) -> int:
 def cmd_reproduce(args) -> int:
     from .report import STAGES, StudySettings, reproduce
 
-    if args.samples is not None and not 1 <= args.samples <= 2_000_000:
-        raise UsageError(f"--samples must be in [1, 2000000], got {args.samples}")
+    if args.samples is not None and not 1 <= args.samples <= MAX_SAMPLES:
+        raise UsageError(f"--samples must be in [1, {MAX_SAMPLES}], got {args.samples}")
     settings = StudySettings.quick(args.samples) if args.quick else StudySettings(
         **({"samples": args.samples} if args.samples else {}))
     settings.seed = args.seed
@@ -660,10 +662,10 @@ def cmd_compensate(args) -> int:
     from .errors import ErrorModel
     from .identification import modified_projection_method, projection_method
 
-    if not 1 <= args.samples <= 2_000_000:
-        raise UsageError(f"--samples must be in [1, 2000000], got {args.samples}")
-    if args.grid < 2:
-        raise UsageError(f"--grid must be >= 2, got {args.grid}")
+    if not 1 <= args.samples <= MAX_SAMPLES:
+        raise UsageError(f"--samples must be in [1, {MAX_SAMPLES}], got {args.samples}")
+    if not 2 <= args.grid <= 401:
+        raise UsageError(f"--grid must be in [2, 401], got {args.grid}")
     machine = _machine_with_tolerances(args)
     model = ErrorModel(machine)
     with progress_bar(f"compensation, {args.workspace} workspace", enabled=not args.quiet) as update:
@@ -696,6 +698,16 @@ def cmd_compensate(args) -> int:
 # ---------------------------------------------------------------------------------------
 # parser
 # ---------------------------------------------------------------------------------------
+
+
+def _seed(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {v}")
+    return v
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -735,7 +747,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--allow-unreachable", action="store_true", help="compute even outside the workspace")
     p = add("validate", cmd_validate, "check the linear error model against the exact nonlinear model")
     p.add_argument("--poses", type=int, default=12, help="random reachable poses (default 12)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p = add("accuracy", cmd_accuracy, "composite error indices over the orientation or position workspace")
     p.add_argument("--workspace", choices=("orientation", "position"), required=True)
@@ -743,7 +755,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="mc: Monte Carlo over built machines; exact: Gaussian statistics without sampling")
     p.add_argument("--samples", type=int, default=100_000, help="Monte Carlo machines (default 100000)")
     p.add_argument("--grid", type=int, default=21, help="points per axis of each plane (default 21)")
-    p.add_argument("--seed", type=int, default=0, help="Monte Carlo seed (default 0)")
+    p.add_argument("--seed", type=_seed, default=0, help="Monte Carlo seed (default 0)")
     p.add_argument("--chunk", type=int, default=32, help="poses per matrix product (results do not depend on it)")
     p.add_argument("--tolerances", help="TOML ([tolerances] table) or CSV (name,tolerance) overriding the machine's")
     p.add_argument("--closure", choices=("paper", "lstsq"), default="paper")
@@ -765,7 +777,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", choices=("mc", "exact"), default="mc")
     p.add_argument("--samples", type=int, default=100_000)
     p.add_argument("--grid", type=int, default=21)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--parallel-rule", choices=("gantries", "actuators"), default="gantries")
     p.add_argument("--no-zero-offsets", action="store_true", help="do not count the zero offsets as calibrated")
     p.add_argument("--tolerances", help="TOML or CSV tolerance file overriding the machine's")
@@ -773,7 +785,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("reproduce", cmd_reproduce, "the whole study of the paper into one report (HTML, Markdown, PNG, CSV, JSON)")
     p.add_argument("--out", help="output folder (default ./hkmu-out/reproduce)")
     p.add_argument("--samples", type=int, default=None, help="Monte Carlo machines (default 100000; quick 10000)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--quick", action="store_true", help="coarse grids and 10^4 samples (seconds)")
     p.add_argument("--quiet", action="store_true", help="no progress display")
     return parser

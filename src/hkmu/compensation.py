@@ -171,6 +171,8 @@ def compensation_study(model: ErrorModel, ident: dict[str, Identification], work
         raise ValueError(f"method must be mc or exact, got {method!r}")
     t0 = time.perf_counter()
     g = study_grid(model.machine, workspace, n)
+    if not g.reachable.any():
+        raise ValueError(f"{model.machine.source}: no pose of the {workspace} grid is reachable")
     poses = g.poses[g.reachable]
     ik = inverse_kinematics(model.machine, poses, check=False)
     sets = compensated_sets(model, ident, zero_offsets)

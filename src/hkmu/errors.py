@@ -296,7 +296,12 @@ def source_errors(machine: Machine) -> tuple[SourceError, ...]:
 
     For the paper's unit: 24 + 24 + 25 + 16 = 89 source errors (Eqs 13-15) and 5 zero
     offsets ``dw_1_1, dw_2_1, dw_3_1`` (sliders d1..d3) and ``dw_4_1, dw_4_2`` (the
-    gantries in chain order, d4 and d5).
+    gantries in chain order from the base: d5, then d4 for the shipped file).
+
+    Raises
+    ------
+    MachineFileError
+        When a tolerance override names an error this machine does not have.
     """
     out = []
     n_limbs = len(machine.limbs)
@@ -321,6 +326,13 @@ def source_errors(machine: Machine) -> tuple[SourceError, ...]:
         out.append(SourceError(name=name, kind="zero_offset", module="serial", limb=serial_name, frame=k + 1,
                                component="w", unit="m", tolerance=_tolerance(machine, name, "serial", "w"),
                                actuator=axis.name))
+    known = {e.name for e in out}
+    unknown = sorted(set(machine.tolerances.overrides) - known)
+    if unknown:
+        from .machine import MachineFileError
+
+        raise MachineFileError(machine.tolerances.source or machine.source, f"tolerances.errors.{unknown[0]}",
+                               "not an error of this machine (hkmu errors lists them)")
     return tuple(out)
 
 
@@ -459,6 +471,9 @@ class ErrorModel:
         if self.couple_length <= 0:
             raise ValueError("couple_length must be > 0 m")
         self.tool_offset = machine.tool_offset if tool_offset is None else float(tool_offset)
+        if not (np.isfinite(self.tool_offset) and self.tool_offset >= 0):
+            raise ValueError(f"tool offset must be a finite distance >= 0 m along the spindle axis, "
+                             f"got {self.tool_offset}")
         self.components = kept_components(machine)
 
     @cached_property

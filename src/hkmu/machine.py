@@ -165,6 +165,7 @@ class Tolerances:
     zero_offset: float
     overrides: dict[str, float] = field(default_factory=dict)
     sigma_fraction: float = 1.0 / 6.0
+    source: str = ""
 
 
 @dataclass(frozen=True, eq=False)
@@ -255,6 +256,7 @@ class Machine:
             limbs.append(d)
         serial = {
             "base_height_m": self.base_height,
+            "chain_order": [a.name for a in self.serial_chain_axes],
             "last_frame_x": self.serial_last_frame_x.tolist(),
             "axes": [
                 {"name": a.name, "direction": a.direction.tolist(), "point_m": a.point.tolist(),
@@ -280,7 +282,7 @@ class Machine:
                 "angle_deg": {k: math.degrees(v) for k, v in tol.angle.items()},
                 "zero_offset_m": tol.zero_offset,
                 "sigma_fraction": tol.sigma_fraction,
-                "overrides": dict(tol.overrides),
+                "errors": {k: (math.degrees(v) if is_angle_error(k) else v) for k, v in tol.overrides.items()},
             },
         }
         dims = self.reference_dimensions()
@@ -488,6 +490,11 @@ def _parse_serial(source: str, r: _Reader) -> tuple:
     return tuple(axes), chain, last_x, errors, s.number("base_height_m", positive=True, unit="m")
 
 
+def is_angle_error(name: str) -> bool:
+    """Whether an error name is an orientation error (its tolerance is an angle)."""
+    return name.startswith(("dpsi", "dtheta", "dphi"))
+
+
 _ERROR_NAME = re.compile(r"^(d(x|y|z|psi|theta|phi)_[A-Za-z0-9]+_\d+|dw_[A-Za-z0-9]+_\d+)$")
 
 
@@ -513,7 +520,7 @@ def _parse_tolerances(source: str, r: _Reader) -> Tolerances:
             if not _ERROR_NAME.match(name):
                 t.fail(f"errors.{name}", "not an error name (expected e.g. dx_1_1, dpsi_4_2, dw_3_1)")
             sub = _Reader(source, e, t.path("errors"), set(e))
-            is_angle = name.startswith(("dpsi", "dtheta", "dphi"))
+            is_angle = is_angle_error(name)
             val = sub.number(name, nonnegative=True, unit="deg" if is_angle else "m")
             overrides[name] = math.radians(val) if is_angle else val
     return Tolerances(
@@ -522,6 +529,7 @@ def _parse_tolerances(source: str, r: _Reader) -> Tolerances:
         zero_offset=t.number("zero_offset_m", nonnegative=True, unit="m"),
         overrides=overrides,
         sigma_fraction=t.number("sigma_fraction", default=1.0 / 6.0, positive=True, unit=""),
+        source=source,
     )
 
 
@@ -546,6 +554,10 @@ def machine_from_dict(data: dict, source: str = "<dict>") -> Machine:
     names = [lb.name for lb in limbs]
     if len(set(names)) != len(names):
         top.fail("limbs", f"limb names must differ, got {names}")
+    for key, pts in (("base_point_m", [lb.base_point for lb in limbs]),
+                     ("platform_point_m", [lb.platform_point for lb in limbs])):
+        if np.linalg.norm(np.cross(pts[1] - pts[0], pts[2] - pts[0])) < 1e-9:
+            top.fail(f"limbs[*].{key}", "the three points must not be collinear (they span the base / platform)")
     jl = top.sub("joint_limits", {"revolute_deg", "universal_deg", "spherical_deg"})
     u = jl.table.get("universal_deg")
     if isinstance(u, (int, float)) and not isinstance(u, bool):
@@ -556,9 +568,9 @@ def machine_from_dict(data: dict, source: str = "<dict>") -> Machine:
             jl.fail("universal_deg", f"must be a number or [first_axis, second_axis] in (0, 180] deg, got {u!r}")
         u_lim = (float(u[0]), float(u[1]))
     joint_limits = JointLimits(
-        revolute=math.radians(jl.number("revolute_deg", low=0, high=180, unit="deg")),
+        revolute=math.radians(jl.number("revolute_deg", positive=True, low=0, high=180, unit="deg")),
         universal=(math.radians(u_lim[0]), math.radians(u_lim[1])),
-        spherical=math.radians(jl.number("spherical_deg", low=0, high=180, unit="deg")),
+        spherical=math.radians(jl.number("spherical_deg", positive=True, low=0, high=180, unit="deg")),
     )
     axes, serial_chain, serial_last_x, serial_errors, base_height = _parse_serial(source, top)
     spindle = p.vector("spindle_axis", default=[0.0, 0.0, -1.0], unit_length=True)
@@ -626,31 +638,34 @@ def load_tolerances(machine: Machine, path: str | Path) -> Machine:
 
     p = Path(path)
     source = str(path)
-    if not p.exists():
-        raise MachineFileError(source, "<file>", "no such file")
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise MachineFileError(source, "<file>", "no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise MachineFileError(source, "<file>", f"cannot read ({getattr(exc, 'strerror', None) or exc})") from None
     if p.suffix.lower() == ".csv":
         overrides = dict(machine.tolerances.overrides)
-        with p.open(newline="", encoding="utf-8") as f:
-            for lineno, row in enumerate(csv.reader(f), start=1):
-                if not row or row[0].strip().startswith("#") or (lineno == 1 and row[0].strip() == "name"):
-                    continue
-                where = f"line {lineno}"
-                if len(row) != 2:
-                    raise MachineFileError(source, where, f"expected 'name,tolerance', got {','.join(row)!r}")
-                name, val = row[0].strip(), row[1].strip()
-                if not _ERROR_NAME.match(name):
-                    raise MachineFileError(source, where, f"{name!r} is not an error name (e.g. dx_1_1, dw_4_1)")
-                try:
-                    x = float(val)
-                except ValueError:
-                    raise MachineFileError(source, where, f"tolerance {val!r} is not a number") from None
-                if not (math.isfinite(x) and x >= 0):
-                    raise MachineFileError(source, where, f"tolerance must be >= 0, got {val}")
-                is_angle = name.startswith(("dpsi", "dtheta", "dphi"))
-                overrides[name] = math.radians(x) if is_angle else x
-        return replace(machine, tolerances=replace(machine.tolerances, overrides=overrides))
+        for lineno, row in enumerate(csv.reader(text.splitlines()), start=1):
+            if not row or row[0].strip().startswith("#") or (lineno == 1 and row[0].strip() == "name"):
+                continue
+            where = f"line {lineno}"
+            if len(row) != 2:
+                raise MachineFileError(source, where, f"expected 'name,tolerance', got {','.join(row)!r}")
+            name, val = row[0].strip(), row[1].strip()
+            if not _ERROR_NAME.match(name):
+                raise MachineFileError(source, where, f"{name!r} is not an error name (e.g. dx_1_1, dw_4_1)")
+            try:
+                x = float(val)
+            except ValueError:
+                raise MachineFileError(source, where, f"tolerance {val!r} is not a number") from None
+            if not (math.isfinite(x) and x >= 0):
+                raise MachineFileError(source, where, f"tolerance must be >= 0, got {val}")
+            is_angle = is_angle_error(name)
+            overrides[name] = math.radians(x) if is_angle else x
+        return replace(machine, tolerances=replace(machine.tolerances, overrides=overrides, source=source))
     try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise MachineFileError(source, "<toml>", f"not valid TOML ({exc})") from None
     top = _Reader(source, data, "", {"tolerances"})

@@ -171,8 +171,8 @@ def reproduce(machine_path=None, out_dir: str | Path = "hkmu-out/reproduce", set
 
     Parameters
     ----------
-    machine_path : path or None
-        Machine file; ``None`` for the shipped reference machine.
+    machine_path : path, Machine or None
+        Machine file (or a loaded machine); ``None`` for the shipped reference machine.
     settings : StudySettings
         Study sizes (default: the paper's, 10^5 samples on 21 x 21 grids).
     progress : callable(stage_name, stage_index, n_stages), optional
@@ -187,8 +187,10 @@ def reproduce(machine_path=None, out_dir: str | Path = "hkmu-out/reproduce", set
     from . import paper
     from .machine import load_machine
 
+    from .machine import Machine
+
     settings = settings or StudySettings()
-    machine = load_machine(machine_path)  # validates before anything is written
+    machine = machine_path if isinstance(machine_path, Machine) else load_machine(machine_path)  # validate first
     out_dir = Path(out_dir)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
@@ -445,7 +447,7 @@ def _run_study(machine, out: Path, s: StudySettings, progress, paper) -> dict:  
     rep.p(f"Whole machine (ours): every source error is compensable to first order by the five actuators and the "
           f"free roll about the spindle axis; {len(mach.extra['strain_inducing'])} errors of limbs 1-2 strain the "
           f"overconstrained head (their effect depends on how the overconstraint resolves: closure spread up to "
-          f"{max(mach.evidence[n]['closure_spread'] for n in mach.extra['strain_inducing']):.2f}); "
+          f"{max((mach.evidence[n]['closure_spread'] for n in mach.extra['strain_inducing']), default=0.0):.2f}); "
           f"{len(mach.extra['not_identifiable'])} cannot be identified one by one from terminal measurements.")
     for res in (proj, mod, mach):
         atomic_write(out / "tables" / f"identify_{res.method}.json",

@@ -228,11 +228,14 @@ def random_reachable_poses(machine: Machine, n: int, seed: int = 0, max_tilt_deg
     """``n`` reachable poses drawn uniformly from a box of the workspace (fixed seed), (n, 5)."""
     rng = np.random.default_rng(seed)
     out = []
-    while sum(len(o) for o in out) < n:
+    for _ in range(50):
         cand = np.column_stack([np.radians(rng.uniform(-max_tilt_deg, max_tilt_deg, (4 * n, 2))),
                                 rng.uniform(-0.08, 0.08, (4 * n, 2)), rng.uniform(*z0, 4 * n)])
         out.append(cand[inverse_kinematics(machine, cand).reachable])
-    return np.concatenate(out)[:n]
+        if sum(len(o) for o in out) >= n:
+            return np.concatenate(out)[:n]
+    raise ValueError(f"{machine.source}: fewer than {n} reachable poses found in |psi|, |theta| <= {max_tilt_deg:g} "
+                     f"deg, z0 in [{z0[0]:g}, {z0[1]:g}] m (check the strokes and joint limits)")
 
 
 def validate(model: ErrorModel, poses: np.ndarray, sizes=VALIDATION_SIZES, scale_length: float | None = None):

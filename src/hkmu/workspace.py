@@ -17,6 +17,8 @@ from .kinematics import REASON_SERIAL_STROKE, inverse_kinematics
 from . import paper
 from .machine import Machine
 
+MAX_GRID_POINTS = 20_000_000
+"""Largest workspace scan accepted (poses)."""
 PAPER_RANGES = paper.WORKSPACE_RANGES
 ORIENTATION_PLANES_M = paper.WORKING_PLANES_M
 
@@ -85,8 +87,13 @@ def scan_workspace(machine: Machine, *, psi_deg=(-60.0, 60.0), theta_deg=(-70.0,
         Refine the extreme values by bisection between the last reachable and the first
         unreachable grid point (30 halvings).
     """
-    if step_deg <= 0 or step_m <= 0:
-        raise ValueError("scan_workspace: grid steps must be > 0")
+    if not (np.isfinite(step_deg) and np.isfinite(step_m) and step_deg > 0 and step_m > 0):
+        raise ValueError(f"workspace grid steps must be finite and > 0, got {step_deg} deg and {step_m} m")
+    n_points = (int((psi_deg[1] - psi_deg[0]) / step_deg) + 1) * (int((theta_deg[1] - theta_deg[0]) / step_deg) + 1) \
+        * (int((z0_m[1] - z0_m[0]) / step_m) + 1)
+    if n_points > MAX_GRID_POINTS:
+        raise ValueError(f"workspace grid of {n_points:,} poses is too fine (at most {MAX_GRID_POINTS:,}); "
+                         "use larger steps")
     psi = np.radians(np.arange(psi_deg[0], psi_deg[1] + 1e-9, step_deg))
     theta = np.radians(np.arange(theta_deg[0], theta_deg[1] + 1e-9, step_deg))
     z0 = np.arange(z0_m[0], z0_m[1] + 1e-12, step_m)
