@@ -124,7 +124,7 @@ def test_correction_tables_cover_the_transformable_errors():
     n_tr = len(r["modified"].extra["transformable"])
     assert sum(len(v) for v in tables.values()) == 2 * n_tr
     row = next(x for x in tables["V"] if x["error"] == "dz_4_1" and x["level"] == "0.01 mm")
-    assert [row[f"dd{k}_um"] for k in (1, 2, 3)] == pytest.approx([-10.0] * 3, abs=1e-6)  # lift the platform back
+    assert [row[f"dd_d{k}_um"] for k in (1, 2, 3)] == pytest.approx([-10.0] * 3, abs=1e-6)  # lift the platform back
     assert all(x["residual_after_correction"] < 1e-2 for v in tables.values() for x in v)
 
 

@@ -424,7 +424,9 @@ def accuracy_csv(result) -> str:
     g = result.grid
     st = result.stats
     keys = [k for k in ("mean", "rms", "p", "max", "sem") if k in st["sigma_T"]]
-    label = {"p": "p9973"}
+    from .accuracy import PERCENTILE
+
+    label = {"p": f"p{PERCENTILE:g}".replace(".", "")}
     head = ["z0_m", "psi_deg", "theta_deg", "x0_m", "y0_m", "reachable"]
     head += [f"sigma_T_{label.get(k, k)}_um" for k in keys] + [f"sigma_R_{label.get(k, k)}_deg" for k in keys]
     lines = [",".join(head)]
@@ -503,7 +505,11 @@ def tables_markdown(tables: dict) -> str:
     """Tables V-VII analogues as Markdown."""
     titles = {"V": "Table V analogue: gantry errors compensated through the parallel module",
               "VI": "Table VI analogue: single limb errors", "VII": "Table VII analogue: pairs of limb errors"}
-    out = ["# Actuator corrections at the typical pose (psi 10 deg, theta 20 deg, x 0.05, y 0.07, z 0.26 m)", "",
+    from . import paper
+
+    t = paper.TYPICAL_POSE
+    out = [f"# Actuator corrections at the typical pose (psi {t['psi_deg']:g} deg, theta {t['theta_deg']:g} deg, "
+           f"x {t['x_m']:g}, y {t['y_m']:g}, z {t['z_m']:g} m)", "",
            "dd in um from the corrected pose (Eq 27) and the inverse kinematics; 'residual' is the exact terminal "
            "error left after applying them, relative to the uncompensated error (nonlinear model).", ""]
     for key in ("V", "VI", "VII"):
@@ -512,19 +518,28 @@ def tables_markdown(tables: dict) -> str:
         if not rows:
             out += ["(no transformable error of this kind)", ""]
             continue
-        out += ["| error | level | dd1 | dd2 | dd3 | dd4 | dd5 | residual |", "|---|---|---|---|---|---|---|---|"]
+        names = [k[3:-3] for k in _dd_keys(rows[0])]
+        out += ["| error | level | " + " | ".join(f"d{n[1:]} (um)" if n.startswith("d") else n for n in names)
+                + " | residual |", "|---|---|" + "---|" * len(names) + "---|"]
         for r in rows:
-            out.append(f"| {r['error']} | {r['level']} | " + " | ".join(f"{r[f'dd{k}_um']:.2f}" for k in range(1, 6))
+            out.append(f"| {r['error']} | {r['level']} | " + " | ".join(f"{r[k]:.2f}" for k in _dd_keys(r))
                        + f" | {r['residual_after_correction']:.1e} |")
         out.append("")
     return "\n".join(out)
 
 
+def _dd_keys(row: dict) -> list[str]:
+    """The correction columns of a Tables V-VII row, in actuator order (``dd_d1_um`` ...)."""
+    return [k for k in row if k.startswith("dd_") and k.endswith("_um")]
+
+
 def tables_csv(tables: dict) -> str:
-    lines = ["table,error,via,level,dd1_um,dd2_um,dd3_um,dd4_um,dd5_um,phi_needed_deg,residual_after_correction"]
+    """Tables V-VII analogues as CSV (one table column)."""
+    keys = next((_dd_keys(rows[0]) for rows in tables.values() if rows), [])
+    lines = [",".join(["table", "error", "via", "level"] + keys + ["phi_needed_deg", "residual_after_correction"])]
     for key, rows in tables.items():
         for r in rows:
-            lines.append(",".join([key, r["error"], r["via"], r["level"]] + [f"{r[f'dd{k}_um']:.6g}" for k in range(1, 6)]
+            lines.append(",".join([key, r["error"], r["via"], r["level"]] + [f"{r[k]:.6g}" for k in keys]
                                   + [f"{r['phi_needed_deg']:.3g}", f"{r['residual_after_correction']:.3g}"]))
     return "\n".join(lines) + "\n"
 
@@ -645,10 +660,11 @@ def cmd_reproduce(args) -> int:
                   f"{sm['paper']['sigma_T_um']['mean']} / {sm['paper']['sigma_T_um']['max']} um, "
                   f"{sm['paper']['sigma_R_deg']['mean']} / {sm['paper']['sigma_R_deg']['max']} deg)")
     c = summary["counts"]
+    pp, pm = c["paper_projection"], c["paper_modified"]
     out.print(f"identification (compensable / noncompensable): projection {c['projection']['compensable']} / "
-              f"{c['projection']['noncompensable']} (paper 32 / 57), modified {c['modified']['compensable']} / "
-              f"{c['modified']['noncompensable']} (paper 50 / 39), whole machine {c['machine']['compensable']} / "
-              f"{c['machine']['noncompensable']}")
+              f"{c['projection']['noncompensable']} (paper {pp['compensable']} / {pp['noncompensable']}), modified "
+              f"{c['modified']['compensable']} / {c['modified']['noncompensable']} (paper {pm['compensable']} / "
+              f"{pm['noncompensable']}), whole machine {c['machine']['compensable']} / {c['machine']['noncompensable']}")
     for m in ("none", "projection", "modified", "machine"):
         o = comp[m]["orientation"]
         out.print(f"compensation {m:10s}: orientation sigma_T {o['sigma_T_um']['mean']:.2f} / "

@@ -19,6 +19,9 @@ machines.  Methods:
 * ``machine``: S = all source errors, ``A`` extended by the free rotation about the spindle
   axis (DESIGN.md section 6), which is discounted from the residual.
 
+For a like-for-like comparison every method's table also gives ``sigma_R_cut``: the
+angular index with the rotation about the spindle axis discounted (exact statistics).
+
 Each with or without the zero offsets in S (calibrated actuator offsets).
 """
 
@@ -85,6 +88,14 @@ class ResidualMaps:
 
     R: dict
     D: dict
+    spindle: np.ndarray  # (P, 3) spindle axis in the fixed frame
+
+    def roll_discounted(self, method: str) -> np.ndarray:
+        """``R[method]`` with the rotation about the spindle axis removed (the cut does not see it)."""
+        R = self.R[method]
+        s = self.spindle[..., :, None]
+        return np.concatenate([R[..., :3, :] - s * np.einsum("...i,...in->...n", self.spindle, R[..., :3, :])[..., None, :],
+                               R[..., 3:, :]], axis=-2)
 
 
 def residual_maps(model: ErrorModel, ik, sets: dict[str, np.ndarray]) -> ResidualMaps:
@@ -110,7 +121,7 @@ def residual_maps(model: ErrorModel, ik, sets: dict[str, np.ndarray]) -> Residua
             X = X[..., :-1, :]
         R[method] = resid
         D[method] = X
-    return ResidualMaps(R=R, D=D)
+    return ResidualMaps(R=R, D=D, spindle=spindle)
 
 
 def stroke_exceedance(model: ErrorModel, ik, D: np.ndarray, k_sigma: float = 3.0) -> np.ndarray:
@@ -134,7 +145,7 @@ class CompensationResult:
     method: str
     samples: int | None
     grid: object
-    stats: dict  # method -> {"sigma_T": {...}, "sigma_R": {...}} grid-shaped
+    stats: dict  # method -> {"sigma_T": {...}, "sigma_R": {...}, "sigma_R_cut": {...}} grid-shaped
     stroke_limited: dict  # method -> grid-shaped bool (reachable poses only)
     timings: dict = field(default_factory=dict)
 
@@ -148,12 +159,14 @@ class CompensationResult:
                 v = st[name]["mean"][reach]
                 row[f"{name}_{unit}"] = {"mean": float(v.mean() * scale), "max": float(v.max() * scale),
                                          f"p{PERCENTILE:g}_max": float(st[name]["p"][reach].max() * scale)}
+            v = st["sigma_R_cut"]["mean"][reach] * 180 / math.pi
+            row["sigma_R_cut_deg"] = {"mean": float(v.mean()), "max": float(v.max())}
             row["stroke_limited_poses"] = int(self.stroke_limited[method][reach].sum())
             out[method] = row
         base = out["none"]
         proj = out.get("projection")
         for method, row in out.items():
-            for key in ("sigma_T_um", "sigma_R_deg"):
+            for key in ("sigma_T_um", "sigma_R_deg", "sigma_R_cut_deg"):
                 for stat in ("mean", "max"):
                     row[key][f"reduction_{stat}"] = base[key][stat] - row[key][stat]
                     if proj is not None and proj[key][stat] > 0:
@@ -184,6 +197,8 @@ def compensation_study(model: ErrorModel, ident: dict[str, Identification], work
         flat = monte_carlo(stacked, model.sigmas, samples, seed, progress=progress)
     else:
         flat = exact_stats(stacked, model.sigmas)
+    cut = np.concatenate([maps.roll_discounted(m) for m in methods], axis=0)
+    flat["sigma_R_cut"] = exact_stats(cut, model.sigmas)["sigma_R"]  # exact: cheap, and a like-for-like sigma_R
     P = len(poses)
     stats, limited = {}, {}
     for k, m in enumerate(methods):
@@ -246,6 +261,7 @@ def exact_machine_compensation(model: ErrorModel, poses, n_machines: int = 20, s
         corr[:, model.actuator_columns] += step
         after, _ = terminal_error(model, poses[pose_idx], corr)
     out["iterated_correction"] = measure(after)
+    out["iterations"] = iterations
     out["units"] = "[max sigma_T (um), max sigma_R (deg)], the roll about the spindle axis discounted"
     return out
 

@@ -14,15 +14,17 @@ Three methods sort the 89 source errors into compensable and noncompensable ones
 ``modified`` (Sec 4.1-4.2, Figs 6-7)
     Of the errors left noncompensable: a gantry error whose terminal twist lies in the span
     of the five actuators' terminal twists (the platform's driving directions z, psi, theta
-    and the gantries) is *transformable* through the parallel module; a limb error is
-    transformable when its terminal twist lies in the span of the gantries' driving
-    directions (``via`` "serial"), or, with a partner error of the same kind and direction in
-    another limb, when their common mode lies in the span of the actuators (``via``
-    "partner"): then the common mode is compensable and the differential mode remains as a
-    combined noncompensable error named ``<partner>-<error>`` (the paper's
-    ``dx'_i = dx_2_i - dx_1_i``).  A transformable error must be correctable within the
-    strokes: the corrected pose (Eq 27) is run through the inverse kinematics at the typical
-    pose and at the sampled poses.
+    and the gantries) at every sampled pose and at the typical pose is *transformable*
+    through the parallel module; a limb error is transformable when its terminal twist lies
+    in the span of the gantries' driving directions (``via`` "serial"), or, with a partner
+    error of the same kind and direction in another limb, when their common mode lies in the
+    span of the actuators (``via`` "partner"): then the common mode is compensable and the
+    differential mode remains as a combined noncompensable error named ``<partner>-<error>``
+    (the paper's ``dx'_i = dx_2_i - dx_1_i``).  A transformable error must be correctable
+    within the strokes at the typical pose: its first-order actuator corrections at its
+    tolerance (``dd = -A^+ t``, equal to the corrected pose of Eq 27 run through the inverse
+    kinematics to first order; :func:`corrections` does the latter exactly) keep d1..d5
+    inside the strokes.  The share of sampled poses where they do is recorded as evidence.
 
 ``machine`` (ours, DESIGN.md section 6)
     At each pose the five actuators and the free rotation about the spindle axis span all
@@ -648,7 +650,8 @@ def correction_tables(model: ErrorModel, modified: Identification, levels=TOLERA
     about the platform normal the correction would need (deg), and the exact residual after
     applying the correction, relative to the uncompensated error (nonlinear model).
 
-    Returns ``{"V": rows, "VI": rows, "VII": rows}``.
+    Returns ``{"V": rows, "VI": rows, "VII": rows}``; the corrections are keyed
+    ``dd_<actuator>_um`` (``dd_d1_um`` .. ``dd_d5_um``).
     """
     from .validation import terminal_error
 
@@ -676,7 +679,7 @@ def correction_tables(model: ErrorModel, modified: Identification, levels=TOLERA
             tables[table].append({
                 "error": "~".join(members), "via": info["via"],
                 "level": f"{level:g} {'deg' if e.is_rotation else 'mm'}",
-                **{f"dd{k + 1}_um": float(v * 1e6) for k, v in enumerate(c["corrected_pose"])},
+                **{f"dd_{a}_um": float(v * 1e6) for a, v in zip(model.machine.actuator_names, c["corrected_pose"])},
                 "first_order_um": [float(v * 1e6) for v in c["first_order"]],
                 "phi_needed_deg": math.degrees(c["phi_residual"]),
                 "residual_after_correction": rel,

@@ -7,7 +7,6 @@ Robotica (2024).  Only the text and equations survived; tables and figures are l
 
 from __future__ import annotations
 
-import math
 
 WORKSPACE_RANGES = {
     "psi_deg": (-40.0, 40.0),
@@ -119,8 +118,3 @@ KNOWN_INCONSISTENCIES = {
     ("modified", "dz_3_5"): "Sec 4.2 names dy_3_5, which Eq 14 does not have (dz_3_5 fits the count of 18)",
 }
 """Inconsistencies of the paper's own lists (DESIGN.md section 6), keyed by (method, error)."""
-
-
-def deg(x: float) -> float:
-    """Degrees to radians (helper for tests)."""
-    return math.radians(x)

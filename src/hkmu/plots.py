@@ -16,6 +16,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from . import paper  # noqa: E402
 from .machine import Machine  # noqa: E402
 from .workspace import ORIENTATION_PLANES_M, PAPER_RANGES, WorkspaceScan, orientation_slice, serial_corners  # noqa: E402
 
@@ -57,7 +58,8 @@ def plot_workspace(machine: Machine, scan: WorkspaceScan, path: str | Path,
             ax.plot([], [], color=color, ls=styles[k % len(styles)], lw=3.0 - 0.45 * k, label=f"z0 = {z:.2f} m")
     p, t = PAPER_RANGES["psi_deg"], PAPER_RANGES["theta_deg"]
     ax.plot([p[0], p[1], p[1], p[0], p[0]], [t[0], t[0], t[1], t[1], t[0]], "k--", lw=1, label="paper's ranges")
-    ax.plot([-40, 40, 40, -40, -40], [-40, -40, 40, 40, -40], ":", color="gray", lw=1, label="paper's accuracy grid")
+    g = paper.ORIENTATION_GRID_DEG
+    ax.plot([-g, g, g, -g, -g], [-g, -g, g, g, -g], ":", color="gray", lw=1, label="paper's accuracy grid")
     ax.set_xlabel("psi (deg)")
     ax.set_ylabel("theta (deg)")
     ax.set_title("(a) reachable orientations (boundary)")
@@ -299,6 +301,7 @@ def plot_machine(machine, path: str | Path, pose=None) -> Path:
     ax.set_ylabel("y (m)")
     ax.set_zlabel("z (m)")
     ax.set_box_aspect((1, 1, 1.4))
-    ax.set_title("The unit at psi = theta = 0, z0 = 0.30 m; local frames (x red, y green, z blue)\n"
+    ax.set_title(f"The unit at psi = {np.degrees(pose[0]):g} deg, theta = {np.degrees(pose[1]):g} deg, "
+                 f"z0 = {pose[4]:.2f} m; local frames (x red, y green, z blue)\n"
                  "labelled limb,frame: error d*_i_j is frame j relative to frame j-1", fontsize=9)
     return save_figure(fig, path)

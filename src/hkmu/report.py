@@ -11,6 +11,12 @@ from pathlib import Path
 from typing import Callable
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write(path: str | Path, writer: Callable, binary: bool = False) -> Path:
     """Write ``path`` through ``writer(file)`` into a temporary file, then rename it.
 
@@ -22,6 +28,7 @@ def atomic_write(path: str | Path, writer: Callable, binary: bool = False) -> Pa
     try:
         with os.fdopen(fd, "wb" if binary else "w", **({} if binary else {"encoding": "utf-8"})) as f:
             writer(f)
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the usual permissions
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -194,6 +201,7 @@ def reproduce(machine_path=None, out_dir: str | Path = "hkmu-out/reproduce", set
     out_dir = Path(out_dir)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
+    os.chmod(tmp, 0o777 & ~_umask())
     try:
         summary = _run_study(machine, tmp, settings, progress, paper)
         if out_dir.exists():
@@ -290,9 +298,14 @@ def _run_study(machine, out: Path, s: StudySettings, progress, paper) -> dict:  
     rows.append(["total", sum(counts.values()), paper.N_SOURCE_ERRORS])
     rep.table(["module", "source errors (ours)", "paper (Eqs 13-15)"], rows, "Source errors after redundancy elimination")
     diff = rule_differences(machine)
-    rep.p("The elimination rules of Sec 2.2 applied literally also keep " + ", ".join(diff["rules_only"]) +
-          ": each equals minus dz_i_3 at every pose (a translation along the R axis of the frame it sits in), so the "
-          "paper's lists, which drop them, are used.")
+    if diff["rules_only"] or diff["file_only"]:
+        dup = _rule_only_duplicates(machine, diff["rules_only"])
+        rep.p("The elimination rules of Sec 2.2 applied literally also keep " + (", ".join(diff["rules_only"]) or
+              "nothing") + " and drop " + (", ".join(diff["file_only"]) or "nothing") + " of the machine file's "
+              "lists, which are used. " + "; ".join(f"{a} equals {b} at every sampled pose" for a, b in dup.items())
+              + ("." if dup else ""))
+    else:
+        rep.p("The machine file's error lists are those of the elimination rules of Sec 2.2.")
     err_rows = [[e.name, e.module, e.limb, e.frame, e.component, e.kind,
                  (math.degrees(e.tolerance) if e.unit == "rad" else e.tolerance * 1e3),
                  "deg" if e.unit == "rad" else "mm"] for e in model.errors]
@@ -303,10 +316,12 @@ def _run_study(machine, out: Path, s: StudySettings, progress, paper) -> dict:  
               [["position (mm)", tol.position["parallel"] * 1e3, tol.position["serial"] * 1e3],
                ["orientation (deg)", math.degrees(tol.angle["parallel"]), math.degrees(tol.angle["serial"])],
                ["zero offsets (mm)", tol.zero_offset * 1e3, tol.zero_offset * 1e3]],
-              "Tables II-IV analogue: tolerances (engineering defaults; the paper's are lost); sigma = tol/6")
+              f"Tables II-IV analogue: tolerances (engineering defaults; the paper's are lost); sigma = tol x "
+              f"{tol.sigma_fraction:.4g}")
     mm = {cl: minimality(ErrorModel(machine, cl), random_reachable_poses(machine, 200, seed=1))
           for cl in ("paper", "lstsq")}
-    rep.p(f"Minimality: J stacked over 200 poses has rank {mm['paper']['rank']} of 94 (paper closure) and "
+    rep.p(f"Minimality: J stacked over {mm['paper']['n_poses']} poses has rank {mm['paper']['rank']} of "
+          f"{mm['paper']['n_errors']} (paper closure) and "
           f"{mm['lstsq']['rank']} (lstsq closure); the gantries alone rank {mm['paper']['rank_by_module']['serial']} "
           f"(Everett's 4 n_R + 2 n_P + 6 = 10 for a PP chain). {len(mm['paper']['no_effect'])} errors have no "
           "first-order effect in the paper closure: " + ", ".join(mm["paper"]["no_effect"]) + ".")
@@ -338,9 +353,11 @@ def _run_study(machine, out: Path, s: StudySettings, progress, paper) -> dict:  
     rep.h(1, "4. Composite error indices over the workspaces (Eq 25, Figures 4-5)")
     summary["accuracy"] = {}
     acc_rows = []
+    masked_exact = {}
     for k, ws in enumerate(("orientation", "position")):
         res = accuracy_study(model, ws, method="mc", samples=s.samples, seed=s.seed, n=s.grid)
         ex = accuracy_study(model, ws, method="exact", n=s.grid, grid=res.grid)
+        masked_exact[ws] = _masked_comparison(model, res.grid, ex)
         sm, se = res.summary(), ex.summary()
         summary["accuracy"][ws] = {"mc": sm, "exact": {k2: se[k2] for k2 in ("sigma_T_um", "sigma_R_deg", "planes")}}
         ref = paper.CEI[ws]
@@ -370,14 +387,18 @@ def _run_study(machine, out: Path, s: StudySettings, progress, paper) -> dict:  
               for ws in ("orientation", "position") for k in ("sigma_T_um", "sigma_R_deg") for stat in ("mean", "max")}
     lo_hi = {k: (min(v for kk, v in ratios.items() if kk[1] == k), max(v for kk, v in ratios.items() if kk[1] == k))
              for k in ("sigma_T_um", "sigma_R_deg")}
-    masked = {ws: summary["accuracy"][ws]["mc"]["masked"] for ws in ("orientation", "position")}
-    rep.note(f"Ours over the paper's (averages and maxima): sigma_T {lo_hi['sigma_T_um'][0]:.2f}-"
-             f"{lo_hi['sigma_T_um'][1]:.2f}, sigma_R {lo_hi['sigma_R_deg'][0]:.2f}-{lo_hi['sigma_R_deg'][1]:.2f}. "
-             "The level follows the tolerances, which are ours (the paper's are lost). The paper's maxima come from "
-             f"poses we mask as unreachable ({masked['orientation']} orientation and {masked['position']} position "
-             "grid poses: U-joint limits near |psi| = 40 deg, and |y0| beyond the gantry stroke at psi = theta = 0). "
-             "The trends can be read in the figures: symmetry about psi = 0 and x = 0, growth away from home and "
-             "towards low z, and the module shares above.")
+    text = (f"Ours over the paper's (averages and maxima): sigma_T {lo_hi['sigma_T_um'][0]:.2f}-"
+            f"{lo_hi['sigma_T_um'][1]:.2f}, sigma_R {lo_hi['sigma_R_deg'][0]:.2f}-{lo_hi['sigma_R_deg'][1]:.2f}; the "
+            "level follows the tolerances, which are ours (the paper's are lost). ")
+    for ws, res_ex in masked_exact.items():
+        text += (f"{ws.capitalize()} grid: {res_ex['n_masked']} of {res_ex['n']} poses unreachable"
+                 + (f" ({res_ex['n_y_stroke']} of them because |y0| exceeds the y-gantry stroke at psi = theta = 0)"
+                    if res_ex["n_y_stroke"] else "")
+                 + (f"; where their error map exists, their mean sigma_T reaches {res_ex['masked_max_um']:.1f} um "
+                    f"against {res_ex['reachable_max_um']:.1f} um on reachable poses" if res_ex["masked_max_um"] else "")
+                 + ". ")
+    rep.note(text + "The trends can be read in the figures: symmetry about psi = 0 and x = 0, change away from home "
+             "and with z, and the module shares above.")
     timings["accuracy"] = time.perf_counter() - t
 
     # ---- 5. identification (Eqs 26-28, Figs 6-7, Tables V-VII) ----------------------
@@ -391,8 +412,10 @@ def _run_study(machine, out: Path, s: StudySettings, progress, paper) -> dict:  
     summary["counts"] = {"projection": proj.to_dict()["counts"], "modified": mod.to_dict()["counts"],
                          "modified_actuators": mod_a.to_dict()["counts"], "machine": mach.to_dict()["counts"],
                          "paper_projection": paper.COUNTS_PROJECTION, "paper_modified": paper.COUNTS_MODIFIED}
-    rows = [["projection (Eq 26)", len(proj.compensable), len(proj.noncompensable), 32, 57],
-            ["modified (Eq 28)", len(mod.compensable), len(mod.noncompensable), 50, 39],
+    pc, pm = paper.COUNTS_PROJECTION, paper.COUNTS_MODIFIED
+    rows = [["projection (Eq 26)", len(proj.compensable), len(proj.noncompensable), pc["compensable"],
+             pc["noncompensable"]],
+            ["modified (Eq 28)", len(mod.compensable), len(mod.noncompensable), pm["compensable"], pm["noncompensable"]],
             ["modified, limb errors along all actuators", len(mod_a.compensable), len(mod_a.noncompensable), "-", "-"],
             ["whole machine (ours, first order)", len(mach.compensable), len(mach.noncompensable), "-", "-"]]
     rep.table(["method", "compensable", "noncompensable", "paper compensable", "paper noncompensable"], rows)
@@ -403,13 +426,13 @@ def _run_study(machine, out: Path, s: StudySettings, progress, paper) -> dict:  
                                           "modified (all actuators)": summary["counts"]["modified_actuators"],
                                           "whole machine": summary["counts"]["machine"]},
                                          fig_dir / "fig6_7_identification.png",
-                                         {"projection": 32, "modified": 50}),
+                                         {"projection": pc["compensable"], "modified": pm["compensable"]}),
                "Figures 6-7 analogue: what each identification step finds")
     for res, label in ((proj, "Eq 26"), (mod, "Eq 28")):
         cmp = compare_with_paper(model, res)
         rows = [[r["name"], r["ours"], r["paper"], r["reason"]] for r in cmp["rows"] if not r["agree"]]
         rep.table(["error", "ours", "paper", "reason"], rows,
-                  f"{res.method}: {cmp['n_agree']} of 89 in the paper's class ({label}); the differences")
+                  f"{res.method}: {cmp['n_agree']} of {cmp['n_errors']} in the paper's class ({label}); the differences")
         _csv(tab_dir / f"{res.method}_vs_paper.csv", ["name", "ours", "paper", "agree", "reason"],
              [[r["name"], r["ours"], r["paper"], int(r["agree"]), r["reason"]] for r in cmp["rows"]])
         summary["counts"][f"{res.method}_agree_with_paper"] = cmp["n_agree"]
@@ -437,15 +460,19 @@ def _run_study(machine, out: Path, s: StudySettings, progress, paper) -> dict:  
     atomic_write(tab_dir / "tables_V_VII.md", lambda f: f.write(tables_markdown(tables)))
     for key, title in (("V", "Table V analogue: gantry errors through the parallel module"),
                        ("VI", "Table VI analogue: single limb errors"), ("VII", "Table VII analogue: pairs")):
-        rows = [[r["error"], r["level"]] + [r[f"dd{k}_um"] for k in range(1, 6)] + [r["residual_after_correction"]]
+        keys = [k for k in (tables[key][0] if tables[key] else {}) if k.startswith("dd_")]
+        rows = [[r["error"], r["level"]] + [r[k] for k in keys] + [r["residual_after_correction"]]
                 for r in tables[key]]
         if rows:
-            rep.table(["error", "level", "dd1 (um)", "dd2", "dd3", "dd4", "dd5", "residual after"], rows,
+            rep.table(["error", "level"] + [f"{k[3:-3]} (um)" for k in keys] + ["residual after"], rows,
                       title + " (typical pose; corrected pose, Eq 27, and inverse kinematics)")
         else:
             rep.p(f"{title}: no error of this kind is transformable under the stated rule.")
-    rep.p(f"Whole machine (ours): every source error is compensable to first order by the five actuators and the "
-          f"free roll about the spindle axis; {len(mach.extra['strain_inducing'])} errors of limbs 1-2 strain the "
+    rep.p(f"Whole machine (ours): {len(mach.compensable)} of {len(mach.compensable) + len(mach.noncompensable)} "
+          f"source errors are compensable to first order by the five actuators and the free roll about the spindle "
+          f"axis (largest residual {max(v['max_residual'] for v in mach.evidence.values()):.1e}); "
+          f"{len(mach.extra['strain_inducing'])} errors of limbs "
+          f"{', '.join(sorted({n.split('_')[1] for n in mach.extra['strain_inducing']})) or '(none)'} strain the "
           f"overconstrained head (their effect depends on how the overconstraint resolves: closure spread up to "
           f"{max((mach.evidence[n]['closure_spread'] for n in mach.extra['strain_inducing']), default=0.0):.2f}); "
           f"{len(mach.extra['not_identifiable'])} cannot be identified one by one from terminal measurements.")
@@ -474,8 +501,10 @@ def _run_study(machine, out: Path, s: StudySettings, progress, paper) -> dict:  
             summary["compensation"][m][ws]["exact"] = {k: {kk: tab_ex[m][k][kk] for kk in ("mean", "max")}
                                                        for k in ("sigma_T_um", "sigma_R_deg")}
             summary["compensation"][m][ws]["stroke_limited_poses"] = row["stroke_limited_poses"]
+            summary["compensation"][m][ws]["sigma_R_cut_deg"] = {kk: row["sigma_R_cut_deg"][kk] for kk in ("mean", "max")}
             rows.append([ws, m, row["sigma_T_um"]["mean"], row["sigma_T_um"]["max"], row["sigma_R_deg"]["mean"],
-                         row["sigma_R_deg"]["max"], row["sigma_T_um"].get("improvement_over_projection_mean_pct"),
+                         row["sigma_R_deg"]["max"], row["sigma_R_cut_deg"]["mean"], row["sigma_R_cut_deg"]["max"],
+                         row["sigma_T_um"].get("improvement_over_projection_mean_pct"),
                          row["sigma_T_um"].get("improvement_over_projection_max_pct"),
                          row["sigma_R_deg"].get("improvement_over_projection_mean_pct"),
                          row["sigma_R_deg"].get("improvement_over_projection_max_pct"),
@@ -485,17 +514,20 @@ def _run_study(machine, out: Path, s: StudySettings, progress, paper) -> dict:  
             "improvement_over_projection_pct": {k: {kk: alt[k].get(f"improvement_over_projection_{kk}_pct")
                                                     for kk in ("mean", "max")} for k in ("sigma_T_um", "sigma_R_deg")}}
         rows.append([ws, "modified (all actuators), exact", alt["sigma_T_um"]["mean"], alt["sigma_T_um"]["max"],
-                     alt["sigma_R_deg"]["mean"], alt["sigma_R_deg"]["max"],
+                     alt["sigma_R_deg"]["mean"], alt["sigma_R_deg"]["max"], alt["sigma_R_cut_deg"]["mean"],
+                     alt["sigma_R_cut_deg"]["max"],
                      alt["sigma_T_um"].get("improvement_over_projection_mean_pct"),
                      alt["sigma_T_um"].get("improvement_over_projection_max_pct"),
                      alt["sigma_R_deg"].get("improvement_over_projection_mean_pct"),
                      alt["sigma_R_deg"].get("improvement_over_projection_max_pct"), "-"])
     headers = ["workspace", "method", "sigma_T avg (um)", "sigma_T max (um)", "sigma_R avg (deg)", "sigma_R max (deg)",
-               "T avg vs projection (%)", "T max vs projection (%)", "R avg vs projection (%)",
+               "sigma_R, roll discounted, avg (deg)", "max (deg)", "T avg vs projection (%)", "T max vs projection (%)", "R avg vs projection (%)",
                "R max vs projection (%)", "stroke-limited poses"]
     rep.table(headers, rows, "Tables VIII-IX analogue: residual after compensation (Monte Carlo, same machines for "
                              "every method; zero offsets calibrated); improvement = reduction relative to the "
-                             "projection method's residual")
+                             "projection method's residual. sigma_R is Eq 25's, except that the whole machine uses the "
+                             "free roll about the spindle axis; the roll-discounted columns (exact) compare all methods "
+                             "alike")
     _csv(tab_dir / "tables_VIII_IX_compensation.csv", headers, rows)
     rep.figure(plots.plot_compensation(tabs, fig_dir / "tables_VIII_IX_compensation.png"),
                "Residual indices after compensating each method's compensable set")
@@ -518,15 +550,15 @@ def _run_study(machine, out: Path, s: StudySettings, progress, paper) -> dict:  
     summary["compensation"]["machine"]["exact_nonlinear"] = nl
     rep.p(f"Whole-machine compensation in the exact nonlinear model ({nl['n_cases']} machines x poses): max sigma_T "
           f"{nl['uncompensated'][0]:.1f} um uncompensated, {nl['first_order_correction'][0]:.3g} um after the "
-          f"first-order correction (a second-order residual), {nl['iterated_correction'][0]:.2g} um after three "
-          f"Newton steps; sigma_R {nl['uncompensated'][1]:.3g} -> {nl['first_order_correction'][1]:.2g} -> "
+          f"first-order correction (a second-order residual), {nl['iterated_correction'][0]:.2g} um after "
+          f"{nl['iterations']} Newton steps; sigma_R {nl['uncompensated'][1]:.3g} -> {nl['first_order_correction'][1]:.2g} -> "
           f"{nl['iterated_correction'][1]:.2g} deg (roll about the spindle axis discounted).")
     top = summary["accuracy"]["orientation"]["mc"]["contributions"]["top"][:3]
     cls = {n: ("compensable" if n in mod.compensable else "noncompensable") for n, _ in top}
     rep.note("The largest contributors to sigma_T over the orientation workspace are " + ", ".join(
         f"{n} ({100 * v:.0f}%, {cls[n]} for the modified method)" for n, v in top) + ". What a method cannot "
         "compensate among these bounds its gain; the paper's gains depend on its lost tolerances, which decide its "
-        "dominant errors. The whole machine compensates every error to first order and, iterated, exactly.")
+        "dominant errors.")
     timings["compensation"] = time.perf_counter() - t
 
     # ---- 7. write ------------------------------------------------------------------
@@ -540,6 +572,59 @@ def _run_study(machine, out: Path, s: StudySettings, progress, paper) -> dict:  
     timings["report"] = time.perf_counter() - t
     atomic_write(out / "summary.json", lambda f: f.write(json.dumps(summary, indent=2, default=jsonable)))
     return summary
+
+
+def _rule_only_duplicates(machine, names) -> dict:
+    """For errors only the literal rules keep: the paper-list error with the same (or opposite) column."""
+    import copy
+
+    from .errors import ErrorModel
+    from .machine import machine_from_dict
+    from .validation import random_reachable_poses
+
+    if not names:
+        return {}
+    raw = copy.deepcopy(machine.raw)
+    for lb in raw.get("limbs", []):
+        lb.pop("errors", None)
+    raw.get("serial", {}).pop("errors", None)
+    rules = ErrorModel(machine_from_dict(raw, machine.source), "lstsq")
+    J = rules(random_reachable_poses(machine, 20, seed=3)).J
+    out = {}
+    for a in names:
+        ja = J[..., rules.names.index(a)]
+        for b in rules.names:
+            if b in names:
+                continue
+            jb = J[..., rules.names.index(b)]
+            for sign, label in ((1.0, b), (-1.0, f"minus {b}")):
+                if np.abs(ja - sign * jb).max() < 1e-12 * max(np.abs(ja).max(), 1e-300):
+                    out[a] = label
+                    break
+            if a in out:
+                break
+    return out
+
+
+def _masked_comparison(model, grid, exact_result) -> dict:
+    """How the masked (unreachable) poses of a grid compare: counts and exact mean sigma_T where the map exists."""
+    from .kinematics import inverse_kinematics
+
+    masked = ~grid.reachable
+    poses = grid.poses[masked]
+    stroke = model.machine.serial_axes[0].stroke if model.machine.serial_axes[0].name == "d4" else None
+    n_y = int((np.abs(poses[:, 3]) > max(abs(stroke[0]), abs(stroke[1])) + 1e-12).sum()) if stroke else 0
+    out = {"n": int(grid.reachable.size), "n_masked": int(masked.sum()), "n_y_stroke": n_y, "masked_max_um": None,
+           "reachable_max_um": float(np.nanmax(exact_result.stats["sigma_T"]["mean"]) * 1e6)}
+    if len(poses):
+        ik = inverse_kinematics(model.machine, poses, check=False)
+        ok = np.all(np.isfinite(ik.d), axis=-1)
+        if ok.any():
+            from .accuracy import exact_stats
+
+            st = exact_stats(model(poses[ok]).J, model.sigmas)
+            out["masked_max_um"] = float(st["sigma_T"]["mean"].max() * 1e6)
+    return out
 
 
 def _link_tilt_spread(machine, psi_deg: float = 40.0, theta_deg: float = 52.0) -> float:
