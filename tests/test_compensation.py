@@ -95,4 +95,19 @@ def test_stroke_limits_bind_at_the_gantry_ends():
     g = res.grid
     x_end = np.isclose(np.abs(g.poses[..., 2]), 0.10)
     assert res.stroke_limited["machine"][g.reachable & x_end].all()
+    # away from the stroke ends a 3-sigma correction (a few um) fits easily
+    interior = g.reachable & (np.abs(g.poses[..., 2]) < 0.09) & (np.abs(g.poses[..., 3]) < 0.09)
+    assert interior.any() and not res.stroke_limited["machine"][interior].any()
     assert not res.stroke_limited["none"].any()
+
+
+def test_stroke_exceedance_against_a_hand_margin():
+    """A pose 1 um inside the x stroke end: limited; 1 mm inside: not (corrections are a few um)."""
+    from hkmu.compensation import stroke_exceedance
+
+    s = setup()
+    model = s["model"]
+    poses = np.array([[0.0, 0.0, 0.1 - 1e-6, 0.0, 0.25], [0.0, 0.0, 0.1 - 1e-3, 0.0, 0.25]])
+    ik = inverse_kinematics(model.machine, poses)
+    D = residual_maps(model, ik, compensated_sets(model, s["ident"])).D["machine"]
+    assert stroke_exceedance(model, ik, D).tolist() == [True, False]

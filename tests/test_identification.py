@@ -63,9 +63,15 @@ def test_slider_axis_error_is_compensable_and_constrained_rotation_is_not():
 
 def test_modified_keeps_every_compensable_error_of_the_projection_method():
     r = results()
-    assert set(r["projection"].compensable) <= set(r["modified"].compensable)
-    assert r["modified"].extra["added_over_projection"] == len(r["modified"].compensable) - len(
-        r["projection"].compensable)
+    proj, mod = r["projection"], r["modified"]
+    assert set(proj.compensable) <= set(mod.compensable)
+    assert not set(proj.compensable) & {n.split("-")[0] for n in mod.noncompensable}
+    added = set(mod.compensable) - set(proj.compensable)
+    tr = mod.extra["transformable"]
+    assert added == set(tr)  # every addition is a transformable error with its accepting check
+    assert all(tr[n]["within_strokes_at_typical_pose"] for n in added)
+    partners = {v["partner"] for v in tr.values() if v["via"] == "partner"}
+    assert partners <= {n.split("-")[0] for n in mod.noncompensable}  # the partner stays, as the combined error
 
 
 def test_serial_transformable_errors_are_the_papers():

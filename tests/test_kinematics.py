@@ -50,7 +50,7 @@ def test_eq_a5_sign_from_limb_3(machine):
     R, p, _, _ = K.platform_pose(machine, -0.5, psi, theta)
     B3 = p + R @ machine.limbs[2].platform_point
     assert abs(B3[1]) < 1e-15
-    assert p[1] == pytest.approx(-0.14 * np.sin(psi) * np.sin(theta))
+    assert p[1] == pytest.approx(-machine.reference_dimensions()["r_b"] * np.sin(psi) * np.sin(theta))
 
 
 def test_parasitic_of_a_3prs_head_closes(prs3_machine):
@@ -73,13 +73,14 @@ def test_closed_form_ik_matches_general_vector_loop(pose):
 def test_printed_eq2_is_not_consistent_with_eq_a5(machine):
     """Finding: Eq (2) as printed (signs of r_b s(psi)s(theta), r_b s(theta)c(psi)) misses the loop."""
     psi, theta, x0, y0, z0 = TYPICAL
-    r_a, r_b, a = 0.2, 0.14, 0.316
+    dims = machine.reference_dimensions()
+    r_a, r_b, a = dims["r_a"], dims["r_b"], dims["a"]
     sp, cp, s_t, ct = np.sin(psi), np.cos(psi), np.sin(theta), np.cos(theta)
-    h1 = np.hypot(-r_b * sp * s_t + r_a - r_b * cp, 0.85 - z0 - r_b * sp)
-    c1 = (0.85 - z0 - r_b * sp) / h1
+    h1 = np.hypot(-r_b * sp * s_t + r_a - r_b * cp, paper.BASE_HEIGHT_M - z0 - r_b * sp)
+    c1 = (paper.BASE_HEIGHT_M - z0 - r_b * sp) / h1
     d1_printed = h1 * c1 - np.sqrt((h1 * c1) ** 2 + a**2 - h1**2)
-    h3 = np.hypot(-r_a + r_b * ct, 0.85 - z0 - r_b * s_t * cp)
-    c3 = (0.85 - z0 - r_b * s_t * cp) / h3
+    h3 = np.hypot(-r_a + r_b * ct, paper.BASE_HEIGHT_M - z0 - r_b * s_t * cp)
+    c3 = (paper.BASE_HEIGHT_M - z0 - r_b * s_t * cp) / h3
     d3_printed = h3 * c3 - np.sqrt((h3 * c3) ** 2 + a**2 - h3**2)
     d = K.inverse_kinematics(machine, TYPICAL).d
     assert abs(d1_printed - d[0]) > 1e-3 and abs(d3_printed - d[2]) > 1e-2
@@ -88,7 +89,8 @@ def test_printed_eq2_is_not_consistent_with_eq_a5(machine):
 def test_eq1_serial_part(machine):
     psi, theta, x0, y0, z0 = TYPICAL
     d = K.inverse_kinematics(machine, TYPICAL).d
-    assert d[3] == pytest.approx(y0 + 0.14 * np.sin(theta) * np.sin(psi), abs=1e-15)  # d4
+    r_b = machine.reference_dimensions()["r_b"]
+    assert d[3] == pytest.approx(y0 + r_b * np.sin(theta) * np.sin(psi), abs=1e-15)  # d4
     assert d[4] == pytest.approx(x0, abs=1e-15)  # d5
 
 

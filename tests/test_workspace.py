@@ -25,11 +25,13 @@ def test_ranges_within_ten_percent_of_paper(scan, key):
 
 def test_z_range_is_the_stroke_range(scan, machine):
     """z0 spans exactly the slider stroke at the home orientation: [0.85 - l_p - L, 0.85 - L]."""
-    a, H = 0.316, 0.20 - 0.14
+    dims = machine.reference_dimensions()
+    a, H = dims["a"], dims["r_a"] - dims["r_b"]
     L = np.sqrt(a**2 - H**2)
     lo, hi = machine.limbs[0].stroke
-    assert scan.ranges["z_m"][1] == pytest.approx(0.85 - lo - L, abs=1e-6)
-    assert scan.ranges["z_m"][0] == pytest.approx(0.85 - hi - L, abs=1e-6)
+    h = machine.base_height
+    assert scan.ranges["z_m"][1] == pytest.approx(h - lo - L, abs=1e-6)
+    assert scan.ranges["z_m"][0] == pytest.approx(h - hi - L, abs=1e-6)
 
 
 def test_workspace_symmetric_about_psi_zero(scan):

@@ -458,16 +458,39 @@ class AccuracyResult:
 def accuracy_study(model: ErrorModel, workspace: str, *, method: str = "mc", samples: int = 100_000,
                    seed: int = 0, n: int = 21, planes=paper.WORKING_PLANES_M, chunk: int = 32, workers: int = 2,
                    progress: Callable[[int, int], None] | None = None, grid: Grid | None = None) -> AccuracyResult:
-    """CEI statistics over the paper's orientation or position workspace (Figs 4-5 analogues).
+    """Statistics of the composite error indices (Eq 25) over the paper's orientation or position
+    workspace grid (Figures 4-5 analogues).
 
     Parameters
     ----------
     model : ErrorModel
-        The error model (its machine's tolerances give the sigmas).
+        The error model (its machine's tolerances give the sigmas, tol/6 by default).
     workspace : {"orientation", "position"}
     method : {"mc", "exact"}
-    samples, seed : Monte Carlo size and seed.
-    n : grid resolution per axis.
+        Monte Carlo over built machines (:func:`monte_carlo`) or exact Gaussian statistics
+        (:func:`exact_stats`).
+    samples, seed : int
+        Monte Carlo size and seed.
+    n : int
+        Grid points per axis and plane (the paper: 21).
+    planes : sequence of float
+        Heights z0, m.
+    chunk, workers : int
+        Monte Carlo batching (results do not depend on them).
+    progress : callable(done, total), optional
+    grid : Grid, optional
+        A grid already built (to evaluate several methods on the same one).
+
+    Returns
+    -------
+    AccuracyResult
+        Per-pose statistics of sigma_T (m) and sigma_R (rad), grid-shaped ``(n_planes, n, n)``
+        with NaN at unreachable poses, and the variance shares.
+
+    Raises
+    ------
+    ValueError
+        When no pose of the grid is reachable.
     """
     import time
 

@@ -21,7 +21,7 @@ import numpy as np
 from . import __version__
 from .accuracy import MAX_SAMPLES
 from .machine import MachineFileError, load_machine
-from .report import jsonable
+from .report import accuracy_csv, jsonable, tables_csv, tables_markdown
 
 EXIT_USAGE = 2
 
@@ -419,28 +419,6 @@ def _machine_with_tolerances(args):
     return machine
 
 
-def accuracy_csv(result) -> str:
-    """The per-pose statistics of an accuracy study as CSV text (um and deg)."""
-    g = result.grid
-    st = result.stats
-    keys = [k for k in ("mean", "rms", "p", "max", "sem") if k in st["sigma_T"]]
-    from .accuracy import PERCENTILE
-
-    label = {"p": f"p{PERCENTILE:g}".replace(".", "")}
-    head = ["z0_m", "psi_deg", "theta_deg", "x0_m", "y0_m", "reachable"]
-    head += [f"sigma_T_{label.get(k, k)}_um" for k in keys] + [f"sigma_R_{label.get(k, k)}_deg" for k in keys]
-    lines = [",".join(head)]
-    for idx in np.ndindex(g.shape):
-        pose = g.poses[idx]
-        row = [f"{pose[4]:.6g}", f"{math.degrees(pose[0]):.6g}", f"{math.degrees(pose[1]):.6g}", f"{pose[2]:.6g}",
-               f"{pose[3]:.6g}", str(int(g.reachable[idx]))]
-        row += [("" if not np.isfinite(st["sigma_T"][k][idx]) else f"{st['sigma_T'][k][idx] * 1e6:.6g}") for k in keys]
-        row += [("" if not np.isfinite(st["sigma_R"][k][idx]) else f"{math.degrees(st['sigma_R'][k][idx]):.6g}")
-                for k in keys]
-        lines.append(",".join(row))
-    return "\n".join(lines) + "\n"
-
-
 def cmd_accuracy(args) -> int:
     from .accuracy import accuracy_study
     from .errors import ErrorModel
@@ -499,49 +477,6 @@ def cmd_accuracy(args) -> int:
     con.print(f"{summary['masked']} of {summary['masked'] + summary['evaluated']} grid poses are unreachable "
               "(masked).  Files: " + ", ".join(summary["files"].values()))
     return 0
-
-
-def tables_markdown(tables: dict) -> str:
-    """Tables V-VII analogues as Markdown."""
-    titles = {"V": "Table V analogue: gantry errors compensated through the parallel module",
-              "VI": "Table VI analogue: single limb errors", "VII": "Table VII analogue: pairs of limb errors"}
-    from . import paper
-
-    t = paper.TYPICAL_POSE
-    out = [f"# Actuator corrections at the typical pose (psi {t['psi_deg']:g} deg, theta {t['theta_deg']:g} deg, "
-           f"x {t['x_m']:g}, y {t['y_m']:g}, z {t['z_m']:g} m)", "",
-           "dd in um from the corrected pose (Eq 27) and the inverse kinematics; 'residual' is the exact terminal "
-           "error left after applying them, relative to the uncompensated error (nonlinear model).", ""]
-    for key in ("V", "VI", "VII"):
-        out += [f"## {titles[key]}", ""]
-        rows = tables[key]
-        if not rows:
-            out += ["(no transformable error of this kind)", ""]
-            continue
-        names = [k[3:-3] for k in _dd_keys(rows[0])]
-        out += ["| error | level | " + " | ".join(f"d{n[1:]} (um)" if n.startswith("d") else n for n in names)
-                + " | residual |", "|---|---|" + "---|" * len(names) + "---|"]
-        for r in rows:
-            out.append(f"| {r['error']} | {r['level']} | " + " | ".join(f"{r[k]:.2f}" for k in _dd_keys(r))
-                       + f" | {r['residual_after_correction']:.1e} |")
-        out.append("")
-    return "\n".join(out)
-
-
-def _dd_keys(row: dict) -> list[str]:
-    """The correction columns of a Tables V-VII row, in actuator order (``dd_d1_um`` ...)."""
-    return [k for k in row if k.startswith("dd_") and k.endswith("_um")]
-
-
-def tables_csv(tables: dict) -> str:
-    """Tables V-VII analogues as CSV (one table column)."""
-    keys = next((_dd_keys(rows[0]) for rows in tables.values() if rows), [])
-    lines = [",".join(["table", "error", "via", "level"] + keys + ["phi_needed_deg", "residual_after_correction"])]
-    for key, rows in tables.items():
-        for r in rows:
-            lines.append(",".join([key, r["error"], r["via"], r["level"]] + [f"{r[k]:.6g}" for k in keys]
-                                  + [f"{r['phi_needed_deg']:.3g}", f"{r['residual_after_correction']:.3g}"]))
-    return "\n".join(lines) + "\n"
 
 
 def cmd_identify(args) -> int:

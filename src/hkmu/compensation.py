@@ -99,14 +99,27 @@ class ResidualMaps:
 
 
 def residual_maps(model: ErrorModel, ik, sets: dict[str, np.ndarray]) -> ResidualMaps:
-    """Residual and correction maps (first order) for the compensated sets at the poses of ``ik``."""
+    """Residual and correction maps (first order) for the compensated sets at the poses of ``ik``.
+
+    Parameters
+    ----------
+    ik : IKResult
+        Poses, batch shape (P,).
+    sets : dict
+        method -> boolean mask (n,) of the compensated errors (:func:`compensated_sets`).
+
+    Returns
+    -------
+    ResidualMaps
+        ``R[method]`` (P, 6, n) rows (omega, v) at the tool point, per unit error;
+        ``D[method]`` (P, 5, n) actuator corrections, m per unit error.
+    """
     emap = model.from_state(ik)
     J = emap.J
     A = J[..., model.actuator_columns]  # (P, 6, 5)
-    L = model.couple_length
-    w = np.array([L, L, L, 1.0, 1.0, 1.0])
-    spindle = np.einsum("...ij,j->...i", ik.state.R, model.machine.spindle_axis)
-    s_w = np.concatenate([spindle, np.zeros_like(spindle)], axis=-1)[..., None]
+    w = model.twist_weights
+    s_w = model.spindle_roll(ik.state.R)[..., None]
+    spindle = s_w[..., :3, 0]
     R, D = {}, {}
     for method, mask in sets.items():
         if not mask.any():
@@ -179,7 +192,28 @@ def compensation_study(model: ErrorModel, ident: dict[str, Identification], work
                        method: str = "mc", samples: int = 100_000, seed: int = 0, n: int = 21,
                        zero_offsets: bool = True, progress: Callable[[int, int], None] | None = None
                        ) -> CompensationResult:
-    """Residual composite error indices after compensation, every method on the same machines."""
+    """Residual composite error indices after compensation (Tables VIII-IX analogue).
+
+    Every method is evaluated on the same machines (one Monte Carlo run over the stacked
+    residual maps) or with exact statistics.
+
+    Parameters
+    ----------
+    model : ErrorModel
+    ident : dict
+        ``{"projection": Identification, "modified": Identification}``.
+    workspace : {"orientation", "position"}
+    method : {"mc", "exact"}
+    samples, seed, n : Monte Carlo size and seed, grid points per axis.
+    zero_offsets : bool
+        Count the actuator zero offsets as calibrated (compensated by every method).
+
+    Returns
+    -------
+    CompensationResult
+        Grid-shaped statistics per method of sigma_T (m), sigma_R and sigma_R_cut (rad), and
+        the stroke-limited poses; :meth:`CompensationResult.table` summarises them.
+    """
     if method not in ("mc", "exact"):
         raise ValueError(f"method must be mc or exact, got {method!r}")
     t0 = time.perf_counter()
@@ -237,10 +271,9 @@ def exact_machine_compensation(model: ErrorModel, poses, n_machines: int = 20, s
     ik = inverse_kinematics(m, poses[pose_idx], check=False)
     J = model.from_state(ik).J
     A = J[..., model.actuator_columns]
-    L = model.couple_length
-    w = np.array([L, L, L, 1.0, 1.0, 1.0])
-    spindle = np.einsum("nij,j->ni", ik.state.R, m.spindle_axis)
-    s_w = np.concatenate([spindle, np.zeros_like(spindle)], axis=-1)[..., None]
+    w = model.twist_weights
+    s_w = model.spindle_roll(ik.state.R)[..., None]
+    spindle = s_w[..., :3, 0]
     pinv = _weighted_pinv(np.concatenate([A, s_w], axis=-1), w)  # (N, 6, 6)
 
     def measure(t):

@@ -494,6 +494,18 @@ class ErrorModel:
         """Standard deviations ``tolerance * sigma_fraction`` (tol/6 by default), SI, shape (n,)."""
         return self.tolerances * self.machine.tolerances.sigma_fraction
 
+    @cached_property
+    def twist_weights(self) -> np.ndarray:
+        """Row weights ``(L, L, L, 1, 1, 1)`` that make rotations lengths (``L`` the couple length), (6,)."""
+        L = self.couple_length
+        return np.array([L, L, L, 1.0, 1.0, 1.0])
+
+    def spindle_roll(self, R) -> np.ndarray:
+        """Unit twist of a rotation about the spindle axis through the tool point, as a terminal
+        twist ``(omega, v)`` at that point: ``(R s, 0)``; shape (..., 6)."""
+        s = np.einsum("...ij,j->...i", np.asarray(R, float), self.machine.spindle_axis)
+        return np.concatenate([s, np.zeros_like(s)], axis=-1)
+
     def tool_point(self, R, p) -> np.ndarray:
         """Tool point ``O' + tool_offset * R spindle_axis`` in the fixed frame, (..., 3)."""
         return p + self.tool_offset * np.einsum("...ij,j->...i", R, self.machine.spindle_axis)
@@ -646,6 +658,12 @@ def minimality(model: ErrorModel, poses) -> dict:
     at every pose has no first-order effect; the rank counts the independent combinations
     of the rest (a minimal model would have rank equal to its number of errors).
 
+    Parameters
+    ----------
+    model : ErrorModel
+    poses : array_like, shape (P, 5)
+        Poses ``(psi, theta, x0, y0, z0)``, rad and m (many and varied: the rank is over all).
+
     Returns
     -------
     dict
@@ -653,8 +671,7 @@ def minimality(model: ErrorModel, poses) -> dict:
         ``singular_values`` (descending, relative to the largest), ``n_poses``.
     """
     emap = model(poses)
-    L = model.couple_length
-    w = np.array([L, L, L, 1.0, 1.0, 1.0])
+    w = model.twist_weights
     A = (emap.J * w[:, None]).reshape(-1, len(model.errors))
     norm = np.linalg.norm(A, axis=0)
     effect = norm > 1e-9 * norm.max()

@@ -153,7 +153,19 @@ def _pose_dict(pose) -> dict:
 
 
 def projection_method(model: ErrorModel, poses=None) -> Identification:
-    """The projection method (Eq 26) over the sampled poses."""
+    """The projection method (Eq 26) over the sampled poses.
+
+    Parameters
+    ----------
+    poses : array_like (P, 5), optional
+        ``(psi, theta, x0, y0, z0)`` in rad and m; default :func:`sample_poses`.
+
+    Returns
+    -------
+    Identification
+        With per-error evidence: the largest constraint projection (relative to the error's
+        scale), on which wrench and at which pose, and the largest actuation projection.
+    """
     poses = sample_poses(model.machine) if poses is None else np.asarray(poses, float)
     proj = own_module_projections(model, poses)
     comp, non, evidence = [], [], {}
@@ -185,8 +197,7 @@ def projection_method(model: ErrorModel, poses=None) -> Identification:
 
 
 def _weights(model: ErrorModel) -> np.ndarray:
-    L = model.couple_length
-    return np.array([L, L, L, 1.0, 1.0, 1.0])
+    return model.twist_weights
 
 
 def span_residual(A, t, w) -> tuple[np.ndarray, np.ndarray]:
@@ -457,14 +468,27 @@ def modified_projection_method(model: ErrorModel, poses=None, projection: Identi
 
 
 def machine_method(model: ErrorModel, poses=None) -> Identification:
-    """Whole-machine compensability: five actuators plus the free spindle roll (DESIGN.md section 6)."""
+    """Whole-machine compensability: five actuators plus the free spindle roll (DESIGN.md section 6).
+
+    Parameters
+    ----------
+    poses : array_like (P, 5), optional
+        ``(psi, theta, x0, y0, z0)`` in rad and m; default :func:`sample_poses`.
+
+    Returns
+    -------
+    Identification
+        Compensable when ``min |t + A dd + rho s_w|_W`` vanishes at every pose (first order);
+        ``extra`` holds ``compensable_fraction``, ``strain_inducing``, ``stroke_limited``
+        (share of poses where the correction at tolerance leaves a stroke),
+        ``not_identifiable`` and ``no_effect``.
+    """
     m = model.machine
     poses = sample_poses(m) if poses is None else np.asarray(poses, float)
     mp = _maps(model, poses)
     w = _weights(model)
     ik = inverse_kinematics(m, poses, check=False)
-    spindle = np.einsum("pij,j->pi", ik.state.R, m.spindle_axis)  # rotation about the spindle through the tool
-    s_w = np.concatenate([spindle, np.zeros_like(spindle)], axis=-1)[..., None]
+    s_w = model.spindle_roll(ik.state.R)[..., None]  # rotation about the spindle through the tool
     A = np.concatenate([mp.Jw, s_w], axis=-1)  # (P, 6, 6)
     src = [k for k, e in enumerate(model.errors) if e.kind == "source"]
     T = mp.J[..., src]  # (P, 6, 89)
@@ -658,8 +682,7 @@ def correction_tables(model: ErrorModel, modified: Identification, levels=TOLERA
     pose = typical_pose()
     col = {n: k for k, n in enumerate(model.names)}
     errs = {e.name: e for e in model.errors}
-    L = model.couple_length
-    w = np.array([L, L, L, 1.0, 1.0, 1.0])
+    w = model.twist_weights
     tables = {"V": [], "VI": [], "VII": []}
     act_cols = model.actuator_columns
     for name, info in modified.extra["transformable"].items():

@@ -35,7 +35,7 @@ from functools import lru_cache
 import numpy as np
 
 from .machine import Machine
-from .screws import cross, rotation_xyz
+from .screws import couple_wrench, cross, force_wrench, prismatic_twist, revolute_twist, rotation_xyz
 
 # Reachability reasons, as bit flags so that a batch carries them in one int array.
 REASON_CLOSURE = 1
@@ -609,10 +609,18 @@ def _fk_guess(machine: Machine, d) -> np.ndarray:
 def pose_from_coordinates(machine: Machine, coords, d_serial) -> np.ndarray:
     """Worktable-frame pose ``(psi, theta, x0, y0, z0)`` from platform coordinates and gantries.
 
+    The inverse of :func:`inverse_kinematics` given the forward kinematics of the parallel
+    module (:func:`forward_kinematics_parallel`).
+
     Parameters
     ----------
-    coords : (..., 6)  ``(x, y, z, psi, theta, phi)`` of the platform, fixed frame.
-    d_serial : (..., n_serial)  gantry displacements, m.
+    coords : (..., 6)  ``(x, y, z, psi, theta, phi)`` of the platform, fixed frame, m and rad.
+    d_serial : (..., n_serial)  gantry displacements d4, d5, m.
+
+    Returns
+    -------
+    ndarray, shape (..., 5)
+        rad, rad, m, m, m.
     """
     coords = np.asarray(coords, float)
     P = table_origin(machine, d_serial)
@@ -728,11 +736,8 @@ def joint_twists(chain: JointAxes) -> np.ndarray:
     Revolute: :math:`(s, r \times s)`; prismatic: :math:`(0, \pm s)` with the sign of
     :attr:`JointAxes.sign` (gantries move the table by ``-d``).
     """
-    s = chain.axes
     is_r = np.array([c == "R" for c in chain.kinds])[:, None]
-    w = np.where(is_r, s, 0.0)
-    v = np.where(is_r, cross(chain.points, s), s * chain.sign[:, None])
-    return np.concatenate([w, v], axis=-1)
+    return np.where(is_r, revolute_twist(chain.axes, chain.points), prismatic_twist(chain.axes * chain.sign[:, None]))
 
 
 def null_space(rows: np.ndarray, dim: int) -> np.ndarray:
@@ -788,14 +793,13 @@ def limb_wrenches(machine: Machine, state: LimbState) -> list[dict[str, np.ndarr
         plane = _complement(vB[..., 1:, :], 2)  # forces through B reciprocal to the passive joints
         a = cross(fc, cross(plane[..., 0, :], plane[..., 1, :]))
         a = _oriented(a / np.linalg.norm(a, axis=-1, keepdims=True), state.link[..., k, :])
-        zeros = np.zeros_like(B)
         couples = np.zeros(B.shape[:-1] + (0, 6))
         if limb.joints == "PRU":
             c = _oriented(_complement(xi[..., :3], 1)[..., 0, :], cross(chain.axes[..., 2, :], chain.axes[..., 3, :]))
-            couples = np.concatenate([c, zeros], axis=-1)[..., None, :]
+            couples = couple_wrench(c)[..., None, :]
         out.append({
-            "actuation": np.concatenate([cross(B, a), a], axis=-1),
-            "constraint_forces": np.concatenate([cross(B, fc), fc], axis=-1)[..., None, :],
+            "actuation": force_wrench(a, B),
+            "constraint_forces": force_wrench(fc, B)[..., None, :],
             "constraint_couples": couples,
         })
     return out
@@ -815,10 +819,10 @@ def serial_wrenches(machine: Machine, d_serial) -> dict[str, np.ndarray]:
     vP = xi[..., 3:] + cross(xi[..., :3], P1[..., None, :])  # velocity of P1 per joint
     normal = cross(chain.axes[..., 0, :], chain.axes[..., 1, :])
     f = _oriented(_complement(vP, 1)[..., 0, :], normal)
-    force = np.concatenate([cross(P1, f), f], axis=-1)
+    force = force_wrench(f, P1)
     # pure moments are reciprocal to any prismatic twist: the constraint space holds all three
     batch = xi.shape[:-2]
     couples = np.broadcast_to(np.concatenate([np.eye(3), np.zeros((3, 3))], axis=-1), batch + (3, 6))
-    act = np.concatenate([cross(chain.points, chain.axes), chain.axes], axis=-1)
+    act = force_wrench(chain.axes, chain.points)
     act = act[..., np.argsort(machine.serial_chain), :]  # chain order -> actuator order
     return {"actuation": act, "constraint_forces": force[..., None, :], "constraint_couples": np.array(couples)}

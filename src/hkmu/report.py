@@ -1,14 +1,24 @@
-"""Output files: atomic writing (no half-written file is ever left behind).
+"""Reports: atomic output files, tables as CSV/Markdown, and the whole study (``hkmu reproduce``).
 
-The full study report (``hkmu reproduce``) builds on these helpers.
+Every file is written to a temporary name and renamed, and the study into a temporary
+folder that replaces the target only when complete: nothing half-written is left behind.
 """
 
 from __future__ import annotations
 
+import base64
+import html
+import json
+import math
 import os
+import shutil
 import tempfile
+import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
+
+import numpy as np
 
 
 def _umask() -> int:
@@ -38,18 +48,80 @@ def atomic_write(path: str | Path, writer: Callable, binary: bool = False) -> Pa
 
 
 # ---------------------------------------------------------------------------------------
+# Tables as text
+# ---------------------------------------------------------------------------------------
+
+
+def accuracy_csv(result) -> str:
+    """The per-pose statistics of an accuracy study as CSV text (um and deg)."""
+    g = result.grid
+    st = result.stats
+    keys = [k for k in ("mean", "rms", "p", "max", "sem") if k in st["sigma_T"]]
+    from .accuracy import PERCENTILE
+
+    label = {"p": f"p{PERCENTILE:g}".replace(".", "")}
+    head = ["z0_m", "psi_deg", "theta_deg", "x0_m", "y0_m", "reachable"]
+    head += [f"sigma_T_{label.get(k, k)}_um" for k in keys] + [f"sigma_R_{label.get(k, k)}_deg" for k in keys]
+    lines = [",".join(head)]
+    for idx in np.ndindex(g.shape):
+        pose = g.poses[idx]
+        row = [f"{pose[4]:.6g}", f"{math.degrees(pose[0]):.6g}", f"{math.degrees(pose[1]):.6g}", f"{pose[2]:.6g}",
+               f"{pose[3]:.6g}", str(int(g.reachable[idx]))]
+        row += [("" if not np.isfinite(st["sigma_T"][k][idx]) else f"{st['sigma_T'][k][idx] * 1e6:.6g}") for k in keys]
+        row += [("" if not np.isfinite(st["sigma_R"][k][idx]) else f"{math.degrees(st['sigma_R'][k][idx]):.6g}")
+                for k in keys]
+        lines.append(",".join(row))
+    return "\n".join(lines) + "\n"
+
+
+def tables_markdown(tables: dict) -> str:
+    """Tables V-VII analogues as Markdown."""
+    titles = {"V": "Table V analogue: gantry errors compensated through the parallel module",
+              "VI": "Table VI analogue: single limb errors", "VII": "Table VII analogue: pairs of limb errors"}
+    from . import paper
+
+    t = paper.TYPICAL_POSE
+    out = [f"# Actuator corrections at the typical pose (psi {t['psi_deg']:g} deg, theta {t['theta_deg']:g} deg, "
+           f"x {t['x_m']:g}, y {t['y_m']:g}, z {t['z_m']:g} m)", "",
+           "dd in um from the corrected pose (Eq 27) and the inverse kinematics; 'residual' is the exact terminal "
+           "error left after applying them, relative to the uncompensated error (nonlinear model).", ""]
+    for key in ("V", "VI", "VII"):
+        out += [f"## {titles[key]}", ""]
+        rows = tables[key]
+        if not rows:
+            out += ["(no transformable error of this kind)", ""]
+            continue
+        names = [k[3:-3] for k in _dd_keys(rows[0])]
+        out += ["| error | level | " + " | ".join(f"d{n[1:]} (um)" if n.startswith("d") else n for n in names)
+                + " | residual |", "|---|---|" + "---|" * len(names) + "---|"]
+        for r in rows:
+            out.append(f"| {r['error']} | {r['level']} | " + " | ".join(f"{r[k]:.2f}" for k in _dd_keys(r))
+                       + f" | {r['residual_after_correction']:.1e} |")
+        out.append("")
+    return "\n".join(out)
+
+
+def _dd_keys(row: dict) -> list[str]:
+    """The correction columns of a Tables V-VII row, in actuator order (``dd_d1_um`` ...)."""
+    return [k for k in row if k.startswith("dd_") and k.endswith("_um")]
+
+
+def tables_csv(tables: dict) -> str:
+    """Tables V-VII analogues as CSV (one table column)."""
+    keys = next((_dd_keys(rows[0]) for rows in tables.values() if rows), [])
+    lines = [",".join(["table", "error", "via", "level"] + keys + ["phi_needed_deg", "residual_after_correction"])]
+    for key, rows in tables.items():
+        for r in rows:
+            lines.append(",".join([key, r["error"], r["via"], r["level"]] + [f"{r[k]:.6g}" for k in keys]
+                                  + [f"{r['phi_needed_deg']:.3g}", f"{r['residual_after_correction']:.3g}"]))
+    return "\n".join(lines) + "\n"
+
+
+
+# ---------------------------------------------------------------------------------------
 # The reproducible study (hkmu reproduce)
 # ---------------------------------------------------------------------------------------
 
-import base64  # noqa: E402
-import html  # noqa: E402
-import json  # noqa: E402
-import math  # noqa: E402
-import shutil  # noqa: E402
-import time  # noqa: E402
-from dataclasses import dataclass, field  # noqa: E402
-
-import numpy as np  # noqa: E402
 
 
 @dataclass
@@ -371,8 +443,6 @@ def _run_study(machine, out: Path, s: StudySettings, progress, paper) -> dict:  
                    f"Figure {fig_no} analogue: mean sigma_T and sigma_R over the {ws} workspace")
         rep.figure(plots.plot_contributions(res, fig_dir / f"{ws}_contributions.png"),
                    f"Which tolerances matter: shares of E sigma^2 over the {ws} workspace")
-        from .cli import accuracy_csv
-
         atomic_write(tab_dir / f"{ws}_cei_grid.csv", lambda f, res=res: f.write(accuracy_csv(res)))
         c = sm["contributions"]
         rep.p(f"{ws.capitalize()} workspace: the parallel module carries {100 * c['parallel']:.0f}% of E sigma_T^2 "
@@ -454,8 +524,6 @@ def _run_study(machine, out: Path, s: StudySettings, progress, paper) -> dict:  
              f"rule as stated: {', '.join(limb3['rule as stated']) or 'none'}; with the limb errors' terminal twists "
              f"judged against all five actuators: {len(limb3['all actuators'])} ({', '.join(limb3['all actuators'])}).")
     tables = correction_tables(model, mod)
-    from .cli import tables_csv, tables_markdown
-
     atomic_write(tab_dir / "tables_V_VII.csv", lambda f: f.write(tables_csv(tables)))
     atomic_write(tab_dir / "tables_V_VII.md", lambda f: f.write(tables_markdown(tables)))
     for key, title in (("V", "Table V analogue: gantry errors through the parallel module"),

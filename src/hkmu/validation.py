@@ -255,11 +255,11 @@ def validate(model: ErrorModel, poses: np.ndarray, sizes=VALIDATION_SIZES, scale
         ``max_closure_residual``.
     """
     L = model.couple_length if scale_length is None else scale_length
+    w = np.array([L, L, L, 1.0, 1.0, 1.0])
     names = model.names
     n_err = len(names)
     P = len(poses)
     J = model(poses).J  # (P, 6, n)
-    w = np.array([L, L, L, 1.0, 1.0, 1.0])
     col_norm = np.linalg.norm(J * w[:, None], axis=-2).max(axis=0)  # (n,)
     has_effect = col_norm > 1e-9 * max(col_norm.max(), 1e-300)
     # one case per (size, error, pose)
@@ -300,8 +300,7 @@ def tolerance_check(model: ErrorModel, poses: np.ndarray, seed: int = 0, samples
 
     Returns ``max_rel_single``, ``max_rel_combined`` and the worst single error's name.
     """
-    L = model.couple_length
-    w = np.array([L, L, L, 1.0, 1.0, 1.0])
+    w = model.twist_weights
     n_err, P = len(model.errors), len(poses)
     J = model(poses).J
     tol = model.tolerances

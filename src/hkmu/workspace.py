@@ -86,6 +86,17 @@ def scan_workspace(machine: Machine, *, psi_deg=(-60.0, 60.0), theta_deg=(-70.0,
     refine : bool
         Refine the extreme values by bisection between the last reachable and the first
         unreachable grid point (30 halvings).
+
+    Returns
+    -------
+    WorkspaceScan
+        The reachability grid and the ranges (``psi_deg``, ``theta_deg`` in degrees;
+        ``x_m``, ``y_m``, ``z_m`` in m).
+
+    Raises
+    ------
+    ValueError
+        For non-positive or non-finite steps, or a grid of more than ``MAX_GRID_POINTS``.
     """
     if not (np.isfinite(step_deg) and np.isfinite(step_m) and step_deg > 0 and step_m > 0):
         raise ValueError(f"workspace grid steps must be finite and > 0, got {step_deg} deg and {step_m} m")
