@@ -82,6 +82,12 @@ class Grid:
     def shape(self):
         return self.reachable.shape
 
+    def fill(self, values) -> np.ndarray:
+        """Grid-shaped array from values at the reachable poses (in ``poses[reachable]`` order), NaN elsewhere."""
+        arr = np.full(self.shape, np.nan)
+        arr[self.reachable] = values
+        return arr
+
 
 def study_grid(machine, workspace: str, n: int = 21, planes=paper.WORKING_PLANES_M) -> Grid:
     """The paper's grids: orientation psi, theta in [-40, 40] deg, or position x0 in [-0.10, 0.10],
@@ -511,13 +517,7 @@ def accuracy_study(model: ErrorModel, workspace: str, *, method: str = "mc", sam
         if progress is not None:
             progress(len(poses), len(poses))
     t2 = time.perf_counter()
-    stats = {}
-    for name, d in flat.items():
-        stats[name] = {}
-        for key, vals in d.items():
-            arr = np.full(g.shape, np.nan)
-            arr[g.reachable] = vals
-            stats[name][key] = arr
+    stats = {name: {key: g.fill(vals) for key, vals in d.items()} for name, d in flat.items()}
     sh = variance_shares(J, sig)
     shares = {"sigma_T": (sh["sigma_T"] * sh["var_T"][:, None]).sum(0) / max(sh["var_T"].sum(), 1e-300),
               "sigma_R": (sh["sigma_R"] * sh["var_R"][:, None]).sum(0) / max(sh["var_R"].sum(), 1e-300)}

@@ -236,16 +236,8 @@ def compensation_study(model: ErrorModel, ident: dict[str, Identification], work
     P = len(poses)
     stats, limited = {}, {}
     for k, m in enumerate(methods):
-        stats[m] = {}
-        for name, d in flat.items():
-            stats[m][name] = {}
-            for key, vals in d.items():
-                arr = np.full(g.shape, np.nan)
-                arr[g.reachable] = vals[k * P:(k + 1) * P]
-                stats[m][name][key] = arr
-        lim = np.zeros(g.shape, bool)
-        lim[g.reachable] = stroke_exceedance(model, ik, maps.D[m])
-        limited[m] = lim
+        stats[m] = {name: {key: g.fill(vals[k * P:(k + 1) * P]) for key, vals in d.items()} for name, d in flat.items()}
+        limited[m] = g.fill(stroke_exceedance(model, ik, maps.D[m])) == 1.0
     return CompensationResult(workspace=workspace, method=method, samples=samples if method == "mc" else None,
                               grid=g, stats=stats, stroke_limited=limited,
                               timings={"maps_s": t1 - t0, "statistics_s": time.perf_counter() - t1})

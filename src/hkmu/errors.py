@@ -282,7 +282,7 @@ def rule_differences(machine: Machine) -> dict[str, list[str]]:
 
     Returns ``{"rules_only": [...], "file_only": [...]}`` (error names).
     """
-    names = [lb.name for lb in machine.limbs] + [str(len(machine.limbs) + 1)]
+    names = list(machine.chain_names)
     rules_only, file_only = [], []
     for limb, r, k in zip(names, rule_components(machine), kept_components(machine)):
         for j, (rc, kc) in enumerate(zip(r, k), start=1):
@@ -305,7 +305,7 @@ def source_errors(machine: Machine) -> tuple[SourceError, ...]:
     """
     out = []
     n_limbs = len(machine.limbs)
-    serial_name = str(n_limbs + 1)
+    serial_name = machine.chain_names[-1]
     for k, comps in enumerate(kept_components(machine)):
         module = "parallel" if k < n_limbs else "serial"
         limb = machine.limbs[k].name if k < n_limbs else serial_name
@@ -540,7 +540,8 @@ class ErrorModel:
         # its actuation wrench (normalised so that W . xi_actuated = 1, Eq 18) and on its
         # constraint wrenches (Eq 19); J_e stacks the wrenches.
         act, forces, couples, proj = [], [], [], []
-        for k, (chain, W) in enumerate(zip(limb_joint_axes(m, state), limb_wrenches(m, state))):
+        chains = limb_joint_axes(m, state)
+        for k, (chain, W) in enumerate(zip(chains, limb_wrenches(m, state, chains))):
             R, O = chain_frames(chain)
             G = error_twists(R, O, self.components[k])  # (..., n_k, 6)
             xi0 = joint_twists(chain)[..., 0, :]
@@ -594,7 +595,7 @@ class ErrorModel:
     def _cols(self) -> list[slice]:
         """Columns of each chain's source errors (limbs, then the serial module)."""
         col_of = {e.name: k for k, e in enumerate(self.errors)}
-        names = [lb.name for lb in self.machine.limbs] + [str(len(self.machine.limbs) + 1)]
+        names = list(self.machine.chain_names)
         out = []
         for limb, comps in zip(names, self.components):
             cols = [col_of[f"d{c}_{limb}_{j}"] for j, cs in enumerate(comps, start=1) for c in cs]
@@ -629,7 +630,7 @@ def error_directions(machine: Machine) -> dict[str, dict]:
     """
     out = {}
     chains = _home_chains(machine)
-    names = [lb.name for lb in machine.limbs] + [str(len(machine.limbs) + 1)]
+    names = list(machine.chain_names)
     for limb, chain, comps in zip(names, chains, kept_components(machine)):
         R, O = chain_frames(chain)
         for j, cs in enumerate(comps, start=1):

@@ -91,7 +91,7 @@ def own_module_projections(model: ErrorModel, poses) -> dict[str, dict[str, np.n
     n_limbs = len(m.limbs)
     out = {}
     chains = limb_joint_axes(m, ik.state)
-    wrenches = limb_wrenches(m, ik.state)
+    wrenches = limb_wrenches(m, ik.state, chains)
     for k, (limb, chain, W) in enumerate(zip(m.limbs, chains, wrenches)):
         R, O = chain_frames(chain)
         G = error_twists(R, O, model.components[k])  # (P, n_k, 6)
@@ -112,7 +112,7 @@ def own_module_projections(model: ErrorModel, poses) -> dict[str, dict[str, np.n
     cons_rows = np.concatenate([W["constraint_forces"], W["constraint_couples"] * L], axis=1)
     cons = np.einsum("pci,pei->pec", cons_rows, G)
     labels = ["vertical force"] + [f"couple about {a}" for a in "xyz"]
-    serial_name = str(n_limbs + 1)
+    serial_name = m.chain_names[-1]
     names = [f"d{c}_{serial_name}_{j}" for j, cs in enumerate(model.components[n_limbs], start=1) for c in cs]
     for e, name in enumerate(names):
         out[name] = {"actuation": act[:, e], "constraint": cons[:, e], "labels": labels}

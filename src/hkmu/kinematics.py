@@ -765,7 +765,7 @@ def _oriented(v: np.ndarray, ref: np.ndarray) -> np.ndarray:
     return v * np.where(np.einsum("...i,...i->...", v, ref) < 0, -1.0, 1.0)[..., None]
 
 
-def limb_wrenches(machine: Machine, state: LimbState) -> list[dict[str, np.ndarray]]:
+def limb_wrenches(machine: Machine, state: LimbState, chains: list | None = None) -> list[dict[str, np.ndarray]]:
     r"""Actuation and constraint wrenches of every limb by reciprocity (Eqs 5, 6, 8, 9).
 
     The limb ends in a U or S joint at ``B_i``, so a wrench reciprocal to its rotations is
@@ -785,7 +785,8 @@ def limb_wrenches(machine: Machine, state: LimbState) -> list[dict[str, np.ndarr
     ``s_R x (R u)``.  (The tests check these against the SVD null space of the twists.)
     """
     out = []
-    for k, (limb, chain) in enumerate(zip(machine.limbs, limb_joint_axes(machine, state))):
+    chains = limb_joint_axes(machine, state) if chains is None else chains
+    for k, (limb, chain) in enumerate(zip(machine.limbs, chains)):
         xi = joint_twists(chain)
         B = state.B[..., k, :]
         vB = xi[..., 3:] + cross(xi[..., :3], B[..., None, :])  # velocity of B per joint

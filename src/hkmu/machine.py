@@ -196,6 +196,11 @@ class Machine:
         return tuple(f"d{i + 1}" for i in range(len(self.limbs))) + tuple(a.name for a in self.serial_axes)
 
     @property
+    def chain_names(self) -> tuple[str, ...]:
+        """Names of the chains in error names: the limbs', then the serial module's (``"4"``)."""
+        return tuple(lb.name for lb in self.limbs) + (str(len(self.limbs) + 1),)
+
+    @property
     def serial_chain_axes(self) -> tuple[SerialAxis, ...]:
         """The serial axes in chain order, from the base to the worktable (frames 1, 2 of limb 4)."""
         return tuple(self.serial_axes[k] for k in self.serial_chain)

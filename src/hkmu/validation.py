@@ -67,7 +67,7 @@ def _chains(model: ErrorModel, pose: np.ndarray) -> tuple[list[_Chain], _Chain, 
     n_limbs = len(m.limbs)
     col = {e.name: k for k, e in enumerate(model.errors)}
     raw_chains = limb_joint_axes(m, ik.state) + [serial_joint_axes(m, ik.d[..., n_limbs:])]
-    names = [lb.name for lb in m.limbs] + [str(n_limbs + 1)]
+    names = list(m.chain_names)
     built = []
     for k, (chain, limb) in enumerate(zip(raw_chains, names)):
         R, O = chain_frames(chain)
