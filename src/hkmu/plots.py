@@ -305,3 +305,26 @@ def plot_machine(machine, path: str | Path, pose=None) -> Path:
                  f"z0 = {pose[4]:.2f} m; local frames (x red, y green, z blue)\n"
                  "labelled limb,frame: error d*_i_j is frame j relative to frame j-1", fontsize=9)
     return save_figure(fig, path)
+
+
+def plot_stroke_limited(result, path: str | Path, method: str = "machine") -> Path:
+    """Map of the grid poses where a 3-sigma correction of ``method`` leaves an actuator's stroke."""
+    g = result.grid
+    lim = result.stroke_limited[method]
+    n_planes = len(g.planes)
+    fig, axes = plt.subplots(1, n_planes, figsize=(4.6 * n_planes, 4.4), squeeze=False, layout="constrained")
+    A, B = np.meshgrid(g.a, g.b, indexing="ij")
+    for c in range(n_planes):
+        ax = axes[0, c]
+        ok = g.reachable[c] & ~lim[c]
+        ax.scatter(A[ok], B[ok], s=12, color="C2", label="correction fits")
+        ax.scatter(A[lim[c]], B[lim[c]], s=22, marker="x", color="C3", label="runs out of stroke")
+        ax.scatter(A[~g.reachable[c]], B[~g.reachable[c]], s=8, color="0.8", label="unreachable")
+        ax.set_title(f"z0 = {g.planes[c]:.2f} m: {int(lim[c].sum())} poses limited")
+        ax.locator_params(nbins=5)
+        ax.set_xlabel(g.a_label)
+        ax.set_ylabel(g.b_label)
+    axes[0, 0].legend(fontsize=8, loc="lower left")
+    fig.suptitle(f"Where the {method} method's corrections (3 sigma) need more than the remaining stroke, "
+                 f"{g.workspace} workspace")
+    return save_figure(fig, path)

@@ -557,9 +557,14 @@ def _run_study(machine, out: Path, s: StudySettings, progress, paper) -> dict:  
     summary["compensation"] = {}
     tabs = {}
     rows = []
+    no_zero = {}
     for ws in ("orientation", "position"):
         res = compensation_study(model, ident, ws, method="mc", samples=s.samples, seed=s.seed, n=s.grid)
         tab = res.table()
+        no_zero[ws] = compensation_study(model, ident, ws, method="exact", n=s.grid, zero_offsets=False).table()
+        if res.stroke_limited["machine"].any():
+            rep.figure(plots.plot_stroke_limited(res, fig_dir / f"{ws}_stroke_limited.png"),
+                       f"Poses of the {ws} grid where a 3-sigma whole-machine correction runs out of stroke")
         alt = compensation_study(model, ident_a, ws, method="exact", n=s.grid).table()["modified"]
         tab_ex = compensation_study(model, ident, ws, method="exact", n=s.grid).table()
         tabs[ws] = tab
@@ -569,6 +574,8 @@ def _run_study(machine, out: Path, s: StudySettings, progress, paper) -> dict:  
             summary["compensation"][m][ws]["exact"] = {k: {kk: tab_ex[m][k][kk] for kk in ("mean", "max")}
                                                        for k in ("sigma_T_um", "sigma_R_deg")}
             summary["compensation"][m][ws]["stroke_limited_poses"] = row["stroke_limited_poses"]
+            summary["compensation"][m][ws]["without_zero_offsets_exact"] = {
+                k: {kk: no_zero[ws][m][k][kk] for kk in ("mean", "max")} for k in ("sigma_T_um", "sigma_R_deg")}
             summary["compensation"][m][ws]["sigma_R_cut_deg"] = {kk: row["sigma_R_cut_deg"][kk] for kk in ("mean", "max")}
             rows.append([ws, m, row["sigma_T_um"]["mean"], row["sigma_T_um"]["max"], row["sigma_R_deg"]["mean"],
                          row["sigma_R_deg"]["max"], row["sigma_R_cut_deg"]["mean"], row["sigma_R_cut_deg"]["max"],
@@ -597,6 +604,11 @@ def _run_study(machine, out: Path, s: StudySettings, progress, paper) -> dict:  
                              "free roll about the spindle axis; the roll-discounted columns (exact) compare all methods "
                              "alike")
     _csv(tab_dir / "tables_VIII_IX_compensation.csv", headers, rows)
+    nz_rows = [[ws, m, r["sigma_T_um"]["mean"], r["sigma_T_um"]["max"], r["sigma_R_deg"]["mean"], r["sigma_R_deg"]["max"]]
+               for ws, t in no_zero.items() for m, r in t.items()]
+    nz_headers = ["workspace", "method", "sigma_T avg (um)", "sigma_T max (um)", "sigma_R avg (deg)", "sigma_R max (deg)"]
+    rep.table(nz_headers, nz_rows, "The same with the zero offsets left uncalibrated (exact statistics)")
+    _csv(tab_dir / "compensation_without_zero_offsets.csv", nz_headers, nz_rows)
     rep.figure(plots.plot_compensation(tabs, fig_dir / "tables_VIII_IX_compensation.png"),
                "Residual indices after compensating each method's compensable set")
     imp = paper.COMPENSATION_IMPROVEMENT_PCT
