@@ -5,7 +5,6 @@ import copy
 import numpy as np
 import pytest
 from hypothesis import given
-from hypothesis import strategies as st
 
 from conftest import pose_strategy
 from hkmu import kinematics as K
@@ -88,7 +87,7 @@ def test_frames_are_right_handed_and_follow_the_rules(machine):
 def test_wrenches_are_reciprocal_to_the_joint_twists(pose):
     m = model().machine
     ik = K.inverse_kinematics(m, pose)
-    for limb, chain, W in zip(m.limbs, K.limb_joint_axes(m, ik.state), K.limb_wrenches(m, ik.state)):
+    for chain, W in zip(K.limb_joint_axes(m, ik.state), K.limb_wrenches(m, ik.state)):
         xi = K.joint_twists(chain)
         cons = np.concatenate([W["constraint_forces"], W["constraint_couples"]], axis=-2)
         assert np.abs(cons @ xi.T).max() < 1e-12  # constraint: reciprocal to every joint

@@ -60,7 +60,7 @@ def compensated_sets(model: ErrorModel, ident: dict[str, Identification], zero_o
         res = ident[method]
         for n in res.compensable:
             mask[col[n]] = True
-        for n, info in res.extra.get("transformable", {}).items():
+        for info in res.extra.get("transformable", {}).values():
             if info.get("via") == "partner":
                 mask[col[info["partner"]]] = True  # both members are known; the common mode is cancelled
         out[method] = mask
@@ -178,7 +178,7 @@ class CompensationResult:
             out[method] = row
         base = out["none"]
         proj = out.get("projection")
-        for method, row in out.items():
+        for row in out.values():
             for key in ("sigma_T_um", "sigma_R_deg", "sigma_R_cut_deg"):
                 for stat in ("mean", "max"):
                     row[key][f"reduction_{stat}"] = base[key][stat] - row[key][stat]

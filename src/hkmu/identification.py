@@ -635,7 +635,7 @@ def _axis_relabelings(errs, ours, theirs) -> dict:
     from itertools import permutations
 
     frames: dict = {}
-    for name, e in errs.items():
+    for e in errs.values():
         frames.setdefault((e.limb, e.frame), []).append(e)
     lin, rot = ("x", "y", "z"), ("psi", "theta", "phi")
     out = {}

@@ -708,7 +708,8 @@ def limb_joint_axes(machine: Machine, state: LimbState) -> list[JointAxes]:
 def serial_joint_axes(machine: Machine, d_serial) -> JointAxes:
     """Gantry axes at displacements ``d_serial`` (..., 2) given in actuator order (d4, d5).
 
-    The axes come in chain order, from the base (``Machine.serial_chain``).  The guide of the first axis is fixed to the base; the guide of the second rides on
+    The axes come in chain order, from the base (``Machine.serial_chain``).  The guide of
+    the first axis is fixed to the base; the guide of the second rides on
     the first carriage, which has moved by ``-d_1 s_1`` (ISO 841); the worktable frame
     ``P`` is at ``P_home - sum_k d_k s_k`` with the fixed frame's orientation.
     """

@@ -521,7 +521,7 @@ def _parse_tolerances(source: str, r: _Reader) -> Tolerances:
         e = t.table["errors"]
         if not isinstance(e, dict):
             t.fail("errors", "must be a table of error name = tolerance")
-        for name, v in e.items():
+        for name in e:
             if not _ERROR_NAME.match(name):
                 t.fail(f"errors.{name}", "not an error name (expected e.g. dx_1_1, dpsi_4_2, dw_3_1)")
             sub = _Reader(source, e, t.path("errors"), set(e))

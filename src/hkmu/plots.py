@@ -187,7 +187,7 @@ def plot_validation(result: dict, path: str | Path) -> Path:
     """Linear vs exact model: worst relative disagreement per error against the error size (log-log)."""
     sizes = np.array(result["sizes"])
     fig, ax = plt.subplots(figsize=(6.4, 4.6), layout="constrained")
-    for name, vals in result["per_error"].items():
+    for vals in result["per_error"].values():
         if vals is not None:
             ax.loglog(sizes, vals, color="C0", alpha=0.25, lw=0.8)
     ax.loglog(sizes, result["max_rel_disagreement"], "o-", color="C3", lw=2, label="worst over all errors")
@@ -294,7 +294,7 @@ def plot_machine(machine, path: str | Path, pose=None) -> Path:
         for a in range(3):
             ax.quiver(*O[j], *(R[j][:, a] * scale), color=colors[a], lw=1)
         ax.text(*(O[j] + 0.01), f"4,{j}", fontsize=6)
-    for a, lab in enumerate("xyz"):
+    for a in range(3):
         ax.quiver(0, 0, 0, *(np.eye(3)[a] * 0.08), color=colors[a], lw=2)
     ax.text(0, 0, 0.02, " O", fontsize=9)
     ax.set_xlabel("x (m)")

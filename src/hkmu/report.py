@@ -596,7 +596,8 @@ def _run_study(machine, out: Path, s: StudySettings, progress, paper) -> dict:  
                      alt["sigma_R_deg"].get("improvement_over_projection_mean_pct"),
                      alt["sigma_R_deg"].get("improvement_over_projection_max_pct"), "-"])
     headers = ["workspace", "method", "sigma_T avg (um)", "sigma_T max (um)", "sigma_R avg (deg)", "sigma_R max (deg)",
-               "sigma_R, roll discounted, avg (deg)", "max (deg)", "T avg vs projection (%)", "T max vs projection (%)", "R avg vs projection (%)",
+               "sigma_R, roll discounted, avg (deg)", "max (deg)", "T avg vs projection (%)",
+               "T max vs projection (%)", "R avg vs projection (%)",
                "R max vs projection (%)", "stroke-limited poses"]
     rep.table(headers, rows, "Tables VIII-IX analogue: residual after compensation (Monte Carlo, same machines for "
                              "every method; zero offsets calibrated); improvement = reduction relative to the "
