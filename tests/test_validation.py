@@ -69,3 +69,12 @@ def test_exact_model_without_errors_is_the_nominal_machine():
 def test_exact_model_needs_paper_closure():
     with pytest.raises(ValueError, match="paper closure"):
         terminal_error(ErrorModel(load_machine(), "lstsq"), np.array([0, 0, 0, 0, 0.3]), np.zeros((1, 94)))
+
+
+def test_first_order_agreement_for_a_3prs_head(prs3_machine):
+    """The exact model and the linear one agree for another machine of the class too."""
+    model = ErrorModel(prs3_machine)
+    out = validate(model, random_reachable_poses(prs3_machine, 3, seed=1, max_tilt_deg=20))
+    rel = out["max_rel_disagreement"]
+    assert out["max_closure_residual"] < 1e-13 and rel[0] < 1e-3
+    assert 8.0 < rel[1] / rel[0] < 12.0 and 8.0 < rel[2] / rel[1] < 12.0
