@@ -66,9 +66,23 @@ def test_exact_model_without_errors_is_the_nominal_machine():
     assert np.abs(exact).max() < 1e-14 and residual.max() < 1e-14
 
 
-def test_exact_model_needs_paper_closure():
-    with pytest.raises(ValueError, match="paper closure"):
-        terminal_error(ErrorModel(load_machine(), "lstsq"), np.array([0, 0, 0, 0, 0.3]), np.zeros((1, 94)))
+def test_lstsq_closure_has_its_exact_counterpart():
+    """All five constraint wrenches resolved by weighted least squares: linear and exact agree to first order."""
+    model = ErrorModel(load_machine(), "lstsq")
+    poses = random_reachable_poses(model.machine, 3, seed=14)
+    exact, residual = terminal_error(model, poses, np.zeros((3, 94)))
+    assert np.abs(exact).max() < 1e-14 and residual.max() < 1e-14
+    out = validate(model, poses)
+    rel = out["max_rel_disagreement"]
+    assert out["max_closure_residual"] < 1e-13 and rel[0] < 1e-3
+    assert 8.0 < rel[1] / rel[0] < 12.0 and 8.0 < rel[2] / rel[1] < 12.0
+    # the two closures differ for an error that strains the head (limb 1's A1 moved along x)
+    k = model.names.index("dx_1_1")
+    delta = np.zeros((1, 94))
+    delta[0, k] = 1e-5
+    a, _ = terminal_error(model, poses[:1], delta)
+    b, _ = terminal_error(ErrorModel(model.machine), poses[:1], delta)
+    assert np.linalg.norm(a - b) > 0.1 * np.linalg.norm(b)
 
 
 def test_first_order_agreement_for_a_3prs_head(prs3_machine):

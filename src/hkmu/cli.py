@@ -369,7 +369,7 @@ def cmd_validate(args) -> int:
     machine = load_machine(args.machine)
     if args.poses < 1:
         raise UsageError("--poses must be >= 1")
-    model = ErrorModel(machine)
+    model = ErrorModel(machine, closure=args.closure)
     poses = random_reachable_poses(machine, args.poses, seed=args.seed)
     with progress_bar("validating against the exact model", enabled=not args.quiet) as update:
         update(0, 3)
@@ -383,13 +383,15 @@ def cmd_validate(args) -> int:
     ratios = [out["max_rel_disagreement"][k] / out["max_rel_disagreement"][k + 1]
               for k in range(len(out["sizes"]) - 1)]
     out["ratio_per_decade"] = [1.0 / r if r else None for r in ratios]
+    out["closure"] = args.closure
     if args.json:
         _print_json(out)
         return 0
     from rich.table import Table
 
     con = _stdout_console()
-    t = Table(title=f"Linear model vs exact nonlinear model ({out['n_poses']} random reachable poses, paper closure)")
+    t = Table(title=f"Linear model vs exact nonlinear model ({out['n_poses']} random reachable poses, "
+                    f"{args.closure} closure)")
     t.add_column("error size (m or rad)", justify="right")
     t.add_column("worst relative disagreement", justify="right")
     for s, v in zip(out["sizes"], out["max_rel_disagreement"]):
@@ -402,7 +404,7 @@ def cmd_validate(args) -> int:
               f"(random, sigma = tol/6) {ts['max_rel_combined']:.2e}")
     worst = sorted(((v[-1], k) for k, v in out["per_error"].items() if v is not None), reverse=True)[:5]
     con.print("Largest at 1e-4: " + ", ".join(f"{k} {v:.2e}" for v, k in worst))
-    con.print(f"No first-order effect (paper closure): {', '.join(out['no_first_order_effect'])}")
+    con.print(f"No first-order effect ({args.closure} closure): {', '.join(out['no_first_order_effect'])}")
     for cl, mm in out["minimality"].items():
         con.print(f"Minimality ({cl}): rank {mm['rank']} of {mm['n_errors']} errors "
                   f"(parallel {mm['rank_by_module']['parallel']}, serial {mm['rank_by_module']['serial']}); "
@@ -494,11 +496,10 @@ def cmd_identify(args) -> int:
         if args.method in ("projection", "modified"):
             out["paper_comparison"] = compare_with_paper(model, result)
         tables = None
-        if args.tables:  # the exact check of the corrections uses the paper closure
-            paper_model = model if model.closure == "paper" else ErrorModel(machine, closure="paper")
-            mod = result if (args.method == "modified" and model.closure == "paper") else modified_projection_method(
-                paper_model, parallel_rule=args.parallel_rule)
-            tables = correction_tables(paper_model, mod)
+        if args.tables:
+            mod = result if args.method == "modified" else modified_projection_method(
+                model, parallel_rule=args.parallel_rule)
+            tables = correction_tables(model, mod)
         update(2, 2)
     out["zero_offsets"] = {"compensable": [e.name for e in model.errors if e.kind == "zero_offset"],
                            "note": "actuator zero offsets are compensable by calibration by definition"}
@@ -698,6 +699,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--allow-unreachable", action="store_true", help="compute even outside the workspace")
     p = add("validate", cmd_validate, "check the linear error model against the exact nonlinear model")
     p.add_argument("--poses", type=int, default=12, help="random reachable poses (default 12)")
+    p.add_argument("--closure", choices=("paper", "lstsq"), default="paper",
+                   help="overconstraint model checked (each has its exact counterpart)")
     p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p = add("accuracy", cmd_accuracy, "composite error indices over the orientation or position workspace")

@@ -407,17 +407,23 @@ def _run_study(machine, out: Path, s: StudySettings, progress, paper) -> dict:  
     poses = random_reachable_poses(machine, s.validation_poses, seed=s.seed)
     val = validate(model, poses)
     val["tolerance_sized"] = tolerance_check(model, poses, seed=s.seed)
+    val_l = validate(ErrorModel(machine, "lstsq"), poses)
     rep.h(1, "3. Linear model against the exact nonlinear model (not in the paper)")
-    rows = [[f"{sz:.0e}", r] for sz, r in zip(val["sizes"], val["max_rel_disagreement"])]
-    rep.table(["error size (m or rad)", "worst relative disagreement"], rows)
-    _csv(tab_dir / "validation.csv", ["size", "max_rel_disagreement"], rows)
+    rep.p("The exact model rebuilds the machine with every local frame displaced by a finite transform and closes "
+          "the loops numerically: for the paper closure each U joint is released about the normal of its axes (the "
+          "dropped couple); for the lstsq closure every limb gets virtual compliant joints dual to its constraint "
+          "wrenches and the pose minimises the same weighted violations as the linear least squares.")
+    rows = [[f"{sz:.0e}", a, b] for sz, a, b in zip(val["sizes"], val["max_rel_disagreement"],
+                                                   val_l["max_rel_disagreement"])]
+    rep.table(["error size (m or rad)", "worst relative disagreement, paper closure", "lstsq closure"], rows)
+    _csv(tab_dir / "validation.csv", ["size", "max_rel_disagreement_paper", "max_rel_disagreement_lstsq"], rows)
     rep.figure(plots.plot_validation(val, fig_dir / "validation.png"),
                "Every error at every sampled pose: the disagreement shrinks linearly with the error size")
     ts = val["tolerance_sized"]
     rep.p(f"At tolerance size the worst single error disagrees by {ts['max_rel_single']:.1e} and all errors at once "
           f"by {ts['max_rel_combined']:.1e}; loop-closure residual {val['max_closure_residual']:.1e}.")
     summary["validation"] = {k: val[k] for k in ("sizes", "max_rel_disagreement", "max_closure_residual")} | {
-        "tolerance_sized": ts}
+        "tolerance_sized": ts, "lstsq": {k: val_l[k] for k in ("max_rel_disagreement", "max_closure_residual")}}
     timings["validation"] = time.perf_counter() - t
 
     # ---- 4. accuracy maps (Eq 25, Figs 4-5) ------------------------------------------

@@ -210,6 +210,33 @@ def so3_log(R) -> np.ndarray:
     return w_half * scale[..., None]
 
 
+def se3_exp(V) -> np.ndarray:
+    r"""Homogeneous transform of a twist (screw motion) ``V = (omega, v)``, :math:`\exp([V])`.
+
+    .. math:: R = \exp([\omega]),\quad p = \Big(I + \frac{1-\cos\theta}{\theta^2}[\omega]
+              + \frac{\theta-\sin\theta}{\theta^3}[\omega]^2\Big) v,\qquad \theta = |\omega|
+
+    Parameters
+    ----------
+    V : array_like, shape (..., 6)
+        rad and m.
+
+    Returns
+    -------
+    ndarray, shape (..., 4, 4)
+    """
+    V = check_twist(V)
+    w, v = V[..., :3], V[..., 3:]
+    th = np.linalg.norm(w, axis=-1)[..., None, None]
+    K = skew(w)
+    small = th < 1e-6
+    ts = np.where(small, 1.0, th)
+    b = np.where(small, 0.5 - th**2 / 24.0, (1.0 - np.cos(ts)) / ts**2)
+    c = np.where(small, 1.0 / 6.0 - th**2 / 120.0, (ts - np.sin(ts)) / ts**3)
+    G = np.eye(3) + b * K + c * (K @ K)
+    return transform(so3_exp(w), np.einsum("...ij,...j->...i", G, v))
+
+
 def transform(R, p) -> np.ndarray:
     """Homogeneous transform from rotation (..., 3, 3) and translation (..., 3): (..., 4, 4)."""
     R = np.asarray(R, dtype=float)

@@ -14,6 +14,14 @@ that couple: each U joint gets a virtual third rotation about the normal of its 
 (the U becomes an S).  Then 6 platform coordinates plus 4 joint variables per limb meet
 3 x 6 loop equations exactly, solved by Newton's method (batched over cases).
 
+The ``lstsq`` closure minimises the weighted violations of all wrench equations.  Its exact
+counterpart gives every limb virtual compliant joints, one per constraint wrench, whose
+twists are dual to the limb's wrenches (``W_r . t_s = delta_rs``, reciprocal to its passive
+joints), and frees the slider: then every limb follows any platform pose, and the pose is
+the one that minimises ``sum (slider slack)^2 + (force-joint travel)^2 + (L couple-joint
+angle)^2`` -- the same rows and weights as the linear least squares -- subject to the 18
+loop equations (an equality-constrained least squares, Gauss-Newton on its KKT system).
+
 Nothing here uses the wrenches or the error twists of the linear model, only the local
 frames that define what each error means.
 """
@@ -25,9 +33,16 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import ErrorModel, chain_frames
-from .kinematics import check_poses, inverse_kinematics, limb_joint_axes, serial_joint_axes
+from .kinematics import (
+    check_poses,
+    inverse_kinematics,
+    joint_twists,
+    limb_joint_axes,
+    limb_wrenches,
+    serial_joint_axes,
+)
 from .machine import COMPONENTS, Machine
-from .screws import rot_x, rot_z, so3_exp, so3_log, transform, transform_inverse
+from .screws import adjoint, rot_x, rot_z, se3_exp, so3_exp, so3_log, transform, transform_inverse
 
 VALIDATION_SIZES = (1e-6, 1e-5, 1e-4)
 """Error sizes of ``hkmu validate`` (m for translations and zero offsets, rad for rotations)."""
@@ -102,8 +117,13 @@ def _joint_transform(kind: str, sign: float, q):
     return _rot_z(q) if kind == "R" else _trans_z(sign * q)
 
 
-def _forward(chain: _Chain, T_rel: np.ndarray, q: np.ndarray, qv=None):
-    """End pose and joint twists (fixed frame, about the origin) of a chain at joint values q (N, n)."""
+def _forward(chain: _Chain, T_rel: np.ndarray, q: np.ndarray, qv=None, extra=None, ve=None):
+    """End pose and joint twists (fixed frame, about the origin) of a chain at joint values q (N, n).
+
+    ``qv``: the paper closure's virtual rotation after the first U axis; ``extra`` (N, m, 6)
+    with values ``ve`` (N, m): the lstsq closure's virtual screw joints after the last joint,
+    twists in the last joint frame.
+    """
     N = T_rel.shape[0]
     F = np.broadcast_to(np.eye(4), (N, 4, 4))
     twists = []
@@ -117,6 +137,10 @@ def _forward(chain: _Chain, T_rel: np.ndarray, q: np.ndarray, qv=None):
             x, o = F[:, :3, 0], F[:, :3, 3]
             twists.append(np.concatenate([x, np.cross(o, x)], -1))
             F = F @ _rot_x(qv)
+    if extra is not None:
+        for k in range(extra.shape[1]):
+            twists.append(np.einsum("nij,nj->ni", adjoint(F), extra[:, k]))
+            F = F @ se3_exp(extra[:, k] * ve[:, k, None])
     F = F @ T_rel[:, -1]
     return F, np.stack(twists, axis=-2)
 
@@ -182,13 +206,112 @@ def close_parallel(limbs: list[_Chain], delta: np.ndarray, *, tol: float = 1e-15
     return X, worst
 
 
+def _lstsq_virtual_joints(model: ErrorModel, pose: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per limb: twists (N, m, 6) of the virtual joints in the last joint frame and the row weights (m + 1,).
+
+    The virtual twists are dual to the limb's constraint wrenches and reciprocal to its
+    actuation wrench (normalised as in Eq 18); the weights are 1 for the slider's slack and the
+    force joints, ``L`` for the couple joints (the lstsq closure's rows).
+    """
+    m = model.machine
+    ik = inverse_kinematics(m, pose, check=False)
+    chains = limb_joint_axes(m, ik.state)
+    out = []
+    for chain, W in zip(chains, limb_wrenches(m, ik.state, chains)):
+        xi0 = joint_twists(chain)[..., 0, :]
+        wa = W["actuation"] / np.einsum("...i,...i->...", W["actuation"], xi0)[..., None]
+        rows = np.concatenate([wa[..., None, :], W["constraint_forces"], W["constraint_couples"]], axis=-2)
+        dual = np.swapaxes(rows, -1, -2) @ np.linalg.inv(rows @ np.swapaxes(rows, -1, -2))  # (N, 6, r): W T = I
+        R, O = chain_frames(chain)
+        n = len(chain.kinds)
+        F_last = transform(R[..., n, :, :], O[..., n, :])
+        local = np.einsum("nij,njk->nki", adjoint(transform_inverse(F_last)), dual[..., 1:])  # (N, r-1, 6)
+        weights = np.array([1.0] * (1 + W["constraint_forces"].shape[-2])
+                           + [model.couple_length] * W["constraint_couples"].shape[-2])
+        out.append((local, weights))
+    return out
+
+
+def close_parallel_lstsq(limbs: list[_Chain], virtual, delta: np.ndarray, *, tol: float = 1e-15,
+                         max_iter: int = 40):
+    """Platform pose of the displaced machine under the lstsq closure (see the module docstring).
+
+    Gauss-Newton on the KKT system of ``min |r|^2`` subject to the loop equations, where
+    ``r`` stacks, per limb, ``w (q_slider - dw)`` and ``w q_virtual``.
+
+    Returns
+    -------
+    X : (N, 4, 4)  platform pose.
+    residual : (N,)  largest loop residual.
+    """
+    N = delta.shape[0]
+    T_rel = [_perturbed(c, delta) for c in limbs]
+    q = [np.zeros((N, len(c.kinds))) for c in limbs]
+    target = [delta[:, c.zero_cols[0][1]] for c in limbs]
+    for qq, t in zip(q, target):
+        qq[:, 0] = t
+    v = [np.zeros((N, loc.shape[1])) for loc, _ in virtual]
+    X = limbs[0].T_end.copy()
+    sizes = [len(c.kinds) + loc.shape[1] for c, (loc, _) in zip(limbs, virtual)]
+    nz = 6 + sum(sizes)
+    n_eq = 6 * len(limbs)
+    # the cost rows select the slider and the virtual joints of each limb, with their weights
+    Jr_rows = []
+    off = 6
+    for c, (loc, wts), size in zip(limbs, virtual, sizes):
+        cols = [off] + list(range(off + len(c.kinds), off + size))
+        for col, wt in zip(cols, wts):
+            row = np.zeros(nz)
+            row[col] = wt
+            Jr_rows.append(row)
+        off += size
+    Jr = np.array(Jr_rows)  # (n_r, nz)
+    H = Jr.T @ Jr
+    for _ in range(max_iter):
+        A = np.zeros((N, n_eq, nz))
+        res = np.zeros((N, n_eq))
+        off = 6
+        r_parts = []
+        for i, (c, (loc, wts), size) in enumerate(zip(limbs, virtual, sizes)):
+            F, tw = _forward(c, T_rel[i], q[i], extra=loc, ve=v[i])
+            res[:, 6 * i:6 * i + 6] = _pose_error(F, X)
+            A[:, 6 * i:6 * i + 6, :6] = -np.eye(6)
+            A[:, 6 * i:6 * i + 6, off:off + size] = np.swapaxes(tw, -1, -2)
+            r_parts.append(np.concatenate([(q[i][:, :1] - target[i][:, None]), v[i]], axis=-1) * wts)
+            off += size
+        r = np.concatenate(r_parts, axis=-1)
+        K = np.zeros((N, nz + n_eq, nz + n_eq))
+        K[:, :nz, :nz] = H
+        K[:, :nz, nz:] = np.swapaxes(A, -1, -2)
+        K[:, nz:, :nz] = A
+        rhs = np.concatenate([-(r @ Jr), -res], axis=-1)
+        step = np.linalg.solve(K, rhs[..., None])[..., 0, ][:, :nz]
+        w, t = step[:, :3], step[:, 3:6]
+        Rw = so3_exp(w)
+        X = X.copy()
+        X[:, :3, :3] = Rw @ X[:, :3, :3]
+        X[:, :3, 3] = np.einsum("...ij,...j->...i", Rw, X[:, :3, 3]) + t
+        off = 6
+        for i, (c, size) in enumerate(zip(limbs, sizes)):
+            q[i] = q[i] + step[:, off:off + len(c.kinds)]
+            v[i] = v[i] + step[:, off + len(c.kinds):off + size]
+            off += size
+        if np.abs(res).max() < tol and np.abs(step).max() < 1e-15:
+            break
+    worst = np.zeros(N)
+    for i, (c, (loc, _)) in enumerate(zip(limbs, virtual)):
+        F, _ = _forward(c, T_rel[i], q[i], extra=loc, ve=v[i])
+        worst = np.maximum(worst, np.abs(_pose_error(F, X)).max(axis=-1))
+    return X, worst
+
+
 def terminal_error(model: ErrorModel, pose, delta) -> tuple[np.ndarray, np.ndarray]:
     """Exact terminal error of the displaced machine, (omega, dp) per case.
 
     Parameters
     ----------
     model : ErrorModel
-        Must use the ``paper`` closure.
+        Its closure (``paper`` or ``lstsq``) decides how the overconstraint is resolved.
     pose : array_like (N, 5) or (5,)
         Poses ``(psi, theta, x0, y0, z0)``, rad and m (broadcast against ``delta``).
     delta : array_like (N, n_errors)
@@ -202,12 +325,13 @@ def terminal_error(model: ErrorModel, pose, delta) -> tuple[np.ndarray, np.ndarr
     residual : ndarray (N,)
         Largest loop-closure residual left by Newton's method.
     """
-    if model.closure != "paper":
-        raise ValueError("terminal_error: the exact model is implemented for the paper closure")
     delta = np.atleast_2d(np.asarray(delta, float))
-    pose = np.broadcast_to(check_poses(pose), (delta.shape[0], 5))
-    limbs, serial, tool = _chains(model, np.array(pose))
-    X, residual = close_parallel(limbs, delta)
+    pose = np.array(np.broadcast_to(check_poses(pose), (delta.shape[0], 5)))
+    limbs, serial, tool = _chains(model, pose)
+    if model.closure == "lstsq":
+        X, residual = close_parallel_lstsq(limbs, _lstsq_virtual_joints(model, pose), delta)
+    else:
+        X, residual = close_parallel(limbs, delta)
     # worktable: the serial chain with errors and zero offsets (open chain)
     q = np.zeros((delta.shape[0], len(serial.kinds)))
     for j, col in serial.zero_cols:
