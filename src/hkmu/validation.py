@@ -152,6 +152,15 @@ def _pose_error(F, X):
     return np.concatenate([so3_log(Re), pe], axis=-1)
 
 
+def _moved(X: np.ndarray, twist: np.ndarray) -> np.ndarray:
+    """Poses X (N, 4, 4) moved by small fixed-frame twists (N, 6): rotation Exp(omega), then translation v."""
+    Rw = so3_exp(twist[:, :3])
+    out = X.copy()
+    out[:, :3, :3] = Rw @ X[:, :3, :3]
+    out[:, :3, 3] = np.einsum("...ij,...j->...i", Rw, X[:, :3, 3]) + twist[:, 3:6]
+    return out
+
+
 def close_parallel(limbs: list[_Chain], delta: np.ndarray, *, tol: float = 1e-15, max_iter: int = 30):
     """Platform pose of the displaced machine (paper closure), by Newton's method.
 
@@ -185,11 +194,7 @@ def close_parallel(limbs: list[_Chain], delta: np.ndarray, *, tol: float = 1e-15
         if worst.max() < tol:
             break
         step = np.linalg.solve(Jac, -res[..., None])[..., 0]
-        w, v = step[:, :3], step[:, 3:6]
-        Rw = so3_exp(w)
-        X = X.copy()
-        X[:, :3, :3] = Rw @ X[:, :3, :3]
-        X[:, :3, 3] = np.einsum("...ij,...j->...i", Rw, X[:, :3, 3]) + v
+        X = _moved(X, step[:, :6])
         off = 6
         for i, c in enumerate(limbs):
             dq = step[:, off:off + n_free[i]]
@@ -286,11 +291,7 @@ def close_parallel_lstsq(limbs: list[_Chain], virtual, delta: np.ndarray, *, tol
         K[:, nz:, :nz] = A
         rhs = np.concatenate([-(r @ Jr), -res], axis=-1)
         step = np.linalg.solve(K, rhs[..., None])[..., 0, ][:, :nz]
-        w, t = step[:, :3], step[:, 3:6]
-        Rw = so3_exp(w)
-        X = X.copy()
-        X[:, :3, :3] = Rw @ X[:, :3, :3]
-        X[:, :3, 3] = np.einsum("...ij,...j->...i", Rw, X[:, :3, 3]) + t
+        X = _moved(X, step[:, :6])
         off = 6
         for i, (c, size) in enumerate(zip(limbs, sizes)):
             q[i] = q[i] + step[:, off:off + len(c.kinds)]
