@@ -290,7 +290,7 @@ def close_parallel_lstsq(limbs: list[_Chain], virtual, delta: np.ndarray, *, tol
         K[:, :nz, nz:] = np.swapaxes(A, -1, -2)
         K[:, nz:, :nz] = A
         rhs = np.concatenate([-(r @ Jr), -res], axis=-1)
-        step = np.linalg.solve(K, rhs[..., None])[..., 0, ][:, :nz]
+        step = np.linalg.solve(K, rhs[..., None])[..., 0][:, :nz]
         X = _moved(X, step[:, :6])
         off = 6
         for i, (c, size) in enumerate(zip(limbs, sizes)):
