@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import importlib
 import json
 import math
 import sys
@@ -20,13 +21,14 @@ import numpy as np
 
 from . import __version__
 from .accuracy import MAX_SAMPLES
-from .machine import MachineFileError, load_machine
+from .exceptions import HkmuError
+from .machine import load_machine
 from .report import accuracy_csv, jsonable, tables_csv, tables_markdown
 
 EXIT_USAGE = 2
 
 
-class UsageError(Exception):
+class UsageError(HkmuError):
     """Bad input from the command line; printed as one line, exit code 2."""
 
 
@@ -742,7 +744,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--quick", action="store_true", help="coarse grids and 10^4 samples (seconds)")
     p.add_argument("--quiet", action="store_true", help="no progress display")
+    for module in COMMAND_MODULES:
+        importlib.import_module(f".{module}", __package__).register(add)
     return parser
+
+
+COMMAND_MODULES: tuple[str, ...] = ()
+"""Modules of ``hkmu`` that add commands: each has ``register(add)``, where
+``add(name, func, help) -> argparse.ArgumentParser`` creates a command that takes the optional
+MACHINE and ``--json`` (see :func:`build_parser`)."""
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -754,7 +764,7 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE
     try:
         return int(args.func(args) or 0)
-    except (MachineFileError, UsageError, ValueError) as exc:
+    except (HkmuError, ValueError) as exc:
         print(f"hkmu: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except BrokenPipeError:  # e.g. piped into head

@@ -36,6 +36,8 @@ from typing import Any
 
 import numpy as np
 
+from .exceptions import HkmuError
+
 COMPONENTS = ("x", "y", "z", "psi", "theta", "phi")
 """Components of a source error in the paper's order (Eq 12): position, then orientation."""
 
@@ -44,7 +46,7 @@ JOINT_LETTERS = "PRUS"
 REFERENCE_MACHINE = "hkmu_2pru_prs_xy.toml"
 
 
-class MachineFileError(ValueError):
+class MachineFileError(HkmuError, ValueError):
     """A machine (or tolerance) file that cannot be used; the message is one line.
 
     Attributes
@@ -56,9 +58,9 @@ class MachineFileError(ValueError):
     """
 
     def __init__(self, source: str, field: str, message: str):
+        super().__init__(source, field, message)
         self.source = source
         self.field = field
-        super().__init__(f"{source}: {field}: {message}")
 
 
 @dataclass(frozen=True, eq=False)
