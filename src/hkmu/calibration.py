@@ -751,3 +751,99 @@ def _assemble(machine, model0, problem: Problem, ident, A_perp, res, theta, T, b
         predicted_axis_rms_rad=float(np.sqrt(max(np.trace(Ga @ E), 0.0))),
         holdout_rms=None if held is None else _holdout_rms(model0, held, theta, T),
         closure=closure, prior=prior, loss=loss, n_rows=camp.n_rows, n_equations=camp.n_equations)
+
+
+# ---------------------------------------------------------------------------------------
+# Many machines at once (studies)
+# ---------------------------------------------------------------------------------------
+
+
+def with_values(campaign: Campaign, values) -> Campaign:
+    """``M`` copies of a campaign's rows with measured values ``values`` (M, N, 6), as one campaign."""
+    values = np.asarray(values, float)
+    M, N = values.shape[:2]
+    rep = campaign.subset(np.tile(np.arange(N), M))
+    return Campaign(d=rep.d, kind=rep.kind, offset=rep.offset, pivot=rep.pivot, values=values.reshape(M * N, SLOTS),
+                    sigma_m=rep.sigma_m, sigma_rad=rep.sigma_rad, label=rep.label)
+
+
+def simulate_values(model0: ErrorModel, state: NominalState, campaign: Campaign, thetas, rng=None,
+                    T=None) -> np.ndarray:
+    """Exact measurements of ``campaign``'s rows on machines ``thetas`` (M, n), with Gaussian noise
+    of each row's sigma when ``rng`` is given; (M, N, 6) padded with NaN.
+
+    Rotation noise of pose rows is a small rotation ``Exp(n)`` applied on the left.
+    """
+    thetas = np.atleast_2d(np.asarray(thetas, float))
+    M, N = thetas.shape[0], campaign.n_rows
+    big = _tiled_state(state, M)
+    R, p = actual_platform(model0, big, np.repeat(thetas, N, axis=0))
+    rep = with_values(campaign, np.zeros((M, N, SLOTS)))
+    pred, R_instr = predict(rep, R, p, model0.machine.spindle_axis, T)
+    if rng is not None:
+        sig = rep.slot_sigma
+        noise = rng.standard_normal(pred.shape) * sig
+        pred[:, :3] += noise[:, :3]
+        ps = rep.kind == "pose"
+        pred[ps, 3:] = so3_log(so3_exp(noise[ps, 3:]) @ R_instr[ps])
+    pred[~rep.mask] = np.nan
+    return pred.reshape(M, N, SLOTS)
+
+
+def _tiled_state(state: NominalState, M: int) -> NominalState:
+    N = state.poses.shape[0]
+    idx = np.tile(np.arange(N), M)
+    return NominalState(poses=state.poses[idx], R=state.R[idx], p=state.p[idx], J0=state.J0[idx], ok=state.ok[idx])
+
+
+def fit_many(problem: Problem, values, *, max_iter: int = 30, tol: float = 1e-8
+             ) -> tuple[np.ndarray, np.ndarray, int]:
+    """Gauss-Newton fits of many machines measured by the same campaign (linear loss, no frame).
+
+    Stops when no scaled parameter moves by more than ``tol`` (1e-8 of its prior sigma: the
+    round-off floor of the exact model is about 3e-11).  Every machine has the same constant Jacobian (the linear map at the nominal poses), so one
+    pseudo-inverse serves all; each iteration evaluates the exact model for all machines and
+    rows in one batch.  This is the iteration ``least_squares`` performs, without its trust
+    region (the tests check both reach the same estimate).
+
+    Parameters
+    ----------
+    problem : Problem
+        Built by :func:`build_problem` with ``frame=False`` on the campaign template.
+    values : ndarray (M, N, 6)
+        Measured values of each machine.
+
+    Returns
+    -------
+    thetas : ndarray (M, n)
+        Identified errors, SI.
+    converged : ndarray of bool (M,)
+    iterations : int
+    """
+    if problem.layout.frame:
+        raise ValueError("fit_many does not estimate a frame")
+    values = np.asarray(values, float)
+    M, N = values.shape[:2]
+    camp = with_values(problem.campaign, values)
+    big = _tiled_state(problem.state, M)
+    pinv = np.linalg.pinv(problem.jacobian())
+    k = len(problem.layout.free)
+    X = np.zeros((M, k))
+    sig = problem.sigma0
+    converged = np.zeros(M, bool)
+    iterations = 0
+    while iterations < max_iter and not converged.all():
+        iterations += 1
+        theta = np.zeros((M, len(sig)))
+        theta[:, problem.layout.free] = X * sig[problem.layout.free]
+        R, p = actual_platform(problem.model0, big, np.repeat(theta, N, axis=0))
+        pred, R_instr = predict(camp, R, p, problem.model0.machine.spindle_axis)
+        r = -weighted_residuals(camp, pred, R_instr).reshape(M, -1)
+        if problem.prior:
+            r = np.concatenate([r, X], axis=1)
+        step = -r @ pinv.T
+        X += step
+        converged = np.abs(step).max(axis=1) < tol
+    theta = np.zeros((M, len(sig)))
+    theta[:, problem.layout.free] = X * sig[problem.layout.free]
+    return theta, converged, iterations

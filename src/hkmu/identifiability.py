@@ -209,16 +209,21 @@ def posterior_covariance(A, prior: bool = True, noise_factor: float = 1.0, free=
     """Covariance of the estimate in scaled units, (n, n).
 
     * With the prior (MAP): ``(A^T A / s^2 + I)^-1``, the Bayesian posterior covariance; it is
-      also the covariance of the estimation error ``u_hat - u`` over machines drawn from the prior.
+      also the covariance of the estimation error ``u_hat - u`` over machines drawn from the
+      prior.  Computed as ``V diag(s^2 / (s_i^2 + s^2)) V^T`` from the SVD of ``A``, which stays
+      exact when ``s^2`` is tiny (noise-free data).
     * Without (``prior=False``): ``s^2 (A_F^T A_F)^-1`` on the free (base) columns ``free`` and
       zero elsewhere (fixed parameters are not estimated; their error is not in this matrix).
 
     ``noise_factor`` is the residual variance factor ``s^2`` (1 when the stated sigmas hold).
     """
     A = np.asarray(A, float)
-    n = A.shape[1]
+    m, n = A.shape
     if prior:
-        return np.linalg.inv(information(A, True, noise_factor))
+        _, sv, vt = np.linalg.svd(A, full_matrices=m < n)
+        s2 = np.zeros(n)
+        s2[:sv.size] = sv**2
+        return (vt.T * (noise_factor / (s2 + noise_factor))) @ vt if noise_factor > 0 else (vt.T * (s2 == 0)) @ vt
     free = np.arange(n) if free is None else np.asarray(free)
     P = np.zeros((n, n))
     if free.size:
