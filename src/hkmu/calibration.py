@@ -800,11 +800,11 @@ def fit_many(problem: Problem, values, *, max_iter: int = 30, tol: float = 1e-8
              ) -> tuple[np.ndarray, np.ndarray, int]:
     """Gauss-Newton fits of many machines measured by the same campaign (linear loss, no frame).
 
-    Stops when no scaled parameter moves by more than ``tol`` (1e-8 of its prior sigma: the
-    round-off floor of the exact model is about 3e-11).  Every machine has the same constant Jacobian (the linear map at the nominal poses), so one
+    Every machine has the same constant Jacobian (the linear map at the nominal poses), so one
     pseudo-inverse serves all; each iteration evaluates the exact model for all machines and
     rows in one batch.  This is the iteration ``least_squares`` performs, without its trust
-    region (the tests check both reach the same estimate).
+    region (the tests check both reach the same estimate).  It stops when no scaled parameter
+    moves by more than ``tol`` (1e-8 of its prior sigma; the round-off floor is about 3e-11).
 
     Parameters
     ----------
