@@ -97,12 +97,12 @@ def _gains(blocks, Minv, G=None, sign: float = 1.0) -> np.ndarray:
     decrease of ``tr(G M^-1)``, ``sign tr((I + sign A_c M^-1 A_c^T)^-1 A_c M^-1 G M^-1 A_c^T)``
     (Woodbury).  A removal never improves: its value is minus what it costs.
     """
-    B = np.einsum("crj,jk->crk", blocks, Minv)  # A_c M^-1, (K, r, n)
-    S = np.eye(blocks.shape[1]) + sign * np.einsum("crk,csk->crs", B, blocks)  # I +- A M^-1 A^T
+    B = blocks @ Minv  # A_c M^-1, (K, r, n)
+    S = np.eye(blocks.shape[1]) + sign * (B @ np.swapaxes(blocks, -1, -2))  # I +- A M^-1 A^T
     if G is None:
         sgn, logdet = np.linalg.slogdet(S)
         return np.where(sgn > 0, logdet, -np.inf)
-    T = np.einsum("crk,kl,csl->crs", B, G, B)  # A M^-1 G M^-1 A^T
+    T = (B @ G) @ np.swapaxes(B, -1, -2)  # A M^-1 G M^-1 A^T
     return sign * np.trace(np.linalg.solve(S, T), axis1=-2, axis2=-1)
 
 
@@ -183,3 +183,108 @@ def plan(blocks, n_select: int, criterion: str = "D", G=None) -> Plan:
     sel, exchanges = detmax(blocks, first, criterion, G)
     return Plan(selected=sel, criterion=criterion, value=criterion_value(blocks, sel, criterion, G),
                 exchanges=exchanges)
+
+
+# ---------------------------------------------------------------------------------------
+# Campaign planning on a machine
+# ---------------------------------------------------------------------------------------
+
+CANDIDATE_GRID = 7
+"""Points per axis of the study grids whose reachable poses are candidates (both workspaces)."""
+RANDOM_SETS = 20
+"""Random campaigns of the same size the planned one is compared with."""
+
+
+def candidate_poses(machine, n_candidates: int, seed: int = 0) -> np.ndarray:
+    """Reachable poses of both study grids (7 x 7 per plane) topped up with random reachable poses
+    (seeded) to ``n_candidates`` in all, (K, 5); the grid poses first."""
+    from .calibration import study_poses
+    from .validation import random_reachable_poses
+
+    grid = study_poses(machine, CANDIDATE_GRID)
+    if n_candidates <= len(grid):
+        return grid[np.random.default_rng(seed).permutation(len(grid))[:n_candidates]]
+    return np.concatenate([grid, random_reachable_poses(machine, n_candidates - len(grid), seed=seed)])
+
+
+def command_campaign(d, kind: str, offsets, pivots=None, noise_m: float = 5e-6, noise_rad: float = 1.7e-5):
+    """The measurement rows of commands ``d`` (K, 5): one row per offset (and pivot), grouped by command.
+
+    Point and distance rows repeat each command for every offset (distance rows also for every
+    pivot); a pose row is one per command.  Values are zeros (a template to simulate or plan with).
+    """
+    from .calibration import Campaign
+
+    d = np.asarray(d, float)
+    offs = np.asarray(offsets if kind != "pose" else (0.0,), float)
+    piv = np.asarray(pivots if (kind == "distance" and pivots is not None) else [[np.nan] * 3], float)
+    if kind == "distance" and np.isnan(piv).any():
+        raise ValueError("distance rows need pivots")
+    per = len(offs) * len(piv)
+    K = d.shape[0]
+    N = K * per
+    return Campaign(d=np.repeat(d, per, axis=0), kind=np.full(N, kind), offset=np.tile(np.repeat(offs, len(piv)), K),
+                    pivot=np.tile(piv, (K * len(offs), 1)), values=np.zeros((N, 6)),
+                    sigma_m=np.full(N, float(noise_m)), sigma_rad=np.full(N, float(noise_rad)))
+
+
+@dataclass(frozen=True, eq=False)
+class CampaignPlan:
+    """A planned campaign and what it is predicted to achieve.
+
+    Attributes
+    ----------
+    poses, d : ndarray (N, 5)
+        Nominal poses (rad, m) and commands (m) of the chosen candidates, in the order chosen.
+    plan : Plan
+    predicted_rms_m : float
+        Tool-point error left after calibration and correction over the study workspaces
+        (RMS, m), from the posterior of the planned campaign.
+    random_rms_m : ndarray (RANDOM_SETS,)
+        The same for random campaigns of the same size from the same candidates.
+    """
+
+    poses: np.ndarray
+    d: np.ndarray
+    plan: Plan
+    predicted_rms_m: float
+    random_rms_m: np.ndarray
+    n_candidates: int
+
+
+def candidate_blocks(model0, poses, kind: str, offsets, pivots=None, noise_m: float = 5e-6,
+                     noise_rad: float = 1.7e-5) -> tuple[np.ndarray, np.ndarray]:
+    """Scaled measurement blocks (K, r, n) of candidate poses (K, 5), and their commands (K, 5)."""
+    from .calibration import measurement_jacobian, nominal_state
+    from .kinematics import inverse_kinematics
+
+    d = inverse_kinematics(model0.machine, poses).d
+    camp = command_campaign(d, kind, offsets, pivots, noise_m, noise_rad)
+    state = nominal_state(model0, camp.d)
+    H, _ = measurement_jacobian(camp, state, model0.machine.spindle_axis)
+    A = H / camp.slot_sigma[camp.mask][:, None] * model0.sigmas
+    return A.reshape(len(d), -1, A.shape[1]), d
+
+
+def plan_campaign(machine, n_commands: int, kind: str = "point", offsets=(0.0, 0.1), *, pivots=None,
+                  n_candidates: int = 1000, criterion: str = "D", closure: str = "paper", noise_m: float = 5e-6,
+                  noise_rad: float = 1.7e-5, seed: int = 0, grid: int = 21) -> CampaignPlan:
+    """Choose ``n_commands`` reachable commands that maximise ``criterion`` under the tolerance prior.
+
+    Candidates: :func:`candidate_poses`.  Reports the predicted tool-point error of the planned
+    set next to that of :data:`RANDOM_SETS` random sets of the same size (module docstring).
+    """
+    from .calibration import prediction_weights, study_poses
+    from .errors import ErrorModel
+
+    model0 = ErrorModel(machine, closure, tool_offset=0.0)
+    poses = candidate_poses(machine, n_candidates, seed)
+    blocks, d = candidate_blocks(model0, poses, kind, offsets, pivots, noise_m, noise_rad)
+    G, _ = prediction_weights(ErrorModel(machine, closure), study_poses(machine, grid))
+    p = plan(blocks, n_commands, criterion, G)
+    rng = np.random.default_rng(seed + 1)
+    rand = [criterion_value(blocks, rng.choice(len(blocks), n_commands, replace=False), "prediction", G)
+            for _ in range(RANDOM_SETS)]
+    return CampaignPlan(poses=poses[p.selected], d=d[p.selected], plan=p,
+                        predicted_rms_m=criterion_value(blocks, p.selected, "prediction", G),
+                        random_rms_m=np.array(rand), n_candidates=len(blocks))
