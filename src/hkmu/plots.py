@@ -328,3 +328,74 @@ def plot_stroke_limited(result, path: str | Path, method: str = "machine") -> Pa
     fig.suptitle(f"Where the {method} method's corrections (3 sigma) need more than the remaining stroke, "
                  f"{g.workspace} workspace")
     return save_figure(fig, path)
+
+
+def plot_calibration_study(table: list[dict], path: str | Path) -> Path:
+    """Calibration study: tool-point error after calibration and correction against the number of
+    commands (planned / random), the noise, and by campaign design, each with its predicted floor.
+
+    ``table`` is :meth:`hkmu.calibration_study.CalibrationStudy.table` (um)."""
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.4), layout="constrained")
+    main = table[0]
+
+    def series(rows, key):
+        rows = sorted(rows, key=lambda r: r[key])
+        return ([r[key] for r in rows], [r["tool_after_um"]["median"] for r in rows],
+                [r["tool_after_um"]["rms"] for r in rows], [r["predicted_floor_um"] for r in rows])
+
+    ax = axes[0]
+    for planned, color in ((True, "C0"), (False, "C1")):
+        rows = [r for r in table if r["case"].startswith("planned N=" if planned else "random N=")]
+        if rows:
+            n, med, rms, floor = series(rows, "n_commands")
+            label = "planned (D-optimal)" if planned else "random"
+            ax.plot(n, med, "o-", color=color, label=f"{label}: median")
+            ax.plot(n, rms, "s:", color=color, label=f"{label}: RMS")
+            ax.plot(n, floor, "--", color=color, alpha=0.6, label=f"{label}: predicted floor (RMS)")
+    ax.set(xscale="log", yscale="log", xlabel="commands (point targets at 2 offsets)",
+           ylabel="tool-point error after (um)", title=f"{main['noise_um']:g} um noise")
+    ax.legend(fontsize=7)
+    ax.yaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+    ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+    ax = axes[1]
+    rows = [main] + [r for r in table if r["case"].startswith("noise ")]
+    noise, med, rms, floor = series(rows, "noise_um")
+    ax.plot(noise, med, "o-", label="median")
+    ax.plot(noise, rms, "s:", label="RMS")
+    ax.plot(noise, floor, "--", label="predicted floor (RMS)")
+    ax.set(xscale="log", yscale="log", xlabel="measurement noise (um)", ylabel="tool-point error after (um)",
+           title=f"{main['n_commands']} planned commands")
+    ax.yaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+    ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+    ax.legend(fontsize=8)
+    ax = axes[2]
+    rows = [main] + [r for r in table if not r["case"].startswith(("planned N=", "random N=", "noise "))][1:]
+    x = np.arange(len(rows))
+    ax.bar(x - 0.2, [r["tool_after_um"]["median"] for r in rows], 0.4, label="median after")
+    ax.bar(x + 0.2, [r["predicted_floor_um"] for r in rows], 0.4, label="predicted floor (RMS)")
+    ax.set_xticks(x, ["point (main)"] + [r["case"] for r in rows[1:]], rotation=25, ha="right", fontsize=8)
+    ax.set(ylabel="tool-point error after (um)",
+           title=f"before: median {main['tool_before_um']['median']:.0f} um")
+    ax.legend(fontsize=8)
+    ax.grid(axis="y", alpha=0.3)
+    fig.suptitle("Calibration and correction of machines drawn from the tolerances (both study workspaces)")
+    return save_figure(fig, path)
+
+
+def plot_calibration_errors(result, path: str | Path) -> Path:
+    """Main case of a calibration study: distribution of the tool-point and tool-axis error over
+    machines and poses, before and after calibration and correction (log scale)."""
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), layout="constrained")
+    for ax, (before, after, unit, scale, name) in zip(axes, (
+            (result.before_m, result.after_m, "um", 1e6, "tool point"),
+            (result.axis_before_rad, result.axis_after_rad, "deg", 180 / np.pi, "tool axis")), strict=True):
+        b, a = before.ravel() * scale, after.ravel() * scale
+        lo = 0.5 * min(np.percentile(a, 0.1), np.percentile(b, 0.1))
+        bins = np.geomspace(max(lo, 1e-6 * b.max()), max(b.max(), a.max()), 60)
+        ax.hist(b, bins=bins, alpha=0.6, label=f"before (median {np.median(b):.3g} {unit})")
+        ax.hist(a, bins=bins, alpha=0.6, label=f"after (median {np.median(a):.3g} {unit})")
+        ax.set(xscale="log", xlabel=f"{name} error ({unit})", ylabel="machines x poses")
+        ax.legend(fontsize=8)
+    fig.suptitle(f"{result.before_m.shape[0]} machines, {result.case.n_commands} planned commands, "
+                 f"{result.case.noise_um:g} um noise: error over both study workspaces")
+    return save_figure(fig, path)
