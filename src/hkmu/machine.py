@@ -548,7 +548,8 @@ def machine_from_dict(data: dict, source: str = "<dict>") -> Machine:
     MachineFileError
         With one line naming ``source``, the field and the allowed values.
     """
-    top = _Reader(source, data, "", {"machine", "platform", "limbs", "joint_limits", "serial", "tolerances"})
+    top = _Reader(source, data, "", {"machine", "platform", "limbs", "joint_limits", "serial", "tolerances",
+                                     "actual_errors"})  # actual_errors: read by hkmu.built (kept in raw)
     m = top.sub("machine", {"name", "notes", "format"})
     fmt = m.number("format", default=1, unit="")
     if fmt != 1:

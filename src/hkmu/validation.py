@@ -34,6 +34,8 @@ import numpy as np
 
 from .errors import ErrorModel, chain_frames
 from .kinematics import (
+    IKResult,
+    JointAxes,
     check_poses,
     inverse_kinematics,
     joint_twists,
@@ -42,176 +44,324 @@ from .kinematics import (
     serial_joint_axes,
 )
 from .machine import COMPONENTS, Machine
-from .screws import adjoint, rot_x, rot_z, se3_exp, so3_exp, so3_log, transform, transform_inverse
+from .screws import adjoint, cross, se3_exp, so3_exp, so3_log, transform, transform_inverse
 
 VALIDATION_SIZES = (1e-6, 1e-5, 1e-4)
 """Error sizes of ``hkmu validate`` (m for translations and zero offsets, rad for rotations)."""
 
 
-def _rot_z(q):
-    return transform(rot_z(q), np.zeros(np.shape(q) + (3,)))
+def _turn_z(R, q):
+    """``R @ Rz(q)`` for (N, 3, 3) frames and (N,) angles, by columns."""
+    c, s = np.cos(q)[:, None], np.sin(q)[:, None]
+    x, y = R[..., 0], R[..., 1]
+    return np.stack([c * x + s * y, c * y - s * x, R[..., 2]], axis=-1)
 
 
-def _rot_x(q):
-    return transform(rot_x(q), np.zeros(np.shape(q) + (3,)))
+def _turn_x(R, q):
+    """``R @ Rx(q)`` for (N, 3, 3) frames and (N,) angles, by columns."""
+    c, s = np.cos(q)[:, None], np.sin(q)[:, None]
+    y, z = R[..., 1], R[..., 2]
+    return np.stack([R[..., 0], c * y + s * z, c * z - s * y], axis=-1)
 
 
-def _trans_z(q):
-    T = np.zeros(q.shape + (4, 4))
-    T[..., 0, 0] = T[..., 1, 1] = T[..., 2, 2] = T[..., 3, 3] = 1.0
-    T[..., 2, 3] = q
-    return T
+def _apply(R, v):
+    """``R @ v`` for (N, 3, 3) and (N, 3)."""
+    return np.einsum("nij,nj->ni", R, v)
+
+
+def _twist(axis, point):
+    """Unit twist ``(s, r x s)`` of a line, (N, 6)."""
+    return np.concatenate([axis, cross(point, axis)], axis=-1)
 
 
 @dataclass(frozen=True, eq=False)
 class _Chain:
-    """Nominal relative transforms of one chain and where its errors sit in the error vector."""
+    """Nominal relative frames of one chain at a batch of poses, and where its errors sit.
+
+    Frame ``j`` relative to frame ``j-1`` (j = 1 .. n+1) has orientation ``R_rel[j-1]``
+    and origin ``p_rel[j-1]`` (in frame ``j-1`` axes; joint-major so that each joint's block
+    is contiguous); the joints' deviations from the nominal are applied about (along) the z
+    axis of their frame.  ``wrenches`` (limbs only, (N, 2, 6)): the actuation force along the
+    link and the constraint force along the R axis, both through ``B_i`` -- at the nominal
+    pose they span the wrenches reciprocal to the limb's passive joints (the virtual rotation
+    of a PRU included).
+    """
 
     kinds: str
     sign: np.ndarray  # (n,)
-    T_rel: np.ndarray  # (N, n+1, 4, 4): T_{j-1,j}, j = 1..n+1
-    T_end: np.ndarray  # (N, 4, 4) nominal end frame
+    R_rel: np.ndarray  # (n+1, N, 3, 3)
+    p_rel: np.ndarray  # (n+1, N, 3)
+    R_end: np.ndarray  # (N, 3, 3) nominal end frame (fixed frame)
+    p_end: np.ndarray  # (N, 3)
     slots: np.ndarray  # (n+1, 6): column of each (frame, component) in the error vector, -1 if not an error
-    zero_cols: list  # columns of the zero offsets of the actuated joints (index of joint, column)
+    zero_cols: list  # (joint index, error column of its zero offset, actuator index)
     virtual_after: int | None  # joint index after which a virtual x-rotation is inserted (PRU)
+    wrenches: np.ndarray | None = None
 
 
-def _chains(model: ErrorModel, pose: np.ndarray) -> tuple[list[_Chain], _Chain, np.ndarray]:
+@dataclass(frozen=True, eq=False)
+class _Nominal:
+    """The nominal machine at a batch of poses, as the exact model uses it."""
+
+    limbs: list[_Chain]
+    serial: _Chain
+    ik: IKResult
+    limb_axes: list[JointAxes]
+    limb_frames: list[tuple[np.ndarray, np.ndarray]]
+
+
+def _chain(axes: JointAxes, frames, name: str, col: dict, zero: list, virtual: int | None,
+           wrenches: np.ndarray | None = None) -> _Chain:
+    R = np.moveaxis(frames[0], 1, 0)  # (n+2, N, 3, 3), joint-major
+    O = np.moveaxis(frames[1], 1, 0)
+    Rt = np.swapaxes(R[:-1], -1, -2)
+    R_rel = Rt @ R[1:]
+    p_rel = (Rt @ (O[1:] - O[:-1])[..., None])[..., 0]
+    n = len(axes.kinds)
+    slots = -np.ones((n + 1, 6), dtype=int)
+    for j in range(1, n + 2):
+        for c_idx, c in enumerate(COMPONENTS):
+            slots[j - 1, c_idx] = col.get(f"d{c}_{name}_{j}", -1)
+    return _Chain(kinds=axes.kinds, sign=axes.sign, R_rel=R_rel, p_rel=p_rel, R_end=R[-1], p_end=O[-1],
+                  slots=slots, zero_cols=zero, virtual_after=virtual, wrenches=wrenches)
+
+
+def _nominal(model: ErrorModel, pose: np.ndarray) -> _Nominal:
     m = model.machine
     ik = inverse_kinematics(m, pose, check=False)
     n_limbs = len(m.limbs)
     col = {e.name: k for k, e in enumerate(model.errors)}
-    raw_chains = limb_joint_axes(m, ik.state) + [serial_joint_axes(m, ik.d[..., n_limbs:])]
-    names = list(m.chain_names)
-    built = []
-    for k, (chain, limb) in enumerate(zip(raw_chains, names)):
-        R, O = chain_frames(chain)
-        F = transform(R, O)  # (N, n+2, 4, 4)
-        T_rel = np.einsum("...ij,...jk->...ik", transform_inverse(F[..., :-1, :, :]), F[..., 1:, :, :])
-        n = len(chain.kinds)
-        slots = -np.ones((n + 1, 6), dtype=int)
-        for j in range(1, n + 2):
-            for c_idx, c in enumerate(COMPONENTS):
-                slots[j - 1, c_idx] = col.get(f"d{c}_{limb}_{j}", -1)
+    limb_axes = limb_joint_axes(m, ik.state)
+    all_axes = limb_axes + [serial_joint_axes(m, ik.d[..., n_limbs:])]
+    frames = [chain_frames(c) for c in all_axes]
+    chains = []
+    st = ik.state
+    for k, (axes, fr, name) in enumerate(zip(all_axes, frames, m.chain_names, strict=True)):
         if k < n_limbs:
-            zero = [(0, col[f"dw_{limb}_1"])]
+            zero = [(0, col[f"dw_{name}_1"], k)]
             virtual = 2 if m.limbs[k].joints == "PRU" else None  # after the first U axis (joint index 2)
+            B, sR = st.B[:, k], np.broadcast_to(m.limbs[k].revolute_axis, st.B[:, k].shape)
+            wrenches = np.stack([_twist(st.link[:, k], B), _twist(sR, B)], axis=1)  # forces (B x f, f)
         else:
-            zero = [(j, col[f"dw_{limb}_{j + 1}"]) for j in range(n)]
-            virtual = None
-        built.append(_Chain(kinds=chain.kinds, sign=chain.sign, T_rel=T_rel, T_end=F[..., -1, :, :], slots=slots,
-                            zero_cols=zero, virtual_after=virtual))
-    return built[:n_limbs], built[n_limbs], model.tool_point(ik.state.R, ik.state.p)
+            zero = [(j, col[f"dw_{name}_{j + 1}"], n_limbs + m.serial_chain[j]) for j in range(len(axes.kinds))]
+            virtual, wrenches = None, None
+        chains.append(_chain(axes, fr, name, col, zero, virtual, wrenches))
+    return _Nominal(limbs=chains[:n_limbs], serial=chains[n_limbs], ik=ik, limb_axes=limb_axes,
+                    limb_frames=frames[:n_limbs])
 
 
-def _perturbed(chain: _Chain, delta: np.ndarray) -> np.ndarray:
-    """Relative transforms with the finite errors applied, (N, n+1, 4, 4)."""
-    d = np.where(chain.slots >= 0, np.take(delta, np.maximum(chain.slots, 0), axis=-1), 0.0)  # (N, n+1, 6)
-    T = chain.T_rel.copy()
-    T[..., :3, :3] = np.einsum("...ij,...jk->...ik", so3_exp(d[..., 3:]), chain.T_rel[..., :3, :3])
-    T[..., :3, 3] = chain.T_rel[..., :3, 3] + d[..., :3]
-    return T
+def _perturbed(chain: _Chain, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Relative frames with the finite errors applied: (n+1, N, 3, 3) and (n+1, N, 3)."""
+    d = np.where(chain.slots >= 0, delta[:, np.maximum(chain.slots, 0)], 0.0)  # (N or 1, n+1, 6)
+    d = np.moveaxis(d, 1, 0)
+    return so3_exp(d[..., 3:]) @ chain.R_rel, chain.p_rel + d[..., :3]
 
 
-def _joint_transform(kind: str, sign: float, q):
-    return _rot_z(q) if kind == "R" else _trans_z(sign * q)
+def _actuated(chain: _Chain, delta: np.ndarray, actuators: np.ndarray | None) -> np.ndarray:
+    """Initial joint deviations (N, n): zero offsets (plus the extra actuator motion) on the actuated joints."""
+    q = np.zeros((chain.R_rel.shape[1], len(chain.kinds)))
+    for j, col, act in chain.zero_cols:
+        q[:, j] = delta[:, col] + (actuators[:, act] if actuators is not None else 0.0)
+    return q
 
 
-def _forward(chain: _Chain, T_rel: np.ndarray, q: np.ndarray, qv=None, extra=None, ve=None):
-    """End pose and joint twists (fixed frame, about the origin) of a chain at joint values q (N, n).
+def _forward(chain: _Chain, R_rel, p_rel, q, qv=None, extra=None, ve=None):
+    """End frame and joint twists (fixed frame, about the origin) of a chain at joint deviations q (N, n).
 
     ``qv``: the paper closure's virtual rotation after the first U axis; ``extra`` (N, m, 6)
     with values ``ve`` (N, m): the lstsq closure's virtual screw joints after the last joint,
     twists in the last joint frame.
-    """
-    N = T_rel.shape[0]
-    F = np.broadcast_to(np.eye(4), (N, 4, 4))
-    twists = []
-    for j, kind in enumerate(chain.kinds):
-        F = F @ T_rel[:, j]
-        z, o = F[:, :3, 2], F[:, :3, 3]
-        twists.append(np.concatenate([z, np.cross(o, z)], -1) if kind == "R"
-                      else np.concatenate([np.zeros_like(z), chain.sign[j] * z], -1))
-        F = F @ _joint_transform(kind, chain.sign[j], q[:, j])
-        if chain.virtual_after == j and qv is not None:
-            x, o = F[:, :3, 0], F[:, :3, 3]
-            twists.append(np.concatenate([x, np.cross(o, x)], -1))
-            F = F @ _rot_x(qv)
-    if extra is not None:
-        for k in range(extra.shape[1]):
-            twists.append(np.einsum("nij,nj->ni", adjoint(F), extra[:, k]))
-            F = F @ se3_exp(extra[:, k] * ve[:, k, None])
-    F = F @ T_rel[:, -1]
-    return F, np.stack(twists, axis=-2)
-
-
-def _pose_error(F, X):
-    """Twist-like residual of F relative to X: (log(R_F R_X^T), p_F - R_F R_X^T p_X), (N, 6)."""
-    Re = np.einsum("...ij,...kj->...ik", F[:, :3, :3], X[:, :3, :3])
-    pe = F[:, :3, 3] - np.einsum("...ij,...j->...i", Re, X[:, :3, 3])
-    return np.concatenate([so3_log(Re), pe], axis=-1)
-
-
-def _moved(X: np.ndarray, twist: np.ndarray) -> np.ndarray:
-    """Poses X (N, 4, 4) moved by small fixed-frame twists (N, 6): rotation Exp(omega), then translation v."""
-    Rw = so3_exp(twist[:, :3])
-    out = X.copy()
-    out[:, :3, :3] = Rw @ X[:, :3, :3]
-    out[:, :3, 3] = np.einsum("...ij,...j->...i", Rw, X[:, :3, 3]) + twist[:, 3:6]
-    return out
-
-
-def close_parallel(limbs: list[_Chain], delta: np.ndarray, *, tol: float = 1e-15, max_iter: int = 30):
-    """Platform pose of the displaced machine (paper closure), by Newton's method.
 
     Returns
     -------
-    X : (N, 4, 4)  platform pose, fixed frame.
-    residual : (N,)  largest loop residual (rad or m).
+    R, p : (N, 3, 3), (N, 3)  the chain's end frame.
+    twists : (N, k, 6)  unit twists of the joints (then the virtual ones) at the current configuration.
     """
-    N = delta.shape[0]
-    T_rel = [_perturbed(c, delta) for c in limbs]
-    q = [np.zeros((N, len(c.kinds))) for c in limbs]
-    for c, qq in zip(limbs, q):
-        for j, col in c.zero_cols:
-            qq[:, j] = delta[:, col]
+    N = q.shape[0]
+    R = np.broadcast_to(np.eye(3), (N, 3, 3))
+    p = np.zeros((N, 3))
+    twists = []
+    for j, kind in enumerate(chain.kinds):
+        p = p + _apply(R, p_rel[j])
+        R = R @ R_rel[j]
+        z = R[..., 2]
+        if kind == "R":
+            twists.append(_twist(z, p))
+            R = _turn_z(R, q[:, j])
+        else:
+            twists.append(np.concatenate([np.zeros_like(z), chain.sign[j] * z], axis=-1))
+            p = p + (chain.sign[j] * q[:, j])[:, None] * z
+        if chain.virtual_after == j and qv is not None:
+            twists.append(_twist(R[..., 0], p))
+            R = _turn_x(R, qv)
+    if extra is not None:
+        for k in range(extra.shape[1]):
+            w = _apply(R, extra[:, k, :3])
+            twists.append(np.concatenate([w, cross(p, w) + _apply(R, extra[:, k, 3:])], axis=-1))
+            E = se3_exp(extra[:, k] * ve[:, k, None])
+            p = p + _apply(R, E[:, :3, 3])
+            R = R @ E[:, :3, :3]
+    p = p + _apply(R, p_rel[-1])
+    R = R @ R_rel[-1]
+    return R, p, np.stack(twists, axis=-2)
+
+
+def _pose_error(R_F, p_F, R_X, p_X):
+    """Twist-like residual of frame F relative to X: (log(R_F R_X^T), p_F - R_F R_X^T p_X), (N, 6)."""
+    Re = R_F @ np.swapaxes(R_X, -1, -2)
+    return np.concatenate([so3_log(Re), p_F - _apply(Re, p_X)], axis=-1)
+
+
+def _solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Batched ``A x = b`` for (N, k, k) and (N, k); NaN for the rows whose matrix is singular or not finite."""
+    try:
+        return np.linalg.solve(A, b[..., None])[..., 0]
+    except np.linalg.LinAlgError:
+        x = np.full(b.shape, np.nan)
+        ok = np.all(np.isfinite(A), axis=(-1, -2)) & np.all(np.isfinite(b), axis=-1)
+        ok[ok] = np.linalg.matrix_rank(A[ok]) == A.shape[-1]
+        if ok.any():
+            x[ok] = np.linalg.solve(A[ok], b[ok, :, None])[..., 0]
+        return x
+
+
+def _moved(R_X, p_X, twist):
+    """Frames (N, 3, 3), (N, 3) moved by small fixed-frame twists (N, 6): rotation Exp(omega), then translation v."""
+    Rw = so3_exp(twist[:, :3])
+    return Rw @ R_X, _apply(Rw, p_X) + twist[:, 3:6]
+
+
+def solve_small(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Batched ``A x = b`` for small systems, (N, n, n) and (N, n) -> (N, n).
+
+    Gaussian elimination with partial pivoting, vectorised over the batch (a loop over the n
+    columns, none over the systems, the batch axis innermost): for n up to ~10 much faster
+    than one LAPACK call per system.  Singular systems give non-finite rows, not an exception.
+    """
+    A = np.ascontiguousarray(np.moveaxis(np.asarray(A, float), 0, -1))  # (n, n, N)
+    b = np.ascontiguousarray(np.moveaxis(np.asarray(b, float), 0, -1))  # (n, N)
+    n, N = b.shape
+    cols = np.arange(N)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for k in range(n):
+            piv = k + np.argmax(np.abs(A[k:, k]), axis=0)
+            swap = np.flatnonzero(piv != k)
+            if swap.size:
+                c, pk = cols[swap], piv[swap]
+                row_k, row_p = A[k][:, c], A[pk, :, c].T
+                A[k][:, c], A[pk, :, c] = row_p, row_k.T
+                b[k, c], b[pk, c] = b[pk, c], b[k, c].copy()
+            f = A[k + 1:, k] / A[k, k]  # (n-k-1, N)
+            A[k + 1:, k:] -= f[:, None, :] * A[k, k:][None]
+            b[k + 1:] -= f * b[k]
+        x = np.empty_like(b)
+        for k in range(n - 1, -1, -1):
+            x[k] = (b[k] - (A[k, k + 1:] * x[k + 1:]).sum(axis=0)) / A[k, k]
+    return x.T
+
+
+def _orthonormal_columns(J: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Modified Gram-Schmidt of the columns of (6, m, N) matrices (batch last): ``J = Q U``,
+    Q (6, m, N) orthonormal columns, U (m, m, N) upper triangular."""
+    _, m, N = J.shape
+    Q = np.empty(J.shape)
+    U = np.zeros((m, m, N))
+    for k in range(m):
+        v = J[:, k].copy()
+        for j in range(k):
+            U[j, k] = (Q[:, j] * v).sum(axis=0)
+            v -= U[j, k] * Q[:, j]
+        U[k, k] = np.sqrt((v * v).sum(axis=0))
+        Q[:, k] = v / U[k, k]
+    return Q, U
+
+
+def _back_substitute(U: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Solve upper-triangular (m, m, N) systems ``U x = y``, y (m, N) -> (m, N)."""
+    x = np.empty_like(y)
+    for k in range(y.shape[0] - 1, -1, -1):
+        x[k] = (y[k] - (U[k, k + 1:] * x[k + 1:]).sum(axis=0)) / U[k, k]
+    return x
+
+
+def _newton_step(limbs: list[_Chain], twists: list[np.ndarray], res: list[np.ndarray], rows) -> tuple:
+    """The Newton step of the paper closure, reduced to the platform: ``J_i dq_i - dX = -r_i`` for every limb.
+
+    The wrenches reciprocal to limb i's passive joints (the nominal ones, ``_Chain.wrenches``,
+    with the span of the current joint twists projected out) give ``W_i dX = W_i r_i``: six
+    equations for the platform's step ``dX``; then ``dq_i`` from ``J_i dq_i = dX - r_i``.
+    The same step as the full (6 + sum m_i)-square Newton system, at a fraction of its cost.
+
+    Parameters
+    ----------
+    twists : list of (n, m_i, 6)  passive joint twists per limb; res : list of (n, 6) loop residuals.
+    rows : (n,)  rows of the batch (to pick the limbs' wrenches).
+
+    Returns ``dX`` (n, 6) and the per-limb joint steps (n, m_i).
+    """
+    bases, W_rows, rhs = [], [], []
+    for c, tw, r in zip(limbs, twists, res, strict=True):
+        Q, U = _orthonormal_columns(np.ascontiguousarray(np.transpose(tw, (2, 1, 0))))  # (6, m, n)
+        W0 = np.transpose(c.wrenches[rows], (1, 2, 0))  # (2, 6, n)
+        coef = (W0[:, :, None, :] * Q[None]).sum(axis=1)  # (2, m, n)
+        W = W0 - (coef[:, None, :, :] * Q[None]).sum(axis=2)
+        W_rows.append(W)
+        rhs.append((W * r.T[None]).sum(axis=1))
+        bases.append((Q, U))
+    dX = solve_small(np.moveaxis(np.concatenate(W_rows, axis=0), -1, 0), np.concatenate(rhs, axis=0).T)
+    steps = []
+    for (Q, U), r in zip(bases, res, strict=True):
+        y = (Q * (dX - r).T[:, None, :]).sum(axis=0)  # Q^T (dX - r), (m, n)
+        steps.append(_back_substitute(U, y).T)
+    return dX, steps
+
+
+def close_parallel(limbs: list[_Chain], delta: np.ndarray, actuators: np.ndarray | None = None, *,
+                   tol: float = 1e-15, max_iter: int = 30):
+    """Platform pose of the displaced machine (paper closure), by Newton's method.
+
+    Unknowns: the platform pose and, per limb, the passive joints (the virtual rotation of a
+    PRU included); the actuated slider is locked at its zero offset (plus ``actuators``).
+    Each row stops when its largest loop residual is below ``tol``.
+
+    Returns
+    -------
+    R, p : (N, 3, 3), (N, 3)  platform pose, fixed frame.
+    residual : (N,)  largest loop residual (rad or m); NaN where the step failed.
+    """
+    N = limbs[0].R_rel.shape[1]
+    frames = [_perturbed(c, delta) for c in limbs]
+    q = [_actuated(c, delta, actuators) for c in limbs]
     qv = [np.zeros(N) if c.virtual_after is not None else None for c in limbs]
-    X = limbs[0].T_end.copy()
-    n_free = [len(c.kinds) - 1 + (1 if c.virtual_after is not None else 0) for c in limbs]
-    size = 6 + sum(n_free)
+    R_X, p_X = limbs[0].R_end.copy(), limbs[0].p_end.copy()
+    worst = np.zeros(N)
+    act = np.arange(N)
     for _ in range(max_iter):
-        Jac = np.zeros((N, 6 * len(limbs), size))
-        res = np.zeros((N, 6 * len(limbs)))
-        off = 6
+        twists, res = [], []
         for i, c in enumerate(limbs):
-            F, tw = _forward(c, T_rel[i], q[i], qv[i])
-            res[:, 6 * i:6 * i + 6] = _pose_error(F, X)
-            free = tw[:, 1:, :]  # the actuated first joint is locked
-            Jac[:, 6 * i:6 * i + 6, off:off + n_free[i]] = np.swapaxes(free, -1, -2)
-            Jac[:, 6 * i:6 * i + 6, :6] = -np.eye(6)
-            off += n_free[i]
-        worst = np.abs(res).max(axis=-1)
-        if worst.max() < tol:
+            sub = [f[:, act] if f.shape[1] == N else f for f in frames[i]]
+            R_F, p_F, tw = _forward(c, *sub, q[i][act], None if qv[i] is None else qv[i][act])
+            res.append(_pose_error(R_F, p_F, R_X[act], p_X[act]))
+            twists.append(tw[:, 1:])  # the actuated slider is locked
+        worst[act] = np.max([np.abs(r).max(axis=-1) for r in res], axis=0)
+        keep = worst[act] >= tol  # Newton steps only where the loops are still open (NaN: failed, stop)
+        if not keep.any():
             break
-        step = np.linalg.solve(Jac, -res[..., None])[..., 0]
-        X = _moved(X, step[:, :6])
-        off = 6
+        act, twists, res = act[keep], [t[keep] for t in twists], [r[keep] for r in res]
+        dX, steps = _newton_step(limbs, twists, res, act)
+        R_X[act], p_X[act] = _moved(R_X[act], p_X[act], dX)
         for i, c in enumerate(limbs):
-            dq = step[:, off:off + n_free[i]]
+            dq = steps[i]
             if c.virtual_after is not None:
-                split = c.virtual_after  # free joints are 1..n-1 with the virtual one after joint index 2
-                before = dq[:, :split]
-                vq = dq[:, split]
-                after = dq[:, split + 1:]
-                q[i][:, 1:] += np.concatenate([before, after], axis=-1)
-                qv[i] = qv[i] + vq
+                split = c.virtual_after  # free joints 1..n-1, the virtual one after joint index 2
+                q[i][act, 1:] += np.concatenate([dq[:, :split], dq[:, split + 1:]], axis=-1)
+                qv[i][act] += dq[:, split]
             else:
-                q[i][:, 1:] += dq
-            off += n_free[i]
-    return X, worst
+                q[i][act, 1:] += dq
+    return R_X, p_X, worst
 
 
-def _lstsq_virtual_joints(model: ErrorModel, pose: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+def _lstsq_virtual_joints(model: ErrorModel, nom: _Nominal) -> list[tuple[np.ndarray, np.ndarray]]:
     """Per limb: twists (N, m, 6) of the virtual joints in the last joint frame and the row weights (m + 1,).
 
     The virtual twists are dual to the limb's constraint wrenches and reciprocal to its
@@ -219,15 +369,13 @@ def _lstsq_virtual_joints(model: ErrorModel, pose: np.ndarray) -> list[tuple[np.
     force joints, ``L`` for the couple joints (the lstsq closure's rows).
     """
     m = model.machine
-    ik = inverse_kinematics(m, pose, check=False)
-    chains = limb_joint_axes(m, ik.state)
     out = []
-    for chain, W in zip(chains, limb_wrenches(m, ik.state, chains)):
+    wrenches = limb_wrenches(m, nom.ik.state, nom.limb_axes)
+    for chain, (R, O), W in zip(nom.limb_axes, nom.limb_frames, wrenches, strict=True):
         xi0 = joint_twists(chain)[..., 0, :]
         wa = W["actuation"] / np.einsum("...i,...i->...", W["actuation"], xi0)[..., None]
         rows = np.concatenate([wa[..., None, :], W["constraint_forces"], W["constraint_couples"]], axis=-2)
         dual = np.swapaxes(rows, -1, -2) @ np.linalg.inv(rows @ np.swapaxes(rows, -1, -2))  # (N, 6, r): W T = I
-        R, O = chain_frames(chain)
         n = len(chain.kinds)
         F_last = transform(R[..., n, :, :], O[..., n, :])
         local = np.einsum("nij,njk->nki", adjoint(transform_inverse(F_last)), dual[..., 1:])  # (N, r-1, 6)
@@ -237,8 +385,23 @@ def _lstsq_virtual_joints(model: ErrorModel, pose: np.ndarray) -> list[tuple[np.
     return out
 
 
-def close_parallel_lstsq(limbs: list[_Chain], virtual, delta: np.ndarray, *, tol: float = 1e-15,
-                         max_iter: int = 40):
+def _cost_rows(limbs: list[_Chain], virtual, sizes: list[int]) -> np.ndarray:
+    """Rows (n_r, nz) selecting the slider and the virtual joints of each limb, with their weights."""
+    nz = 6 + sum(sizes)
+    rows = []
+    off = 6
+    for c, (_, wts), size in zip(limbs, virtual, sizes, strict=True):
+        cols = [off] + list(range(off + len(c.kinds), off + size))
+        for col, wt in zip(cols, wts, strict=True):
+            row = np.zeros(nz)
+            row[col] = wt
+            rows.append(row)
+        off += size
+    return np.array(rows)
+
+
+def close_parallel_lstsq(limbs: list[_Chain], virtual, delta: np.ndarray, actuators: np.ndarray | None = None, *,
+                         tol: float = 1e-15, max_iter: int = 40):
     """Platform pose of the displaced machine under the lstsq closure (see the module docstring).
 
     Gauss-Newton on the KKT system of ``min |r|^2`` subject to the loop equations, where
@@ -246,64 +409,113 @@ def close_parallel_lstsq(limbs: list[_Chain], virtual, delta: np.ndarray, *, tol
 
     Returns
     -------
-    X : (N, 4, 4)  platform pose.
+    R, p : (N, 3, 3), (N, 3)  platform pose.
     residual : (N,)  largest loop residual.
     """
-    N = delta.shape[0]
-    T_rel = [_perturbed(c, delta) for c in limbs]
-    q = [np.zeros((N, len(c.kinds))) for c in limbs]
-    target = [delta[:, c.zero_cols[0][1]] for c in limbs]
-    for qq, t in zip(q, target):
-        qq[:, 0] = t
+    N = limbs[0].R_rel.shape[1]
+    frames = [_perturbed(c, delta) for c in limbs]
+    q = [_actuated(c, delta, actuators) for c in limbs]
+    target = [qq[:, 0].copy() for qq in q]
     v = [np.zeros((N, loc.shape[1])) for loc, _ in virtual]
-    X = limbs[0].T_end.copy()
-    sizes = [len(c.kinds) + loc.shape[1] for c, (loc, _) in zip(limbs, virtual)]
+    R_X, p_X = limbs[0].R_end, limbs[0].p_end
+    sizes = [len(c.kinds) + loc.shape[1] for c, (loc, _) in zip(limbs, virtual, strict=True)]
     nz = 6 + sum(sizes)
     n_eq = 6 * len(limbs)
-    # the cost rows select the slider and the virtual joints of each limb, with their weights
-    Jr_rows = []
-    off = 6
-    for c, (loc, wts), size in zip(limbs, virtual, sizes):
-        cols = [off] + list(range(off + len(c.kinds), off + size))
-        for col, wt in zip(cols, wts):
-            row = np.zeros(nz)
-            row[col] = wt
-            Jr_rows.append(row)
-        off += size
-    Jr = np.array(Jr_rows)  # (n_r, nz)
-    H = Jr.T @ Jr
+    Jr = _cost_rows(limbs, virtual, sizes)  # (n_r, nz)
+    K = np.zeros((N, nz + n_eq, nz + n_eq))
+    K[:, :nz, :nz] = Jr.T @ Jr
     for _ in range(max_iter):
-        A = np.zeros((N, n_eq, nz))
         res = np.zeros((N, n_eq))
         off = 6
         r_parts = []
-        for i, (c, (loc, wts), size) in enumerate(zip(limbs, virtual, sizes)):
-            F, tw = _forward(c, T_rel[i], q[i], extra=loc, ve=v[i])
-            res[:, 6 * i:6 * i + 6] = _pose_error(F, X)
-            A[:, 6 * i:6 * i + 6, :6] = -np.eye(6)
-            A[:, 6 * i:6 * i + 6, off:off + size] = np.swapaxes(tw, -1, -2)
+        for i, (c, (loc, wts), size) in enumerate(zip(limbs, virtual, sizes, strict=True)):
+            R_F, p_F, tw = _forward(c, *frames[i], q[i], extra=loc, ve=v[i])
+            res[:, 6 * i:6 * i + 6] = _pose_error(R_F, p_F, R_X, p_X)
+            A = np.zeros((N, 6, nz))
+            A[:, :, :6] = -np.eye(6)
+            A[:, :, off:off + size] = np.swapaxes(tw, -1, -2)
+            K[:, nz + 6 * i:nz + 6 * i + 6, :nz] = A
+            K[:, :nz, nz + 6 * i:nz + 6 * i + 6] = np.swapaxes(A, -1, -2)
             r_parts.append(np.concatenate([(q[i][:, :1] - target[i][:, None]), v[i]], axis=-1) * wts)
             off += size
         r = np.concatenate(r_parts, axis=-1)
-        K = np.zeros((N, nz + n_eq, nz + n_eq))
-        K[:, :nz, :nz] = H
-        K[:, :nz, nz:] = np.swapaxes(A, -1, -2)
-        K[:, nz:, :nz] = A
         rhs = np.concatenate([-(r @ Jr), -res], axis=-1)
-        step = np.linalg.solve(K, rhs[..., None])[..., 0][:, :nz]
-        X = _moved(X, step[:, :6])
+        step = _solve(K, rhs)[:, :nz]
+        R_X, p_X = _moved(R_X, p_X, step[:, :6])
         off = 6
-        for i, (c, size) in enumerate(zip(limbs, sizes)):
+        for i, (c, size) in enumerate(zip(limbs, sizes, strict=True)):
             q[i] = q[i] + step[:, off:off + len(c.kinds)]
             v[i] = v[i] + step[:, off + len(c.kinds):off + size]
             off += size
-        if np.abs(res).max() < tol and np.abs(step).max() < 1e-15:
+        if np.nanmax(np.abs(res), initial=0.0) < tol and np.nanmax(np.abs(step), initial=0.0) < 1e-15:
             break
     worst = np.zeros(N)
-    for i, (c, (loc, _)) in enumerate(zip(limbs, virtual)):
-        F, _ = _forward(c, T_rel[i], q[i], extra=loc, ve=v[i])
-        worst = np.maximum(worst, np.abs(_pose_error(F, X)).max(axis=-1))
-    return X, worst
+    for i, (c, (loc, _)) in enumerate(zip(limbs, virtual, strict=True)):
+        R_F, p_F, _ = _forward(c, *frames[i], q[i], extra=loc, ve=v[i])
+        worst = np.maximum(worst, np.abs(_pose_error(R_F, p_F, R_X, p_X)).max(axis=-1))
+    return R_X, p_X, worst
+
+
+@dataclass(frozen=True, eq=False)
+class ExactPose:
+    """The platform of a displaced machine relative to its (displaced) worktable, from the exact model.
+
+    Attributes
+    ----------
+    R, p : ndarray (N, 3, 3), (N, 3)
+        Actual orientation of the platform frame and position of ``O'`` in the frame of the
+        actual worktable (worktable axes), rad-free and m.
+    R0, p0 : ndarray (N, 3, 3), (N, 3)
+        The same for the nominal machine at the nominal pose (``p0`` is ``(x0, y0, z0)``).
+    residual : ndarray (N,)
+        Largest loop-closure residual left by Newton's method (rad or m).
+    """
+
+    R: np.ndarray
+    p: np.ndarray
+    R0: np.ndarray
+    p0: np.ndarray
+    residual: np.ndarray
+
+
+def exact_pose(model: ErrorModel, pose, delta, actuators=None) -> ExactPose:
+    """Exact pose of the platform of displaced machines relative to their worktable.
+
+    Parameters
+    ----------
+    model : ErrorModel
+        Its closure (``paper`` or ``lstsq``) decides how the overconstraint is resolved.
+    pose : array_like (N, 5) or (5,)
+        Nominal poses ``(psi, theta, x0, y0, z0)``, rad and m: the actuators are at the
+        nominal inverse kinematics of these poses.
+    delta : array_like (N, n_errors) or (n_errors,)
+        Error vectors, SI, in the order of ``model.errors`` (broadcast against ``pose``).
+    actuators : array_like (N, 5), optional
+        Extra actuator displacements added to the commands (actuator order d1..d5), m.
+
+    Returns
+    -------
+    ExactPose
+    """
+    delta = np.atleast_2d(np.asarray(delta, float))
+    pose = np.atleast_2d(check_poses(pose))
+    N = max(len(pose), len(delta))
+    pose = np.array(np.broadcast_to(pose, (N, 5)))
+    if len(delta) != 1:  # one error vector (a built machine) stays one row: its frames are perturbed once
+        delta = np.broadcast_to(delta, (N, delta.shape[-1]))
+    if actuators is not None:
+        actuators = np.broadcast_to(np.asarray(actuators, float), (N, len(model.machine.actuator_names)))
+    nom = _nominal(model, pose)
+    if model.closure == "lstsq":
+        R_X, p_X, residual = close_parallel_lstsq(nom.limbs, _lstsq_virtual_joints(model, nom), delta, actuators)
+    else:
+        R_X, p_X, residual = close_parallel(nom.limbs, delta, actuators)
+    serial = nom.serial
+    R_T, p_T, _ = _forward(serial, *_perturbed(serial, delta), _actuated(serial, delta, actuators))
+    Rt, Rt0 = np.swapaxes(R_T, -1, -2), np.swapaxes(serial.R_end, -1, -2)
+    X0 = nom.limbs[0]
+    return ExactPose(R=Rt @ R_X, p=_apply(Rt, p_X - p_T), R0=Rt0 @ X0.R_end, p0=_apply(Rt0, X0.p_end - serial.p_end),
+                     residual=residual)
 
 
 def terminal_error(model: ErrorModel, pose, delta) -> tuple[np.ndarray, np.ndarray]:
@@ -326,26 +538,11 @@ def terminal_error(model: ErrorModel, pose, delta) -> tuple[np.ndarray, np.ndarr
     residual : ndarray (N,)
         Largest loop-closure residual left by Newton's method.
     """
-    delta = np.atleast_2d(np.asarray(delta, float))
-    pose = np.array(np.broadcast_to(check_poses(pose), (delta.shape[0], 5)))
-    limbs, serial, tool = _chains(model, pose)
-    if model.closure == "lstsq":
-        X, residual = close_parallel_lstsq(limbs, _lstsq_virtual_joints(model, pose), delta)
-    else:
-        X, residual = close_parallel(limbs, delta)
-    # worktable: the serial chain with errors and zero offsets (open chain)
-    q = np.zeros((delta.shape[0], len(serial.kinds)))
-    for j, col in serial.zero_cols:
-        q[:, j] = delta[:, col]
-    table, _ = _forward(serial, _perturbed(serial, delta), q)
-    X0, table0 = limbs[0].T_end, serial.T_end
-    rel = transform_inverse(table) @ X
-    rel0 = transform_inverse(table0) @ X0
-    c = np.linalg.solve(X0, np.concatenate([tool, np.ones((len(tool), 1))], axis=-1)[..., None])[..., 0]
-    p = np.einsum("...ij,...j->...i", rel, c)[:, :3]
-    p0 = np.einsum("...ij,...j->...i", rel0, c)[:, :3]
-    dR = np.einsum("...ij,...kj->...ik", rel[:, :3, :3], rel0[:, :3, :3])
-    return np.concatenate([so3_log(dR), p - p0], axis=-1), residual
+    ex = exact_pose(model, pose, delta)
+    c = model.tool_offset * model.machine.spindle_axis  # the tool point in the platform frame
+    dp = ex.p + ex.R @ c - (ex.p0 + ex.R0 @ c)
+    dR = ex.R @ np.swapaxes(ex.R0, -1, -2)
+    return np.concatenate([so3_log(dR), dp], axis=-1), ex.residual
 
 
 def random_reachable_poses(machine: Machine, n: int, seed: int = 0, max_tilt_deg: float = 35.0,

@@ -1,0 +1,492 @@
+"""Motion of a built machine: nominal and exact forward kinematics, corrected commands.
+
+* :func:`nominal_fk`: the pose of the nominal machine for actuator commands, by Newton's
+  method on the independent coordinates ``(z, psi, theta)`` of the parallel module with an
+  analytic Jacobian (the actuation wrenches normalised as in Eq 18, ``W . xi_actuated = 1``,
+  are the rows of ``d(d_i) / d(platform twist)``), the parasitic motion implied (Eq A5).
+* :func:`forward_kinematics`: the nominal pose, then the exact nonlinear model of the built
+  machine at that pose with the actuators at their commanded values plus zero offsets
+  (:func:`hkmu.validation.exact_pose`): the actual pose relative to the actual worktable.
+* :func:`correct`: the commands that put the built machine's tool point and tool axis on
+  targets (Newton on the five commands with the exact model).
+* :func:`correction_study`: a drawn machine's error over the study grids before and after
+  :func:`correct`, and the error left on a sample of machines corrected with their own errors.
+
+Everything is batched over rows (leading axis N); the solvers loop over Newton iterations
+only.  Lengths in m, angles in rad; poses ``(psi, theta, x0, y0, z0)`` of ``O'`` in the
+worktable frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import partial
+
+import numpy as np
+
+from .kinematics import limb_state, platform_pose, table_origin
+from .machine import Machine
+from .screws import angles_xyz, cross
+
+FK_TOLERANCE_M = 1e-13
+"""Nominal forward kinematics stops when every actuator agrees with its command to this (m)."""
+
+
+# ---------------------------------------------------------------------------------------
+# small batched linear algebra (3 x 3, closed forms: no per-matrix LAPACK calls)
+# ---------------------------------------------------------------------------------------
+
+
+def _inv3(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Inverse of (N, 3, 3) matrices by the adjugate, and their determinants (N,)."""
+    a, b, c = A[:, 0], A[:, 1], A[:, 2]  # rows
+    adj = np.stack([cross(b, c), cross(c, a), cross(a, b)], axis=-1)  # columns of the adjugate
+    det = np.einsum("ni,ni->n", a, adj[:, :, 0])
+    safe = np.where(det != 0, det, np.nan)
+    return adj / safe[:, None, None], det
+
+
+def _mv(A, x):
+    """Batched matrix-vector product (N, m, k) @ (N, k) -> (N, m)."""
+    return np.einsum("nij,nj->ni", A, x)
+
+
+# ---------------------------------------------------------------------------------------
+# nominal forward kinematics
+# ---------------------------------------------------------------------------------------
+
+
+def _limb_geometry(machine: Machine) -> dict[str, np.ndarray]:
+    limbs = machine.limbs
+    pru = np.array([lb.joints == "PRU" for lb in limbs])
+    return {
+        "s": np.array([lb.slider_axis for lb in limbs]),
+        "sR": np.array([lb.revolute_axis for lb in limbs]),
+        "u": np.array([lb.platform_axis for lb in limbs])[pru],
+        "sR_pru": np.array([lb.revolute_axis for lb in limbs])[pru],
+        "scale_pru": np.array([np.linalg.norm(lb.platform_point) for lb in limbs])[pru],
+    }
+
+
+def _coordinate_twists(R: np.ndarray, p: np.ndarray, psi: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """Platform twists (about the fixed origin) per unit change of ``(x, y, z, psi, theta, phi)``, (N, 6, 6).
+
+    Columns: translations ``(0, e_k)``; rotations about ``e_x``, ``Rx(psi) e_y`` and
+    ``Rx(psi) Ry(theta) e_z`` through ``O'`` (the rates of ``R = Rx Ry Rz``, Eq A3).
+    """
+    N = len(p)
+    T = np.zeros((N, 6, 6))
+    T[:, 3:, :3] = np.eye(3)
+    c, s = np.cos(psi), np.sin(psi)
+    ct, st = np.cos(theta), np.sin(theta)
+    zero, one = np.zeros(N), np.ones(N)
+    axes = np.stack([np.stack([one, zero, zero], -1), np.stack([zero, c, s], -1),
+                     np.stack([st, -s * ct, c * ct], -1)], axis=1)  # (N, 3, 3): one axis per row
+    T[:, :3, 3:] = np.swapaxes(axes, -1, -2)
+    T[:, 3:, 3:] = np.swapaxes(cross(p[:, None, :], axes), -1, -2)
+    return T
+
+
+def _constraint_rows(geo: dict, R: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Derivatives of the limb constraints (``kinematics.constraint_residuals``) by the platform twist, (N, c, 6).
+
+    Plane of each limb ``(B_i - A_i) . s_R``: ``(B_i x s_R, s_R)``; U axes of a PRU
+    ``scale (R u) . s_R``: ``(scale (R u) x s_R, 0)``.
+    """
+    sR = np.broadcast_to(geo["sR"], B.shape)
+    planes = np.concatenate([cross(B, sR), sR], axis=-1)
+    u_w = np.einsum("nij,kj->nki", R, geo["u"])
+    couples = cross(u_w, np.broadcast_to(geo["sR_pru"], u_w.shape)) * geo["scale_pru"][:, None]
+    couples = np.concatenate([couples, np.zeros_like(couples)], axis=-1)
+    return np.concatenate([planes, couples], axis=1)
+
+
+def _actuation_rows(geo: dict, state) -> np.ndarray:
+    """``d(d_i) / d(platform twist)``, (N, n_limbs, 6): the actuation force along the link through
+    ``B_i``, normalised so that its product with the slider twist is 1 (Eq 18)."""
+    link, B = state.link, state.B
+    rows = np.concatenate([cross(B, link), link], axis=-1)
+    return rows / np.einsum("nki,ki->nk", link, geo["s"])[..., None]
+
+
+def _independent_jacobian(geo: dict, R, p, psi, theta, state) -> tuple[np.ndarray, np.ndarray]:
+    """Platform twist per unit ``(z, psi, theta)`` with the parasitic motion implied (N, 6, 3), and
+    ``d(d_1..d_3) / d(z, psi, theta)`` (N, 3, 3).
+
+    The parasitic ``(x, y, phi)`` keep the constraints satisfied, so their rates are
+    ``-(G T_dep)^+ G T_ind`` with ``G`` the constraint rows (exact for the closed form and the
+    numerical loop closure alike).
+    """
+    T = _coordinate_twists(R, p, psi, theta)
+    ind, dep = T[:, :, [2, 3, 4]], T[:, :, [0, 1, 5]]
+    G = _constraint_rows(geo, R, state.B)
+    Gd, Gi = G @ dep, G @ ind  # (N, c, 3)
+    inv, _ = _inv3(np.swapaxes(Gd, -1, -2) @ Gd)
+    rates = -inv @ (np.swapaxes(Gd, -1, -2) @ Gi)  # (N, 3, 3): d(x, y, phi) / d(z, psi, theta)
+    twists = ind + dep @ rates
+    return twists, _actuation_rows(geo, state) @ twists
+
+
+def _start_height(machine: Machine, d: np.ndarray) -> np.ndarray:
+    """Height ``z`` of the level platform whose mean slider value is the mean of ``d`` (N,), by secants."""
+    target = d.mean(axis=-1)
+    eye = np.broadcast_to(np.eye(3), (len(d), 3, 3))
+    drop = float(np.mean([lb.link_length for lb in machine.limbs]))  # a link hanging about straight down
+    z = np.mean([lb.base_point[2] + target * lb.slider_axis[2] for lb in machine.limbs], axis=0) - drop
+
+    def mean_d(zz):
+        return limb_state(machine, eye, np.stack([0 * zz, 0 * zz, zz], -1)).d.mean(axis=-1)
+
+    f = mean_d(z) - target
+    for _ in range(8):
+        h = 1e-6
+        slope = (mean_d(z + h) - mean_d(z - h)) / (2 * h)
+        z = z - np.where(np.isfinite(f) & (slope != 0), f / np.where(slope != 0, slope, 1.0), 0.0)
+        f = mean_d(z) - target
+        if np.all(np.abs(np.nan_to_num(f, nan=0.0)) < 1e-9):
+            break
+    return z
+
+
+@dataclass(frozen=True, eq=False)
+class NominalFK:
+    """Nominal forward kinematics of a batch of commands.
+
+    Attributes
+    ----------
+    d : ndarray (N, 5)
+        The commands, m (actuator order d1..d5).
+    pose : ndarray (N, 5)
+        ``(psi, theta, x0, y0, z0)`` of ``O'`` in the worktable frame, rad and m (NaN where
+        the solve failed).
+    phi : ndarray (N,)
+        The parasitic rotation about the platform normal, rad.
+    R, p : ndarray (N, 3, 3), (N, 3)
+        Platform orientation and ``O'`` in the fixed frame.
+    mismatch : ndarray (N,)
+        Largest ``|d_i(pose) - d_i|`` of the parallel actuators left, m (NaN where a link
+        cannot close).
+    converged : ndarray of bool (N,)
+        ``mismatch`` below the tolerance.
+    iterations : int
+    """
+
+    d: np.ndarray
+    pose: np.ndarray
+    phi: np.ndarray
+    R: np.ndarray
+    p: np.ndarray
+    mismatch: np.ndarray
+    converged: np.ndarray
+    iterations: int
+
+
+def nominal_fk(machine: Machine, d, guess=None, *, tol: float = FK_TOLERANCE_M, max_iter: int = 40) -> NominalFK:
+    """Pose of the nominal machine for commands ``d`` (N, 5), by Newton's method.
+
+    Unknowns ``(z, psi, theta)`` of the parallel module (the parasitic ``x, y, phi`` follow
+    from :func:`hkmu.kinematics.platform_pose`); the step solves the linearised
+    ``d_i(z, psi, theta) = d_i`` with the analytic Jacobian of :func:`_independent_jacobian`
+    and is halved where it would not reduce the mismatch (or would open a link).  Rows stop
+    one by one when they match.  The gantries then place the worktable (ISO 841,
+    :func:`hkmu.kinematics.table_origin`).
+
+    Parameters
+    ----------
+    d : array_like (N, 5) or (5,)
+        Commands d1..d5, m.
+    guess : array_like (N, 5), optional
+        Starting poses ``(psi, theta, x0, y0, z0)`` (e.g. the previous solution when the
+        commands changed a little); default the level platform at the mean slider value.
+
+    Returns
+    -------
+    NominalFK
+    """
+    d = np.atleast_2d(np.asarray(d, float))
+    N, n = len(d), len(machine.limbs)
+    geo = _limb_geometry(machine)
+    dp = d[:, :n]
+    if guess is None:
+        c = np.stack([_start_height(machine, dp), np.zeros(N), np.zeros(N)], axis=-1)
+    else:
+        g = np.atleast_2d(np.asarray(guess, float))
+        c = np.stack([g[:, 4] - machine.base_height, g[:, 0], g[:, 1]], axis=-1)
+    c = np.where(np.isfinite(c), c, 0.0)
+
+    def evaluate(cc, rows):
+        R, p, phi, ok = platform_pose(machine, cc[:, 0], cc[:, 1], cc[:, 2])
+        st = limb_state(machine, R, p)
+        err = np.abs(dp[rows] - st.d).max(axis=-1)
+        return st, phi, np.where(ok, err, np.nan)
+
+    st, phi, err = evaluate(c, slice(None))
+    R, p = st.R.copy(), st.p.copy()
+    iterations = 0
+    for _ in range(max_iter):
+        rows = np.flatnonzero(~(err < tol))
+        if rows.size == 0:
+            break
+        iterations += 1
+        sub = _Rows(st, rows)
+        _, Jd = _independent_jacobian(geo, sub.R, sub.p, c[rows, 1], c[rows, 2], sub)
+        inv, _ = _inv3(Jd)
+        step = _mv(inv, dp[rows] - sub.d)
+        step = np.where(np.isfinite(step), step, 0.0)
+        new_c, new_st, new_phi, new_err = _damped(partial(evaluate, rows=rows), c[rows], step, err[rows])
+        c[rows], err[rows], phi[rows] = new_c, new_err, new_phi
+        R[rows], p[rows] = new_st.R, new_st.p
+        st = _Rows.merge(st, rows, new_st)
+    converged = err < tol
+    pose = np.concatenate([c[:, 1:3], p - table_origin(machine, d[:, n:])], axis=-1)
+    pose[~converged] = np.nan
+    return NominalFK(d=d, pose=pose, phi=phi, R=R, p=p, mismatch=err, converged=converged, iterations=iterations)
+
+
+class _Rows:
+    """The rows ``rows`` of a :class:`~hkmu.kinematics.LimbState` (attributes R, p, B, d, M, link)."""
+
+    FIELDS = ("R", "p", "B", "d", "M", "link", "closes")
+
+    def __init__(self, state, rows):
+        for k in self.FIELDS:
+            setattr(self, k, getattr(state, k)[rows])
+
+    @classmethod
+    def merge(cls, state, rows, new):
+        """``state`` with its rows ``rows`` replaced by those of ``new`` (in place where possible)."""
+        out = state if isinstance(state, cls) else cls(state, slice(None))
+        for k in cls.FIELDS:
+            getattr(out, k)[rows] = getattr(new, k)
+        return out
+
+
+def _damped(evaluate, c, step, err):
+    """One damped Newton update of some rows: the full step where it reduces the mismatch, else halved
+    (up to 12 times); a row without any improvement stays.  Returns the new coordinates and
+    ``evaluate`` at them (limb state, phi, mismatch)."""
+    alpha = np.ones(len(c))
+    pending = np.ones(len(c), bool)
+    accepted = c.copy()
+    bound = np.where(np.isfinite(err), err, np.inf)
+    for _ in range(12):
+        trial = np.where(pending[:, None], c + alpha[:, None] * step, accepted)
+        out = evaluate(trial)
+        good = pending & (out[2] < bound)
+        accepted[good] = trial[good]
+        pending &= ~good
+        if not pending.any():
+            return accepted, *out
+        alpha = alpha / 2
+    accepted[pending] = c[pending]
+    return accepted, *evaluate(accepted)
+
+
+# ---------------------------------------------------------------------------------------
+# reachability of commands
+# ---------------------------------------------------------------------------------------
+
+REASON_NO_POSE = 128
+REASON_SINGULAR = 256
+REASON_OPEN_LOOP = 512
+REASON_NOT_CONVERGED = 1024
+REASON_TARGET = 2048
+MOTION_REASON_TEXT = {
+    REASON_NO_POSE: "no nominal pose for these commands (the links cannot close)",
+    REASON_SINGULAR: "near a singularity",
+    REASON_OPEN_LOOP: "the exact model's loops did not close",
+    REASON_NOT_CONVERGED: "the correction did not converge",
+    REASON_TARGET: "the target itself is outside the workspace",
+}
+SINGULAR_CONDITION = 1e3
+"""Condition number of ``d(d1..d3) / d(z, L psi, L theta)`` (``L`` the couple length) above which a
+pose is reported as near a singularity."""
+CLOSURE_TOLERANCE = 1e-12
+"""Largest loop residual (m or rad) of the exact model for a converged row."""
+
+
+def _sym_eig3(S: np.ndarray) -> np.ndarray:
+    """Eigenvalues (ascending) of symmetric (N, 3, 3) matrices, closed form (trigonometric)."""
+    p1 = S[:, 0, 1] ** 2 + S[:, 0, 2] ** 2 + S[:, 1, 2] ** 2
+    q = np.trace(S, axis1=1, axis2=2) / 3
+    p2 = (S[:, 0, 0] - q) ** 2 + (S[:, 1, 1] - q) ** 2 + (S[:, 2, 2] - q) ** 2 + 2 * p1
+    p = np.sqrt(p2 / 6)
+    Bm = (S - q[:, None, None] * np.eye(3)) / np.where(p > 0, p, 1.0)[:, None, None]
+    r = np.clip(np.linalg.det(Bm) / 2, -1.0, 1.0)
+    phi = np.arccos(r) / 3
+    e1 = q + 2 * p * np.cos(phi)
+    e3 = q + 2 * p * np.cos(phi + 2 * np.pi / 3)
+    return np.sort(np.stack([e3, 3 * q - e1 - e3, e1], axis=-1), axis=-1)
+
+
+def condition_number(machine: Machine, R, p, psi, theta) -> np.ndarray:
+    """Condition number of ``d(d1..d3) / d(z, L psi, L theta)`` at nominal poses (N,); inf where singular.
+
+    ``L`` is the mean platform radius, so that both kinds of column are lengths.
+    """
+    geo = _limb_geometry(machine)
+    state = limb_state(machine, R, p)
+    _, Jd = _independent_jacobian(geo, R, p, psi, theta, state)
+    L = float(np.mean([np.linalg.norm(lb.platform_point) for lb in machine.limbs]))
+    Jd = Jd / np.array([1.0, L, L])
+    ev = _sym_eig3(np.swapaxes(Jd, -1, -2) @ Jd)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cond = np.sqrt(ev[:, 2] / ev[:, 0])
+    return np.where(np.isfinite(cond) & (ev[:, 0] > 0), cond, np.inf)
+
+
+def stroke_reasons(machine: Machine, d: np.ndarray) -> np.ndarray:
+    """Flags ``REASON_STROKE`` / ``REASON_SERIAL_STROKE`` of commands outside their strokes (N,)."""
+    from .kinematics import REASON_SERIAL_STROKE, REASON_STROKE
+
+    lo, hi = machine.strokes.T
+    out = (d < lo - 1e-12) | (d > hi + 1e-12)
+    n = len(machine.limbs)
+    return np.where(out[:, :n].any(-1), REASON_STROKE, 0) | np.where(out[:, n:].any(-1), REASON_SERIAL_STROKE, 0)
+
+
+def explain_reasons(machine: Machine, reasons: np.ndarray, d: np.ndarray, pose: np.ndarray,
+                    condition: np.ndarray | None = None) -> list[str]:
+    """One line per row saying why it is not reachable (``""`` when it is)."""
+    from .kinematics import REASON_TEXT, explain, inverse_kinematics
+
+    out = [""] * len(reasons)
+    bad = np.flatnonzero(reasons)
+    if bad.size == 0:
+        return out
+    finite = np.isfinite(pose[bad]).all(-1)
+    ik = inverse_kinematics(machine, np.where(finite[:, None], pose[bad], 0.0))
+    names, (lo, hi) = machine.actuator_names, machine.strokes.T
+    for j, k in enumerate(bad):
+        parts = []
+        for a in range(len(names)):
+            if np.isfinite(d[k, a]) and not (lo[a] - 1e-12 <= d[k, a] <= hi[a] + 1e-12):
+                parts.append(f"{names[a]} = {d[k, a]:.6f} m outside its stroke [{lo[a]:g}, {hi[a]:g}] m")
+        if finite[j]:
+            parts += [t for t in explain(machine, ik, j).split("; ") if t and "outside its stroke" not in t]
+        for flag, text in MOTION_REASON_TEXT.items():
+            if reasons[k] & flag:
+                extra = f" (condition number {condition[k]:.3g})" if flag == REASON_SINGULAR and condition is not None \
+                    else ""
+                parts.append(text + extra)
+        if not parts:
+            parts = [t for f, t in REASON_TEXT.items() if reasons[k] & f]
+        out[k] = "; ".join(dict.fromkeys(parts))
+    return out
+
+
+# ---------------------------------------------------------------------------------------
+# exact forward kinematics of a built machine
+# ---------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class Motion:
+    """Nominal and actual poses of a built machine for a batch of commands.
+
+    All in the worktable frame (worktable axes; for the actual pose, the actual worktable).
+
+    Attributes
+    ----------
+    d : (N, 5)  commands, m.
+    nominal_R, nominal_p : (N, 3, 3), (N, 3)  nominal platform orientation and ``O'``.
+    R, p : (N, 3, 3), (N, 3)  actual ones (exact model; NaN where there is no pose).
+    spindle_axis : (3,)  platform frame.
+    offset : float  tool offset ``L`` used for the tool point, m.
+    reasons : (N,) int  flags (0: reachable), see :func:`explain_reasons`.
+    reason : list of str  one line per row.
+    residual : (N,)  loop residual of the exact model.
+    condition : (N,)  condition number at the nominal pose (:func:`condition_number`).
+    """
+
+    d: np.ndarray
+    nominal_R: np.ndarray
+    nominal_p: np.ndarray
+    R: np.ndarray
+    p: np.ndarray
+    spindle_axis: np.ndarray
+    offset: float
+    reasons: np.ndarray
+    reason: list
+    residual: np.ndarray
+    condition: np.ndarray
+
+    @property
+    def reachable(self) -> np.ndarray:
+        return self.reasons == 0
+
+    @property
+    def converged(self) -> np.ndarray:
+        """A nominal pose exists and the exact model's loops closed."""
+        return self.residual <= CLOSURE_TOLERANCE
+
+    def tool_axis(self, actual: bool = True) -> np.ndarray:
+        """Unit spindle axis towards the workpiece, (N, 3)."""
+        return (self.R if actual else self.nominal_R) @ self.spindle_axis
+
+    def tool_point(self, actual: bool = True, offset: float | None = None) -> np.ndarray:
+        """The point at ``offset`` (default :attr:`offset`) from ``O'`` along the spindle axis, (N, 3), m."""
+        L = self.offset if offset is None else offset
+        return (self.p if actual else self.nominal_p) + L * self.tool_axis(actual)
+
+    def angles(self, actual: bool = True) -> np.ndarray:
+        """``(psi, theta, phi)`` of the platform orientation (Eq A3), (N, 3), rad."""
+        return angles_xyz(self.R if actual else self.nominal_R)
+
+    def error(self, offset: float | None = None) -> np.ndarray:
+        """Actual minus nominal: tool point ``(dx, dy, dz)`` (m) and the rotation vector (rad), (N, 6)."""
+        from .screws import so3_log
+
+        rot = so3_log(self.R @ np.swapaxes(self.nominal_R, -1, -2))
+        return np.concatenate([self.tool_point(True, offset) - self.tool_point(False, offset), rot], axis=-1)
+
+
+def forward_kinematics(built, d, offset: float | None = None, *, nominal: NominalFK | None = None) -> Motion:
+    """Exact forward kinematics of a built machine for commands ``d`` (N, 5), m.
+
+    The nominal pose (:func:`nominal_fk`), then the exact model at it with the actuators at
+    their commands plus zero offsets (:func:`hkmu.validation.exact_pose`).  Rows without a
+    nominal pose, outside the strokes or the joint limits, or near a singularity are flagged.
+
+    Parameters
+    ----------
+    built : BuiltMachine
+    offset : float, optional
+        Tool offset ``L`` (m) of the tool point; default the machine's.
+    nominal : NominalFK, optional
+        The nominal forward kinematics of ``d`` when already computed.
+    """
+    from .kinematics import REASON_CLOSURE
+    from .validation import exact_pose
+
+    m = built.machine
+    d = np.atleast_2d(np.asarray(d, float))
+    N = len(d)
+    fk = nominal_fk(m, d) if nominal is None else nominal
+    ok = fk.converged
+    R = np.full((N, 3, 3), np.nan)
+    p = np.full((N, 3), np.nan)
+    residual = np.full(N, np.inf)
+    cond = np.full(N, np.inf)
+    if ok.any():
+        ex = exact_pose(built.model, fk.pose[ok], built.errors[None, :])
+        R[ok], p[ok], residual[ok] = ex.R, ex.p, ex.residual
+        cond[ok] = condition_number(m, fk.R[ok], fk.p[ok], fk.pose[ok, 0], fk.pose[ok, 1])
+    reasons = stroke_reasons(m, d)
+    reasons |= np.where(ok, 0, REASON_NO_POSE | REASON_CLOSURE)
+    reasons |= np.where(cond > SINGULAR_CONDITION, REASON_SINGULAR, 0)
+    reasons |= np.where(ok & ~(residual <= CLOSURE_TOLERANCE), REASON_OPEN_LOOP, 0)
+    reasons |= _limit_reasons(m, fk.pose, ok)
+    return Motion(d=d, nominal_R=fk.R, nominal_p=fk.pose[:, 2:5], R=R, p=p, spindle_axis=m.spindle_axis,
+                  offset=m.tool_offset if offset is None else float(offset), reasons=reasons,
+                  reason=explain_reasons(m, reasons, d, fk.pose, cond), residual=residual, condition=cond)
+
+
+def _limit_reasons(machine: Machine, pose: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """Joint-limit and link-closure flags of the nominal poses (0 where there is no pose)."""
+    from .kinematics import inverse_kinematics
+
+    out = np.zeros(len(pose), int)
+    if ok.any():
+        out[ok] = inverse_kinematics(machine, pose[ok]).reasons
+    return out
