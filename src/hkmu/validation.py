@@ -74,6 +74,11 @@ def _twist(axis, point):
     return np.concatenate([axis, cross(point, axis)], axis=-1)
 
 
+def _force(direction, point):
+    """Unit force along a line as a wrench ``(r x f, f)``, (N, 6)."""
+    return np.concatenate([cross(point, direction), direction], axis=-1)
+
+
 @dataclass(frozen=True, eq=False)
 class _Chain:
     """Nominal relative frames of one chain at a batch of poses, and where its errors sit.
@@ -141,7 +146,7 @@ def _nominal(model: ErrorModel, pose: np.ndarray) -> _Nominal:
             zero = [(0, col[f"dw_{name}_1"], k)]
             virtual = 2 if m.limbs[k].joints == "PRU" else None  # after the first U axis (joint index 2)
             B, sR = st.B[:, k], np.broadcast_to(m.limbs[k].revolute_axis, st.B[:, k].shape)
-            wrenches = np.stack([_twist(st.link[:, k], B), _twist(sR, B)], axis=1)  # forces (B x f, f)
+            wrenches = np.stack([_force(st.link[:, k], B), _force(sR, B)], axis=1)
         else:
             zero = [(j, col[f"dw_{name}_{j + 1}"], n_limbs + m.serial_chain[j]) for j in range(len(axes.kinds))]
             virtual, wrenches = None, None
