@@ -29,7 +29,9 @@ from .machine import Machine
 from .screws import angles_xyz, cross
 
 FK_TOLERANCE_M = 1e-13
-"""Nominal forward kinematics stops when every actuator agrees with its command to this (m)."""
+"""Nominal forward kinematics has converged when every actuator agrees with its command to this (m)."""
+POLISH_M = 1e-15
+"""... and it goes on while it improves, down to this (m)."""
 
 
 # ---------------------------------------------------------------------------------------
@@ -222,9 +224,10 @@ def nominal_fk(machine: Machine, d, guess=None, *, tol: float = FK_TOLERANCE_M, 
 
     st, phi, err = evaluate(c, slice(None))
     R, p = st.R.copy(), st.p.copy()
+    done = err < POLISH_M
     iterations = 0
     for _ in range(max_iter):
-        rows = np.flatnonzero(~(err < tol))
+        rows = np.flatnonzero(~done)
         if rows.size == 0:
             break
         iterations += 1
@@ -233,7 +236,9 @@ def nominal_fk(machine: Machine, d, guess=None, *, tol: float = FK_TOLERANCE_M, 
         inv, _ = _inv3(Jd)
         step = _mv(inv, dp[rows] - sub.d)
         step = np.where(np.isfinite(step), step, 0.0)
-        new_c, new_st, new_phi, new_err = _damped(partial(evaluate, rows=rows), c[rows], step, err[rows])
+        halvings = np.where(err[rows] < tol, 0, 12)  # a converged row only tries the full (polishing) step
+        new_c, new_st, new_phi, new_err = _damped(partial(evaluate, rows=rows), c[rows], step, err[rows], halvings)
+        done[rows] = ~(new_err < err[rows]) | (new_err < POLISH_M)  # finished, or no more progress
         c[rows], err[rows], phi[rows] = new_c, new_err, new_phi
         R[rows], p[rows] = new_st.R, new_st.p
         st = _Rows.merge(st, rows, new_st)
@@ -261,15 +266,16 @@ class _Rows:
         return out
 
 
-def _damped(evaluate, c, step, err):
+def _damped(evaluate, c, step, err, halvings):
     """One damped Newton update of some rows: the full step where it reduces the mismatch, else halved
-    (up to 12 times); a row without any improvement stays.  Returns the new coordinates and
-    ``evaluate`` at them (limb state, phi, mismatch)."""
+    (up to ``halvings`` (n,) times); a row without any improvement stays.  Returns the new
+    coordinates and ``evaluate`` at them (limb state, phi, mismatch)."""
     alpha = np.ones(len(c))
     pending = np.ones(len(c), bool)
     accepted = c.copy()
     bound = np.where(np.isfinite(err), err, np.inf)
-    for _ in range(12):
+    for k in range(int(np.max(halvings, initial=0)) + 1):
+        pending &= halvings >= k
         trial = np.where(pending[:, None], c + alpha[:, None] * step, accepted)
         out = evaluate(trial)
         good = pending & (out[2] < bound)
@@ -278,7 +284,6 @@ def _damped(evaluate, c, step, err):
         if not pending.any():
             return accepted, *out
         alpha = alpha / 2
-    accepted[pending] = c[pending]
     return accepted, *evaluate(accepted)
 
 

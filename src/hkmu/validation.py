@@ -29,6 +29,7 @@ frames that define what each error means.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 
@@ -44,7 +45,7 @@ from .kinematics import (
     serial_joint_axes,
 )
 from .machine import COMPONENTS, Machine
-from .screws import adjoint, cross, se3_exp, so3_exp, so3_log, transform, transform_inverse
+from .screws import adjoint, cross, se3_exp, skew, so3_exp, so3_log, transform, transform_inverse
 
 VALIDATION_SIZES = (1e-6, 1e-5, 1e-4)
 """Error sizes of ``hkmu validate`` (m for translations and zero offsets, rad for rotations)."""
@@ -237,15 +238,17 @@ def _moved(R_X, p_X, twist):
 
 
 def solve_small(A: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Batched ``A x = b`` for small systems, (N, n, n) and (N, n) -> (N, n).
+    """Batched ``A x = b`` for small systems: A (N, n, n), b (N, n) or (N, n, k) -> x of b's shape.
 
     Gaussian elimination with partial pivoting, vectorised over the batch (a loop over the n
     columns, none over the systems, the batch axis innermost): for n up to ~10 much faster
     than one LAPACK call per system.  Singular systems give non-finite rows, not an exception.
     """
+    b = np.asarray(b, float)
+    vector = b.ndim == 2
     A = np.ascontiguousarray(np.moveaxis(np.asarray(A, float), 0, -1))  # (n, n, N)
-    b = np.ascontiguousarray(np.moveaxis(np.asarray(b, float), 0, -1))  # (n, N)
-    n, N = b.shape
+    B = np.ascontiguousarray(np.moveaxis(b[..., None] if vector else b, 0, -1))  # (n, k, N)
+    n, _, N = B.shape
     cols = np.arange(N)
     with np.errstate(divide="ignore", invalid="ignore"):
         for k in range(n):
@@ -253,16 +256,18 @@ def solve_small(A: np.ndarray, b: np.ndarray) -> np.ndarray:
             swap = np.flatnonzero(piv != k)
             if swap.size:
                 c, pk = cols[swap], piv[swap]
-                row_k, row_p = A[k][:, c], A[pk, :, c].T
-                A[k][:, c], A[pk, :, c] = row_p, row_k.T
-                b[k, c], b[pk, c] = b[pk, c], b[k, c].copy()
+                for M in (A, B):
+                    row_k = M[k][:, c]
+                    M[k][:, c] = M[pk, :, c].T
+                    M[pk, :, c] = row_k.T
             f = A[k + 1:, k] / A[k, k]  # (n-k-1, N)
             A[k + 1:, k:] -= f[:, None, :] * A[k, k:][None]
-            b[k + 1:] -= f * b[k]
-        x = np.empty_like(b)
+            B[k + 1:] -= f[:, None, :] * B[k][None]
+        X = np.empty_like(B)
         for k in range(n - 1, -1, -1):
-            x[k] = (b[k] - (A[k, k + 1:] * x[k + 1:]).sum(axis=0)) / A[k, k]
-    return x.T
+            X[k] = (B[k] - (A[k, k + 1:, None] * X[k + 1:]).sum(axis=0)) / A[k, k]
+    X = np.moveaxis(X, -1, 0)
+    return X[..., 0] if vector else X
 
 
 def _orthonormal_columns(J: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -521,6 +526,201 @@ def exact_pose(model: ErrorModel, pose, delta, actuators=None) -> ExactPose:
     X0 = nom.limbs[0]
     return ExactPose(R=Rt @ R_X, p=_apply(Rt, p_X - p_T), R0=Rt0 @ X0.R_end, p0=_apply(Rt0, X0.p_end - serial.p_end),
                      residual=residual)
+
+
+def tangent_basis(axis: np.ndarray) -> np.ndarray:
+    """Two unit vectors normal to unit vectors ``axis`` (N, 3) and to each other, (N, 2, 3)."""
+    ref = np.where(np.abs(axis[:, :1]) < 0.9, np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]))
+    e1 = ref - np.einsum("ni,ni->n", ref, axis)[:, None] * axis
+    e1 /= np.linalg.norm(e1, axis=-1, keepdims=True)
+    return np.stack([e1, cross(axis, e1)], axis=1)
+
+
+@dataclass(frozen=True, eq=False)
+class ExactCommands:
+    """Commands that put a displaced machine's tool on targets, from the exact model.
+
+    Attributes
+    ----------
+    actuators : (N, 5)  displacements to add to the nominal inverse kinematics of the poses, m.
+    pose : ExactPose  the platform at the solution.
+    point_residual : (N,)  distance of the tool point from its target, m.
+    axis_residual : (N,)  angle of the spindle axis from its target, rad.
+    iterations : int
+    """
+
+    actuators: np.ndarray
+    pose: ExactPose
+    point_residual: np.ndarray
+    axis_residual: np.ndarray
+    iterations: int
+
+
+def _rows_of(f: np.ndarray, act: np.ndarray, N: int) -> np.ndarray:
+    """Rows ``act`` of joint-major frames (k, N, ...) (frames shared by all rows pass through)."""
+    return f[:, act] if f.shape[1] == N else f
+
+
+def _serial_actuated(serial: _Chain, zero: np.ndarray, dd: np.ndarray) -> np.ndarray:
+    """Gantry joint deviations (n, 2) in chain order: zero offsets plus the actuators' displacements."""
+    q = zero.copy()
+    for j, _, a in serial.zero_cols:
+        q[:, j] += dd[:, a]
+    return q
+
+
+def _target_rows(serial: _Chain, R_T, p_T, tw_s, R_X, p_X, c, s, point, basis):
+    """Tool-point and axis residual (n, 5) and their derivatives by the platform twist (n, 5, 6) and
+    the gantries (n, 5, n_act), for the exact closure with commands (:func:`exact_commands`)."""
+    n = len(p_X)
+    Rt = np.swapaxes(R_T, -1, -2)
+    P = p_X + R_X @ c  # tool point, fixed frame
+    a_w = R_X @ s
+    y = _apply(Rt, P - p_T)
+    a = _apply(Rt, a_w)
+    res = np.concatenate([y - point, np.einsum("nki,ni->nk", basis, a)], axis=-1)
+    D_X = np.zeros((n, 5, 6))
+    D_X[:, :3, :3] = -Rt @ skew(P)
+    D_X[:, :3, 3:] = Rt
+    D_X[:, 3:, :3] = -np.einsum("nki,nij->nkj", basis, Rt @ skew(a_w))
+    n_act = 1 + max(act for _, _, act in serial.zero_cols)
+    D_g = np.zeros((n, 5, n_act))
+    for j, _, act in serial.zero_cols:
+        D_g[:, :3, act] = -_apply(Rt, tw_s[:, j, 3:])
+    return res, D_X, D_g
+
+
+def exact_commands(model: ErrorModel, pose, delta, point, axis, *, tol: float = 1e-13, loop_tol: float = 1e-14,
+                   max_iter: int = 30) -> ExactCommands:
+    """The commands that put the displaced machine's tool point and spindle axis on targets (paper closure).
+
+    One Newton loop solves the loop equations of the exact model (:func:`close_parallel`) and
+    the five target conditions together: unknowns the platform, the passive joints and the
+    five actuators' displacements from the nominal inverse kinematics of ``pose``; each limb's
+    loop is reduced with its reciprocal wrenches (as in :func:`_newton_step`), then the
+    platform's step follows from the actuators' and the five target equations (tool point,
+    two tangent components of the axis; the roll about the spindle is free) give a 5 x 5
+    system.  Rows stop one by one.
+
+    Parameters
+    ----------
+    model : ErrorModel
+        ``paper`` closure; its tool offset places the tool point.
+    pose : (N, 5)  nominal poses near the targets (the start), rad and m.
+    delta : (N, n_errors) or (n_errors,)  the machine's errors, SI.
+    point : (N, 3)  targets of the tool point, worktable frame, m.
+    axis : (N, 3)  unit targets of the spindle axis (towards the workpiece), worktable axes.
+    tol, loop_tol : float
+        Stop when the tool point is within ``tol`` (m) and the axis within ``tol`` (rad) of
+        the target and the loops close to ``loop_tol``.
+
+    Returns
+    -------
+    ExactCommands
+    """
+    if model.closure != "paper":
+        raise ValueError("exact_commands solves the paper closure; use hkmu.motion.correct for lstsq")
+    delta = np.atleast_2d(np.asarray(delta, float))
+    pose = np.atleast_2d(check_poses(pose))
+    N = len(pose)
+    if len(delta) != 1:
+        delta = np.broadcast_to(delta, (N, delta.shape[-1]))
+    point = np.broadcast_to(np.asarray(point, float), (N, 3))
+    axis = np.asarray(axis, float)
+    basis = tangent_basis(np.broadcast_to(axis / np.linalg.norm(axis, axis=-1, keepdims=True), (N, 3)))
+    nom = _nominal(model, pose)
+    limbs, serial = nom.limbs, nom.serial
+    m = model.machine
+    c = model.tool_offset * m.spindle_axis
+    n_act = len(m.actuator_names)
+    frames = [_perturbed(ch, delta) for ch in limbs]
+    s_frames = _perturbed(serial, delta)
+    q = [_actuated(ch, delta, None) for ch in limbs]
+    zero = [qq[:, 0].copy() for qq in q]
+    qs0 = _actuated(serial, delta, None)
+    qv = [np.zeros(N) if ch.virtual_after is not None else None for ch in limbs]
+    dd = np.zeros((N, n_act))
+    R_X, p_X = limbs[0].R_end.copy(), limbs[0].p_end.copy()
+    R_T, p_T = serial.R_end.copy(), serial.p_end.copy()
+    res_t = np.full((N, 5), np.nan)
+    worst = np.zeros(N)
+    act = np.arange(N)
+    iterations = 0
+    for _ in range(max_iter):
+        iterations += 1
+        rows = partial(_rows_of, act=act, N=N)
+        twists, xis, res = [], [], []
+        for i, ch in enumerate(limbs):
+            q[i][act, 0] = zero[i][act] + dd[act, i]
+            R_F, p_F, tw = _forward(ch, *(rows(f) for f in frames[i]), q[i][act],
+                                    None if qv[i] is None else qv[i][act])
+            res.append(_pose_error(R_F, p_F, R_X[act], p_X[act]))
+            twists.append(tw[:, 1:])
+            xis.append(tw[:, 0])
+        R_T[act], p_T[act], tw_s = _forward(serial, *(rows(f) for f in s_frames),
+                                            _serial_actuated(serial, qs0[act], dd[act]))
+        r_t, D_X, D_g = _target_rows(serial, R_T[act], p_T[act], tw_s, R_X[act], p_X[act], c, m.spindle_axis,
+                                     point[act], basis[act])
+        res_t[act] = r_t
+        worst[act] = np.max([np.abs(r).max(axis=-1) for r in res], axis=0)
+        keep = (worst[act] >= loop_tol) | ~(np.abs(r_t).max(axis=-1) < tol)
+        keep &= np.isfinite(worst[act])
+        if not keep.any():
+            break
+        act = act[keep]
+        dX, steps, step_d = _command_step(limbs, [t[keep] for t in twists], [x[keep] for x in xis],
+                                          [r[keep] for r in res], r_t[keep], D_X[keep], D_g[keep], act, n_act)
+        R_X[act], p_X[act] = _moved(R_X[act], p_X[act], dX)
+        dd[act] += step_d
+        for i, ch in enumerate(limbs):
+            _add_passive(ch, q[i], qv[i], act, steps[i])
+    Rt, Rt0 = np.swapaxes(R_T, -1, -2), np.swapaxes(serial.R_end, -1, -2)
+    ex = ExactPose(R=Rt @ R_X, p=_apply(Rt, p_X - p_T), R0=Rt0 @ limbs[0].R_end,
+                   p0=_apply(Rt0, limbs[0].p_end - serial.p_end), residual=worst)
+    axis_res = np.arcsin(np.clip(np.linalg.norm(res_t[:, 3:], axis=-1), 0.0, 1.0))
+    return ExactCommands(actuators=dd, pose=ex, point_residual=np.linalg.norm(res_t[:, :3], axis=-1),
+                         axis_residual=axis_res, iterations=iterations)
+
+
+def _add_passive(chain: _Chain, q: np.ndarray, qv, rows, dq: np.ndarray) -> None:
+    """Add a Newton step to a limb's passive joints (and its virtual rotation), in place."""
+    if chain.virtual_after is not None:
+        split = chain.virtual_after  # free joints 1..n-1, the virtual one after joint index 2
+        q[rows, 1:] += np.concatenate([dq[:, :split], dq[:, split + 1:]], axis=-1)
+        qv[rows] += dq[:, split]
+    else:
+        q[rows, 1:] += dq
+
+
+def _command_step(limbs, twists, xis, res, r_t, D_X, D_g, rows, n_act):
+    """Newton step of :func:`exact_commands`: platform twist (n, 6), passive joints per limb, actuators (n, n_act)."""
+    n, n_l = len(rows), len(limbs)
+    W_rows, rhs, B_cols, bases = [], [], [], []
+    for k, (ch, tw, r) in enumerate(zip(limbs, twists, res, strict=True)):
+        Q, U = _orthonormal_columns(np.ascontiguousarray(np.transpose(tw, (2, 1, 0))))
+        W0 = np.transpose(ch.wrenches[rows], (1, 2, 0))
+        coef = (W0[:, :, None, :] * Q[None]).sum(axis=1)
+        W = np.moveaxis(W0 - (coef[:, None, :, :] * Q[None]).sum(axis=2), -1, 0)  # (n, 2, 6)
+        W_rows.append(W)
+        rhs.append(np.einsum("nwi,ni->nw", W, r))
+        col = np.zeros((n, 2 * n_l))
+        col[:, 2 * k:2 * k + 2] = np.einsum("nwi,ni->nw", W, xis[k])
+        B_cols.append(col)
+        bases.append((Q, U))
+    # loops: M dX = W r + B dd_parallel  ->  dX = x0 + X1 dd_parallel
+    sol = solve_small(np.concatenate(W_rows, axis=1), np.concatenate([np.concatenate(rhs, axis=1)[..., None],
+                                                                      np.stack(B_cols, axis=-1)], axis=-1))
+    x0, X1 = sol[..., 0], sol[..., 1:]
+    # targets: r_t + D_X dX + D_g dd = 0
+    A = D_g.copy()
+    A[:, :, :n_l] += D_X @ X1
+    step_d = solve_small(A, -(r_t + np.einsum("nkj,nj->nk", D_X, x0)))
+    dX = x0 + np.einsum("nij,nj->ni", X1, step_d[:, :n_l])
+    steps = []
+    for k, ((Q, U), r) in enumerate(zip(bases, res, strict=True)):
+        rest = dX - r - xis[k] * step_d[:, k, None]
+        steps.append(_back_substitute(U, (Q * rest.T[:, None, :]).sum(axis=0)).T)
+    return dX, steps, step_d
 
 
 def terminal_error(model: ErrorModel, pose, delta) -> tuple[np.ndarray, np.ndarray]:
