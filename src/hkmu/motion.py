@@ -495,3 +495,245 @@ def _limit_reasons(machine: Machine, pose: np.ndarray, ok: np.ndarray) -> np.nda
     if ok.any():
         out[ok] = inverse_kinematics(machine, pose[ok]).reasons
     return out
+
+
+# ---------------------------------------------------------------------------------------
+# targets and corrected commands
+# ---------------------------------------------------------------------------------------
+
+
+def actuator_jacobian(machine: Machine, pose, offset: float | None = None) -> np.ndarray:
+    """Terminal twists per unit actuator motion at nominal poses, (N, 6, 5).
+
+    Rows ``(omega, v)`` of the tool point (at ``offset`` along the spindle, default the
+    machine's) relative to the worktable, worktable axes; columns d1..d5.  The same as the
+    zero-offset columns of the linear error map (``ErrorModel(...).J[..., actuator_columns]``).
+    """
+    pose = np.atleast_2d(np.asarray(pose, float))
+    L = machine.tool_offset if offset is None else float(offset)
+    R, p, _, _ = platform_pose(machine, pose[:, 4] - machine.base_height, pose[:, 0], pose[:, 1])
+    state = limb_state(machine, R, p)
+    tw, Jd = _independent_jacobian(_limb_geometry(machine), R, p, pose[:, 0], pose[:, 1], state)
+    T = tw @ _inv3(Jd)[0]  # (N, 6, 3) platform twists about the fixed origin
+    P = p + L * (R @ machine.spindle_axis)
+    w = T[:, :3]
+    par = np.concatenate([w, T[:, 3:] + np.swapaxes(cross(np.swapaxes(w, 1, 2), P[:, None, :]), 1, 2)], axis=1)
+    ser = np.array([np.concatenate([np.zeros(3), a.direction]) for a in machine.serial_axes]).T  # ISO 841
+    return np.concatenate([par, np.broadcast_to(ser, (len(pose), 6, len(machine.serial_axes)))], axis=-1)
+
+
+@dataclass(frozen=True, eq=False)
+class Targets:
+    """Where the tool should be: tool point and spindle axis in the worktable frame.
+
+    Attributes
+    ----------
+    point : (N, 3)  tool point (at ``offset`` from ``O'`` along the spindle), m.
+    axis : (N, 3)  unit spindle axis towards the workpiece.
+    pose : (N, 5)  the nominal pose with that tool point and axis (NaN where there is none).
+    offset : float  m.
+    kind : str  ``"pose"`` or ``"cl"``.
+    """
+
+    point: np.ndarray
+    axis: np.ndarray
+    pose: np.ndarray
+    offset: float
+    kind: str
+
+
+def targets_from_poses(machine: Machine, poses, offset: float | None = None) -> Targets:
+    """Targets of nominal poses ``(psi, theta, x0, y0, z0)`` (N, 5): their nominal tool point and axis."""
+    poses = np.atleast_2d(np.asarray(poses, float))
+    L = machine.tool_offset if offset is None else float(offset)
+    R, _, _, _ = platform_pose(machine, poses[:, 4] - machine.base_height, poses[:, 0], poses[:, 1])
+    axis = R @ machine.spindle_axis
+    return Targets(point=poses[:, 2:5] + L * axis, axis=axis, pose=poses.copy(), offset=L, kind="pose")
+
+
+def targets_from_cl(machine: Machine, point, cam_axis, offset: float | None = None, *, max_iter: int = 30) -> Targets:
+    """Targets of cutter-location data: tool points and CAM tool-axis vectors ``(i, j, k)``, (N, 3) each.
+
+    CAM (APT CLDATA) writes the tool axis from the tool tip towards the spindle, so the spindle
+    axis towards the workpiece is ``-(i, j, k)``.  The nominal pose follows from the axis
+    (``R(psi, theta, phi) s = axis`` with the parasitic ``phi``, by Newton's method on
+    ``(psi, theta)``) and ``O' = point - offset * axis``.
+    """
+    point = np.atleast_2d(np.asarray(point, float))
+    axis = -np.atleast_2d(np.asarray(cam_axis, float))
+    axis = axis / np.linalg.norm(axis, axis=-1, keepdims=True)
+    L = machine.tool_offset if offset is None else float(offset)
+    origin = point - L * axis
+    z = origin[:, 2] - machine.base_height
+    s = machine.spindle_axis
+    # start: exact for s = -z and phi = 0 (the paper's layout): R s = (-s_theta, s_psi c_theta, -c_psi c_theta)
+    ang = np.stack([np.arctan2(axis[:, 1], -axis[:, 2]), np.arcsin(np.clip(-axis[:, 0], -1, 1))], axis=-1)
+    if not np.allclose(s, [0.0, 0.0, -1.0]):
+        ang[:] = 0.0
+    from .validation import tangent_basis
+
+    basis = tangent_basis(axis)
+
+    def residual(a, rows):
+        R, _, _, ok = platform_pose(machine, z[rows], a[:, 0], a[:, 1])
+        a_w = R @ s
+        f = np.einsum("nki,ni->nk", basis[rows], a_w)
+        return np.where((ok & (np.einsum("ni,ni->n", a_w, axis[rows]) > 0))[:, None], f, np.nan)
+
+    f = residual(ang, slice(None))
+    h = 1e-7
+    for _ in range(max_iter):
+        rows = np.flatnonzero(~(np.abs(f).max(axis=-1) < 1e-15) & np.isfinite(f).all(axis=-1))
+        if rows.size == 0:
+            break
+        a = ang[rows]
+        J = np.stack([residual(a + e, rows) - residual(a - e, rows) for e in np.eye(2) * h], axis=-1) / (2 * h)
+        det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
+        fr = f[rows]
+        step = np.stack([J[:, 1, 1] * fr[:, 0] - J[:, 0, 1] * fr[:, 1],
+                         J[:, 0, 0] * fr[:, 1] - J[:, 1, 0] * fr[:, 0]], axis=-1) / det[:, None]
+        new = a - np.clip(np.nan_to_num(step, nan=0.0), -0.3, 0.3)
+        f_new = residual(new, rows)
+        better = ~(np.abs(f_new).max(axis=-1) >= np.abs(fr).max(axis=-1))  # stop rows that stall
+        ang[rows[better]], f[rows[better]] = new[better], f_new[better]
+        f[rows[~better]] = np.where(np.abs(fr[~better]) < 1e-12, 0.0, np.nan)
+    ok = np.abs(f).max(axis=-1) < 1e-12
+    pose = np.concatenate([ang, origin], axis=-1)
+    pose[~ok] = np.nan
+    return Targets(point=point, axis=axis, pose=pose, offset=L, kind="cl")
+
+
+CORRECTION_TOLERANCE = 1e-9
+"""A corrected row has converged when its tool point is within this (m) and its axis within this (rad)."""
+
+
+@dataclass(frozen=True, eq=False)
+class Correction:
+    """Corrected commands of a built machine for a batch of targets.
+
+    Attributes
+    ----------
+    d : (N, 5)  corrected commands, m (NaN where the target has no nominal pose).
+    nominal_d : (N, 5)  the nominal inverse kinematics of the targets' nominal poses, m.
+    residual_m : (N,)  distance of the actual tool point from the target, m.
+    axis_residual_rad : (N,)  angle of the actual spindle axis from the target, rad.
+    pose : (N, 5)  the nominal pose of the corrected commands.
+    reasons : (N,) int, reason : list of str  why a row is not reachable (0 / ``""`` when it is).
+    condition : (N,)  condition number at the corrected commands' nominal pose.
+    iterations : int
+    """
+
+    d: np.ndarray
+    nominal_d: np.ndarray
+    residual_m: np.ndarray
+    axis_residual_rad: np.ndarray
+    pose: np.ndarray
+    reasons: np.ndarray
+    reason: list
+    condition: np.ndarray
+    iterations: int
+
+    @property
+    def reachable(self) -> np.ndarray:
+        return self.reasons == 0
+
+
+def correct(built, targets: Targets, *, method: str = "auto") -> Correction:
+    """The commands that put a built machine's tool point and spindle axis on the targets (exact model).
+
+    Five unknowns (the commands), five conditions (tool point, two tangent components of the
+    axis; the roll about the spindle is free).  ``method``: ``"joint"`` (paper closure) solves
+    the exact model's loops and the targets in one Newton loop
+    (:func:`hkmu.validation.exact_commands`); ``"iterate"`` (any closure; the lstsq closure's
+    exact model depends on the nominal pose it is taken at) repeats exact forward kinematics
+    at the nominal pose of the current commands and Newton steps on the commands with the
+    actuator columns of the linear error map as the Jacobian.  ``"auto"``: ``joint`` for the
+    paper closure, else ``iterate``.  Rows are flagged when the corrected commands leave the
+    strokes or the joint limits, are near a singularity, or did not converge.
+    """
+    m = built.machine
+    if method == "auto":
+        method = "joint" if built.closure == "paper" else "iterate"
+    model = built.model_at(targets.offset)
+    N = len(targets.point)
+    nominal_d = np.full((N, 5), np.nan)
+    rows = np.flatnonzero(np.isfinite(targets.pose).all(axis=-1))
+    if rows.size:
+        from .kinematics import inverse_kinematics
+
+        nominal_d[rows] = inverse_kinematics(m, targets.pose[rows], check=False).d
+    rows = rows[np.isfinite(nominal_d[rows]).all(axis=-1)]
+    d = np.full((N, 5), np.nan)
+    res_m, res_rad = np.full(N, np.nan), np.full(N, np.nan)
+    iterations = 0
+    if rows.size:
+        solve = _correct_joint if method == "joint" else _correct_iterating
+        d[rows], res_m[rows], res_rad[rows], iterations = solve(built, model, targets, rows, nominal_d[rows])
+    return _checked_correction(m, targets, d, nominal_d, res_m, res_rad, iterations)
+
+
+def _correct_joint(built, model, targets: Targets, rows, nominal_d):
+    from .validation import exact_commands
+
+    ec = exact_commands(model, targets.pose[rows], built.errors, targets.point[rows], targets.axis[rows])
+    return nominal_d + ec.actuators, ec.point_residual, ec.axis_residual, ec.iterations
+
+
+def _correct_iterating(built, model, targets: Targets, rows, nominal_d, *, max_iter: int = 30):
+    from .validation import exact_pose, solve_small, tangent_basis
+
+    m = built.machine
+    point, axis, guess = targets.point[rows], targets.axis[rows], targets.pose[rows].copy()
+    basis = tangent_basis(axis)
+    A = actuator_jacobian(m, guess, targets.offset)
+    tilt = np.einsum("nki,nij->nkj", cross(axis[:, None, :], basis), A[:, :3])  # (a x e_k) . omega
+    jac = np.concatenate([A[:, 3:], tilt], axis=1)  # (n, 5, 5)
+    d = nominal_d.copy()
+    res = np.full((len(rows), 5), np.nan)
+    act = np.arange(len(rows))
+    iterations = 0
+    for _ in range(max_iter):
+        iterations += 1
+        fk = nominal_fk(m, d[act], guess[act])
+        ok = fk.converged
+        r = np.full((len(act), 5), np.nan)
+        if ok.any():
+            ex = exact_pose(model, fk.pose[ok], built.errors)
+            a_w = ex.R @ m.spindle_axis
+            tool = ex.p + targets.offset * a_w
+            r[ok] = np.concatenate([tool - point[act[ok]], np.einsum("nki,ni->nk", basis[act[ok]], a_w)], axis=-1)
+            guess[act[ok]] = fk.pose[ok]
+        res[act] = r
+        keep = ~(np.abs(r).max(axis=-1) < 1e-13) & np.isfinite(r).all(axis=-1)
+        if not keep.any():
+            break
+        act = act[keep]
+        d[act] -= solve_small(jac[act], r[keep])
+    axis_res = np.arcsin(np.clip(np.linalg.norm(res[:, 3:], axis=-1), 0.0, 1.0))
+    return d, np.linalg.norm(res[:, :3], axis=-1), axis_res, iterations
+
+
+def _checked_correction(m: Machine, targets: Targets, d, nominal_d, res_m, res_rad, iterations) -> Correction:
+    """Reachability of corrected commands: strokes, joint limits and singularity at their nominal pose, convergence."""
+    from .kinematics import REASON_CLOSURE
+
+    N = len(d)
+    has = np.isfinite(d).all(axis=-1)
+    pose = np.full((N, 5), np.nan)
+    cond = np.full(N, np.inf)
+    fk_ok = np.zeros(N, bool)
+    if has.any():
+        fk = nominal_fk(m, d[has], targets.pose[has])
+        pose[has], fk_ok[has] = fk.pose, fk.converged
+        good = np.flatnonzero(has)[fk.converged]
+        cond[good] = condition_number(m, fk.R[fk.converged], fk.p[fk.converged], fk.pose[fk.converged, 0],
+                                      fk.pose[fk.converged, 1])
+    reasons = np.where(has, stroke_reasons(m, np.where(has[:, None], d, 0.0)), REASON_TARGET)
+    reasons |= np.where(has & ~fk_ok, REASON_NO_POSE | REASON_CLOSURE, 0)
+    reasons |= np.where(has & (cond > SINGULAR_CONDITION), REASON_SINGULAR, 0)
+    reasons |= _limit_reasons(m, pose, fk_ok)
+    converged = (res_m <= CORRECTION_TOLERANCE) & (res_rad <= CORRECTION_TOLERANCE)
+    reasons |= np.where(has & ~converged, REASON_NOT_CONVERGED, 0)
+    reason = explain_reasons(m, reasons, np.where(has[:, None], d, nominal_d), pose, cond)
+    return Correction(d=d, nominal_d=nominal_d, residual_m=res_m, axis_residual_rad=res_rad, pose=pose,
+                      reasons=reasons, reason=reason, condition=cond, iterations=iterations)
