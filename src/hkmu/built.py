@@ -333,6 +333,11 @@ def describe(built: BuiltMachine, top: int = 8) -> dict:
     }
 
 
+def describe_machine(machine: Machine) -> dict | None:
+    """:func:`describe` of a machine file's ``[actual_errors]`` table (``None`` without one)."""
+    return describe(built_machine(machine)) if TABLE in machine.raw else None
+
+
 def actual_errors_lines(machine: Machine) -> list[str]:
     """Lines for ``hkmu info``: the machine's actual errors (empty when it has none)."""
     if TABLE not in machine.raw:

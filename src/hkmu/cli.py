@@ -121,6 +121,9 @@ def _out_dir(path: str | None, default: str) -> Path:
 def cmd_info(args) -> int:
     machine = load_machine(args.machine)
     data = machine.to_dict()
+    from .built import actual_errors_lines, describe_machine  # the [actual_errors] table, if any
+
+    data["actual_errors"] = describe_machine(machine)
     if args.json:
         _print_json(data)
         return 0
@@ -150,6 +153,8 @@ def cmd_info(args) -> int:
     if "derived" in data:
         d = data["derived"]
         con.print(f"Paper layout: r_a = {d['r_a_m']:g} m, r_b = {d['r_b_m']:g} m, a = {d['a_m']:g} m")
+    for line in actual_errors_lines(machine):
+        con.print(line)
     return 0
 
 
@@ -749,7 +754,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-COMMAND_MODULES: tuple[str, ...] = ()
+COMMAND_MODULES: tuple[str, ...] = ("cli_built",)
 """Modules of ``hkmu`` that add commands: each has ``register(add)``, where
 ``add(name, func, help) -> argparse.ArgumentParser`` creates a command that takes the optional
 MACHINE and ``--json`` (see :func:`build_parser`)."""

@@ -737,3 +737,150 @@ def _checked_correction(m: Machine, targets: Targets, d, nominal_d, res_m, res_r
     reason = explain_reasons(m, reasons, np.where(has[:, None], d, nominal_d), pose, cond)
     return Correction(d=d, nominal_d=nominal_d, residual_m=res_m, axis_residual_rad=res_rad, pose=pose,
                       reasons=reasons, reason=reason, condition=cond, iterations=iterations)
+
+
+# ---------------------------------------------------------------------------------------
+# the correction study (a report stage)
+# ---------------------------------------------------------------------------------------
+
+
+def tool_errors(R, p, point, axis, spindle_axis, offset: float) -> tuple[np.ndarray, np.ndarray]:
+    """Tool-point distance (m) and spindle-axis angle (rad) of actual poses (R, p) from targets, (N,) each."""
+    a = R @ spindle_axis
+    dist = np.linalg.norm(p + offset * a - point, axis=-1)
+    ang = np.arctan2(np.linalg.norm(cross(a, axis), axis=-1), np.einsum("ni,ni->n", a, axis))
+    return dist, ang
+
+
+@dataclass(frozen=True, eq=False)
+class CorrectionStudy:
+    """A drawn machine before and after :func:`correct` over the study grids, and a sample of corrected machines.
+
+    Attributes
+    ----------
+    built : BuiltMachine  the drawn machine (Monte Carlo machine 0 of ``seed``).
+    grids : dict  workspace -> :class:`hkmu.accuracy.Grid`.
+    before_um, after_um : dict  workspace -> (planes, n, n) tool-point error, um (NaN: unreachable or flagged).
+    before_axis_deg, after_axis_deg : dict  the same for the spindle axis, deg.
+    flagged : dict  workspace -> number of reachable grid poses whose corrected commands are flagged.
+    sample_before_um, sample_after_um, sample_after_axis_deg : ndarray
+        Machines 1..n_machines of ``seed``, each corrected with its own errors at random poses of
+        both grids: tool-point error (um) before and after, axis error after (deg).
+    """
+
+    built: object
+    seed: int
+    grids: dict
+    before_um: dict
+    after_um: dict
+    before_axis_deg: dict
+    after_axis_deg: dict
+    flagged: dict
+    n_machines: int
+    sample_before_um: np.ndarray
+    sample_after_um: np.ndarray
+    sample_after_axis_deg: np.ndarray
+    timings_s: dict
+
+    def summary(self) -> dict:
+        """JSON-ready numbers: per workspace mean / max before and after, the sample's distribution."""
+        def stats(a):
+            a = np.asarray(a, float)
+            a = a[np.isfinite(a)]
+            if a.size == 0:
+                return None
+            return {"mean": float(a.mean()), "median": float(np.median(a)), "p99": float(np.percentile(a, 99)),
+                    "max": float(a.max())}
+
+        out = {"seed": self.seed, "closure": self.built.closure, "workspaces": {}, "timings_s": self.timings_s}
+        for ws in self.grids:
+            out["workspaces"][ws] = {
+                "poses": int(self.grids[ws].reachable.sum()), "flagged_after_correction": int(self.flagged[ws]),
+                "tool_point_um": {"before": stats(self.before_um[ws]), "after": stats(self.after_um[ws])},
+                "tool_axis_deg": {"before": stats(self.before_axis_deg[ws]), "after": stats(self.after_axis_deg[ws])},
+            }
+        out["sample"] = {"machines": self.n_machines, "cases": int(self.sample_after_um.size),
+                         "tool_point_um": {"before": stats(self.sample_before_um),
+                                           "after": stats(self.sample_after_um)},
+                         "tool_axis_deg_after": stats(self.sample_after_axis_deg)}
+        return out
+
+
+def correction_study(machine: Machine, seed: int = 1, n_machines: int = 20, n: int = 21, *,
+                     poses_per_machine: int = 50, closure: str = "paper", offset: float | None = None,
+                     progress=None) -> CorrectionStudy:
+    """The drawn machine of ``seed`` over both study grids before and after :func:`correct` (exact model),
+    and ``n_machines`` more machines of the same seed corrected with their own errors.
+
+    "Before": the nominal commands of each grid pose; "after": the corrected commands, checked
+    by exact forward kinematics.  The roll about the spindle is free, so the tool is compared by
+    its point and its axis.  ``progress(done, total)`` is called after each step.
+    """
+    import time
+
+    from .accuracy import draw_samples, study_grid
+    from .built import draw, error_model
+    from .kinematics import inverse_kinematics
+    from .validation import exact_commands, exact_pose
+
+    progress = progress or (lambda done, total: None)
+    built = draw(machine, seed, closure)
+    L = machine.tool_offset if offset is None else float(offset)
+    model = built.model_at(L)
+    times, out = {}, {k: {} for k in ("before", "after", "before_axis", "after_axis", "flagged")}
+    grids = {}
+    for k, ws in enumerate(("orientation", "position")):
+        t0 = time.perf_counter()
+        g = grids[ws] = study_grid(machine, ws, n)
+        poses = g.poses[g.reachable]
+        tg = targets_from_poses(machine, poses, L)
+        ex = exact_pose(model, poses, built.errors)
+        before = tool_errors(ex.R, ex.p, tg.point, tg.axis, machine.spindle_axis, L)
+        corr = correct(built, tg)
+        ok = np.isfinite(corr.d).all(axis=-1)
+        mo = forward_kinematics(built, corr.d[ok], L)
+        after = [np.full(len(poses), np.nan) for _ in range(2)]
+        for a, v in zip(after, tool_errors(mo.R, mo.p, tg.point[ok], tg.axis[ok], machine.spindle_axis, L),
+                        strict=True):
+            a[ok] = v
+        for a in after:
+            a[~corr.reachable] = np.nan
+        out["before"][ws], out["before_axis"][ws] = g.fill(before[0] * 1e6), g.fill(np.degrees(before[1]))
+        out["after"][ws], out["after_axis"][ws] = g.fill(after[0] * 1e6), g.fill(np.degrees(after[1]))
+        out["flagged"][ws] = int((~corr.reachable).sum())
+        times[ws] = time.perf_counter() - t0
+        progress(k + 1, 3)
+    t0 = time.perf_counter()
+    em = error_model(machine, closure) if L == machine.tool_offset else model
+    deltas = draw_samples(em.sigmas, n_machines + 1, seed)[1:]
+    pool = np.concatenate([g.poses[g.reachable] for g in grids.values()])
+    rng = np.random.default_rng([seed, 1])
+    pick = rng.integers(0, len(pool), (n_machines, poses_per_machine)).ravel()
+    poses, delta = pool[pick], np.repeat(deltas, poses_per_machine, axis=0)
+    tg = targets_from_poses(machine, poses, L)
+    ex = exact_pose(model, poses, delta)
+    s_before = tool_errors(ex.R, ex.p, tg.point, tg.axis, machine.spindle_axis, L)[0]
+    if closure == "paper":
+        d = inverse_kinematics(machine, poses, check=False).d + exact_commands(model, poses, delta, tg.point,
+                                                                              tg.axis).actuators
+    else:  # each machine through the public path
+        d = np.concatenate([correct(built.with_errors(dl), _subset(tg, slice(k * poses_per_machine,
+                                                                            (k + 1) * poses_per_machine))).d
+                            for k, dl in enumerate(deltas)])
+    fk = nominal_fk(machine, d, poses)
+    ex = exact_pose(model, np.where(fk.converged[:, None], fk.pose, poses), delta)
+    s_after = tool_errors(ex.R, ex.p, tg.point, tg.axis, machine.spindle_axis, L)
+    times["sample"] = time.perf_counter() - t0
+    progress(3, 3)
+    return CorrectionStudy(built=built, seed=seed, grids=grids, before_um=out["before"], after_um=out["after"],
+                           before_axis_deg=out["before_axis"], after_axis_deg=out["after_axis"],
+                           flagged=out["flagged"], n_machines=n_machines, sample_before_um=s_before * 1e6,
+                           sample_after_um=np.where(fk.converged, s_after[0] * 1e6, np.nan),
+                           sample_after_axis_deg=np.where(fk.converged, np.degrees(s_after[1]), np.nan),
+                           timings_s=times)
+
+
+def _subset(targets: Targets, rows) -> Targets:
+    from dataclasses import replace
+
+    return replace(targets, point=targets.point[rows], axis=targets.axis[rows], pose=targets.pose[rows])
