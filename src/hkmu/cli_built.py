@@ -346,7 +346,7 @@ def cmd_simulate(args) -> int:
         if bad.size:
             src = args.commands or args.poses or "--random"
             raise DataFileError(src, f"row {bad[0] + 1}", f"commands not reachable: {motion.reason[bad[0]]}")
-        meas = simulate(motion, args.measure, offsets, pivots, noise_m=noise_um * 1e-6,
+        meas = simulate(motion, args.measure, offsets, pivots, noise_m=noise_um / 1e6,
                         noise_rad=math.radians(noise_deg), seed=args.seed)
         update(2, 2)
     lines = [f"hkmu simulate: {args.measure} measurements, {len(meas)} rows", described,

@@ -297,7 +297,7 @@ REASON_OPEN_LOOP = 512
 REASON_NOT_CONVERGED = 1024
 REASON_TARGET = 2048
 MOTION_REASON_TEXT = {
-    REASON_NO_POSE: "no nominal pose for these commands (the links cannot close)",
+    REASON_NO_POSE: "no nominal pose found for these commands (the links cannot close there)",
     REASON_SINGULAR: "near a singularity",
     REASON_OPEN_LOOP: "the exact model's loops did not close",
     REASON_NOT_CONVERGED: "the correction did not converge",
@@ -479,7 +479,7 @@ def forward_kinematics(built, d, offset: float | None = None, *, nominal: Nomina
         cond[ok] = condition_number(m, fk.R[ok], fk.p[ok], fk.pose[ok, 0], fk.pose[ok, 1])
     reasons = stroke_reasons(m, d)
     reasons |= np.where(ok, 0, REASON_NO_POSE | REASON_CLOSURE)
-    reasons |= np.where(cond > SINGULAR_CONDITION, REASON_SINGULAR, 0)
+    reasons |= np.where(ok & (cond > SINGULAR_CONDITION), REASON_SINGULAR, 0)
     reasons |= np.where(ok & ~(residual <= CLOSURE_TOLERANCE), REASON_OPEN_LOOP, 0)
     reasons |= _limit_reasons(m, fk.pose, ok)
     return Motion(d=d, nominal_R=fk.R, nominal_p=fk.pose[:, 2:5], R=R, p=p, spindle_axis=m.spindle_axis,
