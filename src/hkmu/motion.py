@@ -20,7 +20,7 @@ worktable frame.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import partial
+from functools import lru_cache, partial
 
 import numpy as np
 
@@ -150,6 +150,39 @@ def _start_height(machine: Machine, d: np.ndarray) -> np.ndarray:
     return z
 
 
+START_GRID_DEG = 4.0
+"""Tilt step of the table of starting points of :func:`nominal_fk` (deg)."""
+
+
+@lru_cache(maxsize=16)
+def _start_table(machine: Machine):
+    """Starting points of :func:`nominal_fk`: ``(z, psi, theta)`` on a grid over the strokes and
+    +-60 deg of tilt, with a k-d tree of their slider values (built once per machine)."""
+    from scipy.spatial import cKDTree
+
+    from .kinematics import REASON_SERIAL_STROKE, REASON_STROKE, inverse_kinematics
+
+    strokes = machine.strokes[:len(machine.limbs)]
+    ends = _start_height(machine, np.array([[strokes[:, 0].min()] * 3, [strokes[:, 1].max()] * 3]))
+    lo, hi = np.sort(ends)
+    span = hi - lo
+    z = np.linspace(lo - 0.1 * span, hi + 0.1 * span, 21)
+    tilt = np.radians(np.arange(-60.0, 60.0 + 1e-9, START_GRID_DEG))
+    Z, PSI, TH = (a.ravel() for a in np.meshgrid(z, tilt, tilt, indexing="ij"))
+    zero = np.zeros_like(Z)
+    ik = inverse_kinematics(machine, np.stack([PSI, TH, zero, zero, Z + machine.base_height], axis=-1))
+    # only poses within the joint limits: the commands of another assembly mode must not start there
+    keep = ((ik.reasons & ~(REASON_STROKE | REASON_SERIAL_STROKE)) == 0) & np.isfinite(ik.d).all(axis=-1)
+    return cKDTree(ik.d[keep, :len(machine.limbs)]), np.stack([Z, PSI, TH], axis=-1)[keep]
+
+
+def _start(machine: Machine, d: np.ndarray) -> np.ndarray:
+    """``(z, psi, theta)`` (N, 3) of the tabulated pose nearest to each row of parallel commands ``d`` (N, 3)."""
+    tree, coords = _start_table(machine)
+    _, idx = tree.query(np.where(np.isfinite(d), d, 0.0))
+    return coords[idx].copy()
+
+
 @dataclass(frozen=True, eq=False)
 class NominalFK:
     """Nominal forward kinematics of a batch of commands.
@@ -199,18 +232,18 @@ def nominal_fk(machine: Machine, d, guess=None, *, tol: float = FK_TOLERANCE_M, 
         Commands d1..d5, m.
     guess : array_like (N, 5), optional
         Starting poses ``(psi, theta, x0, y0, z0)`` (e.g. the previous solution when the
-        commands changed a little); default the level platform at the mean slider value.
+        commands changed a little); default the nearest pose of a table (:func:`_start_table`).
 
     Returns
     -------
     NominalFK
     """
     d = np.atleast_2d(np.asarray(d, float))
-    N, n = len(d), len(machine.limbs)
+    n = len(machine.limbs)
     geo = _limb_geometry(machine)
     dp = d[:, :n]
     if guess is None:
-        c = np.stack([_start_height(machine, dp), np.zeros(N), np.zeros(N)], axis=-1)
+        c = _start(machine, dp)
     else:
         g = np.atleast_2d(np.asarray(guess, float))
         c = np.stack([g[:, 4] - machine.base_height, g[:, 0], g[:, 1]], axis=-1)
@@ -308,6 +341,8 @@ SINGULAR_CONDITION = 1e3
 pose is reported as near a singularity."""
 CLOSURE_TOLERANCE = 1e-12
 """Largest loop residual (m or rad) of the exact model for a converged row."""
+EXACT_TOLERANCE = 1e-13
+"""Newton's method on the exact model's loops stops on a row below this residual (m or rad)."""
 
 
 def _sym_eig3(S: np.ndarray) -> np.ndarray:
@@ -474,7 +509,7 @@ def forward_kinematics(built, d, offset: float | None = None, *, nominal: Nomina
     residual = np.full(N, np.inf)
     cond = np.full(N, np.inf)
     if ok.any():
-        ex = exact_pose(built.model, fk.pose[ok], built.errors[None, :])
+        ex = exact_pose(built.model, fk.pose[ok], built.errors[None, :], tol=EXACT_TOLERANCE)
         R[ok], p[ok], residual[ok] = ex.R, ex.p, ex.residual
         cond[ok] = condition_number(m, fk.R[ok], fk.p[ok], fk.pose[ok, 0], fk.pose[ok, 1])
     reasons = stroke_reasons(m, d)
@@ -698,7 +733,7 @@ def _correct_iterating(built, model, targets: Targets, rows, nominal_d, *, max_i
         ok = fk.converged
         r = np.full((len(act), 5), np.nan)
         if ok.any():
-            ex = exact_pose(model, fk.pose[ok], built.errors)
+            ex = exact_pose(model, fk.pose[ok], built.errors, tol=EXACT_TOLERANCE)
             a_w = ex.R @ m.spindle_axis
             tool = ex.p + targets.offset * a_w
             r[ok] = np.concatenate([tool - point[act[ok]], np.einsum("nki,ni->nk", basis[act[ok]], a_w)], axis=-1)

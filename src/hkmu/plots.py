@@ -328,3 +328,53 @@ def plot_stroke_limited(result, path: str | Path, method: str = "machine") -> Pa
     fig.suptitle(f"Where the {method} method's corrections (3 sigma) need more than the remaining stroke, "
                  f"{g.workspace} workspace")
     return save_figure(fig, path)
+
+
+# ---------------------------------------------------------------------------------------
+# built machines (hkmu.motion.correction_study)
+# ---------------------------------------------------------------------------------------
+
+
+def plot_correction_maps(study, path: str | Path) -> Path:
+    """A drawn machine's tool-point error over both study grids with the nominal commands (colour, um), and
+    the largest error left after ``hkmu correct`` in each panel's title (exact model both times)."""
+    workspaces = list(study.grids)
+    n_planes = max(len(study.grids[ws].planes) for ws in workspaces)
+    fig, axes = plt.subplots(len(workspaces), n_planes, figsize=(4.8 * n_planes, 4.4 * len(workspaces)),
+                             squeeze=False, layout="constrained")
+    for r, ws in enumerate(workspaces):
+        g = study.grids[ws]
+        before, after = study.before_um[ws], study.after_um[ws]
+        vmin, vmax = np.nanmin(before), np.nanmax(before)
+        for c in range(len(g.planes)):
+            ax = axes[r, c]
+            im = ax.pcolormesh(g.a, g.b, np.ma.masked_invalid(before[c]).T, shading="nearest", cmap="viridis",
+                               vmin=vmin, vmax=vmax)
+            left = after[c][np.isfinite(after[c])]
+            shown = f"after correct: max {left.max():.2g} um" if left.size else "after correct: -"
+            ax.set_title(f"{ws}, z0 = {g.planes[c]:.2f} m\n{shown}", fontsize=9)
+            ax.set_xlabel(g.a_label)
+            ax.set_ylabel(g.b_label)
+            if ws == "orientation":
+                ax.set_aspect("equal")
+        fig.colorbar(im, ax=axes[r, :].tolist(), shrink=0.9, label="tool-point error, nominal commands (um)")
+    fig.suptitle(f"Drawn machine (seed {study.seed}, {study.built.closure} closure): tool-point error before "
+                 "correction (colour) and after (titles); blank: unreachable", fontsize=11)
+    return save_figure(fig, path)
+
+
+def plot_correction_distribution(study, path: str | Path) -> Path:
+    """Tool-point error of machines corrected with their own errors, before and after (log scale, um)."""
+    fig, ax = plt.subplots(figsize=(8, 4.6), layout="constrained")
+    for data, label, color in ((study.sample_before_um, "nominal commands", "C3"),
+                               (study.sample_after_um, "corrected commands", "C0")):
+        v = data[np.isfinite(data) & (data > 0)]
+        if v.size:
+            ax.hist(np.log10(v), bins=40, color=color, alpha=0.75,
+                    label=f"{label}: median {np.median(v):.3g} um, max {v.max():.3g} um")
+    ax.set_xlabel("log10 tool-point error (um)")
+    ax.set_ylabel("cases")
+    ax.legend(fontsize=8)
+    ax.set_title(f"{study.n_machines} machines drawn from the tolerances, each corrected with its own errors "
+                 f"({study.sample_after_um.size} cases, exact model)", fontsize=10)
+    return save_figure(fig, path)

@@ -118,8 +118,8 @@ class _Nominal:
 
 def _chain(axes: JointAxes, frames, name: str, col: dict, zero: list, virtual: int | None,
            wrenches: np.ndarray | None = None) -> _Chain:
-    R = np.moveaxis(frames[0], 1, 0)  # (n+2, N, 3, 3), joint-major
-    O = np.moveaxis(frames[1], 1, 0)
+    R = np.ascontiguousarray(np.moveaxis(frames[0], 1, 0))  # (n+2, N, 3, 3), joint-major
+    O = np.ascontiguousarray(np.moveaxis(frames[1], 1, 0))
     Rt = np.swapaxes(R[:-1], -1, -2)
     R_rel = Rt @ R[1:]
     p_rel = (Rt @ (O[1:] - O[:-1])[..., None])[..., 0]
@@ -488,7 +488,7 @@ class ExactPose:
     residual: np.ndarray
 
 
-def exact_pose(model: ErrorModel, pose, delta, actuators=None) -> ExactPose:
+def exact_pose(model: ErrorModel, pose, delta, actuators=None, *, tol: float = 1e-15) -> ExactPose:
     """Exact pose of the platform of displaced machines relative to their worktable.
 
     Parameters
@@ -502,6 +502,8 @@ def exact_pose(model: ErrorModel, pose, delta, actuators=None) -> ExactPose:
         Error vectors, SI, in the order of ``model.errors`` (broadcast against ``pose``).
     actuators : array_like (N, 5), optional
         Extra actuator displacements added to the commands (actuator order d1..d5), m.
+    tol : float
+        Newton's method stops on each row when its loop residual is below this (m or rad).
 
     Returns
     -------
@@ -517,9 +519,10 @@ def exact_pose(model: ErrorModel, pose, delta, actuators=None) -> ExactPose:
         actuators = np.broadcast_to(np.asarray(actuators, float), (N, len(model.machine.actuator_names)))
     nom = _nominal(model, pose)
     if model.closure == "lstsq":
-        R_X, p_X, residual = close_parallel_lstsq(nom.limbs, _lstsq_virtual_joints(model, nom), delta, actuators)
+        R_X, p_X, residual = close_parallel_lstsq(nom.limbs, _lstsq_virtual_joints(model, nom), delta, actuators,
+                                                  tol=tol)
     else:
-        R_X, p_X, residual = close_parallel(nom.limbs, delta, actuators)
+        R_X, p_X, residual = close_parallel(nom.limbs, delta, actuators, tol=tol)
     serial = nom.serial
     R_T, p_T, _ = _forward(serial, *_perturbed(serial, delta), _actuated(serial, delta, actuators))
     Rt, Rt0 = np.swapaxes(R_T, -1, -2), np.swapaxes(serial.R_end, -1, -2)
