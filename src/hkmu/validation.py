@@ -628,61 +628,79 @@ def exact_commands(model: ErrorModel, pose, delta, point, axis, *, tol: float = 
     N = len(pose)
     if len(delta) != 1:
         delta = np.broadcast_to(delta, (N, delta.shape[-1]))
-    point = np.broadcast_to(np.asarray(point, float), (N, 3))
-    axis = np.asarray(axis, float)
-    basis = tangent_basis(np.broadcast_to(axis / np.linalg.norm(axis, axis=-1, keepdims=True), (N, 3)))
-    nom = _nominal(model, pose)
-    limbs, serial = nom.limbs, nom.serial
-    m = model.machine
-    c = model.tool_offset * m.spindle_axis
-    n_act = len(m.actuator_names)
-    frames = [_perturbed(ch, delta) for ch in limbs]
-    s_frames = _perturbed(serial, delta)
-    q = [_actuated(ch, delta, None) for ch in limbs]
-    zero = [qq[:, 0].copy() for qq in q]
-    qs0 = _actuated(serial, delta, None)
-    qv = [np.zeros(N) if ch.virtual_after is not None else None for ch in limbs]
-    dd = np.zeros((N, n_act))
-    R_X, p_X = limbs[0].R_end.copy(), limbs[0].p_end.copy()
-    R_T, p_T = serial.R_end.copy(), serial.p_end.copy()
-    res_t = np.full((N, 5), np.nan)
-    worst = np.zeros(N)
+    axis = np.broadcast_to(np.asarray(axis, float), (N, 3))
+    state = _CommandSolve(model, _nominal(model, pose), delta, np.broadcast_to(np.asarray(point, float), (N, 3)),
+                          tangent_basis(axis / np.linalg.norm(axis, axis=-1, keepdims=True)))
     act = np.arange(N)
     iterations = 0
     for _ in range(max_iter):
         iterations += 1
-        rows = partial(_rows_of, act=act, N=N)
-        twists, xis, res = [], [], []
-        for i, ch in enumerate(limbs):
-            q[i][act, 0] = zero[i][act] + dd[act, i]
-            R_F, p_F, tw = _forward(ch, *(rows(f) for f in frames[i]), q[i][act],
-                                    None if qv[i] is None else qv[i][act])
-            res.append(_pose_error(R_F, p_F, R_X[act], p_X[act]))
-            twists.append(tw[:, 1:])
-            xis.append(tw[:, 0])
-        R_T[act], p_T[act], tw_s = _forward(serial, *(rows(f) for f in s_frames),
-                                            _serial_actuated(serial, qs0[act], dd[act]))
-        r_t, D_X, D_g = _target_rows(serial, R_T[act], p_T[act], tw_s, R_X[act], p_X[act], c, m.spindle_axis,
-                                     point[act], basis[act])
-        res_t[act] = r_t
-        worst[act] = np.max([np.abs(r).max(axis=-1) for r in res], axis=0)
-        keep = (worst[act] >= loop_tol) | ~(np.abs(r_t).max(axis=-1) < tol)
-        keep &= np.isfinite(worst[act])
+        ev = state.evaluate(act)
+        keep = (state.worst[act] >= loop_tol) | ~(np.abs(ev["r_t"]).max(axis=-1) < tol)
+        keep &= np.isfinite(state.worst[act])
         if not keep.any():
             break
         act = act[keep]
-        dX, steps, step_d = _command_step(limbs, [t[keep] for t in twists], [x[keep] for x in xis],
-                                          [r[keep] for r in res], r_t[keep], D_X[keep], D_g[keep], act, n_act)
-        R_X[act], p_X[act] = _moved(R_X[act], p_X[act], dX)
-        dd[act] += step_d
-        for i, ch in enumerate(limbs):
-            _add_passive(ch, q[i], qv[i], act, steps[i])
-    Rt, Rt0 = np.swapaxes(R_T, -1, -2), np.swapaxes(serial.R_end, -1, -2)
-    ex = ExactPose(R=Rt @ R_X, p=_apply(Rt, p_X - p_T), R0=Rt0 @ limbs[0].R_end,
-                   p0=_apply(Rt0, limbs[0].p_end - serial.p_end), residual=worst)
-    axis_res = np.arcsin(np.clip(np.linalg.norm(res_t[:, 3:], axis=-1), 0.0, 1.0))
-    return ExactCommands(actuators=dd, pose=ex, point_residual=np.linalg.norm(res_t[:, :3], axis=-1),
-                         axis_residual=axis_res, iterations=iterations)
+        state.update(act, {k: ([x[keep] for x in v] if isinstance(v, list) else v[keep]) for k, v in ev.items()})
+    return state.result(iterations)
+
+
+class _CommandSolve:
+    """State of :func:`exact_commands`: joints, platform, worktable and commands of every row."""
+
+    def __init__(self, model: ErrorModel, nom: _Nominal, delta, point, basis):
+        N = len(point)
+        self.limbs, self.serial, self.point, self.basis, self.N = nom.limbs, nom.serial, point, basis, N
+        m = model.machine
+        self.c, self.s, self.n_act = model.tool_offset * m.spindle_axis, m.spindle_axis, len(m.actuator_names)
+        self.frames = [_perturbed(ch, delta) for ch in self.limbs]
+        self.s_frames = _perturbed(self.serial, delta)
+        self.q = [_actuated(ch, delta, None) for ch in self.limbs]
+        self.zero = [qq[:, 0].copy() for qq in self.q]
+        self.qs0 = _actuated(self.serial, delta, None)
+        self.qv = [np.zeros(N) if ch.virtual_after is not None else None for ch in self.limbs]
+        self.dd = np.zeros((N, self.n_act))
+        self.R_X, self.p_X = self.limbs[0].R_end.copy(), self.limbs[0].p_end.copy()
+        self.R_T, self.p_T = self.serial.R_end.copy(), self.serial.p_end.copy()
+        self.res_t = np.full((N, 5), np.nan)
+        self.worst = np.zeros(N)
+
+    def evaluate(self, act) -> dict:
+        """Loop and target residuals of the rows ``act``, with the twists of their joints."""
+        rows = partial(_rows_of, act=act, N=self.N)
+        twists, xis, res = [], [], []
+        for i, ch in enumerate(self.limbs):
+            self.q[i][act, 0] = self.zero[i][act] + self.dd[act, i]
+            R_F, p_F, tw = _forward(ch, *(rows(f) for f in self.frames[i]), self.q[i][act],
+                                    None if self.qv[i] is None else self.qv[i][act])
+            res.append(_pose_error(R_F, p_F, self.R_X[act], self.p_X[act]))
+            twists.append(tw[:, 1:])
+            xis.append(tw[:, 0])
+        self.R_T[act], self.p_T[act], tw_s = _forward(self.serial, *(rows(f) for f in self.s_frames),
+                                                      _serial_actuated(self.serial, self.qs0[act], self.dd[act]))
+        r_t, D_X, D_g = _target_rows(self.serial, self.R_T[act], self.p_T[act], tw_s, self.R_X[act], self.p_X[act],
+                                     self.c, self.s, self.point[act], self.basis[act])
+        self.res_t[act] = r_t
+        self.worst[act] = np.max([np.abs(r).max(axis=-1) for r in res], axis=0)
+        return {"twists": twists, "xis": xis, "res": res, "r_t": r_t, "D_X": D_X, "D_g": D_g}
+
+    def update(self, act, ev: dict) -> None:
+        """One Newton step on the rows ``act`` (``ev``: :meth:`evaluate` at those rows)."""
+        dX, steps, step_d = _command_step(self.limbs, ev["twists"], ev["xis"], ev["res"], ev["r_t"], ev["D_X"],
+                                          ev["D_g"], act, self.n_act)
+        self.R_X[act], self.p_X[act] = _moved(self.R_X[act], self.p_X[act], dX)
+        self.dd[act] += step_d
+        for i, ch in enumerate(self.limbs):
+            _add_passive(ch, self.q[i], self.qv[i], act, steps[i])
+
+    def result(self, iterations: int) -> ExactCommands:
+        Rt, Rt0 = np.swapaxes(self.R_T, -1, -2), np.swapaxes(self.serial.R_end, -1, -2)
+        X0 = self.limbs[0]
+        ex = ExactPose(R=Rt @ self.R_X, p=_apply(Rt, self.p_X - self.p_T), R0=Rt0 @ X0.R_end,
+                       p0=_apply(Rt0, X0.p_end - self.serial.p_end), residual=self.worst)
+        axis_res = np.arcsin(np.clip(np.linalg.norm(self.res_t[:, 3:], axis=-1), 0.0, 1.0))
+        return ExactCommands(actuators=self.dd, pose=ex, point_residual=np.linalg.norm(self.res_t[:, :3], axis=-1),
+                             axis_residual=axis_res, iterations=iterations)
 
 
 def _add_passive(chain: _Chain, q: np.ndarray, qv, rows, dq: np.ndarray) -> None:
