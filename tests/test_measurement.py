@@ -292,3 +292,23 @@ def test_fk_csv_output(tmp_path, capsys, built_file):
     code, text, _ = run(capsys, "fk", built_file, "--commands", cmd, "--out", out, "--quiet")
     assert code == 0 and "Tool-point error" in text
     assert len([ln for ln in out.read_text().splitlines() if not ln.startswith("#")]) == 3
+
+
+def test_correct_cl_targets_and_simulate_poses(tmp_path, capsys, built_file):
+    """CL data as CAM writes it (axis towards the spindle) reaches the same commands as the pose targets."""
+    poses = tmp_path / "p.csv"
+    poses.write_text("psi_deg,theta_deg,x_m,y_m,z_m\n0,0,0.01,0.02,0.3\n")
+    cl = tmp_path / "cl.csv"
+    cl.write_text("x_m,y_m,z_m,i,j,k\n0.01,0.02,0.2,0,0,1\n")  # tool point 0.1 m below O'
+    a, b = tmp_path / "a.csv", tmp_path / "b.csv"
+    assert main(["correct", str(built_file), "--targets", str(poses), "--out", str(a), "--offset", "0.1",
+                 "--quiet"]) == 0
+    assert main(["correct", str(built_file), "--targets", str(cl), "--out", str(b), "--offset", "0.1", "--quiet"]) == 0
+    capsys.readouterr()
+    da, db = read_commands(a).d, read_commands(b).d
+    assert np.abs(da - db).max() < 1e-12
+    out = tmp_path / "m.csv"
+    assert main(["simulate", str(built_file), "--poses", str(poses), "--measure", "distance", "--pivot",
+                 "0,0,0", "--pivot=-0.1,0.05,0", "--offsets", "0.1", "--out", str(out), "--quiet"]) == 0
+    meas = read_measurements(out)
+    assert meas.kind == "distance" and len(meas) == 2 and np.allclose(meas.pivot[1], [-0.1, 0.05, 0.0])

@@ -178,6 +178,21 @@ def test_correct_is_the_inverse_of_fk(seed, poses):
     assert np.abs(point - tg.point).max() < CORRECTED and np.abs(axis - tg.axis).max() < CORRECTED
 
 
+def test_chunks_concatenate(machine):
+    from hkmu.motion import concatenate
+
+    b = draw(machine, 1)
+    P = random_reachable_poses(machine, 30, seed=12)
+    d = inverse_kinematics(machine, P).d
+    whole, parts = forward_kinematics(b, d), [forward_kinematics(b, d[k:k + 10]) for k in range(0, 30, 10)]
+    joined = concatenate(parts)
+    assert np.allclose(joined.p, whole.p, atol=1e-14)
+    assert joined.reason == whole.reason and joined.offset == whole.offset
+    tg = targets_from_poses(machine, P)
+    c = concatenate([correct(b, tg.rows(slice(k, k + 15))) for k in (0, 15)])
+    assert np.allclose(c.d, correct(b, tg).d, atol=1e-14, rtol=0) and len(c.reason) == 30
+
+
 def test_joint_and_iterated_corrections_agree(machine):
     b = draw(machine, 2)
     tg = targets_from_poses(machine, random_reachable_poses(machine, 40, seed=8), 0.05)

@@ -11,6 +11,7 @@ import datetime
 import json
 import math
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -116,6 +117,23 @@ def _progress(args, text):
     return progress_bar(text, enabled=not getattr(args, "quiet", False))
 
 
+CHUNK_ROWS = 10_000
+"""Rows per batch in the commands (results do not depend on it; the progress bar moves per batch)."""
+
+
+def _in_chunks(update, n: int, work):
+    """``work(rows)`` over consecutive slices of ``n`` rows, joined (:func:`hkmu.motion.concatenate`)."""
+    from .motion import concatenate
+
+    parts = []
+    update(0, n)
+    for start in range(0, n, CHUNK_ROWS):
+        stop = min(start + CHUNK_ROWS, n)
+        parts.append(work(slice(start, stop)))
+        update(stop, n)
+    return concatenate(parts)
+
+
 def _header_comments(built, lines: list[str]) -> list[str]:
     m = built.machine
     err = (f"{built.closure} closure, {np.count_nonzero(built.errors)} of {len(built.errors)} errors nonzero"
@@ -207,10 +225,10 @@ def cmd_fk(args) -> int:
     offset = _nonnegative("--offset", args.offset, "m")
     out = _check_out(args.out, [args.commands, _machine_file(args)]) if args.out else None
     d, flagged = _commands_from_args(args, built.machine)
+    d_run = np.where(flagged[:, None], built.machine.strokes.mean(axis=1), d)  # flagged rows: any valid command
     with _progress(args, f"exact forward kinematics of {len(d)} commands") as update:
-        update(0, 1)
-        motion = forward_kinematics(built, np.where(flagged[:, None], built.machine.strokes.mean(axis=1), d), offset)
-        update(1, 1)
+        motion = _in_chunks(update, len(d), lambda rows: forward_kinematics(built, d_run[rows], offset))
+    motion = replace(motion, d=d)
     if out is not None:
         _write_fk_csv(out, motion, flagged, built, args)
     if args.json:
@@ -248,32 +266,29 @@ def _print_fk(motion, flagged) -> None:
     from rich.table import Table
 
     err = motion.error()
-    ang_n, ang_a = np.degrees(motion.angles(False)), np.degrees(motion.angles(True))
+    ang = np.degrees(motion.angles(False))
     con = _console()
-    t = Table(title=f"Exact forward kinematics (tool point at {motion.offset:g} m from O'; worktable frame)")
-    for col in ("row", "d1..d5 (m)", "nominal psi, theta (deg); x, y, z (m)", "actual - nominal: tool point (um)",
+    t = Table(title=f"Exact forward kinematics: actual - nominal, tool point {motion.offset:g} m from O' "
+                    "(worktable frame)")
+    for col in ("row", "nominal psi, theta (deg)", "nominal x, y, z (mm)", "tool point (um)", "|.| (um)",
                 "rotation (urad)", "reachable"):
-        t.add_column(col)
-    show = range(min(len(motion.d), 20))
-    for k in show:
+        t.add_column(col, justify="right" if col.startswith(("row", "|")) else "left")
+    for k in range(min(len(motion.d), 20)):
         ok = np.isfinite(motion.p[k]).all() and not flagged[k]
-        t.add_row(str(k + 1), ", ".join(f"{v:.6f}" for v in motion.d[k]),
-                  (f"{ang_n[k, 0]:.4f}, {ang_n[k, 1]:.4f}; " + ", ".join(f"{v:.6f}" for v in motion.nominal_p[k]))
-                  if ok else "-",
-                  ", ".join(f"{v * 1e6:.3f}" for v in err[k, :3]) if ok else "-",
-                  ", ".join(f"{v * 1e6:.2f}" for v in err[k, 3:]) if ok else "-",
-                  "yes" if motion.reachable[k] and not flagged[k] else
-                  f"no: {'flagged in the file' if flagged[k] else motion.reason[k]}")
+        cells = ([f"{ang[k, 0]:.3f}, {ang[k, 1]:.3f}", ", ".join(f"{v * 1e3:.3f}" for v in motion.nominal_p[k]),
+                  ", ".join(f"{v * 1e6:.2f}" for v in err[k, :3]), f"{np.linalg.norm(err[k, :3]) * 1e6:.2f}",
+                  f"{np.linalg.norm(err[k, 3:]) * 1e6:.1f}"] if ok else ["-"] * 5)
+        reach = "yes" if motion.reachable[k] and not flagged[k] else (
+            "no: flagged in the file" if flagged[k] else f"no: {motion.reason[k]}")
+        t.add_row(str(k + 1), *cells, reach)
     con.print(t)
     if len(motion.d) > 20:
         con.print(f"(first 20 of {len(motion.d)} rows; --json or --out FILE.csv for all)")
-    ok = np.isfinite(err).all(axis=-1)
+    ok = np.isfinite(err).all(axis=-1) & ~flagged
     if ok.any():
         dist = np.linalg.norm(err[ok, :3], axis=-1) * 1e6
-        con.print(f"Tool-point error: mean {dist.mean():.3f} um, max {dist.max():.3f} um over {ok.sum()} rows; "
-                  f"{int((~motion.reachable | flagged).sum())} rows not reachable. "
-                  f"(Actual pose: angles {', '.join(f'{v:.4f}' for v in ang_a[np.flatnonzero(ok)[0], :2])} deg "
-                  "in row 1 of those.)")
+        con.print(f"Tool-point error over {int(ok.sum())} rows: mean {dist.mean():.2f} um, max {dist.max():.2f} um; "
+                  f"{int((~motion.reachable | flagged).sum())} rows not reachable.")
 
 
 # ---------------------------------------------------------------------------------------
@@ -339,16 +354,13 @@ def cmd_simulate(args) -> int:
     out = _check_out(args.out, [args.commands, args.poses, _machine_file(args)])
     d, described = _simulation_commands(args, built.machine)
     with _progress(args, f"simulating {args.measure} measurements at {len(d)} commands") as update:
-        update(0, 2)
-        motion = forward_kinematics(built, d)
-        update(1, 2)
+        motion = _in_chunks(update, len(d), lambda rows: forward_kinematics(built, d[rows]))
         bad = np.flatnonzero(~motion.reachable)
         if bad.size:
             src = args.commands or args.poses or "--random"
             raise DataFileError(src, f"row {bad[0] + 1}", f"commands not reachable: {motion.reason[bad[0]]}")
         meas = simulate(motion, args.measure, offsets, pivots, noise_m=noise_um / 1e6,
                         noise_rad=math.radians(noise_deg), seed=args.seed)
-        update(2, 2)
     lines = [f"hkmu simulate: {args.measure} measurements, {len(meas)} rows", described,
              f"noise: Gaussian, {noise_um:g} um on lengths" + (f", {noise_deg:g} deg on angles" if args.measure ==
                                                                "pose" else "") + f", seed {args.seed}"]
@@ -390,10 +402,8 @@ def cmd_correct(args) -> int:
     offset = _nonnegative("--offset", args.offset, "m")
     out = _check_out(args.out, [args.targets, _machine_file(args)])
     targets = _targets(args, built.machine, offset)
-    with _progress(args, f"correcting {len(targets.point)} targets (exact model)") as update:
-        update(0, 1)
-        corr = correct(built, targets)
-        update(1, 1)
+    with _progress(args, f"correcting {len(targets)} targets (exact model)") as update:
+        corr = _in_chunks(update, len(targets), lambda rows: correct(built, targets.rows(rows)))
     bad = np.flatnonzero(~corr.reachable)
     if bad.size == len(corr.d):
         raise DataFileError(args.targets, f"row {bad[0] + 1}", f"no target is reachable ({corr.reason[bad[0]]})")

@@ -576,6 +576,15 @@ class Targets:
     offset: float
     kind: str
 
+    def __len__(self) -> int:
+        return len(self.point)
+
+    def rows(self, rows) -> Targets:
+        """The targets of some rows (a slice or indices)."""
+        from dataclasses import replace
+
+        return replace(self, point=self.point[rows], axis=self.axis[rows], pose=self.pose[rows])
+
 
 def targets_from_poses(machine: Machine, poses, offset: float | None = None) -> Targets:
     """Targets of nominal poses ``(psi, theta, x0, y0, z0)`` (N, 5): their nominal tool point and axis."""
@@ -899,8 +908,8 @@ def correction_study(machine: Machine, seed: int = 1, n_machines: int = 20, n: i
         d = inverse_kinematics(machine, poses, check=False).d + exact_commands(model, poses, delta, tg.point,
                                                                               tg.axis).actuators
     else:  # each machine through the public path
-        d = np.concatenate([correct(built.with_errors(dl), _subset(tg, slice(k * poses_per_machine,
-                                                                            (k + 1) * poses_per_machine))).d
+        d = np.concatenate([correct(built.with_errors(dl), tg.rows(slice(k * poses_per_machine,
+                                                                          (k + 1) * poses_per_machine))).d
                             for k, dl in enumerate(deltas)])
     fk = nominal_fk(machine, d, poses)
     ex = exact_pose(model, np.where(fk.converged[:, None], fk.pose, poses), delta)
@@ -915,7 +924,20 @@ def correction_study(machine: Machine, seed: int = 1, n_machines: int = 20, n: i
                            timings_s=times)
 
 
-def _subset(targets: Targets, rows) -> Targets:
-    from dataclasses import replace
+def concatenate(parts: list):
+    """One :class:`Motion` or :class:`Correction` from those of consecutive chunks of rows."""
+    from dataclasses import fields
 
-    return replace(targets, point=targets.point[rows], axis=targets.axis[rows], pose=targets.pose[rows])
+    first = parts[0]
+    out = {}
+    for f in fields(first):
+        values = [getattr(p, f.name) for p in parts]
+        if isinstance(values[0], np.ndarray) and values[0].ndim and f.name != "spindle_axis":
+            out[f.name] = np.concatenate(values)
+        elif isinstance(values[0], list):
+            out[f.name] = [x for v in values for x in v]
+        elif f.name == "iterations":
+            out[f.name] = max(values)
+        else:
+            out[f.name] = values[0]
+    return type(first)(**out)
