@@ -245,7 +245,7 @@ def test_unreachable_targets_are_kept_and_flagged(machine):
 
 
 def test_correction_study(machine):
-    study = correction_study(machine, seed=1, n_machines=3, n=5, poses_per_machine=10)
+    study = correction_study(machine, seed=1, n_machines=3, grid=5, poses_per_machine=10)
     s = study.summary()
     for ws in ("orientation", "position"):
         w = s["workspaces"][ws]
@@ -254,3 +254,5 @@ def test_correction_study(machine):
         assert study.before_um[ws].shape == study.grids[ws].shape
     assert s["sample"]["cases"] == 30 and s["sample"]["tool_point_um"]["after"]["max"] < 1e-3
     assert np.array_equal(study.built.errors, draw(machine, 1).errors)
+    rows = study.table_rows()
+    assert len(rows) == 3 and all(len(r) == len(study.TABLE_HEADER) for r in rows)

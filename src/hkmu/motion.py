@@ -826,6 +826,24 @@ class CorrectionStudy:
     sample_after_axis_deg: np.ndarray
     timings_s: dict
 
+    TABLE_HEADER = ("workspace", "poses", "tool point before: mean / max (um)", "after: max (um)",
+                    "tool axis before: max (deg)", "after: max (deg)", "flagged after correction")
+
+    def table_rows(self) -> list[list[str]]:
+        """Rows of a report table (:attr:`TABLE_HEADER`): per workspace, then the corrected sample."""
+        s = self.summary()
+        rows = []
+        for ws, w in s["workspaces"].items():
+            tb, ta = w["tool_point_um"]["before"], w["tool_point_um"]["after"]
+            ab, aa = w["tool_axis_deg"]["before"], w["tool_axis_deg"]["after"]
+            rows.append([ws, str(w["poses"]), f"{tb['mean']:.1f} / {tb['max']:.1f}", f"{ta['max']:.2g}",
+                         f"{ab['max']:.4f}", f"{aa['max']:.2g}", str(w["flagged_after_correction"])])
+        sm = s["sample"]
+        tb, ta = sm["tool_point_um"]["before"], sm["tool_point_um"]["after"]
+        rows.append([f"{sm['machines']} machines, own errors", str(sm["cases"]), f"{tb['mean']:.1f} / {tb['max']:.1f}",
+                     f"{ta['max']:.2g}", "-", f"{sm['tool_axis_deg_after']['max']:.2g}", "-"])
+        return rows
+
     def summary(self) -> dict:
         """JSON-ready numbers: per workspace mean / max before and after, the sample's distribution."""
         def stats(a):
@@ -850,7 +868,7 @@ class CorrectionStudy:
         return out
 
 
-def correction_study(machine: Machine, seed: int = 1, n_machines: int = 20, n: int = 21, *,
+def correction_study(machine: Machine, seed: int = 1, n_machines: int = 20, grid: int = 21, *,
                      poses_per_machine: int = 50, closure: str = "paper", offset: float | None = None,
                      progress=None) -> CorrectionStudy:
     """The drawn machine of ``seed`` over both study grids before and after :func:`correct` (exact model),
@@ -858,7 +876,8 @@ def correction_study(machine: Machine, seed: int = 1, n_machines: int = 20, n: i
 
     "Before": the nominal commands of each grid pose; "after": the corrected commands, checked
     by exact forward kinematics.  The roll about the spindle is free, so the tool is compared by
-    its point and its axis.  ``progress(done, total)`` is called after each step.
+    its point and its axis.  ``grid``: points per axis of each plane (:func:`hkmu.accuracy.study_grid`);
+    ``progress(done, total)`` is called after each step.
     """
     import time
 
@@ -875,7 +894,7 @@ def correction_study(machine: Machine, seed: int = 1, n_machines: int = 20, n: i
     grids = {}
     for k, ws in enumerate(("orientation", "position")):
         t0 = time.perf_counter()
-        g = grids[ws] = study_grid(machine, ws, n)
+        g = grids[ws] = study_grid(machine, ws, grid)
         poses = g.poses[g.reachable]
         tg = targets_from_poses(machine, poses, L)
         ex = exact_pose(model, poses, built.errors)

@@ -395,27 +395,42 @@ def _lstsq_virtual_joints(model: ErrorModel, nom: _Nominal) -> list[tuple[np.nda
     return out
 
 
-def _cost_rows(limbs: list[_Chain], virtual, sizes: list[int]) -> np.ndarray:
-    """Rows (n_r, nz) selecting the slider and the virtual joints of each limb, with their weights."""
-    nz = 6 + sum(sizes)
-    rows = []
-    off = 6
-    for c, (_, wts), size in zip(limbs, virtual, sizes, strict=True):
-        cols = [off] + list(range(off + len(c.kinds), off + size))
-        for col, wt in zip(cols, wts, strict=True):
-            row = np.zeros(nz)
-            row[col] = wt
-            rows.append(row)
-        off += size
-    return np.array(rows)
+def _lstsq_step(blocks: list) -> tuple[np.ndarray, list]:
+    """Gauss-Newton step of the lstsq closure with the loop equations eliminated.
+
+    Each limb has as many joints (slider, passive, virtual) as the loop has equations, so its
+    linearised loop ``J_i dz_i - dX = -r_i`` gives ``dz_i = J_i^-1 (dX - r_i)``; the weighted
+    cost rows (the slider's slack and the virtual joints) then give 6 normal equations for the
+    platform's step ``dX`` -- the same step as the KKT system of the constrained least squares.
+
+    Parameters
+    ----------
+    blocks : list of (twists (n, 6, 6), residual (n, 6), cost values (n, k), weights (k,), cost columns (k,))
+
+    Returns ``dX`` (n, 6) and the joint steps ``dz_i`` (n, 6) per limb.
+    """
+    n = len(blocks[0][1])
+    AtA, Atb, sols = np.zeros((n, 6, 6)), np.zeros((n, 6)), []
+    eye = np.broadcast_to(np.eye(6), (n, 6, 6))
+    for tw, r, cur, wts, sel in blocks:
+        sol = solve_small(np.swapaxes(tw, -1, -2), np.concatenate([eye, -r[..., None]], axis=-1))
+        M, z0 = sol[..., :6], sol[..., 6]  # dz = z0 + M dX
+        A = wts[None, :, None] * M[:, sel, :]
+        b = wts * (cur + z0[:, sel])
+        AtA += np.swapaxes(A, -1, -2) @ A
+        Atb += np.einsum("nki,nk->ni", A, b)
+        sols.append((M, z0))
+    dX = solve_small(AtA, -Atb)
+    return dX, [z0 + np.einsum("nij,nj->ni", M, dX) for M, z0 in sols]
 
 
 def close_parallel_lstsq(limbs: list[_Chain], virtual, delta: np.ndarray, actuators: np.ndarray | None = None, *,
                          tol: float = 1e-15, max_iter: int = 40):
     """Platform pose of the displaced machine under the lstsq closure (see the module docstring).
 
-    Gauss-Newton on the KKT system of ``min |r|^2`` subject to the loop equations, where
-    ``r`` stacks, per limb, ``w (q_slider - dw)`` and ``w q_virtual``.
+    Gauss-Newton on ``min |r|^2`` subject to the loop equations (:func:`_lstsq_step`), where
+    ``r`` stacks, per limb, ``w (q_slider - dw)`` and ``w q_virtual``; each row stops when its
+    loops close to ``tol`` and its step is below 1e-15.
 
     Returns
     -------
@@ -427,37 +442,29 @@ def close_parallel_lstsq(limbs: list[_Chain], virtual, delta: np.ndarray, actuat
     q = [_actuated(c, delta, actuators) for c in limbs]
     target = [qq[:, 0].copy() for qq in q]
     v = [np.zeros((N, loc.shape[1])) for loc, _ in virtual]
-    R_X, p_X = limbs[0].R_end, limbs[0].p_end
-    sizes = [len(c.kinds) + loc.shape[1] for c, (loc, _) in zip(limbs, virtual, strict=True)]
-    nz = 6 + sum(sizes)
-    n_eq = 6 * len(limbs)
-    Jr = _cost_rows(limbs, virtual, sizes)  # (n_r, nz)
-    K = np.zeros((N, nz + n_eq, nz + n_eq))
-    K[:, :nz, :nz] = Jr.T @ Jr
+    sel = [np.array([0] + list(range(len(c.kinds), len(c.kinds) + loc.shape[1])))
+           for c, (loc, _) in zip(limbs, virtual, strict=True)]
+    R_X, p_X = limbs[0].R_end.copy(), limbs[0].p_end.copy()
+    act = np.arange(N)
     for _ in range(max_iter):
-        res = np.zeros((N, n_eq))
-        off = 6
-        r_parts = []
-        for i, (c, (loc, wts), size) in enumerate(zip(limbs, virtual, sizes, strict=True)):
-            R_F, p_F, tw = _forward(c, *frames[i], q[i], extra=loc, ve=v[i])
-            res[:, 6 * i:6 * i + 6] = _pose_error(R_F, p_F, R_X, p_X)
-            A = np.zeros((N, 6, nz))
-            A[:, :, :6] = -np.eye(6)
-            A[:, :, off:off + size] = np.swapaxes(tw, -1, -2)
-            K[:, nz + 6 * i:nz + 6 * i + 6, :nz] = A
-            K[:, :nz, nz + 6 * i:nz + 6 * i + 6] = np.swapaxes(A, -1, -2)
-            r_parts.append(np.concatenate([(q[i][:, :1] - target[i][:, None]), v[i]], axis=-1) * wts)
-            off += size
-        r = np.concatenate(r_parts, axis=-1)
-        rhs = np.concatenate([-(r @ Jr), -res], axis=-1)
-        step = _solve(K, rhs)[:, :nz]
-        R_X, p_X = _moved(R_X, p_X, step[:, :6])
-        off = 6
-        for i, (c, size) in enumerate(zip(limbs, sizes, strict=True)):
-            q[i] = q[i] + step[:, off:off + len(c.kinds)]
-            v[i] = v[i] + step[:, off + len(c.kinds):off + size]
-            off += size
-        if np.nanmax(np.abs(res), initial=0.0) < tol and np.nanmax(np.abs(step), initial=0.0) < 1e-15:
+        rows = partial(_rows_of, act=act, N=N)
+        blocks, worst = [], np.zeros(len(act))
+        for i, (c, (loc, wts)) in enumerate(zip(limbs, virtual, strict=True)):
+            R_F, p_F, tw = _forward(c, *(rows(f) for f in frames[i]), q[i][act], extra=loc[act], ve=v[i][act])
+            r = _pose_error(R_F, p_F, R_X[act], p_X[act])
+            worst = np.maximum(worst, np.abs(r).max(axis=-1))
+            cur = np.concatenate([q[i][act, :1] - target[i][act, None], v[i][act]], axis=-1)
+            blocks.append((tw, r, cur, wts, sel[i]))
+        dX, dz = _lstsq_step(blocks)
+        R_X[act], p_X[act] = _moved(R_X[act], p_X[act], dX)
+        big = np.abs(dX).max(axis=-1)
+        for i, c in enumerate(limbs):
+            n_j = len(c.kinds)
+            q[i][act] += dz[i][:, :n_j]
+            v[i][act] += dz[i][:, n_j:]
+            big = np.maximum(big, np.abs(dz[i]).max(axis=-1))
+        act = act[~((worst < tol) & (big < 1e-15)) & np.isfinite(big)]
+        if act.size == 0:
             break
     worst = np.zeros(N)
     for i, (c, (loc, _)) in enumerate(zip(limbs, virtual, strict=True)):
