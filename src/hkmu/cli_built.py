@@ -321,7 +321,10 @@ def _simulation_commands(args, machine):
 
     if not 1 <= args.random <= MAX_RANDOM:
         raise UsageError("--random", f"must be in [1, {MAX_RANDOM}], got {args.random}")
-    poses = random_reachable_poses(machine, args.random, seed=args.seed)
+    try:
+        poses = random_reachable_poses(machine, args.random, seed=args.seed)
+    except ValueError as exc:  # the machine reaches too little of the sampled box
+        raise UsageError("--random", str(exc)) from None
     return inverse_kinematics(machine, poses).d, (f"commands: nominal inverse kinematics of {args.random} random "
                                                   f"reachable poses (seed {args.seed})")
 
@@ -350,6 +353,10 @@ def cmd_simulate(args) -> int:
     built = _built(args)
     noise_um = _nonnegative("--noise-um", args.noise_um, "um")
     noise_deg = _nonnegative("--noise-deg", args.noise_deg, "deg")
+    if args.measure == "pose" and (noise_um > 0) != (noise_deg > 0):
+        raise UsageError("--noise-deg" if noise_deg == 0 else "--noise-um",
+                         "pose measurements need both --noise-um and --noise-deg > 0 (the rows carry sigma_m and "
+                         "sigma_rad), or both 0 for exact values")
     offsets, pivots = _simulation_geometry(args)
     out = _check_out(args.out, [args.commands, args.poses, _machine_file(args)])
     d, described = _simulation_commands(args, built.machine)

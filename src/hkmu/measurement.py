@@ -207,6 +207,8 @@ def simulate(motion, kind: str, offsets=(0.0,), pivots=(DEFAULT_PIVOT_M,), *, no
     """
     if kind not in KINDS:
         raise ValueError(f"kind must be one of {', '.join(KINDS)}, got {kind!r}")
+    if kind == "pose" and (noise_m > 0) != (noise_rad > 0):
+        raise ValueError("pose measurements need both noises > 0 (their rows carry sigma_m and sigma_rad), or both 0")
     N = len(motion.d)
     offsets = np.atleast_1d(np.asarray(offsets, float))
     pivots = np.atleast_2d(np.asarray(pivots, float))
