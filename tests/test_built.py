@@ -175,10 +175,17 @@ def test_cli_draw_refuses_its_input(tmp_path, capsys):
     assert src.read_text() == before
 
 
-def test_cli_bad_actual_errors_exit_2(tmp_path, capsys):
-    bad = machine_file(tmp_path, "[actual_errors]\nvalues = { dx_1_1 = 0.5 }\n")
+@pytest.mark.parametrize("table,field", [("values = { dx_1_1 = 0.5 }", "actual_errors.values.dx_1_1"),
+                                         ("values = { dq_1_1 = 1e-6 }", "actual_errors.values.dq_1_1")])
+@pytest.mark.parametrize("command", ["fk", "simulate", "correct"])
+def test_cli_bad_actual_errors_exit_2(tmp_path, capsys, table, field, command):
+    bad = machine_file(tmp_path, "[actual_errors]\n" + table + "\n")
+    targets = tmp_path / "t.csv"
+    targets.write_text("psi_deg,theta_deg,x_m,y_m,z_m\n0,0,0,0,0.3\n")
     out = tmp_path / "o.csv"
-    code = main(["fk", str(bad), "--d", "0.2,0.2,0.2,0,0", "--out", str(out)])
+    extra = {"fk": ["--d", "0.2,0.2,0.2,0,0"], "simulate": ["--random", "3", "--measure", "point"],
+             "correct": ["--targets", str(targets)]}[command]
+    code = main([command, str(bad), *extra, "--out", str(out), "--quiet"])
     err = capsys.readouterr().err
-    assert code == 2 and err.count("\n") == 1 and "actual_errors.values.dx_1_1" in err and "Traceback" not in err
+    assert code == 2 and err.count("\n") == 1 and field in err and "Traceback" not in err
     assert not out.exists()
