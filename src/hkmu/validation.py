@@ -348,12 +348,13 @@ def close_parallel(limbs: list[_Chain], delta: np.ndarray, actuators: np.ndarray
     act = np.arange(N)
     for _ in range(max_iter):
         twists, res = [], []
+        sel = _selection(act, N)
         for i, c in enumerate(limbs):
-            sub = [f[:, act] if f.shape[1] == N else f for f in frames[i]]
-            R_F, p_F, tw = _forward(c, *sub, q[i][act], None if qv[i] is None else qv[i][act])
-            res.append(_pose_error(R_F, p_F, R_X[act], p_X[act]))
+            sub = [f[:, sel] if f.shape[1] == N else f for f in frames[i]]
+            R_F, p_F, tw = _forward(c, *sub, q[i][sel], None if qv[i] is None else qv[i][sel])
+            res.append(_pose_error(R_F, p_F, R_X[sel], p_X[sel]))
             twists.append(tw[:, 1:])  # the actuated slider is locked
-        worst[act] = np.max([np.abs(r).max(axis=-1) for r in res], axis=0)
+        worst[sel] = np.max([np.abs(r).max(axis=-1) for r in res], axis=0)
         keep = worst[act] >= tol  # Newton steps only where the loops are still open (NaN: failed, stop)
         if not keep.any():
             break
@@ -447,13 +448,14 @@ def close_parallel_lstsq(limbs: list[_Chain], virtual, delta: np.ndarray, actuat
     R_X, p_X = limbs[0].R_end.copy(), limbs[0].p_end.copy()
     act = np.arange(N)
     for _ in range(max_iter):
-        rows = partial(_rows_of, act=act, N=N)
+        ix = _selection(act, N)
+        rows = partial(_rows_of, act=ix, N=N)
         blocks, worst = [], np.zeros(len(act))
         for i, (c, (loc, wts)) in enumerate(zip(limbs, virtual, strict=True)):
-            R_F, p_F, tw = _forward(c, *(rows(f) for f in frames[i]), q[i][act], extra=loc[act], ve=v[i][act])
-            r = _pose_error(R_F, p_F, R_X[act], p_X[act])
+            R_F, p_F, tw = _forward(c, *(rows(f) for f in frames[i]), q[i][ix], extra=loc[ix], ve=v[i][ix])
+            r = _pose_error(R_F, p_F, R_X[ix], p_X[ix])
             worst = np.maximum(worst, np.abs(r).max(axis=-1))
-            cur = np.concatenate([q[i][act, :1] - target[i][act, None], v[i][act]], axis=-1)
+            cur = np.concatenate([q[i][ix, :1] - target[i][ix, None], v[i][ix]], axis=-1)
             blocks.append((tw, r, cur, wts, sel[i]))
         dX, dz = _lstsq_step(blocks)
         R_X[act], p_X[act] = _moved(R_X[act], p_X[act], dX)
@@ -566,7 +568,12 @@ class ExactCommands:
     iterations: int
 
 
-def _rows_of(f: np.ndarray, act: np.ndarray, N: int) -> np.ndarray:
+def _selection(act: np.ndarray, N: int):
+    """Index of the active rows: a slice (views, no copies) while all N are active."""
+    return slice(None) if act.size == N else act
+
+
+def _rows_of(f: np.ndarray, act, N: int) -> np.ndarray:
     """Rows ``act`` of joint-major frames (k, N, ...) (frames shared by all rows pass through)."""
     return f[:, act] if f.shape[1] == N else f
 
@@ -642,7 +649,7 @@ def exact_commands(model: ErrorModel, pose, delta, point, axis, *, tol: float = 
     iterations = 0
     for _ in range(max_iter):
         iterations += 1
-        ev = state.evaluate(act)
+        ev = state.evaluate(_selection(act, N))
         keep = (state.worst[act] >= loop_tol) | ~(np.abs(ev["r_t"]).max(axis=-1) < tol)
         keep &= np.isfinite(state.worst[act])
         if not keep.any():
