@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .accuracy import draw_samples
 from .errors import CLOSURES, ErrorModel
 from .exceptions import UsageError
 from .machine import Machine, MachineFileError, is_angle_error, load_machine, machine_from_dict, reference_machine_path
@@ -210,8 +211,6 @@ def draw(machine: Machine, seed: int = 0, closure: str = "paper") -> BuiltMachin
     (:func:`hkmu.accuracy.draw_samples`), so ``hkmu draw --seed S`` gives the first machine of
     ``hkmu accuracy --seed S``.
     """
-    from .accuracy import draw_samples
-
     model = error_model(machine, closure)
     return BuiltMachine(machine, draw_samples(model.sigmas, 1, seed)[0], closure,
                         source=f"drawn from the tolerances, seed {seed}")
@@ -292,7 +291,7 @@ def write_built_machine(built: BuiltMachine, out: str | Path, *, machine_path: s
 
     Refuses to overwrite the input machine file (:class:`~hkmu.exceptions.UsageError`).
     """
-    from .report import atomic_write
+    from .report import atomic_write  # here: the report will import this module for its stages
 
     src = Path(machine_path) if machine_path is not None else reference_machine_path()
     out = Path(out)

@@ -241,7 +241,7 @@ def _num(v: float) -> str:
 
 def _write_csv(path: str | Path, header: list[str], columns: list, comments=()) -> Path:
     """Write columns (each a sequence of numbers or strings) as a CSV file, atomically."""
-    from .report import atomic_write
+    from .report import atomic_write  # here: the report will import this module for its stages
 
     buf = io.StringIO()
     for c in comments:

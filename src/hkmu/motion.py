@@ -19,14 +19,28 @@ worktable frame.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 from functools import lru_cache, partial
 
 import numpy as np
+from scipy.spatial import cKDTree
 
-from .kinematics import limb_state, platform_pose, table_origin
+from .accuracy import draw_samples, study_grid
+from .built import draw, error_model
+from .kinematics import (
+    REASON_CLOSURE,
+    REASON_SERIAL_STROKE,
+    REASON_STROKE,
+    REASON_TEXT,
+    explain,
+    inverse_kinematics,
+    limb_state,
+    platform_pose,
+    table_origin,
+)
 from .machine import Machine
-from .screws import angles_xyz, cross
+from .screws import angles_xyz, cross, so3_log
+from .validation import exact_commands, exact_pose, solve_small, tangent_basis
 
 FK_TOLERANCE_M = 1e-13
 """Nominal forward kinematics has converged when every actuator agrees with its command to this (m)."""
@@ -158,9 +172,6 @@ START_GRID_DEG = 4.0
 def _start_table(machine: Machine):
     """Starting points of :func:`nominal_fk`: ``(z, psi, theta)`` on a grid over the strokes and
     +-60 deg of tilt, with a k-d tree of their slider values (built once per machine)."""
-    from scipy.spatial import cKDTree
-
-    from .kinematics import REASON_SERIAL_STROKE, REASON_STROKE, inverse_kinematics
 
     strokes = machine.strokes[:len(machine.limbs)]
     ends = _start_height(machine, np.array([[strokes[:, 0].min()] * 3, [strokes[:, 1].max()] * 3]))
@@ -377,8 +388,6 @@ def condition_number(machine: Machine, R, p, psi, theta) -> np.ndarray:
 
 def stroke_reasons(machine: Machine, d: np.ndarray) -> np.ndarray:
     """Flags ``REASON_STROKE`` / ``REASON_SERIAL_STROKE`` of commands outside their strokes (N,)."""
-    from .kinematics import REASON_SERIAL_STROKE, REASON_STROKE
-
     lo, hi = machine.strokes.T
     out = (d < lo - 1e-12) | (d > hi + 1e-12)
     n = len(machine.limbs)
@@ -388,8 +397,6 @@ def stroke_reasons(machine: Machine, d: np.ndarray) -> np.ndarray:
 def explain_reasons(machine: Machine, reasons: np.ndarray, d: np.ndarray, pose: np.ndarray,
                     condition: np.ndarray | None = None) -> list[str]:
     """One line per row saying why it is not reachable (``""`` when it is)."""
-    from .kinematics import REASON_TEXT, explain, inverse_kinematics
-
     out = [""] * len(reasons)
     bad = np.flatnonzero(reasons)
     if bad.size == 0:
@@ -475,8 +482,6 @@ class Motion:
 
     def error(self, offset: float | None = None) -> np.ndarray:
         """Actual minus nominal: tool point ``(dx, dy, dz)`` (m) and the rotation vector (rad), (N, 6)."""
-        from .screws import so3_log
-
         rot = so3_log(self.R @ np.swapaxes(self.nominal_R, -1, -2))
         return np.concatenate([self.tool_point(True, offset) - self.tool_point(False, offset), rot], axis=-1)
 
@@ -496,9 +501,6 @@ def forward_kinematics(built, d, offset: float | None = None, *, nominal: Nomina
     nominal : NominalFK, optional
         The nominal forward kinematics of ``d`` when already computed.
     """
-    from .kinematics import REASON_CLOSURE
-    from .validation import exact_pose
-
     m = built.machine
     d = np.atleast_2d(np.asarray(d, float))
     N = len(d)
@@ -524,8 +526,6 @@ def forward_kinematics(built, d, offset: float | None = None, *, nominal: Nomina
 
 def _limit_reasons(machine: Machine, pose: np.ndarray, ok: np.ndarray) -> np.ndarray:
     """Joint-limit and link-closure flags of the nominal poses (0 where there is no pose)."""
-    from .kinematics import inverse_kinematics
-
     out = np.zeros(len(pose), int)
     if ok.any():
         out[ok] = inverse_kinematics(machine, pose[ok]).reasons
@@ -581,8 +581,6 @@ class Targets:
 
     def rows(self, rows) -> Targets:
         """The targets of some rows (a slice or indices)."""
-        from dataclasses import replace
-
         return replace(self, point=self.point[rows], axis=self.axis[rows], pose=self.pose[rows])
 
 
@@ -614,8 +612,6 @@ def targets_from_cl(machine: Machine, point, cam_axis, offset: float | None = No
     ang = np.stack([np.arctan2(axis[:, 1], -axis[:, 2]), np.arcsin(np.clip(-axis[:, 0], -1, 1))], axis=-1)
     if not np.allclose(s, [0.0, 0.0, -1.0]):
         ang[:] = 0.0
-    from .validation import tangent_basis
-
     basis = tangent_basis(axis)
 
     def residual(a, rows):
@@ -703,8 +699,6 @@ def correct(built, targets: Targets, *, method: str = "auto") -> Correction:
     nominal_d = np.full((N, 5), np.nan)
     rows = np.flatnonzero(np.isfinite(targets.pose).all(axis=-1))
     if rows.size:
-        from .kinematics import inverse_kinematics
-
         nominal_d[rows] = inverse_kinematics(m, targets.pose[rows], check=False).d
     rows = rows[np.isfinite(nominal_d[rows]).all(axis=-1)]
     d = np.full((N, 5), np.nan)
@@ -717,15 +711,11 @@ def correct(built, targets: Targets, *, method: str = "auto") -> Correction:
 
 
 def _correct_joint(built, model, targets: Targets, rows, nominal_d):
-    from .validation import exact_commands
-
     ec = exact_commands(model, targets.pose[rows], built.errors, targets.point[rows], targets.axis[rows])
     return nominal_d + ec.actuators, ec.point_residual, ec.axis_residual, ec.iterations
 
 
 def _correct_iterating(built, model, targets: Targets, rows, nominal_d, *, max_iter: int = 30):
-    from .validation import exact_pose, solve_small, tangent_basis
-
     m = built.machine
     point, axis, guess = targets.point[rows], targets.axis[rows], targets.pose[rows].copy()
     basis = tangent_basis(axis)
@@ -759,8 +749,6 @@ def _correct_iterating(built, model, targets: Targets, rows, nominal_d, *, max_i
 
 def _checked_correction(m: Machine, targets: Targets, d, nominal_d, res_m, res_rad, iterations) -> Correction:
     """Reachability of corrected commands: strokes, joint limits and singularity at their nominal pose, convergence."""
-    from .kinematics import REASON_CLOSURE
-
     N = len(d)
     has = np.isfinite(d).all(axis=-1)
     pose = np.full((N, 5), np.nan)
@@ -881,11 +869,6 @@ def correction_study(machine: Machine, seed: int = 1, n_machines: int = 20, grid
     """
     import time
 
-    from .accuracy import draw_samples, study_grid
-    from .built import draw, error_model
-    from .kinematics import inverse_kinematics
-    from .validation import exact_commands, exact_pose
-
     progress = progress or (lambda done, total: None)
     built = draw(machine, seed, closure)
     L = machine.tool_offset if offset is None else float(offset)
@@ -945,8 +928,6 @@ def correction_study(machine: Machine, seed: int = 1, n_machines: int = 20, grid
 
 def concatenate(parts: list):
     """One :class:`Motion` or :class:`Correction` from those of consecutive chunks of rows."""
-    from dataclasses import fields
-
     first = parts[0]
     out = {}
     for f in fields(first):
