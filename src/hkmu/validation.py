@@ -29,11 +29,14 @@ frames that define what each error means.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 
 from .errors import ErrorModel, chain_frames
 from .kinematics import (
+    IKResult,
+    JointAxes,
     check_poses,
     inverse_kinematics,
     joint_twists,
@@ -42,176 +45,334 @@ from .kinematics import (
     serial_joint_axes,
 )
 from .machine import COMPONENTS, Machine
-from .screws import adjoint, rot_x, rot_z, se3_exp, so3_exp, so3_log, transform, transform_inverse
+from .screws import adjoint, cross, se3_exp, skew, so3_exp, so3_log, transform, transform_inverse
 
 VALIDATION_SIZES = (1e-6, 1e-5, 1e-4)
 """Error sizes of ``hkmu validate`` (m for translations and zero offsets, rad for rotations)."""
 
 
-def _rot_z(q):
-    return transform(rot_z(q), np.zeros(np.shape(q) + (3,)))
+def _turn_z(R, q):
+    """``R @ Rz(q)`` for (N, 3, 3) frames and (N,) angles, by columns."""
+    c, s = np.cos(q)[:, None], np.sin(q)[:, None]
+    x, y = R[..., 0], R[..., 1]
+    return np.stack([c * x + s * y, c * y - s * x, R[..., 2]], axis=-1)
 
 
-def _rot_x(q):
-    return transform(rot_x(q), np.zeros(np.shape(q) + (3,)))
+def _turn_x(R, q):
+    """``R @ Rx(q)`` for (N, 3, 3) frames and (N,) angles, by columns."""
+    c, s = np.cos(q)[:, None], np.sin(q)[:, None]
+    y, z = R[..., 1], R[..., 2]
+    return np.stack([R[..., 0], c * y + s * z, c * z - s * y], axis=-1)
 
 
-def _trans_z(q):
-    T = np.zeros(q.shape + (4, 4))
-    T[..., 0, 0] = T[..., 1, 1] = T[..., 2, 2] = T[..., 3, 3] = 1.0
-    T[..., 2, 3] = q
-    return T
+def _apply(R, v):
+    """``R @ v`` for (N, 3, 3) and (N, 3)."""
+    return np.einsum("nij,nj->ni", R, v)
+
+
+def _twist(axis, point):
+    """Unit twist ``(s, r x s)`` of a line, (N, 6)."""
+    return np.concatenate([axis, cross(point, axis)], axis=-1)
+
+
+def _force(direction, point):
+    """Unit force along a line as a wrench ``(r x f, f)``, (N, 6)."""
+    return np.concatenate([cross(point, direction), direction], axis=-1)
 
 
 @dataclass(frozen=True, eq=False)
 class _Chain:
-    """Nominal relative transforms of one chain and where its errors sit in the error vector."""
+    """Nominal relative frames of one chain at a batch of poses, and where its errors sit.
+
+    Frame ``j`` relative to frame ``j-1`` (j = 1 .. n+1) has orientation ``R_rel[j-1]``
+    and origin ``p_rel[j-1]`` (in frame ``j-1`` axes; joint-major so that each joint's block
+    is contiguous); the joints' deviations from the nominal are applied about (along) the z
+    axis of their frame.  ``wrenches`` (limbs only, (N, 2, 6)): the actuation force along the
+    link and the constraint force along the R axis, both through ``B_i`` -- at the nominal
+    pose they span the wrenches reciprocal to the limb's passive joints (the virtual rotation
+    of a PRU included).
+    """
 
     kinds: str
     sign: np.ndarray  # (n,)
-    T_rel: np.ndarray  # (N, n+1, 4, 4): T_{j-1,j}, j = 1..n+1
-    T_end: np.ndarray  # (N, 4, 4) nominal end frame
+    R_rel: np.ndarray  # (n+1, N, 3, 3)
+    p_rel: np.ndarray  # (n+1, N, 3)
+    R_end: np.ndarray  # (N, 3, 3) nominal end frame (fixed frame)
+    p_end: np.ndarray  # (N, 3)
     slots: np.ndarray  # (n+1, 6): column of each (frame, component) in the error vector, -1 if not an error
-    zero_cols: list  # columns of the zero offsets of the actuated joints (index of joint, column)
+    zero_cols: list  # (joint index, error column of its zero offset, actuator index)
     virtual_after: int | None  # joint index after which a virtual x-rotation is inserted (PRU)
+    wrenches: np.ndarray | None = None
 
 
-def _chains(model: ErrorModel, pose: np.ndarray) -> tuple[list[_Chain], _Chain, np.ndarray]:
+@dataclass(frozen=True, eq=False)
+class _Nominal:
+    """The nominal machine at a batch of poses, as the exact model uses it."""
+
+    limbs: list[_Chain]
+    serial: _Chain
+    ik: IKResult
+    limb_axes: list[JointAxes]
+    limb_frames: list[tuple[np.ndarray, np.ndarray]]
+
+
+def _chain(axes: JointAxes, frames, name: str, col: dict, zero: list, virtual: int | None,
+           wrenches: np.ndarray | None = None) -> _Chain:
+    R = np.ascontiguousarray(np.moveaxis(frames[0], 1, 0))  # (n+2, N, 3, 3), joint-major
+    O = np.ascontiguousarray(np.moveaxis(frames[1], 1, 0))
+    Rt = np.swapaxes(R[:-1], -1, -2)
+    R_rel = Rt @ R[1:]
+    p_rel = (Rt @ (O[1:] - O[:-1])[..., None])[..., 0]
+    n = len(axes.kinds)
+    slots = -np.ones((n + 1, 6), dtype=int)
+    for j in range(1, n + 2):
+        for c_idx, c in enumerate(COMPONENTS):
+            slots[j - 1, c_idx] = col.get(f"d{c}_{name}_{j}", -1)
+    return _Chain(kinds=axes.kinds, sign=axes.sign, R_rel=R_rel, p_rel=p_rel, R_end=R[-1], p_end=O[-1],
+                  slots=slots, zero_cols=zero, virtual_after=virtual, wrenches=wrenches)
+
+
+def _nominal(model: ErrorModel, pose: np.ndarray) -> _Nominal:
     m = model.machine
     ik = inverse_kinematics(m, pose, check=False)
     n_limbs = len(m.limbs)
     col = {e.name: k for k, e in enumerate(model.errors)}
-    raw_chains = limb_joint_axes(m, ik.state) + [serial_joint_axes(m, ik.d[..., n_limbs:])]
-    names = list(m.chain_names)
-    built = []
-    for k, (chain, limb) in enumerate(zip(raw_chains, names)):
-        R, O = chain_frames(chain)
-        F = transform(R, O)  # (N, n+2, 4, 4)
-        T_rel = np.einsum("...ij,...jk->...ik", transform_inverse(F[..., :-1, :, :]), F[..., 1:, :, :])
-        n = len(chain.kinds)
-        slots = -np.ones((n + 1, 6), dtype=int)
-        for j in range(1, n + 2):
-            for c_idx, c in enumerate(COMPONENTS):
-                slots[j - 1, c_idx] = col.get(f"d{c}_{limb}_{j}", -1)
+    limb_axes = limb_joint_axes(m, ik.state)
+    all_axes = limb_axes + [serial_joint_axes(m, ik.d[..., n_limbs:])]
+    frames = [chain_frames(c) for c in all_axes]
+    chains = []
+    st = ik.state
+    for k, (axes, fr, name) in enumerate(zip(all_axes, frames, m.chain_names, strict=True)):
         if k < n_limbs:
-            zero = [(0, col[f"dw_{limb}_1"])]
+            zero = [(0, col[f"dw_{name}_1"], k)]
             virtual = 2 if m.limbs[k].joints == "PRU" else None  # after the first U axis (joint index 2)
+            B, sR = st.B[:, k], np.broadcast_to(m.limbs[k].revolute_axis, st.B[:, k].shape)
+            wrenches = np.stack([_force(st.link[:, k], B), _force(sR, B)], axis=1)
         else:
-            zero = [(j, col[f"dw_{limb}_{j + 1}"]) for j in range(n)]
-            virtual = None
-        built.append(_Chain(kinds=chain.kinds, sign=chain.sign, T_rel=T_rel, T_end=F[..., -1, :, :], slots=slots,
-                            zero_cols=zero, virtual_after=virtual))
-    return built[:n_limbs], built[n_limbs], model.tool_point(ik.state.R, ik.state.p)
+            zero = [(j, col[f"dw_{name}_{j + 1}"], n_limbs + m.serial_chain[j]) for j in range(len(axes.kinds))]
+            virtual, wrenches = None, None
+        chains.append(_chain(axes, fr, name, col, zero, virtual, wrenches))
+    return _Nominal(limbs=chains[:n_limbs], serial=chains[n_limbs], ik=ik, limb_axes=limb_axes,
+                    limb_frames=frames[:n_limbs])
 
 
-def _perturbed(chain: _Chain, delta: np.ndarray) -> np.ndarray:
-    """Relative transforms with the finite errors applied, (N, n+1, 4, 4)."""
-    d = np.where(chain.slots >= 0, np.take(delta, np.maximum(chain.slots, 0), axis=-1), 0.0)  # (N, n+1, 6)
-    T = chain.T_rel.copy()
-    T[..., :3, :3] = np.einsum("...ij,...jk->...ik", so3_exp(d[..., 3:]), chain.T_rel[..., :3, :3])
-    T[..., :3, 3] = chain.T_rel[..., :3, 3] + d[..., :3]
-    return T
+def _perturbed(chain: _Chain, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Relative frames with the finite errors applied: (n+1, N, 3, 3) and (n+1, N, 3)."""
+    d = np.where(chain.slots >= 0, delta[:, np.maximum(chain.slots, 0)], 0.0)  # (N or 1, n+1, 6)
+    d = np.moveaxis(d, 1, 0)
+    return so3_exp(d[..., 3:]) @ chain.R_rel, chain.p_rel + d[..., :3]
 
 
-def _joint_transform(kind: str, sign: float, q):
-    return _rot_z(q) if kind == "R" else _trans_z(sign * q)
+def _actuated(chain: _Chain, delta: np.ndarray, actuators: np.ndarray | None) -> np.ndarray:
+    """Initial joint deviations (N, n): zero offsets (plus the extra actuator motion) on the actuated joints."""
+    q = np.zeros((chain.R_rel.shape[1], len(chain.kinds)))
+    for j, col, act in chain.zero_cols:
+        q[:, j] = delta[:, col] + (actuators[:, act] if actuators is not None else 0.0)
+    return q
 
 
-def _forward(chain: _Chain, T_rel: np.ndarray, q: np.ndarray, qv=None, extra=None, ve=None):
-    """End pose and joint twists (fixed frame, about the origin) of a chain at joint values q (N, n).
+def _forward(chain: _Chain, R_rel, p_rel, q, qv=None, extra=None, ve=None):
+    """End frame and joint twists (fixed frame, about the origin) of a chain at joint deviations q (N, n).
 
     ``qv``: the paper closure's virtual rotation after the first U axis; ``extra`` (N, m, 6)
     with values ``ve`` (N, m): the lstsq closure's virtual screw joints after the last joint,
     twists in the last joint frame.
-    """
-    N = T_rel.shape[0]
-    F = np.broadcast_to(np.eye(4), (N, 4, 4))
-    twists = []
-    for j, kind in enumerate(chain.kinds):
-        F = F @ T_rel[:, j]
-        z, o = F[:, :3, 2], F[:, :3, 3]
-        twists.append(np.concatenate([z, np.cross(o, z)], -1) if kind == "R"
-                      else np.concatenate([np.zeros_like(z), chain.sign[j] * z], -1))
-        F = F @ _joint_transform(kind, chain.sign[j], q[:, j])
-        if chain.virtual_after == j and qv is not None:
-            x, o = F[:, :3, 0], F[:, :3, 3]
-            twists.append(np.concatenate([x, np.cross(o, x)], -1))
-            F = F @ _rot_x(qv)
-    if extra is not None:
-        for k in range(extra.shape[1]):
-            twists.append(np.einsum("nij,nj->ni", adjoint(F), extra[:, k]))
-            F = F @ se3_exp(extra[:, k] * ve[:, k, None])
-    F = F @ T_rel[:, -1]
-    return F, np.stack(twists, axis=-2)
-
-
-def _pose_error(F, X):
-    """Twist-like residual of F relative to X: (log(R_F R_X^T), p_F - R_F R_X^T p_X), (N, 6)."""
-    Re = np.einsum("...ij,...kj->...ik", F[:, :3, :3], X[:, :3, :3])
-    pe = F[:, :3, 3] - np.einsum("...ij,...j->...i", Re, X[:, :3, 3])
-    return np.concatenate([so3_log(Re), pe], axis=-1)
-
-
-def _moved(X: np.ndarray, twist: np.ndarray) -> np.ndarray:
-    """Poses X (N, 4, 4) moved by small fixed-frame twists (N, 6): rotation Exp(omega), then translation v."""
-    Rw = so3_exp(twist[:, :3])
-    out = X.copy()
-    out[:, :3, :3] = Rw @ X[:, :3, :3]
-    out[:, :3, 3] = np.einsum("...ij,...j->...i", Rw, X[:, :3, 3]) + twist[:, 3:6]
-    return out
-
-
-def close_parallel(limbs: list[_Chain], delta: np.ndarray, *, tol: float = 1e-15, max_iter: int = 30):
-    """Platform pose of the displaced machine (paper closure), by Newton's method.
 
     Returns
     -------
-    X : (N, 4, 4)  platform pose, fixed frame.
-    residual : (N,)  largest loop residual (rad or m).
+    R, p : (N, 3, 3), (N, 3)  the chain's end frame.
+    twists : (N, k, 6)  unit twists of the joints (then the virtual ones) at the current configuration.
     """
-    N = delta.shape[0]
-    T_rel = [_perturbed(c, delta) for c in limbs]
-    q = [np.zeros((N, len(c.kinds))) for c in limbs]
-    for c, qq in zip(limbs, q):
-        for j, col in c.zero_cols:
-            qq[:, j] = delta[:, col]
+    N = q.shape[0]
+    R = np.broadcast_to(np.eye(3), (N, 3, 3))
+    p = np.zeros((N, 3))
+    twists = []
+    for j, kind in enumerate(chain.kinds):
+        p = p + _apply(R, p_rel[j])
+        R = R @ R_rel[j]
+        z = R[..., 2]
+        if kind == "R":
+            twists.append(_twist(z, p))
+            R = _turn_z(R, q[:, j])
+        else:
+            twists.append(np.concatenate([np.zeros_like(z), chain.sign[j] * z], axis=-1))
+            p = p + (chain.sign[j] * q[:, j])[:, None] * z
+        if chain.virtual_after == j and qv is not None:
+            twists.append(_twist(R[..., 0], p))
+            R = _turn_x(R, qv)
+    if extra is not None:
+        for k in range(extra.shape[1]):
+            w = _apply(R, extra[:, k, :3])
+            twists.append(np.concatenate([w, cross(p, w) + _apply(R, extra[:, k, 3:])], axis=-1))
+            E = se3_exp(extra[:, k] * ve[:, k, None])
+            p = p + _apply(R, E[:, :3, 3])
+            R = R @ E[:, :3, :3]
+    p = p + _apply(R, p_rel[-1])
+    R = R @ R_rel[-1]
+    return R, p, np.stack(twists, axis=-2)
+
+
+def _pose_error(R_F, p_F, R_X, p_X):
+    """Twist-like residual of frame F relative to X: (log(R_F R_X^T), p_F - R_F R_X^T p_X), (N, 6)."""
+    Re = R_F @ np.swapaxes(R_X, -1, -2)
+    return np.concatenate([so3_log(Re), p_F - _apply(Re, p_X)], axis=-1)
+
+
+def _solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Batched ``A x = b`` for (N, k, k) and (N, k); NaN for the rows whose matrix is singular or not finite."""
+    try:
+        return np.linalg.solve(A, b[..., None])[..., 0]
+    except np.linalg.LinAlgError:
+        x = np.full(b.shape, np.nan)
+        ok = np.all(np.isfinite(A), axis=(-1, -2)) & np.all(np.isfinite(b), axis=-1)
+        ok[ok] = np.linalg.matrix_rank(A[ok]) == A.shape[-1]
+        if ok.any():
+            x[ok] = np.linalg.solve(A[ok], b[ok, :, None])[..., 0]
+        return x
+
+
+def _moved(R_X, p_X, twist):
+    """Frames (N, 3, 3), (N, 3) moved by small fixed-frame twists (N, 6): rotation Exp(omega), then translation v."""
+    Rw = so3_exp(twist[:, :3])
+    return Rw @ R_X, _apply(Rw, p_X) + twist[:, 3:6]
+
+
+def solve_small(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Batched ``A x = b`` for small systems: A (N, n, n), b (N, n) or (N, n, k) -> x of b's shape.
+
+    Gaussian elimination with partial pivoting, vectorised over the batch (a loop over the n
+    columns, none over the systems, the batch axis innermost): for n up to ~10 much faster
+    than one LAPACK call per system.  Singular systems give non-finite rows, not an exception.
+    """
+    b = np.asarray(b, float)
+    vector = b.ndim == 2
+    A = np.ascontiguousarray(np.moveaxis(np.asarray(A, float), 0, -1))  # (n, n, N)
+    B = np.ascontiguousarray(np.moveaxis(b[..., None] if vector else b, 0, -1))  # (n, k, N)
+    n, _, N = B.shape
+    cols = np.arange(N)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for k in range(n):
+            piv = k + np.argmax(np.abs(A[k:, k]), axis=0)
+            swap = np.flatnonzero(piv != k)
+            if swap.size:
+                c, pk = cols[swap], piv[swap]
+                for M in (A, B):
+                    row_k = M[k][:, c]
+                    M[k][:, c] = M[pk, :, c].T
+                    M[pk, :, c] = row_k.T
+            f = A[k + 1:, k] / A[k, k]  # (n-k-1, N)
+            A[k + 1:, k:] -= f[:, None, :] * A[k, k:][None]
+            B[k + 1:] -= f[:, None, :] * B[k][None]
+        X = np.empty_like(B)
+        for k in range(n - 1, -1, -1):
+            X[k] = (B[k] - (A[k, k + 1:, None] * X[k + 1:]).sum(axis=0)) / A[k, k]
+    X = np.moveaxis(X, -1, 0)
+    return X[..., 0] if vector else X
+
+
+def _orthonormal_columns(J: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Modified Gram-Schmidt of the columns of (6, m, N) matrices (batch last): ``J = Q U``,
+    Q (6, m, N) orthonormal columns, U (m, m, N) upper triangular."""
+    _, m, N = J.shape
+    Q = np.empty(J.shape)
+    U = np.zeros((m, m, N))
+    for k in range(m):
+        v = J[:, k].copy()
+        for j in range(k):
+            U[j, k] = (Q[:, j] * v).sum(axis=0)
+            v -= U[j, k] * Q[:, j]
+        U[k, k] = np.sqrt((v * v).sum(axis=0))
+        Q[:, k] = v / U[k, k]
+    return Q, U
+
+
+def _back_substitute(U: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Solve upper-triangular (m, m, N) systems ``U x = y``, y (m, N) -> (m, N)."""
+    x = np.empty_like(y)
+    for k in range(y.shape[0] - 1, -1, -1):
+        x[k] = (y[k] - (U[k, k + 1:] * x[k + 1:]).sum(axis=0)) / U[k, k]
+    return x
+
+
+def _newton_step(limbs: list[_Chain], twists: list[np.ndarray], res: list[np.ndarray], rows) -> tuple:
+    """The Newton step of the paper closure, reduced to the platform: ``J_i dq_i - dX = -r_i`` for every limb.
+
+    The wrenches reciprocal to limb i's passive joints (the nominal ones, ``_Chain.wrenches``,
+    with the span of the current joint twists projected out) give ``W_i dX = W_i r_i``: six
+    equations for the platform's step ``dX``; then ``dq_i`` from ``J_i dq_i = dX - r_i``.
+    The same step as the full (6 + sum m_i)-square Newton system, at a fraction of its cost.
+
+    Parameters
+    ----------
+    twists : list of (n, m_i, 6)  passive joint twists per limb; res : list of (n, 6) loop residuals.
+    rows : (n,)  rows of the batch (to pick the limbs' wrenches).
+
+    Returns ``dX`` (n, 6) and the per-limb joint steps (n, m_i).
+    """
+    bases, W_rows, rhs = [], [], []
+    for c, tw, r in zip(limbs, twists, res, strict=True):
+        Q, U = _orthonormal_columns(np.ascontiguousarray(np.transpose(tw, (2, 1, 0))))  # (6, m, n)
+        W0 = np.transpose(c.wrenches[rows], (1, 2, 0))  # (2, 6, n)
+        coef = (W0[:, :, None, :] * Q[None]).sum(axis=1)  # (2, m, n)
+        W = W0 - (coef[:, None, :, :] * Q[None]).sum(axis=2)
+        W_rows.append(W)
+        rhs.append((W * r.T[None]).sum(axis=1))
+        bases.append((Q, U))
+    dX = solve_small(np.moveaxis(np.concatenate(W_rows, axis=0), -1, 0), np.concatenate(rhs, axis=0).T)
+    steps = []
+    for (Q, U), r in zip(bases, res, strict=True):
+        y = (Q * (dX - r).T[:, None, :]).sum(axis=0)  # Q^T (dX - r), (m, n)
+        steps.append(_back_substitute(U, y).T)
+    return dX, steps
+
+
+def close_parallel(limbs: list[_Chain], delta: np.ndarray, actuators: np.ndarray | None = None, *,
+                   tol: float = 1e-15, max_iter: int = 30):
+    """Platform pose of the displaced machine (paper closure), by Newton's method.
+
+    Unknowns: the platform pose and, per limb, the passive joints (the virtual rotation of a
+    PRU included); the actuated slider is locked at its zero offset (plus ``actuators``).
+    Each row stops when its largest loop residual is below ``tol``.
+
+    Returns
+    -------
+    R, p : (N, 3, 3), (N, 3)  platform pose, fixed frame.
+    residual : (N,)  largest loop residual (rad or m); NaN where the step failed.
+    """
+    N = limbs[0].R_rel.shape[1]
+    frames = [_perturbed(c, delta) for c in limbs]
+    q = [_actuated(c, delta, actuators) for c in limbs]
     qv = [np.zeros(N) if c.virtual_after is not None else None for c in limbs]
-    X = limbs[0].T_end.copy()
-    n_free = [len(c.kinds) - 1 + (1 if c.virtual_after is not None else 0) for c in limbs]
-    size = 6 + sum(n_free)
+    R_X, p_X = limbs[0].R_end.copy(), limbs[0].p_end.copy()
+    worst = np.zeros(N)
+    act = np.arange(N)
     for _ in range(max_iter):
-        Jac = np.zeros((N, 6 * len(limbs), size))
-        res = np.zeros((N, 6 * len(limbs)))
-        off = 6
+        twists, res = [], []
+        sel = _selection(act, N)
         for i, c in enumerate(limbs):
-            F, tw = _forward(c, T_rel[i], q[i], qv[i])
-            res[:, 6 * i:6 * i + 6] = _pose_error(F, X)
-            free = tw[:, 1:, :]  # the actuated first joint is locked
-            Jac[:, 6 * i:6 * i + 6, off:off + n_free[i]] = np.swapaxes(free, -1, -2)
-            Jac[:, 6 * i:6 * i + 6, :6] = -np.eye(6)
-            off += n_free[i]
-        worst = np.abs(res).max(axis=-1)
-        if worst.max() < tol:
+            sub = [f[:, sel] if f.shape[1] == N else f for f in frames[i]]
+            R_F, p_F, tw = _forward(c, *sub, q[i][sel], None if qv[i] is None else qv[i][sel])
+            res.append(_pose_error(R_F, p_F, R_X[sel], p_X[sel]))
+            twists.append(tw[:, 1:])  # the actuated slider is locked
+        worst[sel] = np.max([np.abs(r).max(axis=-1) for r in res], axis=0)
+        keep = worst[act] >= tol  # Newton steps only where the loops are still open (NaN: failed, stop)
+        if not keep.any():
             break
-        step = np.linalg.solve(Jac, -res[..., None])[..., 0]
-        X = _moved(X, step[:, :6])
-        off = 6
+        act, twists, res = act[keep], [t[keep] for t in twists], [r[keep] for r in res]
+        dX, steps = _newton_step(limbs, twists, res, act)
+        R_X[act], p_X[act] = _moved(R_X[act], p_X[act], dX)
         for i, c in enumerate(limbs):
-            dq = step[:, off:off + n_free[i]]
+            dq = steps[i]
             if c.virtual_after is not None:
-                split = c.virtual_after  # free joints are 1..n-1 with the virtual one after joint index 2
-                before = dq[:, :split]
-                vq = dq[:, split]
-                after = dq[:, split + 1:]
-                q[i][:, 1:] += np.concatenate([before, after], axis=-1)
-                qv[i] = qv[i] + vq
+                split = c.virtual_after  # free joints 1..n-1, the virtual one after joint index 2
+                q[i][act, 1:] += np.concatenate([dq[:, :split], dq[:, split + 1:]], axis=-1)
+                qv[i][act] += dq[:, split]
             else:
-                q[i][:, 1:] += dq
-            off += n_free[i]
-    return X, worst
+                q[i][act, 1:] += dq
+    return R_X, p_X, worst
 
 
-def _lstsq_virtual_joints(model: ErrorModel, pose: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+def _lstsq_virtual_joints(model: ErrorModel, nom: _Nominal) -> list[tuple[np.ndarray, np.ndarray]]:
     """Per limb: twists (N, m, 6) of the virtual joints in the last joint frame and the row weights (m + 1,).
 
     The virtual twists are dual to the limb's constraint wrenches and reciprocal to its
@@ -219,15 +380,13 @@ def _lstsq_virtual_joints(model: ErrorModel, pose: np.ndarray) -> list[tuple[np.
     force joints, ``L`` for the couple joints (the lstsq closure's rows).
     """
     m = model.machine
-    ik = inverse_kinematics(m, pose, check=False)
-    chains = limb_joint_axes(m, ik.state)
     out = []
-    for chain, W in zip(chains, limb_wrenches(m, ik.state, chains)):
+    wrenches = limb_wrenches(m, nom.ik.state, nom.limb_axes)
+    for chain, (R, O), W in zip(nom.limb_axes, nom.limb_frames, wrenches, strict=True):
         xi0 = joint_twists(chain)[..., 0, :]
         wa = W["actuation"] / np.einsum("...i,...i->...", W["actuation"], xi0)[..., None]
         rows = np.concatenate([wa[..., None, :], W["constraint_forces"], W["constraint_couples"]], axis=-2)
         dual = np.swapaxes(rows, -1, -2) @ np.linalg.inv(rows @ np.swapaxes(rows, -1, -2))  # (N, 6, r): W T = I
-        R, O = chain_frames(chain)
         n = len(chain.kinds)
         F_last = transform(R[..., n, :, :], O[..., n, :])
         local = np.einsum("nij,njk->nki", adjoint(transform_inverse(F_last)), dual[..., 1:])  # (N, r-1, 6)
@@ -237,73 +396,366 @@ def _lstsq_virtual_joints(model: ErrorModel, pose: np.ndarray) -> list[tuple[np.
     return out
 
 
-def close_parallel_lstsq(limbs: list[_Chain], virtual, delta: np.ndarray, *, tol: float = 1e-15,
-                         max_iter: int = 40):
+def _lstsq_step(blocks: list) -> tuple[np.ndarray, list]:
+    """Gauss-Newton step of the lstsq closure with the loop equations eliminated.
+
+    Each limb has as many joints (slider, passive, virtual) as the loop has equations, so its
+    linearised loop ``J_i dz_i - dX = -r_i`` gives ``dz_i = J_i^-1 (dX - r_i)``; the weighted
+    cost rows (the slider's slack and the virtual joints) then give 6 normal equations for the
+    platform's step ``dX`` -- the same step as the KKT system of the constrained least squares.
+
+    Parameters
+    ----------
+    blocks : list of (twists (n, 6, 6), residual (n, 6), cost values (n, k), weights (k,), cost columns (k,))
+
+    Returns ``dX`` (n, 6) and the joint steps ``dz_i`` (n, 6) per limb.
+    """
+    n = len(blocks[0][1])
+    AtA, Atb, sols = np.zeros((n, 6, 6)), np.zeros((n, 6)), []
+    eye = np.broadcast_to(np.eye(6), (n, 6, 6))
+    for tw, r, cur, wts, sel in blocks:
+        sol = solve_small(np.swapaxes(tw, -1, -2), np.concatenate([eye, -r[..., None]], axis=-1))
+        M, z0 = sol[..., :6], sol[..., 6]  # dz = z0 + M dX
+        A = wts[None, :, None] * M[:, sel, :]
+        b = wts * (cur + z0[:, sel])
+        AtA += np.swapaxes(A, -1, -2) @ A
+        Atb += np.einsum("nki,nk->ni", A, b)
+        sols.append((M, z0))
+    dX = solve_small(AtA, -Atb)
+    return dX, [z0 + np.einsum("nij,nj->ni", M, dX) for M, z0 in sols]
+
+
+def close_parallel_lstsq(limbs: list[_Chain], virtual, delta: np.ndarray, actuators: np.ndarray | None = None, *,
+                         tol: float = 1e-15, max_iter: int = 40):
     """Platform pose of the displaced machine under the lstsq closure (see the module docstring).
 
-    Gauss-Newton on the KKT system of ``min |r|^2`` subject to the loop equations, where
-    ``r`` stacks, per limb, ``w (q_slider - dw)`` and ``w q_virtual``.
+    Gauss-Newton on ``min |r|^2`` subject to the loop equations (:func:`_lstsq_step`), where
+    ``r`` stacks, per limb, ``w (q_slider - dw)`` and ``w q_virtual``; each row stops when its
+    loops close to ``tol`` and its step is below 1e-15.
 
     Returns
     -------
-    X : (N, 4, 4)  platform pose.
+    R, p : (N, 3, 3), (N, 3)  platform pose.
     residual : (N,)  largest loop residual.
     """
-    N = delta.shape[0]
-    T_rel = [_perturbed(c, delta) for c in limbs]
-    q = [np.zeros((N, len(c.kinds))) for c in limbs]
-    target = [delta[:, c.zero_cols[0][1]] for c in limbs]
-    for qq, t in zip(q, target):
-        qq[:, 0] = t
+    N = limbs[0].R_rel.shape[1]
+    frames = [_perturbed(c, delta) for c in limbs]
+    q = [_actuated(c, delta, actuators) for c in limbs]
+    target = [qq[:, 0].copy() for qq in q]
     v = [np.zeros((N, loc.shape[1])) for loc, _ in virtual]
-    X = limbs[0].T_end.copy()
-    sizes = [len(c.kinds) + loc.shape[1] for c, (loc, _) in zip(limbs, virtual)]
-    nz = 6 + sum(sizes)
-    n_eq = 6 * len(limbs)
-    # the cost rows select the slider and the virtual joints of each limb, with their weights
-    Jr_rows = []
-    off = 6
-    for c, (loc, wts), size in zip(limbs, virtual, sizes):
-        cols = [off] + list(range(off + len(c.kinds), off + size))
-        for col, wt in zip(cols, wts):
-            row = np.zeros(nz)
-            row[col] = wt
-            Jr_rows.append(row)
-        off += size
-    Jr = np.array(Jr_rows)  # (n_r, nz)
-    H = Jr.T @ Jr
+    sel = [np.array([0] + list(range(len(c.kinds), len(c.kinds) + loc.shape[1])))
+           for c, (loc, _) in zip(limbs, virtual, strict=True)]
+    R_X, p_X = limbs[0].R_end.copy(), limbs[0].p_end.copy()
+    act = np.arange(N)
     for _ in range(max_iter):
-        A = np.zeros((N, n_eq, nz))
-        res = np.zeros((N, n_eq))
-        off = 6
-        r_parts = []
-        for i, (c, (loc, wts), size) in enumerate(zip(limbs, virtual, sizes)):
-            F, tw = _forward(c, T_rel[i], q[i], extra=loc, ve=v[i])
-            res[:, 6 * i:6 * i + 6] = _pose_error(F, X)
-            A[:, 6 * i:6 * i + 6, :6] = -np.eye(6)
-            A[:, 6 * i:6 * i + 6, off:off + size] = np.swapaxes(tw, -1, -2)
-            r_parts.append(np.concatenate([(q[i][:, :1] - target[i][:, None]), v[i]], axis=-1) * wts)
-            off += size
-        r = np.concatenate(r_parts, axis=-1)
-        K = np.zeros((N, nz + n_eq, nz + n_eq))
-        K[:, :nz, :nz] = H
-        K[:, :nz, nz:] = np.swapaxes(A, -1, -2)
-        K[:, nz:, :nz] = A
-        rhs = np.concatenate([-(r @ Jr), -res], axis=-1)
-        step = np.linalg.solve(K, rhs[..., None])[..., 0][:, :nz]
-        X = _moved(X, step[:, :6])
-        off = 6
-        for i, (c, size) in enumerate(zip(limbs, sizes)):
-            q[i] = q[i] + step[:, off:off + len(c.kinds)]
-            v[i] = v[i] + step[:, off + len(c.kinds):off + size]
-            off += size
-        if np.abs(res).max() < tol and np.abs(step).max() < 1e-15:
+        ix = _selection(act, N)
+        rows = partial(_rows_of, act=ix, N=N)
+        blocks, worst = [], np.zeros(len(act))
+        for i, (c, (loc, wts)) in enumerate(zip(limbs, virtual, strict=True)):
+            R_F, p_F, tw = _forward(c, *(rows(f) for f in frames[i]), q[i][ix], extra=loc[ix], ve=v[i][ix])
+            r = _pose_error(R_F, p_F, R_X[ix], p_X[ix])
+            worst = np.maximum(worst, np.abs(r).max(axis=-1))
+            cur = np.concatenate([q[i][ix, :1] - target[i][ix, None], v[i][ix]], axis=-1)
+            blocks.append((tw, r, cur, wts, sel[i]))
+        dX, dz = _lstsq_step(blocks)
+        R_X[act], p_X[act] = _moved(R_X[act], p_X[act], dX)
+        big = np.abs(dX).max(axis=-1)
+        for i, c in enumerate(limbs):
+            n_j = len(c.kinds)
+            q[i][act] += dz[i][:, :n_j]
+            v[i][act] += dz[i][:, n_j:]
+            big = np.maximum(big, np.abs(dz[i]).max(axis=-1))
+        act = act[~((worst < tol) & (big < 1e-15)) & np.isfinite(big)]
+        if act.size == 0:
             break
     worst = np.zeros(N)
-    for i, (c, (loc, _)) in enumerate(zip(limbs, virtual)):
-        F, _ = _forward(c, T_rel[i], q[i], extra=loc, ve=v[i])
-        worst = np.maximum(worst, np.abs(_pose_error(F, X)).max(axis=-1))
-    return X, worst
+    for i, (c, (loc, _)) in enumerate(zip(limbs, virtual, strict=True)):
+        R_F, p_F, _ = _forward(c, *frames[i], q[i], extra=loc, ve=v[i])
+        worst = np.maximum(worst, np.abs(_pose_error(R_F, p_F, R_X, p_X)).max(axis=-1))
+    return R_X, p_X, worst
+
+
+@dataclass(frozen=True, eq=False)
+class ExactPose:
+    """The platform of a displaced machine relative to its (displaced) worktable, from the exact model.
+
+    Attributes
+    ----------
+    R, p : ndarray (N, 3, 3), (N, 3)
+        Actual orientation of the platform frame and position of ``O'`` in the frame of the
+        actual worktable (worktable axes), rad-free and m.
+    R0, p0 : ndarray (N, 3, 3), (N, 3)
+        The same for the nominal machine at the nominal pose (``p0`` is ``(x0, y0, z0)``).
+    residual : ndarray (N,)
+        Largest loop-closure residual left by Newton's method (rad or m).
+    """
+
+    R: np.ndarray
+    p: np.ndarray
+    R0: np.ndarray
+    p0: np.ndarray
+    residual: np.ndarray
+
+
+def exact_pose(model: ErrorModel, pose, delta, actuators=None, *, tol: float = 1e-15) -> ExactPose:
+    """Exact pose of the platform of displaced machines relative to their worktable.
+
+    Parameters
+    ----------
+    model : ErrorModel
+        Its closure (``paper`` or ``lstsq``) decides how the overconstraint is resolved.
+    pose : array_like (N, 5) or (5,)
+        Nominal poses ``(psi, theta, x0, y0, z0)``, rad and m: the actuators are at the
+        nominal inverse kinematics of these poses.
+    delta : array_like (N, n_errors) or (n_errors,)
+        Error vectors, SI, in the order of ``model.errors`` (broadcast against ``pose``).
+    actuators : array_like (N, 5), optional
+        Extra actuator displacements added to the commands (actuator order d1..d5), m.
+    tol : float
+        Newton's method stops on each row when its loop residual is below this (m or rad).
+
+    Returns
+    -------
+    ExactPose
+    """
+    delta = np.atleast_2d(np.asarray(delta, float))
+    pose = np.atleast_2d(check_poses(pose))
+    N = max(len(pose), len(delta))
+    pose = np.array(np.broadcast_to(pose, (N, 5)))
+    if len(delta) != 1:  # one error vector (a built machine) stays one row: its frames are perturbed once
+        delta = np.broadcast_to(delta, (N, delta.shape[-1]))
+    if actuators is not None:
+        actuators = np.broadcast_to(np.asarray(actuators, float), (N, len(model.machine.actuator_names)))
+    nom = _nominal(model, pose)
+    if model.closure == "lstsq":
+        R_X, p_X, residual = close_parallel_lstsq(nom.limbs, _lstsq_virtual_joints(model, nom), delta, actuators,
+                                                  tol=tol)
+    else:
+        R_X, p_X, residual = close_parallel(nom.limbs, delta, actuators, tol=tol)
+    serial = nom.serial
+    R_T, p_T, _ = _forward(serial, *_perturbed(serial, delta), _actuated(serial, delta, actuators))
+    Rt, Rt0 = np.swapaxes(R_T, -1, -2), np.swapaxes(serial.R_end, -1, -2)
+    X0 = nom.limbs[0]
+    return ExactPose(R=Rt @ R_X, p=_apply(Rt, p_X - p_T), R0=Rt0 @ X0.R_end, p0=_apply(Rt0, X0.p_end - serial.p_end),
+                     residual=residual)
+
+
+def tangent_basis(axis: np.ndarray) -> np.ndarray:
+    """Two unit vectors normal to unit vectors ``axis`` (N, 3) and to each other, (N, 2, 3)."""
+    ref = np.where(np.abs(axis[:, :1]) < 0.9, np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]))
+    e1 = ref - np.einsum("ni,ni->n", ref, axis)[:, None] * axis
+    e1 /= np.linalg.norm(e1, axis=-1, keepdims=True)
+    return np.stack([e1, cross(axis, e1)], axis=1)
+
+
+@dataclass(frozen=True, eq=False)
+class ExactCommands:
+    """Commands that put a displaced machine's tool on targets, from the exact model.
+
+    Attributes
+    ----------
+    actuators : (N, 5)  displacements to add to the nominal inverse kinematics of the poses, m.
+    pose : ExactPose  the platform at the solution.
+    point_residual : (N,)  distance of the tool point from its target, m.
+    axis_residual : (N,)  angle of the spindle axis from its target, rad.
+    iterations : int
+    """
+
+    actuators: np.ndarray
+    pose: ExactPose
+    point_residual: np.ndarray
+    axis_residual: np.ndarray
+    iterations: int
+
+
+def _selection(act: np.ndarray, N: int):
+    """Index of the active rows: a slice (views, no copies) while all N are active."""
+    return slice(None) if act.size == N else act
+
+
+def _rows_of(f: np.ndarray, act, N: int) -> np.ndarray:
+    """Rows ``act`` of joint-major frames (k, N, ...) (frames shared by all rows pass through)."""
+    return f[:, act] if f.shape[1] == N else f
+
+
+def _serial_actuated(serial: _Chain, zero: np.ndarray, dd: np.ndarray) -> np.ndarray:
+    """Gantry joint deviations (n, 2) in chain order: zero offsets plus the actuators' displacements."""
+    q = zero.copy()
+    for j, _, a in serial.zero_cols:
+        q[:, j] += dd[:, a]
+    return q
+
+
+def _target_rows(serial: _Chain, R_T, p_T, tw_s, R_X, p_X, c, s, point, basis):
+    """Tool-point and axis residual (n, 5) and their derivatives by the platform twist (n, 5, 6) and
+    the gantries (n, 5, n_act), for the exact closure with commands (:func:`exact_commands`)."""
+    n = len(p_X)
+    Rt = np.swapaxes(R_T, -1, -2)
+    P = p_X + R_X @ c  # tool point, fixed frame
+    a_w = R_X @ s
+    y = _apply(Rt, P - p_T)
+    a = _apply(Rt, a_w)
+    res = np.concatenate([y - point, np.einsum("nki,ni->nk", basis, a)], axis=-1)
+    D_X = np.zeros((n, 5, 6))
+    D_X[:, :3, :3] = -Rt @ skew(P)
+    D_X[:, :3, 3:] = Rt
+    D_X[:, 3:, :3] = -np.einsum("nki,nij->nkj", basis, Rt @ skew(a_w))
+    n_act = 1 + max(act for _, _, act in serial.zero_cols)
+    D_g = np.zeros((n, 5, n_act))
+    for j, _, act in serial.zero_cols:
+        D_g[:, :3, act] = -_apply(Rt, tw_s[:, j, 3:])
+    return res, D_X, D_g
+
+
+def exact_commands(model: ErrorModel, pose, delta, point, axis, *, tol: float = 1e-13, loop_tol: float = 1e-14,
+                   max_iter: int = 30) -> ExactCommands:
+    """The commands that put the displaced machine's tool point and spindle axis on targets (paper closure).
+
+    One Newton loop solves the loop equations of the exact model (:func:`close_parallel`) and
+    the five target conditions together: unknowns the platform, the passive joints and the
+    five actuators' displacements from the nominal inverse kinematics of ``pose``; each limb's
+    loop is reduced with its reciprocal wrenches (as in :func:`_newton_step`), then the
+    platform's step follows from the actuators' and the five target equations (tool point,
+    two tangent components of the axis; the roll about the spindle is free) give a 5 x 5
+    system.  Rows stop one by one.
+
+    Parameters
+    ----------
+    model : ErrorModel
+        ``paper`` closure; its tool offset places the tool point.
+    pose : (N, 5)  nominal poses near the targets (the start), rad and m.
+    delta : (N, n_errors) or (n_errors,)  the machine's errors, SI.
+    point : (N, 3)  targets of the tool point, worktable frame, m.
+    axis : (N, 3)  unit targets of the spindle axis (towards the workpiece), worktable axes.
+    tol, loop_tol : float
+        Stop when the tool point is within ``tol`` (m) and the axis within ``tol`` (rad) of
+        the target and the loops close to ``loop_tol``.
+
+    Returns
+    -------
+    ExactCommands
+    """
+    if model.closure != "paper":
+        raise ValueError("exact_commands solves the paper closure; use hkmu.motion.correct for lstsq")
+    delta = np.atleast_2d(np.asarray(delta, float))
+    pose = np.atleast_2d(check_poses(pose))
+    N = len(pose)
+    if len(delta) != 1:
+        delta = np.broadcast_to(delta, (N, delta.shape[-1]))
+    axis = np.broadcast_to(np.asarray(axis, float), (N, 3))
+    state = _CommandSolve(model, _nominal(model, pose), delta, np.broadcast_to(np.asarray(point, float), (N, 3)),
+                          tangent_basis(axis / np.linalg.norm(axis, axis=-1, keepdims=True)))
+    act = np.arange(N)
+    iterations = 0
+    for _ in range(max_iter):
+        iterations += 1
+        ev = state.evaluate(_selection(act, N))
+        keep = (state.worst[act] >= loop_tol) | ~(np.abs(ev["r_t"]).max(axis=-1) < tol)
+        keep &= np.isfinite(state.worst[act])
+        if not keep.any():
+            break
+        act = act[keep]
+        state.update(act, {k: ([x[keep] for x in v] if isinstance(v, list) else v[keep]) for k, v in ev.items()})
+    return state.result(iterations)
+
+
+class _CommandSolve:
+    """State of :func:`exact_commands`: joints, platform, worktable and commands of every row."""
+
+    def __init__(self, model: ErrorModel, nom: _Nominal, delta, point, basis):
+        N = len(point)
+        self.limbs, self.serial, self.point, self.basis, self.N = nom.limbs, nom.serial, point, basis, N
+        m = model.machine
+        self.c, self.s, self.n_act = model.tool_offset * m.spindle_axis, m.spindle_axis, len(m.actuator_names)
+        self.frames = [_perturbed(ch, delta) for ch in self.limbs]
+        self.s_frames = _perturbed(self.serial, delta)
+        self.q = [_actuated(ch, delta, None) for ch in self.limbs]
+        self.zero = [qq[:, 0].copy() for qq in self.q]
+        self.qs0 = _actuated(self.serial, delta, None)
+        self.qv = [np.zeros(N) if ch.virtual_after is not None else None for ch in self.limbs]
+        self.dd = np.zeros((N, self.n_act))
+        self.R_X, self.p_X = self.limbs[0].R_end.copy(), self.limbs[0].p_end.copy()
+        self.R_T, self.p_T = self.serial.R_end.copy(), self.serial.p_end.copy()
+        self.res_t = np.full((N, 5), np.nan)
+        self.worst = np.zeros(N)
+
+    def evaluate(self, act) -> dict:
+        """Loop and target residuals of the rows ``act``, with the twists of their joints."""
+        rows = partial(_rows_of, act=act, N=self.N)
+        twists, xis, res = [], [], []
+        for i, ch in enumerate(self.limbs):
+            self.q[i][act, 0] = self.zero[i][act] + self.dd[act, i]
+            R_F, p_F, tw = _forward(ch, *(rows(f) for f in self.frames[i]), self.q[i][act],
+                                    None if self.qv[i] is None else self.qv[i][act])
+            res.append(_pose_error(R_F, p_F, self.R_X[act], self.p_X[act]))
+            twists.append(tw[:, 1:])
+            xis.append(tw[:, 0])
+        self.R_T[act], self.p_T[act], tw_s = _forward(self.serial, *(rows(f) for f in self.s_frames),
+                                                      _serial_actuated(self.serial, self.qs0[act], self.dd[act]))
+        r_t, D_X, D_g = _target_rows(self.serial, self.R_T[act], self.p_T[act], tw_s, self.R_X[act], self.p_X[act],
+                                     self.c, self.s, self.point[act], self.basis[act])
+        self.res_t[act] = r_t
+        self.worst[act] = np.max([np.abs(r).max(axis=-1) for r in res], axis=0)
+        return {"twists": twists, "xis": xis, "res": res, "r_t": r_t, "D_X": D_X, "D_g": D_g}
+
+    def update(self, act, ev: dict) -> None:
+        """One Newton step on the rows ``act`` (``ev``: :meth:`evaluate` at those rows)."""
+        dX, steps, step_d = _command_step(self.limbs, ev["twists"], ev["xis"], ev["res"], ev["r_t"], ev["D_X"],
+                                          ev["D_g"], act, self.n_act)
+        self.R_X[act], self.p_X[act] = _moved(self.R_X[act], self.p_X[act], dX)
+        self.dd[act] += step_d
+        for i, ch in enumerate(self.limbs):
+            _add_passive(ch, self.q[i], self.qv[i], act, steps[i])
+
+    def result(self, iterations: int) -> ExactCommands:
+        Rt, Rt0 = np.swapaxes(self.R_T, -1, -2), np.swapaxes(self.serial.R_end, -1, -2)
+        X0 = self.limbs[0]
+        ex = ExactPose(R=Rt @ self.R_X, p=_apply(Rt, self.p_X - self.p_T), R0=Rt0 @ X0.R_end,
+                       p0=_apply(Rt0, X0.p_end - self.serial.p_end), residual=self.worst)
+        axis_res = np.arcsin(np.clip(np.linalg.norm(self.res_t[:, 3:], axis=-1), 0.0, 1.0))
+        return ExactCommands(actuators=self.dd, pose=ex, point_residual=np.linalg.norm(self.res_t[:, :3], axis=-1),
+                             axis_residual=axis_res, iterations=iterations)
+
+
+def _add_passive(chain: _Chain, q: np.ndarray, qv, rows, dq: np.ndarray) -> None:
+    """Add a Newton step to a limb's passive joints (and its virtual rotation), in place."""
+    if chain.virtual_after is not None:
+        split = chain.virtual_after  # free joints 1..n-1, the virtual one after joint index 2
+        q[rows, 1:] += np.concatenate([dq[:, :split], dq[:, split + 1:]], axis=-1)
+        qv[rows] += dq[:, split]
+    else:
+        q[rows, 1:] += dq
+
+
+def _command_step(limbs, twists, xis, res, r_t, D_X, D_g, rows, n_act):
+    """Newton step of :func:`exact_commands`: platform twist (n, 6), passive joints per limb, actuators (n, n_act)."""
+    n, n_l = len(rows), len(limbs)
+    W_rows, rhs, B_cols, bases = [], [], [], []
+    for k, (ch, tw, r) in enumerate(zip(limbs, twists, res, strict=True)):
+        Q, U = _orthonormal_columns(np.ascontiguousarray(np.transpose(tw, (2, 1, 0))))
+        W0 = np.transpose(ch.wrenches[rows], (1, 2, 0))
+        coef = (W0[:, :, None, :] * Q[None]).sum(axis=1)
+        W = np.moveaxis(W0 - (coef[:, None, :, :] * Q[None]).sum(axis=2), -1, 0)  # (n, 2, 6)
+        W_rows.append(W)
+        rhs.append(np.einsum("nwi,ni->nw", W, r))
+        col = np.zeros((n, 2 * n_l))
+        col[:, 2 * k:2 * k + 2] = np.einsum("nwi,ni->nw", W, xis[k])
+        B_cols.append(col)
+        bases.append((Q, U))
+    # loops: M dX = W r + B dd_parallel  ->  dX = x0 + X1 dd_parallel
+    sol = solve_small(np.concatenate(W_rows, axis=1), np.concatenate([np.concatenate(rhs, axis=1)[..., None],
+                                                                      np.stack(B_cols, axis=-1)], axis=-1))
+    x0, X1 = sol[..., 0], sol[..., 1:]
+    # targets: r_t + D_X dX + D_g dd = 0
+    A = D_g.copy()
+    A[:, :, :n_l] += D_X @ X1
+    step_d = solve_small(A, -(r_t + np.einsum("nkj,nj->nk", D_X, x0)))
+    dX = x0 + np.einsum("nij,nj->ni", X1, step_d[:, :n_l])
+    steps = []
+    for k, ((Q, U), r) in enumerate(zip(bases, res, strict=True)):
+        rest = dX - r - xis[k] * step_d[:, k, None]
+        steps.append(_back_substitute(U, (Q * rest.T[:, None, :]).sum(axis=0)).T)
+    return dX, steps, step_d
 
 
 def terminal_error(model: ErrorModel, pose, delta) -> tuple[np.ndarray, np.ndarray]:
@@ -326,26 +778,11 @@ def terminal_error(model: ErrorModel, pose, delta) -> tuple[np.ndarray, np.ndarr
     residual : ndarray (N,)
         Largest loop-closure residual left by Newton's method.
     """
-    delta = np.atleast_2d(np.asarray(delta, float))
-    pose = np.array(np.broadcast_to(check_poses(pose), (delta.shape[0], 5)))
-    limbs, serial, tool = _chains(model, pose)
-    if model.closure == "lstsq":
-        X, residual = close_parallel_lstsq(limbs, _lstsq_virtual_joints(model, pose), delta)
-    else:
-        X, residual = close_parallel(limbs, delta)
-    # worktable: the serial chain with errors and zero offsets (open chain)
-    q = np.zeros((delta.shape[0], len(serial.kinds)))
-    for j, col in serial.zero_cols:
-        q[:, j] = delta[:, col]
-    table, _ = _forward(serial, _perturbed(serial, delta), q)
-    X0, table0 = limbs[0].T_end, serial.T_end
-    rel = transform_inverse(table) @ X
-    rel0 = transform_inverse(table0) @ X0
-    c = np.linalg.solve(X0, np.concatenate([tool, np.ones((len(tool), 1))], axis=-1)[..., None])[..., 0]
-    p = np.einsum("...ij,...j->...i", rel, c)[:, :3]
-    p0 = np.einsum("...ij,...j->...i", rel0, c)[:, :3]
-    dR = np.einsum("...ij,...kj->...ik", rel[:, :3, :3], rel0[:, :3, :3])
-    return np.concatenate([so3_log(dR), p - p0], axis=-1), residual
+    ex = exact_pose(model, pose, delta)
+    c = model.tool_offset * model.machine.spindle_axis  # the tool point in the platform frame
+    dp = ex.p + ex.R @ c - (ex.p0 + ex.R0 @ c)
+    dR = ex.R @ np.swapaxes(ex.R0, -1, -2)
+    return np.concatenate([so3_log(dR), dp], axis=-1), ex.residual
 
 
 def random_reachable_poses(machine: Machine, n: int, seed: int = 0, max_tilt_deg: float = 35.0,
