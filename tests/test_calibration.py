@@ -24,7 +24,7 @@ from hkmu.errors import ErrorModel
 from hkmu.identifiability import identifiability, posterior_covariance
 from hkmu.kinematics import inverse_kinematics
 from hkmu.machine import load_machine
-from hkmu.screws import so3_exp, so3_log
+from hkmu.screws import so3_log
 from hkmu.validation import random_reachable_poses
 
 NOISE_M = 5e-6
@@ -79,12 +79,8 @@ def test_measurement_jacobian_is_the_derivative_of_the_exact_predictions(kind):
         th = np.zeros(len(s["sig"]))
         th[k] = h
         R, p = actual_platform(s["model0"], state, th)
-        y1 = predict(camp, R, p, s["machine"].spindle_axis)[0]
         R0, p0 = actual_platform(s["model0"], state, np.zeros_like(th))
-        y0, Ri0 = predict(camp, R0, p0, s["machine"].spindle_axis)
-        diff = y1 - y0
-        if kind == "pose":  # rotation slots: the small rotation between the two orientations
-            diff[:, 3:] = so3_log(so3_exp(y1[:, 3:]) @ np.swapaxes(Ri0, -1, -2))
+        diff = predict(camp, R, p, s["machine"].spindle_axis) - predict(camp, R0, p0, s["machine"].spindle_axis)
         fd.append(diff[camp.mask] / h)
     fd = np.array(fd).T
     scale = np.abs(H[:, cols]).max()
@@ -213,3 +209,19 @@ def test_holdout_predicts_at_the_noise_level():
     cal = calibrate(s["machine"], measured(template(), drawn(15)[0], seed=16), holdout=0.25)
     assert cal.n_rows == 60
     assert cal.holdout_rms["point"]["m"] < 3 * np.sqrt(3) * NOISE_M
+
+
+@pytest.mark.parametrize("kind", ["point", "pose"])
+def test_frame_jacobian_is_the_derivative_of_the_predictions(kind):
+    s = setup()
+    camp = template(kind, n_commands=6)
+    state = nominal_state(s["model0"], camp.d)
+    T0 = frame_from_twist(np.array([0.3, -0.2, 0.5, 1.0, 0.4, -0.7]), np.eye(4))
+    _, F = measurement_jacobian(camp, state, s["machine"].spindle_axis, T0)
+    y0 = predict(camp, state.R, state.p, s["machine"].spindle_axis, T0)
+    h = 1e-7
+    for k in range(6):
+        xi = np.zeros(6)
+        xi[k] = h
+        y1 = predict(camp, state.R, state.p, s["machine"].spindle_axis, frame_from_twist(xi, T0))
+        assert np.abs((y1 - y0)[camp.mask] / h - F[:, k]).max() < 1e-5

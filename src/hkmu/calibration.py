@@ -22,8 +22,8 @@ weighted by their sigma, in scaled units ``u = theta / sigma_0`` (:mod:`hkmu.ide
   (Kabsch), and the machine errors it absorbs are reported.
 
 Conventions: SI inside; rows and equations in the order of the campaign; residuals are
-``(measured - predicted) / sigma`` with the rotation residual ``log(R_meas R_pred^T)`` (rad,
-instrument axes).
+``(measured - predicted) / sigma``; the measurement models are those of :mod:`hkmu.measurement`
+(a pose row reads the rotation vector of the platform orientation).
 """
 
 from __future__ import annotations
@@ -33,10 +33,12 @@ from dataclasses import dataclass, field
 import numpy as np
 from threadpoolctl import threadpool_limits
 
+from . import measurement
 from .errors import ErrorModel
-from .kinematics import forward_kinematics_parallel, inverse_kinematics, platform_rotation, pose_from_coordinates
+from .kinematics import inverse_kinematics
+from .motion import nominal_fk
 from .screws import skew, so3_exp, so3_log
-from .validation import terminal_error
+from .validation import exact_pose
 
 KINDS = ("point", "pose", "distance")
 N_EQUATIONS = {"point": 3, "pose": 6, "distance": 1}
@@ -156,17 +158,16 @@ class NominalState:
 
 
 def nominal_state(model0: ErrorModel, d) -> NominalState:
-    """Nominal forward kinematics of commands ``d`` (N, 5) and the error map there (tool offset 0)."""
+    """Nominal forward kinematics of commands ``d`` (N, 5) (:func:`hkmu.motion.nominal_fk`) and the
+    error map there at O' (``model0`` has tool offset 0)."""
     m = model0.machine
     d = np.asarray(d, float)
-    n_par = len(m.limbs)
-    coords, converged = forward_kinematics_parallel(m, d[:, :n_par])
-    poses = pose_from_coordinates(m, coords, d[:, n_par:])
+    fk = nominal_fk(m, d)
+    poses = np.where(fk.converged[:, None], fk.pose, 0.0)
     ik = inverse_kinematics(m, poses)
-    R = platform_rotation(coords[:, 3], coords[:, 4], coords[:, 5])
     J0 = model0.from_state(ik).J
-    ok = converged & ik.reachable & np.all(np.abs(ik.d - d) < 1e-9, axis=-1)
-    return NominalState(poses=poses, R=R, p=poses[:, 2:5], J0=J0, ok=ok)
+    ok = fk.converged & ik.reachable
+    return NominalState(poses=poses, R=ik.state.R, p=poses[:, 2:5], J0=J0, ok=ok)
 
 
 def actual_platform(model0: ErrorModel, state: NominalState, theta) -> tuple[np.ndarray, np.ndarray]:
@@ -175,109 +176,102 @@ def actual_platform(model0: ErrorModel, state: NominalState, theta) -> tuple[np.
     Parameters
     ----------
     model0 : ErrorModel
-        Tool offset 0; its closure decides how the overconstrained head settles.
+        Its closure decides how the overconstrained head settles.
     theta : ndarray (n,) or (N, n)
         Error vector(s), SI.
 
     Returns
     -------
     R : (N, 3, 3), p : (N, 3)
-        Orientation and O' position relative to the actual worktable (worktable axes, m).
+        Orientation and O' position relative to the actual worktable (worktable axes, m), from
+        :func:`hkmu.validation.exact_pose`.
     """
-    N = state.poses.shape[0]
-    delta = np.broadcast_to(np.asarray(theta, float), (N, len(model0.errors)))
-    twist, _ = terminal_error(model0, state.poses, delta)
-    return so3_exp(twist[:, :3]) @ state.R, state.p + twist[:, 3:]
+    ep = exact_pose(model0, state.poses, theta)
+    return ep.R, ep.p
 
 
 # ---------------------------------------------------------------------------------------
-# Measurement models: predictions, residuals and their Jacobian
+# Measurement models (hkmu.measurement) over a campaign of several kinds, and their Jacobian
 # ---------------------------------------------------------------------------------------
-
-
-def target_points(R, p, offset, spindle_axis) -> np.ndarray:
-    """Targets at ``offset`` (N,) from O' along the spindle axis: ``p + offset R s``, (N, 3)."""
-    return p + offset[:, None] * (R @ np.asarray(spindle_axis, float))
 
 
 def _apply_frame(T, x) -> np.ndarray:
     return x @ T[:3, :3].T + T[:3, 3]
 
 
-def predict(campaign: Campaign, R, p, spindle_axis, T=None) -> tuple[np.ndarray, np.ndarray]:
-    """Predicted measurements of every row from the platform frames, (N, 6) padded, and the
-    predicted orientation in the instrument frame (N, 3, 3) (used by the rotation residual).
+def _instrument_pose(T, R, p) -> tuple[np.ndarray, np.ndarray]:
+    """The platform frame in instrument coordinates: ``R_T R`` and ``T p``."""
+    return T[:3, :3] @ R, _apply_frame(T, p)
 
-    ``T`` (4, 4): instrument <- worktable (default identity).  Distances do not depend on it.
+
+def _by_kind(campaign: Campaign):
+    """``(kind, rows, offset, pivot)`` for each kind present."""
+    for kind in KINDS:
+        rows = np.flatnonzero(campaign.kind == kind)
+        if rows.size:
+            yield kind, rows, campaign.offset[rows], campaign.pivot[rows]
+
+
+def predict(campaign: Campaign, R, p, spindle_axis, T=None) -> np.ndarray:
+    """Predicted measurements of every row from the platform frames (worktable), (N, 6) padded.
+
+    Point and pose rows are read in the instrument frame ``T`` (instrument <- worktable, default
+    identity); distances do not depend on it (their pivots are on the table).  The models are
+    :func:`hkmu.measurement.predict`.
     """
     T = np.eye(4) if T is None else T
-    q = target_points(R, p, campaign.offset, spindle_axis)
+    Ri, pi = _instrument_pose(T, R, p)
     out = np.full((campaign.n_rows, SLOTS), np.nan)
-    kind = campaign.kind
-    pt, ps, ds = kind == "point", kind == "pose", kind == "distance"
-    out[pt, :3] = _apply_frame(T, q[pt])
-    out[ps, :3] = _apply_frame(T, p[ps])
-    out[ps, 3:] = so3_log(T[:3, :3] @ R[ps])
-    out[ds, 0] = np.linalg.norm(q[ds] - campaign.pivot[ds], axis=-1)
-    return out, T[:3, :3] @ R
+    for kind, rows, offset, pivot in _by_kind(campaign):
+        if kind == "distance":
+            out[rows, :1] = measurement.predict(kind, R[rows], p[rows], spindle_axis, offset, pivot)
+        else:
+            out[rows, :N_EQUATIONS[kind]] = measurement.predict(kind, Ri[rows], pi[rows], spindle_axis, offset)
+    return out
 
 
-def weighted_residuals(campaign: Campaign, predicted, R_instr) -> np.ndarray:
-    """``(measured - predicted) / sigma`` of every equation, in campaign order, (m,).
-
-    Rotation slots use ``log(R_meas R_pred^T)`` (rad), which is the small rotation that takes the
-    prediction to the measurement.
-    """
-    res = campaign.values - predicted
-    ps = campaign.kind == "pose"
-    if ps.any():
-        R_meas = so3_exp(campaign.values[ps, 3:])
-        res[ps, 3:] = so3_log(R_meas @ np.swapaxes(R_instr[ps], -1, -2))
-    return (res / campaign.slot_sigma)[campaign.mask]
+def weighted_residuals(campaign: Campaign, predicted) -> np.ndarray:
+    """``(measured - predicted) / sigma`` of every equation, in campaign order, (m,)."""
+    return ((campaign.values - predicted) / campaign.slot_sigma)[campaign.mask]
 
 
 def measurement_jacobian(campaign: Campaign, state: NominalState, spindle_axis, T=None
                          ) -> tuple[np.ndarray, np.ndarray]:
     """Derivatives of the predicted measurements with respect to the errors and the frame.
 
-    From the error map ``J0 = (omega; v)`` at O': a target at ``r = offset R s`` from O' moves
-    by ``v + omega x r`` (:func:`hkmu.screws.shift_twist`), a pose row's rotation by ``omega``,
-    a distance by ``u . (v + omega x r)`` with ``u`` the unit vector from the pivot.  In the
-    instrument frame everything turns by ``R_T``; a frame perturbation ``(omega_f, v_f)`` moves an
-    instrument-frame point ``y`` by ``omega_f x y + v_f`` and turns orientations by ``omega_f``.
+    :func:`hkmu.measurement.model_jacobian` gives each reading's derivative by a small twist of
+    the platform ``(omega, v)`` at O'; the error map ``J0`` at O' gives that twist per unit error
+    (worktable axes, turned into instrument axes by ``R_T``).  A frame perturbation
+    ``(omega_f, v_f)`` (``T <- Exp(omega_f) T`` then ``+ v_f``) moves the platform, seen from the
+    instrument, by the twist ``(omega_f, v_f + omega_f x p_i)`` at O'.
 
     Returns
     -------
     H : ndarray (m, n)
         Per unit error (SI), equations in campaign order.
     F : ndarray (m, 6)
-        Per unit frame twist ``(omega_f, v_f)`` (rad, m).
+        Per unit frame twist ``(omega_f, v_f)`` (rad, m); zero for distance rows.
     """
     T = np.eye(4) if T is None else T
     RT = T[:3, :3]
-    s = np.asarray(spindle_axis, float)
-    r = campaign.offset[:, None] * (state.R @ s)  # (N, 3)
-    w, v = state.J0[:, :3, :], state.J0[:, 3:, :]
-    moved = v - skew(r) @ w  # target velocity per unit error, (N, 3, n)
-    N, n = state.J0.shape[0], state.J0.shape[-1]
+    Ri, pi = _instrument_pose(T, state.R, state.p)
+    J0 = state.J0
+    N, n = J0.shape[0], J0.shape[-1]
+    J0_instr = np.concatenate([RT @ J0[:, :3], RT @ J0[:, 3:]], axis=1)
+    frame_twist = np.zeros((N, 6, 6))
+    frame_twist[:, :3, :3] = frame_twist[:, 3:, 3:] = np.eye(3)
+    frame_twist[:, 3:, :3] = -skew(pi)
     H = np.zeros((N, SLOTS, n))
     F = np.zeros((N, SLOTS, 6))
-    kind = campaign.kind
-    pt, ps, ds = kind == "point", kind == "pose", kind == "distance"
-    H[pt, :3] = RT @ moved[pt]
-    H[ps, :3] = RT @ v[ps]
-    H[ps, 3:] = RT @ w[ps]
-    if ds.any():
-        q = state.p[ds] + r[ds]
-        u = q - campaign.pivot[ds]
-        u /= np.linalg.norm(u, axis=-1, keepdims=True)
-        H[ds, 0] = np.einsum("ki,kin->kn", u, moved[ds])
-    y = np.zeros((N, 3))
-    y[pt] = _apply_frame(T, state.p[pt] + r[pt])
-    y[ps] = _apply_frame(T, state.p[ps])
-    F[pt | ps, :3, :3] = -skew(y[pt | ps])
-    F[pt | ps, :3, 3:] = np.eye(3)
-    F[ps, 3:, :3] = np.eye(3)
+    for kind, rows, offset, pivot in _by_kind(campaign):
+        k = N_EQUATIONS[kind]
+        if kind == "distance":
+            MJ = measurement.model_jacobian(kind, state.R[rows], state.p[rows], spindle_axis, offset, pivot)
+            H[rows, :k] = MJ @ J0[rows]
+        else:
+            MJ = measurement.model_jacobian(kind, Ri[rows], pi[rows], spindle_axis, offset)
+            H[rows, :k] = MJ @ J0_instr[rows]
+            F[rows, :k] = MJ @ frame_twist[rows]
     mask = campaign.mask
     return H[mask], F[mask]
 
@@ -404,8 +398,7 @@ class Problem:
         """Weighted residuals ``(predicted - measured) / sigma`` (m,), the prior rows after them."""
         theta, T = self.frames(x)
         R, p = actual_platform(self.model0, self.state, theta)
-        pred, R_instr = predict(self.campaign, R, p, self.model0.machine.spindle_axis, T)
-        r = -weighted_residuals(self.campaign, pred, R_instr)
+        r = -weighted_residuals(self.campaign, predict(self.campaign, R, p, self.model0.machine.spindle_axis, T))
         if self.prior:
             r = np.concatenate([r, x[:len(self.layout.free)]])
         return r
@@ -427,7 +420,7 @@ def build_problem(model0: ErrorModel, campaign: Campaign, *, frame: bool, prior:
     T0 = np.eye(4)
     if frame:
         R, p = state.R, state.p
-        pred, _ = predict(campaign, R, p, spindle)
+        pred = predict(campaign, R, p, spindle)
         pos = np.isin(campaign.kind, ("point", "pose"))
         T0 = register_points(_points_of(campaign, pred)[pos], campaign.values[pos, :3])
     H, F = measurement_jacobian(campaign, state, spindle, T0)
@@ -707,8 +700,7 @@ def _absorbed(A, Af, names) -> list[str]:
 def _holdout_rms(model0, held: Campaign, theta, T) -> dict:
     state = nominal_state(model0, held.d)
     R, p = actual_platform(model0, state, theta)
-    pred, R_instr = predict(held, R, p, model0.machine.spindle_axis, T)
-    return kind_rms(held, weighted_residuals(held, pred, R_instr))
+    return kind_rms(held, weighted_residuals(held, predict(held, R, p, model0.machine.spindle_axis, T)))
 
 
 def _assemble(machine, model0, problem: Problem, ident, A_perp, res, theta, T, before, r, held, closure, prior,
@@ -772,20 +764,17 @@ def simulate_values(model0: ErrorModel, state: NominalState, campaign: Campaign,
     """Exact measurements of ``campaign``'s rows on machines ``thetas`` (M, n), with Gaussian noise
     of each row's sigma when ``rng`` is given; (M, N, 6) padded with NaN.
 
-    Rotation noise of pose rows is a small rotation ``Exp(n)`` applied on the left.
+    The noise is independent per value, like :func:`hkmu.measurement.add_noise` (rotation-vector
+    components of pose rows get ``sigma_rad``).
     """
     thetas = np.atleast_2d(np.asarray(thetas, float))
     M, N = thetas.shape[0], campaign.n_rows
     big = _tiled_state(state, M)
     R, p = actual_platform(model0, big, np.repeat(thetas, N, axis=0))
     rep = with_values(campaign, np.zeros((M, N, SLOTS)))
-    pred, R_instr = predict(rep, R, p, model0.machine.spindle_axis, T)
-    if rng is not None:
-        sig = rep.slot_sigma
-        noise = rng.standard_normal(pred.shape) * sig
-        pred[:, :3] += noise[:, :3]
-        ps = rep.kind == "pose"
-        pred[ps, 3:] = so3_log(so3_exp(noise[ps, 3:]) @ R_instr[ps])
+    pred = predict(rep, R, p, model0.machine.spindle_axis, T)
+    if rng is not None:  # independent Gaussian noise of each value's sigma (hkmu.measurement.add_noise)
+        pred += rng.standard_normal(pred.shape) * rep.slot_sigma
     pred[~rep.mask] = np.nan
     return pred.reshape(M, N, SLOTS)
 
@@ -837,8 +826,7 @@ def fit_many(problem: Problem, values, *, max_iter: int = 30, tol: float = 1e-8
         theta = np.zeros((M, len(sig)))
         theta[:, problem.layout.free] = X * sig[problem.layout.free]
         R, p = actual_platform(problem.model0, big, np.repeat(theta, N, axis=0))
-        pred, R_instr = predict(camp, R, p, problem.model0.machine.spindle_axis)
-        r = -weighted_residuals(camp, pred, R_instr).reshape(M, -1)
+        r = -weighted_residuals(camp, predict(camp, R, p, problem.model0.machine.spindle_axis)).reshape(M, -1)
         if problem.prior:
             r = np.concatenate([r, X], axis=1)
         step = -r @ pinv.T
