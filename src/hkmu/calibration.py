@@ -132,6 +132,26 @@ def concatenate(campaigns) -> Campaign:
                     label=tuple(lab for c in cs for lab in c.label))
 
 
+def campaign_from_measurements(measurements, sigma_m: float = 5e-6, sigma_rad: float = 1.7e-5) -> Campaign:
+    """One campaign from measurement files (:class:`hkmu.measurement.Measurements`, any kinds).
+
+    Rows that carry no ``sigma_m`` (``sigma_rad``) get the given defaults (m, rad).
+    """
+    parts = []
+    for meas in measurements:
+        N = len(meas)
+        values = np.full((N, SLOTS), np.nan)
+        values[:, :meas.values.shape[1]] = meas.values
+        parts.append(Campaign(
+            d=np.asarray(meas.d, float), kind=np.full(N, meas.kind),
+            offset=np.zeros(N) if meas.offset is None else np.asarray(meas.offset, float),
+            pivot=np.full((N, 3), np.nan) if meas.pivot is None else np.asarray(meas.pivot, float),
+            values=values, sigma_m=np.full(N, sigma_m) if meas.sigma_m is None else np.asarray(meas.sigma_m, float),
+            sigma_rad=np.full(N, sigma_rad) if meas.sigma_rad is None else np.asarray(meas.sigma_rad, float),
+            label=tuple(f"{meas.source}: row {k + 1}" for k in range(N))))
+    return concatenate(parts)
+
+
 # ---------------------------------------------------------------------------------------
 # The nominal machine at the commands, the exact built machine
 # ---------------------------------------------------------------------------------------

@@ -754,7 +754,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-COMMAND_MODULES: tuple[str, ...] = ("cli_built",)
+COMMAND_MODULES: tuple[str, ...] = ("cli_built", "cli_calibrate")
 """Modules of ``hkmu`` that add commands: each has ``register(add)``, where
 ``add(name, func, help) -> argparse.ArgumentParser`` creates a command that takes the optional
 MACHINE and ``--json`` (see :func:`build_parser`)."""
