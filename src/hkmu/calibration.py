@@ -38,7 +38,7 @@ from .errors import ErrorModel
 from .kinematics import inverse_kinematics
 from .motion import nominal_fk
 from .screws import skew, so3_exp, so3_log
-from .validation import exact_pose
+from .validation import NominalMachine, exact_pose, prepare_exact
 
 KINDS = ("point", "pose", "distance")
 N_EQUATIONS = {"point": 3, "pose": 6, "distance": 1}
@@ -168,6 +168,7 @@ class NominalState:
     p : (N, 3)      O' in the worktable frame, m.
     J0 : (N, 6, n)  error map at O' (tool offset 0), rows (omega, v).
     ok : (N,) bool  forward kinematics converged and the pose is reachable.
+    exact : NominalMachine  the exact model's nominal machine at the poses (prepared once).
     """
 
     poses: np.ndarray
@@ -175,6 +176,13 @@ class NominalState:
     p: np.ndarray
     J0: np.ndarray
     ok: np.ndarray
+    exact: NominalMachine
+
+    def take(self, rows) -> NominalState:
+        """The state at ``rows`` (indices, repeats allowed: the same commands for many machines)."""
+        rows = np.asarray(rows, int)
+        return NominalState(poses=self.poses[rows], R=self.R[rows], p=self.p[rows], J0=self.J0[rows],
+                            ok=self.ok[rows], exact=self.exact.take(rows))
 
 
 def nominal_state(model0: ErrorModel, d) -> NominalState:
@@ -187,7 +195,8 @@ def nominal_state(model0: ErrorModel, d) -> NominalState:
     ik = inverse_kinematics(m, poses)
     J0 = model0.from_state(ik).J
     ok = fk.converged & ik.reachable
-    return NominalState(poses=poses, R=ik.state.R, p=poses[:, 2:5], J0=J0, ok=ok)
+    return NominalState(poses=poses, R=ik.state.R, p=poses[:, 2:5], J0=J0, ok=ok,
+                        exact=prepare_exact(model0, poses))
 
 
 def actual_platform(model0: ErrorModel, state: NominalState, theta) -> tuple[np.ndarray, np.ndarray]:
@@ -206,7 +215,7 @@ def actual_platform(model0: ErrorModel, state: NominalState, theta) -> tuple[np.
         Orientation and O' position relative to the actual worktable (worktable axes, m), from
         :func:`hkmu.validation.exact_pose`.
     """
-    ep = exact_pose(model0, state.poses, theta)
+    ep = exact_pose(model0, None, theta, prepared=state.exact)
     return ep.R, ep.p
 
 
@@ -800,9 +809,7 @@ def simulate_values(model0: ErrorModel, state: NominalState, campaign: Campaign,
 
 
 def _tiled_state(state: NominalState, M: int) -> NominalState:
-    N = state.poses.shape[0]
-    idx = np.tile(np.arange(N), M)
-    return NominalState(poses=state.poses[idx], R=state.R[idx], p=state.p[idx], J0=state.J0[idx], ok=state.ok[idx])
+    return state.take(np.tile(np.arange(state.poses.shape[0]), M))
 
 
 def fit_many(problem: Problem, values, *, max_iter: int = 30, tol: float = 1e-8

@@ -28,7 +28,7 @@ frames that define what each error means.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import partial
 
 import numpy as np
@@ -497,7 +497,44 @@ class ExactPose:
     residual: np.ndarray
 
 
-def exact_pose(model: ErrorModel, pose, delta, actuators=None, *, tol: float = 1e-15) -> ExactPose:
+@dataclass(frozen=True, eq=False)
+class NominalMachine:
+    """The exact model's nominal machine at a batch of poses, prepared once for many error vectors.
+
+    Build it with :func:`prepare_exact`; :meth:`take` repeats its rows (e.g. the same commands
+    for many machines) without recomputing the frames.
+    """
+
+    nominal: _Nominal
+    virtual: list | None  # lstsq closure: per limb (virtual twists (N, m, 6), weights)
+
+    @property
+    def n_rows(self) -> int:
+        return int(self.nominal.serial.R_end.shape[0])
+
+    def take(self, rows) -> NominalMachine:
+        """The nominal machine at ``rows`` of this one (indices, repeats allowed)."""
+        rows = np.asarray(rows, int)
+        nom = self.nominal
+        virtual = None if self.virtual is None else [(local[rows], w) for local, w in self.virtual]
+        taken = _Nominal(limbs=[_take_chain(c, rows) for c in nom.limbs], serial=_take_chain(nom.serial, rows),
+                         ik=None, limb_axes=None, limb_frames=None)
+        return NominalMachine(nominal=taken, virtual=virtual)
+
+
+def _take_chain(c: _Chain, rows) -> _Chain:
+    return replace(c, R_rel=c.R_rel[:, rows], p_rel=c.p_rel[:, rows], R_end=c.R_end[rows], p_end=c.p_end[rows],
+                   wrenches=None if c.wrenches is None else c.wrenches[rows])
+
+
+def prepare_exact(model: ErrorModel, pose) -> NominalMachine:
+    """The nominal machine of the exact model at poses ``(psi, theta, x0, y0, z0)`` (N, 5)."""
+    nom = _nominal(model, np.atleast_2d(check_poses(pose)))
+    return NominalMachine(nominal=nom, virtual=_lstsq_virtual_joints(model, nom) if model.closure == "lstsq" else None)
+
+
+def exact_pose(model: ErrorModel, pose, delta, actuators=None, *, tol: float = 1e-15,
+               prepared: NominalMachine | None = None) -> ExactPose:
     """Exact pose of the platform of displaced machines relative to their worktable.
 
     Parameters
@@ -506,30 +543,32 @@ def exact_pose(model: ErrorModel, pose, delta, actuators=None, *, tol: float = 1
         Its closure (``paper`` or ``lstsq``) decides how the overconstraint is resolved.
     pose : array_like (N, 5) or (5,)
         Nominal poses ``(psi, theta, x0, y0, z0)``, rad and m: the actuators are at the
-        nominal inverse kinematics of these poses.
+        nominal inverse kinematics of these poses.  Ignored when ``prepared`` is given.
     delta : array_like (N, n_errors) or (n_errors,)
         Error vectors, SI, in the order of ``model.errors`` (broadcast against ``pose``).
     actuators : array_like (N, 5), optional
         Extra actuator displacements added to the commands (actuator order d1..d5), m.
     tol : float
         Newton's method stops on each row when its loop residual is below this (m or rad).
+    prepared : NominalMachine, optional
+        The nominal machine at the poses (:func:`prepare_exact`), to reuse across calls.
 
     Returns
     -------
     ExactPose
     """
     delta = np.atleast_2d(np.asarray(delta, float))
-    pose = np.atleast_2d(check_poses(pose))
-    N = max(len(pose), len(delta))
-    pose = np.array(np.broadcast_to(pose, (N, 5)))
+    if prepared is None:
+        pose = np.atleast_2d(check_poses(pose))
+        prepared = prepare_exact(model, np.broadcast_to(pose, (max(len(pose), len(delta)), 5)))
+    N = prepared.n_rows
     if len(delta) != 1:  # one error vector (a built machine) stays one row: its frames are perturbed once
         delta = np.broadcast_to(delta, (N, delta.shape[-1]))
     if actuators is not None:
         actuators = np.broadcast_to(np.asarray(actuators, float), (N, len(model.machine.actuator_names)))
-    nom = _nominal(model, pose)
+    nom = prepared.nominal
     if model.closure == "lstsq":
-        R_X, p_X, residual = close_parallel_lstsq(nom.limbs, _lstsq_virtual_joints(model, nom), delta, actuators,
-                                                  tol=tol)
+        R_X, p_X, residual = close_parallel_lstsq(nom.limbs, prepared.virtual, delta, actuators, tol=tol)
     else:
         R_X, p_X, residual = close_parallel(nom.limbs, delta, actuators, tol=tol)
     serial = nom.serial
