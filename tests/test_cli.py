@@ -95,10 +95,10 @@ def test_validate_json_contract(capsys):
 
 
 @pytest.mark.parametrize("argv,msg", [
-    (["model", "--pose", "10,20,0.05,0.07,0.26", "--tool-offset", "nan"], "tool offset must be a finite distance"),
+    (["model", "--pose", "10,20,0.05,0.07,0.26", "--tool-offset", "nan"], "--tool-offset: must be in [0, 1,000] m"),
     (["workspace", "--step-deg", "0.001", "--quiet"], "too fine"),
     (["accuracy", "--workspace", "orientation", "--seed", "-1"], "--seed"),
-    (["accuracy", "--workspace", "orientation", "--grid", "1000"], "--grid must be in [2, 401]"),
+    (["accuracy", "--workspace", "orientation", "--grid", "1000"], "--grid: must be in [2, 101], got 1,000"),
 ])
 def test_more_bad_input(capsys, tmp_path, argv, msg):
     with pytest.raises(SystemExit) if "--seed" in argv else _nullcontext():

@@ -3,8 +3,10 @@
 Every command reads the shipped reference machine unless a machine file is given.
 Angles on the command line are degrees, lengths metres.  ``--json`` prints one JSON
 document on stdout (progress and warnings go to stderr).  Bad input (a machine file, a
-pose, an option value) prints one line ``hkmu: error: ...`` and exits with code 2,
-without writing any output file.
+pose, an option value, an output path) prints one line
+``hkmu: error: <file or argument>: <field>: <what is allowed>`` and exits with code 2, without
+writing any output file; Ctrl-C prints one line and exits with code 130.  Every size argument
+is bounded by what a 2-core machine does in minutes (the bounds are in ``--help``).
 """
 
 from __future__ import annotations
@@ -14,22 +16,46 @@ import contextlib
 import importlib
 import json
 import math
+import os
+import signal
 import sys
+import threading
 from pathlib import Path
 
 import numpy as np
 
 from . import __version__
 from .accuracy import MAX_SAMPLES
-from .exceptions import HkmuError
-from .machine import load_machine
-from .report import accuracy_csv, jsonable, tables_csv, tables_markdown
+from .exceptions import HkmuError, UsageError, one_line
+from .machine import MAX_COORDINATE_M, load_machine
+from .report import (
+    accuracy_csv,
+    check_output_dir,
+    check_output_file,
+    check_report_dir,
+    jsonable,
+    tables_csv,
+    tables_markdown,
+)
 
 EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
+"""Exit code after Ctrl-C (128 + SIGINT); 143 after SIGTERM."""
 
-
-class UsageError(HkmuError):
-    """Bad input from the command line; printed as one line, exit code 2."""
+MAX_GRID = 101
+"""``accuracy --grid``: 3 planes x 101^2 poses; exact statistics take ~10 s and 0.8 GB."""
+MAX_COMPENSATION_GRID = 61
+"""``compensate --grid``: four residual maps per pose; exact at 61 takes ~30 s and 2 GB."""
+MAX_MC_WORK = 10_000_000_000
+"""Largest poses x samples of one Monte Carlo run (~4 minutes on 2 cores)."""
+MAX_POSES = 500
+"""``validate --poses``: ~25 s and 2 GB."""
+MAX_CHUNK = 1024
+"""``accuracy --chunk``: poses per product, each chunk holds chunk x 4096 x 6 doubles (200 MB at 1024)."""
+MAX_STEP_DEG = 30.0
+MAX_STEP_M = 0.6
+"""``workspace --step-deg`` / ``--step-m`` upper bounds; the scan is bounded in poses (too fine a grid)."""
+MAX_SEED = 2**63 - 1
 
 
 # ---------------------------------------------------------------------------------------
@@ -69,19 +95,76 @@ def progress_bar(description: str, enabled: bool = True):
 
 def parse_pose(text: str) -> np.ndarray:
     """``"psi,theta,x,y,z"`` (deg, deg, m, m, m) -> array (5,) in rad, rad, m, m, m."""
+    shown = repr(text) if len(text) <= 80 else repr(text[:75]) + "..."
     parts = [p.strip() for p in text.split(",")]
     if len(parts) != 5:
-        raise UsageError(f"--pose: expected 5 comma-separated numbers psi,theta,x,y,z (deg, deg, m, m, m), "
-                         f"got {text!r}")
+        raise UsageError("--pose", f"expected 5 comma-separated numbers psi,theta,x,y,z (deg, deg, m, m, m), "
+                                   f"got {shown}")
     try:
         vals = [float(p) for p in parts]
     except ValueError:
-        raise UsageError(f"--pose: not a number in {text!r} (expected psi,theta,x,y,z)") from None
+        raise UsageError("--pose", f"not a number in {shown} (expected psi,theta,x,y,z)") from None
     if not all(math.isfinite(v) for v in vals):
-        raise UsageError(f"--pose: values must be finite, got {text!r}")
+        raise UsageError("--pose", f"values must be finite, got {shown}")
     if abs(vals[0]) >= 90 or abs(vals[1]) >= 90:
-        raise UsageError(f"--pose: |psi| and |theta| must be below 90 deg, got psi={vals[0]:g}, theta={vals[1]:g}")
+        raise UsageError("--pose", f"|psi| and |theta| must be below 90 deg, got psi={vals[0]:g}, theta={vals[1]:g}")
     return np.array([math.radians(vals[0]), math.radians(vals[1]), vals[2], vals[3], vals[4]])
+
+
+def check_range(value, argument: str, low, high, unit: str = "", hint: str = ""):
+    """``value`` if ``low <= value <= high`` (NaN is refused), else a :class:`UsageError` naming ``argument``."""
+    if not low <= value <= high:
+        u = f" {unit}" if unit else ""
+        raise UsageError(argument, f"must be in [{low:,g}, {high:,g}]{u}, got {value:,g}{u}"
+                         + (f" ({hint})" if hint else ""))
+    return value
+
+
+def _check_mc_work(n_poses: int, samples: int, what: str) -> None:
+    if n_poses * samples > MAX_MC_WORK:
+        raise UsageError("--samples", f"{samples:,} samples x {n_poses:,} poses ({what}) exceed {MAX_MC_WORK:.0e} "
+                                      "(minutes on 2 cores); use fewer samples, a smaller --grid or --method exact")
+
+
+def _tool_offset(value):
+    if value is not None:
+        check_range(value, "--tool-offset", 0.0, MAX_COORDINATE_M, "m")
+    return value
+
+
+@contextlib.contextmanager
+def singular_as_error(source: str, what: str):
+    """Turn a ``LinAlgError`` of a singular pose inside the block into one line naming ``source``.
+
+    The root cause is a pose where ``J_e`` is not invertible; the line never carries numpy's
+    text.  Used around the batched studies, which have no per-pose result for it.
+    """
+    try:
+        yield
+    except np.linalg.LinAlgError:
+        raise HkmuError(source, what, "contains a pose where J_e is singular (not invertible) or not finite; "
+                                      "no error map exists there (change the grid or the machine)") from None
+
+
+def condition_at(machine, ik) -> float | None:
+    """Condition number of ``J_e`` at an IK result (one pose): ``inf`` where ``J_e`` is singular,
+    ``None`` where it cannot be evaluated (a link cannot close, or the pose is far outside)."""
+    from .errors import ErrorModel
+
+    if not np.all(np.isfinite(ik.d)):
+        return None
+    with np.errstate(all="ignore"):  # far outside the workspace the geometry overflows: handled below
+        try:
+            emap = ErrorModel(machine).from_state(ik)
+        except np.linalg.LinAlgError:  # J_e exactly singular
+            return math.inf
+        if not np.all(np.isfinite(emap.Je)):
+            return None
+        try:
+            cond = float(emap.condition)
+        except np.linalg.LinAlgError:
+            return None
+    return cond if math.isfinite(cond) else math.inf
 
 
 def _join_negative_values(argv: list[str], options=("--pose",)) -> list[str]:
@@ -160,17 +243,14 @@ def _vec(v) -> str:
 def cmd_ik(args) -> int:
     from .kinematics import explain, inverse_kinematics
 
-    machine = load_machine(args.machine)
     pose = parse_pose(args.pose)
-    res = inverse_kinematics(machine, pose)
+    machine = load_machine(args.machine)
+    with np.errstate(all="ignore"):  # NaN where a link cannot close: reported as not reachable
+        res = inverse_kinematics(machine, pose)
+        reason = explain(machine, res)
     reachable = bool(res.reachable)
-    reason = explain(machine, res)
     d = [_finite_or_none(v) for v in res.d]
-    cond = None
-    if all(v is not None for v in d):
-        from .errors import ErrorModel
-
-        cond = float(ErrorModel(machine).from_state(res).condition)
+    cond = condition_at(machine, res)
     near_singular = cond is not None and cond > SINGULAR_CONDITION
     if args.json:
         angles = {k: [_finite_or_none(math.degrees(x)) if math.isfinite(x) else None for x in v]
@@ -185,36 +265,51 @@ def cmd_ik(args) -> int:
             "joint_angles_deg": angles,
             "platform_fixed_frame": {"x_m": float(res.state.p[0]), "y_m": float(res.state.p[1]),
                                      "z_m": float(res.state.p[2])},
-            "condition_number": cond, "near_singular": near_singular,
+            "condition_number": _finite_or_none(cond) if cond is not None else None,
+            "near_singular": near_singular,
         })
         return 0
     con = _stdout_console()
     con.print("Actuator values (m): " + ", ".join(
-        f"{n} = {v:.6f}" if v is not None else f"{n} = n/a" for n, v in zip(machine.actuator_names, d)))
+        f"{n} = {v:.6f}" if v is not None else f"{n} = n/a" for n, v in zip(machine.actuator_names, d, strict=True)))
     if reachable:
         con.print("[green]reachable[/green]")
     else:
         con.print(f"[red]not reachable:[/red] {reason}")
-    if cond is not None:
-        con.print(f"condition number of J_e: {cond:.3g}" + (" [red](near a singularity)[/red]" if near_singular else ""))
+    if cond is None:
+        con.print("condition number of J_e: n/a (not defined at this pose)")
+    elif math.isinf(cond):
+        con.print("condition number of J_e: inf [red](a singular pose: J_e is not invertible)[/red]")
+    else:
+        con.print(f"condition number of J_e: {cond:.3g}"
+                  + (" [red](near a singularity)[/red]" if near_singular else ""))
     return 0
 
 
 def cmd_workspace(args) -> int:
-    from .workspace import PAPER_RANGES, scan_workspace, summary
+    from .workspace import MAX_GRID_POINTS, PAPER_RANGES, scan_size, scan_workspace, summary
 
+    for arg, value, high, unit in (("--step-deg", args.step_deg, MAX_STEP_DEG, "deg"),
+                                   ("--step-m", args.step_m, MAX_STEP_M, "m")):
+        if not 0 < value <= high:
+            raise UsageError(arg, f"must be > 0 and <= {high:g} {unit}, got {value:g}")
+    n_points = scan_size(step_deg=args.step_deg, step_m=args.step_m)
+    if n_points > MAX_GRID_POINTS:
+        raise UsageError("--step-deg", f"a grid of {n_points:,} poses is too fine (at most {MAX_GRID_POINTS:,}); "
+                                       "use larger steps")
+    out_dir = _out_dir(args.out, "hkmu-out")
+    if not args.no_plot:
+        check_output_dir(out_dir, "--out", ["workspace.png"])
     machine = load_machine(args.machine)
-    if args.step_deg <= 0 or args.step_m <= 0:
-        raise UsageError("--step-deg and --step-m must be > 0")
-    with progress_bar("workspace grid", enabled=not args.quiet) as update:
+    with progress_bar("workspace grid", enabled=not args.quiet) as update, np.errstate(invalid="ignore"):
         scan = scan_workspace(machine, step_deg=args.step_deg, step_m=args.step_m, progress=update)
     if not scan.reachable.any():
-        raise UsageError(f"{machine.source}: no reachable pose on the scanned grid")
+        raise HkmuError(machine.source, "workspace", "no reachable pose on the scanned grid "
+                                                     "(check the strokes, link lengths and joint limits)")
     out = summary(machine, scan)
     if not args.no_plot:
         from .plots import plot_workspace
 
-        out_dir = _out_dir(args.out, "hkmu-out")
         out["figure"] = str(plot_workspace(machine, scan, out_dir / "workspace.png"))
     if args.json:
         _print_json(out)
@@ -286,28 +381,46 @@ def cmd_errors(args) -> int:
     return 0
 
 
-def _model_poses(args, machine):
+def _model_poses(args, machine, pose):
     from .kinematics import explain, inverse_kinematics
 
-    pose = parse_pose(args.pose)
-    res = inverse_kinematics(machine, pose)
+    with np.errstate(all="ignore"):  # NaN where a link cannot close: reported as outside the workspace
+        res = inverse_kinematics(machine, pose)
+        reason = explain(machine, res)
     if not bool(res.reachable) and not args.allow_unreachable:
-        raise UsageError(f"--pose {args.pose}: outside the workspace ({explain(machine, res)}); "
-                         "use --allow-unreachable to compute anyway")
-    return pose, res
+        raise UsageError("--pose", f"{args.pose} is outside the workspace ({reason}); "
+                                   "use --allow-unreachable to compute anyway")
+    return res
+
+
+def _error_map_at(model, pose):
+    """The error map at one pose, or one line when it does not exist there (singular, not finite)."""
+    with np.errstate(all="ignore"):
+        try:
+            emap = model(pose)
+            ok = bool(np.all(np.isfinite(emap.J)) and np.all(np.isfinite(emap.Je)))
+            cond = float(emap.condition) if ok else math.nan
+        except np.linalg.LinAlgError:
+            ok = False
+    if not ok:
+        raise UsageError("--pose", "J_e is singular or not finite at this pose: the error map does not exist there")
+    return emap, cond
 
 
 def cmd_model(args) -> int:
     from .errors import ErrorModel
 
+    pose = parse_pose(args.pose)
+    _tool_offset(args.tool_offset)
+    if args.save:
+        if Path(args.save).suffix.lower() not in (".npy", ".csv", ".mat"):
+            raise UsageError("--save", f"unsupported file type {Path(args.save).suffix!r} (use .npy, .csv or .mat)")
+        check_output_file(args.save, "--save")
     machine = load_machine(args.machine)
-    pose, res = _model_poses(args, machine)
-    if args.save and Path(args.save).suffix.lower() not in (".npy", ".csv", ".mat"):
-        raise UsageError(f"--save: unsupported file type {Path(args.save).suffix!r} (use .npy, .csv or .mat)")
+    res = _model_poses(args, machine, pose)
     model = ErrorModel(machine, closure=args.closure, tool_offset=args.tool_offset)
-    emap = model(pose)
+    emap, cond = _error_map_at(model, pose)
     J = emap.paper_order()
-    cond = float(emap.condition)
     rows = ["dx", "dy", "dz", "dpsi", "dtheta", "dphi"]
     out = {
         "pose": {"psi_deg": math.degrees(pose[0]), "theta_deg": math.degrees(pose[1]), "x_m": pose[2],
@@ -368,12 +481,12 @@ def cmd_validate(args) -> int:
     from .errors import ErrorModel, minimality
     from .validation import random_reachable_poses, tolerance_check, validate
 
+    check_range(args.poses, "--poses", 1, MAX_POSES)
     machine = load_machine(args.machine)
-    if args.poses < 1:
-        raise UsageError("--poses must be >= 1")
     model = ErrorModel(machine, closure=args.closure)
     poses = random_reachable_poses(machine, args.poses, seed=args.seed)
-    with progress_bar("validating against the exact model", enabled=not args.quiet) as update:
+    with progress_bar("validating against the exact model", enabled=not args.quiet) as update, \
+            singular_as_error(machine.source, "validation poses"):
         update(0, 3)
         out = validate(model, poses)
         update(1, 3)
@@ -396,7 +509,7 @@ def cmd_validate(args) -> int:
                     f"{args.closure} closure)")
     t.add_column("error size (m or rad)", justify="right")
     t.add_column("worst relative disagreement", justify="right")
-    for s, v in zip(out["sizes"], out["max_rel_disagreement"]):
+    for s, v in zip(out["sizes"], out["max_rel_disagreement"], strict=True):
         t.add_row(f"{s:.0e}", f"{v:.3e}")
     con.print(t)
     con.print("Ratio per decade: " + ", ".join(f"{r:.2f}" for r in out["ratio_per_decade"])
@@ -414,6 +527,18 @@ def cmd_validate(args) -> int:
     return 0
 
 
+def _reachable_grid(machine, workspace: str, n: int):
+    """The study grid, refused with one line naming the machine when no pose of it is reachable."""
+    from .accuracy import study_grid
+
+    with np.errstate(all="ignore"):  # NaN where a link cannot close: those poses are unreachable
+        grid = study_grid(machine, workspace, n)
+    if not grid.reachable.any():
+        raise HkmuError(machine.source, f"{workspace} grid", f"no pose of the {workspace} grid is reachable "
+                                                             "(check the strokes, link lengths and joint limits)")
+    return grid
+
+
 def _machine_with_tolerances(args):
     from .machine import load_tolerances
 
@@ -429,25 +554,30 @@ def cmd_accuracy(args) -> int:
     from .plots import plot_accuracy_maps, plot_contributions
     from .report import atomic_write
 
-    if not 2 <= args.grid <= 401:
-        raise UsageError(f"--grid must be in [2, 401], got {args.grid}")
-    if not 1 <= args.samples <= MAX_SAMPLES:
-        raise UsageError(f"--samples must be in [1, {MAX_SAMPLES}], got {args.samples} "
-                         "(--method exact gives exact statistics without sampling)")
-    if args.chunk < 1:
-        raise UsageError(f"--chunk must be >= 1, got {args.chunk}")
+    check_range(args.grid, "--grid", 2, MAX_GRID)
+    check_range(args.samples, "--samples", 1, MAX_SAMPLES, hint="--method exact gives exact statistics without "
+                                                                "sampling")
+    check_range(args.chunk, "--chunk", 1, MAX_CHUNK)
+    _tool_offset(args.tool_offset)
+    if args.method == "mc":
+        _check_mc_work(3 * args.grid**2, args.samples, f"--grid {args.grid}")
+    out_dir = _out_dir(args.out, f"hkmu-out/accuracy-{args.workspace}")
+    ws = args.workspace
+    check_output_dir(out_dir, "--out", [f"{ws}_{name}" for name in ("cei_maps.png", "contributions.png", "grid.csv",
+                                                                   "summary.json")])
     machine = _machine_with_tolerances(args)
     model = ErrorModel(machine, closure=args.closure, tool_offset=args.tool_offset)
-    with progress_bar(f"{args.workspace} workspace, {args.method}", enabled=not args.quiet) as update:
+    grid = _reachable_grid(machine, args.workspace, args.grid)
+    with progress_bar(f"{args.workspace} workspace, {args.method}", enabled=not args.quiet) as update, \
+            singular_as_error(machine.source, f"{args.workspace} grid"):
         result = accuracy_study(model, args.workspace, method=args.method, samples=args.samples, seed=args.seed,
-                                n=args.grid, chunk=args.chunk, progress=update)
+                                n=args.grid, chunk=args.chunk, progress=update, grid=grid)
     summary = result.summary()
-    out_dir = _out_dir(args.out, f"hkmu-out/accuracy-{args.workspace}")
-    files = {
+    files = {} if args.no_plot else {
         "maps": plot_accuracy_maps(result, out_dir / f"{args.workspace}_cei_maps.png"),
         "contributions": plot_contributions(result, out_dir / f"{args.workspace}_contributions.png"),
-        "csv": atomic_write(out_dir / f"{args.workspace}_grid.csv", lambda f: f.write(accuracy_csv(result))),
     }
+    files["csv"] = atomic_write(out_dir / f"{args.workspace}_grid.csv", lambda f: f.write(accuracy_csv(result)))
     summary["files"] = {k: str(v) for k, v in files.items()}
     atomic_write(out_dir / f"{args.workspace}_summary.json",
                  lambda f: f.write(json.dumps(summary, indent=2, default=jsonable)))
@@ -483,14 +613,35 @@ def cmd_accuracy(args) -> int:
     return 0
 
 
+def _write_identification(out_dir: Path, method: str, out: dict, tables: dict | None) -> None:
+    """``identify --out/--tables`` files; adds ``out["tables"]`` (the paths) when there are tables."""
+    from .report import atomic_write
+
+    atomic_write(out_dir / f"identify_{method}.json", lambda f: f.write(json.dumps(out, indent=2, default=jsonable)))
+    if "paper_comparison" in out:
+        rows = out["paper_comparison"]["rows"]
+        atomic_write(out_dir / f"identify_{method}_vs_paper.csv", lambda f: f.write(
+            "name,ours,paper,agree,kind,direction_home,reason\n" + "".join(
+                f"{r['name']},{r['ours']},{r['paper']},{int(r['agree'])},{r['kind']},"
+                f"\"{' '.join(f'{v:g}' for v in r['direction_home'])}\",\"{r['reason']}\"\n" for r in rows)))
+    if tables is not None:
+        out["tables"] = {k: str(atomic_write(out_dir / f"table_{k}.csv", lambda f, k=k: f.write(
+            tables_csv({k: tables[k]})))) for k in tables}
+        out["tables"]["markdown"] = str(atomic_write(out_dir / "tables_V_VII.md",
+                                                     lambda f: f.write(tables_markdown(tables))))
+
+
 def cmd_identify(args) -> int:
     from .errors import ErrorModel
     from .identification import compare_with_paper, correction_tables, identify, modified_projection_method
-    from .report import atomic_write
 
+    out_dir = _out_dir(args.out, "hkmu-out/identify")
+    if args.out or args.tables:
+        check_output_dir(out_dir, "--out")
     machine = _machine_with_tolerances(args)
     model = ErrorModel(machine, closure=args.closure)
-    with progress_bar(f"identification ({args.method})", enabled=not args.quiet) as update:
+    with progress_bar(f"identification ({args.method})", enabled=not args.quiet) as update, \
+            singular_as_error(machine.source, "identification poses"):
         update(0, 2)
         result = identify(model, args.method, parallel_rule=args.parallel_rule)
         update(1, 2)
@@ -505,21 +656,8 @@ def cmd_identify(args) -> int:
         update(2, 2)
     out["zero_offsets"] = {"compensable": [e.name for e in model.errors if e.kind == "zero_offset"],
                            "note": "actuator zero offsets are compensable by calibration by definition"}
-    out_dir = _out_dir(args.out, "hkmu-out/identify")
     if args.out or args.tables:
-        atomic_write(out_dir / f"identify_{args.method}.json",
-                     lambda f: f.write(json.dumps(out, indent=2, default=jsonable)))
-        if "paper_comparison" in out:
-            rows = out["paper_comparison"]["rows"]
-            atomic_write(out_dir / f"identify_{args.method}_vs_paper.csv", lambda f: f.write(
-                "name,ours,paper,agree,kind,direction_home,reason\n" + "".join(
-                    f"{r['name']},{r['ours']},{r['paper']},{int(r['agree'])},{r['kind']},"
-                    f"\"{' '.join(f'{v:g}' for v in r['direction_home'])}\",\"{r['reason']}\"\n" for r in rows)))
-    if tables is not None:
-        out["tables"] = {k: str(atomic_write(out_dir / f"table_{k}.csv", lambda f, k=k: f.write(
-            tables_csv({k: tables[k]})))) for k in tables}
-        out["tables"]["markdown"] = str(atomic_write(out_dir / "tables_V_VII.md",
-                                                     lambda f: f.write(tables_markdown(tables))))
+        _write_identification(out_dir, args.method, out, tables)
     if args.json:
         _print_json(out)
         return 0
@@ -541,12 +679,20 @@ def cmd_identify(args) -> int:
             if not r["agree"]:
                 t.add_row(r["name"], r["ours"], r["paper"], r["reason"])
         con.print(t)
-    if args.method == "modified":
+    _print_method_details(con, args.method, out)
+    if tables is not None:
+        con.print("Tables V-VII analogues: " + out["tables"]["markdown"])
+    return 0
+
+
+def _print_method_details(con, method: str, out: dict) -> None:
+    if method == "modified":
         tr = out["transformable"]
         con.print(f"Transformable ({len(tr)}, rule for limb errors: {out['parallel_rule']}): " + ", ".join(
             f"{k} via {v['via']}" + (f" with {v['partner']} -> {v['combined_noncompensable']}" if v["via"] == "partner"
                                      else "") for k, v in tr.items()))
-    if args.method == "machine":
+    if method == "machine":
+        c = out["counts"]
         con.print(f"Compensable to first order with the five actuators and the spindle roll: {c['compensable']} "
                   f"(without straining the head: {len(out['compensable_without_strain'])}).")
         con.print(f"Strain the overconstrained head ({len(out['strain_inducing'])}): "
@@ -556,23 +702,21 @@ def cmd_identify(args) -> int:
         worst = sorted(out["stroke_limited"].items(), key=lambda kv: -kv[1])[:5]
         con.print("Largest share of sampled poses where a tolerance-sized correction runs out of stroke: "
                   + ", ".join(f"{k} {100 * v:.0f}%" for k, v in worst))
-    if tables is not None:
-        con.print("Tables V-VII analogues: " + out["tables"]["markdown"])
-    return 0
 
 
 def cmd_reproduce(args) -> int:
     from .report import STAGES, StudySettings, reproduce
 
-    if args.samples is not None and not 1 <= args.samples <= MAX_SAMPLES:
-        raise UsageError(f"--samples must be in [1, {MAX_SAMPLES}], got {args.samples}")
+    if args.samples is not None:
+        check_range(args.samples, "--samples", 1, MAX_SAMPLES)
     settings = StudySettings.quick(args.samples) if args.quick else StudySettings(
         **({"samples": args.samples} if args.samples else {}))
     settings.seed = args.seed
-    out_dir = _out_dir(args.out, "hkmu-out/reproduce")
+    out_dir = check_report_dir(_out_dir(args.out, "hkmu-out/reproduce"), "--out")
+    machine = load_machine(args.machine)
     con = _stderr_console()
     if args.quiet:
-        summary = reproduce(args.machine, out_dir, settings)
+        summary = reproduce(machine, out_dir, settings)
     else:
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -583,7 +727,7 @@ def cmd_reproduce(args) -> int:
             def update(name, k, n):
                 prog.update(task, completed=k, description=f"stage: {name}")
 
-            summary = reproduce(args.machine, out_dir, settings, progress=update)
+            summary = reproduce(machine, out_dir, settings, progress=update)
     if args.json:
         _print_json(summary)
         return 0
@@ -602,7 +746,8 @@ def cmd_reproduce(args) -> int:
     out.print(f"identification (compensable / noncompensable): projection {c['projection']['compensable']} / "
               f"{c['projection']['noncompensable']} (paper {pp['compensable']} / {pp['noncompensable']}), modified "
               f"{c['modified']['compensable']} / {c['modified']['noncompensable']} (paper {pm['compensable']} / "
-              f"{pm['noncompensable']}), whole machine {c['machine']['compensable']} / {c['machine']['noncompensable']}")
+              f"{pm['noncompensable']}), whole machine {c['machine']['compensable']} / "
+              f"{c['machine']['noncompensable']}")
     for m in ("none", "projection", "modified", "machine"):
         o = comp[m]["orientation"]
         out.print(f"compensation {m:10s}: orientation sigma_T {o['sigma_T_um']['mean']:.2f} / "
@@ -616,13 +761,15 @@ def cmd_compensate(args) -> int:
     from .errors import ErrorModel
     from .identification import modified_projection_method, projection_method
 
-    if not 1 <= args.samples <= MAX_SAMPLES:
-        raise UsageError(f"--samples must be in [1, {MAX_SAMPLES}], got {args.samples}")
-    if not 2 <= args.grid <= 401:
-        raise UsageError(f"--grid must be in [2, 401], got {args.grid}")
+    check_range(args.samples, "--samples", 1, MAX_SAMPLES)
+    check_range(args.grid, "--grid", 2, MAX_COMPENSATION_GRID)
+    if args.method == "mc":
+        _check_mc_work(4 * 3 * args.grid**2, args.samples, f"four methods on --grid {args.grid}")
     machine = _machine_with_tolerances(args)
     model = ErrorModel(machine)
-    with progress_bar(f"compensation, {args.workspace} workspace", enabled=not args.quiet) as update:
+    _reachable_grid(machine, args.workspace, args.grid)
+    with progress_bar(f"compensation, {args.workspace} workspace", enabled=not args.quiet) as update, \
+            singular_as_error(machine.source, f"{args.workspace} grid"):
         proj = projection_method(model)
         ident = {"projection": proj, "modified": modified_projection_method(model, projection=proj,
                                                                             parallel_rule=args.parallel_rule)}
@@ -658,14 +805,34 @@ def _seed(text: str) -> int:
     try:
         v = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {v}")
+        raise argparse.ArgumentTypeError(f"must be an integer in [0, 2^63), got {text[:40]!r}") from None
+    if not 0 <= v <= MAX_SEED:
+        raise argparse.ArgumentTypeError(f"must be an integer in [0, 2^63), got {v:.3g}")
     return v
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose usage errors are one line, ``hkmu: error: <argument>: <message>``
+    (exit 2); ``--help`` still prints the usage."""
+
+    def error(self, message: str):
+        self.exit(EXIT_USAGE, f"hkmu: error: {usage_message(message)} (see {self.prog} --help)\n")
+
+
+def usage_message(message: str) -> str:
+    """argparse's message as ``<argument>: <what is wrong>``."""
+    if message.startswith("argument "):
+        arg, _, rest = message[len("argument "):].partition(": ")
+        return one_line(f"{arg.split('/')[0]}: {rest}")
+    for prefix, what in (("the following arguments are required: ", "required"),
+                         ("unrecognized arguments: ", "unrecognized argument")):
+        if message.startswith(prefix):
+            return one_line(f"{message[len(prefix):]}: {what}")
+    return one_line(message)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(
         prog="hkmu",
         description="Geometric accuracy of serial-parallel hybrid kinematic machining units "
                     "(the paper's 2PRU-PRS + XY unit is shipped as the default machine).",
@@ -687,8 +854,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="psi,theta,x,y,z in the worktable frame (deg, deg, m, m, m), e.g. 10,20,0.05,0.07,0.26")
     p = add("workspace", cmd_workspace, "reachable workspace: ranges of psi, theta, x, y, z and a figure")
     p.add_argument("--out", help="output folder for the figure (default: ./hkmu-out)")
-    p.add_argument("--step-deg", type=float, default=1.0, help="grid step of psi and theta, deg (default 1)")
-    p.add_argument("--step-m", type=float, default=0.02, help="grid step of z0, m (default 0.02)")
+    p.add_argument("--step-deg", type=float, default=1.0,
+                   help=f"grid step of psi and theta, deg (default 1; at most {MAX_STEP_DEG:g})")
+    p.add_argument("--step-m", type=float, default=0.02,
+                   help=f"grid step of z0, m (default 0.02; at most {MAX_STEP_M:g}); the grid is at most "
+                        "20,000,000 poses")
     p.add_argument("--no-plot", action="store_true", help="do not write the figure")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     add("errors", cmd_errors, "list the source errors and zero offsets with their meaning")
@@ -696,11 +866,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pose", required=True, help="psi,theta,x,y,z (deg, deg, m, m, m)")
     p.add_argument("--closure", choices=("paper", "lstsq"), default="paper",
                    help="overconstraint: paper (one constraint force per limb) or lstsq (all, least squares)")
-    p.add_argument("--tool-offset", type=float, default=None, help="tool point below O' along the spindle, m")
-    p.add_argument("--save", help="also write J to FILE (.npy, .csv or .mat)")
+    p.add_argument("--tool-offset", type=float, default=None,
+                   help=f"tool point below O' along the spindle, m (0..{MAX_COORDINATE_M:g})")
+    p.add_argument("--save", help="also write J to FILE (.npy, .csv or .mat; an existing file is replaced)")
     p.add_argument("--allow-unreachable", action="store_true", help="compute even outside the workspace")
     p = add("validate", cmd_validate, "check the linear error model against the exact nonlinear model")
-    p.add_argument("--poses", type=int, default=12, help="random reachable poses (default 12)")
+    p.add_argument("--poses", type=int, default=12, help=f"random reachable poses (default 12; 1..{MAX_POSES})")
     p.add_argument("--closure", choices=("paper", "lstsq"), default="paper",
                    help="overconstraint model checked (each has its exact counterpart)")
     p.add_argument("--seed", type=_seed, default=0)
@@ -709,14 +880,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workspace", choices=("orientation", "position"), required=True)
     p.add_argument("--method", choices=("mc", "exact"), default="mc",
                    help="mc: Monte Carlo over built machines; exact: Gaussian statistics without sampling")
-    p.add_argument("--samples", type=int, default=100_000, help="Monte Carlo machines (default 100000)")
-    p.add_argument("--grid", type=int, default=21, help="points per axis of each plane (default 21)")
+    p.add_argument("--samples", type=int, default=100_000,
+                   help=f"Monte Carlo machines (default 100000; 1..{MAX_SAMPLES:,}, and 3 x grid^2 x samples "
+                        f"<= {MAX_MC_WORK:.0e})")
+    p.add_argument("--grid", type=int, default=21, help=f"points per axis of each plane (default 21; 2..{MAX_GRID})")
     p.add_argument("--seed", type=_seed, default=0, help="Monte Carlo seed (default 0)")
-    p.add_argument("--chunk", type=int, default=32, help="poses per matrix product (results do not depend on it)")
+    p.add_argument("--chunk", type=int, default=32,
+                   help=f"poses per matrix product (default 32; 1..{MAX_CHUNK}; results do not depend on it)")
     p.add_argument("--tolerances", help="TOML ([tolerances] table) or CSV (name,tolerance) overriding the machine's")
     p.add_argument("--closure", choices=("paper", "lstsq"), default="paper")
-    p.add_argument("--tool-offset", type=float, default=None, help="tool point below O' along the spindle, m")
+    p.add_argument("--tool-offset", type=float, default=None,
+                   help=f"tool point below O' along the spindle, m (0..{MAX_COORDINATE_M:g})")
     p.add_argument("--out", help="output folder (default ./hkmu-out/accuracy-WORKSPACE)")
+    p.add_argument("--no-plot", action="store_true", help="do not write the figures (CSV and JSON only)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p = add("identify", cmd_identify, "sort the source errors into compensable and noncompensable ones")
     p.add_argument("--method", choices=("projection", "modified", "machine"), default="modified")
@@ -726,21 +902,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--closure", choices=("paper", "lstsq"), default="paper")
     p.add_argument("--tables", action="store_true", help="write the Tables V-VII analogues (CSV and Markdown)")
     p.add_argument("--tolerances", help="TOML or CSV tolerance file overriding the machine's")
-    p.add_argument("--out", help="output folder (default ./hkmu-out/identify); files are written with --out or --tables")
+    p.add_argument("--out",
+                   help="output folder (default ./hkmu-out/identify); files are written with --out or --tables")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p = add("compensate", cmd_compensate, "residual errors after compensating each method's compensable set")
     p.add_argument("--workspace", choices=("orientation", "position"), required=True)
     p.add_argument("--method", choices=("mc", "exact"), default="mc")
-    p.add_argument("--samples", type=int, default=100_000)
-    p.add_argument("--grid", type=int, default=21)
+    p.add_argument("--samples", type=int, default=100_000,
+                   help=f"Monte Carlo machines (default 100000; 1..{MAX_SAMPLES:,}, and 4 x 3 x grid^2 x samples "
+                        f"<= {MAX_MC_WORK:.0e})")
+    p.add_argument("--grid", type=int, default=21,
+                   help=f"points per axis of each plane (default 21; 2..{MAX_COMPENSATION_GRID})")
     p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--parallel-rule", choices=("gantries", "actuators"), default="gantries")
     p.add_argument("--no-zero-offsets", action="store_true", help="do not count the zero offsets as calibrated")
     p.add_argument("--tolerances", help="TOML or CSV tolerance file overriding the machine's")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p = add("reproduce", cmd_reproduce, "the whole study of the paper into one report (HTML, Markdown, PNG, CSV, JSON)")
-    p.add_argument("--out", help="output folder (default ./hkmu-out/reproduce)")
-    p.add_argument("--samples", type=int, default=None, help="Monte Carlo machines (default 100000; quick 10000)")
+    p.add_argument("--out", help="output folder (default ./hkmu-out/reproduce): new, empty or a previous report, "
+                                 "which is replaced when the study is complete")
+    p.add_argument("--samples", type=int, default=None,
+                   help=f"Monte Carlo machines (default 100000; quick 10000; 1..{MAX_SAMPLES:,})")
     p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--quick", action="store_true", help="coarse grids and 10^4 samples (seconds)")
     p.add_argument("--quiet", action="store_true", help="no progress display")
@@ -755,19 +937,58 @@ COMMAND_MODULES: tuple[str, ...] = ()
 MACHINE and ``--json`` (see :func:`build_parser`)."""
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised like Ctrl-C so that temporary files are removed on the way out."""
+
+
+@contextlib.contextmanager
+def _terminate_as_interrupt():
+    """While a command runs in the main thread, SIGTERM unwinds the stack like Ctrl-C."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise Terminated()
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _quiet_broken_pipe() -> None:
+    """After the reader of stdout went away (``| head``), keep Python's exit flush silent."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError, AttributeError):  # stdout is not a real file (tests)
+        pass
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run one command; returns the exit code: 0, 2 for bad input (one line on stderr), 130 after
+    Ctrl-C (143 after SIGTERM).  Genuine bugs keep their traceback."""
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
     args = parser.parse_args(_join_negative_values(argv))
     if args.command is None:
-        parser.print_help()
+        names = ", ".join(parser._subparsers._group_actions[0].choices)  # noqa: SLF001 (argparse has no API)
+        print(f"hkmu: error: COMMAND: missing; one of {names} (see hkmu --help)", file=sys.stderr)
         return EXIT_USAGE
     try:
-        return int(args.func(args) or 0)
-    except (HkmuError, ValueError) as exc:
+        with _terminate_as_interrupt():
+            return int(args.func(args) or 0)
+    except HkmuError as exc:
         print(f"hkmu: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    except KeyboardInterrupt as exc:
+        terminated = isinstance(exc, Terminated)
+        print(f"hkmu: {'terminated' if terminated else 'interrupted'}", file=sys.stderr)
+        return 143 if terminated else EXIT_INTERRUPTED
     except BrokenPipeError:  # e.g. piped into head
+        _quiet_broken_pipe()
         return 0
 
 

@@ -32,8 +32,14 @@ class HkmuError(Exception):
         parts = tuple(str(p) for p in parts if p not in (None, ""))
         self.source = parts[0] if parts else ""
         self.field = ": ".join(parts[1:-1]) if len(parts) > 2 else ""
-        text = ": ".join(parts)
-        super().__init__(" ".join(text.split()))  # one line, whatever the parts held
+        super().__init__(one_line(": ".join(parts)))
+
+
+def one_line(text: str) -> str:
+    """``text`` as one printable line: control and other non-printable characters (a newline in
+    a name from a file, an escape sequence) are shown escaped, runs of spaces collapsed."""
+    text = "".join(ch if ch.isprintable() else ascii(ch)[1:-1] for ch in str(text))
+    return " ".join(text.split())
 
 
 class UsageError(HkmuError):

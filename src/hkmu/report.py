@@ -20,6 +20,8 @@ from typing import Callable
 
 import numpy as np
 
+from .exceptions import HkmuError, UsageError
+
 
 def _umask() -> int:
     mask = os.umask(0)
@@ -31,20 +33,145 @@ def atomic_write(path: str | Path, writer: Callable, binary: bool = False) -> Pa
     """Write ``path`` through ``writer(file)`` into a temporary file, then rename it.
 
     On any exception the temporary file is removed and ``path`` is left untouched.
+
+    Raises
+    ------
+    HkmuError
+        ``<path>: cannot write (<reason>)`` when the file system refuses (no permission, no
+        space, a file where a folder is needed).
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as exc:
+        raise HkmuError(str(path), f"cannot write ({exc.strerror or exc})") from None
     try:
         with os.fdopen(fd, "wb" if binary else "w", **({} if binary else {"encoding": "utf-8"})) as f:
             writer(f)
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the usual permissions
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(exc, OSError):
+            raise HkmuError(str(path), f"cannot write ({exc.strerror or exc})") from None
         raise
     return path
+
+
+# ---------------------------------------------------------------------------------------
+# Output destinations: checked before any work
+# ---------------------------------------------------------------------------------------
+
+
+def _exists(path: Path, argument: str) -> bool:
+    try:
+        return path.exists() or path.is_symlink()
+    except OSError as exc:  # e.g. no permission to look
+        raise UsageError(argument, f"{path}: cannot check ({exc.strerror or exc})") from None
+
+
+def _check_parent(path: Path, argument: str) -> None:
+    """The nearest existing ancestor of ``path`` is a folder where files can be created."""
+    anc = path.parent
+    while not _exists(anc, argument) and anc != anc.parent:
+        anc = anc.parent
+    if not anc.is_dir():
+        raise UsageError(argument, f"{path}: lies under {anc}, which is not a folder")
+    try:  # the one reliable test (read-only file systems, /proc, permissions as any user)
+        fd, probe = tempfile.mkstemp(prefix=".hkmu-probe-", dir=anc)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise UsageError(argument, f"{path}: cannot write in {anc} ({exc.strerror or exc})") from None
+
+
+def check_output_file(path: str | Path, argument: str) -> Path:
+    """Refuse an output file that cannot be written, before any work.
+
+    ``path`` may be a new file or an existing regular file (it is replaced: the user named
+    it); a folder, a device, a FIFO, a broken link or a path under a file is refused.
+
+    Raises
+    ------
+    UsageError
+        ``<argument>: <path>: <what is wrong>``.
+    """
+    path = Path(path)
+    if _exists(path, argument):
+        if not path.is_file():
+            raise UsageError(argument, f"{path}: exists and is not a regular file")
+        if not os.access(path.parent, os.W_OK | os.X_OK):
+            raise UsageError(argument, f"{path}: cannot write in {path.parent} (permission denied)")
+    _check_parent(path, argument)
+    return path
+
+
+def check_output_dir(path: str | Path, argument: str, files=()) -> Path:
+    """Refuse an output folder that cannot be written, before any work.
+
+    ``path`` may be new (it is created when the results are written) or an existing folder;
+    a regular file, a path under a file, an unwritable location and, for each name in
+    ``files``, an existing entry that is not a regular file are refused.
+
+    Raises
+    ------
+    UsageError
+        ``<argument>: <path>: <what is wrong>``.
+    """
+    path = Path(path)
+    if _exists(path, argument):
+        if not path.is_dir():
+            raise UsageError(argument, f"{path}: exists and is not a folder")
+        _check_parent(path / "x", argument)
+        for name in files:
+            if _exists(path / name, argument) and not (path / name).is_file():
+                raise UsageError(argument, f"{path / name}: exists and is not a regular file")
+    else:
+        _check_parent(path, argument)
+    return path
+
+
+REPORT_MARKERS = ("summary.json", "report.html")
+"""Files that mark a folder as a previous report, which ``reproduce`` may replace."""
+TMP_TAG = ".hkmu-tmp-"
+"""Temporary study folders are named ``.<out>.hkmu-tmp-<pid>-<random>`` next to the output."""
+
+
+def check_report_dir(path: str | Path, argument: str) -> Path:
+    """:func:`check_output_dir` for a report that replaces the folder: an existing folder must
+    be empty or a previous report (it holds ``summary.json`` or ``report.html``)."""
+    path = check_output_dir(path, argument)
+    if path.is_dir() and any(path.iterdir()) and not any((path / m).is_file() for m in REPORT_MARKERS):
+        raise UsageError(argument, f"{path}: exists and is not an hkmu report (it would be replaced); "
+                                   "name a new or empty folder")
+    return path
+
+
+def _remove_stale_temporaries(out_dir: Path) -> None:
+    """Remove temporary folders of earlier runs for ``out_dir`` whose process is gone."""
+    prefix = f".{out_dir.name}{TMP_TAG}"
+    try:
+        entries = list(out_dir.parent.iterdir())
+    except OSError:
+        return
+    for p in entries:
+        if not p.name.startswith(prefix) or not p.is_dir() or p.is_symlink():
+            continue
+        pid_text = p.name[len(prefix):].split("-", 1)[0]
+        if pid_text.isdigit() and int(pid_text) != os.getpid() and not _process_alive(int(pid_text)):
+            shutil.rmtree(p, ignore_errors=True)
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # exists, owned by someone else
+        return True
+    return True
 
 
 # ---------------------------------------------------------------------------------------
@@ -245,8 +372,10 @@ def reproduce(machine_path=None, out_dir: str | Path = "hkmu-out/reproduce", set
 
     Produces ``report.html`` (figures embedded), ``report.md``, every figure as PNG, every table
     as CSV and ``summary.json``.  Everything is written into a temporary folder next to
-    ``out_dir`` that replaces it only when complete: a failed or interrupted run leaves the
-    previous report (or nothing) in place.
+    ``out_dir`` (``.<name>.hkmu-tmp-<pid>-...``) that replaces it only when complete: a failed
+    or interrupted run leaves the previous report (or nothing) in place, and later runs remove
+    the temporary folders of runs that were killed.  ``out_dir`` must be new, empty or a
+    previous report (see :func:`check_report_dir`).
 
     Parameters
     ----------
@@ -261,34 +390,41 @@ def reproduce(machine_path=None, out_dir: str | Path = "hkmu-out/reproduce", set
     dict
         The summary (also written as ``summary.json``).
     """
-    import tempfile
-
     from . import paper
-    from .machine import load_machine
-
-    from .machine import Machine
+    from .machine import Machine, load_machine
 
     settings = settings or StudySettings()
     machine = machine_path if isinstance(machine_path, Machine) else load_machine(machine_path)  # validate first
-    out_dir = Path(out_dir)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
+    out_dir = check_report_dir(out_dir, "out_dir")
+    _remove_stale_temporaries(out_dir)
+    try:
+        out_dir.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}{TMP_TAG}{os.getpid()}-", dir=out_dir.parent))
+    except OSError as exc:
+        raise HkmuError(str(out_dir), f"cannot write ({exc.strerror or exc})") from None
     os.chmod(tmp, 0o777 & ~_umask())
     try:
         summary = _run_study(machine, tmp, settings, progress, paper)
-        if out_dir.exists():
-            old = out_dir.with_name(f".{out_dir.name}.old")
-            if old.exists():
-                shutil.rmtree(old)
-            os.replace(out_dir, old)
-            os.replace(tmp, out_dir)
-            shutil.rmtree(old)
-        else:
-            os.replace(tmp, out_dir)
-    except BaseException:
+        _replace_dir(tmp, out_dir)
+    except BaseException:  # also KeyboardInterrupt: nothing half-written is left behind
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return summary
+
+
+def _replace_dir(new: Path, out_dir: Path) -> None:
+    """Put the finished folder ``new`` at ``out_dir``; a previous report there is removed."""
+    if not out_dir.exists():
+        os.replace(new, out_dir)
+        return
+    old = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}{TMP_TAG}{os.getpid()}-old-", dir=out_dir.parent))
+    os.replace(out_dir, old)  # onto the empty folder just made: no name of the user's is touched
+    try:
+        os.replace(new, out_dir)
+    except BaseException:
+        os.replace(old, out_dir)
+        raise
+    shutil.rmtree(old, ignore_errors=True)
 
 
 def _run_study(machine, out: Path, s: StudySettings, progress, paper) -> dict:  # noqa: C901 (one straight pipeline)

@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import ErrorModel, chain_frames
+from .exceptions import HkmuError
 from .kinematics import (
     check_poses,
     inverse_kinematics,
@@ -350,7 +351,13 @@ def terminal_error(model: ErrorModel, pose, delta) -> tuple[np.ndarray, np.ndarr
 
 def random_reachable_poses(machine: Machine, n: int, seed: int = 0, max_tilt_deg: float = 35.0,
                            z0=(0.15, 0.40)) -> np.ndarray:
-    """``n`` reachable poses drawn uniformly from a box of the workspace (fixed seed), (n, 5)."""
+    """``n`` reachable poses drawn uniformly from a box of the workspace (fixed seed), (n, 5).
+
+    Raises
+    ------
+    HkmuError
+        ``<machine file>: workspace: fewer than n reachable poses ...`` when the box holds too few.
+    """
     rng = np.random.default_rng(seed)
     out = []
     for _ in range(50):
@@ -359,8 +366,8 @@ def random_reachable_poses(machine: Machine, n: int, seed: int = 0, max_tilt_deg
         out.append(cand[inverse_kinematics(machine, cand).reachable])
         if sum(len(o) for o in out) >= n:
             return np.concatenate(out)[:n]
-    raise ValueError(f"{machine.source}: fewer than {n} reachable poses found in |psi|, |theta| <= {max_tilt_deg:g} "
-                     f"deg, z0 in [{z0[0]:g}, {z0[1]:g}] m (check the strokes and joint limits)")
+    raise HkmuError(machine.source, "workspace", f"fewer than {n} reachable poses found in |psi|, |theta| <= "
+                    f"{max_tilt_deg:g} deg, z0 in [{z0[0]:g}, {z0[1]:g}] m (check the strokes and joint limits)")
 
 
 def validate(model: ErrorModel, poses: np.ndarray, sizes=VALIDATION_SIZES, scale_length: float | None = None):

@@ -66,6 +66,13 @@ def serial_corners(machine: Machine) -> np.ndarray:
     return corners @ S
 
 
+def scan_size(*, psi_deg=(-60.0, 60.0), theta_deg=(-70.0, 70.0), z0_m=(0.0, 0.6), step_deg: float = 1.0,
+              step_m: float = 0.02) -> int:
+    """Number of poses :func:`scan_workspace` evaluates with these ranges and steps (> 0)."""
+    return (int((psi_deg[1] - psi_deg[0]) / step_deg) + 1) * (int((theta_deg[1] - theta_deg[0]) / step_deg) + 1) \
+        * (int((z0_m[1] - z0_m[0]) / step_m) + 1)
+
+
 def scan_workspace(machine: Machine, *, psi_deg=(-60.0, 60.0), theta_deg=(-70.0, 70.0), z0_m=(0.0, 0.6),
                    step_deg: float = 1.0, step_m: float = 0.02, chunk: int = 200_000,
                    progress: Callable[[int, int], None] | None = None, refine: bool = True) -> WorkspaceScan:
@@ -100,8 +107,7 @@ def scan_workspace(machine: Machine, *, psi_deg=(-60.0, 60.0), theta_deg=(-70.0,
     """
     if not (np.isfinite(step_deg) and np.isfinite(step_m) and step_deg > 0 and step_m > 0):
         raise ValueError(f"workspace grid steps must be finite and > 0, got {step_deg} deg and {step_m} m")
-    n_points = (int((psi_deg[1] - psi_deg[0]) / step_deg) + 1) * (int((theta_deg[1] - theta_deg[0]) / step_deg) + 1) \
-        * (int((z0_m[1] - z0_m[0]) / step_m) + 1)
+    n_points = scan_size(psi_deg=psi_deg, theta_deg=theta_deg, z0_m=z0_m, step_deg=step_deg, step_m=step_m)
     if n_points > MAX_GRID_POINTS:
         raise ValueError(f"workspace grid of {n_points:,} poses is too fine (at most {MAX_GRID_POINTS:,}); "
                          "use larger steps")
