@@ -281,7 +281,32 @@ def m_tolerances(rng, data):
     return data
 
 
+def m_perturb(rng, data):
+    """Plausible edits that keep the file valid more often: a number scaled or nudged, so that the
+    kinematics and the error model meet unusual (unreachable, singular, skewed) machines."""
+    for _ in range(rng.randint(1, 4)):
+        path = _pick(rng, data, _is_num)
+        if path is None:
+            break
+        old = _get(data, path)
+        r = rng.random()
+        new = old * rng.uniform(0.3, 3.0) if r < 0.4 else (old + rng.uniform(-0.3, 0.3) if r < 0.8 else -old)
+        _set(data, path, float(new))
+    return data
+
+
+def m_tilt_axis(rng, data):
+    """A direction or point turned by a random amount (skewed limbs, nearly parallel axes)."""
+    path = _pick(rng, data, lambda v: isinstance(v, list) and len(v) == 3 and all(_is_num(c) for c in v))
+    if path is not None:
+        v = [float(c) for c in _get(data, path)]
+        scale = rng.choice([1e-9, 1e-6, 1e-3, 0.1, 1.0])
+        _set(data, path, [c + scale * rng.gauss(0.0, 1.0) for c in v])
+    return data
+
+
 STRUCTURAL = {
+    "perturb": m_perturb, "tilt_axis": m_tilt_axis,
     "delete_key": m_delete_key, "change_type": m_change_type, "bad_number": m_bad_number,
     "swap_range": m_swap_range, "vector_length": m_vector_length, "huge_vector": m_huge_vector,
     "unknown_letters": m_unknown_letters, "duplicate_names": m_duplicate_names, "unicode": m_unicode,

@@ -181,4 +181,4 @@ def test_accuracy_cli_contract(capsys, tmp_path):
 def test_accuracy_cli_bad_input(capsys, tmp_path):
     code = main(["accuracy", "--workspace", "position", "--samples", "0", "--out", str(tmp_path / "x")])
     err = capsys.readouterr().err
-    assert code == 2 and "--samples must be in" in err and not (tmp_path / "x").exists()
+    assert code == 2 and "--samples: must be in" in err and not (tmp_path / "x").exists()

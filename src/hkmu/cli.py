@@ -115,9 +115,14 @@ def check_range(value, argument: str, low, high, unit: str = "", hint: str = "")
     """``value`` if ``low <= value <= high`` (NaN is refused), else a :class:`UsageError` naming ``argument``."""
     if not low <= value <= high:
         u = f" {unit}" if unit else ""
-        raise UsageError(argument, f"must be in [{low:,g}, {high:,g}]{u}, got {value:,g}{u}"
+        raise UsageError(argument, f"must be in [{_num(low)}, {_num(high)}]{u}, got {_num(value)}"
                          + (f" ({hint})" if hint else ""))
     return value
+
+
+def _num(v) -> str:
+    """An argument's value for a message: integers with thousands separators, floats short."""
+    return f"{v:,}" if isinstance(v, int) else f"{v:,g}"
 
 
 def _check_mc_work(n_poses: int, samples: int, what: str) -> None:
@@ -413,9 +418,9 @@ def cmd_model(args) -> int:
     pose = parse_pose(args.pose)
     _tool_offset(args.tool_offset)
     if args.save:
+        check_output_file(args.save, "--save")
         if Path(args.save).suffix.lower() not in (".npy", ".csv", ".mat"):
             raise UsageError("--save", f"unsupported file type {Path(args.save).suffix!r} (use .npy, .csv or .mat)")
-        check_output_file(args.save, "--save")
     machine = load_machine(args.machine)
     res = _model_poses(args, machine, pose)
     model = ErrorModel(machine, closure=args.closure, tool_offset=args.tool_offset)
@@ -534,8 +539,8 @@ def _reachable_grid(machine, workspace: str, n: int):
     with np.errstate(all="ignore"):  # NaN where a link cannot close: those poses are unreachable
         grid = study_grid(machine, workspace, n)
     if not grid.reachable.any():
-        raise HkmuError(machine.source, f"{workspace} grid", f"no pose of the {workspace} grid is reachable "
-                                                             "(check the strokes, link lengths and joint limits)")
+        raise HkmuError(machine.source, "workspace", f"no pose of the {workspace} grid is reachable "
+                                                     "(check the strokes, link lengths and joint limits)")
     return grid
 
 
@@ -970,16 +975,9 @@ def _quiet_broken_pipe() -> None:
 def main(argv: list[str] | None = None) -> int:
     """Run one command; returns the exit code: 0, 2 for bad input (one line on stderr), 130 after
     Ctrl-C (143 after SIGTERM).  Genuine bugs keep their traceback."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    parser = build_parser()
-    args = parser.parse_args(_join_negative_values(argv))
-    if args.command is None:
-        names = ", ".join(parser._subparsers._group_actions[0].choices)  # noqa: SLF001 (argparse has no API)
-        print(f"hkmu: error: COMMAND: missing; one of {names} (see hkmu --help)", file=sys.stderr)
-        return EXIT_USAGE
     try:
         with _terminate_as_interrupt():
-            return int(args.func(args) or 0)
+            return _run(list(sys.argv[1:] if argv is None else argv))
     except HkmuError as exc:
         print(f"hkmu: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -990,6 +988,15 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:  # e.g. piped into head
         _quiet_broken_pipe()
         return 0
+
+
+def _run(argv: list[str]) -> int:
+    parser = build_parser()
+    args = parser.parse_args(_join_negative_values(argv))  # usage errors: one line, SystemExit(2)
+    if args.command is None:
+        names = ", ".join(parser._subparsers._group_actions[0].choices)  # argparse has no public API for it
+        raise UsageError("COMMAND", f"missing; one of {names} (see hkmu --help)")
+    return int(args.func(args) or 0)
 
 
 if __name__ == "__main__":

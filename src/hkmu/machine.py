@@ -322,7 +322,7 @@ _PLAIN_KEY = re.compile(r"[A-Za-z0-9_\-.*\[\]]+")  # also the paths built here: 
 def _show(v: Any, limit: int = 60) -> str:
     """``repr`` of a value from a file, shortened to one short line."""
     text = repr(v)
-    return text if len(text) <= limit else text[:limit - 5] + " ...]"
+    return text if len(text) <= limit else text[:limit - 4] + " ..."
 
 
 def _key_text(key: Any) -> str:

@@ -1,0 +1,75 @@
+"""Property: a mutated machine file never crashes hkmu (issue 9).
+
+Every mutation of the shipped machine file (``fuzz_campaign.MUTATIONS``: deleted keys, changed
+types, non-finite / huge / negative numbers, swapped ranges, wrong vector lengths, unknown
+letters, duplicate names, unicode and control characters, empty error lists, tolerances,
+truncation, byte flips, deep nesting, ...) goes through ``load_machine``, ``hkmu info``,
+``hkmu ik`` and, when the file loads, a small ``hkmu accuracy --method exact --grid 3``.  Each
+run ends in exit 0 or in exactly one ``hkmu: error: <file>: ...`` line with exit 2: no
+traceback, no warning, no multi-line message.  ``tests/fuzz_campaign.py`` runs the same
+mutations on thousands of files by hand.
+"""
+
+import random
+
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from fuzz_campaign import MUTATIONS, POSES, check_load, classify, mutate, run_cli, run_case
+
+EXAMPLES = 120
+"""Mutated files per test run (about 10 s on one core)."""
+
+
+def _problems(runs, path):
+    return {name: (classify(run, path), run["exception"] or run["stderr"][-300:]) for name, run in runs.items()
+            if classify(run, path)}
+
+
+@settings(max_examples=EXAMPLES, deadline=None)
+@given(kind=st.sampled_from(MUTATIONS), rnd=st.randoms(use_true_random=False), pose=st.sampled_from(POSES))
+def test_mutated_machine_file_ends_in_exit_0_or_one_error_line(tmp_path_factory, kind, rnd, pose):
+    work = tmp_path_factory.mktemp("fuzz")
+    path = work / "machine.toml"
+    path.write_bytes(mutate(kind, rnd))
+    runs = run_case(str(path), str(work / "out"), pose, accuracy=True, plots=False)
+    assert not _problems(runs, str(path))
+    for run in runs.values():
+        assert run["code"] in (0, 2)
+        if run["code"] == 2:
+            assert run["stderr"].startswith(f"hkmu: error: {path}: ") and run["stderr"].count("\n") == 1
+    assert runs["load"]["loaded"] == (runs["info"]["code"] == 0)  # info fails exactly when loading fails
+
+
+def test_every_mutation_kind_once_and_figures_of_an_odd_machine(tmp_path):
+    """Each kind once; then accuracy with its figures on a perturbed machine that loads."""
+    for k, kind in enumerate(MUTATIONS):
+        path = tmp_path / f"m{k}.toml"
+        path.write_bytes(mutate(kind, random.Random(k)))
+        runs = run_case(str(path), str(tmp_path / "out"), POSES[k % len(POSES)], accuracy=False, plots=False)
+        assert not _problems(runs, str(path)), kind
+    seeds = (s for s in range(50) if check_load(_write(tmp_path / "p.toml", mutate("perturb", random.Random(s))))
+             ["loaded"])
+    path = str(tmp_path / "p.toml")
+    _write(path, mutate("perturb", random.Random(next(seeds))))
+    runs = run_case(path, str(tmp_path / "out"), POSES[0], accuracy=True, plots=True)
+    assert "accuracy" in runs and not _problems(runs, path)
+
+
+def _write(path, data: bytes) -> str:
+    with open(path, "wb") as f:
+        f.write(data)
+    return str(path)
+
+
+def test_mutations_are_what_they_say(tmp_path):
+    """The mutation library itself: the textual kinds change bytes, the shipped file loads."""
+    from fuzz_campaign import reference_text
+
+    ref = reference_text().encode()
+    assert mutate("truncate", random.Random(1)) != ref
+    assert len(mutate("big", random.Random(3))) > len(ref)
+    path = tmp_path / "ref.toml"
+    path.write_bytes(ref)
+    assert check_load(str(path))["loaded"]
+    assert run_cli(["info", str(path)])["code"] == 0
