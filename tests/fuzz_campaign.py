@@ -158,7 +158,7 @@ ODD_VALUES = ["x", "", 0, -1, 1.5, True, False, [], {}, [1, 2], [0.0, 0.0, 0.0],
 ODD_NUMBERS = [math.nan, math.inf, -math.inf, 1e300, -1e300, 1e200, 10 ** 400, -(10 ** 400), 0, 0.0, -0.0, 1e-300,
                5e-324, 1e-7, 1e4, 2 ** 63, -(2 ** 63) - 1, 123456789.0]
 ODD_CHARS = ["\n", "\r", "\t", "\x00", "\x1b", "\x7f", "\u2028", "\u202e", "\ufeff", "\u00e9", "\U0001f642", " ",
-             "\x85", "\u200b"]
+             "\x85", "\u200b", "[/]", "[bold]", "[/x]", ":smile:", "%s", "{0}", "$x^{$", "<b>"]
 ODD_BYTES = [b"\xff", b"\x00", b"\xc3", b"\xed\xa0\x80", b"\x80", b"\xfe\xff", b"\r", b"\x1b[31m"]
 
 
@@ -444,13 +444,29 @@ def check_load(path: str) -> dict:
                     "loaded": False}
 
 
-def run_case(path: str, out_dir: str, pose: str, accuracy: bool, plots: bool) -> dict[str, dict]:
-    """The runs of one machine file: ``load``, ``info``, ``ik`` and (if it loads) ``accuracy``."""
+MORE_COMMANDS = {
+    "errors": ["errors", "--json"],
+    "model": ["model", "--pose", POSES[0], "--allow-unreachable", "--json"],
+    "workspace": ["workspace", "--step-deg", "10", "--step-m", "0.05", "--no-plot", "--quiet", "--json"],
+    "validate": ["validate", "--poses", "2", "--quiet", "--json"],
+    "identify": ["identify", "--method", "projection", "--quiet", "--json"],
+    "compensate": ["compensate", "--workspace", "position", "--method", "exact", "--grid", "3", "--quiet", "--json"],
+}
+"""With ``--more``: the other commands, run on the files that load (small sizes)."""
+
+
+def run_case(path: str, out_dir: str, pose: str, accuracy: bool, plots: bool, more: bool = False
+             ) -> dict[str, dict]:
+    """The runs of one machine file: ``load``, ``info``, ``ik`` and (if it loads) ``accuracy``,
+    and with ``more`` the commands of :data:`MORE_COMMANDS`."""
     runs = {"load": check_load(path), "info": run_cli(["info", path]), "ik": run_cli(["ik", path, "--pose", pose])}
     if accuracy and runs["load"]["loaded"]:
         argv = ["accuracy", path, "--workspace", "orientation", "--method", "exact", "--grid", "3",
                 "--out", out_dir, "--quiet"]
         runs["accuracy"] = run_cli(argv + ([] if plots else ["--no-plot"]))
+    if more and runs["load"]["loaded"]:
+        for name, argv in MORE_COMMANDS.items():
+            runs[name] = run_cli(argv[:1] + [path] + argv[1:])
     return runs
 
 
@@ -465,7 +481,7 @@ def _worker_init():
 
 
 def _work(task) -> dict:
-    index, kind, seed, timeout, plots_every, workdir = task
+    index, kind, seed, timeout, plots_every, workdir, more = task
     rng = random.Random(seed)
     if kind == "special":
         path = _special_file(index, workdir)
@@ -480,7 +496,7 @@ def _work(task) -> dict:
     signal.alarm(timeout)
     try:
         runs = run_case(path, out_dir, POSES[index % len(POSES)], accuracy=True,
-                        plots=plots_every > 0 and index % plots_every == 0)
+                        plots=plots_every > 0 and index % plots_every == 0, more=more)
         hang = False
     except Hang:
         runs, hang = {}, True
@@ -517,15 +533,14 @@ def _special_file(index: int, workdir: str) -> str:
     return which
 
 
-def campaign(n_files: int, workers: int, timeout: int, seed: int, plots_every: int, report: Path | None) -> int:
-    import multiprocessing as mp
-
+def campaign(n_files: int, workers: int, timeout: int, seed: int, plots_every: int, report: Path | None,
+             more: bool = False, kinds=MUTATIONS) -> int:
     rng = random.Random(seed)
     tasks = []
     with tempfile.TemporaryDirectory(prefix="hkmu-fuzz-") as workdir:
         for i in range(n_files):
-            kind = "special" if i < len(SPECIAL) else MUTATIONS[i % len(MUTATIONS)]
-            tasks.append((i, kind, rng.randrange(2 ** 32), timeout, plots_every, workdir))
+            kind = "special" if i < len(SPECIAL) else kinds[i % len(kinds)]
+            tasks.append((i, kind, rng.randrange(2 ** 32), timeout, plots_every, workdir, more))
         results = _run_pool(tasks, workers, timeout)
     return _report(results, report)
 
@@ -606,8 +621,14 @@ def main(argv=None) -> int:
     ap.add_argument("--plots-every", type=int, default=10,
                     help="run accuracy with its figures for every N-th file (default 10; 0: never)")
     ap.add_argument("--report", type=Path, help="write every result as JSON to this file")
+    ap.add_argument("--more", action="store_true", help="also run " + ", ".join(MORE_COMMANDS) + " on files that load")
+    ap.add_argument("--kinds", help="comma-separated mutation kinds (default: all of " + ", ".join(MUTATIONS) + ")")
     a = ap.parse_args(argv)
-    return campaign(a.files, a.workers, a.timeout, a.seed, a.plots_every, a.report)
+    kinds = tuple(a.kinds.split(",")) if a.kinds else MUTATIONS
+    unknown = set(kinds) - set(MUTATIONS)
+    if unknown:
+        ap.error(f"unknown mutation kinds: {', '.join(sorted(unknown))}")
+    return campaign(a.files, a.workers, a.timeout, a.seed, a.plots_every, a.report, a.more, kinds)
 
 
 if __name__ == "__main__":

@@ -15,7 +15,7 @@ import random
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fuzz_campaign import MUTATIONS, POSES, check_load, classify, mutate, run_cli, run_case
+from fuzz_campaign import MUTATIONS, POSES, check_load, classify, mutate, run_case, run_cli
 
 EXAMPLES = 120
 """Mutated files per test run (about 10 s on one core)."""

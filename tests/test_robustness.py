@@ -234,6 +234,16 @@ def test_notes_may_have_lines_and_tolerance_names_are_matched_in_full(raw):
     _fails(raw, r"tolerances\.errors\.'dx_1_1\\n': not an error name \(expected e\.g\. dx_1_1, dpsi_4_2, dw_3_1\)")
 
 
+def test_names_are_text_not_markup(raw, tmp_path, capsys):
+    raw["machine"]["name"] = "[/x] unit [bold]"  # rich markup in a name is printed, not interpreted
+    path = write_machine(tmp_path / "markup.toml", raw)
+    code, out, err = run(capsys, "info", path)
+    assert code == 0 and err == "" and "[/x] unit [bold]" in out
+    raw["machine"]["name"] = "cost $x^{$"  # figure titles carry the name: matplotlib would parse it
+    _fails(raw, r"machine\.name: must not contain '\$' \(figure titles would read it as mathematics\), "
+                r"got 'cost \$x\^\{\$'")
+
+
 def test_control_characters_in_keys_are_shown_escaped_on_one_line(raw):
     raw["limbs"][0]["name\n\x1b"] = "1"
     err = _fails(raw, r"limbs\[0\]\.'name\\n\\x1b': unknown key \(allowed: base_point_m, errors, ")

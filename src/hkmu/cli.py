@@ -188,8 +188,27 @@ def _join_negative_values(argv: list[str], options=("--pose",)) -> list[str]:
     return out
 
 
+def _m(text) -> str:
+    """User text (a machine name, a path) for a rich console: its brackets are not markup."""
+    from rich.markup import escape
+
+    return escape(str(text))
+
+
 def _print_json(obj) -> None:
-    sys.stdout.write(json.dumps(obj, indent=2, allow_nan=False, default=jsonable) + "\n")
+    """One JSON document on stdout; NaN and infinities (undefined values) become ``null``."""
+    plain = json.loads(json.dumps(obj, default=jsonable))
+    sys.stdout.write(json.dumps(_finite_or_null(plain), indent=2, allow_nan=False) + "\n")
+
+
+def _finite_or_null(obj):
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite_or_null(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_finite_or_null(v) for v in obj]
+    return obj
 
 
 def _finite_or_none(x):
@@ -215,9 +234,9 @@ def cmd_info(args) -> int:
     from rich.table import Table
 
     con = _stdout_console()
-    con.print(f"[bold]{machine.name}[/bold]  ({machine.source})")
+    con.print(f"[bold]{_m(machine.name)}[/bold]  ({_m(machine.source)})")
     if machine.notes:
-        con.print(machine.notes)
+        con.print(_m(machine.notes))
     t = Table(title="Parallel limbs (fixed frame, m)")
     for col in ("limb", "joints", "A_i (m)", "B_i platform (m)", "slider", "R axis", "link a (m)", "stroke (m)"):
         t.add_column(col)
@@ -321,7 +340,7 @@ def cmd_workspace(args) -> int:
         return 0
     from rich.table import Table
 
-    t = Table(title=f"Reachable workspace of {machine.name}")
+    t = Table(title=f"Reachable workspace of {_m(machine.name)}")
     for col in ("coordinate", "computed min", "computed max", "paper min", "paper max"):
         t.add_column(col, justify="right")
     for key, label in (("psi_deg", "psi (deg)"), ("theta_deg", "theta (deg)"), ("x_m", "x0 (m)"),
@@ -337,7 +356,7 @@ def cmd_workspace(args) -> int:
     if scan.at_grid_edge:
         con.print(f"[yellow]warning:[/yellow] ranges at the edge of the scanned grid: {', '.join(scan.at_grid_edge)}")
     if "figure" in out:
-        con.print(f"Figure: {out['figure']}")
+        con.print(f"Figure: {_m(out['figure'])}")
     return 0
 
 
@@ -369,7 +388,7 @@ def cmd_errors(args) -> int:
         return 0
     from rich.table import Table
 
-    t = Table(title=f"Source errors and zero offsets of {machine.name} (directions: fixed frame, home pose)")
+    t = Table(title=f"Source errors and zero offsets of {_m(machine.name)} (directions: fixed frame, home pose)")
     for col in ("name", "paper", "module", "kind", "tolerance", "direction", "about point (m)"):
         t.add_column(col)
     for r in rows:
@@ -458,7 +477,7 @@ def cmd_model(args) -> int:
                                                                         for i in range(3, 6)])
     con = _stdout_console()
     con.print(t)
-    con.print(f"condition number of J_e: {cond:.3g}" + (f"; saved to {args.save}" if args.save else ""))
+    con.print(f"condition number of J_e: {cond:.3g}" + (f"; saved to {_m(args.save)}" if args.save else ""))
     return 0
 
 
@@ -614,7 +633,7 @@ def cmd_accuracy(args) -> int:
               f"of E sigma_R^2: parallel {100 * c['sigma_R']['parallel']:.1f}%")
     con.print("Largest contributors to sigma_T: " + ", ".join(f"{n} {100 * v:.1f}%" for n, v in c["top"][:6]))
     con.print(f"{summary['masked']} of {summary['masked'] + summary['evaluated']} grid poses are unreachable "
-              "(masked).  Files: " + ", ".join(summary["files"].values()))
+              "(masked).  Files: " + _m(", ".join(summary["files"].values())))
     return 0
 
 
@@ -686,7 +705,7 @@ def cmd_identify(args) -> int:
         con.print(t)
     _print_method_details(con, args.method, out)
     if tables is not None:
-        con.print("Tables V-VII analogues: " + out["tables"]["markdown"])
+        con.print("Tables V-VII analogues: " + _m(out["tables"]["markdown"]))
     return 0
 
 
@@ -710,7 +729,7 @@ def _print_method_details(con, method: str, out: dict) -> None:
 
 
 def cmd_reproduce(args) -> int:
-    from .report import STAGES, StudySettings, reproduce
+    from .report import StudySettings
 
     if args.samples is not None:
         check_range(args.samples, "--samples", 1, MAX_SAMPLES)
@@ -719,26 +738,39 @@ def cmd_reproduce(args) -> int:
     settings.seed = args.seed
     out_dir = check_report_dir(_out_dir(args.out, "hkmu-out/reproduce"), "--out")
     machine = load_machine(args.machine)
-    con = _stderr_console()
+    for n in sorted({settings.grid, settings.identification_grid}):  # the study needs both grids
+        for ws in ("orientation", "position"):
+            _reachable_grid(machine, ws, n)
+    with singular_as_error(machine.source, "study poses"):
+        summary = _reproduce(args, machine, out_dir, settings)
+    return _print_reproduce_summary(args, summary, out_dir)
+
+
+def _reproduce(args, machine, out_dir: Path, settings) -> dict:
+    from .report import STAGES, reproduce
+
     if args.quiet:
-        summary = reproduce(machine, out_dir, settings)
-    else:
-        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+        return reproduce(machine, out_dir, settings)
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-        with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                      TimeElapsedColumn(), console=con, transient=True) as prog:
-            task = prog.add_task("study", total=len(STAGES))
+    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                  TimeElapsedColumn(), console=_stderr_console(), transient=True) as prog:
+        task = prog.add_task("study", total=len(STAGES))
 
-            def update(name, k, n):
-                prog.update(task, completed=k, description=f"stage: {name}")
+        def update(name, k, n):
+            prog.update(task, completed=k, description=f"stage: {name}")
 
-            summary = reproduce(machine, out_dir, settings, progress=update)
+        return reproduce(machine, out_dir, settings, progress=update)
+
+
+def _print_reproduce_summary(args, summary: dict, out_dir: Path) -> int:
     if args.json:
         _print_json(summary)
         return 0
     out = _stdout_console()
     comp = summary["compensation"]
-    out.print(f"[bold]Study written to {out_dir}/report.html[/bold] (and report.md, figures/, tables/, summary.json)")
+    out.print(f"[bold]Study written to {_m(out_dir)}/report.html[/bold] (and report.md, figures/, tables/, "
+              "summary.json)")
     acc = summary["accuracy"]
     for ws in ("orientation", "position"):
         sm = acc[ws]["mc"]

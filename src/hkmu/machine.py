@@ -695,6 +695,8 @@ def machine_from_dict(data: dict, source: str = "<dict>") -> Machine:
     if fmt != 1:
         m.fail("format", f"unsupported format {fmt:g} (this version reads format 1)")
     name = m.string("name")
+    if "$" in name:  # figure titles carry the name, and matplotlib reads $...$ as mathematics
+        m.fail("name", f"must not contain '$' (figure titles would read it as mathematics), got {_show(name)}")
     notes = m.string("notes", default="", allow="\n\t")
     p = top.sub("platform", {"spindle_axis", "tool_offset_m"})
     spindle = p.vector("spindle_axis", default=[0.0, 0.0, -1.0], unit_length=True)
