@@ -405,7 +405,8 @@ def run_cli(argv: list[str]) -> dict:
 
 
 def classify(run: dict, source: str | None = None) -> list[str]:
-    """Problems of one run: ``traceback``, ``multi_line_error``, ``exit_<n>``, ``unnamed``, ``warning``."""
+    """Problems of one run: ``traceback``, ``multi_line_error``, ``exit_<n>``, ``unnamed`` (an error line
+    naming neither ``source`` nor an argument), ``warning``."""
     if run["exception"] is not None:
         return ["traceback"]
     problems = []
@@ -414,8 +415,8 @@ def classify(run: dict, source: str | None = None) -> list[str]:
     if run["code"] == 2:
         if len(lines) != 1 or not lines[0].startswith("hkmu: error: "):
             problems.append("multi_line_error")
-        elif source is not None and not lines[0].startswith(f"hkmu: error: {source}: "):
-            problems.append("unnamed")
+        elif source is not None and not lines[0].startswith((f"hkmu: error: {source}: ", "hkmu: error: --")):
+            problems.append("unnamed")  # names neither the file nor an argument
     elif run["code"] != 0:
         problems.append(f"exit_{run['code']}")
     if "Warning:" in err or "Traceback" in err:

@@ -635,6 +635,30 @@ def test_no_runtime_warning_before_or_instead_of_a_result(capsys, tmp_path, raw)
         assert code == 0 and err == ""
 
 
+def test_unreachable_study_grids_are_one_line_in_every_study(capsys, tmp_path, raw):
+    for limb in raw["limbs"]:
+        limb["stroke_m"] = [0.0, 0.01]  # the head cannot lower the platform to any study plane
+    path = write_machine(tmp_path / "short.toml", raw)
+    for argv, line in ((["identify", "--method", "projection", "--quiet"], "workspace: no pose of the orientation "
+                                                                           "or position grid is reachable"),
+                       (["compensate", "--workspace", "position", "--method", "exact", "--grid", "3", "--quiet"],
+                        "workspace: no pose of the position grid is reachable"),
+                       (["reproduce", "--quick", "--quiet", "--out", str(tmp_path / "r")],
+                        "workspace: no pose of the orientation grid is reachable"),
+                       (["validate", "--poses", "2", "--quiet"], "workspace: fewer than 2 reachable poses found")):
+        code, _, err = run(capsys, argv[0], path, *argv[1:])
+        assert code == 2 and one_error_line(err, f"{path}: {line}"), argv
+    assert [p.name for p in tmp_path.iterdir()] == ["short.toml"]
+
+
+def test_zero_tolerances_give_undefined_ratios_not_warnings(capsys, tmp_path, raw):
+    raw["tolerances"]["zero_offset_m"] = 0.0  # the zero offsets have no size: their linear prediction is 0
+    path = write_machine(tmp_path / "zero.toml", raw)
+    code, out, err = run(capsys, "validate", path, "--poses", "2", "--quiet", "--json")
+    assert code == 0 and err == ""  # the 0 / 0 ratios are undefined (JSON null), not a printed RuntimeWarning
+    assert set(json.loads(out)["tolerance_sized"]) >= {"max_rel_single", "max_rel_combined"}
+
+
 def test_genuine_bugs_keep_their_traceback(monkeypatch):
     def bug(args):
         raise ValueError("a bug, not bad input")

@@ -510,7 +510,8 @@ def cmd_validate(args) -> int:
     model = ErrorModel(machine, closure=args.closure)
     poses = random_reachable_poses(machine, args.poses, seed=args.seed)
     with progress_bar("validating against the exact model", enabled=not args.quiet) as update, \
-            singular_as_error(machine.source, "validation poses"):
+            singular_as_error(machine.source, "validation poses"), \
+            np.errstate(divide="ignore", invalid="ignore"):  # an error of zero tolerance: its ratio is NaN (null)
         update(0, 3)
         out = validate(model, poses)
         update(1, 3)
@@ -657,17 +658,28 @@ def _write_identification(out_dir: Path, method: str, out: dict, tables: dict | 
 
 def cmd_identify(args) -> int:
     from .errors import ErrorModel
-    from .identification import compare_with_paper, correction_tables, identify, modified_projection_method
+    from .identification import (
+        compare_with_paper,
+        correction_tables,
+        identify,
+        modified_projection_method,
+        sample_poses,
+    )
 
     out_dir = _out_dir(args.out, "hkmu-out/identify")
     if args.out or args.tables:
         check_output_dir(out_dir, "--out")
     machine = _machine_with_tolerances(args)
     model = ErrorModel(machine, closure=args.closure)
+    with np.errstate(all="ignore"):  # NaN where a link cannot close: those poses are not sampled
+        poses = sample_poses(machine)
+    if not len(poses):
+        raise HkmuError(machine.source, "workspace", "no pose of the orientation or position grid is reachable "
+                                                     "(check the strokes, link lengths and joint limits)")
     with progress_bar(f"identification ({args.method})", enabled=not args.quiet) as update, \
             singular_as_error(machine.source, "identification poses"):
         update(0, 2)
-        result = identify(model, args.method, parallel_rule=args.parallel_rule)
+        result = identify(model, args.method, poses=poses, parallel_rule=args.parallel_rule)
         update(1, 2)
         out = result.to_dict()
         if args.method in ("projection", "modified"):
@@ -675,7 +687,7 @@ def cmd_identify(args) -> int:
         tables = None
         if args.tables:
             mod = result if args.method == "modified" else modified_projection_method(
-                model, parallel_rule=args.parallel_rule)
+                model, poses, parallel_rule=args.parallel_rule)
             tables = correction_tables(model, mod)
         update(2, 2)
     out["zero_offsets"] = {"compensable": [e.name for e in model.errors if e.kind == "zero_offset"],
