@@ -499,7 +499,7 @@ def test_stale_temporary_folders_of_killed_runs_are_removed(capsys, tmp_path, mo
 
 
 def _start_reproduce(out):
-    env = {**os.environ, "PYTHONWARNINGS": "always"}
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONWARNINGS"}  # what a user sees
     p = subprocess.Popen([sys.executable, "-m", "hkmu.cli", "reproduce", "--quick", "--quiet", "--out", str(out)],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     deadline = time.monotonic() + 60
@@ -519,7 +519,7 @@ def test_signal_during_reproduce_in_a_real_process(tmp_path, sig, code, line):
     p, pattern = _start_reproduce(out)
     p.send_signal(sig)
     stdout, stderr = p.communicate(timeout=60)
-    assert (p.returncode, stdout, stderr) == (code, "", line)
+    assert (p.returncode, stdout, stderr) == (code, "", line), stderr[-2000:]
     assert not glob.glob(pattern) and not out.exists()
 
 

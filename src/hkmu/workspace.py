@@ -8,13 +8,13 @@ callback) and its extreme values are refined by bisection along each coordinate.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 
-from .kinematics import REASON_SERIAL_STROKE, inverse_kinematics
 from . import paper
+from .kinematics import REASON_SERIAL_STROKE, inverse_kinematics
 from .machine import Machine
 
 MAX_GRID_POINTS = 20_000_000
