@@ -17,8 +17,8 @@ from hypothesis import strategies as st
 
 from fuzz_campaign import MUTATIONS, POSES, check_load, classify, mutate, run_case, run_cli
 
-EXAMPLES = 120
-"""Mutated files per test run (about 10 s on one core)."""
+EXAMPLES = 200
+"""Mutated files per test run (5-15 s on the shared 2-core machine; the suite's budget is 20 s)."""
 
 
 def _problems(runs, path):

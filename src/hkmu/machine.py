@@ -7,7 +7,7 @@ heads), over a serial module of two horizontal prismatic axes that carry the wor
 (XY sliding gantries).  The independent coordinates of the parallel module are
 ``(z, psi, theta)``; ``(x, y, phi)`` are its parasitic motion.
 
-Frames and conventions (see ``DESIGN.md`` section 2):
+Frames and conventions (see the README, "Conventions"):
 
 * ``O-xyz`` is fixed to the base, ``z`` normal to the base plane and pointing **up**
   (away from the worktable); the platform hangs below the base, so its ``z`` is negative.
