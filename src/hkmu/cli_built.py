@@ -6,9 +6,7 @@ file without one is the nominal machine.
 
 from __future__ import annotations
 
-import argparse
 import datetime
-import json
 import math
 import sys
 from dataclasses import replace
@@ -16,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .cli import _print_json, _seed  # noqa: F401 (the commands' shared helpers, also used by cli_calibrate)
 from .exceptions import DataFileError, UsageError
 
 MAX_RANDOM = 1_000_000
@@ -24,16 +23,6 @@ MAX_RANDOM = 1_000_000
 # ---------------------------------------------------------------------------------------
 # argument helpers
 # ---------------------------------------------------------------------------------------
-
-
-def _seed(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {v}")
-    return v
 
 
 def parse_numbers(option: str, text: str, count: int | None = None, what: str = "") -> list[float]:
@@ -71,10 +60,11 @@ def _machine_file(args) -> Path:
 
 
 def _check_out(out: str, inputs: list) -> Path:
-    """The output path, refused when it is a folder or one of the input files."""
-    p = Path(out)
-    if p.is_dir():
-        raise UsageError("--out", f"{out}: is a folder; give a file name")
+    """The output file, refused before any work when it cannot be written
+    (:func:`hkmu.report.check_output_file`) or is one of the command's input files."""
+    from .report import check_output_file
+
+    p = check_output_file(out, "--out")
     for src in inputs:
         if src is not None and p.exists() and Path(src).exists() and p.resolve() == Path(src).resolve():
             raise UsageError("--out", f"{out}: is an input file of this command; write to another file")
@@ -88,12 +78,6 @@ def _finite(x):
 
 def _vec(v) -> list:
     return [_finite(x) for x in np.asarray(v, float)]
-
-
-def _print_json(obj) -> None:
-    from .report import jsonable
-
-    sys.stdout.write(json.dumps(obj, indent=2, allow_nan=False, default=jsonable) + "\n")
 
 
 def _warn(text: str) -> None:

@@ -14,7 +14,6 @@ import csv
 import io
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 
@@ -22,6 +21,7 @@ from .cli_built import _check_out, _console, _print_json, _progress, _seed, pars
 from .exceptions import DataFileError, UsageError
 
 MODES = ("identify", "plan", "study")
+STUDY_FILES = ("calibration_study.png", "calibration_errors.png", "calibration_study.csv", "calibration_study.json")
 MAX_COMMANDS = 5_000
 MAX_CANDIDATES = 20_000
 MAX_MACHINES = 5_000
@@ -249,7 +249,7 @@ def study_csv(table: list[dict]) -> str:
 def _study(args) -> int:
     from .calibration_study import StudySettings, calibration_study, cases
     from .plots import plot_calibration_errors, plot_calibration_study
-    from .report import atomic_write, jsonable
+    from .report import atomic_write, check_output_dir, jsonable
 
     built = _built(args)
     s = StudySettings.quick() if args.quick else StudySettings()
@@ -257,17 +257,15 @@ def _study(args) -> int:
         s.machines = int(_in_range("--machines", args.machines, 2, MAX_MACHINES))
         s.sweep_machines = min(s.sweep_machines, s.machines)
     s.seed = args.seed
-    out_dir = Path(args.out or "hkmu-out/calibration-study")
-    if out_dir.exists() and not out_dir.is_dir():
-        raise UsageError("--out", f"{out_dir}: is a file; give a folder")
+    out_dir = check_output_dir(args.out or "hkmu-out/calibration-study", "--out", STUDY_FILES)
     with _progress(args, f"calibration study ({len(cases(s))} cases)") as update:
         study = calibration_study(built.machine, s, progress=update)
     table = study.table()
-    files = {"figure": plot_calibration_study(table, out_dir / "calibration_study.png"),
-             "errors": plot_calibration_errors(study.main, out_dir / "calibration_errors.png"),
-             "csv": atomic_write(out_dir / "calibration_study.csv", lambda f: f.write(study_csv(table)))}
+    png, errors_png, table_csv, table_json = (out_dir / f for f in STUDY_FILES)
+    files = {"figure": plot_calibration_study(table, png), "errors": plot_calibration_errors(study.main, errors_png),
+             "csv": atomic_write(table_csv, lambda f: f.write(study_csv(table)))}
     doc = {"cases": table, "files": {k: str(v) for k, v in files.items()}}
-    atomic_write(out_dir / "calibration_study.json", lambda f: f.write(json.dumps(doc, indent=2, default=jsonable)))
+    atomic_write(table_json, lambda f: f.write(json.dumps(doc, indent=2, default=jsonable)))
     if args.json:
         _print_json(doc)
         return 0
