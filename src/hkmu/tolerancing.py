@@ -397,8 +397,9 @@ class Sensitivity:
                    "share": {i: float(self.shares["both"][i][k]) for i in INDICES},
                    "elasticity": {}, "derivative": {}}
             for scope in SCOPES:
-                rec["elasticity"][scope] = {i: {s: {a: float(self.elasticity(scope, i, s, a)[k]) for a in ("avg", "max")}
-                                                for s in ("mean", P_KEY)} for i in INDICES}
+                rec["elasticity"][scope] = {
+                    i: {s: {a: float(self.elasticity(scope, i, s, a)[k]) for a in ("avg", "max")}
+                        for s in ("mean", P_KEY)} for i in INDICES}
                 rec["derivative"][scope] = {
                     _user_key(i): {s: {a: _user_derivative(i, e, self.gradients[scope][i][s][a][k])
                                        for a in ("avg", "max")} for s in ("mean", P_KEY)} for i in INDICES}
@@ -601,7 +602,7 @@ def _costs_from_entries(errors, entries, model: str, source: str) -> Costs:
         explicit = en[model]
         ab.append(explicit if explicit is not None else CostClass(en["reference"], en["weight"], en["tightest"],
                                                                     en["loosest"]).parameters(model))
-    a, b = (np.array(x, float) for x in zip(*ab))
+    a, b = np.array(ab, float).T
     return Costs(model=model, a=a, b=b, tightest=np.array([en["tightest"] for en in entries]),
                  loosest=np.array([en["loosest"] for en in entries]),
                  reference=np.array([en["reference"] for en in entries]),
@@ -827,72 +828,80 @@ def _cholesky(H):
             shift = max(10 * shift, 1e-15 * scale)
 
 
+def _max_step(pairs) -> float:
+    """Largest step in [0, 1] keeping every ``value + step * direction`` >= 0."""
+    alpha = 1.0
+    for val, d in pairs:
+        neg = d < 0
+        if neg.any():
+            alpha = min(alpha, float(np.min(-val[neg] / d[neg])))
+    return alpha
+
+
+def _newton_direction(factor, A, rd, rp, point, comp):
+    """Newton direction of the perturbed KKT system for complementarity residuals ``comp``.
+
+    ``point = (x, s, z, sl, zl, su, zu)``; ``comp = (cs, cl, cu)`` are ``s z - ...``,
+    ``sl zl - ...`` and ``su zu - ...``.  Returns the steps of the seven variables.
+    """
+    from scipy.linalg import cho_solve
+
+    _, s, z, sl, zl, su, zu = point
+    cs, cl, cu = comp
+    D = z / s
+    dx = cho_solve(factor, -rd + A.T @ (cs / s - D * rp) - cl / sl + cu / su)
+    ds = -rp - A @ dx
+    return dx, ds, -(cs + z * ds) / s, dx, -(cl + zl * dx) / sl, -dx, -(cu - zu * dx) / su
+
+
 def _interior_point(fun, A, lo, hi, x0, tol: float = 1e-12, maxiter: int = 200) -> np.ndarray:
     """``min sum_k f_k(x_k)`` subject to ``A x <= 1`` and ``lo <= x <= hi``: a primal-dual interior-point method.
 
     ``fun(x) -> (value, gradient (n,), diagonal Hessian (n,))`` of a separable convex function;
-    ``x0`` strictly inside the box.  Mehrotra predictor-corrector steps on the perturbed KKT
+    ``x0`` inside the box.  Mehrotra predictor-corrector steps on the perturbed KKT
     conditions, reduced to the ``n x n`` system ``(H + A^T D A + D_box) dx = r`` (one Cholesky
     factorisation per step), fraction-to-the-boundary step lengths and backtracking on the KKT
-    residual.  The box is kept exactly: the iterates stay strictly inside it, where ``f`` is defined.
+    residual.  The box slacks are variables of their own, so the iterates stay strictly inside
+    the box, where ``f`` is defined.
     """
-    from scipy.linalg import cho_solve
-
     m, n = A.shape
     x = np.clip(x0, lo + 1e-9 * (hi - lo), hi - 1e-9 * (hi - lo))
-    s = np.maximum(1.0 - A @ x, 1e-3)
-    sl, su = x - lo, hi - x  # box slacks, kept as variables (x - lo would cancel near the bound)
-    z, zl, zu = np.ones(m), np.ones(n), np.ones(n)
+    point = (x, np.maximum(1.0 - A @ x, 1e-3), np.ones(m), x - lo, np.ones(n), hi - x, np.ones(n))
+    n_comp = m + 2 * n
 
-    def kkt_norm(x, s, z, sl, zl, su, zu, target):
-        g = fun(x)[1]
-        parts = (g + A.T @ z - zl + zu, A @ x + s - 1.0, s * z - target, sl * zl - target, su * zu - target)
+    def kkt_norm(pt, target):
+        x, s, z, sl, zl, su, zu = pt
+        parts = (fun(x)[1] + A.T @ z - zl + zu, A @ x + s - 1.0, s * z - target, sl * zl - target, su * zu - target)
         return math.sqrt(sum(float(r @ r) for r in parts))
-
-    def max_step(pairs):
-        alpha = 1.0
-        for val, d in pairs:
-            neg = d < 0
-            if neg.any():
-                alpha = min(alpha, float(np.min(-val[neg] / d[neg])))
-        return alpha
 
     alpha = 1.0
     for _ in range(maxiter):
-        mu = (s @ z + sl @ zl + su @ zu) / (m + 2 * n)
+        x, s, z, sl, zl, su, zu = point
+        mu = (s @ z + sl @ zl + su @ zu) / n_comp
         g, h = fun(x)[1:]
         rd, rp = g + A.T @ z - zl + zu, A @ x + s - 1.0
         small = np.abs(rd).max() < 100 * tol * max(1.0, np.abs(g).max()) and np.abs(rp).max() < 100 * tol
         if (mu < tol and small) or alpha < 1e-10:  # converged, or stalled at the round-off floor
             break
-        D = z / s
-        H = (A.T * D) @ A
+        H = (A.T * (z / s)) @ A
         H[np.diag_indices(n)] += h + zl / sl + zu / su
         factor = _cholesky(H)
-
-        def direction(cs, cl, cu):
-            # complementarity residuals cs = s z - ..., cl = sl zl - ..., cu = su zu - ...
-            dx = cho_solve(factor, -rd + A.T @ (cs / s - D * rp) - cl / sl + cu / su)
-            ds = -rp - A @ dx
-            return dx, ds, -(cs + z * ds) / s, -(cl + zl * dx) / sl, -(cu - zu * dx) / su
-
-        dx, ds, dz, dzl, dzu = direction(s * z, sl * zl, su * zu)  # predictor (affine scaling)
-        pairs = ((s, ds), (z, dz), (sl, dx), (zl, dzl), (su, -dx), (zu, dzu))
-        a_aff = max_step(pairs)
+        aff = _newton_direction(factor, A, rd, rp, point, (s * z, sl * zl, su * zu))  # predictor
+        pairs = tuple(zip(point[1:], aff[1:], strict=True))
+        a_aff = _max_step(pairs)
         mu_aff = sum(float((v + a_aff * d) @ (w + a_aff * e)) for (v, d), (w, e) in
-                     zip(pairs[0::2], pairs[1::2], strict=True)) / (m + 2 * n)
+                     zip(pairs[0::2], pairs[1::2], strict=True)) / n_comp
         target = (mu_aff / mu) ** 3 * mu
-        dx, ds, dz, dzl, dzu = direction(s * z + ds * dz - target, sl * zl + dx * dzl - target,
-                                         su * zu - dx * dzu - target)
-        step = (dx, ds, dz, dx, dzl, -dx, dzu)
-        alpha = min(1.0, 0.995 * max_step(((s, ds), (z, dz), (sl, dx), (zl, dzl), (su, -dx), (zu, dzu))))
-        point = (x, s, z, sl, zl, su, zu)
-        r0 = kkt_norm(*point, target)
-        while alpha > 1e-12 and kkt_norm(*(p + alpha * d for p, d in zip(point, step, strict=True)), target) \
+        step = _newton_direction(factor, A, rd, rp, point, (s * z + aff[1] * aff[2] - target,
+                                                             sl * zl + aff[3] * aff[4] - target,
+                                                             su * zu + aff[5] * aff[6] - target))  # corrector
+        alpha = min(1.0, 0.995 * _max_step(tuple(zip(point[1:], step[1:], strict=True))))
+        r0 = kkt_norm(point, target)
+        while alpha > 1e-12 and kkt_norm([p + alpha * d for p, d in zip(point, step, strict=True)], target) \
                 > (1 - 1e-4 * alpha) * r0:
             alpha *= 0.5
-        x, s, z, sl, zl, su, zu = (p + alpha * d for p, d in zip(point, step, strict=True))
-    return np.clip(x, lo, hi)
+        point = tuple(p + alpha * d for p, d in zip(point, step, strict=True))
+    return np.clip(point[0], lo, hi)
 
 
 def _tangent_rows(tmap, v, f, statistic, spec, vref):
@@ -932,8 +941,9 @@ def _solve_mm(tmap, costs, spec, statistic, f, t0, max_outer: int = 40, rtol: fl
         val, g, h = costs.in_variances(x * vref, f)
         return val / scale, g * vref / scale, h * vref**2 / scale
 
-    last = math.inf
-    for outer in range(1, max_outer + 1):
+    last, outer = math.inf, 0
+    while outer < max_outer:
+        outer += 1
         A = _tangent_rows(tmap, x * vref, f, statistic, spec, vref)
         x = _interior_point(fun, A, lo, hi, x)
         cost = fun(x)[0]
