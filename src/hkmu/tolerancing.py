@@ -70,12 +70,14 @@ from __future__ import annotations
 import math
 import time
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from scipy.optimize import minimize, nnls
+from scipy.optimize import least_squares, minimize, nnls
 
+from . import paper
 from .accuracy import _U2, _W, PERCENTILE, _chi3_pdf, exact_norm_stats, monte_carlo, study_grid
 from .exceptions import DataFileError, UsageError
 from .screws import ANGULAR, LINEAR
@@ -165,8 +167,7 @@ def _study_poses(model, n: int):
     return grids, poses, workspace
 
 
-def tool_error_map(model, after: str = "none", method: str | None = None, n: int = 21, ident=None,
-                   sets: dict | None = None) -> ToolErrorMap:
+def tool_error_map(model, after: str = "none", method: str | None = None, n: int = 21, ident=None) -> ToolErrorMap:
     """The tool's error map at the reachable poses of both study grids (unreachable poses are left out).
 
     Parameters
@@ -185,35 +186,43 @@ def tool_error_map(model, after: str = "none", method: str | None = None, n: int
         Grid points per axis (the paper's 21).
     ident : dict, optional
         ``{"projection": ..., "modified": ...}`` identification results (computed if omitted).
-    sets : dict, optional
-        ``{name: bool mask (n,)}``: compensate this set instead of a method's (``method`` is
-        then the set's name).
 
     Raises
     ------
     UsageError
         For ``after="calibration"`` (not available yet) and unknown names.
     """
-    from .compensation import compensated_sets, residual_maps
-    from .kinematics import inverse_kinematics
+    from .compensation import compensated_sets
 
     if after not in AFTER:
         raise UsageError("--after", f"must be one of {', '.join(AFTER)}, got {after!r}")
     if after == "calibration":
         raise UsageError("--after", "calibration needs the posterior covariance of a planned calibration campaign "
                                     "(hkmu calibrate plan, issue 12; not available yet)")
+    if after == "none":
+        return compensation_maps(model, {}, n)["none"]
+    method = method or "modified"
+    if method not in COMPENSATION_METHODS:
+        raise UsageError("--method", f"must be one of {', '.join(COMPENSATION_METHODS)}, got {method!r}")
+    return compensation_maps(model, {method: compensated_sets(model, ident or _ident(model))[method]}, n)[method]
+
+
+def compensation_maps(model, sets: dict, n: int = 21) -> dict[str, ToolErrorMap]:
+    """``{"none": J, name: residual map of compensating the set}`` on both study grids.
+
+    ``sets`` maps names to boolean masks (n,) of the compensated errors
+    (:func:`hkmu.compensation.residual_maps`; ``machine`` also frees the spindle roll).
+    """
+    from .compensation import residual_maps
+    from .kinematics import inverse_kinematics
+
     grids, poses, workspace = _study_poses(model, n)
     ik = inverse_kinematics(model.machine, poses, check=False)
-    if after == "none":
-        return ToolErrorMap("none", None, model.from_state(ik).J, workspace, poses, grids)
-    if sets is None:
-        method = method or "modified"
-        if method not in COMPENSATION_METHODS:
-            raise UsageError("--method", f"must be one of {', '.join(COMPENSATION_METHODS)}, got {method!r}")
-        sets = {method: compensated_sets(model, ident or _ident(model))[method]}
-    maps = residual_maps(model, ik, sets)
-    M = maps.R[method] if method in maps.R else next(iter(maps.R.values()))
-    return ToolErrorMap("compensation", method, M, workspace, poses, grids)
+    out = {"none": ToolErrorMap("none", None, model.from_state(ik).J, workspace, poses, grids)}
+    if sets:
+        maps = residual_maps(model, ik, sets)
+        out.update({name: ToolErrorMap("compensation", name, maps.R[name], workspace, poses, grids) for name in sets})
+    return out
 
 
 # ---------------------------------------------------------------------------------------
@@ -1145,3 +1154,510 @@ def uniform_scale(tmap: ToolErrorMap, tolerances, spec: dict, statistic: str = "
     vals = _all_values(tmap, tolerances, sigma_fraction, statistic)
     ratio = max(vals[i].max() / s for i, s in spec.items() if s is not None)
     return 1.0 / ratio if ratio > 0 else None
+
+
+# ---------------------------------------------------------------------------------------
+# A tolerance design: allocation, Monte Carlo check, comparison with uniform scaling
+# ---------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class ToleranceDesign:
+    """An allocation checked by Monte Carlo, next to the cheapest uniform scaling of the machine's tolerances.
+
+    Attributes
+    ----------
+    allocation : Allocation       the final allocation (solved for ``target``).
+    spec, target : dict           the spec and the (possibly tightened) limits it was solved for, SI.
+    shipped : ndarray (n,)        the machine's tolerances, SI.
+    uniform_scale, uniform_cost   the largest ``s`` with ``s * shipped`` within the spec (exact and Monte
+                                  Carlo) and its cost; ``None`` when the tolerances have no effect.
+    uniform_within_bounds : bool  whether ``s * shipped`` lies within the bounds.
+    monte_carlo : dict or None    ``samples``, ``seed``, ``worst`` and ``uniform_worst`` {index: SI} at the
+                                  final designs, ``rounds`` of tightening.
+    """
+
+    allocation: Allocation
+    errors: tuple
+    costs: Costs
+    sigma_fraction: float
+    tmap: ToolErrorMap
+    spec: dict
+    target: dict
+    shipped: np.ndarray
+    uniform_scale: float | None
+    uniform_cost: float | None
+    uniform_within_bounds: bool
+    monte_carlo: dict | None
+    timings: dict = field(default_factory=dict)
+
+    @property
+    def feasible(self) -> bool:
+        mc_ok = self.monte_carlo is None or all(self.monte_carlo["worst"][i] <= s * (1 + 1e-12)
+                                                 for i, s in self.spec.items())
+        return self.allocation.feasible and mc_ok
+
+    @property
+    def saving(self) -> float | None:
+        """``1 - cost / uniform_cost`` (the allocation's saving against uniform scaling)."""
+        if self.uniform_cost is None or not self.feasible:
+            return None
+        return 1.0 - self.allocation.cost / self.uniform_cost
+
+    def rows(self) -> list[dict]:
+        """One row per error: shipped and allocated tolerance (um or deg), ratio, bound, cost."""
+        a = self.allocation
+        per = self.costs.per_error(a.tolerances)
+        out = []
+        for k, e in enumerate(self.errors):
+            conv = math.degrees if e.unit == "rad" else (lambda x: x * 1e6)
+            out.append({"name": e.name, "class": self.costs.classes[k], "unit": "deg" if e.unit == "rad" else "um",
+                        "shipped": conv(self.shipped[k]), "allocated": conv(a.tolerances[k]),
+                        "ratio": float(a.tolerances[k] / self.shipped[k]) if self.shipped[k] > 0 else None,
+                        "bound": {-1: "tightest", 1: "loosest"}.get(int(a.at_bound[k]), ""), "cost": float(per[k])})
+        return out
+
+    def to_dict(self) -> dict:
+        """JSON-ready (the output contract of ``hkmu tolerances --spec-um ... --json``)."""
+        a = self.allocation
+        worst_pose = {}
+        for i in INDICES:
+            p = self.tmap.poses[a.worst_row[i]]
+            worst_pose[_user_key(i)] = {"workspace": WORKSPACES[int(self.tmap.workspace[a.worst_row[i]])],
+                                        "psi_deg": math.degrees(p[0]), "theta_deg": math.degrees(p[1]),
+                                        "x_m": float(p[2]), "y_m": float(p[3]), "z_m": float(p[4])}
+        mc = None
+        if self.monte_carlo is not None:
+            m = self.monte_carlo
+            mc = {"samples": m["samples"], "seed": m["seed"], "rounds": m["rounds"],
+                  "worst": {_user_key(i): _user_value(i, v) for i, v in m["worst"].items()},
+                  "uniform_worst": {_user_key(i): _user_value(i, v) for i, v in m["uniform_worst"].items()}}
+        return {
+            "spec": {_user_key(i): (_user_value(i, self.spec[i]) if i in self.spec else None) for i in INDICES},
+            "target": {_user_key(i): _user_value(i, s) for i, s in self.target.items()},
+            "statistic": a.statistic, "after": self.tmap.after, "method": self.tmap.method,
+            "cost_model": self.costs.model, "bounds": self.costs.source, "sigma_fraction": self.sigma_fraction,
+            "feasible": self.feasible,
+            "tolerances": {e.name: (math.degrees(t) if e.unit == "rad" else float(t))
+                           for e, t in zip(self.errors, a.tolerances, strict=True)},
+            "cost": a.cost, "uniform_cost": self.uniform_cost, "uniform_scale": self.uniform_scale,
+            "uniform_within_bounds": self.uniform_within_bounds,
+            "saving_pct": None if self.saving is None else 100.0 * self.saving,
+            "shipped_cost": self.costs.value(self.shipped),
+            "worst": {_user_key(i): _user_value(i, a.worst[i]) for i in INDICES},
+            "worst_pose": worst_pose,
+            "binding": {e.name: {-1: "tightest", 1: "loosest"}[int(b)]
+                        for e, b in zip(self.errors, a.at_bound, strict=True) if b},
+            "kkt": {"residual": a.kkt.get("residual"),
+                    "active_poses": {i: int(len(r)) for i, r in a.kkt.get("active", {}).items()},
+                    "marginal_cost": {("per_um" if i == "sigma_T" else "per_deg"):
+                                      v * (1e-6 if i == "sigma_T" else _DEG)
+                                      for i, v in a.kkt.get("marginal_cost", {}).items()}},
+            "monte_carlo": mc, "message": a.message, "timings_s": dict(self.timings),
+            "poses": {"orientation": int((self.tmap.workspace == 0).sum()),
+                      "position": int((self.tmap.workspace == 1).sum())},
+            "errors": self.rows(),
+        }
+
+
+def _mc_worst(tmap, t, f, statistic, samples, seed, progress) -> dict:
+    mc = tmap.monte_carlo(t * f, samples, seed, progress=progress)
+    return {i: float(np.max(mc[i][_STAT_KEY[statistic]])) for i in INDICES}
+
+
+def design_tolerances(model, tmap: ToolErrorMap, costs: Costs, spec: dict, statistic: str = "mean", *,
+                      samples: int = 100_000, seed: int = 0, solver: str = "auto", max_rounds: int = 4,
+                      progress: Callable[[str, int, int], None] | None = None) -> ToleranceDesign:
+    """Allocate for a spec, check by Monte Carlo and tighten, and compare with uniform scaling.
+
+    1. :func:`allocate` on the exact statistic.
+    2. Monte Carlo (``samples`` machines, fixed ``seed``) of the allocated set at every pose: if
+       its estimate exceeds the spec somewhere, the limits are tightened by spec / estimate and
+       the allocation solved again (at most ``max_rounds`` times), so that the exact statistic
+       and its Monte Carlo estimate both meet the spec.
+    3. The cheapest uniform scaling of the machine's tolerances meeting the same spec, by the
+       exact statistic and by the same Monte Carlo machines (the statistics are 1-homogeneous,
+       so one run at the shipped tolerances gives its scale exactly).
+
+    ``samples=0`` skips the Monte Carlo steps.  ``progress(stage, done, total)``.
+    """
+    f = model.machine.tolerances.sigma_fraction
+    spec = {i: float(s) for i, s in spec.items() if s is not None}
+    timings = {}
+    t0 = time.perf_counter()
+    alloc = allocate(tmap, costs, spec, statistic, f, solver=solver)
+    timings["allocation_s"] = time.perf_counter() - t0
+    target, mc = dict(spec), None
+
+    def stage(name):
+        return None if progress is None else (lambda d, n: progress(name, d, n))
+
+    if samples and alloc.feasible:
+        t1 = time.perf_counter()
+        rounds = 0
+        while True:
+            worst = _mc_worst(tmap, alloc.tolerances, f, statistic, samples, seed, stage("Monte Carlo check"))
+            over = {i: s / worst[i] for i, s in spec.items() if worst[i] > s}
+            if not over or rounds >= max_rounds:
+                break
+            rounds += 1
+            target = {i: target[i] * over.get(i, 1.0) for i in target}
+            alloc = allocate(tmap, costs, target, statistic, f, solver=solver)
+            if not alloc.feasible:
+                break
+        shipped_worst = _mc_worst(tmap, model.tolerances, f, statistic, samples, seed, stage("Monte Carlo, uniform"))
+        mc = {"samples": samples, "seed": seed, "rounds": rounds, "worst": worst, "shipped_worst": shipped_worst}
+        timings["monte_carlo_s"] = time.perf_counter() - t1
+    scale = uniform_scale(tmap, model.tolerances, spec, statistic, f)
+    if scale is not None and mc is not None:
+        scale = min([scale] + [s / mc["shipped_worst"][i] for i, s in spec.items() if mc["shipped_worst"][i] > 0])
+    if mc is not None:
+        mc["uniform_worst"] = {i: v * (scale if scale is not None else 1.0) for i, v in mc["shipped_worst"].items()}
+    uniform = None if scale is None else scale * model.tolerances
+    within = uniform is not None and bool(np.all((uniform >= costs.tightest * (1 - 1e-12))
+                                                 & (uniform <= costs.loosest * (1 + 1e-12))))
+    return ToleranceDesign(allocation=alloc, errors=model.errors, costs=costs, sigma_fraction=f, tmap=tmap,
+                           spec=spec, target=target, shipped=model.tolerances.copy(), uniform_scale=scale,
+                           uniform_cost=None if uniform is None else costs.value(uniform),
+                           uniform_within_bounds=within, monte_carlo=mc, timings=timings)
+
+
+def allocated_toml(design: ToleranceDesign, machine_source: str = "") -> str:
+    """The allocated tolerances as a ``[tolerances]`` table that ``hkmu accuracy --tolerances`` reads.
+
+    Per-error values in ``[tolerances.errors]`` (m for positions and zero offsets, deg for
+    orientations, exact to round-trip), with ``sigma_fraction``.
+    """
+    d = design.to_dict()
+    spec = ", ".join(f"{k} <= {v:g}" for k, v in d["spec"].items() if v is not None)
+    lines = [
+        "# Tolerances allocated by `hkmu tolerances`: the least-cost set meeting the spec at every pose",
+        f"# of both study grids. Machine: {machine_source or 'the shipped reference machine'}.",
+        f"# Spec: per-pose {d['statistic']} {spec}; after: {d['after']}"
+        + (f" ({d['method']})" if d["method"] else "") + f"; cost model: {d['cost_model']}; bounds: {d['bounds']}.",
+        f"# Cost {d['cost']:.6g}"
+        + (f"; the cheapest uniform scaling of the machine's tolerances meeting the same spec (scale "
+           f"{d['uniform_scale']:.4g}) costs {d['uniform_cost']:.6g}." if d["uniform_cost"] is not None else "."),
+        "# Read with: hkmu accuracy --tolerances allocated.toml. Values: m (positions, zero offsets), deg (angles).",
+        "",
+        "[tolerances]",
+        f"sigma_fraction = {design.sigma_fraction!r}",
+        "",
+        "[tolerances.errors]",
+    ]
+    for e, t in zip(design.errors, design.allocation.tolerances, strict=True):
+        value = math.degrees(t) if e.unit == "rad" else float(t)
+        lines.append(f"{e.name} = {value!r}")
+    return "\n".join(lines) + "\n"
+
+
+# ---------------------------------------------------------------------------------------
+# What the paper's numbers imply
+# ---------------------------------------------------------------------------------------
+
+
+GROUPINGS = ("module", "frame")
+PLAUSIBLE = {"position": (1e-6, 5e-4), "angle": (0.001 * _DEG, 0.5 * _DEG), "zero_offset": (1e-6, 5e-4)}
+"""Physically plausible full widths for a machine of this size (SI): 1 um to 0.5 mm, 0.001 to 0.5 deg
+(a judgement: tighter is not manufactured, looser is not assembled into a machining unit)."""
+FIT_REGULARISATION = 1e-2
+"""Weight of ``log(t_g / t_shipped)`` in the fit: among tolerance sets that fit equally well, the one
+closest to the shipped set (it barely moves the fit: a factor e costs as much as a 1 % misfit)."""
+
+
+@dataclass(frozen=True)
+class PaperFigure:
+    """A figure the paper reports: a CEI statistic (um, deg) or an improvement of the modified over the
+    projection method (%).  ``agg`` is ``avg`` or ``max`` over the grid of the per-pose mean."""
+
+    key: str
+    kind: str
+    workspace: str
+    index: str
+    agg: str
+    paper: float
+    source: str
+
+
+def paper_figures() -> list[PaperFigure]:
+    """The figures of :mod:`hkmu.paper` a tolerance set can be fitted to (14: 8 CEI, 6 improvements)."""
+    figs = []
+    for ws, d in paper.CEI.items():
+        for key, vals in d.items():
+            index = key.rsplit("_", 1)[0]
+            for agg, name in (("avg", "mean"), ("max", "max")):
+                figs.append(PaperFigure(f"{ws} {key} {name}", "cei", ws, index, agg, float(vals[name]),
+                                        "Sec 3, Figs 4-5"))
+    seen = set()
+    for ws, d in paper.COMPENSATION_IMPROVEMENT_PCT.items():
+        for index, vals in d.items():
+            for name, v in vals.items():
+                agg = "avg" if name == "mean" else "max"
+                seen.add((ws, index, agg))
+                figs.append(PaperFigure(f"{ws} {index} improvement {name} (%)", "improvement", ws, index, agg,
+                                        float(v), "Sec 4.3, Tables VIII-IX"))
+    for ws, d in paper.CONCLUSION_IMPROVEMENT_PCT.items():
+        for index, v in d.items():
+            if (ws, index, "avg") not in seen:
+                figs.append(PaperFigure(f"{ws} {index} improvement mean (%)", "improvement", ws, index, "avg",
+                                        float(v), "Sec 5, conclusions"))
+    return figs
+
+
+def tolerance_groups(errors, grouping: str = "module") -> tuple[list[str], np.ndarray, list[str]]:
+    """Groups of errors sharing one tolerance.
+
+    ``module``: parallel / serial x position / angle, and the zero offsets (5 groups);
+    ``frame``: one position and one angle group per local frame, and the zero offsets.
+
+    Returns the group names, the group of each error (n,) and each group's kind
+    (``position``, ``angle``, ``zero_offset``: a key of :data:`PLAUSIBLE`).
+    """
+    if grouping not in GROUPINGS:
+        raise UsageError("--groups", f"must be one of {', '.join(GROUPINGS)}, got {grouping!r}")
+    names, kinds, index = [], [], []
+    for e in errors:
+        kind = "zero_offset" if e.kind == "zero_offset" else ("angle" if e.unit == "rad" else "position")
+        if kind == "zero_offset":
+            name = "zero_offsets"
+        elif grouping == "module":
+            name = f"{e.module}_{kind}"
+        else:
+            name = f"frame_{e.limb}_{e.frame}_{kind}"
+        if name not in names:
+            names.append(name)
+            kinds.append(kind)
+        index.append(names.index(name))
+    return names, np.array(index), kinds
+
+
+def paper_sets(model) -> dict[str, np.ndarray]:
+    """Masks (n,) of the paper's compensable lists: ``eq26`` (projection) and ``eq28`` (modified).
+
+    A combined noncompensable ``dx_2_1-dx_1_1`` of Eq 28 means both members are known (their
+    common mode is compensated, the difference is left), as in
+    :func:`hkmu.compensation.compensated_sets`; the zero offsets are counted as calibrated in both.
+    """
+    col = {n: k for k, n in enumerate(model.names)}
+    zero = np.array([e.kind == "zero_offset" for e in model.errors])
+    out = {}
+    for key, comp, non in (("eq26", paper.EQ26_COMPENSABLE, ()), ("eq28", paper.EQ28_COMPENSABLE,
+                                                                   paper.EQ28_NONCOMPENSABLE)):
+        mask = zero.copy()
+        for name in comp:
+            mask[col[name]] = True
+        for name in non:
+            if "-" in name or "+" in name:
+                for member in name.replace("+", "-").split("-"):
+                    mask[col[member]] = True
+        out[key] = mask
+    return out
+
+
+class _PaperModel:
+    """The paper's figures as functions of group log-tolerances ``y`` (``t_g = ref_g e^y_g``), with Jacobian."""
+
+    def __init__(self, maps: dict, figures, group_of, ref, f, lists=("eq26", "eq28")):
+        self.maps, self.figures, self.group_of, self.ref, self.f = maps, figures, group_of, ref, f
+        self.lists = lists
+        self.n_groups = len(ref)
+
+    def tolerances(self, y) -> np.ndarray:
+        return (self.ref * np.exp(y))[self.group_of]
+
+    def _aggregates(self, t, jac: bool) -> dict:
+        """``agg[(map, index, workspace, avg|max)] = (value SI, d value / d v (n,))``."""
+        v = variances(t, self.f)
+        out = {}
+        for name in ("none",) + tuple(self.lists):
+            tmap = self.maps[name]
+            for index, (val, grad) in index_statistics(tmap, v, "mean", grad=jac).items():
+                for ws, mask in (("orientation", tmap.workspace == 0), ("position", tmap.workspace == 1)):
+                    idx = np.flatnonzero(mask)
+                    k = idx[np.argmax(val[idx])]
+                    out[(name, index, ws, "avg")] = (val[idx].mean(), grad[idx].mean(0) if jac else None)
+                    out[(name, index, ws, "max")] = (val[k], grad[k] if jac else None)
+        return out
+
+    def evaluate(self, y, jac: bool = True):
+        """Figure values (um, deg or %) and their Jacobian with respect to ``y`` (n_figures, n_groups)."""
+        t = self.tolerances(y)
+        agg = self._aggregates(t, jac)
+        vals = np.empty(len(self.figures))
+        J = np.zeros((len(self.figures), len(t))) if jac else None
+        for r, fig in enumerate(self.figures):
+            if fig.kind == "cei":
+                val, grad = agg[("none", fig.index, fig.workspace, fig.agg)]
+                unit = 1e6 if fig.index == "sigma_T" else 180.0 / math.pi
+                vals[r] = val * unit
+                if jac:
+                    J[r] = grad * unit
+                continue
+            (a, da), (b, db) = (agg[(m, fig.index, fig.workspace, fig.agg)] for m in self.lists)
+            vals[r] = 100.0 * (1.0 - b / a) if a > 0 else 0.0
+            if jac and a > 0:
+                J[r] = 100.0 * (b * da / a**2 - db / a)
+        if not jac:
+            return vals, None
+        dv_dy = 2.0 * variances(t, self.f)  # v = (f ref e^y)^2
+        Jg = np.zeros((len(self.figures), self.n_groups))
+        np.add.at(Jg.T, self.group_of, (J * dv_dy).T)
+        return vals, Jg
+
+
+@dataclass(frozen=True, eq=False)
+class PaperFitResult:
+    """One fit: group tolerances (SI) and every figure's value next to the paper's."""
+
+    bounds: str
+    group_tolerances: np.ndarray
+    values: np.ndarray
+    ours: dict
+    cost: float
+    nfev: int
+
+
+@dataclass(frozen=True, eq=False)
+class PaperFit:
+    """Tolerances that best reproduce the paper's figures with our model and the paper's lists (Eqs 26, 28).
+
+    ``shipped`` holds the figures at the machine's tolerances; ``free`` the fit with any
+    non-negative group tolerances; ``plausible`` the fit within :data:`PLAUSIBLE`.  ``ours`` of
+    a fit: the improvements with our own compensable sets at the same tolerances.
+    """
+
+    grouping: str
+    groups: list
+    kinds: list
+    figures: list
+    shipped_groups: np.ndarray
+    shipped: PaperFitResult
+    free: PaperFitResult
+    plausible: PaperFitResult
+    timings: dict = field(default_factory=dict)
+
+    def verdict(self) -> str:
+        """What the fits say, computed from the numbers."""
+        imp = [k for k, fg in enumerate(self.figures) if fg.kind == "improvement"]
+        cei = [k for k, fg in enumerate(self.figures) if fg.kind == "cei"]
+        paper_imp = np.array([self.figures[k].paper for k in imp])
+
+        def pp(res):
+            return float(np.max(np.abs(res.values[imp] - paper_imp)))
+
+        def rel(res):
+            return float(np.max(np.abs(res.values[cei] / np.array([self.figures[k].paper for k in cei]) - 1)))
+
+        pl, fr = self.plausible, self.free
+        out = [f"At the shipped tolerances the paper's own lists give improvements of "
+               f"{_span(self.shipped.values[imp])} % against the paper's {_span(paper_imp)} %."]
+        out.append(f"Within plausible tolerances the best fit misses the CEI figures by up to {100 * rel(pl):.0f} % "
+                   f"and the improvements by up to {pp(pl):.0f} percentage points ({_span(pl.values[imp])} %).")
+        implausible = [g for g, t, k in zip(self.groups, fr.group_tolerances, self.kinds, strict=True)
+                       if not PLAUSIBLE[k][0] <= t <= PLAUSIBLE[k][1]]
+        out.append(f"With any non-negative tolerances the misfit is {100 * rel(fr):.0f} % (CEI) and {pp(fr):.0f} "
+                   "points (improvements)" + (f", with implausible groups ({', '.join(implausible)})."
+                                              if implausible else ", all groups plausible."))
+        explained = pp(pl) <= 5.0 and rel(pl) <= 0.10
+        out.append("A plausible tolerance set explains the paper's figures: the gap between our compensation "
+                   "ratios and the paper's can be a matter of tolerances." if explained else
+                   "No plausible tolerance set reproduces the paper's improvements with its own lists and our "
+                   "model: the gap between our compensation ratios and the paper's is a matter of the method "
+                   "(what compensating a set does), not of the tolerances.")
+        return " ".join(out)
+
+    def to_dict(self) -> dict:
+        """JSON-ready (``hkmu tolerances --fit-paper --json``)."""
+        def group_table(res):
+            out = {}
+            for g, t, k in zip(self.groups, res.group_tolerances, self.kinds, strict=True):
+                key = "tolerance_deg" if k == "angle" else "tolerance_um"
+                val = math.degrees(t) if k == "angle" else t * 1e6
+                out[g] = {key: float(val), "plausible": bool(PLAUSIBLE[k][0] <= t <= PLAUSIBLE[k][1])}
+            return out
+
+        fits = {}
+        for res in (self.shipped, self.free, self.plausible):
+            fits[res.bounds] = {"groups": group_table(res), "cost": res.cost, "evaluations": res.nfev,
+                                "figures": {fg.key: float(v) for fg, v in zip(self.figures, res.values, strict=True)},
+                                "ours": res.ours}
+        return {"grouping": self.grouping, "lists": "paper Eq 26 (projection) and Eq 28 (modified); zero offsets "
+                "calibrated in both", "plausible": {"position_um": [1.0, 500.0], "angle_deg": [0.001, 0.5],
+                                                    "zero_offset_um": [1.0, 500.0]},
+                "figures": [{"key": fg.key, "paper": fg.paper, "source": fg.source, "kind": fg.kind,
+                             "shipped": float(self.shipped.values[k]), "free": float(self.free.values[k]),
+                             "plausible": float(self.plausible.values[k])} for k, fg in enumerate(self.figures)],
+                "fits": fits, "verdict": self.verdict(), "timings_s": dict(self.timings)}
+
+
+def _span(x) -> str:
+    x = np.asarray(x, float)
+    return f"{x.min():.1f} to {x.max():.1f}"
+
+
+def _fit_once(pm: _PaperModel, paper_vals, y0, lo, hi):
+    def fun(y):
+        v = pm.evaluate(y, jac=False)[0]
+        return np.concatenate([v / paper_vals - 1.0, FIT_REGULARISATION * y])
+
+    def jac(y):
+        J = pm.evaluate(y)[1]
+        return np.vstack([J / paper_vals[:, None], FIT_REGULARISATION * np.eye(len(y))])
+
+    return least_squares(fun, np.clip(y0, lo, hi), jac=jac, bounds=(lo, hi), method="trf", x_scale=1.0,
+                         max_nfev=60, xtol=1e-10, ftol=1e-10)
+
+
+def _our_improvements(pm: _PaperModel, ours_model: _PaperModel, y) -> dict:
+    vals = ours_model.evaluate(y, jac=False)[0]
+    return {fg.key: float(v) for fg, v in zip(ours_model.figures, vals, strict=True) if fg.kind == "improvement"}
+
+
+def fit_paper(model, grouping: str = "module", n: int = 21, starts: int = 4, seed: int = 0,
+              progress: Callable[[int, int], None] | None = None) -> PaperFit:
+    """Non-negative group tolerances that best reproduce the paper's figures (:func:`paper_figures`).
+
+    Least squares on the relative misfits (``scipy.optimize.least_squares``, analytic Jacobian,
+    log-tolerances so that every group stays non-negative, a weak pull towards the shipped set,
+    :data:`FIT_REGULARISATION`), from the shipped set and ``starts - 1`` random starts, twice:
+    with any tolerances, and within :data:`PLAUSIBLE`.  The improvements use the paper's own
+    compensable lists (:func:`paper_sets`); each fit also gives the improvements with our sets.
+    """
+    from threadpoolctl import threadpool_limits
+
+    from .compensation import compensated_sets
+
+    t0 = time.perf_counter()
+    groups, group_of, kinds = tolerance_groups(model.errors, grouping)
+    ours = compensated_sets(model, _ident(model))
+    maps = compensation_maps(model, {**paper_sets(model), "ours_projection": ours["projection"],
+                                     "ours_modified": ours["modified"]}, n)
+    f = model.machine.tolerances.sigma_fraction
+    ref = np.array([model.tolerances[group_of == g].mean() for g in range(len(groups))])
+    figures = paper_figures()
+    pm = _PaperModel(maps, figures, group_of, ref, f)
+    ours_model = _PaperModel(maps, figures, group_of, ref, f, lists=("ours_projection", "ours_modified"))
+    paper_vals = np.array([fg.paper for fg in figures])
+    rng = np.random.default_rng(seed)
+    y_starts = [np.zeros(len(groups))] + [rng.uniform(-2.0, 2.0, len(groups)) for _ in range(starts - 1)]
+    boxes = {"free": (np.full(len(groups), -12.0), np.full(len(groups), 12.0)),
+             "plausible": (np.log(np.array([PLAUSIBLE[k][0] for k in kinds]) / ref),
+                           np.log(np.array([PLAUSIBLE[k][1] for k in kinds]) / ref))}
+    results = {"shipped": PaperFitResult("shipped", ref.copy(), pm.evaluate(np.zeros(len(groups)), jac=False)[0],
+                                         _our_improvements(pm, ours_model, np.zeros(len(groups))), math.nan, 1)}
+    total, done = len(boxes) * len(y_starts), 0
+    with threadpool_limits(limits=1, user_api="blas"):
+        for bounds, (lo, hi) in boxes.items():
+            best = None
+            for y0 in y_starts:
+                res = _fit_once(pm, paper_vals, y0, lo, hi)
+                best = res if best is None or res.cost < best.cost else best
+                done += 1
+                if progress is not None:
+                    progress(done, total)
+            results[bounds] = PaperFitResult(bounds, ref * np.exp(best.x), pm.evaluate(best.x, jac=False)[0],
+                                             _our_improvements(pm, ours_model, best.x), float(2 * best.cost),
+                                             int(best.nfev))
+    return PaperFit(grouping=grouping, groups=groups, kinds=kinds, figures=figures, shipped_groups=ref,
+                    shipped=results["shipped"], free=results["free"], plausible=results["plausible"],
+                    timings={"fit_s": time.perf_counter() - t0})
