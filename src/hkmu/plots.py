@@ -328,3 +328,118 @@ def plot_stroke_limited(result, path: str | Path, method: str = "machine") -> Pa
     fig.suptitle(f"Where the {method} method's corrections (3 sigma) need more than the remaining stroke, "
                  f"{g.workspace} workspace")
     return save_figure(fig, path)
+
+
+# ---------------------------------------------------------------------------------------
+# Tolerance design (issue 13)
+# ---------------------------------------------------------------------------------------
+
+_CLASS_COLORS = {"joint_position": "C0", "joint_orientation": "C1", "gantry_straightness": "C2",
+                 "gantry_angle": "C3", "zero_offset": "C4"}
+
+
+def plot_sensitivities(sens, path: str | Path, top: int = 20) -> Path:
+    """The errors with the largest shares (elasticities) of the study statistics over both grids.
+
+    (a) sigma_T, (b) sigma_R: the share of the grid average of the per-pose mean and of the
+    maximum of the per-pose 99.73th percentile, colored by cost class.
+    """
+    from .tolerancing import P_KEY, error_class
+
+    fig, axes = plt.subplots(1, 2, figsize=(14, 0.32 * top + 1.8), layout="constrained")
+    for ax, index, label in ((axes[0], "sigma_T", "sigma_T"), (axes[1], "sigma_R", "sigma_R")):
+        avg = sens.elasticity("both", index, "mean", "avg")
+        mx = sens.elasticity("both", index, P_KEY, "max")
+        order = sens.order(index)[:top][::-1]
+        y = np.arange(len(order))
+        colors = [_CLASS_COLORS[error_class(sens.errors[k])] for k in order]
+        ax.barh(y + 0.2, 100 * avg[order], 0.4, color=colors, label="average of the per-pose mean")
+        ax.barh(y - 0.2, 100 * mx[order], 0.4, color=colors, alpha=0.45, hatch="//",
+                label=f"maximum of the per-pose {P_KEY}")
+        ax.set_yticks(y, [sens.errors[k].name for k in order], fontsize=8)
+        ax.set_xlabel(f"share of the {label} statistic over both grids (%)  [(t/S) dS/dt]")
+        ax.set_title(f"{label}: largest {top} shares")
+        ax.grid(axis="x", alpha=0.3)
+        ax.legend(fontsize=8, loc="lower right")
+    from matplotlib.patches import Patch
+
+    axes[0].legend(handles=[Patch(color=c, label=k) for k, c in _CLASS_COLORS.items()]
+                   + [Patch(facecolor="w", edgecolor="k", hatch="//", label=f"max of {P_KEY}")],
+                   fontsize=8, loc="lower right")
+    fig.suptitle(f"Sensitivity of the study statistics to each tolerance (after: {sens.after})")
+    return save_figure(fig, path)
+
+
+def plot_allocation(design, path: str | Path) -> Path:
+    """(a) allocated tolerance / the machine's, per error (log scale, bounds marked); (b) the per-pose
+    statistic of the allocated set and of the uniform scaling against the spec, poses sorted."""
+    from .tolerancing import INDICES
+
+    a = design.allocation
+    fig, axes = plt.subplots(1, 2, figsize=(17, 5.2), gridspec_kw={"width_ratios": [3, 1.3]}, layout="constrained")
+    ax = axes[0]
+    ratio = a.tolerances / np.where(design.shipped > 0, design.shipped, np.nan)
+    x = np.arange(len(ratio))
+    colors = [_CLASS_COLORS[c] for c in design.costs.classes]
+    ax.bar(x, ratio, color=colors, edgecolor=["k" if b else c for b, c in zip(a.at_bound, colors, strict=True)],
+           linewidth=[1.2 if b else 0 for b in a.at_bound])
+    if design.uniform_scale is not None:
+        ax.axhline(design.uniform_scale, color="k", ls="--", lw=1)
+    ax.set_yscale("log")
+    ax.set_xticks(x, [e.name for e in design.errors], rotation=90, fontsize=6)
+    ax.set_ylabel("allocated / machine's tolerance")
+    uniform_cost = design.uniform_cost if design.uniform_cost is not None else float("nan")
+    ax.set_title(f"Allocated tolerances (cost {a.cost:.1f}; uniform scaling {uniform_cost:.1f}); "
+                 "black edge: at a bound")
+    from matplotlib.patches import Patch
+
+    ax.legend(handles=[Patch(color=c, label=k) for k, c in _CLASS_COLORS.items()]
+              + ([plt.Line2D([], [], color="k", ls="--", label=f"uniform scale {design.uniform_scale:.3f}")]
+                 if design.uniform_scale is not None else []), fontsize=8, ncol=3)
+    ax.grid(axis="y", alpha=0.3, which="both")
+    ax = axes[1]
+    uniform = design.uniform_values()
+    for k, index in enumerate(i for i in INDICES if i in design.spec):
+        ax.plot(np.sort(a.values[index])[::-1] / design.spec[index], color=f"C{k}", label=f"{index}, allocated")
+        if uniform is not None:
+            ax.plot(np.sort(uniform[index])[::-1] / design.spec[index], color=f"C{k}", ls="--",
+                    label=f"{index}, uniform scaling")
+    ax.axhline(1.0, color="k", lw=1)
+    ax.set_xlabel("poses of both grids, sorted")
+    ax.set_ylabel(f"per-pose {a.statistic} / spec")
+    ax.set_title("the spec at every pose")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    return save_figure(fig, path)
+
+
+def plot_paper_fit(fit, path: str | Path) -> Path:
+    """The paper's figures (ratio 1) against our model at the shipped tolerances and at the fits."""
+    figs = fit.figures
+    fig, ax = plt.subplots(figsize=(13, 5), layout="constrained")
+    x = np.arange(len(figs))
+    paper_vals = np.array([f.paper for f in figs])
+    series = (("shipped tolerances", fit.shipped.values, "C7"), ("best fit", fit.free.values, "C0"),
+              ("best plausible fit", fit.plausible.values, "C2"),
+              ("plausible fit, our lists", np.array([fit.plausible.ours.get(f.key, np.nan) for f in figs]), "C3"))
+    for k, (label, vals, color) in enumerate(series):
+        ax.bar(x + (k - 1.5) * 0.2, vals / paper_vals, 0.2, color=color, label=label)
+    ax.axhline(1.0, color="k", lw=1, label="paper")
+    ax.set_xticks(x, [f.key.replace(" improvement", "\nimprovement") for f in figs], rotation=60, ha="right",
+                  fontsize=7)
+    ax.set_ylabel("our value / the paper's")
+    ax.set_title(f"What the paper's numbers imply (tolerance groups by {fit.grouping}; improvements with the "
+                 "paper's lists, Eqs 26 and 28)")
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize=8)
+    return save_figure(fig, path)
+
+
+def plot_tolerance_report(report, out_dir: str | Path) -> dict:
+    """The figures of :class:`hkmu.tolerancing.ToleranceReport`: ``{"sensitivity", "allocation", "paper_fit"}``."""
+    out_dir = Path(out_dir)
+    out = {"sensitivity": plot_sensitivities(report.sensitivity, out_dir / "tolerance_sensitivity.png"),
+           "paper_fit": plot_paper_fit(report.fit, out_dir / "tolerance_paper_fit.png")}
+    if report.design.allocation.feasible:
+        out["allocation"] = plot_allocation(report.design, out_dir / "tolerance_allocation.png")
+    return out

@@ -1204,6 +1204,13 @@ class ToleranceDesign:
             return None
         return 1.0 - self.allocation.cost / self.uniform_cost
 
+    def uniform_values(self) -> dict | None:
+        """The statistic at every pose for the uniform scaling, {index: (P,)} SI (None without one)."""
+        if self.uniform_scale is None:
+            return None
+        return _all_values(self.tmap, self.uniform_scale * self.shipped, self.sigma_fraction,
+                           self.allocation.statistic)
+
     def rows(self) -> list[dict]:
         """One row per error: shipped and allocated tolerance (um or deg), ratio, bound, cost."""
         a = self.allocation
@@ -1536,34 +1543,54 @@ class PaperFit:
     plausible: PaperFitResult
     timings: dict = field(default_factory=dict)
 
+    def misfits(self, res: PaperFitResult) -> dict:
+        """Largest relative misfit of the CEI figures and largest misfit of the improvements (points)."""
+        cei = [k for k, fg in enumerate(self.figures) if fg.kind == "cei"]
+        imp = [k for k, fg in enumerate(self.figures) if fg.kind == "improvement"]
+        paper_vals = np.array([fg.paper for fg in self.figures])
+        return {"cei_rel": float(np.max(np.abs(res.values[cei] / paper_vals[cei] - 1.0))),
+                "improvement_points": float(np.max(np.abs(res.values[imp] - paper_vals[imp])))}
+
+    def implausible(self, res: PaperFitResult) -> list[str]:
+        return [g for g, t, k in zip(self.groups, res.group_tolerances, self.kinds, strict=True)
+                if not PLAUSIBLE[k][0] * (1 - 1e-9) <= t <= PLAUSIBLE[k][1] * (1 + 1e-9)]
+
+    def limb_asymmetry(self, res: PaperFitResult) -> float | None:
+        """Largest ratio between the tolerances of the same frame of limbs 1 and 2 (identical by design)."""
+        tol = dict(zip(self.groups, res.group_tolerances, strict=True))
+        ratios = [max(tol[g], tol[h]) / min(tol[g], tol[h]) for g in self.groups if g.startswith("frame_1_")
+                  for h in [g.replace("frame_1_", "frame_2_", 1)] if h in tol and min(tol[g], tol[h]) > 0]
+        return max(ratios) if ratios else None
+
     def verdict(self) -> str:
         """What the fits say, computed from the numbers."""
         imp = [k for k, fg in enumerate(self.figures) if fg.kind == "improvement"]
-        cei = [k for k, fg in enumerate(self.figures) if fg.kind == "cei"]
         paper_imp = np.array([self.figures[k].paper for k in imp])
-
-        def pp(res):
-            return float(np.max(np.abs(res.values[imp] - paper_imp)))
-
-        def rel(res):
-            return float(np.max(np.abs(res.values[cei] / np.array([self.figures[k].paper for k in cei]) - 1)))
-
         pl, fr = self.plausible, self.free
-        out = [f"At the shipped tolerances the paper's own lists give improvements of "
-               f"{_span(self.shipped.values[imp])} % against the paper's {_span(paper_imp)} %."]
-        out.append(f"Within plausible tolerances the best fit misses the CEI figures by up to {100 * rel(pl):.0f} % "
-                   f"and the improvements by up to {pp(pl):.0f} percentage points ({_span(pl.values[imp])} %).")
-        implausible = [g for g, t, k in zip(self.groups, fr.group_tolerances, self.kinds, strict=True)
-                       if not PLAUSIBLE[k][0] <= t <= PLAUSIBLE[k][1]]
-        out.append(f"With any non-negative tolerances the misfit is {100 * rel(fr):.0f} % (CEI) and {pp(fr):.0f} "
-                   "points (improvements)" + (f", with implausible groups ({', '.join(implausible)})."
-                                              if implausible else ", all groups plausible."))
-        explained = pp(pl) <= 5.0 and rel(pl) <= 0.10
-        out.append("A plausible tolerance set explains the paper's figures: the gap between our compensation "
-                   "ratios and the paper's can be a matter of tolerances." if explained else
-                   "No plausible tolerance set reproduces the paper's improvements with its own lists and our "
-                   "model: the gap between our compensation ratios and the paper's is a matter of the method "
-                   "(what compensating a set does), not of the tolerances.")
+        m_pl, m_fr = self.misfits(pl), self.misfits(fr)
+        ours = np.array(list(pl.ours.values()))
+        out = [f"At the shipped tolerances the paper's own lists (Eqs 26, 28) give improvements of "
+               f"{_span(self.shipped.values[imp])} % in our model, against the paper's {_span(paper_imp)} %.",
+               f"The best plausible tolerances (groups by {self.grouping}) bring them to {_span(pl.values[imp])} % "
+               f"(misfit up to {m_pl['improvement_points']:.0f} points) with the CEI figures within "
+               f"{100 * m_pl['cei_rel']:.0f} %."]
+        bad = self.implausible(fr)
+        if bad:
+            out.append(f"Implausible tolerances ({', '.join(bad)}) get no closer than "
+                       f"{m_fr['improvement_points']:.0f} points.")
+        asym = self.limb_asymmetry(pl)
+        if asym is not None and asym > 2:
+            out.append(f"That fit gives limbs 1 and 2, identical by design, tolerances up to {asym:.0f} times apart.")
+        if ours.size and ours.max() < pl.values[imp].max() - 5:
+            out.append(f"At the same tolerances our own compensable sets give {_span(ours)} %: the fit works by "
+                       "making the errors on which the paper's lists differ from ours dominate.")
+        if m_pl["improvement_points"] <= 5.0 and m_pl["cei_rel"] <= 0.10:
+            out.append("A plausible tolerance set explains the paper's figures: the gap between our compensation "
+                       "ratios and the paper's can be a matter of tolerances.")
+        else:
+            out.append("No plausible tolerance set reproduces all the paper's figures: tolerances explain part of the "
+                       f"gap (improvements from {_span(self.shipped.values[imp])} % to {_span(pl.values[imp])} %), "
+                       "the rest lies in the method (the lists, and what compensating them does).")
         return " ".join(out)
 
     def to_dict(self) -> dict:
@@ -1578,7 +1605,9 @@ class PaperFit:
 
         fits = {}
         for res in (self.shipped, self.free, self.plausible):
-            fits[res.bounds] = {"groups": group_table(res), "cost": res.cost, "evaluations": res.nfev,
+            fits[res.bounds] = {"groups": group_table(res), "cost": None if math.isnan(res.cost) else res.cost,
+                                "evaluations": res.nfev, **self.misfits(res), "implausible": self.implausible(res),
+                                "limb_asymmetry": self.limb_asymmetry(res),
                                 "figures": {fg.key: float(v) for fg, v in zip(self.figures, res.values, strict=True)},
                                 "ours": res.ours}
         return {"grouping": self.grouping, "lists": "paper Eq 26 (projection) and Eq 28 (modified); zero offsets "
@@ -1661,3 +1690,82 @@ def fit_paper(model, grouping: str = "module", n: int = 21, starts: int = 4, see
     return PaperFit(grouping=grouping, groups=groups, kinds=kinds, figures=figures, shipped_groups=ref,
                     shipped=results["shipped"], free=results["free"], plausible=results["plausible"],
                     timings={"fit_s": time.perf_counter() - t0})
+
+
+# ---------------------------------------------------------------------------------------
+# The report piece: sensitivity ranking, one allocation, the paper fit
+# ---------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class ToleranceReport:
+    """Tolerance design for the report: the sensitivity ranking, one allocation for a stated spec
+    against uniform scaling, and what the paper's numbers imply."""
+
+    sensitivity: Sensitivity
+    design: ToleranceDesign
+    fit: PaperFit
+
+    def summary(self, top: int = 10) -> dict:
+        """JSON-ready summary: the top of the ranking, the allocation and the paper fit."""
+        sens = self.sensitivity.to_dict(top=top)
+        alloc = self.design.to_dict()
+        alloc.pop("errors")
+        return {"sensitivity": {k: sens[k] for k in ("after", "statistics", "ranked_by")} | {
+                    "top": [{"name": r["name"], "class": r["class"], "share": r["share"],
+                             "elasticity_sigma_T_mean_avg": r["elasticity"]["both"]["sigma_T"]["mean"]["avg"],
+                             "elasticity_sigma_R_mean_avg": r["elasticity"]["both"]["sigma_R"]["mean"]["avg"]}
+                            for r in sens["errors"]]},
+                "allocation": alloc, "paper_fit": self.fit.to_dict()}
+
+    def report_section(self, rep, figures: dict) -> None:
+        """Append the section to a :class:`hkmu.report.Report`.
+
+        ``figures``: paths from :func:`hkmu.plots.plot_tolerance_report`.
+        """
+        d = self.design.to_dict()
+        rep.h(1, "Tolerance design")
+        rep.p("Which tolerances to hold: each error's share of the study statistics (elasticity: the relative change "
+              "of the statistic per relative change of the tolerance; the shares add up to 1), the least-cost "
+              "tolerances for a spec at every pose of both grids, and the tolerances the paper's own figures imply.")
+        s = self.sensitivity
+        el = s.elasticity("both", "sigma_T", "mean", "avg")
+        er = s.elasticity("both", "sigma_R", "mean", "avg")
+        rows = [[s.errors[k].name, error_class(s.errors[k]), 100 * el[k], 100 * er[k],
+                 100 * s.shares["both"]["sigma_T"][k]] for k in s.order()[:15]]
+        rep.table(["error", "class", "share of avg sigma_T (%)", "share of avg sigma_R (%)",
+                   "share of E sigma_T^2 (%)"], rows, "Sensitivity ranking (both grids, per-pose mean)")
+        if "sensitivity" in figures:
+            rep.figure(figures["sensitivity"], "Largest shares of the study statistics")
+        spec = ", ".join(f"{k} <= {v:g}" for k, v in d["spec"].items() if v is not None)
+        rep.p(f"Allocation for the per-pose {d['statistic']} {spec} ({d['cost_model']} costs): cost "
+              f"{d['cost']:.1f} against {d['uniform_cost']:.1f} for the cheapest uniform scaling of the machine's "
+              f"tolerances (scale {d['uniform_scale']:.3f}), a saving of {d['saving_pct']:.1f} %; "
+              f"{len(d['binding'])} errors at a bound; KKT residual {d['kkt']['residual']:.1e}."
+              if d["feasible"] else f"The spec {spec} cannot be met within the tightest bounds (best achievable: "
+              f"{d['worst']}).")
+        if "allocation" in figures:
+            rep.figure(figures["allocation"], "Allocated tolerances relative to the machine's, and the per-pose "
+                                              "statistic against the spec")
+        fit = self.fit.to_dict()
+        rep.table(["figure", "paper", "shipped tolerances", "best fit", "best plausible fit"],
+                  [[f["key"], f["paper"], f["shipped"], f["free"], f["plausible"]] for f in fit["figures"]],
+                  f"The paper's figures with our model and its own lists (tolerance groups by {self.fit.grouping})")
+        if "paper_fit" in figures:
+            rep.figure(figures["paper_fit"], "The paper's figures against the fits (ratio to the paper's value)")
+        rep.note(fit["verdict"])
+
+
+def tolerance_report(model, *, spec_um: float = 40.0, spec_deg: float | None = 0.01, statistic: str = "mean",
+                     n: int = 21, samples: int = 100_000, seed: int = 0, grouping: str = "module", starts: int = 4,
+                     progress: Callable[[str, int, int], None] | None = None) -> ToleranceReport:
+    """The tolerance-design stage of the report: sensitivities (nothing removed), one allocation for
+    ``spec_um`` / ``spec_deg`` with the default costs, and the paper fit."""
+    tmap = tool_error_map(model, "none", n=n)
+    sens = sensitivities(model, tmap)
+    spec = {"sigma_T": spec_um * 1e-6, "sigma_R": None if spec_deg is None else spec_deg * _DEG}
+    design = design_tolerances(model, tmap, default_costs(model.errors), spec, statistic, samples=samples, seed=seed,
+                               progress=progress)
+    fit = fit_paper(model, grouping, n=n, starts=starts,
+                    progress=None if progress is None else (lambda d, k: progress("paper fit", d, k)))
+    return ToleranceReport(sensitivity=sens, design=design, fit=fit)
