@@ -749,7 +749,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-COMMAND_MODULES: tuple[str, ...] = ()
+COMMAND_MODULES: tuple[str, ...] = ("cli_tolerances",)
 """Modules of ``hkmu`` that add commands: each has ``register(add)``, where
 ``add(name, func, help) -> argparse.ArgumentParser`` creates a command that takes the optional
 MACHINE and ``--json`` (see :func:`build_parser`)."""
