@@ -453,9 +453,10 @@ def _aggregate(tmap: ToolErrorMap, value, grad, tolerances, f):
             worst[scope] = -1
             continue
         k = int(idx[np.argmax(value[idx])])
+        tied = idx[value[idx] >= value[k] * (1 - 1e-9)]  # e.g. mirror poses of a symmetric machine
         vals[scope] = {"avg": float(value[idx].mean()), "max": float(value[k])}
         grads[scope] = {"avg": to_tolerance_gradient(grad[idx].mean(0), tolerances, f),
-                        "max": to_tolerance_gradient(grad[k], tolerances, f)}
+                        "max": to_tolerance_gradient(grad[tied].max(0), tolerances, f)}
         worst[scope] = k
     return vals, grads, worst
 
@@ -465,8 +466,11 @@ def sensitivities(model, tmap: ToolErrorMap, tolerances=None) -> Sensitivity:
 
     For each scope (orientation grid, position grid, both), index (sigma_T, sigma_R) and
     per-pose statistic (mean, 99.73th percentile): the average and the maximum over the
-    reachable poses and their gradients (the gradient of the maximum is that of the worst
-    pose).  Shares: each error's share of the summed variance ``E sigma^2``.
+    reachable poses and their gradients.  The derivative of the maximum is that of the worst
+    pose; where poses tie at the maximum (mirror poses of a symmetric machine) it is the
+    one-sided derivative for a larger tolerance, the largest over the tied poses (then the
+    elasticities of the maximum add up to more than 1).  Shares: each error's share of the
+    summed variance ``E sigma^2``.
 
     Parameters
     ----------
@@ -1581,7 +1585,7 @@ class PaperFit:
         asym = self.limb_asymmetry(pl)
         if asym is not None and asym > 2:
             out.append(f"That fit gives limbs 1 and 2, identical by design, tolerances up to {asym:.0f} times apart.")
-        if ours.size and ours.max() < pl.values[imp].max() - 5:
+        if ours.size and ours.max() < 0.5 * pl.values[imp].max():
             out.append(f"At the same tolerances our own compensable sets give {_span(ours)} %: the fit works by "
                        "making the errors on which the paper's lists differ from ours dominate.")
         if m_pl["improvement_points"] <= 5.0 and m_pl["cei_rel"] <= 0.10:
@@ -1589,7 +1593,8 @@ class PaperFit:
                        "ratios and the paper's can be a matter of tolerances.")
         else:
             out.append("No plausible tolerance set reproduces all the paper's figures: tolerances explain part of the "
-                       f"gap (improvements from {_span(self.shipped.values[imp])} % to {_span(pl.values[imp])} %), "
+                       f"gap (the improvements go from {_span(self.shipped.values[imp])} % to "
+                       f"{_span(pl.values[imp])} %), "
                        "the rest lies in the method (the lists, and what compensating them does).")
         return " ".join(out)
 
@@ -1621,7 +1626,7 @@ class PaperFit:
 
 def _span(x) -> str:
     x = np.asarray(x, float)
-    return f"{x.min():.1f} to {x.max():.1f}"
+    return f"{x.min():.1f}-{x.max():.1f}"
 
 
 def _fit_once(pm: _PaperModel, paper_vals, y0, lo, hi):

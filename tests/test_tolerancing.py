@@ -1,0 +1,468 @@
+"""Tolerance design: exact gradients, the allocation's optimality, costs and bounds, the paper fit, the CLI."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from scipy.optimize import linprog, minimize
+
+from hkmu import tolerancing as tl
+from hkmu.accuracy import exact_norm_stats, exact_stats, monte_carlo, variance_shares
+from hkmu.cli import main
+from hkmu.errors import ErrorModel
+from hkmu.exceptions import DataFileError, UsageError
+from hkmu.machine import load_machine, load_tolerances
+
+GRID = 7
+"""A coarse grid (7 x 7 per plane) keeps the tests fast; the benchmark runs the paper's 21 x 21."""
+SPEC_T = 60e-6
+"""A spec between the best achievable (about 20 um) and the machine's tolerances (about 200 um)."""
+SPEC_R = math.radians(0.02)
+
+
+@pytest.fixture(scope="module")
+def model():
+    return ErrorModel(load_machine())
+
+
+@pytest.fixture(scope="module")
+def tmap(model):
+    return tl.tool_error_map(model, n=GRID)
+
+
+@pytest.fixture(scope="module")
+def costs(model):
+    return tl.default_costs(model.errors)
+
+
+@pytest.fixture(scope="module")
+def f(model):
+    return model.machine.tolerances.sigma_fraction
+
+
+def random_covariance(rng, P=40, n=6):
+    G = rng.standard_normal((P, 3, n)) * np.exp(rng.normal(0, 1, (P, 1, n)))
+    v = np.exp(rng.normal(0, 1, n))
+    return G, v, np.einsum("pik,k,pjk->pij", G, v, G)
+
+
+# ---------------------------------------------------------------------------------------
+# statistics and their gradients
+# ---------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("statistic,rtol", [("mean", 1e-6), (tl.P_KEY, 2e-5), ("rms", 1e-6)])
+def test_gradient_against_finite_differences(statistic, rtol):
+    rng = np.random.default_rng(3)
+    G, v, C = random_covariance(rng)
+    val, grad = tl.norm_stat_gradient(C, G, statistic)
+    assert np.allclose(val, exact_norm_stats(C)[tl._STAT_KEY[statistic]], rtol=1e-12)
+    for k in range(len(v)):
+        h = 1e-5 * v[k]
+        up, dn = v.copy(), v.copy()
+        up[k] += h
+        dn[k] -= h
+        Cu, Cd = (np.einsum("pik,k,pjk->pij", G, w, G) for w in (up, dn))
+        fd = (exact_norm_stats(Cu)[tl._STAT_KEY[statistic]] - exact_norm_stats(Cd)[tl._STAT_KEY[statistic]]) / (2 * h)
+        assert np.allclose(grad[:, k], fd, rtol=rtol, atol=rtol * np.abs(grad).max())
+
+
+def test_gradient_is_homogeneous():
+    """Every statistic is 1/2-homogeneous in the variances: sum_k v_k dS/dv_k = S/2 (Euler)."""
+    G, v, C = random_covariance(np.random.default_rng(4))
+    for statistic in tl.STATISTICS:
+        val, grad = tl.norm_stat_gradient(C, G, statistic)
+        assert np.allclose(grad @ v, val / 2, rtol=1e-9)
+
+
+def test_norm_values_match_exact_stats_and_the_screening_is_exact_above_the_threshold():
+    _, _, C = random_covariance(np.random.default_rng(5), P=200)
+    ref = exact_norm_stats(C)
+    for statistic in tl.STATISTICS:
+        assert np.allclose(tl.norm_values(C, statistic), ref[tl._STAT_KEY[statistic]], rtol=1e-12)
+    threshold = np.median(ref["p"])
+    screened = tl.norm_values(C, tl.P_KEY, threshold)
+    above = ref["p"] > threshold
+    assert np.allclose(screened[above], ref["p"][above], rtol=1e-12)
+    assert np.all(screened >= ref["p"] * (1 - 1e-12))  # elsewhere an upper bound ...
+    assert np.all((screened > threshold) == above)  # ... that keeps every comparison with the threshold
+
+
+@given(st.lists(st.floats(1e-8, 1.0), min_size=3, max_size=3), st.floats(0.0, 6.0))
+def test_percentile_over_rms_bounds(lam, spread):
+    """``2.1722 <= p99.73 / RMS <= 3`` for any 3-D Gaussian (the screening bound, P_OVER_RMS)."""
+    lam = np.array(lam) ** (1 + spread)
+    s = exact_norm_stats(np.diag(lam)[None])
+    ratio = s["p"][0] / s["rms"][0]
+    assert tl.P_OVER_RMS[0] - 1e-4 <= ratio <= tl.P_OVER_RMS[1] + 1e-9
+
+
+def test_convexity_claims_on_random_segments():
+    """The mean is concave in the variances (the majorise-minimise steps are feasible); the mean and
+    the percentile are convex in the tolerances (the allocation is a convex problem)."""
+    rng = np.random.default_rng(6)
+    G = rng.standard_normal((800, 3, 5))
+    a, b = np.exp(rng.normal(0, 2, (2, 800, 5)))
+
+    def stat(s, key, power):
+        return exact_norm_stats(np.einsum("pik,pk,pjk->pij", G, s**power, G))[key]
+
+    for lam in (0.2, 0.5, 0.8):
+        m = lam * a + (1 - lam) * b
+        for key in ("mean", "p"):  # convex in sigma
+            assert np.all(stat(m, key, 2) <= (lam * stat(a, key, 2) + (1 - lam) * stat(b, key, 2)) * (1 + 1e-9))
+        # concave in v
+        assert np.all(stat(m, "mean", 1) >= (lam * stat(a, "mean", 1) + (1 - lam) * stat(b, "mean", 1)) * (1 - 1e-9))
+
+
+# ---------------------------------------------------------------------------------------
+# sensitivities
+# ---------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def sens(model, tmap):
+    return tl.sensitivities(model, tmap)
+
+
+def test_study_gradients_against_finite_differences(model, tmap, sens):
+    """Central differences for the averages; for the maxima the forward difference (the derivative for a
+    larger tolerance: mirror poses tie at the maximum, where it has a kink)."""
+    t = model.tolerances
+    for k in (0, 3, 25, 50, 75, 90):  # positions, angles, limb 3, gantries, a zero offset
+        h = 1e-6 * t[k]
+        up, dn = t.copy(), t.copy()
+        up[k] += h
+        dn[k] -= h
+        su, sd = tl.sensitivities(model, tmap, up), tl.sensitivities(model, tmap, dn)
+        for scope in tl.SCOPES:
+            for index in tl.INDICES:
+                for stat in ("mean", tl.P_KEY):
+                    v = {a: sens.values[scope][index][stat][a] for a in ("avg", "max")}
+                    up_, dn_ = su.values[scope][index][stat], sd.values[scope][index][stat]
+                    fd = {"avg": (up_["avg"] - dn_["avg"]) / (2 * h), "max": (up_["max"] - v["max"]) / h}
+                    for agg in ("avg", "max"):
+                        g = sens.gradients[scope][index][stat][agg][k]
+                        assert g == pytest.approx(fd[agg], rel=1e-3, abs=1e-5 * v[agg] / t[k]), \
+                            (k, scope, index, stat, agg)
+
+
+def test_elasticities_add_up_to_one(sens):
+    """Euler's identity for 1-homogeneous statistics; at least 1 for a maximum with tied poses."""
+    for scope in tl.SCOPES:
+        for index in tl.INDICES:
+            for stat in ("mean", tl.P_KEY):
+                assert sens.elasticity(scope, index, stat, "avg").sum() == pytest.approx(1.0, abs=1e-9)
+                assert sens.elasticity(scope, index, stat, "max").sum() >= 1.0 - 1e-9
+
+
+def test_shares_match_the_accuracy_module(model, tmap, sens):
+    vs = variance_shares(tmap.M, model.sigmas)
+    for index, var in (("sigma_T", "var_T"), ("sigma_R", "var_R")):
+        pooled = (vs[index] * vs[var][:, None]).sum(0) / vs[var].sum()
+        assert np.allclose(sens.shares["both"][index], pooled, atol=1e-12)
+
+
+def test_sensitivity_json_is_ranked_and_complete(sens):
+    d = sens.to_dict()
+    assert len(d["errors"]) == 94 and [r["rank"] for r in d["errors"]] == list(range(1, 95))
+    e = [r["elasticity"]["both"]["sigma_T"]["mean"]["avg"] for r in d["errors"]]
+    assert e == sorted(e, reverse=True)
+    first = d["errors"][0]
+    assert set(first["derivative"]["orientation"]) == {"sigma_T_um", "sigma_R_deg"}
+    assert ("tolerance_um" in first) != ("tolerance_deg" in first)
+    json.dumps(d, allow_nan=False)
+
+
+def test_machine_compensation_leaves_nothing_to_allocate(model, costs, f):
+    tm = tl.tool_error_map(model, "compensation", "machine", n=5)
+    sens = tl.sensitivities(model, tm)
+    assert sens.values["both"]["sigma_T"]["mean"]["max"] < 1e-12
+    alloc = tl.allocate(tm, costs, {"sigma_T": 1e-6}, "mean", f)
+    assert alloc.feasible and np.all(alloc.at_bound == 1)  # every tolerance at its loosest bound
+
+
+# ---------------------------------------------------------------------------------------
+# costs and bounds
+# ---------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("model_name", tl.COST_MODELS)
+def test_cost_gradients(model, model_name, f):
+    c = tl.default_costs(model.errors, model_name)
+    t = c.reference * np.exp(np.random.default_rng(1).normal(0, 0.5, len(c.reference)))
+    h = 1e-6 * t
+    fd = (c.per_error(t + h) - c.per_error(t - h)) / (2 * h)
+    assert np.allclose(c.gradient(t), fd, rtol=1e-6)
+    v = tl.variances(t, f)
+    val, g, H = c.in_variances(v, f)
+    assert val == pytest.approx(c.value(t))
+    hv = 1e-6 * v
+    assert np.allclose(g, [(c.in_variances(v + hv * e, f)[0] - c.in_variances(v - hv * e, f)[0]) / (2 * hv[k])
+                           for k, e in enumerate(np.eye(len(v)))], rtol=1e-5)
+    assert np.allclose(H, (c.in_variances(v + hv, f)[1] - c.in_variances(v - hv, f)[1]) / (2 * hv), rtol=1e-5)
+    assert np.all(H > 0)  # convex in the variances
+
+
+def test_default_cost_models_agree_at_the_reference(model):
+    rec, exp = (tl.default_costs(model.errors, m) for m in tl.COST_MODELS)
+    ref = rec.reference
+    assert np.allclose(rec.per_error(ref), exp.per_error(ref)) and np.allclose(rec.gradient(ref), exp.gradient(ref))
+    assert set(rec.classes) == set(tl.DEFAULT_CLASSES)
+
+
+def test_bounds_file_overrides(model, tmp_path):
+    p = tmp_path / "b.toml"
+    p.write_text('[classes.joint_orientation]\ntightest_deg = 0.01\nreciprocal = { a = 2.0, b = 0.1 }\n'
+                 '[errors.dx_1_1]\nloosest_m = 1e-4\nweight = 3.0\n')
+    c = tl.load_costs(p, model.errors)
+    k_ang = model.names.index("dpsi_1_1")
+    k_x = model.names.index("dx_1_1")
+    assert c.tightest[k_ang] == pytest.approx(math.radians(0.01))
+    assert c.a[k_ang] == 2.0 and c.b[k_ang] == pytest.approx(0.1 * math.pi / 180)  # cost x deg -> cost x rad
+    assert c.loosest[k_x] == 1e-4 and c.a[k_x] == 3.0 and c.b[k_x] == pytest.approx(3.0 * 50e-6)
+    assert c.source == str(p)
+
+
+@pytest.mark.parametrize("text,field", [
+    ("[classes.bogus]\ntightest_m = 1e-6\n", "classes.bogus"),
+    ("[classes.joint_position]\ntightest_deg = 1e-6\n", "classes.joint_position.tightest_deg"),
+    ("[classes.joint_position]\ntightest_m = -1e-6\n", "classes.joint_position.tightest_m"),
+    ("[classes.joint_position]\ntightest_m = 1e-3\nloosest_m = 1e-4\n", "classes.joint_position"),
+    ("[errors.dx_9_9]\ntightest_m = 1e-6\n", "errors.dx_9_9"),
+    ("[classes.zero_offset]\nreciprocal = { a = 1 }\n", "classes.zero_offset.reciprocal"),
+    ("[other]\n", "other"),
+    ("not toml [", "<toml>"),
+])
+def test_bad_bounds_files(model, tmp_path, text, field):
+    p = tmp_path / "b.toml"
+    p.write_text(text)
+    with pytest.raises(DataFileError) as exc:
+        tl.load_costs(p, model.errors)
+    assert f"{p}: {field}" in str(exc.value) and "\n" not in str(exc.value)
+
+
+# ---------------------------------------------------------------------------------------
+# allocation
+# ---------------------------------------------------------------------------------------
+
+
+def test_interior_point_against_slsqp():
+    rng = np.random.default_rng(2)
+    n, m = 8, 30
+    A = np.abs(rng.standard_normal((m, n))) / n
+    lo, hi = np.full(n, 0.05), np.full(n, 20.0)
+    w = np.exp(rng.normal(0, 1, n))
+
+    def fun(x):
+        return float((w / np.sqrt(x)).sum()), -0.5 * w / x**1.5, 0.75 * w / x**2.5
+
+    x = tl._interior_point(fun, A, lo, hi, np.full(n, 0.1))
+    ref = minimize(lambda x: fun(x)[0], np.full(n, 0.1), jac=lambda x: fun(x)[1], method="SLSQP",
+                   bounds=list(zip(lo, hi, strict=True)),
+                   constraints=[{"type": "ineq", "fun": lambda x: 1 - A @ x, "jac": lambda x: -A}],
+                   options={"ftol": 1e-14, "maxiter": 1000})
+    assert np.all(A @ x <= 1 + 1e-9) and np.all((x >= lo) & (x <= hi))
+    assert fun(x)[0] == pytest.approx(ref.fun, rel=1e-8)
+
+
+@pytest.fixture(scope="module", params=[("mean", "reciprocal"), (tl.P_KEY, "exponential"), ("rms", "reciprocal")])
+def allocation(request, model, tmap, f):
+    statistic, cost_model = request.param
+    costs = tl.default_costs(model.errors, cost_model)
+    scale = {"mean": 1.0, tl.P_KEY: 2.6, "rms": 1.1}[statistic]
+    spec = {"sigma_T": SPEC_T * scale, "sigma_R": SPEC_R * scale}
+    return tl.allocate(tmap, costs, spec, statistic, f), costs
+
+
+def test_allocation_is_feasible_at_every_pose(allocation, model, tmap, f):
+    alloc, costs = allocation
+    assert alloc.feasible
+    assert np.all(alloc.tolerances >= costs.tightest * (1 - 1e-12)) and np.all(alloc.tolerances <= costs.loosest)
+    exact = exact_stats(tmap.M, alloc.tolerances * f)  # the accuracy module's own statistics
+    for index, limit in alloc.spec.items():
+        assert exact[index][tl._STAT_KEY[alloc.statistic]].max() <= limit * (1 + 1e-9)
+    assert max(alloc.worst[i] / s for i, s in alloc.spec.items()) == pytest.approx(1.0, abs=1e-6)  # it binds
+
+
+def test_allocation_passes_the_kkt_check(allocation):
+    alloc, _ = allocation
+    assert alloc.kkt["residual"] < 1e-5
+    assert sum(len(r) for r in alloc.kkt["active"].values()) >= 1
+    assert all(np.all(m >= 0) for m in alloc.kkt["multipliers"].values())
+
+
+def test_no_small_feasible_step_lowers_the_cost(allocation, tmap, f):
+    """Linearised: no direction keeps the active constraints and the bounds and lowers the cost (an LP);
+    nonlinear: small random steps, pulled back into the feasible set, never cost less."""
+    alloc, costs = allocation
+    t = alloc.tolerances
+    v = tl.variances(t, f)
+    rows = []
+    for i, active in alloc.kkt["active"].items():
+        if len(active):
+            grad = tl.index_statistics(tmap, v, alloc.statistic, rows=active, indices=(i,))[i][1]
+            rows.append(tl.to_tolerance_gradient(grad, t, f) * t / alloc.spec[i])
+    A = np.concatenate(rows)
+    lo = np.where(alloc.at_bound == -1, 0.0, -1.0)  # a step in log t, at most 1 in each coordinate
+    hi = np.where(alloc.at_bound == 1, 0.0, 1.0)
+    lp = linprog(costs.gradient(t) * t, A_ub=A, b_ub=np.zeros(len(A)), bounds=list(zip(lo, hi, strict=True)))
+    assert lp.status == 0 and lp.fun >= -1e-5 * np.abs(costs.gradient(t) * t).sum()
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        trial = np.clip(t * np.exp(rng.normal(0, 1e-3, len(t))), costs.tightest, costs.loosest)
+        trial = tl._pull_inside(tmap, costs, trial, f, alloc.statistic, alloc.spec)
+        vals = tl._all_values(tmap, trial, f, alloc.statistic)
+        assert all(vals[i].max() <= s for i, s in alloc.spec.items())
+        assert costs.value(trial) >= alloc.cost * (1 - 1e-9)
+
+
+def test_solvers_agree(model, tmap, costs, f):
+    spec = {"sigma_T": SPEC_T, "sigma_R": SPEC_R}
+    mm = tl.allocate(tmap, costs, spec, "mean", f, solver="mm")
+    sq = tl.allocate(tmap, costs, spec, "mean", f, solver="slsqp")
+    assert mm.cost == pytest.approx(sq.cost, rel=1e-6)
+    assert np.allclose(mm.tolerances, sq.tolerances, rtol=1e-3)
+
+
+def test_allocation_is_cheaper_than_uniform_scaling(model, tmap, costs, f):
+    spec = {"sigma_T": SPEC_T}
+    alloc = tl.allocate(tmap, costs, spec, "mean", f)
+    s = tl.uniform_scale(tmap, model.tolerances, spec, "mean", f)
+    uniform = s * model.tolerances
+    assert tl._all_values(tmap, uniform, f, "mean")["sigma_T"].max() == pytest.approx(SPEC_T, rel=1e-9)
+    assert np.all((uniform >= costs.tightest) & (uniform <= costs.loosest))  # a feasible point of the problem
+    assert alloc.cost < costs.value(uniform)
+
+
+def test_infeasible_spec_reports_the_best_achievable(model, tmap, costs, f):
+    alloc = tl.allocate(tmap, costs, {"sigma_T": 5e-6}, "mean", f)
+    best = exact_stats(tmap.M, costs.tightest * f)["sigma_T"]["mean"].max()
+    assert not alloc.feasible and np.all(alloc.at_bound == -1)
+    assert alloc.worst["sigma_T"] == pytest.approx(best, rel=1e-12) and best > 5e-6
+
+
+def test_design_meets_the_spec_in_monte_carlo_and_the_file_round_trips(model, tmap, costs, f, tmp_path):
+    spec = {"sigma_T": SPEC_T}
+    design = tl.design_tolerances(model, tmap, costs, spec, "mean", samples=8000, seed=3)
+    assert design.feasible
+    mc = monte_carlo(tmap.M, design.allocation.tolerances * f, 8000, seed=3)
+    assert mc["sigma_T"]["mean"].max() <= SPEC_T * (1 + 1e-12)
+    assert design.monte_carlo["uniform_worst"]["sigma_T"] <= SPEC_T * (1 + 1e-12)
+    d = design.to_dict()
+    for key in ("tolerances", "cost", "uniform_cost", "uniform_scale", "feasible", "worst", "binding"):
+        assert key in d
+    assert d["saving_pct"] == pytest.approx(100 * (1 - d["cost"] / d["uniform_cost"]))
+    json.dumps(d, allow_nan=False, default=float)
+    path = tmp_path / "allocated.toml"
+    path.write_text(tl.allocated_toml(design))
+    loaded = ErrorModel(load_tolerances(model.machine, path))
+    assert np.allclose(loaded.tolerances, design.allocation.tolerances, rtol=1e-14)
+    assert exact_stats(tmap.M, loaded.sigmas)["sigma_T"]["mean"].max() <= SPEC_T * (1 + 1e-9)
+
+
+def test_after_calibration_is_a_hook(model):
+    with pytest.raises(UsageError, match="--after: calibration needs the posterior covariance"):
+        tl.tool_error_map(model, "calibration")
+
+
+# ---------------------------------------------------------------------------------------
+# the paper fit
+# ---------------------------------------------------------------------------------------
+
+
+def test_paper_figures_and_lists(model):
+    figs = tl.paper_figures()
+    assert len(figs) == 14 and sum(f.kind == "cei" for f in figs) == 8
+    sets = tl.paper_sets(model)
+    zero = sum(e.kind == "zero_offset" for e in model.errors)
+    assert sets["eq26"].sum() == 32 + zero
+    assert sets["eq28"].sum() >= 50 + zero and sets["eq28"][model.names.index("dx_2_1")]  # partner of dx_1_1
+
+
+@pytest.mark.parametrize("grouping", tl.GROUPINGS)
+def test_paper_model_jacobian(model, grouping):
+    groups, group_of, _ = tl.tolerance_groups(model.errors, grouping)
+    maps = tl.compensation_maps(model, tl.paper_sets(model), n=5)
+    ref = np.array([model.tolerances[group_of == g].mean() for g in range(len(groups))])
+    pm = tl._PaperModel(maps, tl.paper_figures(), group_of, ref, model.machine.tolerances.sigma_fraction)
+    y = np.random.default_rng(0).normal(0, 0.3, len(groups))
+    _, J = pm.evaluate(y)
+    for g in range(0, len(groups), max(1, len(groups) // 6)):
+        h = np.zeros(len(groups))
+        h[g] = 1e-6
+        fd = (pm.evaluate(y + h, jac=False)[0] - pm.evaluate(y - h, jac=False)[0]) / 2e-6
+        assert np.allclose(J[:, g], fd, rtol=1e-4, atol=1e-6 * np.abs(J).max())
+
+
+def test_fit_improves_on_the_shipped_set(model):
+    fit = tl.fit_paper(model, "module", n=5, starts=1)
+    paper_vals = np.array([fg.paper for fg in fit.figures])
+
+    def misfit(res):
+        return float(((res.values / paper_vals - 1) ** 2).sum())
+
+    assert misfit(fit.free) < misfit(fit.shipped)
+    assert not fit.implausible(fit.plausible)
+    d = fit.to_dict()
+    assert len(d["figures"]) == 14 and d["verdict"] and set(d["fits"]) == {"shipped", "free", "plausible"}
+    json.dumps(d, allow_nan=False)
+
+
+# ---------------------------------------------------------------------------------------
+# the command line
+# ---------------------------------------------------------------------------------------
+
+
+def run(capsys, *argv):
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_cli_allocation_json_contract(capsys, tmp_path):
+    out_file = tmp_path / "allocated.toml"
+    code, out, _ = run(capsys, "tolerances", "--spec-um", "60", "--grid", str(GRID), "--samples", "2000",
+                       "--out", str(out_file), "--figures", str(tmp_path), "--json", "--quiet")
+    assert code == 0
+    d = json.loads(out)
+    assert d["feasible"] is True and len(d["tolerances"]) == 94 and d["cost"] < d["uniform_cost"]
+    assert d["worst"]["sigma_T_um"] <= 60 and set(d["binding"].values()) <= {"tightest", "loosest"}
+    assert out_file.exists() and (tmp_path / "allocation.png").stat().st_size > 10_000
+    code, out, _ = run(capsys, "accuracy", "--tolerances", str(out_file), "--workspace", "position", "--method",
+                       "exact", "--grid", str(GRID), "--out", str(tmp_path / "acc"), "--json", "--quiet")
+    assert code == 0 and json.loads(out)["sigma_T_um"]["max"] <= 60 * (1 + 1e-9)
+
+
+def test_cli_infeasible_exit_2_one_line(capsys, tmp_path):
+    out_file = tmp_path / "allocated.toml"
+    code, out, err = run(capsys, "tolerances", "--spec-um", "5", "--grid", str(GRID), "--out", str(out_file),
+                         "--quiet")
+    assert code == 2 and out == "" and err.strip().count("\n") == 0
+    assert "hkmu: error: --spec-um: 5 um: cannot be met within the tightest bounds (best achievable" in err
+    assert not out_file.exists()
+
+
+@pytest.mark.parametrize("argv,msg", [
+    ((), "give exactly one of --sensitivity"),
+    (("--sensitivity", "--fit-paper"), "give exactly one of"),
+    (("--sensitivity", "--after", "calibration"), "--after: calibration needs"),
+    (("--sensitivity", "--method", "machine"), "--method: only with --after compensation"),
+    (("--spec-um", "-3"), "--spec-um: must be a finite number > 0"),
+    (("--spec-um", "20", "--out", "x.txt"), "--out: must be a .toml file"),
+    (("--spec-um", "20", "--bounds", "/nonexistent.toml"), "/nonexistent.toml: <file>: no such file"),
+])
+def test_cli_bad_input(capsys, argv, msg):
+    code, out, err = run(capsys, "tolerances", *argv, "--quiet", "--no-plot")
+    assert code == 2 and out == "" and msg in err and err.strip().count("\n") == 0
+
+
+def test_cli_sensitivity_after_compensation(capsys, tmp_path):
+    code, out, _ = run(capsys, "tolerances", "--sensitivity", "--after", "compensation", "--method", "modified",
+                       "--grid", "5", "--figures", str(tmp_path), "--json", "--quiet")
+    d = json.loads(out)
+    assert code == 0 and d["after"] == "compensation" and d["method"] == "modified"
+    assert (tmp_path / "sensitivity.png").exists()
