@@ -466,3 +466,19 @@ def test_cli_sensitivity_after_compensation(capsys, tmp_path):
     d = json.loads(out)
     assert code == 0 and d["after"] == "compensation" and d["method"] == "modified"
     assert (tmp_path / "sensitivity.png").exists()
+
+
+def test_report_piece(model, tmp_path):
+    from hkmu.plots import plot_tolerance_report
+    from hkmu.report import Report
+
+    rep = tl.tolerance_report(model, spec_um=60.0, spec_deg=0.02, n=5, samples=2000, starts=1)
+    figures = plot_tolerance_report(rep, tmp_path)
+    assert set(figures) == {"sensitivity", "allocation", "paper_fit"} and all(p.exists() for p in figures.values())
+    doc = Report("t")
+    rep.report_section(doc, figures)
+    text = doc.markdown(tmp_path)
+    assert "Tolerance design" in text and "saving of" in text and rep.fit.verdict() in text
+    summary = rep.summary()
+    assert summary["allocation"]["feasible"] and len(summary["sensitivity"]["top"]) == 10
+    json.dumps(summary, allow_nan=False, default=float)
