@@ -393,9 +393,9 @@ def plot_allocation(design, path: str | Path) -> Path:
                  "black edge: at a bound")
     from matplotlib.patches import Patch
 
-    ax.legend(handles=[Patch(color=c, label=k) for k, c in _CLASS_COLORS.items()]
-              + ([plt.Line2D([], [], color="k", ls="--", label=f"uniform scale {design.uniform_scale:.3f}")]
-                 if design.uniform_scale is not None else []), fontsize=8, ncol=3)
+    fig.legend(handles=[Patch(color=c, label=k) for k, c in _CLASS_COLORS.items()]
+               + ([plt.Line2D([], [], color="k", ls="--", label=f"uniform scale {design.uniform_scale:.3f}")]
+                  if design.uniform_scale is not None else []), fontsize=8, ncol=6, loc="outside lower center")
     ax.grid(axis="y", alpha=0.3, which="both")
     ax = axes[1]
     uniform = design.uniform_values()
