@@ -1580,8 +1580,8 @@ class PaperFit:
                f"{100 * m_pl['cei_rel']:.0f} %."]
         bad = self.implausible(fr)
         if bad:
-            out.append(f"Implausible tolerances ({', '.join(bad)}) get no closer than "
-                       f"{m_fr['improvement_points']:.0f} points.")
+            out.append(f"Even implausible tolerances ({', '.join(bad)}) do no better: CEI within "
+                       f"{100 * m_fr['cei_rel']:.0f} %, improvements within {m_fr['improvement_points']:.0f} points.")
         asym = self.limb_asymmetry(pl)
         if asym is not None and asym > 2:
             out.append(f"That fit gives limbs 1 and 2, identical by design, tolerances up to {asym:.0f} times apart.")
