@@ -364,9 +364,56 @@ def test_design_meets_the_spec_in_monte_carlo_and_the_file_round_trips(model, tm
     assert exact_stats(tmap.M, loaded.sigmas)["sigma_T"]["mean"].max() <= SPEC_T * (1 + 1e-9)
 
 
-def test_after_calibration_is_a_hook(model):
-    with pytest.raises(UsageError, match="--after: calibration needs the posterior covariance"):
-        tl.tool_error_map(model, "calibration")
+@pytest.fixture(scope="module")
+def cal_map(model):
+    return tl.tool_error_map(model, "calibration", n=GRID)
+
+
+def test_after_calibration_columns_are_the_derivative_of_the_covariance(model, cal_map):
+    v = model.sigmas**2
+    G = cal_map.columns(v)
+    for k in (0, 30, 60, 93):  # P(v) inverts an ill-conditioned matrix: a wider step keeps round-off out
+        h = 1e-3 * v[k]
+        up, dn = v.copy(), v.copy()
+        up[k] += h
+        dn[k] -= h
+        fd = (cal_map.covariance(up) - cal_map.covariance(dn)) / (2 * h)
+        exact = np.einsum("pi,pj->pij", G[:, :, k], G[:, :, k])
+        assert np.abs(fd - exact).max() < 1e-4 * np.abs(exact).max()
+
+
+def test_after_calibration_is_the_calibration_posterior(model, cal_map):
+    """The map's RMS tool-point error is the calibration's predicted one for the same campaign, and
+    it stays near the noise floor whatever the tolerances: the floor is set by the measurements."""
+    from hkmu.calibration import estimation_error_covariance, prediction_weights
+
+    v = model.sigmas**2
+    C = cal_map.covariance(v)
+    rms = np.sqrt(np.mean(np.trace(C[:, 3:, 3:], axis1=1, axis2=2)))
+    w, U = np.linalg.eigh(cal_map.F)
+    A = (np.sqrt(np.clip(w, 0, None))[:, None] * U.T) * model.sigmas  # a scaled campaign Jacobian: A^T A = F
+    Gp, _ = prediction_weights(model, cal_map.poses)
+    predicted = np.sqrt(np.trace(Gp @ estimation_error_covariance(A, True, None)))
+    assert rms == pytest.approx(predicted, rel=1e-9)
+    loose = cal_map.covariance(25 * v)  # tolerances 5 x wider
+    assert np.sqrt(np.mean(np.trace(loose[:, 3:, 3:], axis1=1, axis2=2))) < 2 * rms
+
+
+def test_after_calibration_monte_carlo_agrees_with_the_exact_statistics(model, cal_map):
+    exact = tl.norm_values(cal_map.covariance(model.sigmas**2)[:, 3:, 3:], "mean")
+    mc = cal_map.monte_carlo(model.sigmas, 20_000, seed=3)["sigma_T"]
+    assert np.abs(mc["mean"] - exact).max() < 5 * np.max(mc["sem"])
+
+
+def test_after_calibration_allocation_beats_uniform_scaling(model, cal_map, costs):
+    spec = {"sigma_T": 2.6e-6}
+    design = tl.design_tolerances(model, cal_map, costs, spec, "mean", samples=0)
+    assert design.allocation.feasible
+    vals = tl.norm_values(cal_map.covariance(tl.variances(design.allocation.tolerances, 1 / 6))[:, 3:, 3:], "mean")
+    assert vals.max() <= spec["sigma_T"] * (1 + 1e-6)
+    uniform = tl.norm_values(cal_map.covariance((design.uniform_scale * model.sigmas) ** 2)[:, 3:, 3:], "mean")
+    assert uniform.max() <= spec["sigma_T"] * (1 + 1e-6)  # the bisection's scale meets the spec
+    assert design.allocation.cost < design.uniform_cost
 
 
 # ---------------------------------------------------------------------------------------
@@ -449,7 +496,6 @@ def test_cli_infeasible_exit_2_one_line(capsys, tmp_path):
 @pytest.mark.parametrize("argv,msg", [
     ((), "give exactly one of --sensitivity"),
     (("--sensitivity", "--fit-paper"), "give exactly one of"),
-    (("--sensitivity", "--after", "calibration"), "--after: calibration needs"),
     (("--sensitivity", "--method", "machine"), "--method: only with --after compensation"),
     (("--spec-um", "-3"), "--spec-um: must be a finite number > 0"),
     (("--spec-um", "20", "--out", "x.txt"), "--out: must be a .toml file"),

@@ -149,6 +149,11 @@ def _sensitivity(args, model, tmap) -> int:
         c = error_class(e)
         by_class[c] = by_class.get(c, 0.0) + float(sens.elasticity("both", "sigma_T", "mean", "avg")[k])
     con.print("Share of avg sigma_T by class: " + ", ".join(f"{c} {100 * v:.1f}%" for c, v in by_class.items()))
+    if tmap.after == "calibration":  # the map saturates: the shares do not add up to 1
+        rest = 1.0 - sum(by_class.values())
+        con.print(f"After calibration the tolerances set {100 * (1 - rest):.1f}% of avg sigma_T (the sum of the "
+                  f"shares); the other {100 * rest:.1f}% is set by the campaign's measurement noise, which no "
+                  "tolerance changes")
     if "figure" in out:
         con.print(f"Figure: {out['figure']}")
     return 0

@@ -12,9 +12,9 @@ left over *after* compensation or calibration is Gaussian with covariance
 .. math:: C(v) = \sum_k v_k\, G_k G_k^T,\qquad v_k = \sigma_k^2,
 
 where ``G`` is the error map ``J`` (nothing removed), the residual map ``R`` of a
-compensation method (:func:`hkmu.compensation.residual_maps`), or, for calibration, the
-posterior map (a hook, :func:`tool_error_map`).  So ``E sigma_T^2 = tr C_T`` is linear in
-``v``, and every statistic of the composite indices (Eq 25) comes from the eigenvalues of
+compensation method (:func:`hkmu.compensation.residual_maps`).  (After calibration the
+covariance is ``M P(v) M^T`` with the posterior ``P(v)`` of a campaign, which is not linear in
+``v``: :class:`CalibrationErrorMap`.)  So ``E sigma_T^2 = tr C_T`` is linear in ``v``, and every statistic of the composite indices (Eq 25) comes from the eigenvalues of
 the 3 x 3 blocks of ``C`` (:func:`hkmu.accuracy.exact_norm_stats`).
 
 Sensitivities (:func:`sensitivities`) are exact derivatives of those statistics: a
@@ -128,6 +128,9 @@ class ToolErrorMap:
     poses: np.ndarray
     grids: tuple
 
+    homogeneous = True
+    """Whether every statistic is 1-homogeneous in the tolerances (a map linear in the variances)."""
+
     @property
     def n_poses(self) -> int:
         return self.M.shape[0]
@@ -176,10 +179,8 @@ def tool_error_map(model, after: str = "none", method: str | None = None, n: int
     after : {"none", "compensation", "calibration"}
         ``none``: ``G = J``; ``compensation``: the residual map of ``method``'s compensated set
         (actuator zero offsets counted as calibrated, as in ``hkmu compensate``);
-        ``calibration``: the posterior covariance of a planned campaign,
-        ``C = J_x P J_x^T`` with ``P = (J_m^T W J_m + Sigma0^-1)^-1`` and
-        ``dC/dv_k = (J_x P e_k / v_k)(J_x P e_k / v_k)^T`` -- it needs the calibration
-        planner (``hkmu calibrate plan``), which does not exist yet.
+        ``calibration``: the error left after calibrating with a planned campaign and correcting
+        with the estimate (:func:`calibration_map`).
     method : {"projection", "modified", "machine"}
         Compensation method (default ``modified``).
     n : int
@@ -190,21 +191,99 @@ def tool_error_map(model, after: str = "none", method: str | None = None, n: int
     Raises
     ------
     UsageError
-        For ``after="calibration"`` (not available yet) and unknown names.
+        For unknown names.
     """
     from .compensation import compensated_sets
 
     if after not in AFTER:
         raise UsageError("--after", f"must be one of {', '.join(AFTER)}, got {after!r}")
     if after == "calibration":
-        raise UsageError("--after", "calibration needs the posterior covariance of a planned calibration campaign "
-                                    "(hkmu calibrate plan, issue 12; not available yet)")
+        return calibration_map(model, n)
     if after == "none":
         return compensation_maps(model, {}, n)["none"]
     method = method or "modified"
     if method not in COMPENSATION_METHODS:
         raise UsageError("--method", f"must be one of {', '.join(COMPENSATION_METHODS)}, got {method!r}")
     return compensation_maps(model, {method: compensated_sets(model, ident or _ident(model))[method]}, n)[method]
+
+
+CALIBRATION_CAMPAIGN = {"n_commands": 40, "kind": "point", "offsets": (0.0, 0.1), "noise_m": 5e-6}
+"""The campaign of ``--after calibration``: the main case of the calibration study (issue 12)."""
+
+
+@dataclass(frozen=True, eq=False)
+class CalibrationErrorMap(ToolErrorMap):
+    r"""The tool's error after calibration and correction, as a function of the error variances.
+
+    A machine calibrated from a campaign with information ``F = A^T A`` (``A`` the measurement
+    Jacobian over the noise, SI) and the tolerance prior ``V = diag(v)`` has the estimation error
+    covariance ``P(v) = (F + V^-1)^-1 = S (S F S + I)^-1 S`` (``S = V^(1/2)``); correcting with the
+    estimate leaves the tool with ``M (theta - theta_hat)``, so
+
+    .. math:: C(v) = M P(v) M^T, \qquad \frac{\partial C}{\partial v_k} = G_k G_k^T,\quad
+              G_k = M P e_k / v_k
+
+    (from ``dP/dv_k = P V^-1 e_k e_k^T V^-1 P``).  ``M`` is the error map at the tool point with
+    the rotation about the spindle axis left out of its angular rows (the correction does not
+    control it and it does not change the cut).  ``C`` is not linear in ``v``: the allocation
+    solves it with SLSQP (a local optimum, then checked with the exact statistics and Monte
+    Carlo), not with the linearisation that is exact for the linear maps.
+    """
+
+    F: np.ndarray = None  # (n, n) information of the campaign, SI
+    homogeneous = False  # the measurement noise sets a floor that no tolerance changes
+
+    def _factors(self, v):
+        s = np.sqrt(np.clip(np.asarray(v, float), 1e-300, None))
+        K = np.linalg.inv(s[:, None] * self.F * s[None, :] + np.eye(len(s)))
+        return s, K
+
+    def posterior(self, v) -> np.ndarray:
+        """``P(v)`` (n, n), SI."""
+        s, K = self._factors(v)
+        return s[:, None] * K * s[None, :]
+
+    def covariance(self, v, rows=None) -> np.ndarray:
+        M = self.M if rows is None else self.M[rows]
+        return M @ self.posterior(v) @ np.swapaxes(M, -1, -2)
+
+    def columns(self, v, rows=None) -> np.ndarray:
+        M = self.M if rows is None else self.M[rows]
+        s, K = self._factors(v)
+        return M @ (s[:, None] * K / s[None, :])  # M P diag(1/v) = M S K S^-1
+
+    def monte_carlo(self, sigmas, samples: int, seed: int = 0, progress=None) -> dict:
+        """Monte Carlo over calibrated machines: estimation errors drawn from ``N(0, P)``."""
+        P = self.posterior(np.asarray(sigmas, float) ** 2)
+        w, U = np.linalg.eigh(P)
+        L = U * np.sqrt(np.clip(w, 0.0, None))
+        return monte_carlo(self.M @ L, np.ones(L.shape[1]), samples, seed, progress=progress)
+
+
+def calibration_map(model, n: int = 21, campaign: dict | None = None) -> CalibrationErrorMap:
+    """The tool's error map after calibration (:class:`CalibrationErrorMap`) on both study grids.
+
+    The campaign (default :data:`CALIBRATION_CAMPAIGN`) is planned once, D-optimal under the
+    machine's own tolerances (:func:`hkmu.planning.plan_campaign`); changing the tolerances then
+    changes the prior of the fit, not the commands.
+    """
+    from .errors import ErrorModel
+    from .kinematics import inverse_kinematics
+    from .planning import candidate_blocks, plan_campaign
+
+    c = {**CALIBRATION_CAMPAIGN, **(campaign or {})}
+    machine = model.machine
+    planned = plan_campaign(machine, c["n_commands"], c["kind"], c["offsets"], closure=model.closure,
+                            noise_m=c["noise_m"])
+    model0 = ErrorModel(machine, model.closure, tool_offset=0.0)
+    blocks, _ = candidate_blocks(model0, planned.poses, c["kind"], c["offsets"], noise_m=c["noise_m"])
+    A = blocks.reshape(-1, blocks.shape[-1]) / model0.sigmas  # over the noise, per SI error
+    grids, poses, workspace = _study_poses(model, n)
+    ik = inverse_kinematics(machine, poses, check=False)
+    M = model.from_state(ik).J.copy()
+    axis = ik.state.R @ machine.spindle_axis
+    M[:, :3] -= axis[:, :, None] * np.einsum("pi,pin->pn", axis, M[:, :3])[:, None, :]
+    return CalibrationErrorMap("calibration", None, M, workspace, poses, grids, F=A.T @ A)
 
 
 def compensation_maps(model, sets: dict, n: int = 21) -> dict[str, ToolErrorMap]:
@@ -993,10 +1072,14 @@ SOLVERS = ("auto", "mm", "slsqp")
 
 
 def _start(tmap, costs, spec, statistic, f) -> np.ndarray:
-    """A feasible start: the reference tolerances scaled to the spec, within the bounds."""
+    """A feasible start: the reference tolerances scaled to the spec, within the bounds (by
+    bisection on the scale when the map is not homogeneous)."""
     t = np.clip(costs.reference, costs.tightest, costs.loosest)
-    worst = max(_all_values(tmap, t, f, statistic, spec)[i].max() / s for i, s in spec.items())
-    return _pull_inside(tmap, costs, np.clip(t / worst, costs.tightest, costs.loosest), f, statistic, spec)
+    if tmap.homogeneous:
+        worst = max(_all_values(tmap, t, f, statistic, spec)[i].max() / s for i, s in spec.items())
+        return _pull_inside(tmap, costs, np.clip(t / worst, costs.tightest, costs.loosest), f, statistic, spec)
+    scale = uniform_scale(tmap, t, spec, statistic, f) or 1.0
+    return _pull_inside(tmap, costs, np.clip(scale * t, costs.tightest, costs.loosest), f, statistic, spec)
 
 
 def _solve_slsqp(tmap, costs, spec, statistic, f, t0, rows_per_index: int = 40, max_rounds: int = 12,
@@ -1065,8 +1148,8 @@ def allocate(tmap: ToolErrorMap, costs: Costs, spec: dict, statistic: str = "mea
     _check_statistic(statistic)
     if solver not in SOLVERS:
         raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
-    if solver == "auto":
-        solver = "slsqp" if statistic == P_KEY else "mm"
+    if solver == "auto":  # the linearisation needs a map linear in the variances
+        solver = "slsqp" if statistic == P_KEY or isinstance(tmap, CalibrationErrorMap) else "mm"
     with threadpool_limits(limits=1, user_api="blas"):  # small dense products: one thread is fastest and steady
         return _allocate(tmap, costs, spec, statistic, sigma_fraction, solver)
 
@@ -1152,12 +1235,39 @@ def uniform_scale(tmap: ToolErrorMap, tolerances, spec: dict, statistic: str = "
                   sigma_fraction: float = 1 / 6) -> float | None:
     """The largest ``s`` with ``s * tolerances`` within the spec at every pose (the cheapest uniform scaling).
 
-    Every statistic is 1-homogeneous in the tolerances, so ``s = min_index spec / worst``.
-    ``None`` when the tolerances have no effect (any scale meets the spec).
+    For a map linear in the variances every statistic is 1-homogeneous in the tolerances, so
+    ``s = min_index spec / worst``; otherwise (after calibration) ``s`` is found by bisection,
+    the statistics being increasing in ``s`` (0 when no scale meets the spec).  ``None`` when
+    the tolerances have no effect (any scale meets the spec).
     """
     vals = _all_values(tmap, tolerances, sigma_fraction, statistic)
     ratio = max(vals[i].max() / s for i, s in spec.items() if s is not None)
-    return 1.0 / ratio if ratio > 0 else None
+    if ratio <= 0:
+        return None
+    if tmap.homogeneous:
+        return 1.0 / ratio
+    return _bisect_scale(tmap, np.asarray(tolerances, float), spec, statistic, sigma_fraction, 1.0 / ratio)
+
+
+def _bisect_scale(tmap, t, spec, statistic, f, s0, rtol: float = 1e-9) -> float:
+    """The largest ``s`` with ``s t`` within the spec, for statistics increasing in ``s``."""
+    def over(s):
+        vals = _all_values(tmap, s * t, f, statistic, spec)
+        return max(vals[i].max() / lim for i, lim in spec.items()) > 1.0
+
+    lo, hi = s0, s0
+    while over(lo):
+        lo /= 2.0
+        if lo < 1e-12 * s0:
+            return 0.0
+    while not over(hi):
+        hi *= 2.0
+        if hi > 1e12 * s0:
+            return hi
+    while hi - lo > rtol * hi:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if over(mid) else (mid, hi)
+    return lo
 
 
 # ---------------------------------------------------------------------------------------
@@ -1320,10 +1430,13 @@ def design_tolerances(model, tmap: ToolErrorMap, costs: Costs, spec: dict, stati
         mc = {"samples": samples, "seed": seed, "rounds": rounds, "worst": worst, "shipped_worst": shipped_worst}
         timings["monte_carlo_s"] = time.perf_counter() - t1
     scale = uniform_scale(tmap, model.tolerances, spec, statistic, f)
-    if scale is not None and mc is not None:
+    if scale is not None and mc is not None and tmap.homogeneous:
         scale = min([scale] + [s / mc["shipped_worst"][i] for i, s in spec.items() if mc["shipped_worst"][i] > 0])
-    if mc is not None:
+    if mc is not None and tmap.homogeneous:
         mc["uniform_worst"] = {i: v * (scale if scale is not None else 1.0) for i, v in mc["shipped_worst"].items()}
+    elif mc is not None:  # not homogeneous: the uniform design needs its own Monte Carlo run
+        mc["uniform_worst"] = _mc_worst(tmap, (scale if scale is not None else 1.0) * model.tolerances, f, statistic,
+                                        samples, seed, stage("Monte Carlo, uniform"))
     uniform = None if scale is None else scale * model.tolerances
     within = uniform is not None and bool(np.all((uniform >= costs.tightest * (1 - 1e-12))
                                                  & (uniform <= costs.loosest * (1 + 1e-12))))
