@@ -1,39 +1,46 @@
-"""Benchmark: the full 6 x 94 error mapping over a batch of poses (issue 3 target >= 1e4 poses/s).
+"""Benchmark: the full 6 x 94 error map over a batch of poses (issue 14: >= 1e5 poses/s paper
+closure, >= 6e4 lstsq).
 
-Prints poses per second of the batched model and the ratio against a baseline measured in
-the same process: the same model called pose by pose in a Python loop, on a subsample,
-extrapolated.  Run: ``python benchmarks/bench_error_map.py [n_poses]``.
+The batched model against the pre-issue-14 implementation (``baseline.errors``) on the same
+poses in the same process (best of three each); both must give the same map to 1e-12.
+Run: ``python benchmarks/bench_error_map.py [n_poses]``.
 """
 
+from __future__ import annotations
+
 import sys
-import time
 
 import numpy as np
+from _common import Row, best_time, table
 
+import baseline.errors as old
 from hkmu.errors import ErrorModel
 from hkmu.machine import load_machine
 
+TARGETS = {"paper": 100_000, "lstsq": 60_000}
 
-def main(n: int = 20_000, baseline_n: int = 200) -> None:
+
+def random_poses(n: int, seed: int = 0) -> np.ndarray:
+    """Poses inside the reference workspace, (n, 5)."""
+    rng = np.random.default_rng(seed)
+    return np.column_stack([np.radians(rng.uniform(-30, 30, (n, 2))), rng.uniform(-0.08, 0.08, (n, 2)),
+                            rng.uniform(0.15, 0.40, n)])
+
+
+def run(n: int = 20_000) -> list[Row]:
     machine = load_machine()
-    rng = np.random.default_rng(0)
-    poses = np.column_stack([np.radians(rng.uniform(-30, 30, (n, 2))), rng.uniform(-0.08, 0.08, (n, 2)),
-                             rng.uniform(0.15, 0.40, n)])
+    poses = random_poses(n)
+    rows = []
     for closure in ("paper", "lstsq"):
-        model = ErrorModel(machine, closure)
-        model(poses[:10])  # warm caches
-        best = np.inf
-        for _ in range(3):
-            t0 = time.perf_counter()
-            model(poses)
-            best = min(best, time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        for p in poses[:baseline_n]:
-            model(p)
-        loop = (time.perf_counter() - t0) / baseline_n * n
-        print(f"{closure:5s}: batched {n / best:10.0f} poses/s ({best * 1e3:.1f} ms for {n}); "
-              f"per-pose loop {n / loop:8.0f} poses/s; speed-up {loop / best:6.1f}x")
+        new, base = ErrorModel(machine, closure), old.ErrorModel(machine, closure)
+        diff = float(np.abs(new(poses[:500]).J - base(poses[:500]).J).max())
+        t_new = best_time(lambda new=new: new(poses))
+        t_old = best_time(lambda base=base: base(poses))
+        rows.append(Row(f"error map, {closure} closure ({n:,} poses)", n / t_new, n / t_old, "poses/s",
+                        TARGETS[closure], higher_is_better=True,
+                        note=f"largest difference from the baseline map {diff:.1e}"))
+    return rows
 
 
 if __name__ == "__main__":
-    main(*(int(a) for a in sys.argv[1:]))
+    print(table(run(*(int(a) for a in sys.argv[1:]))))

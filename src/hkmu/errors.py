@@ -28,21 +28,24 @@ displacement of the tool point (m) relative to the worktable, in worktable axes.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
 
 import numpy as np
 
 from .kinematics import (
+    IKResult,
     JointAxes,
-    _home_reference,
+    LimbState,
+    home_pose,
     inverse_kinematics,
     joint_twists,
     limb_joint_axes,
     limb_wrenches,
     serial_joint_axes,
 )
-from .machine import COMPONENTS, Machine
-from .screws import cross
+from .linalg import stacked_rank
+from .machine import COMPONENTS, Machine, MachineFileError
+from .screws import cross, shift_twist, to_paper_order
 
 CLOSURES = ("paper", "lstsq")
 _ROT = {"psi": 0, "theta": 1, "phi": 2}
@@ -125,30 +128,34 @@ def common_normal(p1, d1, p2, d2, ref1=None, eps: float = 1e-9):
     distance : (...)
         Distance between the lines, m.
     """
-    ref1 = p1 if ref1 is None else ref1
+    direction, foot, distance, _ = _common_normal(p1, d1, p2, d2, p1 if ref1 is None else ref1, eps)
+    return direction, foot, distance
+
+
+def _common_normal(p1, d1, p2, d2, ref1, eps: float = 1e-9):
+    """:func:`common_normal` and whether the lines are parallel, (...) bool."""
     c = cross(d1, d2)
-    nc = np.linalg.norm(c, axis=-1)
+    nc = np.sqrt(_dot(c, c))
     parallel = nc < eps
     w = p2 - p1
     b = _dot(d1, d2)
-    den = np.where(parallel, 1.0, 1.0 - b**2)
-    t2 = (b * _dot(w, d1) - _dot(w, d2)) / den
-    t1 = _dot(w, d1) + t2 * b
+    wd1 = _dot(w, d1)
+    t2 = (b * wd1 - _dot(w, d2)) / np.where(parallel, 1.0, 1.0 - b**2)
+    t1 = wd1 + t2 * b
     foot_skew = p2 + t2[..., None] * d2
     r = foot_skew - (p1 + t1[..., None] * d1)
-    dist_skew = np.linalg.norm(r, axis=-1)
+    dist_skew = np.sqrt(_dot(r, r))
     dir_skew = c / np.where(parallel, 1.0, nc)[..., None]
     flip = (dist_skew > eps) & (_dot(r, dir_skew) < 0)
     dir_skew = np.where(flip[..., None], -dir_skew, dir_skew)
     # parallel: perpendicular from ref1 to line 2
-    q = ref1 - p2
-    foot_par = p2 + _dot(q, d2)[..., None] * d2
+    foot_par = p2 + _dot(ref1 - p2, d2)[..., None] * d2
     perp = foot_par - ref1
-    dist_par = np.linalg.norm(perp, axis=-1)
+    dist_par = np.sqrt(_dot(perp, perp))
     dir_par = perp / np.where(dist_par > eps, dist_par, 1.0)[..., None]
     P = parallel[..., None]
     return (np.where(P, dir_par, dir_skew), np.where(P, foot_par, foot_skew),
-            np.where(parallel, dist_par, dist_skew))
+            np.where(parallel, dist_par, dist_skew), parallel)
 
 
 def chain_frames(chain: JointAxes) -> tuple[np.ndarray, np.ndarray]:
@@ -158,7 +165,8 @@ def chain_frames(chain: JointAxes) -> tuple[np.ndarray, np.ndarray]:
     (for the last joint: the machine's ``last_frame_x`` made normal to ``z_n``);
     ``O_1`` at the chain's origin (``A_i`` or ``P1``); ``O_j`` (j > 1) where the common
     normal ``x_{j-1}`` meets ``z_j``; ``y = z x x``.  Frame 0 is ``O-xyz``; frame ``n+1``
-    is the chain's end (the platform ``O'`` or the worktable ``P``).
+    is the chain's end (the platform ``O'`` or the worktable ``P``).  For parallel axes
+    ``j-1, j`` the common normal is the one through ``O_{j-1}``.
 
     Returns
     -------
@@ -168,26 +176,27 @@ def chain_frames(chain: JointAxes) -> tuple[np.ndarray, np.ndarray]:
         Origins of frames 0 .. n+1, m.
     """
     n = len(chain.kinds)
-    z = chain.axes
-    pts = chain.points
+    z, pts = chain.axes, chain.points
     batch = z.shape[:-2]
-    origins = [np.zeros(batch + (3,)), np.broadcast_to(chain.origin, batch + (3,))]
-    xs = []
-    for j in range(n):
-        if j < n - 1:
-            x, foot, _ = common_normal(pts[..., j, :], z[..., j, :], pts[..., j + 1, :], z[..., j + 1, :],
-                                       ref1=origins[-1])
-            origins.append(foot)
-        else:
-            lx = chain.last_x
-            x = _unit(lx - _dot(lx, z[..., j, :])[..., None] * z[..., j, :])
-        xs.append(x)
-    x = np.stack(xs, axis=-2)
-    y = cross(z, x)
-    R_joints = np.stack([x, y, z], axis=-1)  # (..., n, 3, 3) columns x, y, z
-    R = np.concatenate([np.broadcast_to(np.eye(3), batch + (1, 3, 3)), R_joints,
-                        np.broadcast_to(chain.end_R, batch + (3, 3))[..., None, :, :]], axis=-3)
-    O = np.stack(origins + [np.broadcast_to(chain.end_p, batch + (3,))], axis=-2)
+    R = np.empty(batch + (n + 2, 3, 3))
+    O = np.empty(batch + (n + 2, 3))
+    x = np.empty(batch + (n, 3))
+    O[..., 0, :] = 0.0
+    O[..., 1, :] = chain.origin
+    if n > 1:  # every pair of consecutive axes at once, then the parallel pairs in order
+        x[..., :-1, :], O[..., 2:n + 1, :], _, parallel = _common_normal(
+            pts[..., :-1, :], z[..., :-1, :], pts[..., 1:, :], z[..., 1:, :], pts[..., :-1, :])
+        for j in np.flatnonzero(parallel.reshape(-1, n - 1).any(axis=0)):
+            x[..., j, :], O[..., j + 2, :], _, _ = _common_normal(pts[..., j, :], z[..., j, :], pts[..., j + 1, :],
+                                                                 z[..., j + 1, :], O[..., j + 1, :])
+    lx, zn = chain.last_x, z[..., n - 1, :]
+    x[..., n - 1, :] = _unit(lx - _dot(lx, zn)[..., None] * zn)
+    R[..., 0, :, :] = np.eye(3)
+    R[..., 1:n + 1, :, 0] = x
+    R[..., 1:n + 1, :, 1] = cross(z, x)
+    R[..., 1:n + 1, :, 2] = z
+    R[..., n + 1, :, :] = chain.end_R
+    O[..., n + 1, :] = chain.end_p
     return R, O
 
 
@@ -246,13 +255,8 @@ def eliminate_redundant(kinds: str, intersects: list[bool]) -> tuple[tuple[str, 
 # ---------------------------------------------------------------------------------------
 
 
-def _home_pose(machine: Machine) -> np.ndarray:
-    z = float(_home_reference(machine)["z"])
-    return np.array([0.0, 0.0, 0.0, 0.0, z + machine.base_height])
-
-
 def _home_chains(machine: Machine) -> list[JointAxes]:
-    ik = inverse_kinematics(machine, _home_pose(machine), check=False)
+    ik = inverse_kinematics(machine, home_pose(machine), check=False)
     return limb_joint_axes(machine, ik.state) + [serial_joint_axes(machine, ik.d[len(machine.limbs):])]
 
 
@@ -329,8 +333,6 @@ def source_errors(machine: Machine) -> tuple[SourceError, ...]:
     known = {e.name for e in out}
     unknown = sorted(set(machine.tolerances.overrides) - known)
     if unknown:
-        from .machine import MachineFileError
-
         raise MachineFileError(machine.tolerances.source or machine.source, f"tolerances.errors.{unknown[0]}",
                                "not an error of this machine (hkmu errors lists them)")
     return tuple(out)
@@ -341,15 +343,21 @@ def source_errors(machine: Machine) -> tuple[SourceError, ...]:
 # ---------------------------------------------------------------------------------------
 
 
-def _component_index(comps: tuple[tuple[str, ...], ...]):
-    prev, axis, rot, origin = [], [], [], []
+@lru_cache(maxsize=64)
+def _component_index(comps: tuple[tuple[str, ...], ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where each error's direction and point sit in the flattened frames of :func:`chain_frames`.
+
+    Returns the indices (n_err, 3) of ``R_{j-1} e_k`` in ``R.reshape(..., -1)``, of ``O_j``
+    in ``O.reshape(..., -1)``, and whether each error is a rotation (n_err, 1).
+    """
+    direction, point, rot = [], [], []
     for j, cs in enumerate(comps, start=1):
         for c in cs:
-            prev.append(j - 1)
-            origin.append(j)
-            rot.append(c in _ROT)
-            axis.append(_ROT[c] if c in _ROT else _LIN[c])
-    return np.array(prev), np.array(axis), np.array(rot), np.array(origin)
+            k = _ROT[c] if c in _ROT else _LIN[c]
+            direction.append([9 * (j - 1) + 3 * i + k for i in range(3)])  # column k of R_{j-1}
+            point.append([3 * j + i for i in range(3)])
+            rot.append([c in _ROT])
+    return np.array(direction), np.array(point), np.array(rot)
 
 
 def error_twists(R: np.ndarray, O: np.ndarray, comps: tuple[tuple[str, ...], ...]) -> np.ndarray:
@@ -371,12 +379,13 @@ def error_twists(R: np.ndarray, O: np.ndarray, comps: tuple[tuple[str, ...], ...
     -------
     ndarray, shape (..., n_errors, 6)
     """
-    prev, axis, rot, origin = _component_index(comps)
-    cols = np.swapaxes(R, -1, -2)[..., prev, axis, :]  # (..., n_err, 3) = R_{j-1} e_k
-    pts = O[..., origin, :]
-    w = np.where(rot[:, None], cols, 0.0)
-    v = np.where(rot[:, None], cross(pts, cols), cols)
-    return np.concatenate([w, v], axis=-1)
+    direction, point, rot = _component_index(tuple(tuple(c) for c in comps))
+    batch = R.shape[:-3]
+    cols = np.take(R.reshape(batch + (-1,)), direction, axis=-1)  # (..., n_err, 3) = R_{j-1} e_k
+    G = np.empty(cols.shape[:-1] + (6,))
+    np.multiply(cols, rot, out=G[..., :3])
+    G[..., 3:] = np.where(rot, cross(np.take(O.reshape(batch + (-1,)), point, axis=-1), cols), cols)
+    return G
 
 
 # ---------------------------------------------------------------------------------------
@@ -439,8 +448,8 @@ class ErrorMap:
         return self.J[..., mask]
 
     def paper_order(self) -> np.ndarray:
-        """``J`` with rows ``(dx, dy, dz, dpsi, dtheta, dphi)`` as in the paper."""
-        return np.concatenate([self.J[..., 3:, :], self.J[..., :3, :]], axis=-2)
+        """``J`` with rows ``(dx, dy, dz, dpsi, dtheta, dphi)`` as in the paper, (..., 6, n)."""
+        return np.swapaxes(to_paper_order(np.swapaxes(self.J, -1, -2)), -1, -2)
 
 
 class ErrorModel:
@@ -519,77 +528,89 @@ class ErrorModel:
         ik = inverse_kinematics(self.machine, pose, check=False)
         return self.from_state(ik)
 
-    def from_state(self, ik) -> ErrorMap:
-        """Error mapping from an :class:`~hkmu.kinematics.IKResult` (no reachability check)."""
-        m = self.machine
+    def from_state(self, ik: IKResult) -> ErrorMap:
+        """Error mapping from an :class:`~hkmu.kinematics.IKResult` (no reachability check).
+
+        The parallel module's wrenches (Eqs 18-20) and the closure (Eq 21 or least squares)
+        give, per limb, the terminal twist per unit error twist of that limb (a 6 x 6 map at
+        each pose); applied to the limb's error twists (Eq 17) it gives the limb's columns.
+        The serial module's columns are its error twists at the tool point (Eqs 22-23).
+        """
         state = ik.state
         batch = state.p.shape[:-1]
-        n_limbs = len(m.limbs)
         n = len(self.errors)
-        L = self.couple_length
-        lstsq = self.closure == "lstsq"
         tool = self.tool_point(state.R, state.p)
+        chains = limb_joint_axes(self.machine, state)
+        Je = self._stacked_wrenches(state, chains)
+        Jinv, Q = self._closure_solve(Je)
         J = np.empty(batch + (6, n))
-
-        def terminal(twists, sign):
-            # (..., 6, k) twists about the origin -> motion of the tool point, times sign
-            w = twists[..., :3, :]
-            return sign * np.concatenate([w, twists[..., 3:, :] + cross(w, tool[..., :, None], axis=-2)], axis=-2)
-
-        # ---- parallel module (Eqs 16-21): per limb the projections of its errors' twists on
-        # its actuation wrench (normalised so that W . xi_actuated = 1, Eq 18) and on its
-        # constraint wrenches (Eq 19); J_e stacks the wrenches.
-        act, forces, couples, proj = [], [], [], []
-        chains = limb_joint_axes(m, state)
-        for k, (chain, W) in enumerate(zip(chains, limb_wrenches(m, state, chains))):
-            R, O = chain_frames(chain)
-            G = error_twists(R, O, self.components[k])  # (..., n_k, 6)
-            xi0 = joint_twists(chain)[..., 0, :]
-            wa = W["actuation"] / np.einsum("...i,...i->...", W["actuation"], xi0)[..., None]
-            limb_rows = [wa, W["constraint_forces"][..., 0, :]]
-            act.append(wa)
-            forces.append(limb_rows[1])
-            wc = [W["constraint_couples"][..., c, :] * L for c in range(W["constraint_couples"].shape[-2])]
-            couples.extend(wc)
-            if lstsq:
-                limb_rows += wc
-            proj.append(np.einsum("...ri,...ei->...re", np.stack(limb_rows, axis=-2), G))  # (..., r_k, n_k)
-        rows = act + forces + (couples if lstsq else [])
-        Je = np.stack(rows, axis=-2)  # (..., r, 6)
-        if lstsq:
-            Jinv = np.linalg.solve(np.einsum("...ri,...rj->...ij", Je, Je), np.swapaxes(Je, -1, -2))  # J_e^+
-        else:
-            Jinv = np.linalg.inv(Je)  # Eq 21: J_e^-1
-        r_total = Je.shape[-2]
-        incompat = np.zeros(batch + ((r_total if lstsq else 0), n))
-        next_couple = 2 * n_limbs
-        for k in range(n_limbs):
-            idx = [k, n_limbs + k]
-            if lstsq:
-                n_c = proj[k].shape[-2] - 2
-                idx += list(range(next_couple, next_couple + n_c))
-                next_couple += n_c
-            sl = self._cols[k]
-            block = np.einsum("...ir,...re->...ie", Jinv[..., :, idx], proj[k])  # (..., 6, n_k)
-            J[..., sl] = terminal(block, 1.0)
-            zero = Jinv[..., :, k, None]  # zero offset: right-hand side 1 on the actuation row
-            J[..., self._zero_col[k]] = terminal(zero, 1.0)[..., 0]
-            if lstsq:
-                rhs = np.zeros(batch + (r_total, sl.stop - sl.start))
-                rhs[..., idx, :] = proj[k]
-                incompat[..., sl] = rhs - np.einsum("...ri,...ie->...re", Je, block)
-                e = np.zeros(r_total)
-                e[k] = 1.0
-                incompat[..., self._zero_col[k]] = e - np.einsum("...ri,...i->...r", Je, zero[..., 0])
-
-        # ---- serial module: worktable error twist (Eq 22), entering the terminal twist
-        # with a minus sign (Eq 23: the platform relative to the worktable)
-        schain = serial_joint_axes(m, ik.d[..., n_limbs:])
-        R, O = chain_frames(schain)
-        J[..., self._cols[n_limbs]] = terminal(np.swapaxes(error_twists(R, O, self.components[n_limbs]), -1, -2), -1.0)
-        J[..., self._zero_col[n_limbs:]] = terminal(np.swapaxes(joint_twists(schain), -1, -2), -1.0)  # (0, -s)
+        incompat = np.zeros(batch + ((Je.shape[-2] if Q is not None else 0), n))
+        self._parallel_columns(J, incompat, chains, Je, Jinv, Q, tool)
+        self._serial_columns(J, ik.d[..., len(self.machine.limbs):], tool)
         return ErrorMap(J=J, errors=self.errors, closure=self.closure, incompatibility=incompat, Je=Je,
-                        couple_length=L, tool_point=tool)
+                        couple_length=self.couple_length, tool_point=tool)
+
+    def _stacked_wrenches(self, state: LimbState, chains: list[JointAxes]) -> np.ndarray:
+        """``J_e`` (..., r, 6) of Eq 20: per limb the actuation wrench normalised so that
+        ``W . xi_actuated = 1`` (Eq 18), then the constraint forces (Eq 19), then -- for
+        ``lstsq`` -- the constraint couples times the couple length."""
+        act, forces, couples = [], [], []
+        for chain, W in zip(chains, limb_wrenches(self.machine, state, chains), strict=True):
+            xi0 = joint_twists(chain)[..., 0, :]
+            act.append(W["actuation"] / np.einsum("...i,...i->...", W["actuation"], xi0)[..., None])
+            forces.append(W["constraint_forces"][..., 0, :])
+            couples += [W["constraint_couples"][..., c, :] * self.couple_length
+                        for c in range(W["constraint_couples"].shape[-2])]
+        return np.stack(act + forces + (couples if self.closure == "lstsq" else []), axis=-2)
+
+    def _closure_solve(self, Je: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """Platform twist per unit right-hand side of the wrench equations, (..., 6, r).
+
+        ``paper``: :math:`J_e^{-1}` (Eq 21), no residual.  ``lstsq``: :math:`J_e^+` and the
+        residual projector :math:`I - J_e J_e^+` (..., r, r): the part of a right-hand side
+        the overconstrained head cannot follow.
+        """
+        if self.closure == "paper":
+            return np.linalg.inv(Je), None
+        Jinv = np.linalg.solve(np.einsum("...ri,...rj->...ij", Je, Je), np.swapaxes(Je, -1, -2))
+        return Jinv, np.eye(Je.shape[-2]) - Je @ Jinv
+
+    def _parallel_columns(self, J, incompat, chains, Je, Jinv, Q, tool) -> None:
+        """Fill the limbs' columns of ``J`` (and of ``incompat`` for ``lstsq``) in place."""
+        Jt = shift_twist(np.swapaxes(Jinv, -1, -2), tool[..., None, :])  # (..., r, 6) at the tool point
+        for k, chain in enumerate(chains):
+            Gt = np.swapaxes(error_twists(*chain_frames(chain), self.components[k]), -1, -2)  # (..., 6, n_k)
+            rows = self._limb_rows[k]
+            W = Je[..., rows, :]  # (..., r_k, 6) this limb's wrenches
+            J[..., self._cols[k]] = (np.swapaxes(Jt[..., rows, :], -1, -2) @ W) @ Gt
+            J[..., self._zero_col[k]] = Jt[..., k, :]  # zero offset: right-hand side 1 on the actuation row
+            if Q is not None:
+                incompat[..., self._cols[k]] = (Q[..., :, rows] @ W) @ Gt
+                incompat[..., self._zero_col[k]] = Q[..., :, k]
+
+    def _serial_columns(self, J, d_serial, tool) -> None:
+        """Fill the serial module's columns: the worktable's error twists (Eq 22) at the tool
+        point, with a minus sign (Eq 23: the platform relative to the worktable)."""
+        schain = serial_joint_axes(self.machine, d_serial)
+        k = len(self.machine.limbs)
+        G = error_twists(*chain_frames(schain), self.components[k])
+        J[..., self._cols[k]] = -np.swapaxes(shift_twist(G, tool[..., None, :]), -1, -2)
+        zero = shift_twist(joint_twists(schain), tool[..., None, :])  # (0, -s): the table moves by -d
+        J[..., self._zero_col[k:]] = -np.swapaxes(zero, -1, -2)
+
+    @cached_property
+    def _limb_rows(self) -> list[list[int]]:
+        """Rows of ``J_e`` that belong to each limb: its actuation, its force, its couples (lstsq)."""
+        limbs = self.machine.limbs
+        n = len(limbs)
+        rows, next_couple = [], 2 * n
+        for k, limb in enumerate(limbs):
+            r = [k, n + k]
+            if self.closure == "lstsq" and limb.joints == "PRU":
+                r.append(next_couple)
+                next_couple += 1
+            rows.append(r)
+        return rows
 
     @cached_property
     def _cols(self) -> list[slice]:

@@ -34,8 +34,11 @@ from functools import lru_cache
 
 import numpy as np
 
+from scipy.optimize import brentq
+
+from .linalg import unit_normal
 from .machine import Machine
-from .screws import couple_wrench, cross, force_wrench, prismatic_twist, revolute_twist, rotation_xyz
+from .screws import couple_wrench, cross, force_wrench, rotation_xyz
 
 # Reachability reasons, as bit flags so that a batch carries them in one int array.
 REASON_CLOSURE = 1
@@ -75,6 +78,12 @@ def _limb_arrays(machine: Machine) -> dict[str, np.ndarray]:
         "is_pru": np.array([lb.joints == "PRU" for lb in limbs]),
         "stroke": np.array([lb.stroke for lb in limbs]),
     }
+
+
+@lru_cache(maxsize=64)
+def _reference_dimensions(machine: Machine) -> dict[str, float] | None:
+    """``machine.reference_dimensions()``, computed once per machine (a machine is immutable)."""
+    return machine.reference_dimensions()
 
 
 # ---------------------------------------------------------------------------------------
@@ -128,7 +137,7 @@ def parasitic_closed_form(machine: Machine, psi, theta) -> np.ndarray:
     ValueError
         If the machine does not have the paper's layout.
     """
-    dims = machine.reference_dimensions()
+    dims = _reference_dimensions(machine)
     if dims is None:
         raise ValueError("parasitic_closed_form: the machine does not have the paper's 2PRU-PRS layout")
     psi, theta = np.broadcast_arrays(np.asarray(psi, float), np.asarray(theta, float))
@@ -194,7 +203,7 @@ def platform_pose(machine: Machine, z, psi, theta, method: str = "auto"):
     """
     z, psi, theta = np.broadcast_arrays(*(np.asarray(v, float) for v in (z, psi, theta)))
     if method == "auto":
-        method = "closed_form" if machine.reference_dimensions() is not None else "numerical"
+        method = "closed_form" if _reference_dimensions(machine) is not None else "numerical"
     if method == "closed_form":
         q = parasitic_closed_form(machine, psi, theta)
         converged = np.ones(z.shape, dtype=bool)
@@ -367,7 +376,7 @@ def inverse_kinematics_closed_form(machine: Machine, pose) -> np.ndarray:
     ndarray, shape (..., 5)
         d1..d5, m.
     """
-    dims = machine.reference_dimensions()
+    dims = _reference_dimensions(machine)
     if dims is None:
         raise ValueError("inverse_kinematics_closed_form: the machine does not have the paper's layout")
     if [a.direction.tolist() for a in machine.serial_axes] != [[0.0, 1.0, 0.0], [1.0, 0.0, 0.0]]:
@@ -402,8 +411,6 @@ def _signed_angle(a, b, axis) -> np.ndarray:
 @lru_cache(maxsize=32)
 def _home_reference(machine: Machine) -> dict[str, np.ndarray]:
     """Joint references at the home pose: psi = theta = 0 with limb 1 at mid stroke."""
-    from scipy.optimize import brentq
-
     L = _limb_arrays(machine)
     target = 0.5 * sum(machine.limbs[0].stroke)
 
@@ -429,6 +436,16 @@ def _home_reference(machine: Machine) -> dict[str, np.ndarray]:
         "cross_platform": np.einsum("ji,kj->ki", R0, n_w),  # U cross normal, platform frame
         "cross_link_angle": _signed_angle(st.link, -n_w, L["sR"]),
     }
+
+
+def home_pose(machine: Machine) -> np.ndarray:
+    """The home pose ``(psi, theta, x0, y0, z0)``: no tilt, limb 1 at mid stroke, gantries at zero.
+
+    The reference of the joint angles (:func:`joint_angles`) and of the error directions
+    (:func:`hkmu.errors.error_directions`); rad and m, shape (5,).
+    """
+    z = float(_home_reference(machine)["z"])
+    return np.array([0.0, 0.0, 0.0, 0.0, z + machine.base_height])
 
 
 def joint_angles(machine: Machine, state: LimbState) -> dict[str, np.ndarray]:
@@ -738,7 +755,10 @@ def joint_twists(chain: JointAxes) -> np.ndarray:
     :attr:`JointAxes.sign` (gantries move the table by ``-d``).
     """
     is_r = np.array([c == "R" for c in chain.kinds])[:, None]
-    return np.where(is_r, revolute_twist(chain.axes, chain.points), prismatic_twist(chain.axes * chain.sign[:, None]))
+    out = np.empty(np.broadcast_shapes(chain.axes.shape, chain.points.shape)[:-1] + (6,))
+    np.multiply(chain.axes, is_r, out=out[..., :3])
+    out[..., 3:] = np.where(is_r, cross(chain.points, chain.axes), chain.axes * chain.sign[:, None])
+    return out
 
 
 def null_space(rows: np.ndarray, dim: int) -> np.ndarray:
@@ -749,16 +769,6 @@ def null_space(rows: np.ndarray, dim: int) -> np.ndarray:
     """
     _, _, vh = np.linalg.svd(rows, full_matrices=True)
     return vh[..., -dim:, :]
-
-
-def _complement(vectors: np.ndarray, dim: int) -> np.ndarray:
-    """Orthonormal basis (..., dim, 3) of the directions orthogonal to all ``vectors`` (..., k, 3).
-
-    Eigenvectors of the Gram matrix ``sum v v^T`` for its ``dim`` smallest eigenvalues.
-    """
-    gram = np.einsum("...ki,...kj->...ij", vectors, vectors)
-    _, vecs = np.linalg.eigh(gram)
-    return np.swapaxes(vecs[..., :, :dim], -1, -2)
 
 
 def _oriented(v: np.ndarray, ref: np.ndarray) -> np.ndarray:
@@ -773,31 +783,34 @@ def limb_wrenches(machine: Machine, state: LimbState, chains: list | None = None
     a force through ``B_i`` plus, for a U, a couple along the normal of its two axes.  A
     force ``f`` through ``B_i`` is reciprocal to a twist exactly when ``f`` is normal to the
     velocity that twist gives the point ``B_i``; a couple ``c`` when it is normal to the
-    twist's angular velocity.  So, from the joint twists of :func:`joint_twists`:
+    twist's angular velocity.  Of the joints of :func:`limb_joint_axes`, the slider moves
+    ``B_i`` along ``s_i``, the R joint along :math:`v_R = s_R \times (B_i - M_i)` and the U/S
+    axes, which pass through ``B_i``, not at all.  So, in closed form:
 
-    * ``constraint_forces`` (..., 1, 6): the unit force through ``B_i`` normal to the
-      velocities of ``B_i`` of all joints (Eq 5 second line, Eq 8: along the R axis);
-    * ``constraint_couples`` (..., c, 6): unit couples normal to all joint rotation axes
-      (Eq 5 first line: along ``s_{i,3} x s_{i,4}``; none for an S joint);
-    * ``actuation`` (..., 6): the unit force through ``B_i`` reciprocal to the passive
-      joints and normal to the constraint force (Eqs 6, 9: along the link ``p_i``).
+    * ``constraint_forces`` (..., 1, 6): the unit force through ``B_i`` along
+      :math:`s_i \times v_R`, normal to both (Eq 5 second line, Eq 8: along the R axis);
+    * ``constraint_couples`` (..., c, 6): the unit couple along :math:`s_R \times R u`, normal
+      to every rotation axis of a PRU limb (Eq 5 first line: along ``s_{i,3} x s_{i,4}``);
+      none for a PRS limb, whose rotation axes span all directions;
+    * ``actuation`` (..., 6): the unit force through ``B_i`` normal to :math:`v_R` (reciprocal
+      to the passive joints) and to the constraint force (Eqs 6, 9: along the link ``p_i``).
 
     Signs: forces along ``+s_R`` and along the link from ``M_i`` to ``B_i``; couples along
-    ``s_R x (R u)``.  (The tests check these against the SVD null space of the twists.)
+    ``s_R x (R u)``.  The tests check these against the SVD null space of the joint twists
+    (:func:`null_space`).  At a singular configuration (link normal to its slider) the
+    wrenches are NaN.
     """
     out = []
     chains = limb_joint_axes(machine, state) if chains is None else chains
-    for k, (limb, chain) in enumerate(zip(machine.limbs, chains)):
-        xi = joint_twists(chain)
+    for k, (limb, chain) in enumerate(zip(machine.limbs, chains, strict=True)):
         B = state.B[..., k, :]
-        vB = xi[..., 3:] + cross(xi[..., :3], B[..., None, :])  # velocity of B per joint
-        fc = _oriented(_complement(vB, 1)[..., 0, :], limb.revolute_axis)
-        plane = _complement(vB[..., 1:, :], 2)  # forces through B reciprocal to the passive joints
-        a = cross(fc, cross(plane[..., 0, :], plane[..., 1, :]))
-        a = _oriented(a / np.linalg.norm(a, axis=-1, keepdims=True), state.link[..., k, :])
+        s, sR = chain.axes[..., 0, :], chain.axes[..., 1, :]
+        v_R = cross(sR, B - chain.points[..., 1, :])  # velocity of B under the R joint (through M)
+        fc = _oriented(unit_normal(s, v_R), limb.revolute_axis)
+        a = _oriented(unit_normal(fc, v_R), state.link[..., k, :])
         couples = np.zeros(B.shape[:-1] + (0, 6))
         if limb.joints == "PRU":
-            c = _oriented(_complement(xi[..., :3], 1)[..., 0, :], cross(chain.axes[..., 2, :], chain.axes[..., 3, :]))
+            c = unit_normal(chain.axes[..., 2, :], chain.axes[..., 3, :])  # s_{i,3} x s_{i,4}
             couples = couple_wrench(c)[..., None, :]
         out.append({
             "actuation": force_wrench(a, B),
@@ -813,17 +826,15 @@ def serial_wrenches(machine: Machine, d_serial) -> dict[str, np.ndarray]:
     ``actuation`` (..., 2, 6): unit forces along each gantry direction through its guide
     point (Eq 10), in actuator order (d4, d5).  ``constraint_forces`` (..., 1, 6): the unit force along
     ``s_1 x s_2`` through the first guide point; ``constraint_couples`` (..., 3, 6): unit
-    couples along x, y, z (Eq 11).  Both computed by reciprocity to the gantry twists.
+    couples along x, y, z (Eq 11).  Both reciprocal to the gantry twists.
     """
     chain = serial_joint_axes(machine, d_serial)
-    xi = joint_twists(chain)
     P1 = chain.points[..., 0, :]
-    vP = xi[..., 3:] + cross(xi[..., :3], P1[..., None, :])  # velocity of P1 per joint
-    normal = cross(chain.axes[..., 0, :], chain.axes[..., 1, :])
-    f = _oriented(_complement(vP, 1)[..., 0, :], normal)
+    # a force through P1 is reciprocal to a prismatic twist (0, s) when it is normal to s
+    f = unit_normal(chain.axes[..., 0, :], chain.axes[..., 1, :])
     force = force_wrench(f, P1)
     # pure moments are reciprocal to any prismatic twist: the constraint space holds all three
-    batch = xi.shape[:-2]
+    batch = chain.axes.shape[:-2]
     couples = np.broadcast_to(np.concatenate([np.eye(3), np.zeros((3, 3))], axis=-1), batch + (3, 6))
     act = force_wrench(chain.axes, chain.points)
     act = act[..., np.argsort(machine.serial_chain), :]  # chain order -> actuator order

@@ -85,13 +85,23 @@ def normalize(a, axis: int = -1) -> np.ndarray:
 def cross(a, b, axis: int = -1) -> np.ndarray:
     """Cross product along ``axis`` (default last) of broadcast arrays of 3-vectors.
 
-    Same result as ``numpy.cross``, written with slices so that large batches of small
-    vectors stay fast (no temporary copies or dtype casts).
+    Same result as ``numpy.cross``, written into one preallocated output so that large
+    batches of small vectors stay fast (no stacking, no dtype casts).
     """
-    a = np.moveaxis(np.asarray(a, dtype=float), axis, 0)
-    b = np.moveaxis(np.asarray(b, dtype=float), axis, 0)
-    out = np.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
-    return np.moveaxis(out, 0, axis)
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    if axis != -1:
+        a, b = np.moveaxis(a, axis, -1), np.moveaxis(b, axis, -1)
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    np.multiply(a1, b2, out=out[..., 0])
+    out[..., 0] -= a2 * b1
+    np.multiply(a2, b0, out=out[..., 1])
+    out[..., 1] -= a0 * b2
+    np.multiply(a0, b1, out=out[..., 2])
+    out[..., 2] -= a1 * b0
+    return out if axis == -1 else np.moveaxis(out, -1, axis)
 
 
 def skew(w) -> np.ndarray:
@@ -310,8 +320,10 @@ def revolute_twist(axis, point) -> np.ndarray:
     """
     s = check_vectors(axis, 3, "axis")
     r = check_vectors(point, 3, "point")
-    s, r = np.broadcast_arrays(s, r)
-    return np.concatenate([s, np.cross(r, s)], axis=-1)
+    out = np.empty(np.broadcast_shapes(s.shape, r.shape)[:-1] + (6,))
+    out[..., :3] = s
+    out[..., 3:] = cross(r, s)
+    return out
 
 
 def prismatic_twist(axis) -> np.ndarray:
@@ -324,8 +336,10 @@ def force_wrench(direction, point) -> np.ndarray:
     r"""Unit force along a line, :math:`(r \times f, f)` (paper Eqs 5-9), shape (..., 6)."""
     f = check_vectors(direction, 3, "direction")
     r = check_vectors(point, 3, "point")
-    f, r = np.broadcast_arrays(f, r)
-    return np.concatenate([np.cross(r, f), f], axis=-1)
+    out = np.empty(np.broadcast_shapes(f.shape, r.shape)[:-1] + (6,))
+    out[..., :3] = cross(r, f)
+    out[..., 3:] = f
+    return out
 
 
 def couple_wrench(direction) -> np.ndarray:
@@ -343,7 +357,10 @@ def shift_twist(V, point) -> np.ndarray:
     V = check_twist(V)
     r = check_vectors(point, 3, "point")
     w = V[..., ANGULAR]
-    return np.concatenate([w, V[..., LINEAR] + np.cross(w, r)], axis=-1)
+    out = np.empty(np.broadcast_shapes(V.shape[:-1], r.shape[:-1]) + (6,))
+    out[..., :3] = w
+    np.add(V[..., LINEAR], cross(w, r), out=out[..., 3:])
+    return out
 
 
 def to_paper_order(V) -> np.ndarray:

@@ -1,0 +1,112 @@
+"""Small linear algebra shared by the pipeline stages, batched over leading axes.
+
+* :func:`unit_normal`: the closed-form orthogonal complement of the span of two 3-vectors
+  (the reciprocal wrenches of the limbs and of the gantries, :mod:`hkmu.kinematics`);
+* :func:`weighted_pinv`, :func:`weighted_lstsq`: least squares with rows weighted so that
+  rotations count as lengths (identification and compensation);
+* :func:`stacked_rank`: the numerical rank of an error map stacked over poses (minimality
+  and identifiability).
+
+Every function takes leading batch axes and never loops over them in Python.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .screws import cross
+
+def unit_normal(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    r"""Unit vector along :math:`a \times b`: the normal of the plane the two 3-vectors span.
+
+    The closed-form 1-D orthogonal complement of a span of rank 2 (the complement of the
+    line ``a`` is the plane normal to it).  Broadcast over leading axes, shape (..., 3).
+    NaN where ``a`` and ``b`` are parallel or zero: the plane, and so its normal, is then
+    not defined (a singular configuration, reported as such by the callers).
+    """
+    n = cross(a, b)
+    norm = np.sqrt(np.einsum("...i,...i->...", n, n))[..., None]
+    return n / np.where(norm > 0, norm, np.nan)
+
+
+def weighted_pinv(A: np.ndarray, w: np.ndarray) -> np.ndarray:
+    r"""Row-weighted pseudo-inverse :math:`A_W^+ = (W A)^+ W`, ``W = diag(w)``.
+
+    ``x = A_W^+ t`` minimises :math:`\lVert w \odot (A x - t) \rVert` (the minimum-norm
+    solution where ``A`` is rank deficient), by SVD.
+
+    Parameters
+    ----------
+    A : ndarray (..., m, a)
+    w : ndarray (m,)
+        Row weights, e.g. ``(L, L, L, 1, 1, 1)`` so that rotations count as lengths.
+
+    Returns
+    -------
+    ndarray (..., a, m)
+    """
+    return np.linalg.pinv(A * w[:, None]) * w
+
+
+def weighted_lstsq(A: np.ndarray, t: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    r"""Weighted least squares :math:`\min_x \lVert w \odot (t + A x) \rVert`: relative residual and ``x``.
+
+    Parameters
+    ----------
+    A : ndarray (..., m, a)
+        Directions, e.g. the actuators' terminal twists per unit displacement.
+    t : ndarray (..., m, k)
+        Right-hand sides (twists to cancel), ``k`` of them.
+    w : ndarray (m,)
+        Row weights.
+
+    Returns
+    -------
+    rel : ndarray (..., k)
+        :math:`\lVert w \odot r \rVert / \lVert w \odot t \rVert` with ``r = t + A x``
+        (0 where ``t = 0``).
+    x : ndarray (..., a, k)
+        The minimiser (minimum norm where ``A`` is rank deficient).
+    """
+    Aw = A * w[:, None]
+    tw = t * w[:, None]
+    x = -np.linalg.lstsq(Aw, tw, rcond=None)[0] if Aw.ndim == 2 else -(np.linalg.pinv(Aw) @ tw)
+    r = tw + Aw @ x
+    nt = np.linalg.norm(tw, axis=-2)
+    rel = np.linalg.norm(r, axis=-2) / np.where(nt > 0, nt, 1.0)
+    return np.where(nt > 0, rel, 0.0), x
+
+
+def stacked_rank(A: np.ndarray, columns: np.ndarray | None = None, rtol: float = 1e-9, *, vectors: bool = False
+                 ) -> tuple[int, np.ndarray, np.ndarray | None]:
+    """Numerical rank of the columns of a map stacked over poses, each column scaled to unit norm.
+
+    Parameters
+    ----------
+    A : ndarray (rows, n)
+        E.g. weighted error maps ``(P, 6, n)`` reshaped to ``(6 P, n)``.
+    columns : ndarray of bool (n,), optional
+        The columns to use (default all).
+    rtol : float
+        Singular values below ``rtol`` times the largest count as zero.
+    vectors : bool
+        Also return the right singular vectors.
+
+    Returns
+    -------
+    rank : int
+    singular_values : ndarray
+        Descending, relative to the largest (empty without columns).
+    vt : ndarray (n_used, n_used) or None
+        With ``vectors``: right singular vectors of the scaled columns, as rows (those of the
+        zero singular values span the combinations of columns without effect).
+    """
+    B = A if columns is None else A[:, columns]
+    if B.shape[1] == 0:
+        return 0, np.zeros(0), (np.zeros((0, 0)) if vectors else None)
+    B = B / np.linalg.norm(B, axis=0)
+    if vectors:
+        _, s, vt = np.linalg.svd(B, full_matrices=False)
+    else:
+        s, vt = np.linalg.svd(B, compute_uv=False), None
+    return int((s > rtol * s[0]).sum()), s / s[0], vt
