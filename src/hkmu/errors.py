@@ -27,7 +27,8 @@ displacement of the tool point (m) relative to the worktable, in worktable axes.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from functools import cached_property, lru_cache
 
 import numpy as np
@@ -45,9 +46,11 @@ from .kinematics import (
 )
 from .linalg import stacked_rank
 from .machine import COMPONENTS, Machine, MachineFileError
-from .screws import cross, shift_twist, to_paper_order
+from .screws import cross, shift_twist, skew, to_paper_order
 
 CLOSURES = ("paper", "lstsq")
+MAP_CHUNK = 1024
+"""Poses per chunk of :meth:`ErrorModel.from_state` (working arrays of a few MB)."""
 _ROT = {"psi": 0, "theta": 1, "phi": 2}
 _LIN = {"x": 0, "y": 1, "z": 2}
 
@@ -128,12 +131,15 @@ def common_normal(p1, d1, p2, d2, ref1=None, eps: float = 1e-9):
     distance : (...)
         Distance between the lines, m.
     """
-    direction, foot, distance, _ = _common_normal(p1, d1, p2, d2, p1 if ref1 is None else ref1, eps)
+    direction, foot, distance, parallel = _skew_normal(p1, d1, p2, d2, eps)
+    if np.any(parallel):
+        _parallel_normal(p1 if ref1 is None else ref1, p2, d2, parallel, direction, foot, distance, eps)
     return direction, foot, distance
 
 
-def _common_normal(p1, d1, p2, d2, ref1, eps: float = 1e-9):
-    """:func:`common_normal` and whether the lines are parallel, (...) bool."""
+def _skew_normal(p1, d1, p2, d2, eps: float):
+    """:func:`common_normal` of lines that are not parallel, and which are parallel, (...) bool
+    (where they are, the direction, foot and distance returned are meaningless)."""
     c = cross(d1, d2)
     nc = np.sqrt(_dot(c, c))
     parallel = nc < eps
@@ -141,21 +147,24 @@ def _common_normal(p1, d1, p2, d2, ref1, eps: float = 1e-9):
     b = _dot(d1, d2)
     wd1 = _dot(w, d1)
     t2 = (b * wd1 - _dot(w, d2)) / np.where(parallel, 1.0, 1.0 - b**2)
-    t1 = wd1 + t2 * b
-    foot_skew = p2 + t2[..., None] * d2
-    r = foot_skew - (p1 + t1[..., None] * d1)
-    dist_skew = np.sqrt(_dot(r, r))
-    dir_skew = c / np.where(parallel, 1.0, nc)[..., None]
-    flip = (dist_skew > eps) & (_dot(r, dir_skew) < 0)
-    dir_skew = np.where(flip[..., None], -dir_skew, dir_skew)
-    # parallel: perpendicular from ref1 to line 2
+    foot = p2 + t2[..., None] * d2
+    r = foot - (p1 + (wd1 + t2 * b)[..., None] * d1)
+    dist = np.sqrt(_dot(r, r))
+    sign = np.where((dist > eps) & (_dot(r, c) < 0), -1.0, 1.0)  # from line 1 to line 2
+    direction = c * (sign / np.where(parallel, 1.0, nc))[..., None]
+    return direction, foot, dist, parallel
+
+
+def _parallel_normal(ref1, p2, d2, parallel, direction, foot, distance, eps: float) -> None:
+    """Overwrite, where the lines are ``parallel``, the common normal by the perpendicular from
+    ``ref1`` (a point of line 1) to line 2 (arrays of :func:`_skew_normal`, in place)."""
     foot_par = p2 + _dot(ref1 - p2, d2)[..., None] * d2
     perp = foot_par - ref1
     dist_par = np.sqrt(_dot(perp, perp))
-    dir_par = perp / np.where(dist_par > eps, dist_par, 1.0)[..., None]
     P = parallel[..., None]
-    return (np.where(P, dir_par, dir_skew), np.where(P, foot_par, foot_skew),
-            np.where(parallel, dist_par, dist_skew), parallel)
+    np.copyto(direction, perp / np.where(dist_par > eps, dist_par, 1.0)[..., None], where=P)
+    np.copyto(foot, foot_par, where=P)
+    np.copyto(distance, dist_par, where=parallel)
 
 
 def chain_frames(chain: JointAxes) -> tuple[np.ndarray, np.ndarray]:
@@ -184,11 +193,12 @@ def chain_frames(chain: JointAxes) -> tuple[np.ndarray, np.ndarray]:
     O[..., 0, :] = 0.0
     O[..., 1, :] = chain.origin
     if n > 1:  # every pair of consecutive axes at once, then the parallel pairs in order
-        x[..., :-1, :], O[..., 2:n + 1, :], _, parallel = _common_normal(
-            pts[..., :-1, :], z[..., :-1, :], pts[..., 1:, :], z[..., 1:, :], pts[..., :-1, :])
-        for j in np.flatnonzero(parallel.reshape(-1, n - 1).any(axis=0)):
-            x[..., j, :], O[..., j + 2, :], _, _ = _common_normal(pts[..., j, :], z[..., j, :], pts[..., j + 1, :],
-                                                                 z[..., j + 1, :], O[..., j + 1, :])
+        xs, O[..., 2:n + 1, :], dist, parallel = _skew_normal(pts[..., :-1, :], z[..., :-1, :], pts[..., 1:, :],
+                                                              z[..., 1:, :], 1e-9)
+        for j in np.flatnonzero(parallel.reshape(-1, n - 1).any(axis=0)):  # the normal through O_j
+            _parallel_normal(O[..., j + 1, :], pts[..., j + 1, :], z[..., j + 1, :], parallel[..., j], xs[..., j, :],
+                             O[..., j + 2, :], dist[..., j], 1e-9)
+        x[..., :-1, :] = xs
     lx, zn = chain.last_x, z[..., n - 1, :]
     x[..., n - 1, :] = _unit(lx - _dot(lx, zn)[..., None] * zn)
     R[..., 0, :, :] = np.eye(3)
@@ -343,21 +353,62 @@ def source_errors(machine: Machine) -> tuple[SourceError, ...]:
 # ---------------------------------------------------------------------------------------
 
 
-@lru_cache(maxsize=64)
-def _component_index(comps: tuple[tuple[str, ...], ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Where each error's direction and point sit in the flattened frames of :func:`chain_frames`.
+@dataclass(frozen=True, eq=False)
+class _ComponentIndex:
+    """Where the errors of one chain take their directions and points from the flattened frames.
 
-    Returns the indices (n_err, 3) of ``R_{j-1} e_k`` in ``R.reshape(..., -1)``, of ``O_j``
-    in ``O.reshape(..., -1)``, and whether each error is a rotation (n_err, 1).
+    ``rot`` / ``lin``: positions (within the chain's errors) of the rotations and of the
+    translations; ``rot_dir`` / ``lin_dir`` (k, 3): indices of ``R_{j-1} e_k`` in
+    ``R.reshape(..., -1)``; ``rot_point`` (k, 3): indices of ``O_j`` in ``O.reshape(..., -1)``.
     """
-    direction, point, rot = [], [], []
+
+    rot: np.ndarray
+    lin: np.ndarray
+    rot_dir: np.ndarray
+    lin_dir: np.ndarray
+    rot_point: np.ndarray
+
+
+@lru_cache(maxsize=64)
+def _component_index(comps: tuple[tuple[str, ...], ...]) -> _ComponentIndex:
+    rot, lin, rot_dir, lin_dir, rot_point = [], [], [], [], []
+    e = 0
     for j, cs in enumerate(comps, start=1):
         for c in cs:
-            k = _ROT[c] if c in _ROT else _LIN[c]
-            direction.append([9 * (j - 1) + 3 * i + k for i in range(3)])  # column k of R_{j-1}
-            point.append([3 * j + i for i in range(3)])
-            rot.append([c in _ROT])
-    return np.array(direction), np.array(point), np.array(rot)
+            column = [9 * (j - 1) + 3 * i + (_ROT[c] if c in _ROT else _LIN[c]) for i in range(3)]  # of R_{j-1}
+            if c in _ROT:
+                rot.append(e)
+                rot_dir.append(column)
+                rot_point.append([3 * j + i for i in range(3)])
+            else:
+                lin.append(e)
+                lin_dir.append(column)
+            e += 1
+    arr = lambda v: np.array(v, dtype=np.intp).reshape(len(v), -1)  # noqa: E731
+    return _ComponentIndex(rot=np.array(rot, dtype=np.intp), lin=np.array(lin, dtype=np.intp), rot_dir=arr(rot_dir),
+                           lin_dir=arr(lin_dir), rot_point=arr(rot_point))
+
+
+def error_twist_parts(R: np.ndarray, O: np.ndarray, comps) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    r"""The nonzero parts of the unit error twists of one chain (see :func:`error_twists`).
+
+    Returns
+    -------
+    rot_axis : (..., n_rot, 3)
+        :math:`R_{j-1} e_k` of the rotation errors (their angular part).
+    rot_moment : (..., n_rot, 3)
+        :math:`O_j \times R_{j-1} e_k` (their linear part).
+    lin_dir : (..., n_lin, 3)
+        :math:`R_{j-1} e_k` of the translation errors (their linear part; no angular part).
+
+    Rotations and translations each in the chain's error order (``_component_index``).
+    """
+    idx = _component_index(tuple(tuple(c) for c in comps))
+    batch = R.shape[:-3]
+    Rf = R.reshape(batch + (-1,))
+    rot_axis = np.take(Rf, idx.rot_dir, axis=-1)
+    rot_moment = cross(np.take(O.reshape(batch + (-1,)), idx.rot_point, axis=-1), rot_axis)
+    return rot_axis, rot_moment, np.take(Rf, idx.lin_dir, axis=-1)
 
 
 def error_twists(R: np.ndarray, O: np.ndarray, comps: tuple[tuple[str, ...], ...]) -> np.ndarray:
@@ -379,12 +430,12 @@ def error_twists(R: np.ndarray, O: np.ndarray, comps: tuple[tuple[str, ...], ...
     -------
     ndarray, shape (..., n_errors, 6)
     """
-    direction, point, rot = _component_index(tuple(tuple(c) for c in comps))
-    batch = R.shape[:-3]
-    cols = np.take(R.reshape(batch + (-1,)), direction, axis=-1)  # (..., n_err, 3) = R_{j-1} e_k
-    G = np.empty(cols.shape[:-1] + (6,))
-    np.multiply(cols, rot, out=G[..., :3])
-    G[..., 3:] = np.where(rot, cross(np.take(O.reshape(batch + (-1,)), point, axis=-1), cols), cols)
+    idx = _component_index(tuple(tuple(c) for c in comps))
+    rot_axis, rot_moment, lin_dir = error_twist_parts(R, O, comps)
+    G = np.zeros(R.shape[:-3] + (len(idx.rot) + len(idx.lin), 6))
+    G[..., idx.rot, :3] = rot_axis
+    G[..., idx.rot, 3:] = rot_moment
+    G[..., idx.lin, 3:] = lin_dir
     return G
 
 
@@ -407,7 +458,8 @@ class ErrorMap:
         ``"paper"`` or ``"lstsq"``.
     incompatibility : ndarray (..., r, n)
         ``lstsq`` only: residual of the stacked wrench equations (m), the part of an
-        error the overconstrained head cannot follow; zeros for ``paper``.
+        error the overconstrained head cannot follow; zeros (r = 0) for ``paper``.
+        Computed when first read.
     Je : ndarray (..., r, 6)
         The stacked wrenches (Eq 20; unit forces, couples times ``couple_length``).
     couple_length : float
@@ -419,10 +471,14 @@ class ErrorMap:
     J: np.ndarray
     errors: tuple
     closure: str
-    incompatibility: np.ndarray
     Je: np.ndarray
     couple_length: float
     tool_point: np.ndarray
+    compute_incompatibility: Callable[[], np.ndarray] = field(repr=False)
+
+    @cached_property
+    def incompatibility(self) -> np.ndarray:
+        return self.compute_incompatibility()
 
     @cached_property
     def condition(self) -> np.ndarray:
@@ -536,19 +592,46 @@ class ErrorModel:
         each pose); applied to the limb's error twists (Eq 17) it gives the limb's columns.
         The serial module's columns are its error twists at the tool point (Eqs 22-23).
         """
-        state = ik.state
-        batch = state.p.shape[:-1]
-        n = len(self.errors)
+        batch = ik.state.p.shape[:-1]
+        J, Je, tool = self._evaluate(ik, incompatibility=False)
+        if self.closure == "lstsq":
+            def incompat() -> np.ndarray:
+                out = self._evaluate(ik, incompatibility=True)[0]
+                return out.reshape(batch + out.shape[1:])
+        else:
+            def incompat() -> np.ndarray:
+                return np.zeros(batch + (0, len(self.errors)))
+        return ErrorMap(J=J.reshape(batch + J.shape[1:]), errors=self.errors, closure=self.closure,
+                        Je=Je.reshape(batch + Je.shape[1:]), couple_length=self.couple_length,
+                        tool_point=tool.reshape(batch + (3,)), compute_incompatibility=incompat)
+
+    def _evaluate(self, ik: IKResult, incompatibility: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(J, J_e, tool point)`` at the poses of ``ik`` flattened to (P, ...), or with
+        ``incompatibility`` (``lstsq``) the residual of the wrench equations (P, r, n) instead
+        of ``J``.  Chunks of ``MAP_CHUNK`` poses, whose working arrays stay in the
+        processor's cache (the results do not depend on the chunking)."""
+        state = ik.state.flat()
+        P, n = state.p.shape[0], len(self.errors)
+        d_serial = ik.d.reshape(P, -1)[:, len(self.machine.limbs):]
         tool = self.tool_point(state.R, state.p)
-        chains = limb_joint_axes(self.machine, state)
-        Je = self._stacked_wrenches(state, chains)
-        Jinv, Q = self._closure_solve(Je)
-        J = np.empty(batch + (6, n))
-        incompat = np.zeros(batch + ((Je.shape[-2] if Q is not None else 0), n))
-        self._parallel_columns(J, incompat, chains, Je, Jinv, Q, tool)
-        self._serial_columns(J, ik.d[..., len(self.machine.limbs):], tool)
-        return ErrorMap(J=J, errors=self.errors, closure=self.closure, incompatibility=incompat, Je=Je,
-                        couple_length=self.couple_length, tool_point=tool)
+        n_rows = 1 + max(max(r) for r in self._limb_rows)
+        out = np.empty((P, n_rows if incompatibility else 6, n))
+        Je = np.empty((P, n_rows, 6))
+        for start in range(0, P, MAP_CHUNK):
+            rows = slice(start, min(start + MAP_CHUNK, P))
+            sub = state.rows(rows)
+            chains = limb_joint_axes(self.machine, sub)
+            Je[rows] = self._stacked_wrenches(sub, chains)
+            Jinv, Q = self._closure_solve(Je[rows])
+            if incompatibility:
+                out[rows, :, self._cols[-1]] = 0.0  # the serial module's errors do not strain the head
+                out[rows, :, self._zero_col[len(chains):]] = 0.0
+                self._parallel_columns(out[rows], chains, Je[rows], Q)
+            else:
+                Jt = shift_twist(np.swapaxes(Jinv, -1, -2), tool[rows, None, :])  # (..., r, 6) at the tool point
+                self._parallel_columns(out[rows], chains, Je[rows], np.swapaxes(Jt, -1, -2))
+                self._serial_columns(out[rows], d_serial[rows], tool[rows])
+        return out, Je, tool
 
     def _stacked_wrenches(self, state: LimbState, chains: list[JointAxes]) -> np.ndarray:
         """``J_e`` (..., r, 6) of Eq 20: per limb the actuation wrench normalised so that
@@ -556,8 +639,8 @@ class ErrorModel:
         ``lstsq`` -- the constraint couples times the couple length."""
         act, forces, couples = [], [], []
         for chain, W in zip(chains, limb_wrenches(self.machine, state, chains), strict=True):
-            xi0 = joint_twists(chain)[..., 0, :]
-            act.append(W["actuation"] / np.einsum("...i,...i->...", W["actuation"], xi0)[..., None])
+            # the slider's twist is (0, s): the reciprocal product is the force along s
+            act.append(W["actuation"] / np.einsum("...i,...i->...", W["actuation"][..., 3:], chain.axes[..., 0, :])[..., None])
             forces.append(W["constraint_forces"][..., 0, :])
             couples += [W["constraint_couples"][..., c, :] * self.couple_length
                         for c in range(W["constraint_couples"].shape[-2])]
@@ -575,28 +658,43 @@ class ErrorModel:
         Jinv = np.linalg.solve(np.einsum("...ri,...rj->...ij", Je, Je), np.swapaxes(Je, -1, -2))
         return Jinv, np.eye(Je.shape[-2]) - Je @ Jinv
 
-    def _parallel_columns(self, J, incompat, chains, Je, Jinv, Q, tool) -> None:
-        """Fill the limbs' columns of ``J`` (and of ``incompat`` for ``lstsq``) in place."""
-        Jt = shift_twist(np.swapaxes(Jinv, -1, -2), tool[..., None, :])  # (..., r, 6) at the tool point
+    def _parallel_columns(self, out: np.ndarray, chains: list[JointAxes], Je: np.ndarray, X: np.ndarray) -> None:
+        """``out[..., cols of limb k] = X[..., :, rows k] @ W_k @ G_k^T`` for every limb, with
+        ``W_k`` its rows of ``J_e`` and ``G_k`` its unit error twists; the zero offset of its
+        actuator (right-hand side 1 on its actuation row) gets ``X[..., :, k]``.
+
+        With ``X`` the platform's twist at the tool point per unit right-hand side this gives
+        the map; with the residual projector ``I - J_e J_e^+`` the incompatibility.
+        """
         for k, chain in enumerate(chains):
-            Gt = np.swapaxes(error_twists(*chain_frames(chain), self.components[k]), -1, -2)  # (..., 6, n_k)
             rows = self._limb_rows[k]
-            W = Je[..., rows, :]  # (..., r_k, 6) this limb's wrenches
-            J[..., self._cols[k]] = (np.swapaxes(Jt[..., rows, :], -1, -2) @ W) @ Gt
-            J[..., self._zero_col[k]] = Jt[..., k, :]  # zero offset: right-hand side 1 on the actuation row
-            if Q is not None:
-                incompat[..., self._cols[k]] = (Q[..., :, rows] @ W) @ Gt
-                incompat[..., self._zero_col[k]] = Q[..., :, k]
+            self._apply(out, X[..., :, rows] @ Je[..., rows, :], chain_frames(chain), k)
+            out[..., self._zero_col[k]] = X[..., :, k]
 
     def _serial_columns(self, J, d_serial, tool) -> None:
         """Fill the serial module's columns: the worktable's error twists (Eq 22) at the tool
         point, with a minus sign (Eq 23: the platform relative to the worktable)."""
         schain = serial_joint_axes(self.machine, d_serial)
         k = len(self.machine.limbs)
-        G = error_twists(*chain_frames(schain), self.components[k])
-        J[..., self._cols[k]] = -np.swapaxes(shift_twist(G, tool[..., None, :]), -1, -2)
-        zero = shift_twist(joint_twists(schain), tool[..., None, :])  # (0, -s): the table moves by -d
-        J[..., self._zero_col[k:]] = -np.swapaxes(zero, -1, -2)
+        N = np.zeros(tool.shape[:-1] + (6, 6))  # -(twist at the origin -> twist at the tool point)
+        N[..., [0, 1, 2, 3, 4, 5], [0, 1, 2, 3, 4, 5]] = -1.0
+        N[..., 3:, :3] = skew(tool)
+        self._apply(J, N, chain_frames(schain), k)
+        J[..., self._zero_col[k:]] = N @ np.swapaxes(joint_twists(schain), -1, -2)  # (0, -s): the table moves by -d
+
+    def _apply(self, out: np.ndarray, N: np.ndarray, frames, k: int) -> None:
+        """``out[..., cols of chain k] = N @ G_k^T``: a map N (..., m, 6) of twists applied to the
+        unit error twists G_k of chain ``k`` (:func:`error_twists`), without forming G_k."""
+        idx = self._component_index[k]
+        rot_axis, rot_moment, lin_dir = error_twist_parts(*frames, self.components[k])
+        cols = self._cols[k].start
+        Nw, Nv = N[..., :3], N[..., 3:]
+        out[..., cols + idx.rot] = Nw @ np.swapaxes(rot_axis, -1, -2) + Nv @ np.swapaxes(rot_moment, -1, -2)
+        out[..., cols + idx.lin] = Nv @ np.swapaxes(lin_dir, -1, -2)
+
+    @cached_property
+    def _component_index(self) -> list[_ComponentIndex]:
+        return [_component_index(tuple(tuple(c) for c in comps)) for comps in self.components]
 
     @cached_property
     def _limb_rows(self) -> list[list[int]]:

@@ -244,6 +244,18 @@ class LimbState:
     link: np.ndarray
     closes: np.ndarray
 
+    def flat(self) -> LimbState:
+        """The same state with the batch axes flattened into one, (P, ...)."""
+        P = int(np.prod(self.p.shape[:-1], dtype=int))
+        return LimbState(R=self.R.reshape(P, 3, 3), p=self.p.reshape(P, 3), B=self.B.reshape(P, -1, 3),
+                         d=self.d.reshape(P, -1), M=self.M.reshape(P, -1, 3), link=self.link.reshape(P, -1, 3),
+                         closes=self.closes.reshape(P, -1))
+
+    def rows(self, index: slice) -> LimbState:
+        """The poses ``index`` of a flat state (see :meth:`flat`)."""
+        return LimbState(R=self.R[index], p=self.p[index], B=self.B[index], d=self.d[index], M=self.M[index],
+                         link=self.link[index], closes=self.closes[index])
+
 
 def limb_state(machine: Machine, R, p) -> LimbState:
     r"""Inverse kinematics of the parallel limbs for platform poses in the fixed frame.
