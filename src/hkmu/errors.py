@@ -46,7 +46,7 @@ from .kinematics import (
 )
 from .linalg import stacked_rank
 from .machine import COMPONENTS, Machine, MachineFileError
-from .screws import cross, shift_twist, skew, to_paper_order
+from .screws import cross, shift_twist, to_paper_order
 
 CLOSURES = ("paper", "lstsq")
 MAP_CHUNK = 1024
@@ -676,21 +676,27 @@ class ErrorModel:
         point, with a minus sign (Eq 23: the platform relative to the worktable)."""
         schain = serial_joint_axes(self.machine, d_serial)
         k = len(self.machine.limbs)
-        N = np.zeros(tool.shape[:-1] + (6, 6))  # -(twist at the origin -> twist at the tool point)
-        N[..., [0, 1, 2, 3, 4, 5], [0, 1, 2, 3, 4, 5]] = -1.0
-        N[..., 3:, :3] = skew(tool)
-        self._apply(J, N, chain_frames(schain), k)
-        J[..., self._zero_col[k:]] = N @ np.swapaxes(joint_twists(schain), -1, -2)  # (0, -s): the table moves by -d
+        idx = self._component_index[k]
+        rot_axis, rot_moment, lin_dir = error_twist_parts(*chain_frames(schain), self.components[k])
+        cols = self._cols[k].start
+        rot = np.empty(rot_axis.shape[:-1] + (6,))  # twists (w, m) at the tool point: (w, m + w x tool)
+        np.negative(rot_axis, out=rot[..., :3])
+        np.subtract(cross(tool[..., None, :], rot_axis), rot_moment, out=rot[..., 3:])
+        J[..., cols + idx.rot] = np.swapaxes(rot, -1, -2)
+        J[..., :3, cols + idx.lin] = 0.0
+        J[..., 3:, cols + idx.lin] = -np.swapaxes(lin_dir, -1, -2)
+        zero = shift_twist(joint_twists(schain), tool[..., None, :])  # (0, -s): the table moves by -d
+        J[..., self._zero_col[k:]] = -np.swapaxes(zero, -1, -2)
 
     def _apply(self, out: np.ndarray, N: np.ndarray, frames, k: int) -> None:
         """``out[..., cols of chain k] = N @ G_k^T``: a map N (..., m, 6) of twists applied to the
-        unit error twists G_k of chain ``k`` (:func:`error_twists`), without forming G_k."""
+        unit error twists G_k of chain ``k`` (:func:`error_twists`), rotations and translations
+        apart (a translation's twist has no angular part)."""
         idx = self._component_index[k]
         rot_axis, rot_moment, lin_dir = error_twist_parts(*frames, self.components[k])
         cols = self._cols[k].start
-        Nw, Nv = N[..., :3], N[..., 3:]
-        out[..., cols + idx.rot] = Nw @ np.swapaxes(rot_axis, -1, -2) + Nv @ np.swapaxes(rot_moment, -1, -2)
-        out[..., cols + idx.lin] = Nv @ np.swapaxes(lin_dir, -1, -2)
+        out[..., cols + idx.rot] = N @ np.swapaxes(np.concatenate([rot_axis, rot_moment], axis=-1), -1, -2)
+        out[..., cols + idx.lin] = N[..., 3:] @ np.swapaxes(lin_dir, -1, -2)
 
     @cached_property
     def _component_index(self) -> list[_ComponentIndex]:
