@@ -136,18 +136,12 @@ def _sphere_rule(n: int = 20):
 
 
 _U2, _W = _sphere_rule(20)
+_COARSE = _sphere_rule(6)
 _SQRT_2_PI = math.sqrt(2.0 / math.pi)
+_SQRT_HALF = math.sqrt(0.5)
 
 
-def _chi3_cdf(x):
-    return erf(x / math.sqrt(2.0)) - _SQRT_2_PI * x * np.exp(-0.5 * x**2)
-
-
-def _chi3_pdf(x):
-    return _SQRT_2_PI * x**2 * np.exp(-0.5 * x**2)
-
-
-def exact_norm_stats(C, percentile: float = PERCENTILE) -> dict[str, np.ndarray]:
+def exact_norm_stats(C, percentile: float = PERCENTILE, rtol: float = 1e-12) -> dict[str, np.ndarray]:
     r"""Mean, RMS and a percentile of :math:`\lVert x \rVert`, :math:`x \sim N(0, C)`, C (..., 3, 3).
 
     Write :math:`x = \Lambda^{1/2} z` in the eigenbasis of C with :math:`z = \rho\,w`
@@ -159,8 +153,9 @@ def exact_norm_stats(C, percentile: float = PERCENTILE) -> dict[str, np.ndarray]
         E\lVert x\rVert = 2\sqrt{2/\pi}\;\overline{b(w)},
 
     means over directions taken by a Gauss rule on the sphere; smooth even for a singular
-    C.  The percentile by Newton's method, started from the moment-matched
-    :math:`c\,\chi^2_\nu` approximation of :math:`\lVert x\rVert^2`.  ``RMS = sqrt(tr C)``.
+    C.  The percentile by Halley's method (:func:`_norm_percentile`), started from the
+    moment-matched :math:`c\,\chi^2_\nu` approximation of :math:`\lVert x\rVert^2`, to the
+    relative tolerance ``rtol``.  ``RMS = sqrt(tr C)``.
 
     Returns
     -------
@@ -172,29 +167,64 @@ def exact_norm_stats(C, percentile: float = PERCENTILE) -> dict[str, np.ndarray]
     lam = lam.reshape(-1, 3)
     b = np.sqrt(lam @ _U2.T)  # (P, k): b(w) at the nodes
     mean = 2 * _SQRT_2_PI * (b @ _W)
-    p = percentile / 100.0
+    return {"mean": mean.reshape(batch), "rms": np.sqrt(np.trace(C, axis1=-2, axis2=-1)),
+            "p": _norm_percentile(lam, b, percentile / 100.0, rtol).reshape(batch)}
+
+
+def _norm_percentile(lam: np.ndarray, b: np.ndarray, p: float, rtol: float) -> np.ndarray:
+    r"""The root ``r`` of :math:`\overline{F_{\chi_3}(r / b)} = p` per row, by Halley's method.
+
+    ``lam`` (P, 3) ascending eigenvalues, ``b`` (P, k) the scale at the quadrature nodes.
+    The start: the moment-matched :math:`c\,\chi^2_\nu` quantile, refined on a coarse rule
+    of the sphere (``_COARSE``, 36 nodes).  Halley's error falls as the cube of its step
+    (relative error after a step of relative size ``s`` below ``1000 s^3``, safely), so the
+    iteration stops for a pose once that bound is below ``rtol``.
+    """
     s1, s2 = lam.sum(-1), (lam**2).sum(-1)
     pos = s1 > 0
     r = np.zeros(len(lam))
     c = np.where(pos, s2 / np.where(pos, s1, 1.0), 1.0)
     nu = np.where(pos, s1**2 / np.where(pos, s2, 1.0), 1.0)
     r[pos] = np.sqrt(c[pos] * chi2.ppf(p, nu[pos]))
-    lo = np.sqrt(lam[:, 0] * chi2.ppf(p, 3))
-    hi = np.sqrt(lam[:, 2] * chi2.ppf(p, 3))
+    q3 = chi2.ppf(p, 3)
+    lo, hi = np.sqrt(lam[:, 0] * q3), np.sqrt(lam[:, 2] * q3)
     active = np.flatnonzero(pos)
-    inv_b = 1.0 / np.maximum(b, 1e-300)
-    for _ in range(30):
-        rr = r[active]
-        xb = rr[:, None] * inv_b[active]
-        F = _chi3_cdf(xb) @ _W
-        f = (_chi3_pdf(xb) * inv_b[active]) @ _W
-        new = np.clip(rr - (F - p) / np.where(f > 0, f, np.inf), lo[active], hi[active])
-        r[active] = new
-        active = active[np.abs(new - rr) > 1e-12 * rr]
+    coarse_b = np.sqrt(lam[active] @ _COARSE[0].T)
+    r[active] = _halley(r[active], 1.0 / np.maximum(coarse_b, 1e-300), _COARSE[1], p, lo[active], hi[active], 1e-9)
+    r[active] = _halley(r[active], 1.0 / np.maximum(b[active], 1e-300), _W, p, lo[active], hi[active], rtol)
+    return r
+
+
+def _halley(r: np.ndarray, inv_b: np.ndarray, weights: np.ndarray, p: float, lo: np.ndarray, hi: np.ndarray,
+            rtol: float, max_iter: int = 30) -> np.ndarray:
+    r"""Halley's iteration for :math:`\sum_k w_k F_{\chi_3}(r\,/\,b_k) = p`, rows (A,), nodes (A, k).
+
+    With :math:`x = r/b`, :math:`e = \exp(-x^2/2)` and :math:`g = \sqrt{2/\pi}\,x\,e`:
+    :math:`F_{\chi_3}(x) = \mathrm{erf}(x/\sqrt 2) - g`, :math:`f_{\chi_3}(x) = g\,x` and
+    :math:`f_{\chi_3}'(x) = g\,(2 - x^2)`, all from one exponential; the iterates are kept in
+    ``[lo, hi]`` (the quantiles of :math:`\sqrt{\lambda_{min}}\,\chi_3` and
+    :math:`\sqrt{\lambda_{max}}\,\chi_3`, which bracket the root).
+    """
+    r = r.copy()
+    active = np.arange(len(r))
+    stop = (rtol / 1000.0) ** (1.0 / 3.0)
+    for _ in range(max_iter):
         if active.size == 0:
             break
-    return {"mean": mean.reshape(batch), "rms": np.sqrt(np.trace(C, axis1=-2, axis2=-1)),
-            "p": r.reshape(batch)}
+        rr, ib = r[active], inv_b[active]
+        x = rr[:, None] * ib
+        x2 = x * x
+        g = _SQRT_2_PI * x * np.exp(-0.5 * x2)
+        F = (erf(x * _SQRT_HALF) - g) @ weights - p
+        gx = g * ib
+        f = (gx * x) @ weights
+        fp = (gx * ib * (2.0 - x2)) @ weights
+        den = 2.0 * f * f - F * fp
+        step = np.where(den > 0, 2.0 * F * f / np.where(den > 0, den, 1.0), F / np.where(f > 0, f, np.inf))
+        new = np.clip(rr - step, lo[active], hi[active])
+        r[active] = new
+        active = active[np.abs(new - rr) > stop * rr]
+    return r
 
 
 def twist_covariance(J, sigmas) -> np.ndarray:
