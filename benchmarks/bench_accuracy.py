@@ -1,56 +1,58 @@
-"""Benchmark: the paper-size accuracy study (issue 4).
+"""Benchmark: the paper-size accuracy study (issue 14: exact <= 0.3 s, Monte Carlo <= 4.5 s).
 
-Both workspaces, 3 planes, 21 x 21 grids (2646 poses), 10^5 Monte Carlo machines, timed for
-``mc`` and ``exact``; each printed as a ratio against a plain per-sample Python loop (every
-sample a machine evaluated at all poses with one matrix-vector product) measured in the same
-run on a subsample and extrapolated.  Targets on a 2-core machine: mc < 10 s, exact < 0.5 s.
+Both workspaces, 3 planes, 21 x 21 grids (2646 poses, reachable or not), 10^5 Monte Carlo
+machines, timed for ``exact_stats`` and ``monte_carlo`` against the pre-issue-14
+implementation (``baseline.accuracy``) on the same error maps in the same process.  The
+Monte Carlo statistics must be bit for bit the same; the exact ones the same to 1e-12.
 Run: ``python benchmarks/bench_accuracy.py [samples]``.
 """
+
+from __future__ import annotations
 
 import sys
 import time
 
 import numpy as np
+from _common import Row, best_time, table
 
-from hkmu.accuracy import draw_samples, exact_stats, monte_carlo, study_grid
+import baseline.accuracy as old
+from hkmu.accuracy import exact_stats, monte_carlo, study_grid
 from hkmu.errors import ErrorModel
 from hkmu.machine import load_machine
 
 
-def main(samples: int = 100_000, baseline_samples: int = 300) -> None:
+def study_maps() -> tuple[np.ndarray, np.ndarray]:
+    """Error maps of the 2646 poses of both study grids and the sigmas."""
     machine = load_machine()
     model = ErrorModel(machine)
-    t0 = time.perf_counter()
     grids = [study_grid(machine, ws, 21) for ws in ("orientation", "position")]
-    poses = np.concatenate([g.poses.reshape(-1, 5) for g in grids])  # all 2646, reachable or not
-    J = model(poses).J
-    t_model = time.perf_counter() - t0
-    sig = model.sigmas
-    print(f"{len(poses)} poses; grids + error maps: {t_model:.3f} s")
+    poses = np.concatenate([g.poses.reshape(-1, 5) for g in grids])
+    return model(poses).J, model.sigmas
 
+
+def largest_relative_difference(a: dict, b: dict) -> float:
+    return max(float(np.max(np.abs(a[n][k] - b[n][k]) / np.maximum(np.abs(b[n][k]), 1e-300)))
+               for n in a for k in a[n])
+
+
+def run(samples: int = 100_000) -> list[Row]:
+    J, sig = study_maps()
+    P = len(J)
+    ex_new, ex_old = exact_stats(J, sig), old.exact_stats(J, sig)
+    t_ex = best_time(lambda: exact_stats(J, sig))
+    t_ex_old = best_time(lambda: old.exact_stats(J, sig))
     t0 = time.perf_counter()
-    monte_carlo(J, sig, samples, seed=0)
+    mc_new = monte_carlo(J, sig, samples, seed=0)
     t_mc = time.perf_counter() - t0
-
     t0 = time.perf_counter()
-    exact_stats(J, sig)
-    t_exact = time.perf_counter() - t0
-
-    # baseline: a per-sample Python loop (one machine at a time, all poses vectorised)
-    D = draw_samples(sig, baseline_samples, seed=0)
-    t0 = time.perf_counter()
-    acc_T = np.zeros(len(poses))
-    acc_R = np.zeros(len(poses))
-    for k in range(baseline_samples):
-        t = J @ D[k]  # (P, 6)
-        acc_T += np.linalg.norm(t[:, 3:], axis=1)
-        acc_R += np.linalg.norm(t[:, :3], axis=1)
-    t_loop = (time.perf_counter() - t0) / baseline_samples * samples
-    print(f"mc    ({samples:,} machines): {t_mc:7.2f} s   per-sample loop (extrapolated) {t_loop:8.1f} s   "
-          f"ratio {t_loop / t_mc:6.1f}x   target < 10 s: {'ok' if t_mc < 10 else 'MISSED'}")
-    print(f"exact (no sampling)      : {t_exact:7.3f} s   per-sample loop (extrapolated) {t_loop:8.1f} s   "
-          f"ratio {t_loop / t_exact:6.0f}x   target < 0.5 s: {'ok' if t_exact < 0.5 else 'MISSED'}")
+    mc_old = old.monte_carlo(J, sig, samples, seed=0)
+    t_mc_old = time.perf_counter() - t0
+    same = all(np.array_equal(mc_new[n][k], mc_old[n][k]) for n in mc_old for k in mc_old[n])
+    return [Row(f"exact study ({P} poses)", t_ex, t_ex_old, "s", 0.3,
+                note=f"largest relative difference from the baseline {largest_relative_difference(ex_new, ex_old):.1e}"),
+            Row(f"Monte Carlo study ({P} poses x {samples:,} machines)", t_mc, t_mc_old, "s", 4.5,
+                note="statistics bit for bit those of the baseline" if same else "STATISTICS DIFFER FROM THE BASELINE")]
 
 
 if __name__ == "__main__":
-    main(*(int(a) for a in sys.argv[1:]))
+    print(table(run(*(int(a) for a in sys.argv[1:]))))

@@ -16,13 +16,15 @@
 from __future__ import annotations
 
 import math
+import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 from scipy.special import erf
 from scipy.stats import chi2
+from threadpoolctl import threadpool_limits
 
 from . import paper
 from .errors import ErrorModel
@@ -233,11 +235,12 @@ def twist_covariance(J, sigmas) -> np.ndarray:
     return np.einsum("...ik,k,...jk->...ij", J, np.asarray(sigmas, float) ** 2, J)
 
 
-def exact_stats(J, sigmas, percentile: float = PERCENTILE) -> dict[str, dict[str, np.ndarray]]:
-    """Exact per-pose statistics of sigma_T (m) and sigma_R (rad) for maps J (..., 6, n)."""
+def exact_stats(J, sigmas, percentile: float = PERCENTILE, rtol: float = 1e-12) -> dict[str, dict[str, np.ndarray]]:
+    """Exact per-pose statistics of sigma_T (m) and sigma_R (rad) for maps J (..., 6, n)
+    (the percentile to the relative tolerance ``rtol``, see :func:`exact_norm_stats`)."""
     C = twist_covariance(J, sigmas)
-    return {"sigma_T": exact_norm_stats(C[..., LINEAR, LINEAR], percentile),
-            "sigma_R": exact_norm_stats(C[..., ANGULAR, ANGULAR], percentile)}
+    return {"sigma_T": exact_norm_stats(C[..., LINEAR, LINEAR], percentile, rtol),
+            "sigma_R": exact_norm_stats(C[..., ANGULAR, ANGULAR], percentile, rtol)}
 
 
 # ---------------------------------------------------------------------------------------
@@ -245,10 +248,11 @@ def exact_stats(J, sigmas, percentile: float = PERCENTILE) -> dict[str, dict[str
 # ---------------------------------------------------------------------------------------
 
 
-def draw_samples(sigmas, n_samples: int, seed: int = 0) -> np.ndarray:
+def draw_samples(sigmas, n_samples: int, seed: int = 0, *, workers: int = 1) -> np.ndarray:
     """Error vectors, shape (n_samples, n_errors): block k of SAMPLE_BLOCK samples from seed (seed, k).
 
-    The same seed gives the same machines whatever is evaluated with them.
+    The same seed gives the same machines whatever is evaluated with them (and however many
+    ``workers`` threads draw the blocks).
     """
     sigmas = np.asarray(sigmas, float)
     if not 1 <= n_samples <= MAX_SAMPLES:
@@ -256,8 +260,16 @@ def draw_samples(sigmas, n_samples: int, seed: int = 0) -> np.ndarray:
                          f"got {n_samples}")
     n_blocks = -(-n_samples // SAMPLE_BLOCK)
     D = np.empty((n_blocks * SAMPLE_BLOCK, len(sigmas)))
-    for k in range(n_blocks):
+
+    def draw(k: int) -> None:
         np.random.default_rng([seed, k]).standard_normal(out=D[k * SAMPLE_BLOCK:(k + 1) * SAMPLE_BLOCK])
+
+    if workers <= 1 or n_blocks == 1:
+        for k in range(n_blocks):
+            draw(k)
+    else:
+        with ThreadPoolExecutor(max_workers=workers) as ex:
+            list(ex.map(draw, range(n_blocks)))
     D = D[:n_samples]
     D *= sigmas
     return D
@@ -268,11 +280,12 @@ def monte_carlo(J, sigmas, n_samples: int = 100_000, seed: int = 0, *, percentil
                 ) -> dict[str, dict[str, np.ndarray]]:
     """Monte Carlo statistics of sigma_T and sigma_R at every pose against the same machines.
 
-    Every chunk of poses is multiplied with the samples block by block (one GEMM per
-    block, the squares and sums in cache).  The percentile is the order statistic of all
-    samples (numpy's linear interpolation); to avoid sorting, only the values above the
-    exact (Gaussian) quantile at a lower level are sorted, and a pose falls back to a full
-    partition when too few values pass.
+    Every chunk of poses is multiplied with the samples piece by piece (one GEMM per piece
+    of ``SUB_BLOCK`` samples, the squares and sums in cache; the sums of a block of
+    ``SAMPLE_BLOCK`` samples are combined in the order numpy's pairwise sum over the block
+    uses, so the statistics do not depend on the pieces).  The percentile is the order
+    statistic of all samples (numpy's linear interpolation); to avoid sorting, only the
+    values above a threshold below it are kept (:class:`_Tally`).
 
     Parameters
     ----------
@@ -293,99 +306,177 @@ def monte_carlo(J, sigmas, n_samples: int = 100_000, seed: int = 0, *, percentil
         ``sigma_T``, ``sigma_R`` -> ``mean``, ``rms``, ``p``, ``max``, ``sem`` (standard error
         of the mean), each (P,), in m and rad.
     """
-    J = np.asarray(J, float)
-    P, _, n = J.shape
-    D = draw_samples(sigmas, n_samples, seed)
-    p = percentile / 100.0
-    N = n_samples
-    h = (N - 1) * p
-    k_lo = int(math.floor(h))
-    frac = h - k_lo
-    k_hi = min(k_lo + 1, N - 1)
-    # thresholds: exact quantile at the level that leaves 4x the needed tail
-    exact = exact_stats(J, sigmas, percentile=100.0 * max(1.0 - 4.0 * (1.0 - p), 0.5))
-    thresholds = {"sigma_T": exact["sigma_T"]["p"], "sigma_R": exact["sigma_R"]["p"]}
-    keys = ("mean", "rms", "p", "max", "sem")
-    out = {name: {k: np.empty(P) for k in keys} for name in ("sigma_T", "sigma_R")}
+    J = np.ascontiguousarray(J, dtype=float)
+    P = J.shape[0]
+    D = draw_samples(sigmas, n_samples, seed, workers=workers)
+    order = _OrderStatistic.of(n_samples, percentile / 100.0)
+    thresholds = _tail_thresholds(J, sigmas, percentile)
+    out = {name: {k: np.empty(P) for k in ("mean", "rms", "p", "max", "sem")} for name in INDICES}
     starts = list(range(0, P, max(int(chunk), 1)))
     done = [0]
 
-    store_all = N <= FULL_SORT_SAMPLES
-
-    def indices(rows, start, stop):
-        # squared norms of the two parts for poses rows, samples [start, stop)
-        T = (J[rows].reshape(-1, n) @ D[start:stop].T).reshape(len(rows), 6, -1)
-        T *= T
-        sR = T[:, 0] + T[:, 1]
-        sR += T[:, 2]
-        sT = T[:, 3] + T[:, 4]
-        sT += T[:, 5]
-        return {"sigma_T": sT, "sigma_R": sR}
-
-    def run(start):
-        stop = min(start + chunk, P)
-        rows = np.arange(start, stop)
-        k = stop - start
-        acc = {name: {"sq": np.zeros(k), "s": np.zeros(k), "max": np.zeros(k), "count": np.zeros(k, int),
-                      "tail": [], "full": np.empty((k, N)) if store_all else None}
-               for name in ("sigma_T", "sigma_R")}
-        for b in range(0, N, SAMPLE_BLOCK):
-            for name, sq in indices(rows, b, b + SAMPLE_BLOCK).items():
-                a = acc[name]
-                a["sq"] += sq.sum(-1)
-                np.maximum(a["max"], sq.max(-1), out=a["max"])
-                np.sqrt(sq, out=sq)
-                a["s"] += sq.sum(-1)
-                if store_all:
-                    a["full"][:, b:b + SAMPLE_BLOCK] = sq
-                else:  # keep only the tail above the threshold
-                    idx = np.flatnonzero(sq > thresholds[name][start:stop, None])
-                    r_idx = idx // sq.shape[1]
-                    a["tail"].append((r_idx, sq.ravel()[idx]))
-                    a["count"] += np.bincount(r_idx, minlength=k)
-        for name, a in acc.items():
-            o = out[name]
-            mean_sq, mean = a["sq"] / N, a["s"] / N
-            o["rms"][start:stop] = np.sqrt(mean_sq)
-            o["mean"][start:stop] = mean
-            o["max"][start:stop] = np.sqrt(a["max"])
-            var = np.maximum(mean_sq - mean**2, 0.0) * (N / (N - 1) if N > 1 else np.nan)
-            o["sem"][start:stop] = np.sqrt(var / N)
-            if store_all:
-                part = np.partition(a["full"], [k_lo, k_hi], axis=-1)
-                o["p"][start:stop] = part[:, k_lo] + frac * (part[:, k_hi] - part[:, k_lo])
-                continue
-            below = N - a["count"]
-            ok = below <= k_lo  # both order statistics lie above the threshold
-            r_idx = np.concatenate([t[0] for t in a["tail"]])
-            vals = np.concatenate([t[1] for t in a["tail"]])
-            order = np.lexsort((vals, r_idx))
-            vals = vals[order]
-            offsets = np.concatenate([[0], np.cumsum(a["count"])[:-1]])
-            res = np.empty(k)
-            lo = vals[np.minimum(offsets[ok] + (k_lo - below[ok]), len(vals) - 1)]
-            hi = vals[np.minimum(offsets[ok] + (k_hi - below[ok]), len(vals) - 1)]
-            res[ok] = lo + frac * (hi - lo)
-            for i in np.flatnonzero(~ok):  # rare: too few values above the threshold; redo this pose
-                full = np.sqrt(np.concatenate([indices(rows[i:i + 1], bb, bb + SAMPLE_BLOCK)[name][0]
-                                               for bb in range(0, N, SAMPLE_BLOCK)]))
-                part = np.partition(full, [k_lo, k_hi])
-                res[i] = part[k_lo] + frac * (part[k_hi] - part[k_lo])
-            o["p"][start:stop] = res
-        done[0] += stop - start
+    def run(start: int) -> None:
+        rows = slice(start, min(start + max(int(chunk), 1), P))
+        tallies = _sample_chunk(J[rows], D, {name: thresholds[name][rows] for name in INDICES})
+        for name, tally in tallies.items():
+            for key, value in tally.statistics(order, lambda i, name=name: _all_values(J[rows][i], D, name)).items():
+                out[name][key][rows] = value
+        done[0] += rows.stop - rows.start
         if progress is not None:
             progress(done[0], P)
 
-    from threadpoolctl import threadpool_limits
-
     with threadpool_limits(limits=1, user_api="blas"):
         if workers <= 1 or len(starts) == 1:
-            for s in starts:
-                run(s)
+            for s0 in starts:
+                run(s0)
         else:
             with ThreadPoolExecutor(max_workers=workers) as ex:
                 list(ex.map(run, starts))
     return out
+
+
+INDICES = ("sigma_T", "sigma_R")
+SUB_BLOCK = 1024
+"""Samples per matrix product inside a block (a divisor of SAMPLE_BLOCK by a power of 2)."""
+
+
+@dataclass(frozen=True)
+class _OrderStatistic:
+    """The sample percentile as numpy's linear interpolation between two order statistics."""
+
+    n: int
+    k_lo: int
+    k_hi: int
+    frac: float
+
+    @classmethod
+    def of(cls, n: int, p: float) -> _OrderStatistic:
+        h = (n - 1) * p
+        k_lo = int(math.floor(h))
+        return cls(n=n, k_lo=k_lo, k_hi=min(k_lo + 1, n - 1), frac=h - k_lo)
+
+    def of_values(self, values: np.ndarray) -> np.ndarray:
+        """The percentile of ``values`` (..., n) along the last axis."""
+        part = np.partition(values, [self.k_lo, self.k_hi], axis=-1)
+        return part[..., self.k_lo] + self.frac * (part[..., self.k_hi] - part[..., self.k_lo])
+
+
+def _tail_thresholds(J, sigmas, percentile: float) -> dict[str, np.ndarray]:
+    """Per pose, a value below the percentile: the exact (Gaussian) quantile at the level that
+    leaves 4x the needed tail.  Only how many values are kept depends on it, not the result,
+    so a coarse tolerance does."""
+    p = percentile / 100.0
+    exact = exact_stats(J, sigmas, percentile=100.0 * max(1.0 - 4.0 * (1.0 - p), 0.5), rtol=1e-3)
+    return {name: exact[name]["p"] for name in INDICES}
+
+
+def _squared_norms(Jc: np.ndarray, D: np.ndarray) -> dict[str, np.ndarray]:
+    """Squared norms of the linear and angular parts of the twists of poses Jc (k, 6, n) for
+    samples D (m, n): ``{"sigma_T": (k, m), "sigma_R": (k, m)}``."""
+    T = (Jc.reshape(-1, Jc.shape[-1]) @ D.T).reshape(Jc.shape[0], 6, -1)
+    T *= T
+    sR = T[:, 0] + T[:, 1]
+    sR += T[:, 2]
+    sT = T[:, 3] + T[:, 4]
+    sT += T[:, 5]
+    return {"sigma_T": sT, "sigma_R": sR}
+
+
+def _sample_chunk(Jc: np.ndarray, D: np.ndarray, thresholds: dict[str, np.ndarray]) -> dict[str, _Tally]:
+    """Tallies of both indices over all samples for the poses Jc (k, 6, n)."""
+    N = D.shape[0]
+    tallies = {name: _Tally(Jc.shape[0], N, thresholds[name]) for name in INDICES}
+    for b in range(0, N, SAMPLE_BLOCK):
+        stop = min(b + SAMPLE_BLOCK, N)
+        step = SUB_BLOCK if stop - b == SAMPLE_BLOCK else stop - b  # a short last block in one piece
+        for start in range(b, stop, step):
+            for name, sq in _squared_norms(Jc, D[start:start + step]).items():
+                tallies[name].add(sq, start)
+        for tally in tallies.values():
+            tally.end_block()
+    return tallies
+
+
+def _all_values(Jp: np.ndarray, D: np.ndarray, name: str) -> np.ndarray:
+    """All samples of one index at one pose Jp (6, n), block by block as in the tallies, (N,)."""
+    return np.sqrt(np.concatenate([_squared_norms(Jp[None], D[b:b + SAMPLE_BLOCK])[name][0]
+                                   for b in range(0, D.shape[0], SAMPLE_BLOCK)]))
+
+
+class _Tally:
+    """Running sums, maximum and upper tail of one index over the samples, for a chunk of poses.
+
+    Sums of squares and of values are kept per piece and combined per block pairwise
+    (:meth:`end_block`).  Up to ``FULL_SORT_SAMPLES`` samples every value is kept; above,
+    only those over ``threshold`` (k,), with their count.
+    """
+
+    def __init__(self, k: int, n_samples: int, threshold: np.ndarray):
+        self.n = n_samples
+        self.sq, self.s = np.zeros(k), np.zeros(k)
+        self.count = np.zeros(k, dtype=int)
+        self.threshold = threshold[:, None]
+        self.full = np.empty((k, n_samples)) if n_samples <= FULL_SORT_SAMPLES else None
+        self.tail: list[tuple[np.ndarray, np.ndarray]] = []
+        self._sq_parts: list[np.ndarray] = []
+        self._s_parts: list[np.ndarray] = []
+
+    def add(self, sq: np.ndarray, offset: int) -> None:
+        """Squared values (k, m) of samples ``offset .. offset + m`` (overwritten by their roots)."""
+        self._sq_parts.append(sq.sum(-1))
+        np.sqrt(sq, out=sq)
+        self._s_parts.append(sq.sum(-1))
+        if self.full is not None:
+            self.full[:, offset:offset + sq.shape[1]] = sq
+        else:
+            idx = np.flatnonzero(sq > self.threshold)
+            r_idx = idx // sq.shape[1]
+            self.tail.append((r_idx, sq.ravel()[idx]))
+            self.count += np.bincount(r_idx, minlength=len(self.count))
+
+    def end_block(self) -> None:
+        self.sq += _pairwise_total(self._sq_parts)
+        self.s += _pairwise_total(self._s_parts)
+        self._sq_parts, self._s_parts = [], []
+
+    def statistics(self, order: _OrderStatistic, all_values: Callable[[int], np.ndarray]) -> dict[str, np.ndarray]:
+        """``mean``, ``rms``, ``max``, ``sem`` and ``p``; ``all_values(i)`` gives every sample of
+        pose ``i`` where too few values passed the threshold."""
+        N = self.n
+        mean_sq, mean = self.sq / N, self.s / N
+        var = np.maximum(mean_sq - mean**2, 0.0) * (N / (N - 1) if N > 1 else np.nan)
+        if self.full is not None:
+            p, top = order.of_values(self.full), self.full.max(axis=-1)
+        else:
+            p, top = self._tail_statistics(order, all_values)
+        return {"mean": mean, "rms": np.sqrt(mean_sq), "max": top, "sem": np.sqrt(var / N), "p": p}
+
+    def _tail_statistics(self, order: _OrderStatistic, all_values: Callable[[int], np.ndarray]
+                         ) -> tuple[np.ndarray, np.ndarray]:
+        """The percentile and the maximum from the kept tail (the maximum is in it)."""
+        below = self.n - self.count
+        ok = below <= order.k_lo  # both order statistics lie above the threshold
+        r_idx = np.concatenate([t[0] for t in self.tail])
+        vals = np.concatenate([t[1] for t in self.tail])
+        vals = vals[np.lexsort((vals, r_idx))]  # by pose, ascending
+        ends = np.cumsum(self.count)
+        offsets = ends - self.count
+        p, top = np.empty(len(self.count)), np.empty(len(self.count))
+        lo = vals[np.minimum(offsets[ok] + (order.k_lo - below[ok]), len(vals) - 1)]
+        hi = vals[np.minimum(offsets[ok] + (order.k_hi - below[ok]), len(vals) - 1)]
+        p[ok] = lo + order.frac * (hi - lo)
+        top[ok] = vals[ends[ok] - 1]
+        for i in np.flatnonzero(~ok):  # rare: too few values above the threshold; all of this pose's
+            values = all_values(int(i))
+            p[i], top[i] = order.of_values(values), values.max()
+        return p, top
+
+
+def _pairwise_total(parts: list[np.ndarray]) -> np.ndarray:
+    """Sum of the sums of 2^k equal pieces, combined as numpy's pairwise summation splits a block."""
+    while len(parts) > 1:
+        parts = [parts[i] + parts[i + 1] for i in range(0, len(parts), 2)]
+    return parts[0]
 
 
 # ---------------------------------------------------------------------------------------
