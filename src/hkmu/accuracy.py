@@ -15,8 +15,11 @@
 
 from __future__ import annotations
 
+import hashlib
 import math
+import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -115,6 +118,52 @@ def study_grid(machine, workspace: str, n: int = 21, planes=paper.WORKING_PLANES
     reachable = inverse_kinematics(machine, poses).reachable
     return Grid(workspace=workspace, planes=planes, a=a, b=b, poses=poses, reachable=reachable,
                 a_label=labels[0], b_label=labels[1])
+
+
+# ---------------------------------------------------------------------------------------
+# Results by the content of their inputs
+# ---------------------------------------------------------------------------------------
+
+
+class _Memo:
+    """The last results of an expensive statistic, by the content of its inputs.
+
+    A study evaluates the same maps more than once (no compensation is the accuracy study; a
+    method's compensated set is often the same in two comparisons), and the statistics are
+    pure functions of the maps, the sigmas and the settings: equal inputs give a copy of the
+    stored result.
+    """
+
+    def __init__(self, size: int = 32):
+        self.size = size
+        self._results: OrderedDict[bytes, dict] = OrderedDict()
+        self._lock = threading.Lock()
+
+    @staticmethod
+    def key(*arrays, **settings) -> bytes:
+        h = hashlib.blake2b(digest_size=20)
+        for a in arrays:
+            a = np.ascontiguousarray(a, dtype=float)
+            h.update(repr(a.shape).encode())
+            h.update(a.data)
+        h.update(repr(sorted(settings.items())).encode())
+        return h.digest()
+
+    def get(self, key: bytes, compute: Callable[[], dict]) -> dict:
+        with self._lock:
+            hit = self._results.get(key)
+            if hit is not None:
+                self._results.move_to_end(key)
+        if hit is None:
+            hit = compute()
+            with self._lock:
+                self._results[key] = hit
+                while len(self._results) > self.size:
+                    self._results.popitem(last=False)
+        return {name: {k: np.array(v) for k, v in d.items()} for name, d in hit.items()}
+
+
+_MEMO = _Memo()
 
 
 # ---------------------------------------------------------------------------------------
@@ -237,10 +286,16 @@ def twist_covariance(J, sigmas) -> np.ndarray:
 
 def exact_stats(J, sigmas, percentile: float = PERCENTILE, rtol: float = 1e-12) -> dict[str, dict[str, np.ndarray]]:
     """Exact per-pose statistics of sigma_T (m) and sigma_R (rad) for maps J (..., 6, n)
-    (the percentile to the relative tolerance ``rtol``, see :func:`exact_norm_stats`)."""
-    C = twist_covariance(J, sigmas)
-    return {"sigma_T": exact_norm_stats(C[..., LINEAR, LINEAR], percentile, rtol),
-            "sigma_R": exact_norm_stats(C[..., ANGULAR, ANGULAR], percentile, rtol)}
+    (the percentile to the relative tolerance ``rtol``, see :func:`exact_norm_stats`).
+
+    The last results are kept by the content of ``J`` and ``sigmas`` (:class:`_Memo`).
+    """
+    def compute() -> dict:
+        C = twist_covariance(J, sigmas)
+        return {"sigma_T": exact_norm_stats(C[..., LINEAR, LINEAR], percentile, rtol),
+                "sigma_R": exact_norm_stats(C[..., ANGULAR, ANGULAR], percentile, rtol)}
+
+    return _MEMO.get(_Memo.key(J, sigmas, kind="exact", percentile=percentile, rtol=rtol), compute)
 
 
 # ---------------------------------------------------------------------------------------
@@ -304,9 +359,23 @@ def monte_carlo(J, sigmas, n_samples: int = 100_000, seed: int = 0, *, percentil
     -------
     dict
         ``sigma_T``, ``sigma_R`` -> ``mean``, ``rms``, ``p``, ``max``, ``sem`` (standard error
-        of the mean), each (P,), in m and rad.
+        of the mean), each (P,), in m and rad.  The last results are kept by the content of
+        ``J`` and ``sigmas`` and the settings (:class:`_Memo`).
     """
     J = np.ascontiguousarray(J, dtype=float)
+    key = _Memo.key(J, sigmas, kind="mc", n_samples=n_samples, seed=seed, percentile=percentile)
+
+    def compute() -> dict:
+        return _monte_carlo(J, sigmas, n_samples, seed, percentile, chunk, workers, progress)
+
+    out = _MEMO.get(key, compute)
+    if progress is not None:
+        progress(J.shape[0], J.shape[0])
+    return out
+
+
+def _monte_carlo(J: np.ndarray, sigmas, n_samples: int, seed: int, percentile: float, chunk: int, workers: int,
+                 progress: Callable[[int, int], None] | None) -> dict[str, dict[str, np.ndarray]]:
     P = J.shape[0]
     D = draw_samples(sigmas, n_samples, seed, workers=workers)
     order = _OrderStatistic.of(n_samples, percentile / 100.0)
@@ -619,8 +688,6 @@ def accuracy_study(model: ErrorModel, workspace: str, *, method: str = "mc", sam
     ValueError
         When no pose of the grid is reachable.
     """
-    import time
-
     if method not in ("mc", "exact"):
         raise ValueError(f"method must be mc or exact, got {method!r}")
     t0 = time.perf_counter()

@@ -17,7 +17,8 @@ machines.  Methods:
   members of a partner pair, whose common mode is then cancelled and the differential mode
   stays);
 * ``machine``: S = all source errors, ``A`` extended by the free rotation about the spindle
-  axis (DESIGN.md section 6), which is discounted from the residual.
+  axis (a rotation of the tool about its own axis leaves the cut unchanged, so it is free),
+  which is discounted from the residual.
 
 For a like-for-like comparison every method's table also gives ``sigma_R_cut``: the
 angular index with the rotation about the spindle axis discounted (exact statistics).
@@ -29,8 +30,8 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 from scipy.stats import norm
@@ -38,7 +39,9 @@ from scipy.stats import norm
 from .accuracy import PERCENTILE, exact_stats, monte_carlo, study_grid
 from .errors import ErrorModel
 from .identification import Identification
-from .kinematics import inverse_kinematics
+from .kinematics import inverse_kinematics, stroke_margin
+from .linalg import weighted_pinv
+from .validation import terminal_error
 
 METHODS = ("none", "projection", "modified", "machine")
 WORKSPACES = ("orientation", "position")
@@ -72,10 +75,17 @@ def compensated_sets(model: ErrorModel, ident: dict[str, Identification], zero_o
     return out
 
 
-def _weighted_pinv(A, w):
-    """W-weighted pseudo-inverse: x = A_W^+ t minimises |w (A x - t)|; A (..., 6, a) -> (..., a, 6)."""
-    Aw = A * w[:, None]
-    return np.linalg.pinv(Aw) * w[None, :]
+def discount_spindle_roll(R: np.ndarray, spindle: np.ndarray) -> np.ndarray:
+    """Terminal twists (..., 6, k) as columns with the rotation about the spindle axis removed.
+
+    A rotation of the tool about its own axis does not change the cut, so it is free: the
+    angular part loses its component along ``spindle`` (..., 3), a unit vector in the fixed
+    frame.  For twists as rows pass ``t[..., None]``.
+    """
+    s = spindle[..., :, None]
+    out = np.array(R, dtype=float)
+    out[..., :3, :] -= s * np.einsum("...i,...in->...n", spindle, out[..., :3, :])[..., None, :]
+    return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -92,10 +102,7 @@ class ResidualMaps:
 
     def roll_discounted(self, method: str) -> np.ndarray:
         """``R[method]`` with the rotation about the spindle axis removed (the cut does not see it)."""
-        R = self.R[method]
-        s = self.spindle[..., :, None]
-        return np.concatenate([R[..., :3, :] - s * np.einsum("...i,...in->...n", self.spindle, R[..., :3, :])[..., None, :],
-                               R[..., 3:, :]], axis=-2)
+        return discount_spindle_roll(self.R[method], self.spindle)
 
 
 def residual_maps(model: ErrorModel, ik, sets: dict[str, np.ndarray]) -> ResidualMaps:
@@ -114,23 +121,26 @@ def residual_maps(model: ErrorModel, ik, sets: dict[str, np.ndarray]) -> Residua
         ``R[method]`` (P, 6, n) rows (omega, v) at the tool point, per unit error;
         ``D[method]`` (P, 5, n) actuator corrections, m per unit error.
     """
-    emap = model.from_state(ik)
-    J = emap.J
+    J = model.from_state(ik).J
     A = J[..., model.actuator_columns]  # (P, 6, 5)
     w = model.twist_weights
     s_w = model.spindle_roll(ik.state.R)[..., None]
     spindle = s_w[..., :3, 0]
+    directions = {"actuators": A, "machine": np.concatenate([A, s_w], axis=-1)}  # the machine adds the free roll
+    pinv: dict[str, np.ndarray] = {}
     R, D = {}, {}
     for method, mask in sets.items():
         if not mask.any():
             R[method] = J
             D[method] = np.zeros(J.shape[:-2] + (A.shape[-1], J.shape[-1]))
             continue
-        Aext = np.concatenate([A, s_w], axis=-1) if method == "machine" else A
-        X = -np.einsum("...ai,...in->...an", _weighted_pinv(Aext, w), J * mask)  # corrections per unit error
-        resid = J + np.einsum("...ia,...an->...in", Aext, X)
+        kind = "machine" if method == "machine" else "actuators"
+        if kind not in pinv:
+            pinv[kind] = weighted_pinv(directions[kind], w)
+        X = -(pinv[kind] @ (J * mask))  # corrections per unit error
+        resid = J + directions[kind] @ X
         if method == "machine":  # the roll about the spindle axis does not change the cut
-            resid = resid - s_w * np.einsum("...i,...in->...n", spindle, resid[..., :3, :])[..., None, :]
+            resid = discount_spindle_roll(resid, spindle)
             X = X[..., :-1, :]
         R[method] = resid
         D[method] = X
@@ -145,9 +155,7 @@ def stroke_exceedance(model: ErrorModel, ik, D: np.ndarray, k_sigma: float = 3.0
     nearer end of its stroke.
     """
     sd = np.sqrt(np.einsum("...ak,k->...a", D**2, model.sigmas**2))
-    s = model.machine.strokes
-    margin = np.minimum(ik.d - s[:, 0], s[:, 1] - ik.d)
-    return np.any(k_sigma * sd > margin + 1e-15, axis=-1)
+    return np.any(k_sigma * sd > stroke_margin(model.machine, ik.d) + 1e-15, axis=-1)
 
 
 @dataclass(frozen=True, eq=False)
@@ -194,8 +202,8 @@ def compensation_study(model: ErrorModel, ident: dict[str, Identification], work
                        ) -> CompensationResult:
     """Residual composite error indices after compensation (Tables VIII-IX analogue).
 
-    Every method is evaluated on the same machines (one Monte Carlo run over the stacked
-    residual maps) or with exact statistics.
+    Every method is evaluated on the same machines (Monte Carlo, the same seed for every
+    residual map) or with exact statistics.
 
     Parameters
     ----------
@@ -220,27 +228,29 @@ def compensation_study(model: ErrorModel, ident: dict[str, Identification], work
     g = study_grid(model.machine, workspace, n)
     if not g.reachable.any():
         raise ValueError(f"{model.machine.source}: no pose of the {workspace} grid is reachable")
-    poses = g.poses[g.reachable]
-    ik = inverse_kinematics(model.machine, poses, check=False)
-    sets = compensated_sets(model, ident, zero_offsets)
-    maps = residual_maps(model, ik, sets)
-    methods = list(maps.R)
-    stacked = np.concatenate([maps.R[m] for m in methods], axis=0)  # (M*P, 6, n)
+    ik = inverse_kinematics(model.machine, g.poses[g.reachable], check=False)
+    maps = residual_maps(model, ik, compensated_sets(model, ident, zero_offsets))
     t1 = time.perf_counter()
-    if method == "mc":
-        flat = monte_carlo(stacked, model.sigmas, samples, seed, progress=progress)
-    else:
-        flat = exact_stats(stacked, model.sigmas)
-    cut = np.concatenate([maps.roll_discounted(m) for m in methods], axis=0)
-    flat["sigma_R_cut"] = exact_stats(cut, model.sigmas)["sigma_R"]  # exact: cheap, and a like-for-like sigma_R
-    P = len(poses)
     stats, limited = {}, {}
-    for k, m in enumerate(methods):
-        stats[m] = {name: {key: g.fill(vals[k * P:(k + 1) * P]) for key, vals in d.items()} for name, d in flat.items()}
+    for k, m in enumerate(maps.R):  # method by method: a map met before gives its stored statistics
+        sub = _progress_part(progress, k, len(maps.R))
+        flat = (monte_carlo(maps.R[m], model.sigmas, samples, seed, progress=sub) if method == "mc"
+                else exact_stats(maps.R[m], model.sigmas))
+        # exact: cheap, and a like-for-like sigma_R
+        flat["sigma_R_cut"] = exact_stats(maps.roll_discounted(m), model.sigmas)["sigma_R"]
+        stats[m] = {name: {key: g.fill(vals) for key, vals in d.items()} for name, d in flat.items()}
         limited[m] = g.fill(stroke_exceedance(model, ik, maps.D[m])) == 1.0
     return CompensationResult(workspace=workspace, method=method, samples=samples if method == "mc" else None,
                               grid=g, stats=stats, stroke_limited=limited,
                               timings={"maps_s": t1 - t0, "statistics_s": time.perf_counter() - t1})
+
+
+def _progress_part(progress: Callable[[int, int], None] | None, k: int, parts: int
+                   ) -> Callable[[int, int], None] | None:
+    """Progress of part ``k`` of ``parts`` equal parts, reported on the whole."""
+    if progress is None:
+        return None
+    return lambda done, total: progress(k * total + done, parts * total)
 
 
 def exact_machine_compensation(model: ErrorModel, poses, n_machines: int = 20, seed: int = 1,
@@ -252,8 +262,6 @@ def exact_machine_compensation(model: ErrorModel, poses, n_machines: int = 20, s
     and after ``iterations`` Newton steps on the exact residual.  The roll about the spindle
     axis is discounted.  Returns the largest sigma_T (um) and sigma_R (deg) of each stage.
     """
-    from .validation import terminal_error
-
     m = model.machine
     poses = np.atleast_2d(np.asarray(poses, float))
     rng = np.random.default_rng(seed)
@@ -266,11 +274,10 @@ def exact_machine_compensation(model: ErrorModel, poses, n_machines: int = 20, s
     w = model.twist_weights
     s_w = model.spindle_roll(ik.state.R)[..., None]
     spindle = s_w[..., :3, 0]
-    pinv = _weighted_pinv(np.concatenate([A, s_w], axis=-1), w)  # (N, 6, 6)
+    pinv = weighted_pinv(np.concatenate([A, s_w], axis=-1), w)  # (N, 6, 6)
 
     def measure(t):
-        t = t.copy()
-        t[:, :3] -= np.einsum("ni,ni->n", t[:, :3], spindle)[:, None] * spindle
+        t = discount_spindle_roll(t[..., None], spindle)[..., 0]
         return float(np.linalg.norm(t[:, 3:], axis=1).max() * 1e6), float(np.degrees(np.linalg.norm(t[:, :3], axis=1).max()))
 
     before, _ = terminal_error(model, poses[pose_idx], delta)

@@ -26,9 +26,10 @@ Three methods sort the 89 source errors into compensable and noncompensable ones
     kinematics to first order; :func:`corrections` does the latter exactly) keep d1..d5
     inside the strokes.  The share of sampled poses where they do is recorded as evidence.
 
-``machine`` (ours, DESIGN.md section 6)
-    At each pose the five actuators and the free rotation about the spindle axis span all
-    six directions of the terminal twist: ``min |t + A dd + rho s_w|``.  Per error: the
+``machine`` (ours)
+    At each pose the five actuators and the free rotation about the spindle axis (a rotation
+    of the tool about its own axis does not change the cut) span all six directions of the
+    terminal twist: ``min |t + A dd + rho s_w|``.  Per error: the
     share of its effect that cancels, the stroke use, whether it strains the overconstrained
     head (with the spread between the ``paper`` and ``lstsq`` closures), and whether it can
     be identified at all from terminal measurements.
@@ -38,14 +39,24 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from itertools import permutations
 
 import numpy as np
 
 from . import paper
 from .accuracy import study_grid
-from .errors import ErrorModel, chain_frames, error_directions, error_twists
-from .kinematics import inverse_kinematics, limb_joint_axes, limb_wrenches, serial_joint_axes, serial_wrenches
+from .errors import ErrorModel, SourceError, chain_frames, error_directions, error_twists
+from .kinematics import (
+    inverse_kinematics,
+    limb_joint_axes,
+    limb_wrenches,
+    serial_joint_axes,
+    serial_wrenches,
+    stroke_margin,
+)
+from .linalg import stacked_rank, weighted_lstsq, weighted_pinv
 from .screws import angles_xyz, so3_exp
+from .validation import terminal_error
 
 THRESHOLD = 1e-9
 """Relative size below which a projection or residual counts as zero (see module docstring)."""
@@ -92,7 +103,7 @@ def own_module_projections(model: ErrorModel, poses) -> dict[str, dict[str, np.n
     out = {}
     chains = limb_joint_axes(m, ik.state)
     wrenches = limb_wrenches(m, ik.state, chains)
-    for k, (limb, chain, W) in enumerate(zip(m.limbs, chains, wrenches)):
+    for k, (limb, chain, W) in enumerate(zip(m.limbs, chains, wrenches, strict=True)):
         R, O = chain_frames(chain)
         G = error_twists(R, O, model.components[k])  # (P, n_k, 6)
         act = np.einsum("pi,pei->pe", W["actuation"], G)[..., None]
@@ -196,36 +207,10 @@ def projection_method(model: ErrorModel, poses=None) -> Identification:
 # ---------------------------------------------------------------------------------------
 
 
-def _weights(model: ErrorModel) -> np.ndarray:
-    return model.twist_weights
-
-
 def span_residual(A, t, w) -> tuple[np.ndarray, np.ndarray]:
-    """Weighted least squares ``min |w (t + A x)|``: relative residual and x.
-
-    Parameters
-    ----------
-    A : (P, 6, a)   directions (terminal twists per unit).
-    t : (P, 6, k)   twists to cancel.
-    w : (6,)        row weights (rotations times L).
-
-    Returns
-    -------
-    rel : (P, k)   |w r| / |w t| (0 where t = 0).
-    x : (P, a, k)  the minimiser.
-    """
-    Aw = A * w[:, None]
-    tw = t * w[:, None]
-    x = -np.linalg.lstsq(Aw, tw, rcond=None)[0] if Aw.ndim == 2 else -_batched_lstsq(Aw, tw)
-    r = tw + Aw @ x
-    nt = np.linalg.norm(tw, axis=-2)
-    rel = np.linalg.norm(r, axis=-2) / np.where(nt > 0, nt, 1.0)
-    return np.where(nt > 0, rel, 0.0), x
-
-
-def _batched_lstsq(A, b):
-    """x minimising |A x - b| for stacks A (P, m, n), b (P, m, k), via pseudo-inverse (SVD)."""
-    return np.linalg.pinv(A) @ b
+    """Weighted least squares ``min |w (t + A x)|``: relative residual and x (see
+    :func:`hkmu.linalg.weighted_lstsq`); A (P, 6, a), t (P, 6, k), w (6,) -> (P, k), (P, a, k)."""
+    return weighted_lstsq(A, t, w)
 
 
 @dataclass(frozen=True, eq=False)
@@ -242,6 +227,50 @@ def _maps(model: ErrorModel, poses) -> _Maps:
     ik = inverse_kinematics(model.machine, poses, check=False)
     emap = model.from_state(ik)
     return _Maps(poses=poses, J=emap.J, Jw=emap.J[..., model.actuator_columns], names=model.names, d=ik.d)
+
+
+class _Spans:
+    """The maps at the sampled poses and at the typical pose, and the spans the modified
+    method tests terminal twists against (``actuators``: all five; ``gantries``: the serial
+    actuators), each with its weighted pseudo-inverse computed once."""
+
+    def __init__(self, model: ErrorModel, poses: np.ndarray):
+        self.model = model
+        self.w = model.twist_weights
+        self.maps = (_maps(model, poses), _maps(model, typical_pose()))
+        gantries = list(range(len(model.machine.limbs), len(model.machine.actuator_names)))
+        self.spans = {"actuators": [mp.Jw for mp in self.maps], "gantries": [mp.Jw[..., gantries] for mp in self.maps]}
+        self._pinv = {k: [weighted_pinv(A, self.w) for A in v] for k, v in self.spans.items()}
+
+    def _solve(self, span: str, vectors: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Relative residual (P, k) and minimiser (P, a, k) of ``min |w (J v + A x)|`` per error
+        vector v (k, n), at the sampled poses and at the typical pose."""
+        out = []
+        for mp, A, Ap in zip(self.maps, self.spans[span], self._pinv[span], strict=True):
+            t = mp.J @ vectors.T  # (P, 6, k)
+            x = -(Ap @ t)
+            tw = t * self.w[:, None]
+            nt = np.linalg.norm(tw, axis=-2)
+            rel = np.linalg.norm(tw + (A @ x) * self.w[:, None], axis=-2) / np.where(nt > 0, nt, 1.0)
+            out.append((np.where(nt > 0, rel, 0.0), x))
+        return out
+
+    def worst_residual(self, span: str, vectors: np.ndarray) -> np.ndarray:
+        """Largest relative residual outside ``span`` over all poses and the typical pose, (k,)."""
+        (rel, _), (rel_t, _) = self._solve(span, vectors)
+        return np.maximum(rel.max(axis=0), rel_t.max(axis=0))
+
+    def stroke_check(self, vectors: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Do the first-order corrections of error vectors (k, n) keep d1..d5 within the strokes?
+
+        Returns ``ok`` at the typical pose (k,), the share of sampled poses where they do (k,)
+        and the corrections at the typical pose (k, 5), m.
+        """
+        (_, x), (_, x_t) = self._solve("actuators", vectors)
+        m, (mp, mt) = self.model.machine, self.maps
+        ok_all = np.all(stroke_margin(m, mp.d[:, None, :] + np.swapaxes(x, -1, -2)) >= -1e-12, axis=-1)  # (P, k)
+        ok_typ = np.all(stroke_margin(m, mt.d[:, None, :] + np.swapaxes(x_t, -1, -2)) >= -1e-12, axis=-1)[0]
+        return ok_typ, ok_all.mean(axis=0), np.swapaxes(x_t[0], 0, 1)
 
 
 # ---------------------------------------------------------------------------------------
@@ -264,42 +293,34 @@ def corrections(model: ErrorModel, pose, delta) -> dict[str, np.ndarray]:
     Parameters
     ----------
     pose : (5,)   rad and m.
-    delta : (n,)  error vector, SI.
+    delta : (n,) or (k, n)  error vector(s), SI.
 
     Returns
     -------
     dict with ``first_order`` (5,), ``corrected_pose`` (5,), ``phi_residual`` (rad),
-    ``first_order_residual`` (relative), all in m.
+    ``first_order_residual`` (relative), ``corrected`` (the corrected pose, 5), in m and
+    rad; with a leading axis (k,) for k error vectors.
     """
-    from .validation import terminal_error
-
     pose = np.asarray(pose, float)
+    deltas = np.atleast_2d(np.asarray(delta, float))
     mp = _maps(model, pose)
-    t = mp.J[0] @ delta
-    rel, x = span_residual(mp.Jw, t[None, :, None], _weights(model))
-    exact, _ = terminal_error(model, pose, delta[None])
-    omega, dp = exact[0, :3], exact[0, 3:]
+    rel, x = weighted_lstsq(mp.Jw[0], mp.J[0] @ deltas.T, model.twist_weights)  # (k,), (5, k)
+    exact, _ = terminal_error(model, pose, deltas)
+    omega, dp = exact[:, :3], exact[:, 3:]
     ik = inverse_kinematics(model.machine, pose)
-    R = ik.state.R
-    R_new = so3_exp(-omega) @ R
-    psi, theta, phi = angles_xyz(R_new)
-    tool = model.tool_point(ik.state.R, ik.state.p)
-    new_tool = tool - dp
+    R_new = so3_exp(-omega) @ ik.state.R  # (k, 3, 3)
+    angles = angles_xyz(R_new)
+    new_tool = model.tool_point(ik.state.R, ik.state.p) - dp
     # position of O' for the new orientation, then in worktable coordinates
-    offset = model.tool_offset * (R_new @ model.machine.spindle_axis)
-    o_prime = new_tool - offset
+    o_prime = new_tool - model.tool_offset * (R_new @ model.machine.spindle_axis)
     table = ik.state.p - pose[2:5]  # worktable origin in the fixed frame (axes parallel)
-    new_pose = np.array([psi, theta, *(o_prime - table)])
+    new_pose = np.concatenate([angles[:, :2], o_prime - table], axis=-1)
     d_new = inverse_kinematics(model.machine, new_pose, check=False).d
-    return {"first_order": x[0, :, 0], "corrected_pose": d_new - mp.d[0], "phi_residual": float(phi),
-            "first_order_residual": float(rel[0, 0]), "corrected": new_pose}
-
-
-def _stroke_ok(machine, d, dd) -> np.ndarray:
-    """Whether d + dd stays within every stroke; d (P, 5), dd (P, 5) -> (P,)."""
-    s = machine.strokes
-    new = d + dd
-    return np.all((new >= s[:, 0] - 1e-12) & (new <= s[:, 1] + 1e-12), axis=-1)
+    out = {"first_order": x.T, "corrected_pose": d_new - mp.d[0], "phi_residual": angles[:, 2],
+           "first_order_residual": rel, "corrected": new_pose}
+    if np.ndim(delta) == 1:
+        out = {k: (float(v[0]) if v.ndim == 1 else v[0]) for k, v in out.items()}
+    return out
 
 
 # ---------------------------------------------------------------------------------------
@@ -333,133 +354,138 @@ def modified_projection_method(model: ErrorModel, poses=None, projection: Identi
     limb error whose terminal twist lies along the gantries' driving directions, the rule
     as the issue states it) or ``actuators`` (along the driving directions of all five
     actuators, the reading of the paper's Sec 4 step 3, "the driving direction of the other
-    limbs and serial module").
+    limbs and serial module").  Step 2 (:func:`_serial_step`), step 3 (:func:`_limb_step`)
+    and the partner pairs (:func:`_partner_step`) each test all their errors at once.
     """
     if parallel_rule not in PARALLEL_RULES:
         raise ValueError(f"parallel_rule must be one of {', '.join(PARALLEL_RULES)}, got {parallel_rule!r}")
-    m = model.machine
-    poses = sample_poses(m) if poses is None else np.asarray(poses, float)
+    poses = sample_poses(model.machine) if poses is None else np.asarray(poses, float)
     proj = projection if projection is not None else projection_method(model, poses)
-    mp = _maps(model, poses)
-    mt = _maps(model, typical_pose())
-    w = _weights(model)
-    col = {n: k for k, n in enumerate(model.names)}
-    tol = {e.name: e.tolerance for e in model.errors}
-    serial_act = list(range(len(m.limbs), len(m.actuator_names)))  # the gantries, in actuator order
-    evidence = {}
-    transformable = {}
+    spans = _Spans(model, poses)
     non = list(proj.noncompensable)
-
-    def stroke_check(vec_all, vec_typ):
-        """Correct the error vector (per unit) at its tolerance within the strokes?"""
-        _, x_all = span_residual(mp.Jw, np.einsum("pij,j->pi", mp.J, vec_all)[..., None], w)
-        _, x_typ = span_residual(mt.Jw, np.einsum("pij,j->pi", mt.J, vec_typ)[..., None], w)
-        ok_all = _stroke_ok(m, mp.d, x_all[..., 0])
-        ok_typ = bool(_stroke_ok(m, mt.d, x_typ[..., 0])[0])
-        return ok_typ, float(ok_all.mean()), x_typ[0, :, 0]
-
-    def unit(name, scale=1.0):
-        v = np.zeros(len(model.names))
-        v[col[name]] = scale
-        return v
-
-    # step 2 (Sec 4.1): gantry errors through the parallel module
-    for name in non:
-        e = model.errors[col[name]]
-        if e.module != "serial":
-            continue
-        t = mp.J[..., col[name]][..., None]
-        rel, _ = span_residual(mp.Jw, t, w)
-        rel_t, _ = span_residual(mt.Jw, mt.J[..., col[name]][..., None], w)
-        worst = float(max(rel.max(), rel_t.max()))
-        ok = worst < THRESHOLD
-        rec = {"residual_outside_actuators": worst}
-        if ok:
-            ok_typ, frac, dd = stroke_check(unit(name, tol[name]), unit(name, tol[name]))
-            rec.update({"within_strokes_at_typical_pose": ok_typ, "within_strokes_fraction": frac,
-                        "dd_at_tolerance_m": dd.tolist()})
-            if ok_typ:
-                transformable[name] = {"via": "parallel", "check": "terminal twist in the span of the five "
-                                       "actuators (platform z, psi, theta and the gantries); corrections within the "
-                                       "strokes at the typical pose", **rec}
-        evidence[name] = rec
-
-    # step 3 (Sec 4.2): limb errors through the gantries, or with a partner
-    partners = _partners(model)
-    Jser = mp.Jw[..., serial_act]
-    Jser_t = mt.Jw[..., serial_act]
-    pending = []
-    for name in non:
-        e = model.errors[col[name]]
-        if e.module != "parallel":
-            continue
-        t = mp.J[..., col[name]][..., None]
-        rel_s, _ = span_residual(Jser, t, w)
-        rel_s_t, _ = span_residual(Jser_t, mt.J[..., col[name]][..., None], w)
-        rel_a, _ = span_residual(mp.Jw, t, w)
-        worst_s = float(max(rel_s.max(), rel_s_t.max()))
-        rec = {"residual_outside_gantries": worst_s, "residual_outside_actuators": float(rel_a.max())}
-        rel_a_t, _ = span_residual(mt.Jw, mt.J[..., col[name]][..., None], w)
-        worst_a = float(max(rel_a.max(), rel_a_t.max()))
-        via = "serial" if worst_s < THRESHOLD else ("parallel" if parallel_rule == "actuators"
-                                                     and worst_a < THRESHOLD else None)
-        if via is not None:
-            ok_typ, frac, dd = stroke_check(unit(name, tol[name]), unit(name, tol[name]))
-            rec.update({"within_strokes_at_typical_pose": ok_typ, "within_strokes_fraction": frac,
-                        "dd_at_tolerance_m": dd.tolist()})
-            if ok_typ:
-                what = ("the gantries' driving directions" if via == "serial"
-                        else "the driving directions of the five actuators")
-                transformable[name] = {"via": via, "check": f"terminal twist along {what}; corrections within the "
-                                       "strokes at the typical pose", **rec}
-        else:
-            pending.append(name)
-        evidence[name] = rec
-    combined = {}
-    taken = set()
-    for name in pending:
-        if name in taken:
-            continue
-        for partner, sign in partners.get(name, []):
-            if partner not in pending or partner in taken:
-                continue
-            e, f = model.errors[col[name]], model.errors[col[partner]]
-            first, second = (name, partner) if e.limb < f.limb else (partner, name)
-            common = unit(first) + sign * unit(second)
-            rel, _ = span_residual(mp.Jw, np.einsum("pij,j->pi", mp.J, common)[..., None], w)
-            rel_t, _ = span_residual(mt.Jw, np.einsum("pij,j->pi", mt.J, common)[..., None], w)
-            worst = float(max(rel.max(), rel_t.max()))
-            if worst >= THRESHOLD:
-                evidence[name].setdefault("partner_checks", []).append(
-                    {"partner": partner, "common_mode_residual_outside_actuators": worst})
-                continue
-            level = tol[first]
-            ok_typ, frac, dd = stroke_check(common * level, common * level)
-            if not ok_typ:
-                continue
-            label = f"{second}-{first}" if sign > 0 else f"{second}+{first}"
-            transformable[first] = {"via": "partner", "partner": second, "combined_noncompensable": label,
-                                    "check": "common mode of the pair in the span of the actuators; the differential "
-                                             "mode stays noncompensable",
-                                    "common_mode_residual_outside_actuators": worst,
-                                    "within_strokes_at_typical_pose": ok_typ, "within_strokes_fraction": frac,
-                                    "dd_at_tolerance_m": dd.tolist()}
-            combined[second] = label
-            taken.update((first, second))
-            break
+    evidence: dict[str, dict] = {}
+    transformable: dict[str, dict] = {}
+    _serial_step(spans, [n for n in non if _error(model, n).module == "serial"], evidence, transformable)
+    pending = _limb_step(spans, [n for n in non if _error(model, n).module == "parallel"], parallel_rule, evidence,
+                         transformable)
+    combined = _partner_step(spans, pending, evidence, transformable)
     comp = list(proj.compensable) + [n for n in non if n in transformable]
-    noncomp = []
-    for n in non:
-        if n in transformable:
-            continue
-        noncomp.append(combined.get(n, n))
+    noncomp = [combined.get(n, n) for n in non if n not in transformable]
     extra = {"transformable": transformable, "combined": {v: k for k, v in combined.items()},
              "added_over_projection": len(comp) - len(proj.compensable), "parallel_rule": parallel_rule,
              "n_poses": int(len(poses)), "typical_pose": paper.TYPICAL_POSE}
-    ev = {**{k: dict(v) for k, v in proj.evidence.items()}}
+    ev = {k: dict(v) for k, v in proj.evidence.items()}
     for k, v in evidence.items():
         ev.setdefault(k, {}).update(v)
     return Identification("modified", comp, noncomp, ev, extra)
+
+
+def _error(model: ErrorModel, name: str) -> SourceError:
+    return model.errors[model.names.index(name)]
+
+
+def _unit_vectors(model: ErrorModel, names: list[str], scales=None) -> np.ndarray:
+    """Error vectors (k, n): ``scales[i]`` (default 1) at the column of ``names[i]``."""
+    col = {n: k for k, n in enumerate(model.names)}
+    v = np.zeros((len(names), len(model.names)))
+    v[np.arange(len(names)), [col[n] for n in names]] = 1.0 if scales is None else scales
+    return v
+
+
+def _stroke_record(spans: _Spans, vectors: np.ndarray) -> list[dict]:
+    """Per error vector at its tolerance: within the strokes at the typical pose, the share of
+    sampled poses where it is, and the corrections at the typical pose."""
+    ok_typ, frac, dd = spans.stroke_check(vectors)
+    return [{"within_strokes_at_typical_pose": bool(o), "within_strokes_fraction": float(f),
+             "dd_at_tolerance_m": d.tolist()} for o, f, d in zip(ok_typ, frac, dd, strict=True)]
+
+
+def _serial_step(spans: _Spans, names: list[str], evidence: dict, transformable: dict) -> None:
+    """Step 2 (Sec 4.1): gantry errors whose terminal twist lies in the span of the five actuators."""
+    if not names:
+        return
+    worst = spans.worst_residual("actuators", _unit_vectors(spans.model, names))
+    ok = [n for n, r in zip(names, worst, strict=True) if r < THRESHOLD]
+    tol = {e.name: e.tolerance for e in spans.model.errors}
+    records = dict(zip(ok, _stroke_record(spans, _unit_vectors(spans.model, ok, [tol[n] for n in ok])), strict=True)) \
+        if ok else {}
+    for name, r in zip(names, worst, strict=True):
+        rec = {"residual_outside_actuators": float(r)} | records.get(name, {})
+        if name in records and rec["within_strokes_at_typical_pose"]:
+            transformable[name] = {"via": "parallel", "check": "terminal twist in the span of the five "
+                                   "actuators (platform z, psi, theta and the gantries); corrections within the "
+                                   "strokes at the typical pose", **rec}
+        evidence[name] = rec
+
+
+def _limb_step(spans: _Spans, names: list[str], parallel_rule: str, evidence: dict, transformable: dict) -> list[str]:
+    """Step 3 (Sec 4.2): limb errors along the gantries (or, with ``parallel_rule="actuators"``,
+    along all five actuators).  Returns the errors left for the partner pairs."""
+    if not names:
+        return []
+    vectors = _unit_vectors(spans.model, names)
+    worst_s = spans.worst_residual("gantries", vectors)
+    worst_a = spans.worst_residual("actuators", vectors)
+    (rel_a, _), _ = spans._solve("actuators", vectors)
+    via = ["serial" if s < THRESHOLD else ("parallel" if parallel_rule == "actuators" and a < THRESHOLD else None)
+           for s, a in zip(worst_s, worst_a, strict=True)]
+    candidates = [n for n, v in zip(names, via, strict=True) if v is not None]
+    tol = {e.name: e.tolerance for e in spans.model.errors}
+    records = dict(zip(candidates, _stroke_record(spans, _unit_vectors(spans.model, candidates,
+                                                                       [tol[n] for n in candidates])),
+                       strict=True)) if candidates else {}
+    pending = []
+    for k, name in enumerate(names):
+        rec = {"residual_outside_gantries": float(worst_s[k]), "residual_outside_actuators": float(rel_a[:, k].max())}
+        if via[k] is None:
+            pending.append(name)
+        else:
+            rec.update(records[name])
+            if rec["within_strokes_at_typical_pose"]:
+                what = ("the gantries' driving directions" if via[k] == "serial"
+                        else "the driving directions of the five actuators")
+                transformable[name] = {"via": via[k], "check": f"terminal twist along {what}; corrections within "
+                                       "the strokes at the typical pose", **rec}
+        evidence[name] = rec
+    return pending
+
+
+def _partner_step(spans: _Spans, pending: list[str], evidence: dict, transformable: dict) -> dict[str, str]:
+    """Partner pairs (Sec 4.2): the common mode of two same-kind, parallel limb errors in the
+    span of the actuators.  Returns ``{second member: combined name}``."""
+    model = spans.model
+    pairs = []
+    for name in pending:
+        for partner, sign in _partners(model).get(name, []):
+            if partner in pending:
+                e, f = _error(model, name), _error(model, partner)
+                first, second = (name, partner) if e.limb < f.limb else (partner, name)
+                pairs.append((name, partner, first, second, sign))
+    if not pairs:
+        return {}
+    common = np.array([_unit_vectors(model, [p[2]])[0] + p[4] * _unit_vectors(model, [p[3]])[0] for p in pairs])
+    worst = spans.worst_residual("actuators", common)
+    tol = {e.name: e.tolerance for e in model.errors}
+    strokes = _stroke_record(spans, common * np.array([tol[p[2]] for p in pairs])[:, None])
+    combined: dict[str, str] = {}
+    taken: set[str] = set()
+    for (name, partner, first, second, sign), w, rec in zip(pairs, worst, strokes, strict=True):
+        if name in taken or partner in taken:
+            continue
+        if w >= THRESHOLD:
+            evidence[name].setdefault("partner_checks", []).append(
+                {"partner": partner, "common_mode_residual_outside_actuators": float(w)})
+            continue
+        if not rec["within_strokes_at_typical_pose"]:
+            continue
+        label = f"{second}-{first}" if sign > 0 else f"{second}+{first}"
+        transformable[first] = {"via": "partner", "partner": second, "combined_noncompensable": label,
+                                "check": "common mode of the pair in the span of the actuators; the differential "
+                                         "mode stays noncompensable",
+                                "common_mode_residual_outside_actuators": float(w), **rec}
+        combined[second] = label
+        taken.update((first, second))
+    return combined
 
 
 # ---------------------------------------------------------------------------------------
@@ -468,7 +494,10 @@ def modified_projection_method(model: ErrorModel, poses=None, projection: Identi
 
 
 def machine_method(model: ErrorModel, poses=None) -> Identification:
-    """Whole-machine compensability: five actuators plus the free spindle roll (DESIGN.md section 6).
+    """Whole-machine compensability: five actuators plus the free spindle roll.
+
+    A rotation of the tool about its own axis does not change the cut, so the actuators and
+    that roll together span all six directions of the terminal twist at a regular pose.
 
     Parameters
     ----------
@@ -486,39 +515,15 @@ def machine_method(model: ErrorModel, poses=None) -> Identification:
     m = model.machine
     poses = sample_poses(m) if poses is None else np.asarray(poses, float)
     mp = _maps(model, poses)
-    w = _weights(model)
+    w = model.twist_weights
     ik = inverse_kinematics(m, poses, check=False)
-    s_w = model.spindle_roll(ik.state.R)[..., None]  # rotation about the spindle through the tool
-    A = np.concatenate([mp.Jw, s_w], axis=-1)  # (P, 6, 6)
+    A = np.concatenate([mp.Jw, model.spindle_roll(ik.state.R)[..., None]], axis=-1)  # (P, 6, 6): with the roll
     src = [k for k, e in enumerate(model.errors) if e.kind == "source"]
     T = mp.J[..., src]  # (P, 6, 89)
-    rel, x = span_residual(A, T, w)
-    # stroke use at tolerance
-    tol = model.tolerances[src]
-    dd = x[:, :5, :] * tol  # (P, 5, 89)
-    s = m.strokes
-    margin = np.minimum(mp.d - s[:, 0], s[:, 1] - mp.d)[..., None]  # (P, 5, 1)
-    use = np.abs(dd) / np.maximum(margin, 1e-12)
-    limited = np.any(use > 1.0, axis=1)  # (P, 89)
-    # strain: incompatibility of the stacked wrench equations in the lstsq closure; spread of closures
-    other = ErrorModel(m, "lstsq" if model.closure == "paper" else "paper", couple_length=model.couple_length,
-                       tool_offset=model.tool_offset)
-    omap = other.from_state(ik)
-    lst = omap if other.closure == "lstsq" else model.from_state(ik)
-    strain = np.linalg.norm(lst.incompatibility[..., src], axis=-2).max(axis=0)  # (89,)
-    Jo = omap.J[..., src]
-    wn = lambda a: np.linalg.norm(a * w[:, None], axis=-2)  # noqa: E731
-    eff = wn(T)
-    spread = wn(T - Jo) / np.where(eff > 0, eff, 1.0)
-    # identifiability from terminal measurements: column in the span of the others over the poses
-    B = (mp.J * w[:, None]).reshape(-1, mp.J.shape[-1])
-    norm = np.linalg.norm(B, axis=0)
-    effect = norm > THRESHOLD * norm.max()
-    Bn = B[:, effect] / norm[effect]
-    U, sv, Vt = np.linalg.svd(Bn, full_matrices=False)
-    null = Vt[sv < 1e-8 * sv[0]]
-    ident = np.zeros(B.shape[1], bool)
-    ident[np.flatnonzero(effect)] = np.abs(null).max(axis=0) < 1e-6 if len(null) else True
+    rel, x = weighted_lstsq(A, T, w)
+    use = np.abs(x[:, :5, :] * model.tolerances[src]) / np.maximum(stroke_margin(m, mp.d)[..., None], 1e-12)
+    strain, spread, eff = _strain(model, ik, T, src)
+    ident = _identifiable(model, mp.J)
     evidence, fraction, limited_frac, strain_list = {}, {}, {}, []
     comp, non = [], []
     names = [model.names[k] for k in src]
@@ -526,32 +531,59 @@ def machine_method(model: ErrorModel, poses=None) -> Identification:
         scale = _scale(model, name)
         has_effect = bool(eff[:, j].max() > THRESHOLD * scale)
         frac = float(1.0 - np.mean(rel[:, j] ** 2)) if has_effect else 1.0
-        strained = bool(strain[j] > THRESHOLD * scale)
-        if strained:
+        if strain[j] > THRESHOLD * scale:
             strain_list.append(name)
         fraction[name] = frac
-        limited_frac[name] = float(limited[:, j].mean())
+        limited_frac[name] = float(np.any(use[:, :, j] > 1.0, axis=1).mean())
         (comp if frac > 1.0 - 1e-9 else non).append(name)
-        k_pose = int(np.argmax(use[:, :, j].max(axis=1)))
         evidence[name] = {
             "has_effect": has_effect,
             "max_residual": float(rel[:, j].max()),
             "max_stroke_use_at_tolerance": float(use[:, :, j].max()),
-            "stroke_use_worst_pose": _pose_dict(poses[k_pose]),
+            "stroke_use_worst_pose": _pose_dict(poses[int(np.argmax(use[:, :, j].max(axis=1)))]),
             "strain_m_per_unit": float(strain[j]),
             "closure_spread": float(spread[:, j].max()) if has_effect else 0.0,
             "identifiable": bool(ident[src[j]]),
             "spindle_roll_used": float(np.abs(x[:, 5, j]).max()),
         }
-    cond = np.linalg.cond(A * w[:, None])
     robust = [n for n in comp if n not in strain_list and evidence[n]["has_effect"]]
+    other = "lstsq" if model.closure == "paper" else "paper"
     extra = {"compensable_fraction": fraction, "strain_inducing": strain_list, "stroke_limited": limited_frac,
              "compensable_without_strain": robust,
              "not_identifiable": [n for n in names if not evidence[n]["identifiable"]],
              "no_effect": [n for n in names if not evidence[n]["has_effect"]],
-             "max_condition": float(cond.max()), "n_poses": int(len(poses)),
-             "closures": {"model": model.closure, "compared_with": other.closure}}
+             "max_condition": float(np.linalg.cond(A * w[:, None]).max()), "n_poses": int(len(poses)),
+             "closures": {"model": model.closure, "compared_with": other}}
     return Identification("machine", comp, non, evidence, extra)
+
+
+def _strain(model: ErrorModel, ik, T: np.ndarray, src: list[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Strain of the overconstrained head per error: the largest incompatibility of the
+    stacked wrench equations in the ``lstsq`` closure (m per unit error, (n_src,)); the
+    spread between the two closures' terminal twists relative to the effect (P, n_src); and
+    the weighted effect itself (P, n_src)."""
+    other = ErrorModel(model.machine, "lstsq" if model.closure == "paper" else "paper",
+                       couple_length=model.couple_length, tool_offset=model.tool_offset)
+    omap = other.from_state(ik)
+    lst = omap if other.closure == "lstsq" else model.from_state(ik)
+    strain = np.linalg.norm(lst.incompatibility[..., src], axis=-2).max(axis=0)
+    w = model.twist_weights[:, None]
+    eff = np.linalg.norm(T * w, axis=-2)
+    spread = np.linalg.norm((T - omap.J[..., src]) * w, axis=-2) / np.where(eff > 0, eff, 1.0)
+    return strain, spread, eff
+
+
+def _identifiable(model: ErrorModel, J: np.ndarray) -> np.ndarray:
+    """Per error (n,): identifiable from terminal measurements, i.e. its column (weighted, over
+    all poses) is not in the span of the others (no null vector of the stacked map uses it)."""
+    B = (J * model.twist_weights[:, None]).reshape(-1, J.shape[-1])
+    norm = np.linalg.norm(B, axis=0)
+    effect = norm > THRESHOLD * norm.max()
+    _, sv, vt = stacked_rank(B, effect, rtol=1e-8, vectors=True)
+    null = vt[sv < 1e-8]
+    ident = np.zeros(B.shape[1], bool)
+    ident[np.flatnonzero(effect)] = np.abs(null).max(axis=0) < 1e-6 if len(null) else True
+    return ident
 
 
 def identify(model: ErrorModel, method: str, poses=None, parallel_rule: str = "gantries") -> Identification:
@@ -632,8 +664,6 @@ def _axis_relabelings(errs, ours, theirs) -> dict:
     alike -- that makes the most of our classes equal the paper's; an error whose paper
     class equals our class of its relabelled name is explained by it.
     """
-    from itertools import permutations
-
     frames: dict = {}
     for e in errs.values():
         frames.setdefault((e.limb, e.frame), []).append(e)
@@ -672,19 +702,17 @@ def correction_tables(model: ErrorModel, modified: Identification, levels=TOLERA
     in mm for translations and degrees for rotations.  Each row gives dd1..dd5 (um) from the
     corrected pose and the inverse kinematics (Eq 27), the first-order value, the rotation
     about the platform normal the correction would need (deg), and the exact residual after
-    applying the correction, relative to the uncompensated error (nonlinear model).
+    applying the correction, relative to the uncompensated error (nonlinear model).  All
+    rows are evaluated at once.
 
     Returns ``{"V": rows, "VI": rows, "VII": rows}``; the corrections are keyed
     ``dd_<actuator>_um`` (``dd_d1_um`` .. ``dd_d5_um``).
     """
-    from .validation import terminal_error
-
     pose = typical_pose()
     col = {n: k for k, n in enumerate(model.names)}
     errs = {e.name: e for e in model.errors}
     w = model.twist_weights
-    tables = {"V": [], "VI": [], "VII": []}
-    act_cols = model.actuator_columns
+    cases, deltas = [], []
     for name, info in modified.extra["transformable"].items():
         e = errs[name]
         members = [name] + ([info["partner"]] if info["via"] == "partner" else [])
@@ -693,18 +721,26 @@ def correction_tables(model: ErrorModel, modified: Identification, levels=TOLERA
             delta = np.zeros(len(model.names))
             for n in members:
                 delta[col[n]] = math.radians(level) if errs[n].is_rotation else level * 1e-3
-            c = corrections(model, pose, delta)
-            base, _ = terminal_error(model, pose, delta[None])
-            comp = delta.copy()
-            comp[act_cols] += c["corrected_pose"]
-            after, _ = terminal_error(model, pose, comp[None])
-            rel = float(np.linalg.norm(after[0] * w) / max(np.linalg.norm(base[0] * w), 1e-300))
-            tables[table].append({
-                "error": "~".join(members), "via": info["via"],
-                "level": f"{level:g} {'deg' if e.is_rotation else 'mm'}",
-                **{f"dd_{a}_um": float(v * 1e6) for a, v in zip(model.machine.actuator_names, c["corrected_pose"])},
-                "first_order_um": [float(v * 1e6) for v in c["first_order"]],
-                "phi_needed_deg": math.degrees(c["phi_residual"]),
-                "residual_after_correction": rel,
-            })
+            cases.append((table, members, e, level))
+            deltas.append(delta)
+    tables: dict[str, list] = {"V": [], "VI": [], "VII": []}
+    if not cases:
+        return tables
+    deltas_arr = np.array(deltas)
+    c = corrections(model, pose, deltas_arr)
+    base, _ = terminal_error(model, pose, deltas_arr)
+    comp = deltas_arr.copy()
+    comp[:, model.actuator_columns] += c["corrected_pose"]
+    after, _ = terminal_error(model, pose, comp)
+    rel = np.linalg.norm(after * w, axis=-1) / np.maximum(np.linalg.norm(base * w, axis=-1), 1e-300)
+    for k, (table, members, e, level) in enumerate(cases):
+        tables[table].append({
+            "error": "~".join(members), "via": modified.extra["transformable"][members[0]]["via"],
+            "level": f"{level:g} {'deg' if e.is_rotation else 'mm'}",
+            **{f"dd_{a}_um": float(v * 1e6) for a, v in zip(model.machine.actuator_names, c["corrected_pose"][k],
+                                                              strict=True)},
+            "first_order_um": [float(v * 1e6) for v in c["first_order"][k]],
+            "phi_needed_deg": math.degrees(c["phi_residual"][k]),
+            "residual_after_correction": float(rel[k]),
+        })
     return tables

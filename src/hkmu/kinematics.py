@@ -306,6 +306,23 @@ def serial_displacements(machine: Machine, p, position_in_table) -> np.ndarray:
     return np.einsum("ij,...j->...i", np.linalg.inv(S), delta[..., :2])
 
 
+def stroke_margin(machine: Machine, d) -> np.ndarray:
+    """Distance of each actuator value from the nearer end of its stroke, m (negative outside).
+
+    Parameters
+    ----------
+    d : array_like, shape (..., n_actuators)
+        d1..d5 in actuator order, m.
+
+    Returns
+    -------
+    ndarray, shape (..., n_actuators)
+    """
+    s = machine.strokes
+    d = np.asarray(d, float)
+    return np.minimum(d - s[:, 0], s[:, 1] - d)
+
+
 def table_origin(machine: Machine, d_serial) -> np.ndarray:
     """Worktable origin ``P`` in the fixed frame for gantry displacements (..., n_serial), m."""
     S = np.array([a.direction for a in machine.serial_axes])
