@@ -163,7 +163,17 @@ class _Memo:
         return {name: {k: np.array(v) for k, v in d.items()} for name, d in hit.items()}
 
 
+    def clear(self) -> None:
+        with self._lock:
+            self._results.clear()
+
+
 _MEMO = _Memo()
+
+
+def clear_cache() -> None:
+    """Forget the stored statistics (see :class:`_Memo`); for timing the computations themselves."""
+    _MEMO.clear()
 
 
 # ---------------------------------------------------------------------------------------
@@ -187,7 +197,7 @@ def _sphere_rule(n: int = 20):
 
 
 _U2, _W = _sphere_rule(20)
-_COARSE = _sphere_rule(6)
+_COARSE = (_sphere_rule(6), _sphere_rule(12))
 _SQRT_2_PI = math.sqrt(2.0 / math.pi)
 _SQRT_HALF = math.sqrt(0.5)
 
@@ -206,28 +216,35 @@ def exact_norm_stats(C, percentile: float = PERCENTILE, rtol: float = 1e-12) -> 
     means over directions taken by a Gauss rule on the sphere; smooth even for a singular
     C.  The percentile by Halley's method (:func:`_norm_percentile`), started from the
     moment-matched :math:`c\,\chi^2_\nu` approximation of :math:`\lVert x\rVert^2`, to the
-    relative tolerance ``rtol``.  ``RMS = sqrt(tr C)``.
+    relative tolerance ``rtol``.  ``RMS = sqrt(tr C)``.  The last results are kept by the
+    content of ``C`` (:class:`_Memo`).
 
     Returns
     -------
     dict with ``mean``, ``rms``, ``p`` (the percentile), each shape (...); same unit as sqrt(C).
     """
     C = np.asarray(C, float)
-    lam = np.maximum(np.linalg.eigvalsh(C), 0.0)
-    batch = lam.shape[:-1]
-    lam = lam.reshape(-1, 3)
-    b = np.sqrt(lam @ _U2.T)  # (P, k): b(w) at the nodes
-    mean = 2 * _SQRT_2_PI * (b @ _W)
-    return {"mean": mean.reshape(batch), "rms": np.sqrt(np.trace(C, axis1=-2, axis2=-1)),
-            "p": _norm_percentile(lam, b, percentile / 100.0, rtol).reshape(batch)}
+
+    def compute() -> dict:
+        lam = np.maximum(np.linalg.eigvalsh(C), 0.0)
+        batch = lam.shape[:-1]
+        lam = lam.reshape(-1, 3)
+        b = np.sqrt(lam @ _U2.T)  # (P, k): b(w) at the nodes
+        mean = 2 * _SQRT_2_PI * (b @ _W)
+        return {"stats": {"mean": mean.reshape(batch), "rms": np.sqrt(np.trace(C, axis1=-2, axis2=-1)),
+                          "p": _norm_percentile(lam, b, percentile / 100.0, rtol).reshape(batch)}}
+
+    return _MEMO.get(_Memo.key(C, kind="exact", percentile=percentile, rtol=rtol), compute)["stats"]
 
 
-def _norm_percentile(lam: np.ndarray, b: np.ndarray, p: float, rtol: float) -> np.ndarray:
+def _norm_percentile(lam: np.ndarray, b: np.ndarray, p: float, rtol: float, rules=None,
+                     weights: np.ndarray | None = None) -> np.ndarray:
     r"""The root ``r`` of :math:`\overline{F_{\chi_3}(r / b)} = p` per row, by Halley's method.
 
-    ``lam`` (P, 3) ascending eigenvalues, ``b`` (P, k) the scale at the quadrature nodes.
-    The start: the moment-matched :math:`c\,\chi^2_\nu` quantile, refined on a coarse rule
-    of the sphere (``_COARSE``, 36 nodes).  Halley's error falls as the cube of its step
+    ``lam`` (P, 3) ascending eigenvalues, ``b`` (P, k) the scale at the nodes of the rule
+    with ``weights`` (default the fine rule ``_W``); ``rules`` the coarser rules to start from.
+    The start: the moment-matched :math:`c\,\chi^2_\nu` quantile, refined on coarser rules
+    of the sphere (``_COARSE``: 36, then 144 nodes; their roots are within 2e-4 and 2e-6).  Halley's error falls as the cube of its step
     (relative error after a step of relative size ``s`` below ``1000 s^3``, safely), so the
     iteration stops for a pose once that bound is below ``rtol``.
     """
@@ -240,9 +257,10 @@ def _norm_percentile(lam: np.ndarray, b: np.ndarray, p: float, rtol: float) -> n
     q3 = chi2.ppf(p, 3)
     lo, hi = np.sqrt(lam[:, 0] * q3), np.sqrt(lam[:, 2] * q3)
     active = np.flatnonzero(pos)
-    coarse_b = np.sqrt(lam[active] @ _COARSE[0].T)
-    r[active] = _halley(r[active], 1.0 / np.maximum(coarse_b, 1e-300), _COARSE[1], p, lo[active], hi[active], 1e-9)
-    r[active] = _halley(r[active], 1.0 / np.maximum(b[active], 1e-300), _W, p, lo[active], hi[active], rtol)
+    lam, lo, hi, ra = lam[active], lo[active], hi[active], r[active]
+    for u2, w in (_COARSE if rules is None else rules):  # each rule's root starts the next, finer one
+        ra = _halley(ra, 1.0 / np.maximum(np.sqrt(lam @ u2.T), 1e-300), w, p, lo, hi, 1e-6)
+    r[active] = _halley(ra, 1.0 / np.maximum(b[active], 1e-300), _W if weights is None else weights, p, lo, hi, rtol)
     return r
 
 
@@ -286,16 +304,10 @@ def twist_covariance(J, sigmas) -> np.ndarray:
 
 def exact_stats(J, sigmas, percentile: float = PERCENTILE, rtol: float = 1e-12) -> dict[str, dict[str, np.ndarray]]:
     """Exact per-pose statistics of sigma_T (m) and sigma_R (rad) for maps J (..., 6, n)
-    (the percentile to the relative tolerance ``rtol``, see :func:`exact_norm_stats`).
-
-    The last results are kept by the content of ``J`` and ``sigmas`` (:class:`_Memo`).
-    """
-    def compute() -> dict:
-        C = twist_covariance(J, sigmas)
-        return {"sigma_T": exact_norm_stats(C[..., LINEAR, LINEAR], percentile, rtol),
-                "sigma_R": exact_norm_stats(C[..., ANGULAR, ANGULAR], percentile, rtol)}
-
-    return _MEMO.get(_Memo.key(J, sigmas, kind="exact", percentile=percentile, rtol=rtol), compute)
+    (the percentile to the relative tolerance ``rtol``, see :func:`exact_norm_stats`)."""
+    C = twist_covariance(J, sigmas)
+    return {"sigma_T": exact_norm_stats(C[..., LINEAR, LINEAR], percentile, rtol),
+            "sigma_R": exact_norm_stats(C[..., ANGULAR, ANGULAR], percentile, rtol)}
 
 
 # ---------------------------------------------------------------------------------------
@@ -432,11 +444,17 @@ class _OrderStatistic:
 
 def _tail_thresholds(J, sigmas, percentile: float) -> dict[str, np.ndarray]:
     """Per pose, a value below the percentile: the exact (Gaussian) quantile at the level that
-    leaves 4x the needed tail.  Only how many values are kept depends on it, not the result,
-    so a coarse tolerance does."""
+    leaves 4x the needed tail, on the coarsest rule of the sphere.  Only how many values are
+    kept depends on it, not the result, so an approximate quantile does."""
     p = percentile / 100.0
-    exact = exact_stats(J, sigmas, percentile=100.0 * max(1.0 - 4.0 * (1.0 - p), 0.5), rtol=1e-3)
-    return {name: exact[name]["p"] for name in INDICES}
+    level = max(1.0 - 4.0 * (1.0 - p), 0.5)
+    C = twist_covariance(J, sigmas)
+    out = {}
+    for name, part in (("sigma_T", LINEAR), ("sigma_R", ANGULAR)):
+        lam = np.maximum(np.linalg.eigvalsh(C[..., part, part]), 0.0)
+        u2, weights = _COARSE[0]
+        out[name] = _norm_percentile(lam, np.sqrt(lam @ u2.T), level, 1e-3, rules=(), weights=weights)
+    return out
 
 
 def _squared_norms(Jc: np.ndarray, D: np.ndarray) -> dict[str, np.ndarray]:

@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.stats import norm
 
-from .accuracy import PERCENTILE, exact_stats, monte_carlo, study_grid
+from .accuracy import PERCENTILE, exact_norm_stats, exact_stats, monte_carlo, study_grid, twist_covariance
 from .errors import ErrorModel
 from .identification import Identification
 from .kinematics import inverse_kinematics, stroke_margin
@@ -236,8 +236,8 @@ def compensation_study(model: ErrorModel, ident: dict[str, Identification], work
         sub = _progress_part(progress, k, len(maps.R))
         flat = (monte_carlo(maps.R[m], model.sigmas, samples, seed, progress=sub) if method == "mc"
                 else exact_stats(maps.R[m], model.sigmas))
-        # exact: cheap, and a like-for-like sigma_R
-        flat["sigma_R_cut"] = exact_stats(maps.roll_discounted(m), model.sigmas)["sigma_R"]
+        # exact: cheap, and a like-for-like sigma_R (the discount changes only the angular part)
+        flat["sigma_R_cut"] = exact_norm_stats(twist_covariance(maps.roll_discounted(m), model.sigmas)[..., :3, :3])
         stats[m] = {name: {key: g.fill(vals) for key, vals in d.items()} for name, d in flat.items()}
         limited[m] = g.fill(stroke_exceedance(model, ik, maps.D[m])) == 1.0
     return CompensationResult(workspace=workspace, method=method, samples=samples if method == "mc" else None,
