@@ -16,7 +16,7 @@ import numpy as np
 from _common import Row, best_time, table
 
 import baseline.accuracy as old
-from hkmu.accuracy import exact_stats, monte_carlo, study_grid
+from hkmu.accuracy import clear_cache, exact_stats, monte_carlo, study_grid
 from hkmu.errors import ErrorModel
 from hkmu.machine import load_machine
 
@@ -39,8 +39,9 @@ def run(samples: int = 100_000) -> list[Row]:
     J, sig = study_maps()
     P = len(J)
     ex_new, ex_old = exact_stats(J, sig), old.exact_stats(J, sig)
-    t_ex = best_time(lambda: exact_stats(J, sig))
+    t_ex = best_time(lambda: (clear_cache(), exact_stats(J, sig)))  # the computation, not the stored result
     t_ex_old = best_time(lambda: old.exact_stats(J, sig))
+    clear_cache()
     t0 = time.perf_counter()
     mc_new = monte_carlo(J, sig, samples, seed=0)
     t_mc = time.perf_counter() - t0

@@ -589,6 +589,13 @@ def variance_shares(J, sigmas) -> dict[str, np.ndarray]:
             "var_T": tT, "var_R": tR}
 
 
+def _ranking(shares: np.ndarray) -> np.ndarray:
+    """Indices by descending share, the shares rounded to 1e-12 first: the mirror-symmetric
+    errors of limbs 1 and 2 have equal shares but for round-off, which must not decide
+    their order."""
+    return np.argsort(np.round(shares, 12))[::-1]
+
+
 def grouped_shares(errors, shares: np.ndarray) -> dict[str, dict[str, float]]:
     """Shares (n,) summed by module and by limb: ``{"module": {...}, "limb": {...}}``."""
     by_module: dict[str, float] = {}
@@ -658,7 +665,7 @@ class AccuracyResult:
         for name in ("sigma_T", "sigma_R"):
             s = self.shares[name]
             grouped = grouped_shares(self.errors, s)
-            order = np.argsort(s)[::-1][:top]
+            order = _ranking(s)[:top]
             contrib[name] = {"parallel": grouped["module"].get("parallel", 0.0),
                              "serial": grouped["module"].get("serial", 0.0), "limbs": grouped["limb"],
                              "top": [[self.names[k], float(s[k])] for k in order]}

@@ -141,7 +141,7 @@ def _skew_normal(p1, d1, p2, d2, eps: float):
     """:func:`common_normal` of lines that are not parallel, and which are parallel, (...) bool
     (where they are, the direction, foot and distance returned are meaningless)."""
     c = cross(d1, d2)
-    nc = np.sqrt(_dot(c, c))
+    nc = np.linalg.norm(c, axis=-1)
     parallel = nc < eps
     w = p2 - p1
     b = _dot(d1, d2)
@@ -149,10 +149,10 @@ def _skew_normal(p1, d1, p2, d2, eps: float):
     t2 = (b * wd1 - _dot(w, d2)) / np.where(parallel, 1.0, 1.0 - b**2)
     foot = p2 + t2[..., None] * d2
     r = foot - (p1 + (wd1 + t2 * b)[..., None] * d1)
-    dist = np.sqrt(_dot(r, r))
-    sign = np.where((dist > eps) & (_dot(r, c) < 0), -1.0, 1.0)  # from line 1 to line 2
-    direction = c * (sign / np.where(parallel, 1.0, nc))[..., None]
-    return direction, foot, dist, parallel
+    dist = np.linalg.norm(r, axis=-1)
+    direction = c / np.where(parallel, 1.0, nc)[..., None]
+    flip = (dist > eps) & (_dot(r, direction) < 0)  # from line 1 to line 2
+    return np.where(flip[..., None], -direction, direction), foot, dist, parallel
 
 
 def _parallel_normal(ref1, p2, d2, parallel, direction, foot, distance, eps: float) -> None:
@@ -160,7 +160,7 @@ def _parallel_normal(ref1, p2, d2, parallel, direction, foot, distance, eps: flo
     ``ref1`` (a point of line 1) to line 2 (arrays of :func:`_skew_normal`, in place)."""
     foot_par = p2 + _dot(ref1 - p2, d2)[..., None] * d2
     perp = foot_par - ref1
-    dist_par = np.sqrt(_dot(perp, perp))
+    dist_par = np.linalg.norm(perp, axis=-1)
     P = parallel[..., None]
     np.copyto(direction, perp / np.where(dist_par > eps, dist_par, 1.0)[..., None], where=P)
     np.copyto(foot, foot_par, where=P)

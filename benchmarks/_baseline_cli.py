@@ -1,0 +1,26 @@
+"""``hkmu`` with the numerical core of before issue 14 (``baseline``) in place of the current one.
+
+Run as ``python benchmarks/_baseline_cli.py reproduce ...``: the modules issue 14 rewrote are
+replaced in ``sys.modules`` by their frozen copies before the command imports them, so the
+report, the plots and the command line are today's and only the core is the baseline.
+"""
+
+import importlib
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import hkmu  # noqa: E402
+
+REPLACED = ("screws", "kinematics", "errors", "accuracy", "identification", "compensation")
+
+for name in REPLACED:
+    module = importlib.import_module(f"baseline.{name}")
+    sys.modules[f"hkmu.{name}"] = module
+    setattr(hkmu, name, module)
+
+from hkmu.cli import main  # noqa: E402
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -1,0 +1,49 @@
+"""Benchmark: ``hkmu reproduce`` end to end (issue 14: default <= 25 s, ``--quick`` <= 6 s).
+
+Each run in its own process: today's command and the same command with the numerical core of
+before issue 14 (``_baseline_cli.py``), one after the other.  Their ``summary.json`` must hold
+the same numbers (``compare_summaries.py``: timings aside, to round-off).  Prints the
+stage timings of both.  Run: ``python benchmarks/bench_reproduce.py [--quick]``.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from _common import HERE, Row, table
+from compare_summaries import differences, max_relative_difference
+
+TARGETS = {"quick": 6.0, "default": 25.0}
+
+
+def reproduce(out: Path, quick: bool, baseline: bool) -> tuple[float, dict]:
+    """Wall time of one ``hkmu reproduce`` in a fresh process, and its summary."""
+    entry = [str(HERE / "_baseline_cli.py")] if baseline else ["-m", "hkmu.cli"]
+    cmd = [sys.executable, *entry, "reproduce", "--out", str(out), "--quiet"] + (["--quick"] if quick else [])
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+    wall = time.perf_counter() - t0
+    return wall, json.loads((out / "summary.json").read_text())
+
+
+def run(quick: bool = False) -> list[Row]:
+    kind = "quick" if quick else "default"
+    with tempfile.TemporaryDirectory() as tmp:
+        t_new, s_new = reproduce(Path(tmp) / "new", quick, baseline=False)
+        t_old, s_old = reproduce(Path(tmp) / "old", quick, baseline=True)
+    diffs = list(differences(s_old, s_new, rtol=1e-9, atol=1e-9))
+    stages = ", ".join(f"{k} {v:.1f}/{s_old['timings_s'].get(k, float('nan')):.1f}" for k, v in s_new["timings_s"].items())
+    same = ("summary.json numbers the same (largest relative difference above round-off "
+            f"{max_relative_difference(s_old, s_new, 1e-9):.1e})" if not diffs else
+            f"summary.json: {len(diffs)} values differ, e.g. {diffs[0][0]}: {diffs[0][1]}")
+    return [Row(f"hkmu reproduce{' --quick' if quick else ''}", t_new, t_old, "s", TARGETS[kind],
+                note=f"{same}; stages new/baseline (s): {stages}")]
+
+
+if __name__ == "__main__":
+    print(table(run(quick="--quick" in sys.argv[1:])))
