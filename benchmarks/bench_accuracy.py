@@ -13,9 +13,9 @@ import sys
 import time
 
 import numpy as np
-from _common import Row, best_time, table
 
 import baseline.accuracy as old
+from _common import Row, best_time, table
 from hkmu.accuracy import clear_cache, exact_stats, monte_carlo, study_grid
 from hkmu.errors import ErrorModel
 from hkmu.machine import load_machine
@@ -49,8 +49,9 @@ def run(samples: int = 100_000) -> list[Row]:
     mc_old = old.monte_carlo(J, sig, samples, seed=0)
     t_mc_old = time.perf_counter() - t0
     same = all(np.array_equal(mc_new[n][k], mc_old[n][k]) for n in mc_old for k in mc_old[n])
+    d_exact = largest_relative_difference(ex_new, ex_old)
     return [Row(f"exact study ({P} poses)", t_ex, t_ex_old, "s", 0.3,
-                note=f"largest relative difference from the baseline {largest_relative_difference(ex_new, ex_old):.1e}"),
+                note=f"largest relative difference from the baseline {d_exact:.1e}"),
             Row(f"Monte Carlo study ({P} poses x {samples:,} machines)", t_mc, t_mc_old, "s", 4.5,
                 note="statistics bit for bit those of the baseline" if same else "STATISTICS DIFFER FROM THE BASELINE")]
 

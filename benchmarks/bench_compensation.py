@@ -14,11 +14,11 @@ import time
 from types import ModuleType
 
 import numpy as np
-from _common import Row, table
 
 import baseline.compensation as old_compensation
 import baseline.errors as old_errors
 import baseline.identification as old_identification
+from _common import Row, table
 from hkmu import compensation, identification
 from hkmu.accuracy import accuracy_study, clear_cache
 from hkmu.errors import ErrorModel
@@ -43,10 +43,11 @@ def compensation_stage(model, comp: ModuleType, ids: dict, samples: int, n: int 
     ident_a = {"projection": ids["projection"], "modified": ids["modified_actuators"]}
     out = {}
     for ws in ("orientation", "position"):
-        out[ws] = {"mc": comp.compensation_study(model, ident, ws, method="mc", samples=samples, seed=seed, n=n).table(),
-                   "no_zero": comp.compensation_study(model, ident, ws, method="exact", n=n, zero_offsets=False).table(),
-                   "alt": comp.compensation_study(model, ident_a, ws, method="exact", n=n).table(),
-                   "exact": comp.compensation_study(model, ident, ws, method="exact", n=n).table()}
+        study = comp.compensation_study
+        out[ws] = {"mc": study(model, ident, ws, method="mc", samples=samples, seed=seed, n=n).table(),
+                   "no_zero": study(model, ident, ws, method="exact", n=n, zero_offsets=False).table(),
+                   "alt": study(model, ident_a, ws, method="exact", n=n).table(),
+                   "exact": study(model, ident, ws, method="exact", n=n).table()}
     poses = random_reachable_poses(model.machine, 10, seed=seed + 5)
     out["nonlinear"] = comp.exact_machine_compensation(model, poses, n_machines=20, seed=seed + 1)
     return out

@@ -11,9 +11,9 @@ from __future__ import annotations
 import sys
 
 import numpy as np
-from _common import Row, best_time, table
 
 import baseline.errors as old
+from _common import Row, best_time, table
 from hkmu.errors import ErrorModel
 from hkmu.machine import load_machine
 

@@ -37,7 +37,8 @@ def run(quick: bool = False) -> list[Row]:
         t_new, s_new = reproduce(Path(tmp) / "new", quick, baseline=False)
         t_old, s_old = reproduce(Path(tmp) / "old", quick, baseline=True)
     diffs = list(differences(s_old, s_new, rtol=1e-9, atol=1e-9))
-    stages = ", ".join(f"{k} {v:.1f}/{s_old['timings_s'].get(k, float('nan')):.1f}" for k, v in s_new["timings_s"].items())
+    old_t = s_old["timings_s"]
+    stages = ", ".join(f"{k} {v:.1f}/{old_t.get(k, float('nan')):.1f}" for k, v in s_new["timings_s"].items())
     same = ("summary.json numbers the same (largest relative difference above round-off "
             f"{max_relative_difference(s_old, s_new, 1e-9):.1e})" if not diffs else
             f"summary.json: {len(diffs)} values differ, e.g. {diffs[0][0]}: {diffs[0][1]}")

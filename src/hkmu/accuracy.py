@@ -244,7 +244,8 @@ def _norm_percentile(lam: np.ndarray, b: np.ndarray, p: float, rtol: float, rule
     ``lam`` (P, 3) ascending eigenvalues, ``b`` (P, k) the scale at the nodes of the rule
     with ``weights`` (default the fine rule ``_W``); ``rules`` the coarser rules to start from.
     The start: the moment-matched :math:`c\,\chi^2_\nu` quantile, refined on coarser rules
-    of the sphere (``_COARSE``: 36, then 144 nodes; their roots are within 2e-4 and 2e-6).  Halley's error falls as the cube of its step
+    of the sphere (``_COARSE``: 36, then 144 nodes; their roots are within 2e-4 and 2e-6).
+    Halley's error falls as the cube of its step
     (relative error after a step of relative size ``s`` below ``1000 s^3``, safely), so the
     iteration stops for a pose once that bound is below ``rtol``.
     """
@@ -600,7 +601,7 @@ def grouped_shares(errors, shares: np.ndarray) -> dict[str, dict[str, float]]:
     """Shares (n,) summed by module and by limb: ``{"module": {...}, "limb": {...}}``."""
     by_module: dict[str, float] = {}
     by_limb: dict[str, float] = {}
-    for e, s in zip(errors, shares):
+    for e, s in zip(errors, shares, strict=True):
         by_module[e.module] = by_module.get(e.module, 0.0) + float(s)
         by_limb[e.limb] = by_limb.get(e.limb, 0.0) + float(s)
     return {"module": by_module, "limb": by_limb}

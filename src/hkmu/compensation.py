@@ -278,7 +278,8 @@ def exact_machine_compensation(model: ErrorModel, poses, n_machines: int = 20, s
 
     def measure(t):
         t = discount_spindle_roll(t[..., None], spindle)[..., 0]
-        return float(np.linalg.norm(t[:, 3:], axis=1).max() * 1e6), float(np.degrees(np.linalg.norm(t[:, :3], axis=1).max()))
+        return (float(np.linalg.norm(t[:, 3:], axis=1).max() * 1e6),
+                float(np.degrees(np.linalg.norm(t[:, :3], axis=1).max())))
 
     before, _ = terminal_error(model, poses[pose_idx], delta)
     out = {"n_cases": int(len(pose_idx)), "uncompensated": measure(before)}

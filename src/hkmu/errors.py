@@ -288,7 +288,7 @@ def kept_components(machine: Machine) -> list[tuple[tuple[str, ...], ...]]:
     """Components used per chain: the machine file's lists where given, else the rules."""
     rules = rule_components(machine)
     files = [lb.errors for lb in machine.limbs] + [machine.serial_errors]
-    return [f if f is not None else r for f, r in zip(files, rules)]
+    return [f if f is not None else r for f, r in zip(files, rules, strict=True)]
 
 
 def rule_differences(machine: Machine) -> dict[str, list[str]]:
@@ -298,8 +298,8 @@ def rule_differences(machine: Machine) -> dict[str, list[str]]:
     """
     names = list(machine.chain_names)
     rules_only, file_only = [], []
-    for limb, r, k in zip(names, rule_components(machine), kept_components(machine)):
-        for j, (rc, kc) in enumerate(zip(r, k), start=1):
+    for limb, r, k in zip(names, rule_components(machine), kept_components(machine), strict=True):
+        for j, (rc, kc) in enumerate(zip(r, k, strict=True), start=1):
             rules_only += [f"d{c}_{limb}_{j}" for c in rc if c not in kc]
             file_only += [f"d{c}_{limb}_{j}" for c in kc if c not in rc]
     return {"rules_only": rules_only, "file_only": file_only}
@@ -640,7 +640,8 @@ class ErrorModel:
         act, forces, couples = [], [], []
         for chain, W in zip(chains, limb_wrenches(self.machine, state, chains), strict=True):
             # the slider's twist is (0, s): the reciprocal product is the force along s
-            act.append(W["actuation"] / np.einsum("...i,...i->...", W["actuation"][..., 3:], chain.axes[..., 0, :])[..., None])
+            work = np.einsum("...i,...i->...", W["actuation"][..., 3:], chain.axes[..., 0, :])
+            act.append(W["actuation"] / work[..., None])
             forces.append(W["constraint_forces"][..., 0, :])
             couples += [W["constraint_couples"][..., c, :] * self.couple_length
                         for c in range(W["constraint_couples"].shape[-2])]
@@ -722,7 +723,7 @@ class ErrorModel:
         col_of = {e.name: k for k, e in enumerate(self.errors)}
         names = list(self.machine.chain_names)
         out = []
-        for limb, comps in zip(names, self.components):
+        for limb, comps in zip(names, self.components, strict=True):
             cols = [col_of[f"d{c}_{limb}_{j}"] for j, cs in enumerate(comps, start=1) for c in cs]
             assert cols == list(range(cols[0], cols[-1] + 1)), "errors of a chain are contiguous"
             out.append(slice(cols[0], cols[-1] + 1))
@@ -756,7 +757,7 @@ def error_directions(machine: Machine) -> dict[str, dict]:
     out = {}
     chains = _home_chains(machine)
     names = list(machine.chain_names)
-    for limb, chain, comps in zip(names, chains, kept_components(machine)):
+    for limb, chain, comps in zip(names, chains, kept_components(machine), strict=True):
         R, O = chain_frames(chain)
         for j, cs in enumerate(comps, start=1):
             for c in cs:
@@ -801,24 +802,14 @@ def minimality(model: ErrorModel, poses) -> dict:
     A = (emap.J * w[:, None]).reshape(-1, len(model.errors))
     norm = np.linalg.norm(A, axis=0)
     effect = norm > 1e-9 * norm.max()
-
-    def rank(cols):
-        B = A[:, cols & effect]
-        if B.shape[1] == 0:
-            return 0, np.zeros(0)
-        B = B / np.linalg.norm(B, axis=0)
-        s = np.linalg.svd(B, compute_uv=False)
-        return int((s > 1e-9 * s[0]).sum()), s / s[0]
-
-    everything = np.ones(len(model.errors), bool)
-    r, s = rank(everything)
+    r, s, _ = stacked_rank(A, effect)
     modules = np.array([e.module for e in model.errors])
     return {
         "closure": model.closure,
         "n_errors": len(model.errors),
         "n_poses": int(np.asarray(poses).reshape(-1, 5).shape[0]),
         "rank": r,
-        "no_effect": [e.name for e, ok in zip(model.errors, effect) if not ok],
-        "rank_by_module": {mod: rank(modules == mod)[0] for mod in ("parallel", "serial")},
+        "no_effect": [e.name for e, ok in zip(model.errors, effect, strict=True) if not ok],
+        "rank_by_module": {mod: stacked_rank(A, (modules == mod) & effect)[0] for mod in ("parallel", "serial")},
         "singular_values": [float(x) for x in s],
     }

@@ -685,7 +685,8 @@ def _axis_relabelings(errs, ours, theirs) -> dict:
         for e in members:
             other = e.name.replace(f"d{e.component}_", f"d{best[e.component]}_", 1)
             if ours.get(e.name) != theirs.get(e.name) and ours.get(other) == theirs.get(e.name):
-                out[e.name] = f"the paper's {e.name} is our {other} (axes of local frame {e.frame} labelled differently)"
+                out[e.name] = (f"the paper's {e.name} is our {other} "
+                               f"(axes of local frame {e.frame} labelled differently)")
     return out
 
 

@@ -16,6 +16,7 @@ import numpy as np
 
 from .screws import cross
 
+
 def unit_normal(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     r"""Unit vector along :math:`a \times b`: the normal of the plane the two 3-vectors span.
 
