@@ -17,17 +17,19 @@ import numpy as np
 from .screws import cross
 
 
-def unit_normal(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def unit_normal(a: np.ndarray, b: np.ndarray, rtol: float = 1e-12) -> np.ndarray:
     r"""Unit vector along :math:`a \times b`: the normal of the plane the two 3-vectors span.
 
     The closed-form 1-D orthogonal complement of a span of rank 2 (the complement of the
     line ``a`` is the plane normal to it).  Broadcast over leading axes, shape (..., 3).
-    NaN where ``a`` and ``b`` are parallel or zero: the plane, and so its normal, is then
-    not defined (a singular configuration, reported as such by the callers).
+    NaN where ``a`` and ``b`` are parallel or zero (:math:`|a \times b| \le` ``rtol``
+    :math:`|a||b|`): the plane, and so its normal, is then not defined (a singular
+    configuration, which the callers report as such).
     """
     n = cross(a, b)
     norm = np.sqrt(np.einsum("...i,...i->...", n, n))[..., None]
-    return n / np.where(norm > 0, norm, np.nan)
+    scale = np.sqrt(np.einsum("...i,...i->...", a, a) * np.einsum("...i,...i->...", b, b))[..., None]
+    return n / np.where(norm > rtol * scale, norm, np.nan)
 
 
 def weighted_pinv(A: np.ndarray, w: np.ndarray) -> np.ndarray:

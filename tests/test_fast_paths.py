@@ -1,0 +1,268 @@
+"""The fast paths of issue 14 against the implementation they replaced (benchmarks/baseline).
+
+The baseline is the numerical core before issue 14, frozen; the results must not change:
+the error map to 1e-12, the frames bit for bit, the exact statistics to 1e-12, the Monte Carlo
+statistics bit for bit, the identification's sets and the compensation tables to round-off.
+"""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given
+
+from conftest import pose_strategy, three_prs_machine
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+
+import baseline.accuracy as old_accuracy  # noqa: E402
+import baseline.compensation as old_compensation  # noqa: E402
+import baseline.errors as old_errors  # noqa: E402
+import baseline.identification as old_identification  # noqa: E402
+import baseline.kinematics as old_kinematics  # noqa: E402
+from hkmu import accuracy, compensation, identification  # noqa: E402
+from hkmu import kinematics as K  # noqa: E402
+from hkmu.errors import MAP_CHUNK, ErrorModel, chain_frames, error_twists  # noqa: E402
+from hkmu.linalg import stacked_rank, unit_normal, weighted_lstsq  # noqa: E402
+from hkmu.machine import load_machine  # noqa: E402
+
+MAP_TOL = 1e-12
+"""Relative (or, for entries below 1, absolute) difference allowed between the map and the
+baseline's; entries are m per m, and m per rad over lengths of a few tenths of a metre."""
+
+_M = {}
+
+
+def machines():
+    if not _M:
+        _M.update(paper=load_machine(), prs3=three_prs_machine())
+    return _M
+
+
+def workspace_poses(n=400, seed=0):
+    rng = np.random.default_rng(seed)
+    return np.column_stack([np.radians(rng.uniform(-35, 35, (n, 2))), rng.uniform(-0.08, 0.08, (n, 2)),
+                            rng.uniform(0.15, 0.40, n)])
+
+
+@pytest.mark.parametrize("closure", ["paper", "lstsq"])
+@pytest.mark.parametrize("which", ["paper", "prs3"])
+def test_error_map_equals_the_baseline(which, closure):
+    m = machines()[which]
+    poses = workspace_poses()
+    new, old = ErrorModel(m, closure)(poses), old_errors.ErrorModel(m, closure)(poses)
+    np.testing.assert_allclose(new.J, old.J, rtol=MAP_TOL, atol=MAP_TOL)
+    np.testing.assert_allclose(new.Je, old.Je, rtol=MAP_TOL, atol=MAP_TOL)
+    np.testing.assert_allclose(new.incompatibility, old.incompatibility, rtol=MAP_TOL, atol=MAP_TOL)
+    np.testing.assert_array_equal(new.tool_point, old.tool_point)
+
+
+@given(pose_strategy())
+def test_error_map_of_one_pose_equals_the_baseline(pose):
+    m = machines()["paper"]
+    np.testing.assert_allclose(ErrorModel(m)(pose).J, old_errors.ErrorModel(m)(pose).J, rtol=MAP_TOL, atol=MAP_TOL)
+
+
+def test_error_map_does_not_depend_on_the_chunks():
+    """Batches larger than a chunk, of any shape, give the map pose by pose."""
+    model = ErrorModel(machines()["paper"], "lstsq")
+    poses = workspace_poses(MAP_CHUNK + 37, seed=1)
+    whole = model(poses)
+    np.testing.assert_array_equal(model(poses.reshape(-1, 1, 5)).J[:, 0], whole.J)
+    for k in (0, MAP_CHUNK - 1, MAP_CHUNK, MAP_CHUNK + 36):
+        one = model(poses[k])
+        np.testing.assert_allclose(one.J, whole.J[k], rtol=0, atol=1e-15)
+        np.testing.assert_allclose(one.incompatibility, whole.incompatibility[k], rtol=0, atol=1e-15)
+
+
+def test_frames_are_bit_for_bit_the_baseline():
+    """The exact nonlinear model builds its machines from these frames: they did not change at all."""
+    for m in machines().values():
+        poses = workspace_poses(200)
+        ik = K.inverse_kinematics(m, poses, check=False)
+        ik_old = old_kinematics.inverse_kinematics(m, poses, check=False)
+        np.testing.assert_array_equal(ik.d, ik_old.d)
+        chains = K.limb_joint_axes(m, ik.state) + [K.serial_joint_axes(m, ik.d[:, 3:])]
+        chains_old = (old_kinematics.limb_joint_axes(m, ik_old.state)
+                      + [old_kinematics.serial_joint_axes(m, ik_old.d[:, 3:])])
+        for c, c_old in zip(chains, chains_old, strict=True):
+            for a, b in zip(chain_frames(c), old_errors.chain_frames(c_old), strict=True):
+                np.testing.assert_array_equal(a, b)
+
+
+def test_closed_form_wrenches_equal_the_eigen_decomposition():
+    for m in machines().values():
+        ik = K.inverse_kinematics(m, workspace_poses(200), check=False)
+        for W, W_old in zip(K.limb_wrenches(m, ik.state), old_kinematics.limb_wrenches(m, ik.state), strict=True):
+            for key in W:
+                np.testing.assert_allclose(W[key], W_old[key], rtol=0, atol=1e-13)
+        d = ik.d[:, 3:]
+        for key, v in K.serial_wrenches(m, d).items():
+            np.testing.assert_allclose(v, old_kinematics.serial_wrenches(m, d)[key], rtol=0, atol=1e-15)
+
+
+def test_limb_columns_equal_the_map_applied_to_the_error_twists():
+    """The columns are a 6 x 6 map applied to the error twists, computed without forming them."""
+    m = machines()["paper"]
+    model = ErrorModel(m)
+    ik = K.inverse_kinematics(m, workspace_poses(50), check=False)
+    chains = K.limb_joint_axes(m, ik.state) + [K.serial_joint_axes(m, ik.d[:, 3:])]
+    for k, chain in enumerate(chains):
+        N = np.random.default_rng(k).normal(size=(50, 6, 6))
+        frames = chain_frames(chain)
+        out = np.full((50, 6, len(model.errors)), np.nan)
+        model._apply(out, N, frames, k)
+        cols = model._cols[k]
+        np.testing.assert_allclose(out[..., cols], N @ np.swapaxes(error_twists(*frames, model.components[k]), -1, -2),
+                                   rtol=0, atol=1e-14)
+        assert np.isnan(np.delete(out, np.arange(cols.start, cols.stop), axis=-1)).all()  # nothing else written
+
+
+def test_unit_normal_is_the_null_space_and_flags_parallel_vectors():
+    rng = np.random.default_rng(3)
+    a, b = rng.normal(size=(2, 100, 3))
+    n = unit_normal(a, b)
+    np.testing.assert_allclose(np.linalg.norm(n, axis=-1), 1.0, rtol=1e-14)
+    np.testing.assert_allclose(np.einsum("ki,ki->k", n, a), 0.0, atol=1e-14)
+    np.testing.assert_allclose(np.einsum("ki,ki->k", n, b), 0.0, atol=1e-14)
+    svd = np.linalg.svd(np.stack([a, b], axis=-2))[2][..., -1, :]  # the SVD null space, up to sign
+    np.testing.assert_allclose(np.abs(np.einsum("ki,ki->k", n, svd)), 1.0, rtol=1e-12)
+    assert np.all(np.einsum("ki,ki->k", n, np.cross(a, b)) > 0)  # the sign of a x b
+    assert np.isnan(unit_normal(a[0], 2.5 * a[0])).all() and np.isnan(unit_normal(a[0], 0 * a[0])).all()
+
+
+def test_weighted_lstsq_and_stacked_rank():
+    rng = np.random.default_rng(4)
+    A, t = rng.normal(size=(7, 6, 5)), rng.normal(size=(7, 6, 3))
+    w = np.array([0.2, 0.2, 0.2, 1.0, 1.0, 1.0])
+    rel, x = weighted_lstsq(A, t, w)
+    for p in range(7):
+        x_ref = -np.linalg.lstsq(A[p] * w[:, None], t[p] * w[:, None], rcond=None)[0]
+        np.testing.assert_allclose(x[p], x_ref, rtol=1e-10, atol=1e-12)
+        r = (t[p] + A[p] @ x_ref) * w[:, None]
+        np.testing.assert_allclose(rel[p], np.linalg.norm(r, axis=0) / np.linalg.norm(t[p] * w[:, None], axis=0))
+    B = rng.normal(size=(30, 4)) @ rng.normal(size=(4, 9))  # rank 4
+    rank, s, vt = stacked_rank(B, vectors=True)
+    assert rank == 4 and s[0] == 1.0 and vt.shape == (9, 9)
+    assert stacked_rank(B, np.zeros(9, bool))[0] == 0
+
+
+def study_maps(n=9):
+    m = machines()["paper"]
+    model = ErrorModel(m)
+    g = accuracy.study_grid(m, "orientation", n)
+    return model(g.poses[g.reachable]).J, model.sigmas
+
+
+def test_exact_statistics_equal_the_baseline():
+    J, sig = study_maps()
+    accuracy.clear_cache()
+    new, old = accuracy.exact_stats(J, sig), old_accuracy.exact_stats(J, sig)
+    for name in old:
+        for key in old[name]:
+            np.testing.assert_allclose(new[name][key], old[name][key], rtol=1e-12, atol=0)
+
+
+@pytest.mark.parametrize("n_samples", [1, 4095, 20_000, 30_001])
+def test_monte_carlo_is_bit_for_bit_the_baseline(n_samples):
+    """Both percentile paths (every value kept; the tail only), a short last block, one sample."""
+    J, sig = study_maps(5)
+    accuracy.clear_cache()
+    new = accuracy.monte_carlo(J, sig, n_samples, seed=5)
+    old = old_accuracy.monte_carlo(J, sig, n_samples, seed=5)
+    for name in old:
+        for key in old[name]:
+            np.testing.assert_array_equal(new[name][key], old[name][key])
+
+
+def test_monte_carlo_fallback_is_bit_for_bit_the_baseline(monkeypatch):
+    """Where too few samples pass the threshold the pose is redone in full: the same numbers."""
+    J, sig = study_maps(5)
+    high = accuracy._tail_thresholds
+    monkeypatch.setattr(accuracy, "_tail_thresholds",
+                        lambda *a: {k: 3.0 * v for k, v in high(*a).items()})  # nobody passes
+    accuracy.clear_cache()
+    new = accuracy.monte_carlo(J[:6], sig, 25_000, seed=2)
+    old = old_accuracy.monte_carlo(J[:6], sig, 25_000, seed=2)
+    for name in old:
+        for key in old[name]:
+            np.testing.assert_array_equal(new[name][key], old[name][key])
+
+
+def test_stored_statistics_are_copies():
+    J, sig = study_maps(5)
+    accuracy.clear_cache()
+    a = accuracy.monte_carlo(J, sig, 3000, seed=1)
+    a["sigma_T"]["mean"][:] = -1.0  # the caller's copy
+    b = accuracy.monte_carlo(J, sig, 3000, seed=1)  # stored
+    accuracy.clear_cache()
+    c = accuracy.monte_carlo(J, sig, 3000, seed=1)  # computed
+    for name in b:
+        for key in b[name]:
+            np.testing.assert_array_equal(b[name][key], c[name][key])
+    assert np.all(b["sigma_T"]["mean"] > 0)
+
+
+_ID = {}
+
+
+def identifications():
+    if not _ID:
+        m = machines()["paper"]
+        for label, ident, model in (("new", identification, ErrorModel(m)),
+                                    ("old", old_identification, old_errors.ErrorModel(m))):
+            poses = ident.sample_poses(m, 5)
+            proj = ident.projection_method(model, poses)
+            _ID[label] = {"model": model, "projection": proj,
+                          "modified": ident.modified_projection_method(model, poses, projection=proj),
+                          "actuators": ident.modified_projection_method(model, poses, projection=proj,
+                                                                        parallel_rule="actuators"),
+                          "machine": ident.machine_method(model, poses)}
+    return _ID
+
+
+@pytest.mark.parametrize("method", ["projection", "modified", "actuators", "machine"])
+def test_identification_equals_the_baseline(method):
+    new, old = identifications()["new"][method], identifications()["old"][method]
+    assert new.compensable == old.compensable and new.noncompensable == old.noncompensable
+    for key in ("transformable", "combined", "strain_inducing", "not_identifiable", "no_effect"):
+        if key in old.extra:
+            got, want = new.extra[key], old.extra[key]
+            assert (set(got) == set(want)) if key == "transformable" else (got == want), key
+    for name, ev in old.evidence.items():  # decisions and the numbers that are not round-off
+        for key in ("within_strokes_at_typical_pose", "has_effect", "identifiable", "module"):
+            if key in ev:
+                assert new.evidence[name][key] == ev[key], (name, key)
+        if ev.get("within_strokes_at_typical_pose") is not None:
+            np.testing.assert_allclose(new.evidence[name]["dd_at_tolerance_m"], ev["dd_at_tolerance_m"],
+                                       rtol=1e-9, atol=1e-15)
+
+
+def test_correction_tables_equal_the_baseline():
+    ids = identifications()
+    new = identification.correction_tables(ids["new"]["model"], ids["new"]["modified"], levels=(0.01, 0.1))
+    old = old_identification.correction_tables(ids["old"]["model"], ids["old"]["modified"], levels=(0.01, 0.1))
+    for key in old:
+        assert [r["error"] for r in new[key]] == [r["error"] for r in old[key]]
+        for a, b in zip(new[key], old[key], strict=True):
+            for k in b:
+                if k.startswith("dd_") or k == "first_order_um":
+                    np.testing.assert_allclose(a[k], b[k], rtol=1e-9, atol=1e-9)  # um
+            assert abs(a["residual_after_correction"] - b["residual_after_correction"]) < 1e-9
+
+
+def test_compensation_tables_equal_the_baseline():
+    ids = identifications()
+    tables = {}
+    for label, comp in (("new", compensation), ("old", old_compensation)):
+        ident = {"projection": ids[label]["projection"], "modified": ids[label]["modified"]}
+        tables[label] = comp.compensation_study(ids[label]["model"], ident, "position", method="exact", n=5).table()
+    for method, row in tables["old"].items():
+        for key, stats in row.items():
+            if isinstance(stats, dict):
+                for stat, value in stats.items():
+                    np.testing.assert_allclose(tables["new"][method][key][stat], value, rtol=1e-9, atol=1e-7,
+                                               err_msg=f"{method} {key} {stat}")  # um, deg, %: 1e-7 is round-off
+            else:
+                assert tables["new"][method][key] == stats
