@@ -43,7 +43,11 @@ def test_cei_is_eq_25():
 
 
 def _mean_1d(lam):
-    """E|x| by the 1-D integral of DESIGN.md section 5 (independent of the sphere rule)."""
+    """E|x| by a 1-D integral, independent of the sphere rule.
+
+    With the Laplace transform of |x|^2 (a sum of lam_i chi^2_1 variables),
+    E|x| = 1/(2 sqrt(pi)) int_0^inf (1 - prod_i (1 + 2 s lam_i)^(-1/2)) s^(-3/2) ds.
+    """
     f = lambda s: (1 - np.prod([(1 + 2 * s * x) ** -0.5 for x in lam])) * s**-1.5  # noqa: E731
     return quad(f, 0, np.inf, limit=400)[0] / (2 * np.sqrt(np.pi))
 

@@ -126,7 +126,12 @@ def test_serial_wrenches_match_eqs_10_11(machine):
 
 
 def test_overconstraint_rank(machine):
-    """Without errors the five constraint wrenches of the head have rank 3 (DESIGN.md section 3)."""
+    """Without errors the five constraint wrenches of the head have rank 3.
+
+    The platform keeps three freedoms (z, psi, theta), so its constraint space is 6 - 3 = 3
+    dimensional: two of the five wrenches (the PRU couples with the forces) are redundant,
+    which is the overconstraint the closures resolve.
+    """
     ik = K.inverse_kinematics(machine, random_reachable_poses(machine, 10, seed=5))
     W = K.limb_wrenches(machine, ik.state)
     cons = np.concatenate([np.concatenate([w["constraint_forces"], w["constraint_couples"]], -2) for w in W], -2)

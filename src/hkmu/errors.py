@@ -248,7 +248,7 @@ def eliminate_redundant(kinds: str, intersects: list[bool]) -> tuple[tuple[str, 
         Kept components per frame, n+1 entries.
     """
     n = len(kinds)
-    out = [COMPONENTS]
+    out: list[tuple[str, ...]] = [COMPONENTS]
     for j in range(2, n + 2):
         prev = kinds[j - 2]
         drop: set[str] = set()
@@ -624,6 +624,7 @@ class ErrorModel:
             Je[rows] = self._stacked_wrenches(sub, chains)
             Jinv, Q = self._closure_solve(Je[rows])
             if incompatibility:
+                assert Q is not None, "the incompatibility exists for the lstsq closure only"
                 out[rows, :, self._cols[-1]] = 0.0  # the serial module's errors do not strain the head
                 out[rows, :, self._zero_col[len(chains):]] = 0.0
                 self._parallel_columns(out[rows], chains, Je[rows], Q)
@@ -689,12 +690,12 @@ class ErrorModel:
         zero = shift_twist(joint_twists(schain), tool[..., None, :])  # (0, -s): the table moves by -d
         J[..., self._zero_col[k:]] = -np.swapaxes(zero, -1, -2)
 
-    def _apply(self, out: np.ndarray, N: np.ndarray, frames, k: int) -> None:
+    def _apply(self, out: np.ndarray, N: np.ndarray, frames: tuple[np.ndarray, np.ndarray], k: int) -> None:
         """``out[..., cols of chain k] = N @ G_k^T``: a map N (..., m, 6) of twists applied to the
         unit error twists G_k of chain ``k`` (:func:`error_twists`), rotations and translations
         apart (a translation's twist has no angular part)."""
         idx = self._component_index[k]
-        rot_axis, rot_moment, lin_dir = error_twist_parts(*frames, self.components[k])
+        rot_axis, rot_moment, lin_dir = error_twist_parts(frames[0], frames[1], self.components[k])
         cols = self._cols[k].start
         out[..., cols + idx.rot] = N @ np.swapaxes(np.concatenate([rot_axis, rot_moment], axis=-1), -1, -2)
         out[..., cols + idx.lin] = N[..., 3:] @ np.swapaxes(lin_dir, -1, -2)

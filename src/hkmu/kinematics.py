@@ -150,7 +150,8 @@ def parasitic_numerical(machine: Machine, z, psi, theta, *, tol: float = 1e-14, 
 
     Solves :func:`constraint_residuals` = 0 for ``(x, y, phi)`` given ``(z, psi, theta)``
     (least squares over all constraints, which the overconstrained 2PRU-PRS makes
-    redundant but consistent).  General for any machine of the class.
+    redundant but consistent), with the Jacobian of :func:`_constraint_jacobian`.
+    General for any machine of the class.
 
     Returns
     -------
@@ -160,24 +161,37 @@ def parasitic_numerical(machine: Machine, z, psi, theta, *, tol: float = 1e-14, 
     """
     z, psi, theta = np.broadcast_arrays(*(np.asarray(v, float) for v in (z, psi, theta)))
     q = np.zeros(z.shape + (3,))
-
-    def residual(q):
+    for _ in range(max_iter + 1):
         R = platform_rotation(psi, theta, q[..., 2])
-        p = np.stack([q[..., 0], q[..., 1], z], axis=-1)
-        return constraint_residuals(machine, R, p)
-
-    h = 1e-7
-    eye = np.eye(3) * h
-    for _ in range(max_iter):
-        r = residual(q)
+        r = constraint_residuals(machine, R, np.stack([q[..., 0], q[..., 1], z], axis=-1))
         if np.all(np.abs(r) < tol):
             break
-        J = np.stack([(residual(q + eye[k]) - residual(q - eye[k])) / (2 * h) for k in range(3)], axis=-1)
+        J = _constraint_jacobian(machine, R)
         JtJ = np.einsum("...ki,...kj->...ij", J, J)
         Jtr = np.einsum("...ki,...k->...i", J, r)
         q = q - np.linalg.solve(JtJ, Jtr[..., None])[..., 0]
-    converged = np.all(np.abs(residual(q)) < 1e-10, axis=-1)
-    return q, converged
+    return q, np.all(np.abs(r) < 1e-10, axis=-1)
+
+
+def _constraint_jacobian(machine: Machine, R: np.ndarray) -> np.ndarray:
+    r"""Derivatives of :func:`constraint_residuals` with respect to ``(x, y, phi)``, (..., n_res, 3).
+
+    ``R = Rx(psi) Ry(theta) Rz(phi)``, so :math:`\partial (R v) / \partial\varphi = R\,(e_z \times v)`;
+    the plane residual :math:`(p + R b - A)\cdot s_R` moves with ``x`` and ``y`` by the first two
+    components of :math:`s_R`; the U residual does not move with them.
+    """
+    L = _limb_arrays(machine)
+    pru = L["is_pru"]
+    ez = np.array([0.0, 0.0, 1.0])
+    dB = np.einsum("...ij,kj->...ki", R, cross(ez, L["b"]))  # (..., n, 3)
+    du = np.einsum("...ij,kj->...ki", R, cross(ez, L["u"][pru]))
+    scale = np.linalg.norm(L["b"][pru], axis=-1)
+    n_limbs, n_pru = len(L["b"]), int(pru.sum())
+    J = np.zeros(R.shape[:-2] + (n_limbs + n_pru, 3))
+    J[..., :n_limbs, :2] = L["sR"][:, :2]
+    J[..., :n_limbs, 2] = np.einsum("...ki,ki->...k", dB, L["sR"])
+    J[..., n_limbs:, 2] = np.einsum("...ki,ki->...k", du, L["sR"][pru]) * scale
+    return J
 
 
 def platform_pose(machine: Machine, z, psi, theta, method: str = "auto"):
