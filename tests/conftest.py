@@ -1,4 +1,5 @@
-"""Shared fixtures: the shipped machine, a general (non-paper) machine, pose strategies."""
+"""Shared fixtures: the shipped machine, a general (non-paper) machine, pose strategies, the
+quick study (run once per session) and coarse study settings."""
 
 import copy
 
@@ -8,6 +9,7 @@ from hypothesis import settings
 from hypothesis import strategies as st
 
 from hkmu.machine import load_machine, machine_from_dict
+from hkmu.report import StudySettings
 
 settings.register_profile("ci", max_examples=40, deadline=None, derandomize=True)
 settings.load_profile("ci")
@@ -49,3 +51,19 @@ def pose_strategy(max_tilt_deg=30.0, z=(0.18, 0.40)):
     """Poses (psi, theta, x0, y0, z0), rad and m, well inside the reference workspace."""
     ang = st.floats(-np.radians(max_tilt_deg), np.radians(max_tilt_deg))
     return st.tuples(ang, ang, st.floats(-0.08, 0.08), st.floats(-0.08, 0.08), st.floats(*z)).map(np.array)
+
+
+def coarse_settings(samples: int = 2000) -> StudySettings:
+    """Study sizes coarser than ``--quick``, for tests of what every stage writes (not its numbers)."""
+    return StudySettings(samples=samples, grid=5, workspace_step_deg=6.0, workspace_step_m=0.05, validation_poses=2,
+                         identification_grid=3, nonlinear_machines=2, nonlinear_poses=2)
+
+
+@pytest.fixture(scope="session")
+def quick_study(tmp_path_factory):
+    """``hkmu reproduce --quick`` of the shipped machine, once per session: its output folder."""
+    from hkmu.cli import main
+
+    out = tmp_path_factory.mktemp("rep") / "study"
+    assert main(["reproduce", "--quick", "--out", str(out), "--quiet"]) == 0
+    return out

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 
+from conftest import coarse_settings
 from hkmu import report
 from hkmu.cli import main
 
@@ -25,12 +26,9 @@ class _Collect(HTMLParser):
             self.images += 1
 
 
-@pytest.fixture(scope="module")
-def quick_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("rep") / "study"
-    code = main(["reproduce", "--quick", "--out", str(out), "--quiet"])
-    assert code == 0
-    return out
+@pytest.fixture
+def quick_run(quick_study):
+    return quick_study
 
 
 def test_reproduce_quick_writes_a_parsable_report(quick_run):
@@ -78,7 +76,7 @@ def test_failed_run_leaves_no_report(tmp_path, monkeypatch):
 
     monkeypatch.setattr("hkmu.compensation.compensation_study", boom)
     with pytest.raises(RuntimeError):
-        report.reproduce(None, out, report.StudySettings.quick())
+        report.reproduce(None, out, coarse_settings())
     assert (out / "report.html").read_text() == "previous"  # the old report is untouched
     assert [p.name for p in tmp_path.iterdir()] == ["study"]
 
@@ -105,6 +103,6 @@ def test_reproduce_a_3prs_head(tmp_path):
     machine = three_prs_machine()
     n_source = sum(e.kind == "source" for e in source_errors(machine))
     assert n_source == 3 * 26 + 16  # the rules of Sec 2.2 keep dy after each slider
-    s = report.reproduce(machine, tmp_path / "prs", report.StudySettings.quick(2000))
+    s = report.reproduce(machine, tmp_path / "prs", coarse_settings())
     assert s["counts"]["machine"]["compensable"] + s["counts"]["machine"]["noncompensable"] == n_source
     assert (tmp_path / "prs" / "report.html").exists()

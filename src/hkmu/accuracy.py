@@ -27,11 +27,11 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.special import erf
 from scipy.stats import chi2
-from threadpoolctl import threadpool_limits
 
 from . import paper
 from .errors import ErrorModel
 from .kinematics import inverse_kinematics
+from .linalg import single_threaded_blas
 from .screws import ANGULAR, LINEAR
 
 PERCENTILE = 99.73
@@ -226,13 +226,14 @@ def exact_norm_stats(C, percentile: float = PERCENTILE, rtol: float = 1e-12) -> 
     C = np.asarray(C, float)
 
     def compute() -> dict:
-        lam = np.maximum(np.linalg.eigvalsh(C), 0.0)
-        batch = lam.shape[:-1]
-        lam = lam.reshape(-1, 3)
-        b = np.sqrt(lam @ _U2.T)  # (P, k): b(w) at the nodes
-        mean = 2 * _SQRT_2_PI * (b @ _W)
-        return {"stats": {"mean": mean.reshape(batch), "rms": np.sqrt(np.trace(C, axis1=-2, axis2=-1)),
-                          "p": _norm_percentile(lam, b, percentile / 100.0, rtol).reshape(batch)}}
+        with single_threaded_blas():
+            lam = np.maximum(np.linalg.eigvalsh(C), 0.0)
+            batch = lam.shape[:-1]
+            lam = lam.reshape(-1, 3)
+            b = np.sqrt(lam @ _U2.T)  # (P, k): b(w) at the nodes
+            mean = 2 * _SQRT_2_PI * (b @ _W)
+            p = _norm_percentile(lam, b, percentile / 100.0, rtol).reshape(batch)
+        return {"stats": {"mean": mean.reshape(batch), "rms": np.sqrt(np.trace(C, axis1=-2, axis2=-1)), "p": p}}
 
     return _MEMO.get(_Memo.key(C, kind="exact", percentile=percentile, rtol=rtol), compute)["stats"]
 
@@ -379,7 +380,8 @@ def monte_carlo(J, sigmas, n_samples: int = 100_000, seed: int = 0, *, percentil
     key = _Memo.key(J, sigmas, kind="mc", n_samples=n_samples, seed=seed, percentile=percentile)
 
     def compute() -> dict:
-        return _monte_carlo(J, sigmas, n_samples, seed, percentile, chunk, workers, progress)
+        with single_threaded_blas():  # the workers are the threads
+            return _monte_carlo(J, sigmas, n_samples, seed, percentile, chunk, workers, progress)
 
     out = _MEMO.get(key, compute)
     if progress is not None:
@@ -407,13 +409,12 @@ def _monte_carlo(J: np.ndarray, sigmas, n_samples: int, seed: int, percentile: f
         if progress is not None:
             progress(done[0], P)
 
-    with threadpool_limits(limits=1, user_api="blas"):
-        if workers <= 1 or len(starts) == 1:
-            for s0 in starts:
-                run(s0)
-        else:
-            with ThreadPoolExecutor(max_workers=workers) as ex:
-                list(ex.map(run, starts))
+    if workers <= 1 or len(starts) == 1:
+        for s0 in starts:
+            run(s0)
+    else:
+        with ThreadPoolExecutor(max_workers=workers) as ex:
+            list(ex.map(run, starts))
     return out
 
 

@@ -454,9 +454,10 @@ def _partner_step(spans: _Spans, pending: list[str], evidence: dict, transformab
     """Partner pairs (Sec 4.2): the common mode of two same-kind, parallel limb errors in the
     span of the actuators.  Returns ``{second member: combined name}``."""
     model = spans.model
+    partners = _partners(model)
     pairs = []
     for name in pending:
-        for partner, sign in _partners(model).get(name, []):
+        for partner, sign in partners.get(name, []):
             if partner in pending:
                 e, f = _error(model, name), _error(model, partner)
                 first, second = (name, partner) if e.limb < f.limb else (partner, name)

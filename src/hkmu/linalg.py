@@ -5,7 +5,8 @@
 * :func:`weighted_pinv`, :func:`weighted_lstsq`: least squares with rows weighted so that
   rotations count as lengths (identification and compensation);
 * :func:`stacked_rank`: the numerical rank of an error map stacked over poses (minimality
-  and identifiability).
+  and identifiability);
+* :func:`single_threaded_blas`: the BLAS thread setting of these small problems.
 
 Every function takes leading batch axes and never loops over them in Python.
 """
@@ -13,8 +14,19 @@ Every function takes leading batch axes and never loops over them in Python.
 from __future__ import annotations
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from .screws import cross
+
+
+def single_threaded_blas() -> threadpool_limits:
+    """Context in which BLAS runs on one thread.
+
+    The products and decompositions here are small or many small ones: BLAS threads only add
+    synchronisation, and on a busy machine they wait for each other (a 1200 x 94 SVD took
+    100 times longer with two threads than with one on a loaded 2-core machine).
+    """
+    return threadpool_limits(limits=1, user_api="blas")
 
 
 def unit_normal(a: np.ndarray, b: np.ndarray, rtol: float = 1e-12) -> np.ndarray:
@@ -108,8 +120,9 @@ def stacked_rank(A: np.ndarray, columns: np.ndarray | None = None, rtol: float =
     if B.shape[1] == 0:
         return 0, np.zeros(0), (np.zeros((0, 0)) if vectors else None)
     B = B / np.linalg.norm(B, axis=0)
-    if vectors:
-        _, s, vt = np.linalg.svd(B, full_matrices=False)
-    else:
-        s, vt = np.linalg.svd(B, compute_uv=False), None
+    with single_threaded_blas():
+        if vectors:
+            _, s, vt = np.linalg.svd(B, full_matrices=False)
+        else:
+            s, vt = np.linalg.svd(B, compute_uv=False), None
     return int((s > rtol * s[0]).sum()), s / s[0], vt
