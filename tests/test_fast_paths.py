@@ -55,7 +55,7 @@ def test_error_map_equals_the_baseline(which, closure):
     np.testing.assert_allclose(new.J, old.J, rtol=MAP_TOL, atol=MAP_TOL)
     np.testing.assert_allclose(new.Je, old.Je, rtol=MAP_TOL, atol=MAP_TOL)
     np.testing.assert_allclose(new.incompatibility, old.incompatibility, rtol=MAP_TOL, atol=MAP_TOL)
-    np.testing.assert_array_equal(new.tool_point, old.tool_point)
+    np.testing.assert_allclose(new.tool_point, old.tool_point, rtol=0, atol=1e-15)
 
 
 @given(pose_strategy())
@@ -76,19 +76,24 @@ def test_error_map_does_not_depend_on_the_chunks():
         np.testing.assert_allclose(one.incompatibility, whole.incompatibility[k], rtol=0, atol=1e-15)
 
 
-def test_frames_are_bit_for_bit_the_baseline():
-    """The exact nonlinear model builds its machines from these frames: they did not change at all."""
-    for m in machines().values():
-        poses = workspace_poses(200)
-        ik = K.inverse_kinematics(m, poses, check=False)
-        ik_old = old_kinematics.inverse_kinematics(m, poses, check=False)
-        np.testing.assert_array_equal(ik.d, ik_old.d)
-        chains = K.limb_joint_axes(m, ik.state) + [K.serial_joint_axes(m, ik.d[:, 3:])]
-        chains_old = (old_kinematics.limb_joint_axes(m, ik_old.state)
-                      + [old_kinematics.serial_joint_axes(m, ik_old.d[:, 3:])])
-        for c, c_old in zip(chains, chains_old, strict=True):
-            for a, b in zip(chain_frames(c), old_errors.chain_frames(c_old), strict=True):
-                np.testing.assert_array_equal(a, b)
+@pytest.mark.parametrize("which", ["paper", "prs3"])
+def test_frames_are_the_baseline(which):
+    """The exact nonlinear model builds its machines from these frames: for the paper's layout
+    (closed-form parasitic motion) they did not change at all; for others the parasitic motion
+    now solves with the analytic Jacobian, which moves its round-off."""
+    m = machines()[which]
+    same = np.testing.assert_array_equal if which == "paper" else (
+        lambda a, b: np.testing.assert_allclose(a, b, rtol=0, atol=1e-14))
+    poses = workspace_poses(200)
+    ik = K.inverse_kinematics(m, poses, check=False)
+    ik_old = old_kinematics.inverse_kinematics(m, poses, check=False)
+    same(ik.d, ik_old.d)
+    chains = K.limb_joint_axes(m, ik.state) + [K.serial_joint_axes(m, ik.d[:, 3:])]
+    chains_old = (old_kinematics.limb_joint_axes(m, ik_old.state)
+                  + [old_kinematics.serial_joint_axes(m, ik_old.d[:, 3:])])
+    for c, c_old in zip(chains, chains_old, strict=True):
+        for a, b in zip(chain_frames(c), old_errors.chain_frames(c_old), strict=True):
+            same(a, b)
 
 
 def test_closed_form_wrenches_equal_the_eigen_decomposition():
