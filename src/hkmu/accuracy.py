@@ -592,10 +592,10 @@ def variance_shares(J, sigmas) -> dict[str, np.ndarray]:
 
 
 def _ranking(shares: np.ndarray) -> np.ndarray:
-    """Indices by descending share, the shares rounded to 1e-12 first: the mirror-symmetric
-    errors of limbs 1 and 2 have equal shares but for round-off, which must not decide
-    their order."""
-    return np.argsort(np.round(shares, 12))[::-1]
+    """Indices by descending share; shares equal to 1e-12 in the order of the errors (the
+    mirror-symmetric errors of limbs 1 and 2 have equal shares but for round-off, which must
+    not decide their order)."""
+    return np.lexsort((np.arange(len(shares)), -np.round(shares, 12)))
 
 
 def grouped_shares(errors, shares: np.ndarray) -> dict[str, dict[str, float]]:

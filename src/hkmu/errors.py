@@ -390,25 +390,27 @@ def _component_index(comps: tuple[tuple[str, ...], ...]) -> _ComponentIndex:
 
 
 def error_twist_parts(R: np.ndarray, O: np.ndarray, comps) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    r"""The nonzero parts of the unit error twists of one chain (see :func:`error_twists`).
+    r"""The nonzero parts of the unit error twists of one chain (see :func:`error_twists`), as columns.
 
     Returns
     -------
-    rot_axis : (..., n_rot, 3)
+    rot_axis : (..., 3, n_rot)
         :math:`R_{j-1} e_k` of the rotation errors (their angular part).
-    rot_moment : (..., n_rot, 3)
+    rot_moment : (..., 3, n_rot)
         :math:`O_j \times R_{j-1} e_k` (their linear part).
-    lin_dir : (..., n_lin, 3)
+    lin_dir : (..., 3, n_lin)
         :math:`R_{j-1} e_k` of the translation errors (their linear part; no angular part).
 
     Rotations and translations each in the chain's error order (``_component_index``).
+    Columns, not rows: the maps applied to them (:meth:`ErrorModel._apply`) multiply
+    contiguous matrices.
     """
     idx = _component_index(tuple(tuple(c) for c in comps))
     batch = R.shape[:-3]
     Rf = R.reshape(batch + (-1,))
-    rot_axis = np.take(Rf, idx.rot_dir, axis=-1)
-    rot_moment = cross(np.take(O.reshape(batch + (-1,)), idx.rot_point, axis=-1), rot_axis)
-    return rot_axis, rot_moment, np.take(Rf, idx.lin_dir, axis=-1)
+    rot_axis = np.take(Rf, idx.rot_dir.T, axis=-1)
+    rot_moment = cross(np.take(O.reshape(batch + (-1,)), idx.rot_point.T, axis=-1), rot_axis, axis=-2)
+    return rot_axis, rot_moment, np.take(Rf, idx.lin_dir.T, axis=-1)
 
 
 def error_twists(R: np.ndarray, O: np.ndarray, comps: tuple[tuple[str, ...], ...]) -> np.ndarray:
@@ -433,9 +435,9 @@ def error_twists(R: np.ndarray, O: np.ndarray, comps: tuple[tuple[str, ...], ...
     idx = _component_index(tuple(tuple(c) for c in comps))
     rot_axis, rot_moment, lin_dir = error_twist_parts(R, O, comps)
     G = np.zeros(R.shape[:-3] + (len(idx.rot) + len(idx.lin), 6))
-    G[..., idx.rot, :3] = rot_axis
-    G[..., idx.rot, 3:] = rot_moment
-    G[..., idx.lin, 3:] = lin_dir
+    G[..., idx.rot, :3] = np.swapaxes(rot_axis, -1, -2)
+    G[..., idx.rot, 3:] = np.swapaxes(rot_moment, -1, -2)
+    G[..., idx.lin, 3:] = np.swapaxes(lin_dir, -1, -2)
     return G
 
 
@@ -681,12 +683,12 @@ class ErrorModel:
         idx = self._component_index[k]
         rot_axis, rot_moment, lin_dir = error_twist_parts(*chain_frames(schain), self.components[k])
         cols = self._cols[k].start
-        rot = np.empty(rot_axis.shape[:-1] + (6,))  # twists (w, m) at the tool point: (w, m + w x tool)
-        np.negative(rot_axis, out=rot[..., :3])
-        np.subtract(cross(tool[..., None, :], rot_axis), rot_moment, out=rot[..., 3:])
-        J[..., cols + idx.rot] = np.swapaxes(rot, -1, -2)
+        rot = np.empty(rot_axis.shape[:-2] + (6, rot_axis.shape[-1]))  # -(w, m + w x tool): at the tool point
+        np.negative(rot_axis, out=rot[..., :3, :])
+        np.subtract(cross(tool[..., :, None], rot_axis, axis=-2), rot_moment, out=rot[..., 3:, :])
+        J[..., cols + idx.rot] = rot
         J[..., :3, cols + idx.lin] = 0.0
-        J[..., 3:, cols + idx.lin] = -np.swapaxes(lin_dir, -1, -2)
+        J[..., 3:, cols + idx.lin] = -lin_dir
         zero = shift_twist(joint_twists(schain), tool[..., None, :])  # (0, -s): the table moves by -d
         J[..., self._zero_col[k:]] = -np.swapaxes(zero, -1, -2)
 
@@ -697,8 +699,8 @@ class ErrorModel:
         idx = self._component_index[k]
         rot_axis, rot_moment, lin_dir = error_twist_parts(frames[0], frames[1], self.components[k])
         cols = self._cols[k].start
-        out[..., cols + idx.rot] = N @ np.swapaxes(np.concatenate([rot_axis, rot_moment], axis=-1), -1, -2)
-        out[..., cols + idx.lin] = N[..., 3:] @ np.swapaxes(lin_dir, -1, -2)
+        out[..., cols + idx.rot] = N @ np.concatenate([rot_axis, rot_moment], axis=-2)
+        out[..., cols + idx.lin] = N[..., 3:] @ lin_dir
 
     @cached_property
     def _component_index(self) -> list[_ComponentIndex]:

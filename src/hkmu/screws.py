@@ -86,22 +86,23 @@ def cross(a, b, axis: int = -1) -> np.ndarray:
     """Cross product along ``axis`` (default last) of broadcast arrays of 3-vectors.
 
     Same result as ``numpy.cross``, written into one preallocated output so that large
-    batches of small vectors stay fast (no stacking, no dtype casts).
+    batches of small vectors stay fast (no stacking, no dtype casts); along an axis other
+    than the last, the components are contiguous rows.
     """
     a = np.asarray(a, dtype=float)
     b = np.asarray(b, dtype=float)
-    if axis != -1:
-        a, b = np.moveaxis(a, axis, -1), np.moveaxis(b, axis, -1)
     out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
-    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
-    np.multiply(a1, b2, out=out[..., 0])
-    out[..., 0] -= a2 * b1
-    np.multiply(a2, b0, out=out[..., 1])
-    out[..., 1] -= a0 * b2
-    np.multiply(a0, b1, out=out[..., 2])
-    out[..., 2] -= a1 * b0
-    return out if axis == -1 else np.moveaxis(out, -1, axis)
+    a0, a1, a2 = np.moveaxis(a, axis, 0)
+    b0, b1, b2 = np.moveaxis(b, axis, 0)
+    o = np.moveaxis(out, axis, 0)
+    o0, o1, o2 = o[0, ...], o[1, ...], o[2, ...]  # views, also of a single vector
+    np.multiply(a1, b2, out=o0)
+    o0 -= a2 * b1
+    np.multiply(a2, b0, out=o1)
+    o1 -= a0 * b2
+    np.multiply(a0, b1, out=o2)
+    o2 -= a1 * b0
+    return out
 
 
 def skew(w) -> np.ndarray:
