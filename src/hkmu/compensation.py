@@ -203,7 +203,8 @@ def compensation_study(model: ErrorModel, ident: dict[str, Identification], work
     """Residual composite error indices after compensation (Tables VIII-IX analogue).
 
     Every method is evaluated on the same machines (Monte Carlo, the same seed for every
-    residual map) or with exact statistics.
+    residual map; a residual that vanishes to round-off has zero statistics, unsampled) or
+    with exact statistics.
 
     Parameters
     ----------
@@ -234,7 +235,7 @@ def compensation_study(model: ErrorModel, ident: dict[str, Identification], work
     stats, limited = {}, {}
     for k, m in enumerate(maps.R):  # method by method: a map met before gives its stored statistics
         sub = _progress_part(progress, k, len(maps.R))
-        flat = (monte_carlo(maps.R[m], model.sigmas, samples, seed, progress=sub) if method == "mc"
+        flat = (_monte_carlo_residual(maps.R[m], maps.R["none"], model.sigmas, samples, seed, sub) if method == "mc"
                 else exact_stats(maps.R[m], model.sigmas))
         # exact: cheap, and a like-for-like sigma_R (the discount changes only the angular part)
         flat["sigma_R_cut"] = exact_norm_stats(twist_covariance(maps.roll_discounted(m), model.sigmas)[..., :3, :3])
@@ -243,6 +244,31 @@ def compensation_study(model: ErrorModel, ident: dict[str, Identification], work
     return CompensationResult(workspace=workspace, method=method, samples=samples if method == "mc" else None,
                               grid=g, stats=stats, stroke_limited=limited,
                               timings={"maps_s": t1 - t0, "statistics_s": time.perf_counter() - t1})
+
+
+VANISHING = 1e-12
+"""A residual map whose entries are all below this times the largest uncompensated entry is
+zero but for round-off (the whole machine at a regular pose)."""
+
+
+def _monte_carlo_residual(R: np.ndarray, J: np.ndarray, sigmas, samples: int, seed: int,
+                          progress: Callable[[int, int], None] | None) -> dict[str, dict[str, np.ndarray]]:
+    """Monte Carlo statistics of a residual map (P, 6, n); at the poses where it vanishes
+    (``VANISHING``) every statistic is 0 without sampling its round-off.  The statistics of a
+    pose do not depend on the other poses, so the others are those of :func:`monte_carlo`."""
+    zero = np.abs(R).max(axis=(-2, -1)) <= VANISHING * np.abs(J).max()
+    if not zero.any():
+        return monte_carlo(R, sigmas, samples, seed, progress=progress)
+    keys = ("mean", "rms", "p", "max", "sem")
+    out = {name: {k: np.zeros(len(R)) for k in keys} for name in ("sigma_T", "sigma_R")}
+    if not zero.all():
+        part = monte_carlo(R[~zero], sigmas, samples, seed, progress=progress)
+        for name, d in part.items():
+            for k, v in d.items():
+                out[name][k][~zero] = v
+    elif progress is not None:
+        progress(len(R), len(R))
+    return out
 
 
 def _progress_part(progress: Callable[[int, int], None] | None, k: int, parts: int
