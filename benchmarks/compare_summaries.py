@@ -4,9 +4,11 @@ Run: ``python benchmarks/compare_summaries.py before/summary.json after/summary.
 
 Every key must be in both files; strings, booleans, integers and ``null`` must be equal;
 floats must be equal to ``--rtol`` (default 1e-9) relative to the larger magnitude, or
-within ``--atol`` (default 1e-12) where both are round-off (a residual of 1e-16 against one of
-3e-16 is the same zero).  Prints every difference and a one-line verdict; exit code 0 when
-the summaries agree, 1 otherwise.
+within ``--atol`` (default 1e-9: the summary holds um, deg, % and ratios) where both are
+round-off (the residual of the whole-machine compensation, 2e-12 um against 0, is zero).
+In rankings (``[[name, value], ...]``) entries of equal value may come in either order, and
+the last may be any of those tied with it.  Prints every difference and a one-line verdict;
+exit code 0 when the summaries agree, 1 otherwise.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ def differences(a, b, rtol: float, atol: float, path: str = "") -> Iterator[tupl
         if len(a) != len(b):
             yield path, f"lengths {len(a)} and {len(b)}"
             return
+        a, b = _tie_order(a), _tie_order(b)
         for k, (x, y) in enumerate(zip(a, b, strict=True)):
             yield from differences(x, y, rtol, atol, f"{path}[{k}]")
     elif isinstance(a, float) or isinstance(b, float):
@@ -45,6 +48,32 @@ def differences(a, b, rtol: float, atol: float, path: str = "") -> Iterator[tupl
         yield path, f"{a!r} and {b!r}"
 
 
+def _is_ranking(v: list) -> bool:
+    return bool(v) and all(isinstance(x, list) and len(x) == 2 and isinstance(x[0], str)
+                           and isinstance(x[1], (int, float)) for x in v)
+
+
+def _tie_order(v: list) -> list:
+    """A ranking ``[[name, value], ...]`` with the names of equal values (to 1e-12) in name
+    order: which of two equal entries comes first is not a result (mirror-symmetric errors).
+    The names of the last group, which may continue past the end of a top-k list, become
+    ``"(tied at the end)"``."""
+    if not _is_ranking(v):
+        return v
+    out, k = [list(x) for x in v], 0
+    while k < len(out):
+        j = k
+        while j + 1 < len(out) and abs(out[j + 1][1] - out[k][1]) <= 1e-12 * max(abs(out[k][1]), 1e-300):
+            j += 1
+        out[k:j + 1] = sorted(out[k:j + 1], key=lambda x: x[0])
+        k = j + 1
+    last = out[-1][1]
+    for x in out:
+        if abs(x[1] - last) <= 1e-12 * max(abs(last), 1e-300):
+            x[0] = "(tied at the end)"
+    return out
+
+
 def _close(a: float, b: float, rtol: float, atol: float) -> bool:
     if math.isnan(a) or math.isnan(b):
         return math.isnan(a) and math.isnan(b)
@@ -52,14 +81,15 @@ def _close(a: float, b: float, rtol: float, atol: float) -> bool:
 
 
 def max_relative_difference(a, b, atol: float) -> float:
-    """Largest relative difference of the floats both summaries hold at the same path (round-off aside)."""
+    """Largest relative difference of the floats both summaries hold at the same path (values
+    of round-off size, below ``atol``, aside)."""
     if isinstance(a, dict) and isinstance(b, dict):
         return max((max_relative_difference(a[k], b[k], atol) for k in set(a) & set(b) if k not in IGNORED_KEYS),
                    default=0.0)
     if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
         return max((max_relative_difference(x, y, atol) for x, y in zip(a, b, strict=True)), default=0.0)
     if isinstance(a, float) and isinstance(b, float) and math.isfinite(a) and math.isfinite(b) and a != b:
-        return abs(a - b) / max(abs(a), abs(b)) if abs(a - b) > atol else 0.0
+        return abs(a - b) / max(abs(a), abs(b)) if max(abs(a), abs(b)) > atol else 0.0
     return 0.0
 
 
@@ -68,7 +98,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("first")
     ap.add_argument("second")
     ap.add_argument("--rtol", type=float, default=1e-9)
-    ap.add_argument("--atol", type=float, default=1e-12)
+    ap.add_argument("--atol", type=float, default=1e-9,
+                    help="summaries hold um, deg, %% and ratios: 1e-9 is round-off")
     args = ap.parse_args(argv)
     with open(args.first, encoding="utf-8") as f:
         a = json.load(f)
