@@ -56,5 +56,10 @@ def run(samples: int = 100_000) -> list[Row]:
                 note="statistics bit for bit those of the baseline" if same else "STATISTICS DIFFER FROM THE BASELINE")]
 
 
+def rows(opts) -> list[Row]:
+    """The rows of ``run_all.py``."""
+    return run(opts.samples)
+
+
 if __name__ == "__main__":
     print(table(run(*(int(a) for a in sys.argv[1:]))))

@@ -94,6 +94,11 @@ def run(samples: int = 100_000) -> list[Row]:
                      "reproduce (no compensation is the accuracy study: its statistics are reused)")]
 
 
+def rows(opts) -> list[Row]:
+    """The rows of ``run_all.py``."""
+    return run(opts.samples)
+
+
 if __name__ == "__main__":
     np.seterr(all="ignore")
     print(table(run(*(int(a) for a in sys.argv[1:]))))

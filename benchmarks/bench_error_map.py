@@ -42,5 +42,10 @@ def run(n: int = 20_000) -> list[Row]:
     return rows
 
 
+def rows(opts) -> list[Row]:
+    """The rows of ``run_all.py``."""
+    return run()
+
+
 if __name__ == "__main__":
     print(table(run(*(int(a) for a in sys.argv[1:]))))

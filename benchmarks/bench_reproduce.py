@@ -46,5 +46,10 @@ def run(quick: bool = False) -> list[Row]:
                 note=f"{same}; stages new/baseline (s): {stages}")]
 
 
+def rows(opts) -> list[Row]:
+    """The rows of ``run_all.py`` (none with ``--no-reproduce``)."""
+    return [] if opts.no_reproduce else run(quick=True) + run(quick=False)
+
+
 if __name__ == "__main__":
     print(table(run(quick="--quick" in sys.argv[1:])))

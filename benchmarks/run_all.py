@@ -3,7 +3,8 @@
 Each figure is timed against its baseline -- the implementation before issue 14, frozen in
 ``benchmarks/baseline`` -- in the same process (or, for ``hkmu reproduce``, in two processes
 run one after the other); the ratio is the speed-up.  The machine is shared, so values vary
-from run to run; the ratios vary less.
+from run to run; the ratios vary less.  Every ``bench_*.py`` with a ``rows(options)``
+function adds its rows to the table; the others run as scripts, their output below it.
 
 Run: ``python benchmarks/run_all.py [--samples N] [--no-reproduce] [--tests]``
 (``--tests`` also times the test suite, which has no baseline).
@@ -12,14 +13,11 @@ Run: ``python benchmarks/run_all.py [--samples N] [--no-reproduce] [--tests]``
 from __future__ import annotations
 
 import argparse
+import importlib
 import subprocess
 import sys
 import time
 
-import bench_accuracy
-import bench_compensation
-import bench_error_map
-import bench_reproduce
 from _common import HERE, Row, table
 
 
@@ -29,30 +27,33 @@ def test_suite() -> Row:
     done = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider"], cwd=HERE.parent,
                           stdout=subprocess.PIPE, text=True)
     wall = time.perf_counter() - t0
-    last = done.stdout.strip().splitlines()[-1] if done.stdout.strip() else ""
-    return Row("test suite", wall, None, "s", 40.0, note=last)
+    lines = done.stdout.strip().splitlines()
+    note = (lines[-1] if lines else "") + f" (exit code {done.returncode})"
+    return Row("test suite", wall, None, "s", 40.0, note=note)
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--samples", type=int, default=100_000, help="Monte Carlo machines (default 100,000)")
-    ap.add_argument("--no-reproduce", action="store_true", help="skip the two end-to-end runs")
+    ap.add_argument("--no-reproduce", action="store_true", help="skip the end-to-end runs of hkmu reproduce")
     ap.add_argument("--tests", action="store_true", help="also time the test suite")
-    args = ap.parse_args(argv)
+    opts = ap.parse_args(argv)
     rows: list[Row] = []
-    for name, run in (("error map", bench_error_map.run),
-                      ("accuracy", lambda: bench_accuracy.run(args.samples)),
-                      ("stages", lambda: bench_compensation.run(args.samples))):
-        print(f"... {name}", file=sys.stderr, flush=True)
-        rows += run()
-    if not args.no_reproduce:
-        for quick in (True, False):
-            print(f"... hkmu reproduce{' --quick' if quick else ''}", file=sys.stderr, flush=True)
-            rows += bench_reproduce.run(quick)
-    if args.tests:
+    others: list[str] = []
+    for path in sorted(HERE.glob("bench_*.py")):
+        print(f"... {path.name}", file=sys.stderr, flush=True)
+        module = importlib.import_module(path.stem)
+        if hasattr(module, "rows"):
+            rows += module.rows(opts)
+        else:
+            done = subprocess.run([sys.executable, str(path)], stdout=subprocess.PIPE, text=True, cwd=HERE.parent)
+            others.append(f"{path.name}:\n{done.stdout.rstrip()}")
+    if opts.tests:
         print("... test suite", file=sys.stderr, flush=True)
         rows.append(test_suite())
     print(table(rows))
+    for text in others:
+        print("\n" + text)
     return 0 if all(r.ok for r in rows) else 1
 
 
