@@ -349,10 +349,8 @@ def monte_carlo(J, sigmas, n_samples: int = 100_000, seed: int = 0, *, percentil
                 ) -> dict[str, dict[str, np.ndarray]]:
     """Monte Carlo statistics of sigma_T and sigma_R at every pose against the same machines.
 
-    Every chunk of poses is multiplied with the samples piece by piece (one GEMM per piece
-    of ``SUB_BLOCK`` samples, the squares and sums in cache; the sums of a block of
-    ``SAMPLE_BLOCK`` samples are combined in the order numpy's pairwise sum over the block
-    uses, so the statistics do not depend on the pieces).  The percentile is the order
+    Every chunk of poses is multiplied with the samples block by block (one GEMM per block
+    of ``SAMPLE_BLOCK`` samples, then the squares and sums).  The percentile is the order
     statistic of all samples (numpy's linear interpolation); to avoid sorting, only the
     values above a threshold below it are kept (:class:`_Tally`).
 
@@ -419,8 +417,6 @@ def _monte_carlo(J: np.ndarray, sigmas, n_samples: int, seed: int, percentile: f
 
 
 INDICES = ("sigma_T", "sigma_R")
-SUB_BLOCK = 1024
-"""Samples per matrix product inside a block (a divisor of SAMPLE_BLOCK by a power of 2)."""
 
 
 @dataclass(frozen=True)
@@ -472,17 +468,12 @@ def _squared_norms(Jc: np.ndarray, D: np.ndarray) -> dict[str, np.ndarray]:
 
 
 def _sample_chunk(Jc: np.ndarray, D: np.ndarray, thresholds: dict[str, np.ndarray]) -> dict[str, _Tally]:
-    """Tallies of both indices over all samples for the poses Jc (k, 6, n)."""
+    """Tallies of both indices over all samples for the poses Jc (k, 6, n), block by block."""
     N = D.shape[0]
     tallies = {name: _Tally(Jc.shape[0], N, thresholds[name]) for name in INDICES}
     for b in range(0, N, SAMPLE_BLOCK):
-        stop = min(b + SAMPLE_BLOCK, N)
-        step = SUB_BLOCK if stop - b == SAMPLE_BLOCK else stop - b  # a short last block in one piece
-        for start in range(b, stop, step):
-            for name, sq in _squared_norms(Jc, D[start:start + step]).items():
-                tallies[name].add(sq, start)
-        for tally in tallies.values():
-            tally.end_block()
+        for name, sq in _squared_norms(Jc, D[b:b + SAMPLE_BLOCK]).items():
+            tallies[name].add(sq, b)
     return tallies
 
 
@@ -493,11 +484,10 @@ def _all_values(Jp: np.ndarray, D: np.ndarray, name: str) -> np.ndarray:
 
 
 class _Tally:
-    """Running sums, maximum and upper tail of one index over the samples, for a chunk of poses.
+    """Running sums and upper tail of one index over the samples, for a chunk of poses.
 
-    Sums of squares and of values are kept per piece and combined per block pairwise
-    (:meth:`end_block`).  Up to ``FULL_SORT_SAMPLES`` samples every value is kept; above,
-    only those over ``threshold`` (k,), with their count.
+    Up to ``FULL_SORT_SAMPLES`` samples every value is kept; above, only those over
+    ``threshold`` (k,), with their count (the maximum is among them).
     """
 
     def __init__(self, k: int, n_samples: int, threshold: np.ndarray):
@@ -507,14 +497,12 @@ class _Tally:
         self.threshold = threshold[:, None]
         self.full = np.empty((k, n_samples)) if n_samples <= FULL_SORT_SAMPLES else None
         self.tail: list[tuple[np.ndarray, np.ndarray]] = []
-        self._sq_parts: list[np.ndarray] = []
-        self._s_parts: list[np.ndarray] = []
 
     def add(self, sq: np.ndarray, offset: int) -> None:
         """Squared values (k, m) of samples ``offset .. offset + m`` (overwritten by their roots)."""
-        self._sq_parts.append(sq.sum(-1))
+        self.sq += sq.sum(-1)
         np.sqrt(sq, out=sq)
-        self._s_parts.append(sq.sum(-1))
+        self.s += sq.sum(-1)
         if self.full is not None:
             self.full[:, offset:offset + sq.shape[1]] = sq
         else:
@@ -522,11 +510,6 @@ class _Tally:
             r_idx = idx // sq.shape[1]
             self.tail.append((r_idx, sq.ravel()[idx]))
             self.count += np.bincount(r_idx, minlength=len(self.count))
-
-    def end_block(self) -> None:
-        self.sq += _pairwise_total(self._sq_parts)
-        self.s += _pairwise_total(self._s_parts)
-        self._sq_parts, self._s_parts = [], []
 
     def statistics(self, order: _OrderStatistic, all_values: Callable[[int], np.ndarray]) -> dict[str, np.ndarray]:
         """``mean``, ``rms``, ``max``, ``sem`` and ``p``; ``all_values(i)`` gives every sample of
@@ -559,13 +542,6 @@ class _Tally:
             values = all_values(int(i))
             p[i], top[i] = order.of_values(values), values.max()
         return p, top
-
-
-def _pairwise_total(parts: list[np.ndarray]) -> np.ndarray:
-    """Sum of the sums of 2^k equal pieces, combined as numpy's pairwise summation splits a block."""
-    while len(parts) > 1:
-        parts = [parts[i] + parts[i + 1] for i in range(0, len(parts), 2)]
-    return parts[0]
 
 
 # ---------------------------------------------------------------------------------------
