@@ -87,7 +87,7 @@ def test_frames_are_right_handed_and_follow_the_rules(machine):
 def test_wrenches_are_reciprocal_to_the_joint_twists(pose):
     m = model().machine
     ik = K.inverse_kinematics(m, pose)
-    for chain, W in zip(K.limb_joint_axes(m, ik.state), K.limb_wrenches(m, ik.state)):
+    for chain, W in zip(K.limb_joint_axes(m, ik.state), K.limb_wrenches(m, ik.state), strict=True):
         xi = K.joint_twists(chain)
         cons = np.concatenate([W["constraint_forces"], W["constraint_couples"]], axis=-2)
         assert np.abs(cons @ xi.T).max() < 1e-12  # constraint: reciprocal to every joint
@@ -103,7 +103,7 @@ def test_wrenches_match_eqs_5_to_9(machine):
     pose = np.array([0.2, -0.3, 0.02, -0.03, 0.3])
     ik = K.inverse_kinematics(machine, pose)
     for k, (limb, chain, W) in enumerate(zip(machine.limbs, K.limb_joint_axes(machine, ik.state),
-                                             K.limb_wrenches(machine, ik.state))):
+                                             K.limb_wrenches(machine, ik.state), strict=True)):
         B = ik.state.B[k]
         f = W["constraint_forces"][0]
         np.testing.assert_allclose(f[3:], limb.revolute_axis, atol=1e-12)  # along s_{i,2}
@@ -149,7 +149,7 @@ def test_zero_offsets_move_the_tool_along_each_actuator(machine):
     """d4, d5 zero offsets translate the tool by +1 along the gantry (ISO 841); a slider's is a platform motion."""
     emap = model()(np.array([0.1, 0.2, 0.0, 0.0, 0.3]))
     names = model().names
-    cols = dict(zip(machine.actuator_names, model().actuator_columns))
+    cols = dict(zip(machine.actuator_names, model().actuator_columns, strict=True))
     np.testing.assert_allclose(emap.J[:, cols["d4"]], [0, 0, 0, 0, 1, 0], atol=1e-15)  # y gantry
     np.testing.assert_allclose(emap.J[:, cols["d5"]], [0, 0, 0, 1, 0, 0], atol=1e-15)  # x gantry
     errs = {e.name: e for e in model().errors}
