@@ -92,10 +92,15 @@ def cross(a, b, axis: int = -1) -> np.ndarray:
     a = np.asarray(a, dtype=float)
     b = np.asarray(b, dtype=float)
     out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    a0, a1, a2 = np.moveaxis(a, axis, 0)
-    b0, b1, b2 = np.moveaxis(b, axis, 0)
-    o = np.moveaxis(out, axis, 0)
-    o0, o1, o2 = o[0, ...], o[1, ...], o[2, ...]  # views, also of a single vector
+    if axis == -1:
+        a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+        b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+        o0, o1, o2 = out[..., 0], out[..., 1], out[..., 2]
+    else:
+        a0, a1, a2 = np.moveaxis(a, axis, 0)
+        b0, b1, b2 = np.moveaxis(b, axis, 0)
+        o = np.moveaxis(out, axis, 0)
+        o0, o1, o2 = o[0, ...], o[1, ...], o[2, ...]  # views, also of a single vector
     np.multiply(a1, b2, out=o0)
     o0 -= a2 * b1
     np.multiply(a2, b0, out=o1)
