@@ -41,6 +41,8 @@ def run(samples: int = 100_000) -> list[Row]:
     ex_new, ex_old = exact_stats(J, sig), old.exact_stats(J, sig)
     t_ex = best_time(lambda: (clear_cache(), exact_stats(J, sig)))  # the computation, not the stored result
     t_ex_old = best_time(lambda: old.exact_stats(J, sig))
+    monte_carlo(J[:64], sig, 2 * 4096, seed=1)  # warm both up (threads, allocator) before timing
+    old.monte_carlo(J[:64], sig, 2 * 4096, seed=1)
     clear_cache()
     t0 = time.perf_counter()
     mc_new = monte_carlo(J, sig, samples, seed=0)
