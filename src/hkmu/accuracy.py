@@ -15,10 +15,14 @@
 
 from __future__ import annotations
 
+import hashlib
 import math
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 from scipy.special import erf
@@ -27,6 +31,7 @@ from scipy.stats import chi2
 from . import paper
 from .errors import ErrorModel
 from .kinematics import inverse_kinematics
+from .linalg import single_threaded_blas
 from .screws import ANGULAR, LINEAR
 
 PERCENTILE = 99.73
@@ -116,6 +121,62 @@ def study_grid(machine, workspace: str, n: int = 21, planes=paper.WORKING_PLANES
 
 
 # ---------------------------------------------------------------------------------------
+# Results by the content of their inputs
+# ---------------------------------------------------------------------------------------
+
+
+class _Memo:
+    """The last results of an expensive statistic, by the content of its inputs.
+
+    A study evaluates the same maps more than once (no compensation is the accuracy study; a
+    method's compensated set is often the same in two comparisons), and the statistics are
+    pure functions of the maps, the sigmas and the settings: equal inputs give a copy of the
+    stored result.
+    """
+
+    def __init__(self, size: int = 32):
+        self.size = size
+        self._results: OrderedDict[bytes, dict] = OrderedDict()
+        self._lock = threading.Lock()
+
+    @staticmethod
+    def key(*arrays, **settings) -> bytes:
+        h = hashlib.blake2b(digest_size=20)
+        for a in arrays:
+            a = np.ascontiguousarray(a, dtype=float)
+            h.update(repr(a.shape).encode())
+            h.update(a.data)
+        h.update(repr(sorted(settings.items())).encode())
+        return h.digest()
+
+    def get(self, key: bytes, compute: Callable[[], dict]) -> dict:
+        with self._lock:
+            hit = self._results.get(key)
+            if hit is not None:
+                self._results.move_to_end(key)
+        if hit is None:
+            hit = compute()
+            with self._lock:
+                self._results[key] = hit
+                while len(self._results) > self.size:
+                    self._results.popitem(last=False)
+        return {name: {k: np.array(v) for k, v in d.items()} for name, d in hit.items()}
+
+
+    def clear(self) -> None:
+        with self._lock:
+            self._results.clear()
+
+
+_MEMO = _Memo()
+
+
+def clear_cache() -> None:
+    """Forget the stored statistics (see :class:`_Memo`); for timing the computations themselves."""
+    _MEMO.clear()
+
+
+# ---------------------------------------------------------------------------------------
 # Exact statistics of the norm of a 3-D Gaussian
 # ---------------------------------------------------------------------------------------
 
@@ -136,18 +197,12 @@ def _sphere_rule(n: int = 20):
 
 
 _U2, _W = _sphere_rule(20)
+_COARSE = (_sphere_rule(6), _sphere_rule(12))
 _SQRT_2_PI = math.sqrt(2.0 / math.pi)
+_SQRT_HALF = math.sqrt(0.5)
 
 
-def _chi3_cdf(x):
-    return erf(x / math.sqrt(2.0)) - _SQRT_2_PI * x * np.exp(-0.5 * x**2)
-
-
-def _chi3_pdf(x):
-    return _SQRT_2_PI * x**2 * np.exp(-0.5 * x**2)
-
-
-def exact_norm_stats(C, percentile: float = PERCENTILE) -> dict[str, np.ndarray]:
+def exact_norm_stats(C, percentile: float = PERCENTILE, rtol: float = 1e-12) -> dict[str, np.ndarray]:
     r"""Mean, RMS and a percentile of :math:`\lVert x \rVert`, :math:`x \sim N(0, C)`, C (..., 3, 3).
 
     Write :math:`x = \Lambda^{1/2} z` in the eigenbasis of C with :math:`z = \rho\,w`
@@ -159,42 +214,88 @@ def exact_norm_stats(C, percentile: float = PERCENTILE) -> dict[str, np.ndarray]
         E\lVert x\rVert = 2\sqrt{2/\pi}\;\overline{b(w)},
 
     means over directions taken by a Gauss rule on the sphere; smooth even for a singular
-    C.  The percentile by Newton's method, started from the moment-matched
-    :math:`c\,\chi^2_\nu` approximation of :math:`\lVert x\rVert^2`.  ``RMS = sqrt(tr C)``.
+    C.  The percentile by Halley's method (:func:`_norm_percentile`), started from the
+    moment-matched :math:`c\,\chi^2_\nu` approximation of :math:`\lVert x\rVert^2`, to the
+    relative tolerance ``rtol``.  ``RMS = sqrt(tr C)``.  The last results are kept by the
+    content of ``C`` (:class:`_Memo`).
 
     Returns
     -------
     dict with ``mean``, ``rms``, ``p`` (the percentile), each shape (...); same unit as sqrt(C).
     """
     C = np.asarray(C, float)
-    lam = np.maximum(np.linalg.eigvalsh(C), 0.0)
-    batch = lam.shape[:-1]
-    lam = lam.reshape(-1, 3)
-    b = np.sqrt(lam @ _U2.T)  # (P, k): b(w) at the nodes
-    mean = 2 * _SQRT_2_PI * (b @ _W)
-    p = percentile / 100.0
+
+    def compute() -> dict:
+        with single_threaded_blas():
+            lam = np.maximum(np.linalg.eigvalsh(C), 0.0)
+            batch = lam.shape[:-1]
+            lam = lam.reshape(-1, 3)
+            b = np.sqrt(lam @ _U2.T)  # (P, k): b(w) at the nodes
+            mean = 2 * _SQRT_2_PI * (b @ _W)
+            p = _norm_percentile(lam, b, percentile / 100.0, rtol).reshape(batch)
+        return {"stats": {"mean": mean.reshape(batch), "rms": np.sqrt(np.trace(C, axis1=-2, axis2=-1)), "p": p}}
+
+    return _MEMO.get(_Memo.key(C, kind="exact", percentile=percentile, rtol=rtol), compute)["stats"]
+
+
+def _norm_percentile(lam: np.ndarray, b: np.ndarray, p: float, rtol: float, rules=None,
+                     weights: np.ndarray | None = None) -> np.ndarray:
+    r"""The root ``r`` of :math:`\overline{F_{\chi_3}(r / b)} = p` per row, by Halley's method.
+
+    ``lam`` (P, 3) ascending eigenvalues, ``b`` (P, k) the scale at the nodes of the rule
+    with ``weights`` (default the fine rule ``_W``); ``rules`` the coarser rules to start from.
+    The start: the moment-matched :math:`c\,\chi^2_\nu` quantile, refined on coarser rules
+    of the sphere (``_COARSE``: 36, then 144 nodes; their roots are within 2e-4 and 2e-6).
+    Halley's error falls as the cube of its step
+    (relative error after a step of relative size ``s`` below ``1000 s^3``, safely), so the
+    iteration stops for a pose once that bound is below ``rtol``.
+    """
     s1, s2 = lam.sum(-1), (lam**2).sum(-1)
     pos = s1 > 0
     r = np.zeros(len(lam))
     c = np.where(pos, s2 / np.where(pos, s1, 1.0), 1.0)
     nu = np.where(pos, s1**2 / np.where(pos, s2, 1.0), 1.0)
     r[pos] = np.sqrt(c[pos] * chi2.ppf(p, nu[pos]))
-    lo = np.sqrt(lam[:, 0] * chi2.ppf(p, 3))
-    hi = np.sqrt(lam[:, 2] * chi2.ppf(p, 3))
+    q3 = chi2.ppf(p, 3)
+    lo, hi = np.sqrt(lam[:, 0] * q3), np.sqrt(lam[:, 2] * q3)
     active = np.flatnonzero(pos)
-    inv_b = 1.0 / np.maximum(b, 1e-300)
-    for _ in range(30):
-        rr = r[active]
-        xb = rr[:, None] * inv_b[active]
-        F = _chi3_cdf(xb) @ _W
-        f = (_chi3_pdf(xb) * inv_b[active]) @ _W
-        new = np.clip(rr - (F - p) / np.where(f > 0, f, np.inf), lo[active], hi[active])
-        r[active] = new
-        active = active[np.abs(new - rr) > 1e-12 * rr]
+    lam, lo, hi, ra = lam[active], lo[active], hi[active], r[active]
+    for u2, w in (_COARSE if rules is None else rules):  # each rule's root starts the next, finer one
+        ra = _halley(ra, 1.0 / np.maximum(np.sqrt(lam @ u2.T), 1e-300), w, p, lo, hi, 1e-6)
+    r[active] = _halley(ra, 1.0 / np.maximum(b[active], 1e-300), _W if weights is None else weights, p, lo, hi, rtol)
+    return r
+
+
+def _halley(r: np.ndarray, inv_b: np.ndarray, weights: np.ndarray, p: float, lo: np.ndarray, hi: np.ndarray,
+            rtol: float, max_iter: int = 30) -> np.ndarray:
+    r"""Halley's iteration for :math:`\sum_k w_k F_{\chi_3}(r\,/\,b_k) = p`, rows (A,), nodes (A, k).
+
+    With :math:`x = r/b`, :math:`e = \exp(-x^2/2)` and :math:`g = \sqrt{2/\pi}\,x\,e`:
+    :math:`F_{\chi_3}(x) = \mathrm{erf}(x/\sqrt 2) - g`, :math:`f_{\chi_3}(x) = g\,x` and
+    :math:`f_{\chi_3}'(x) = g\,(2 - x^2)`, all from one exponential; the iterates are kept in
+    ``[lo, hi]`` (the quantiles of :math:`\sqrt{\lambda_{min}}\,\chi_3` and
+    :math:`\sqrt{\lambda_{max}}\,\chi_3`, which bracket the root).
+    """
+    r = r.copy()
+    active = np.arange(len(r))
+    stop = (rtol / 1000.0) ** (1.0 / 3.0)
+    for _ in range(max_iter):
         if active.size == 0:
             break
-    return {"mean": mean.reshape(batch), "rms": np.sqrt(np.trace(C, axis1=-2, axis2=-1)),
-            "p": r.reshape(batch)}
+        rr, ib = r[active], inv_b[active]
+        x = rr[:, None] * ib
+        x2 = x * x
+        g = _SQRT_2_PI * x * np.exp(-0.5 * x2)
+        F = (erf(x * _SQRT_HALF) - g) @ weights - p
+        gx = g * ib
+        f = (gx * x) @ weights
+        fp = (gx * ib * (2.0 - x2)) @ weights
+        den = 2.0 * f * f - F * fp
+        step = np.where(den > 0, 2.0 * F * f / np.where(den > 0, den, 1.0), F / np.where(f > 0, f, np.inf))
+        new = np.clip(rr - step, lo[active], hi[active])
+        r[active] = new
+        active = active[np.abs(new - rr) > stop * rr]
+    return r
 
 
 def twist_covariance(J, sigmas) -> np.ndarray:
@@ -203,11 +304,12 @@ def twist_covariance(J, sigmas) -> np.ndarray:
     return np.einsum("...ik,k,...jk->...ij", J, np.asarray(sigmas, float) ** 2, J)
 
 
-def exact_stats(J, sigmas, percentile: float = PERCENTILE) -> dict[str, dict[str, np.ndarray]]:
-    """Exact per-pose statistics of sigma_T (m) and sigma_R (rad) for maps J (..., 6, n)."""
+def exact_stats(J, sigmas, percentile: float = PERCENTILE, rtol: float = 1e-12) -> dict[str, dict[str, np.ndarray]]:
+    """Exact per-pose statistics of sigma_T (m) and sigma_R (rad) for maps J (..., 6, n)
+    (the percentile to the relative tolerance ``rtol``, see :func:`exact_norm_stats`)."""
     C = twist_covariance(J, sigmas)
-    return {"sigma_T": exact_norm_stats(C[..., LINEAR, LINEAR], percentile),
-            "sigma_R": exact_norm_stats(C[..., ANGULAR, ANGULAR], percentile)}
+    return {"sigma_T": exact_norm_stats(C[..., LINEAR, LINEAR], percentile, rtol),
+            "sigma_R": exact_norm_stats(C[..., ANGULAR, ANGULAR], percentile, rtol)}
 
 
 # ---------------------------------------------------------------------------------------
@@ -215,10 +317,11 @@ def exact_stats(J, sigmas, percentile: float = PERCENTILE) -> dict[str, dict[str
 # ---------------------------------------------------------------------------------------
 
 
-def draw_samples(sigmas, n_samples: int, seed: int = 0) -> np.ndarray:
+def draw_samples(sigmas, n_samples: int, seed: int = 0, *, workers: int = 1) -> np.ndarray:
     """Error vectors, shape (n_samples, n_errors): block k of SAMPLE_BLOCK samples from seed (seed, k).
 
-    The same seed gives the same machines whatever is evaluated with them.
+    The same seed gives the same machines whatever is evaluated with them (and however many
+    ``workers`` threads draw the blocks).
     """
     sigmas = np.asarray(sigmas, float)
     if not 1 <= n_samples <= MAX_SAMPLES:
@@ -226,8 +329,16 @@ def draw_samples(sigmas, n_samples: int, seed: int = 0) -> np.ndarray:
                          f"got {n_samples}")
     n_blocks = -(-n_samples // SAMPLE_BLOCK)
     D = np.empty((n_blocks * SAMPLE_BLOCK, len(sigmas)))
-    for k in range(n_blocks):
+
+    def draw(k: int) -> None:
         np.random.default_rng([seed, k]).standard_normal(out=D[k * SAMPLE_BLOCK:(k + 1) * SAMPLE_BLOCK])
+
+    if workers <= 1 or n_blocks == 1:
+        for k in range(n_blocks):
+            draw(k)
+    else:
+        with ThreadPoolExecutor(max_workers=workers) as ex:
+            list(ex.map(draw, range(n_blocks)))
     D = D[:n_samples]
     D *= sigmas
     return D
@@ -238,11 +349,10 @@ def monte_carlo(J, sigmas, n_samples: int = 100_000, seed: int = 0, *, percentil
                 ) -> dict[str, dict[str, np.ndarray]]:
     """Monte Carlo statistics of sigma_T and sigma_R at every pose against the same machines.
 
-    Every chunk of poses is multiplied with the samples block by block (one GEMM per
-    block, the squares and sums in cache).  The percentile is the order statistic of all
-    samples (numpy's linear interpolation); to avoid sorting, only the values above the
-    exact (Gaussian) quantile at a lower level are sorted, and a pose falls back to a full
-    partition when too few values pass.
+    Every chunk of poses is multiplied with the samples block by block (one GEMM per block
+    of ``SAMPLE_BLOCK`` samples, then the squares and sums).  The percentile is the order
+    statistic of all samples (numpy's linear interpolation); to avoid sorting, only the
+    values above a threshold below it are kept (:class:`_Tally`).
 
     Parameters
     ----------
@@ -261,101 +371,177 @@ def monte_carlo(J, sigmas, n_samples: int = 100_000, seed: int = 0, *, percentil
     -------
     dict
         ``sigma_T``, ``sigma_R`` -> ``mean``, ``rms``, ``p``, ``max``, ``sem`` (standard error
-        of the mean), each (P,), in m and rad.
+        of the mean), each (P,), in m and rad.  The last results are kept by the content of
+        ``J`` and ``sigmas`` and the settings (:class:`_Memo`).
     """
-    J = np.asarray(J, float)
-    P, _, n = J.shape
-    D = draw_samples(sigmas, n_samples, seed)
-    p = percentile / 100.0
-    N = n_samples
-    h = (N - 1) * p
-    k_lo = int(math.floor(h))
-    frac = h - k_lo
-    k_hi = min(k_lo + 1, N - 1)
-    # thresholds: exact quantile at the level that leaves 4x the needed tail
-    exact = exact_stats(J, sigmas, percentile=100.0 * max(1.0 - 4.0 * (1.0 - p), 0.5))
-    thresholds = {"sigma_T": exact["sigma_T"]["p"], "sigma_R": exact["sigma_R"]["p"]}
-    keys = ("mean", "rms", "p", "max", "sem")
-    out = {name: {k: np.empty(P) for k in keys} for name in ("sigma_T", "sigma_R")}
+    J = np.ascontiguousarray(J, dtype=float)
+    key = _Memo.key(J, sigmas, kind="mc", n_samples=n_samples, seed=seed, percentile=percentile)
+
+    def compute() -> dict:
+        with single_threaded_blas():  # the workers are the threads
+            return _monte_carlo(J, sigmas, n_samples, seed, percentile, chunk, workers, progress)
+
+    out = _MEMO.get(key, compute)
+    if progress is not None:
+        progress(J.shape[0], J.shape[0])
+    return out
+
+
+def _monte_carlo(J: np.ndarray, sigmas, n_samples: int, seed: int, percentile: float, chunk: int, workers: int,
+                 progress: Callable[[int, int], None] | None) -> dict[str, dict[str, np.ndarray]]:
+    P = J.shape[0]
+    D = draw_samples(sigmas, n_samples, seed, workers=workers)
+    order = _OrderStatistic.of(n_samples, percentile / 100.0)
+    thresholds = _tail_thresholds(J, sigmas, percentile)
+    out = {name: {k: np.empty(P) for k in ("mean", "rms", "p", "max", "sem")} for name in INDICES}
     starts = list(range(0, P, max(int(chunk), 1)))
     done = [0]
 
-    store_all = N <= FULL_SORT_SAMPLES
-
-    def indices(rows, start, stop):
-        # squared norms of the two parts for poses rows, samples [start, stop)
-        T = (J[rows].reshape(-1, n) @ D[start:stop].T).reshape(len(rows), 6, -1)
-        T *= T
-        sR = T[:, 0] + T[:, 1]
-        sR += T[:, 2]
-        sT = T[:, 3] + T[:, 4]
-        sT += T[:, 5]
-        return {"sigma_T": sT, "sigma_R": sR}
-
-    def run(start):
-        stop = min(start + chunk, P)
-        rows = np.arange(start, stop)
-        k = stop - start
-        acc = {name: {"sq": np.zeros(k), "s": np.zeros(k), "max": np.zeros(k), "count": np.zeros(k, int),
-                      "tail": [], "full": np.empty((k, N)) if store_all else None}
-               for name in ("sigma_T", "sigma_R")}
-        for b in range(0, N, SAMPLE_BLOCK):
-            for name, sq in indices(rows, b, b + SAMPLE_BLOCK).items():
-                a = acc[name]
-                a["sq"] += sq.sum(-1)
-                np.maximum(a["max"], sq.max(-1), out=a["max"])
-                np.sqrt(sq, out=sq)
-                a["s"] += sq.sum(-1)
-                if store_all:
-                    a["full"][:, b:b + SAMPLE_BLOCK] = sq
-                else:  # keep only the tail above the threshold
-                    idx = np.flatnonzero(sq > thresholds[name][start:stop, None])
-                    r_idx = idx // sq.shape[1]
-                    a["tail"].append((r_idx, sq.ravel()[idx]))
-                    a["count"] += np.bincount(r_idx, minlength=k)
-        for name, a in acc.items():
-            o = out[name]
-            mean_sq, mean = a["sq"] / N, a["s"] / N
-            o["rms"][start:stop] = np.sqrt(mean_sq)
-            o["mean"][start:stop] = mean
-            o["max"][start:stop] = np.sqrt(a["max"])
-            var = np.maximum(mean_sq - mean**2, 0.0) * (N / (N - 1) if N > 1 else np.nan)
-            o["sem"][start:stop] = np.sqrt(var / N)
-            if store_all:
-                part = np.partition(a["full"], [k_lo, k_hi], axis=-1)
-                o["p"][start:stop] = part[:, k_lo] + frac * (part[:, k_hi] - part[:, k_lo])
-                continue
-            below = N - a["count"]
-            ok = below <= k_lo  # both order statistics lie above the threshold
-            r_idx = np.concatenate([t[0] for t in a["tail"]])
-            vals = np.concatenate([t[1] for t in a["tail"]])
-            order = np.lexsort((vals, r_idx))
-            vals = vals[order]
-            offsets = np.concatenate([[0], np.cumsum(a["count"])[:-1]])
-            res = np.empty(k)
-            lo = vals[np.minimum(offsets[ok] + (k_lo - below[ok]), len(vals) - 1)]
-            hi = vals[np.minimum(offsets[ok] + (k_hi - below[ok]), len(vals) - 1)]
-            res[ok] = lo + frac * (hi - lo)
-            for i in np.flatnonzero(~ok):  # rare: too few values above the threshold; redo this pose
-                full = np.sqrt(np.concatenate([indices(rows[i:i + 1], bb, bb + SAMPLE_BLOCK)[name][0]
-                                               for bb in range(0, N, SAMPLE_BLOCK)]))
-                part = np.partition(full, [k_lo, k_hi])
-                res[i] = part[k_lo] + frac * (part[k_hi] - part[k_lo])
-            o["p"][start:stop] = res
-        done[0] += stop - start
+    def run(start: int) -> None:
+        rows = slice(start, min(start + max(int(chunk), 1), P))
+        tallies = _sample_chunk(J[rows], D, {name: thresholds[name][rows] for name in INDICES})
+        for name, tally in tallies.items():
+            for key, value in tally.statistics(order, lambda i, name=name: _all_values(J[rows][i], D, name)).items():
+                out[name][key][rows] = value
+        done[0] += rows.stop - rows.start
         if progress is not None:
             progress(done[0], P)
 
-    from threadpoolctl import threadpool_limits
-
-    with threadpool_limits(limits=1, user_api="blas"):
-        if workers <= 1 or len(starts) == 1:
-            for s in starts:
-                run(s)
-        else:
-            with ThreadPoolExecutor(max_workers=workers) as ex:
-                list(ex.map(run, starts))
+    if workers <= 1 or len(starts) == 1:
+        for s0 in starts:
+            run(s0)
+    else:
+        with ThreadPoolExecutor(max_workers=workers) as ex:
+            list(ex.map(run, starts))
     return out
+
+
+INDICES = ("sigma_T", "sigma_R")
+
+
+@dataclass(frozen=True)
+class _OrderStatistic:
+    """The sample percentile as numpy's linear interpolation between two order statistics."""
+
+    n: int
+    k_lo: int
+    k_hi: int
+    frac: float
+
+    @classmethod
+    def of(cls, n: int, p: float) -> _OrderStatistic:
+        h = (n - 1) * p
+        k_lo = int(math.floor(h))
+        return cls(n=n, k_lo=k_lo, k_hi=min(k_lo + 1, n - 1), frac=h - k_lo)
+
+    def of_values(self, values: np.ndarray) -> np.ndarray:
+        """The percentile of ``values`` (..., n) along the last axis."""
+        part = np.partition(values, [self.k_lo, self.k_hi], axis=-1)
+        return part[..., self.k_lo] + self.frac * (part[..., self.k_hi] - part[..., self.k_lo])
+
+
+def _tail_thresholds(J, sigmas, percentile: float) -> dict[str, np.ndarray]:
+    """Per pose, a value below the percentile: the exact (Gaussian) quantile at the level that
+    leaves 4x the needed tail, on the coarsest rule of the sphere.  Only how many values are
+    kept depends on it, not the result, so an approximate quantile does."""
+    p = percentile / 100.0
+    level = max(1.0 - 4.0 * (1.0 - p), 0.5)
+    C = twist_covariance(J, sigmas)
+    out = {}
+    for name, part in (("sigma_T", LINEAR), ("sigma_R", ANGULAR)):
+        lam = np.maximum(np.linalg.eigvalsh(C[..., part, part]), 0.0)
+        u2, weights = _COARSE[0]
+        out[name] = _norm_percentile(lam, np.sqrt(lam @ u2.T), level, 1e-3, rules=(), weights=weights)
+    return out
+
+
+def _squared_norms(Jc: np.ndarray, D: np.ndarray) -> dict[str, np.ndarray]:
+    """Squared norms of the linear and angular parts of the twists of poses Jc (k, 6, n) for
+    samples D (m, n): ``{"sigma_T": (k, m), "sigma_R": (k, m)}``."""
+    T = (Jc.reshape(-1, Jc.shape[-1]) @ D.T).reshape(Jc.shape[0], 6, -1)
+    T *= T
+    sR = T[:, 0] + T[:, 1]
+    sR += T[:, 2]
+    sT = T[:, 3] + T[:, 4]
+    sT += T[:, 5]
+    return {"sigma_T": sT, "sigma_R": sR}
+
+
+def _sample_chunk(Jc: np.ndarray, D: np.ndarray, thresholds: dict[str, np.ndarray]) -> dict[str, _Tally]:
+    """Tallies of both indices over all samples for the poses Jc (k, 6, n), block by block."""
+    N = D.shape[0]
+    tallies = {name: _Tally(Jc.shape[0], N, thresholds[name]) for name in INDICES}
+    for b in range(0, N, SAMPLE_BLOCK):
+        for name, sq in _squared_norms(Jc, D[b:b + SAMPLE_BLOCK]).items():
+            tallies[name].add(sq, b)
+    return tallies
+
+
+def _all_values(Jp: np.ndarray, D: np.ndarray, name: str) -> np.ndarray:
+    """All samples of one index at one pose Jp (6, n), block by block as in the tallies, (N,)."""
+    return np.sqrt(np.concatenate([_squared_norms(Jp[None], D[b:b + SAMPLE_BLOCK])[name][0]
+                                   for b in range(0, D.shape[0], SAMPLE_BLOCK)]))
+
+
+class _Tally:
+    """Running sums and upper tail of one index over the samples, for a chunk of poses.
+
+    Up to ``FULL_SORT_SAMPLES`` samples every value is kept; above, only those over
+    ``threshold`` (k,), with their count (the maximum is among them).
+    """
+
+    def __init__(self, k: int, n_samples: int, threshold: np.ndarray):
+        self.n = n_samples
+        self.sq, self.s = np.zeros(k), np.zeros(k)
+        self.count = np.zeros(k, dtype=int)
+        self.threshold = threshold[:, None]
+        self.full = np.empty((k, n_samples)) if n_samples <= FULL_SORT_SAMPLES else None
+        self.tail: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def add(self, sq: np.ndarray, offset: int) -> None:
+        """Squared values (k, m) of samples ``offset .. offset + m`` (overwritten by their roots)."""
+        self.sq += sq.sum(-1)
+        np.sqrt(sq, out=sq)
+        self.s += sq.sum(-1)
+        if self.full is not None:
+            self.full[:, offset:offset + sq.shape[1]] = sq
+        else:
+            idx = np.flatnonzero(sq > self.threshold)
+            r_idx = idx // sq.shape[1]
+            self.tail.append((r_idx, sq.ravel()[idx]))
+            self.count += np.bincount(r_idx, minlength=len(self.count))
+
+    def statistics(self, order: _OrderStatistic, all_values: Callable[[int], np.ndarray]) -> dict[str, np.ndarray]:
+        """``mean``, ``rms``, ``max``, ``sem`` and ``p``; ``all_values(i)`` gives every sample of
+        pose ``i`` where too few values passed the threshold."""
+        N = self.n
+        mean_sq, mean = self.sq / N, self.s / N
+        var = np.maximum(mean_sq - mean**2, 0.0) * (N / (N - 1) if N > 1 else np.nan)
+        if self.full is not None:
+            p, top = order.of_values(self.full), self.full.max(axis=-1)
+        else:
+            p, top = self._tail_statistics(order, all_values)
+        return {"mean": mean, "rms": np.sqrt(mean_sq), "max": top, "sem": np.sqrt(var / N), "p": p}
+
+    def _tail_statistics(self, order: _OrderStatistic, all_values: Callable[[int], np.ndarray]
+                         ) -> tuple[np.ndarray, np.ndarray]:
+        """The percentile and the maximum from the kept tail (the maximum is in it)."""
+        below = self.n - self.count
+        ok = below <= order.k_lo  # both order statistics lie above the threshold
+        r_idx = np.concatenate([t[0] for t in self.tail])
+        vals = np.concatenate([t[1] for t in self.tail])
+        vals = vals[np.lexsort((vals, r_idx))]  # by pose, ascending
+        ends = np.cumsum(self.count)
+        offsets = ends - self.count
+        p, top = np.empty(len(self.count)), np.empty(len(self.count))
+        lo = vals[np.minimum(offsets[ok] + (order.k_lo - below[ok]), len(vals) - 1)]
+        hi = vals[np.minimum(offsets[ok] + (order.k_hi - below[ok]), len(vals) - 1)]
+        p[ok] = lo + order.frac * (hi - lo)
+        top[ok] = vals[ends[ok] - 1]
+        for i in np.flatnonzero(~ok):  # rare: too few values above the threshold; all of this pose's
+            values = all_values(int(i))
+            p[i], top[i] = order.of_values(values), values.max()
+        return p, top
 
 
 # ---------------------------------------------------------------------------------------
@@ -381,11 +567,18 @@ def variance_shares(J, sigmas) -> dict[str, np.ndarray]:
             "var_T": tT, "var_R": tR}
 
 
+def _ranking(shares: np.ndarray) -> np.ndarray:
+    """Indices by descending share; shares equal to 1e-12 in the order of the errors (the
+    mirror-symmetric errors of limbs 1 and 2 have equal shares but for round-off, which must
+    not decide their order)."""
+    return np.lexsort((np.arange(len(shares)), -np.round(shares, 12)))
+
+
 def grouped_shares(errors, shares: np.ndarray) -> dict[str, dict[str, float]]:
     """Shares (n,) summed by module and by limb: ``{"module": {...}, "limb": {...}}``."""
     by_module: dict[str, float] = {}
     by_limb: dict[str, float] = {}
-    for e, s in zip(errors, shares):
+    for e, s in zip(errors, shares, strict=True):
         by_module[e.module] = by_module.get(e.module, 0.0) + float(s)
         by_limb[e.limb] = by_limb.get(e.limb, 0.0) + float(s)
     return {"module": by_module, "limb": by_limb}
@@ -450,7 +643,7 @@ class AccuracyResult:
         for name in ("sigma_T", "sigma_R"):
             s = self.shares[name]
             grouped = grouped_shares(self.errors, s)
-            order = np.argsort(s)[::-1][:top]
+            order = _ranking(s)[:top]
             contrib[name] = {"parallel": grouped["module"].get("parallel", 0.0),
                              "serial": grouped["module"].get("serial", 0.0), "limbs": grouped["limb"],
                              "top": [[self.names[k], float(s[k])] for k in order]}
@@ -498,8 +691,6 @@ def accuracy_study(model: ErrorModel, workspace: str, *, method: str = "mc", sam
     ValueError
         When no pose of the grid is reachable.
     """
-    import time
-
     if method not in ("mc", "exact"):
         raise ValueError(f"method must be mc or exact, got {method!r}")
     t0 = time.perf_counter()

@@ -27,24 +27,30 @@ displacement of the tool point (m) relative to the worktable, in worktable axes.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from functools import cached_property
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from functools import cached_property, lru_cache
 
 import numpy as np
 
 from .kinematics import (
+    IKResult,
     JointAxes,
-    _home_reference,
+    LimbState,
+    home_pose,
     inverse_kinematics,
     joint_twists,
     limb_joint_axes,
     limb_wrenches,
     serial_joint_axes,
 )
-from .machine import COMPONENTS, Machine
-from .screws import cross
+from .linalg import stacked_rank
+from .machine import COMPONENTS, Machine, MachineFileError
+from .screws import cross, shift_twist, to_paper_order
 
 CLOSURES = ("paper", "lstsq")
+MAP_CHUNK = 1024
+"""Poses per chunk of :meth:`ErrorModel.from_state` (working arrays of a few MB)."""
 _ROT = {"psi": 0, "theta": 1, "phi": 2}
 _LIN = {"x": 0, "y": 1, "z": 2}
 
@@ -125,30 +131,40 @@ def common_normal(p1, d1, p2, d2, ref1=None, eps: float = 1e-9):
     distance : (...)
         Distance between the lines, m.
     """
-    ref1 = p1 if ref1 is None else ref1
+    direction, foot, distance, parallel = _skew_normal(p1, d1, p2, d2, eps)
+    if np.any(parallel):
+        _parallel_normal(p1 if ref1 is None else ref1, p2, d2, parallel, direction, foot, distance, eps)
+    return direction, foot, distance
+
+
+def _skew_normal(p1, d1, p2, d2, eps: float):
+    """:func:`common_normal` of lines that are not parallel, and which are parallel, (...) bool
+    (where they are, the direction, foot and distance returned are meaningless)."""
     c = cross(d1, d2)
     nc = np.linalg.norm(c, axis=-1)
     parallel = nc < eps
     w = p2 - p1
     b = _dot(d1, d2)
-    den = np.where(parallel, 1.0, 1.0 - b**2)
-    t2 = (b * _dot(w, d1) - _dot(w, d2)) / den
-    t1 = _dot(w, d1) + t2 * b
-    foot_skew = p2 + t2[..., None] * d2
-    r = foot_skew - (p1 + t1[..., None] * d1)
-    dist_skew = np.linalg.norm(r, axis=-1)
-    dir_skew = c / np.where(parallel, 1.0, nc)[..., None]
-    flip = (dist_skew > eps) & (_dot(r, dir_skew) < 0)
-    dir_skew = np.where(flip[..., None], -dir_skew, dir_skew)
-    # parallel: perpendicular from ref1 to line 2
-    q = ref1 - p2
-    foot_par = p2 + _dot(q, d2)[..., None] * d2
+    wd1 = _dot(w, d1)
+    t2 = (b * wd1 - _dot(w, d2)) / np.where(parallel, 1.0, 1.0 - b**2)
+    foot = p2 + t2[..., None] * d2
+    r = foot - (p1 + (wd1 + t2 * b)[..., None] * d1)
+    dist = np.linalg.norm(r, axis=-1)
+    direction = c / np.where(parallel, 1.0, nc)[..., None]
+    flip = (dist > eps) & (_dot(r, direction) < 0)  # from line 1 to line 2
+    return np.where(flip[..., None], -direction, direction), foot, dist, parallel
+
+
+def _parallel_normal(ref1, p2, d2, parallel, direction, foot, distance, eps: float) -> None:
+    """Overwrite, where the lines are ``parallel``, the common normal by the perpendicular from
+    ``ref1`` (a point of line 1) to line 2 (arrays of :func:`_skew_normal`, in place)."""
+    foot_par = p2 + _dot(ref1 - p2, d2)[..., None] * d2
     perp = foot_par - ref1
     dist_par = np.linalg.norm(perp, axis=-1)
-    dir_par = perp / np.where(dist_par > eps, dist_par, 1.0)[..., None]
     P = parallel[..., None]
-    return (np.where(P, dir_par, dir_skew), np.where(P, foot_par, foot_skew),
-            np.where(parallel, dist_par, dist_skew))
+    np.copyto(direction, perp / np.where(dist_par > eps, dist_par, 1.0)[..., None], where=P)
+    np.copyto(foot, foot_par, where=P)
+    np.copyto(distance, dist_par, where=parallel)
 
 
 def chain_frames(chain: JointAxes) -> tuple[np.ndarray, np.ndarray]:
@@ -158,7 +174,8 @@ def chain_frames(chain: JointAxes) -> tuple[np.ndarray, np.ndarray]:
     (for the last joint: the machine's ``last_frame_x`` made normal to ``z_n``);
     ``O_1`` at the chain's origin (``A_i`` or ``P1``); ``O_j`` (j > 1) where the common
     normal ``x_{j-1}`` meets ``z_j``; ``y = z x x``.  Frame 0 is ``O-xyz``; frame ``n+1``
-    is the chain's end (the platform ``O'`` or the worktable ``P``).
+    is the chain's end (the platform ``O'`` or the worktable ``P``).  For parallel axes
+    ``j-1, j`` the common normal is the one through ``O_{j-1}``.
 
     Returns
     -------
@@ -168,26 +185,28 @@ def chain_frames(chain: JointAxes) -> tuple[np.ndarray, np.ndarray]:
         Origins of frames 0 .. n+1, m.
     """
     n = len(chain.kinds)
-    z = chain.axes
-    pts = chain.points
+    z, pts = chain.axes, chain.points
     batch = z.shape[:-2]
-    origins = [np.zeros(batch + (3,)), np.broadcast_to(chain.origin, batch + (3,))]
-    xs = []
-    for j in range(n):
-        if j < n - 1:
-            x, foot, _ = common_normal(pts[..., j, :], z[..., j, :], pts[..., j + 1, :], z[..., j + 1, :],
-                                       ref1=origins[-1])
-            origins.append(foot)
-        else:
-            lx = chain.last_x
-            x = _unit(lx - _dot(lx, z[..., j, :])[..., None] * z[..., j, :])
-        xs.append(x)
-    x = np.stack(xs, axis=-2)
-    y = cross(z, x)
-    R_joints = np.stack([x, y, z], axis=-1)  # (..., n, 3, 3) columns x, y, z
-    R = np.concatenate([np.broadcast_to(np.eye(3), batch + (1, 3, 3)), R_joints,
-                        np.broadcast_to(chain.end_R, batch + (3, 3))[..., None, :, :]], axis=-3)
-    O = np.stack(origins + [np.broadcast_to(chain.end_p, batch + (3,))], axis=-2)
+    R = np.empty(batch + (n + 2, 3, 3))
+    O = np.empty(batch + (n + 2, 3))
+    x = np.empty(batch + (n, 3))
+    O[..., 0, :] = 0.0
+    O[..., 1, :] = chain.origin
+    if n > 1:  # every pair of consecutive axes at once, then the parallel pairs in order
+        xs, O[..., 2:n + 1, :], dist, parallel = _skew_normal(pts[..., :-1, :], z[..., :-1, :], pts[..., 1:, :],
+                                                              z[..., 1:, :], 1e-9)
+        for j in np.flatnonzero(parallel.reshape(-1, n - 1).any(axis=0)):  # the normal through O_j
+            _parallel_normal(O[..., j + 1, :], pts[..., j + 1, :], z[..., j + 1, :], parallel[..., j], xs[..., j, :],
+                             O[..., j + 2, :], dist[..., j], 1e-9)
+        x[..., :-1, :] = xs
+    lx, zn = chain.last_x, z[..., n - 1, :]
+    x[..., n - 1, :] = _unit(lx - _dot(lx, zn)[..., None] * zn)
+    R[..., 0, :, :] = np.eye(3)
+    R[..., 1:n + 1, :, 0] = x
+    R[..., 1:n + 1, :, 1] = cross(z, x)
+    R[..., 1:n + 1, :, 2] = z
+    R[..., n + 1, :, :] = chain.end_R
+    O[..., n + 1, :] = chain.end_p
     return R, O
 
 
@@ -229,7 +248,7 @@ def eliminate_redundant(kinds: str, intersects: list[bool]) -> tuple[tuple[str, 
         Kept components per frame, n+1 entries.
     """
     n = len(kinds)
-    out = [COMPONENTS]
+    out: list[tuple[str, ...]] = [COMPONENTS]
     for j in range(2, n + 2):
         prev = kinds[j - 2]
         drop: set[str] = set()
@@ -246,13 +265,8 @@ def eliminate_redundant(kinds: str, intersects: list[bool]) -> tuple[tuple[str, 
 # ---------------------------------------------------------------------------------------
 
 
-def _home_pose(machine: Machine) -> np.ndarray:
-    z = float(_home_reference(machine)["z"])
-    return np.array([0.0, 0.0, 0.0, 0.0, z + machine.base_height])
-
-
 def _home_chains(machine: Machine) -> list[JointAxes]:
-    ik = inverse_kinematics(machine, _home_pose(machine), check=False)
+    ik = inverse_kinematics(machine, home_pose(machine), check=False)
     return limb_joint_axes(machine, ik.state) + [serial_joint_axes(machine, ik.d[len(machine.limbs):])]
 
 
@@ -274,7 +288,7 @@ def kept_components(machine: Machine) -> list[tuple[tuple[str, ...], ...]]:
     """Components used per chain: the machine file's lists where given, else the rules."""
     rules = rule_components(machine)
     files = [lb.errors for lb in machine.limbs] + [machine.serial_errors]
-    return [f if f is not None else r for f, r in zip(files, rules)]
+    return [f if f is not None else r for f, r in zip(files, rules, strict=True)]
 
 
 def rule_differences(machine: Machine) -> dict[str, list[str]]:
@@ -284,8 +298,8 @@ def rule_differences(machine: Machine) -> dict[str, list[str]]:
     """
     names = list(machine.chain_names)
     rules_only, file_only = [], []
-    for limb, r, k in zip(names, rule_components(machine), kept_components(machine)):
-        for j, (rc, kc) in enumerate(zip(r, k), start=1):
+    for limb, r, k in zip(names, rule_components(machine), kept_components(machine), strict=True):
+        for j, (rc, kc) in enumerate(zip(r, k, strict=True), start=1):
             rules_only += [f"d{c}_{limb}_{j}" for c in rc if c not in kc]
             file_only += [f"d{c}_{limb}_{j}" for c in kc if c not in rc]
     return {"rules_only": rules_only, "file_only": file_only}
@@ -329,8 +343,6 @@ def source_errors(machine: Machine) -> tuple[SourceError, ...]:
     known = {e.name for e in out}
     unknown = sorted(set(machine.tolerances.overrides) - known)
     if unknown:
-        from .machine import MachineFileError
-
         raise MachineFileError(machine.tolerances.source or machine.source, f"tolerances.errors.{unknown[0]}",
                                "not an error of this machine (hkmu errors lists them)")
     return tuple(out)
@@ -341,15 +353,64 @@ def source_errors(machine: Machine) -> tuple[SourceError, ...]:
 # ---------------------------------------------------------------------------------------
 
 
-def _component_index(comps: tuple[tuple[str, ...], ...]):
-    prev, axis, rot, origin = [], [], [], []
+@dataclass(frozen=True, eq=False)
+class _ComponentIndex:
+    """Where the errors of one chain take their directions and points from the flattened frames.
+
+    ``rot`` / ``lin``: positions (within the chain's errors) of the rotations and of the
+    translations; ``rot_dir`` / ``lin_dir`` (k, 3): indices of ``R_{j-1} e_k`` in
+    ``R.reshape(..., -1)``; ``rot_point`` (k, 3): indices of ``O_j`` in ``O.reshape(..., -1)``.
+    """
+
+    rot: np.ndarray
+    lin: np.ndarray
+    rot_dir: np.ndarray
+    lin_dir: np.ndarray
+    rot_point: np.ndarray
+
+
+@lru_cache(maxsize=64)
+def _component_index(comps: tuple[tuple[str, ...], ...]) -> _ComponentIndex:
+    rot, lin, rot_dir, lin_dir, rot_point = [], [], [], [], []
+    e = 0
     for j, cs in enumerate(comps, start=1):
         for c in cs:
-            prev.append(j - 1)
-            origin.append(j)
-            rot.append(c in _ROT)
-            axis.append(_ROT[c] if c in _ROT else _LIN[c])
-    return np.array(prev), np.array(axis), np.array(rot), np.array(origin)
+            column = [9 * (j - 1) + 3 * i + (_ROT[c] if c in _ROT else _LIN[c]) for i in range(3)]  # of R_{j-1}
+            if c in _ROT:
+                rot.append(e)
+                rot_dir.append(column)
+                rot_point.append([3 * j + i for i in range(3)])
+            else:
+                lin.append(e)
+                lin_dir.append(column)
+            e += 1
+    arr = lambda v: np.array(v, dtype=np.intp).reshape(len(v), -1)  # noqa: E731
+    return _ComponentIndex(rot=np.array(rot, dtype=np.intp), lin=np.array(lin, dtype=np.intp), rot_dir=arr(rot_dir),
+                           lin_dir=arr(lin_dir), rot_point=arr(rot_point))
+
+
+def error_twist_parts(R: np.ndarray, O: np.ndarray, comps) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    r"""The nonzero parts of the unit error twists of one chain (see :func:`error_twists`), as columns.
+
+    Returns
+    -------
+    rot_axis : (..., 3, n_rot)
+        :math:`R_{j-1} e_k` of the rotation errors (their angular part).
+    rot_moment : (..., 3, n_rot)
+        :math:`O_j \times R_{j-1} e_k` (their linear part).
+    lin_dir : (..., 3, n_lin)
+        :math:`R_{j-1} e_k` of the translation errors (their linear part; no angular part).
+
+    Rotations and translations each in the chain's error order (``_component_index``).
+    Columns, not rows: the maps applied to them (:meth:`ErrorModel._apply`) multiply
+    contiguous matrices.
+    """
+    idx = _component_index(tuple(tuple(c) for c in comps))
+    batch = R.shape[:-3]
+    Rf = R.reshape(batch + (-1,))
+    rot_axis = np.take(Rf, idx.rot_dir.T, axis=-1)
+    rot_moment = cross(np.take(O.reshape(batch + (-1,)), idx.rot_point.T, axis=-1), rot_axis, axis=-2)
+    return rot_axis, rot_moment, np.take(Rf, idx.lin_dir.T, axis=-1)
 
 
 def error_twists(R: np.ndarray, O: np.ndarray, comps: tuple[tuple[str, ...], ...]) -> np.ndarray:
@@ -371,12 +432,13 @@ def error_twists(R: np.ndarray, O: np.ndarray, comps: tuple[tuple[str, ...], ...
     -------
     ndarray, shape (..., n_errors, 6)
     """
-    prev, axis, rot, origin = _component_index(comps)
-    cols = np.swapaxes(R, -1, -2)[..., prev, axis, :]  # (..., n_err, 3) = R_{j-1} e_k
-    pts = O[..., origin, :]
-    w = np.where(rot[:, None], cols, 0.0)
-    v = np.where(rot[:, None], cross(pts, cols), cols)
-    return np.concatenate([w, v], axis=-1)
+    idx = _component_index(tuple(tuple(c) for c in comps))
+    rot_axis, rot_moment, lin_dir = error_twist_parts(R, O, comps)
+    G = np.zeros(R.shape[:-3] + (len(idx.rot) + len(idx.lin), 6))
+    G[..., idx.rot, :3] = np.swapaxes(rot_axis, -1, -2)
+    G[..., idx.rot, 3:] = np.swapaxes(rot_moment, -1, -2)
+    G[..., idx.lin, 3:] = np.swapaxes(lin_dir, -1, -2)
+    return G
 
 
 # ---------------------------------------------------------------------------------------
@@ -398,7 +460,8 @@ class ErrorMap:
         ``"paper"`` or ``"lstsq"``.
     incompatibility : ndarray (..., r, n)
         ``lstsq`` only: residual of the stacked wrench equations (m), the part of an
-        error the overconstrained head cannot follow; zeros for ``paper``.
+        error the overconstrained head cannot follow; zeros (r = 0) for ``paper``.
+        Computed when first read.
     Je : ndarray (..., r, 6)
         The stacked wrenches (Eq 20; unit forces, couples times ``couple_length``).
     couple_length : float
@@ -410,10 +473,14 @@ class ErrorMap:
     J: np.ndarray
     errors: tuple
     closure: str
-    incompatibility: np.ndarray
     Je: np.ndarray
     couple_length: float
     tool_point: np.ndarray
+    compute_incompatibility: Callable[[], np.ndarray] = field(repr=False)
+
+    @cached_property
+    def incompatibility(self) -> np.ndarray:
+        return self.compute_incompatibility()
 
     @cached_property
     def condition(self) -> np.ndarray:
@@ -439,8 +506,8 @@ class ErrorMap:
         return self.J[..., mask]
 
     def paper_order(self) -> np.ndarray:
-        """``J`` with rows ``(dx, dy, dz, dpsi, dtheta, dphi)`` as in the paper."""
-        return np.concatenate([self.J[..., 3:, :], self.J[..., :3, :]], axis=-2)
+        """``J`` with rows ``(dx, dy, dz, dpsi, dtheta, dphi)`` as in the paper, (..., 6, n)."""
+        return np.swapaxes(to_paper_order(np.swapaxes(self.J, -1, -2)), -1, -2)
 
 
 class ErrorModel:
@@ -519,77 +586,139 @@ class ErrorModel:
         ik = inverse_kinematics(self.machine, pose, check=False)
         return self.from_state(ik)
 
-    def from_state(self, ik) -> ErrorMap:
-        """Error mapping from an :class:`~hkmu.kinematics.IKResult` (no reachability check)."""
-        m = self.machine
-        state = ik.state
-        batch = state.p.shape[:-1]
-        n_limbs = len(m.limbs)
-        n = len(self.errors)
-        L = self.couple_length
-        lstsq = self.closure == "lstsq"
-        tool = self.tool_point(state.R, state.p)
-        J = np.empty(batch + (6, n))
+    def from_state(self, ik: IKResult) -> ErrorMap:
+        """Error mapping from an :class:`~hkmu.kinematics.IKResult` (no reachability check).
 
-        def terminal(twists, sign):
-            # (..., 6, k) twists about the origin -> motion of the tool point, times sign
-            w = twists[..., :3, :]
-            return sign * np.concatenate([w, twists[..., 3:, :] + cross(w, tool[..., :, None], axis=-2)], axis=-2)
-
-        # ---- parallel module (Eqs 16-21): per limb the projections of its errors' twists on
-        # its actuation wrench (normalised so that W . xi_actuated = 1, Eq 18) and on its
-        # constraint wrenches (Eq 19); J_e stacks the wrenches.
-        act, forces, couples, proj = [], [], [], []
-        chains = limb_joint_axes(m, state)
-        for k, (chain, W) in enumerate(zip(chains, limb_wrenches(m, state, chains))):
-            R, O = chain_frames(chain)
-            G = error_twists(R, O, self.components[k])  # (..., n_k, 6)
-            xi0 = joint_twists(chain)[..., 0, :]
-            wa = W["actuation"] / np.einsum("...i,...i->...", W["actuation"], xi0)[..., None]
-            limb_rows = [wa, W["constraint_forces"][..., 0, :]]
-            act.append(wa)
-            forces.append(limb_rows[1])
-            wc = [W["constraint_couples"][..., c, :] * L for c in range(W["constraint_couples"].shape[-2])]
-            couples.extend(wc)
-            if lstsq:
-                limb_rows += wc
-            proj.append(np.einsum("...ri,...ei->...re", np.stack(limb_rows, axis=-2), G))  # (..., r_k, n_k)
-        rows = act + forces + (couples if lstsq else [])
-        Je = np.stack(rows, axis=-2)  # (..., r, 6)
-        if lstsq:
-            Jinv = np.linalg.solve(np.einsum("...ri,...rj->...ij", Je, Je), np.swapaxes(Je, -1, -2))  # J_e^+
+        The parallel module's wrenches (Eqs 18-20) and the closure (Eq 21 or least squares)
+        give, per limb, the terminal twist per unit error twist of that limb (a 6 x 6 map at
+        each pose); applied to the limb's error twists (Eq 17) it gives the limb's columns.
+        The serial module's columns are its error twists at the tool point (Eqs 22-23).
+        """
+        batch = ik.state.p.shape[:-1]
+        J, Je, tool = self._evaluate(ik, incompatibility=False)
+        if self.closure == "lstsq":
+            def incompat() -> np.ndarray:
+                out = self._evaluate(ik, incompatibility=True)[0]
+                return out.reshape(batch + out.shape[1:])
         else:
-            Jinv = np.linalg.inv(Je)  # Eq 21: J_e^-1
-        r_total = Je.shape[-2]
-        incompat = np.zeros(batch + ((r_total if lstsq else 0), n))
-        next_couple = 2 * n_limbs
-        for k in range(n_limbs):
-            idx = [k, n_limbs + k]
-            if lstsq:
-                n_c = proj[k].shape[-2] - 2
-                idx += list(range(next_couple, next_couple + n_c))
-                next_couple += n_c
-            sl = self._cols[k]
-            block = np.einsum("...ir,...re->...ie", Jinv[..., :, idx], proj[k])  # (..., 6, n_k)
-            J[..., sl] = terminal(block, 1.0)
-            zero = Jinv[..., :, k, None]  # zero offset: right-hand side 1 on the actuation row
-            J[..., self._zero_col[k]] = terminal(zero, 1.0)[..., 0]
-            if lstsq:
-                rhs = np.zeros(batch + (r_total, sl.stop - sl.start))
-                rhs[..., idx, :] = proj[k]
-                incompat[..., sl] = rhs - np.einsum("...ri,...ie->...re", Je, block)
-                e = np.zeros(r_total)
-                e[k] = 1.0
-                incompat[..., self._zero_col[k]] = e - np.einsum("...ri,...i->...r", Je, zero[..., 0])
+            def incompat() -> np.ndarray:
+                return np.zeros(batch + (0, len(self.errors)))
+        return ErrorMap(J=J.reshape(batch + J.shape[1:]), errors=self.errors, closure=self.closure,
+                        Je=Je.reshape(batch + Je.shape[1:]), couple_length=self.couple_length,
+                        tool_point=tool.reshape(batch + (3,)), compute_incompatibility=incompat)
 
-        # ---- serial module: worktable error twist (Eq 22), entering the terminal twist
-        # with a minus sign (Eq 23: the platform relative to the worktable)
-        schain = serial_joint_axes(m, ik.d[..., n_limbs:])
-        R, O = chain_frames(schain)
-        J[..., self._cols[n_limbs]] = terminal(np.swapaxes(error_twists(R, O, self.components[n_limbs]), -1, -2), -1.0)
-        J[..., self._zero_col[n_limbs:]] = terminal(np.swapaxes(joint_twists(schain), -1, -2), -1.0)  # (0, -s)
-        return ErrorMap(J=J, errors=self.errors, closure=self.closure, incompatibility=incompat, Je=Je,
-                        couple_length=L, tool_point=tool)
+    def _evaluate(self, ik: IKResult, incompatibility: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(J, J_e, tool point)`` at the poses of ``ik`` flattened to (P, ...), or with
+        ``incompatibility`` (``lstsq``) the residual of the wrench equations (P, r, n) instead
+        of ``J``.  Chunks of ``MAP_CHUNK`` poses, whose working arrays stay in the
+        processor's cache (the results do not depend on the chunking)."""
+        state = ik.state.flat()
+        P, n = state.p.shape[0], len(self.errors)
+        d_serial = ik.d.reshape(P, -1)[:, len(self.machine.limbs):]
+        tool = self.tool_point(state.R, state.p)
+        n_rows = 1 + max(max(r) for r in self._limb_rows)
+        out = np.empty((P, n_rows if incompatibility else 6, n))
+        Je = np.empty((P, n_rows, 6))
+        for start in range(0, P, MAP_CHUNK):
+            rows = slice(start, min(start + MAP_CHUNK, P))
+            sub = state.rows(rows)
+            chains = limb_joint_axes(self.machine, sub)
+            Je[rows] = self._stacked_wrenches(sub, chains)
+            Jinv, Q = self._closure_solve(Je[rows])
+            if incompatibility:
+                assert Q is not None, "the incompatibility exists for the lstsq closure only"
+                out[rows, :, self._cols[-1]] = 0.0  # the serial module's errors do not strain the head
+                out[rows, :, self._zero_col[len(chains):]] = 0.0
+                self._parallel_columns(out[rows], chains, Je[rows], Q)
+            else:
+                Jt = shift_twist(np.swapaxes(Jinv, -1, -2), tool[rows, None, :])  # (..., r, 6) at the tool point
+                self._parallel_columns(out[rows], chains, Je[rows], np.swapaxes(Jt, -1, -2))
+                self._serial_columns(out[rows], d_serial[rows], tool[rows])
+        return out, Je, tool
+
+    def _stacked_wrenches(self, state: LimbState, chains: list[JointAxes]) -> np.ndarray:
+        """``J_e`` (..., r, 6) of Eq 20: per limb the actuation wrench normalised so that
+        ``W . xi_actuated = 1`` (Eq 18), then the constraint forces (Eq 19), then -- for
+        ``lstsq`` -- the constraint couples times the couple length."""
+        act, forces, couples = [], [], []
+        for chain, W in zip(chains, limb_wrenches(self.machine, state, chains), strict=True):
+            # the slider's twist is (0, s): the reciprocal product is the force along s
+            work = np.einsum("...i,...i->...", W["actuation"][..., 3:], chain.axes[..., 0, :])
+            act.append(W["actuation"] / work[..., None])
+            forces.append(W["constraint_forces"][..., 0, :])
+            couples += [W["constraint_couples"][..., c, :] * self.couple_length
+                        for c in range(W["constraint_couples"].shape[-2])]
+        return np.stack(act + forces + (couples if self.closure == "lstsq" else []), axis=-2)
+
+    def _closure_solve(self, Je: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """Platform twist per unit right-hand side of the wrench equations, (..., 6, r).
+
+        ``paper``: :math:`J_e^{-1}` (Eq 21), no residual.  ``lstsq``: :math:`J_e^+` and the
+        residual projector :math:`I - J_e J_e^+` (..., r, r): the part of a right-hand side
+        the overconstrained head cannot follow.
+        """
+        if self.closure == "paper":
+            return np.linalg.inv(Je), None
+        Jinv = np.linalg.solve(np.einsum("...ri,...rj->...ij", Je, Je), np.swapaxes(Je, -1, -2))
+        return Jinv, np.eye(Je.shape[-2]) - Je @ Jinv
+
+    def _parallel_columns(self, out: np.ndarray, chains: list[JointAxes], Je: np.ndarray, X: np.ndarray) -> None:
+        """``out[..., cols of limb k] = X[..., :, rows k] @ W_k @ G_k^T`` for every limb, with
+        ``W_k`` its rows of ``J_e`` and ``G_k`` its unit error twists; the zero offset of its
+        actuator (right-hand side 1 on its actuation row) gets ``X[..., :, k]``.
+
+        With ``X`` the platform's twist at the tool point per unit right-hand side this gives
+        the map; with the residual projector ``I - J_e J_e^+`` the incompatibility.
+        """
+        for k, chain in enumerate(chains):
+            rows = self._limb_rows[k]
+            self._apply(out, X[..., :, rows] @ Je[..., rows, :], chain_frames(chain), k)
+            out[..., self._zero_col[k]] = X[..., :, k]
+
+    def _serial_columns(self, J, d_serial, tool) -> None:
+        """Fill the serial module's columns: the worktable's error twists (Eq 22) at the tool
+        point, with a minus sign (Eq 23: the platform relative to the worktable)."""
+        schain = serial_joint_axes(self.machine, d_serial)
+        k = len(self.machine.limbs)
+        idx = self._component_index[k]
+        rot_axis, rot_moment, lin_dir = error_twist_parts(*chain_frames(schain), self.components[k])
+        cols = self._cols[k].start
+        rot = np.empty(rot_axis.shape[:-2] + (6, rot_axis.shape[-1]))  # -(w, m + w x tool): at the tool point
+        np.negative(rot_axis, out=rot[..., :3, :])
+        np.subtract(cross(tool[..., :, None], rot_axis, axis=-2), rot_moment, out=rot[..., 3:, :])
+        J[..., cols + idx.rot] = rot
+        J[..., :3, cols + idx.lin] = 0.0
+        J[..., 3:, cols + idx.lin] = -lin_dir
+        zero = shift_twist(joint_twists(schain), tool[..., None, :])  # (0, -s): the table moves by -d
+        J[..., self._zero_col[k:]] = -np.swapaxes(zero, -1, -2)
+
+    def _apply(self, out: np.ndarray, N: np.ndarray, frames: tuple[np.ndarray, np.ndarray], k: int) -> None:
+        """``out[..., cols of chain k] = N @ G_k^T``: a map N (..., m, 6) of twists applied to the
+        unit error twists G_k of chain ``k`` (:func:`error_twists`), rotations and translations
+        apart (a translation's twist has no angular part)."""
+        idx = self._component_index[k]
+        rot_axis, rot_moment, lin_dir = error_twist_parts(frames[0], frames[1], self.components[k])
+        cols = self._cols[k].start
+        out[..., cols + idx.rot] = N @ np.concatenate([rot_axis, rot_moment], axis=-2)
+        out[..., cols + idx.lin] = N[..., 3:] @ lin_dir
+
+    @cached_property
+    def _component_index(self) -> list[_ComponentIndex]:
+        return [_component_index(tuple(tuple(c) for c in comps)) for comps in self.components]
+
+    @cached_property
+    def _limb_rows(self) -> list[list[int]]:
+        """Rows of ``J_e`` that belong to each limb: its actuation, its force, its couples (lstsq)."""
+        limbs = self.machine.limbs
+        n = len(limbs)
+        rows, next_couple = [], 2 * n
+        for k, limb in enumerate(limbs):
+            r = [k, n + k]
+            if self.closure == "lstsq" and limb.joints == "PRU":
+                r.append(next_couple)
+                next_couple += 1
+            rows.append(r)
+        return rows
 
     @cached_property
     def _cols(self) -> list[slice]:
@@ -597,7 +726,7 @@ class ErrorModel:
         col_of = {e.name: k for k, e in enumerate(self.errors)}
         names = list(self.machine.chain_names)
         out = []
-        for limb, comps in zip(names, self.components):
+        for limb, comps in zip(names, self.components, strict=True):
             cols = [col_of[f"d{c}_{limb}_{j}"] for j, cs in enumerate(comps, start=1) for c in cs]
             assert cols == list(range(cols[0], cols[-1] + 1)), "errors of a chain are contiguous"
             out.append(slice(cols[0], cols[-1] + 1))
@@ -631,7 +760,7 @@ def error_directions(machine: Machine) -> dict[str, dict]:
     out = {}
     chains = _home_chains(machine)
     names = list(machine.chain_names)
-    for limb, chain, comps in zip(names, chains, kept_components(machine)):
+    for limb, chain, comps in zip(names, chains, kept_components(machine), strict=True):
         R, O = chain_frames(chain)
         for j, cs in enumerate(comps, start=1):
             for c in cs:
@@ -676,24 +805,14 @@ def minimality(model: ErrorModel, poses) -> dict:
     A = (emap.J * w[:, None]).reshape(-1, len(model.errors))
     norm = np.linalg.norm(A, axis=0)
     effect = norm > 1e-9 * norm.max()
-
-    def rank(cols):
-        B = A[:, cols & effect]
-        if B.shape[1] == 0:
-            return 0, np.zeros(0)
-        B = B / np.linalg.norm(B, axis=0)
-        s = np.linalg.svd(B, compute_uv=False)
-        return int((s > 1e-9 * s[0]).sum()), s / s[0]
-
-    everything = np.ones(len(model.errors), bool)
-    r, s = rank(everything)
+    r, s, _ = stacked_rank(A, effect)
     modules = np.array([e.module for e in model.errors])
     return {
         "closure": model.closure,
         "n_errors": len(model.errors),
         "n_poses": int(np.asarray(poses).reshape(-1, 5).shape[0]),
         "rank": r,
-        "no_effect": [e.name for e, ok in zip(model.errors, effect) if not ok],
-        "rank_by_module": {mod: rank(modules == mod)[0] for mod in ("parallel", "serial")},
+        "no_effect": [e.name for e, ok in zip(model.errors, effect, strict=True) if not ok],
+        "rank_by_module": {mod: stacked_rank(A, (modules == mod) & effect)[0] for mod in ("parallel", "serial")},
         "singular_values": [float(x) for x in s],
     }

@@ -33,9 +33,11 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
+from scipy.optimize import brentq
 
+from .linalg import unit_normal
 from .machine import Machine
-from .screws import couple_wrench, cross, force_wrench, prismatic_twist, revolute_twist, rotation_xyz
+from .screws import couple_wrench, cross, force_wrench, rotation_xyz
 
 # Reachability reasons, as bit flags so that a batch carries them in one int array.
 REASON_CLOSURE = 1
@@ -75,6 +77,12 @@ def _limb_arrays(machine: Machine) -> dict[str, np.ndarray]:
         "is_pru": np.array([lb.joints == "PRU" for lb in limbs]),
         "stroke": np.array([lb.stroke for lb in limbs]),
     }
+
+
+@lru_cache(maxsize=64)
+def _reference_dimensions(machine: Machine) -> dict[str, float] | None:
+    """``machine.reference_dimensions()``, computed once per machine (a machine is immutable)."""
+    return machine.reference_dimensions()
 
 
 # ---------------------------------------------------------------------------------------
@@ -128,7 +136,7 @@ def parasitic_closed_form(machine: Machine, psi, theta) -> np.ndarray:
     ValueError
         If the machine does not have the paper's layout.
     """
-    dims = machine.reference_dimensions()
+    dims = _reference_dimensions(machine)
     if dims is None:
         raise ValueError("parasitic_closed_form: the machine does not have the paper's 2PRU-PRS layout")
     psi, theta = np.broadcast_arrays(np.asarray(psi, float), np.asarray(theta, float))
@@ -142,7 +150,8 @@ def parasitic_numerical(machine: Machine, z, psi, theta, *, tol: float = 1e-14, 
 
     Solves :func:`constraint_residuals` = 0 for ``(x, y, phi)`` given ``(z, psi, theta)``
     (least squares over all constraints, which the overconstrained 2PRU-PRS makes
-    redundant but consistent).  General for any machine of the class.
+    redundant but consistent), with the Jacobian of :func:`_constraint_jacobian`.
+    General for any machine of the class.
 
     Returns
     -------
@@ -152,24 +161,37 @@ def parasitic_numerical(machine: Machine, z, psi, theta, *, tol: float = 1e-14, 
     """
     z, psi, theta = np.broadcast_arrays(*(np.asarray(v, float) for v in (z, psi, theta)))
     q = np.zeros(z.shape + (3,))
-
-    def residual(q):
+    for _ in range(max_iter + 1):
         R = platform_rotation(psi, theta, q[..., 2])
-        p = np.stack([q[..., 0], q[..., 1], z], axis=-1)
-        return constraint_residuals(machine, R, p)
-
-    h = 1e-7
-    eye = np.eye(3) * h
-    for _ in range(max_iter):
-        r = residual(q)
+        r = constraint_residuals(machine, R, np.stack([q[..., 0], q[..., 1], z], axis=-1))
         if np.all(np.abs(r) < tol):
             break
-        J = np.stack([(residual(q + eye[k]) - residual(q - eye[k])) / (2 * h) for k in range(3)], axis=-1)
+        J = _constraint_jacobian(machine, R)
         JtJ = np.einsum("...ki,...kj->...ij", J, J)
         Jtr = np.einsum("...ki,...k->...i", J, r)
         q = q - np.linalg.solve(JtJ, Jtr[..., None])[..., 0]
-    converged = np.all(np.abs(residual(q)) < 1e-10, axis=-1)
-    return q, converged
+    return q, np.all(np.abs(r) < 1e-10, axis=-1)
+
+
+def _constraint_jacobian(machine: Machine, R: np.ndarray) -> np.ndarray:
+    r"""Derivatives of :func:`constraint_residuals` with respect to ``(x, y, phi)``, (..., n_res, 3).
+
+    ``R = Rx(psi) Ry(theta) Rz(phi)``, so :math:`\partial (R v) / \partial\varphi = R\,(e_z \times v)`;
+    the plane residual :math:`(p + R b - A)\cdot s_R` moves with ``x`` and ``y`` by the first two
+    components of :math:`s_R`; the U residual does not move with them.
+    """
+    L = _limb_arrays(machine)
+    pru = L["is_pru"]
+    ez = np.array([0.0, 0.0, 1.0])
+    dB = np.einsum("...ij,kj->...ki", R, cross(ez, L["b"]))  # (..., n, 3)
+    du = np.einsum("...ij,kj->...ki", R, cross(ez, L["u"][pru]))
+    scale = np.linalg.norm(L["b"][pru], axis=-1)
+    n_limbs, n_pru = len(L["b"]), int(pru.sum())
+    J = np.zeros(R.shape[:-2] + (n_limbs + n_pru, 3))
+    J[..., :n_limbs, :2] = L["sR"][:, :2]
+    J[..., :n_limbs, 2] = np.einsum("...ki,ki->...k", dB, L["sR"])
+    J[..., n_limbs:, 2] = np.einsum("...ki,ki->...k", du, L["sR"][pru]) * scale
+    return J
 
 
 def platform_pose(machine: Machine, z, psi, theta, method: str = "auto"):
@@ -194,7 +216,7 @@ def platform_pose(machine: Machine, z, psi, theta, method: str = "auto"):
     """
     z, psi, theta = np.broadcast_arrays(*(np.asarray(v, float) for v in (z, psi, theta)))
     if method == "auto":
-        method = "closed_form" if machine.reference_dimensions() is not None else "numerical"
+        method = "closed_form" if _reference_dimensions(machine) is not None else "numerical"
     if method == "closed_form":
         q = parasitic_closed_form(machine, psi, theta)
         converged = np.ones(z.shape, dtype=bool)
@@ -234,6 +256,18 @@ class LimbState:
     M: np.ndarray
     link: np.ndarray
     closes: np.ndarray
+
+    def flat(self) -> LimbState:
+        """The same state with the batch axes flattened into one, (P, ...)."""
+        P = int(np.prod(self.p.shape[:-1], dtype=int))
+        return LimbState(R=self.R.reshape(P, 3, 3), p=self.p.reshape(P, 3), B=self.B.reshape(P, -1, 3),
+                         d=self.d.reshape(P, -1), M=self.M.reshape(P, -1, 3), link=self.link.reshape(P, -1, 3),
+                         closes=self.closes.reshape(P, -1))
+
+    def rows(self, index: slice) -> LimbState:
+        """The poses ``index`` of a flat state (see :meth:`flat`)."""
+        return LimbState(R=self.R[index], p=self.p[index], B=self.B[index], d=self.d[index], M=self.M[index],
+                         link=self.link[index], closes=self.closes[index])
 
 
 def limb_state(machine: Machine, R, p) -> LimbState:
@@ -283,6 +317,23 @@ def serial_displacements(machine: Machine, p, position_in_table) -> np.ndarray:
     S = np.array([a.direction[:2] for a in machine.serial_axes]).T  # (2, n_serial)
     delta = np.asarray(position_in_table, float) - np.asarray(p, float) + machine.home_table_origin
     return np.einsum("ij,...j->...i", np.linalg.inv(S), delta[..., :2])
+
+
+def stroke_margin(machine: Machine, d) -> np.ndarray:
+    """Distance of each actuator value from the nearer end of its stroke, m (negative outside).
+
+    Parameters
+    ----------
+    d : array_like, shape (..., n_actuators)
+        d1..d5 in actuator order, m.
+
+    Returns
+    -------
+    ndarray, shape (..., n_actuators)
+    """
+    s = machine.strokes
+    d = np.asarray(d, float)
+    return np.minimum(d - s[:, 0], s[:, 1] - d)
 
 
 def table_origin(machine: Machine, d_serial) -> np.ndarray:
@@ -367,7 +418,7 @@ def inverse_kinematics_closed_form(machine: Machine, pose) -> np.ndarray:
     ndarray, shape (..., 5)
         d1..d5, m.
     """
-    dims = machine.reference_dimensions()
+    dims = _reference_dimensions(machine)
     if dims is None:
         raise ValueError("inverse_kinematics_closed_form: the machine does not have the paper's layout")
     if [a.direction.tolist() for a in machine.serial_axes] != [[0.0, 1.0, 0.0], [1.0, 0.0, 0.0]]:
@@ -402,8 +453,6 @@ def _signed_angle(a, b, axis) -> np.ndarray:
 @lru_cache(maxsize=32)
 def _home_reference(machine: Machine) -> dict[str, np.ndarray]:
     """Joint references at the home pose: psi = theta = 0 with limb 1 at mid stroke."""
-    from scipy.optimize import brentq
-
     L = _limb_arrays(machine)
     target = 0.5 * sum(machine.limbs[0].stroke)
 
@@ -429,6 +478,16 @@ def _home_reference(machine: Machine) -> dict[str, np.ndarray]:
         "cross_platform": np.einsum("ji,kj->ki", R0, n_w),  # U cross normal, platform frame
         "cross_link_angle": _signed_angle(st.link, -n_w, L["sR"]),
     }
+
+
+def home_pose(machine: Machine) -> np.ndarray:
+    """The home pose ``(psi, theta, x0, y0, z0)``: no tilt, limb 1 at mid stroke, gantries at zero.
+
+    The reference of the joint angles (:func:`joint_angles`) and of the error directions
+    (:func:`hkmu.errors.error_directions`); rad and m, shape (5,).
+    """
+    z = float(_home_reference(machine)["z"])
+    return np.array([0.0, 0.0, 0.0, 0.0, z + machine.base_height])
 
 
 def joint_angles(machine: Machine, state: LimbState) -> dict[str, np.ndarray]:
@@ -738,7 +797,10 @@ def joint_twists(chain: JointAxes) -> np.ndarray:
     :attr:`JointAxes.sign` (gantries move the table by ``-d``).
     """
     is_r = np.array([c == "R" for c in chain.kinds])[:, None]
-    return np.where(is_r, revolute_twist(chain.axes, chain.points), prismatic_twist(chain.axes * chain.sign[:, None]))
+    out = np.empty(np.broadcast_shapes(chain.axes.shape, chain.points.shape)[:-1] + (6,))
+    np.multiply(chain.axes, is_r, out=out[..., :3])
+    out[..., 3:] = np.where(is_r, cross(chain.points, chain.axes), chain.axes * chain.sign[:, None])
+    return out
 
 
 def null_space(rows: np.ndarray, dim: int) -> np.ndarray:
@@ -749,16 +811,6 @@ def null_space(rows: np.ndarray, dim: int) -> np.ndarray:
     """
     _, _, vh = np.linalg.svd(rows, full_matrices=True)
     return vh[..., -dim:, :]
-
-
-def _complement(vectors: np.ndarray, dim: int) -> np.ndarray:
-    """Orthonormal basis (..., dim, 3) of the directions orthogonal to all ``vectors`` (..., k, 3).
-
-    Eigenvectors of the Gram matrix ``sum v v^T`` for its ``dim`` smallest eigenvalues.
-    """
-    gram = np.einsum("...ki,...kj->...ij", vectors, vectors)
-    _, vecs = np.linalg.eigh(gram)
-    return np.swapaxes(vecs[..., :, :dim], -1, -2)
 
 
 def _oriented(v: np.ndarray, ref: np.ndarray) -> np.ndarray:
@@ -773,31 +825,34 @@ def limb_wrenches(machine: Machine, state: LimbState, chains: list | None = None
     a force through ``B_i`` plus, for a U, a couple along the normal of its two axes.  A
     force ``f`` through ``B_i`` is reciprocal to a twist exactly when ``f`` is normal to the
     velocity that twist gives the point ``B_i``; a couple ``c`` when it is normal to the
-    twist's angular velocity.  So, from the joint twists of :func:`joint_twists`:
+    twist's angular velocity.  Of the joints of :func:`limb_joint_axes`, the slider moves
+    ``B_i`` along ``s_i``, the R joint along :math:`v_R = s_R \times (B_i - M_i)` and the U/S
+    axes, which pass through ``B_i``, not at all.  So, in closed form:
 
-    * ``constraint_forces`` (..., 1, 6): the unit force through ``B_i`` normal to the
-      velocities of ``B_i`` of all joints (Eq 5 second line, Eq 8: along the R axis);
-    * ``constraint_couples`` (..., c, 6): unit couples normal to all joint rotation axes
-      (Eq 5 first line: along ``s_{i,3} x s_{i,4}``; none for an S joint);
-    * ``actuation`` (..., 6): the unit force through ``B_i`` reciprocal to the passive
-      joints and normal to the constraint force (Eqs 6, 9: along the link ``p_i``).
+    * ``constraint_forces`` (..., 1, 6): the unit force through ``B_i`` along
+      :math:`s_i \times v_R`, normal to both (Eq 5 second line, Eq 8: along the R axis);
+    * ``constraint_couples`` (..., c, 6): the unit couple along :math:`s_R \times R u`, normal
+      to every rotation axis of a PRU limb (Eq 5 first line: along ``s_{i,3} x s_{i,4}``);
+      none for a PRS limb, whose rotation axes span all directions;
+    * ``actuation`` (..., 6): the unit force through ``B_i`` normal to :math:`v_R` (reciprocal
+      to the passive joints) and to the constraint force (Eqs 6, 9: along the link ``p_i``).
 
     Signs: forces along ``+s_R`` and along the link from ``M_i`` to ``B_i``; couples along
-    ``s_R x (R u)``.  (The tests check these against the SVD null space of the twists.)
+    ``s_R x (R u)``.  The tests check these against the SVD null space of the joint twists
+    (:func:`null_space`).  At a singular configuration (link normal to its slider) the
+    wrenches are NaN.
     """
     out = []
     chains = limb_joint_axes(machine, state) if chains is None else chains
-    for k, (limb, chain) in enumerate(zip(machine.limbs, chains)):
-        xi = joint_twists(chain)
+    for k, (limb, chain) in enumerate(zip(machine.limbs, chains, strict=True)):
         B = state.B[..., k, :]
-        vB = xi[..., 3:] + cross(xi[..., :3], B[..., None, :])  # velocity of B per joint
-        fc = _oriented(_complement(vB, 1)[..., 0, :], limb.revolute_axis)
-        plane = _complement(vB[..., 1:, :], 2)  # forces through B reciprocal to the passive joints
-        a = cross(fc, cross(plane[..., 0, :], plane[..., 1, :]))
-        a = _oriented(a / np.linalg.norm(a, axis=-1, keepdims=True), state.link[..., k, :])
+        s, sR = chain.axes[..., 0, :], chain.axes[..., 1, :]
+        v_R = cross(sR, B - chain.points[..., 1, :])  # velocity of B under the R joint (through M)
+        fc = _oriented(unit_normal(s, v_R), limb.revolute_axis)
+        a = _oriented(unit_normal(fc, v_R), state.link[..., k, :])
         couples = np.zeros(B.shape[:-1] + (0, 6))
         if limb.joints == "PRU":
-            c = _oriented(_complement(xi[..., :3], 1)[..., 0, :], cross(chain.axes[..., 2, :], chain.axes[..., 3, :]))
+            c = unit_normal(chain.axes[..., 2, :], chain.axes[..., 3, :])  # s_{i,3} x s_{i,4}
             couples = couple_wrench(c)[..., None, :]
         out.append({
             "actuation": force_wrench(a, B),
@@ -813,17 +868,15 @@ def serial_wrenches(machine: Machine, d_serial) -> dict[str, np.ndarray]:
     ``actuation`` (..., 2, 6): unit forces along each gantry direction through its guide
     point (Eq 10), in actuator order (d4, d5).  ``constraint_forces`` (..., 1, 6): the unit force along
     ``s_1 x s_2`` through the first guide point; ``constraint_couples`` (..., 3, 6): unit
-    couples along x, y, z (Eq 11).  Both computed by reciprocity to the gantry twists.
+    couples along x, y, z (Eq 11).  Both reciprocal to the gantry twists.
     """
     chain = serial_joint_axes(machine, d_serial)
-    xi = joint_twists(chain)
     P1 = chain.points[..., 0, :]
-    vP = xi[..., 3:] + cross(xi[..., :3], P1[..., None, :])  # velocity of P1 per joint
-    normal = cross(chain.axes[..., 0, :], chain.axes[..., 1, :])
-    f = _oriented(_complement(vP, 1)[..., 0, :], normal)
+    # a force through P1 is reciprocal to a prismatic twist (0, s) when it is normal to s
+    f = unit_normal(chain.axes[..., 0, :], chain.axes[..., 1, :])
     force = force_wrench(f, P1)
     # pure moments are reciprocal to any prismatic twist: the constraint space holds all three
-    batch = xi.shape[:-2]
+    batch = chain.axes.shape[:-2]
     couples = np.broadcast_to(np.concatenate([np.eye(3), np.zeros((3, 3))], axis=-1), batch + (3, 6))
     act = force_wrench(chain.axes, chain.points)
     act = act[..., np.argsort(machine.serial_chain), :]  # chain order -> actuator order
