@@ -186,3 +186,25 @@ def test_accuracy_cli_bad_input(capsys, tmp_path):
     code = main(["accuracy", "--workspace", "position", "--samples", "0", "--out", str(tmp_path / "x")])
     err = capsys.readouterr().err
     assert code == 2 and "--samples: must be in" in err and not (tmp_path / "x").exists()
+
+
+@pytest.mark.parametrize("lam", [[0.0, 1.0, 5e-5], [1e-3, 0.5, 0.7], [0.0, 0.0, 1.0], [1.0, 1.0, 1.0]])
+def test_exact_mean_is_exact_near_rank_one(lam):
+    """Carlson's R_G gives the mean to the 1-D integral's accuracy where a sphere rule loses
+    digits (2.9e-6 for the first case with the old 20 x 20 rule)."""
+    from hkmu.accuracy import norm_mean
+
+    assert float(norm_mean(np.array(lam))) == pytest.approx(_mean_1d(lam), rel=1e-10)
+
+
+def test_exact_mean_gradient_against_finite_differences():
+    from hkmu.accuracy import norm_mean, norm_mean_gradient
+
+    lam = np.array([[0.3, 0.2, 0.01], [1.0, 1e-3, 0.5], [2.0, 2.0, 2.0]])
+    grad = norm_mean_gradient(lam)
+    for i in range(3):
+        h = 1e-7 * lam[:, i]
+        up, dn = lam.copy(), lam.copy()
+        up[:, i] += h
+        dn[:, i] -= h
+        assert np.allclose((norm_mean(up) - norm_mean(dn)) / (2 * h), grad[:, i], rtol=1e-6)

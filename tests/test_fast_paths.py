@@ -160,13 +160,20 @@ def study_maps(n=9):
     return model(g.poses[g.reachable]).J, model.sigmas
 
 
+BASELINE_MEAN_QUADRATURE_RTOL = 1e-8
+"""The baseline's mean came from a 20 x 20 Gauss rule on the sphere, accurate to about 1e-10 on
+these maps (1e-6 near rank-1 covariances); the mean is now exact (Carlson's R_G, checked against
+an independent 1-D integral in test_accuracy), so it agrees with the baseline to the rule's error."""
+
+
 def test_exact_statistics_equal_the_baseline():
     J, sig = study_maps()
     accuracy.clear_cache()
     new, old = accuracy.exact_stats(J, sig), old_accuracy.exact_stats(J, sig)
     for name in old:
         for key in old[name]:
-            np.testing.assert_allclose(new[name][key], old[name][key], rtol=1e-12, atol=0)
+            rtol = BASELINE_MEAN_QUADRATURE_RTOL if key == "mean" else 1e-12
+            np.testing.assert_allclose(new[name][key], old[name][key], rtol=rtol, atol=0)
 
 
 @pytest.mark.parametrize("n_samples", [1, 4095, 20_000, 30_001])

@@ -25,7 +25,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.special import erf
+from scipy.special import elliprd, elliprf, elliprg, erf
 from scipy.stats import chi2
 
 from . import paper
@@ -202,6 +202,49 @@ _SQRT_2_PI = math.sqrt(2.0 / math.pi)
 _SQRT_HALF = math.sqrt(0.5)
 
 
+def sphere_rule() -> tuple[np.ndarray, np.ndarray]:
+    """The rule of :func:`exact_norm_stats`: squared node components (k, 3) and weights (k,), for
+    code that differentiates the same quadrature (:mod:`hkmu.tolerancing`)."""
+    return _U2, _W
+
+
+def norm_mean(lam) -> np.ndarray:
+    r"""Exact :math:`E\lVert x\rVert` of :math:`x \sim N(0, \mathrm{diag}(\lambda))` from the eigenvalues
+    ``lam`` (..., 3) >= 0: :math:`2\sqrt{2/\pi}\,R_G(\lambda_1, \lambda_2, \lambda_3)`.
+
+    The mean over directions of :math:`b(w) = (\sum_i \lambda_i w_i^2)^{1/2}` is Carlson's symmetric
+    elliptic integral :math:`R_G` (the same integral gives the area of an ellipsoid), exact where
+    a quadrature on the sphere loses digits near a rank-1 covariance (a kink of ``b``).
+    """
+    lam = np.maximum(np.asarray(lam, float), 0.0)
+    return 2 * _SQRT_2_PI * elliprg(lam[..., 0], lam[..., 1], lam[..., 2])
+
+
+def norm_mean_gradient(lam) -> np.ndarray:
+    r"""Derivatives of :func:`norm_mean` with respect to the eigenvalues, (..., 3).
+
+    .. math:: \frac{\partial R_G(x, y, z)}{\partial z} = \tfrac14\big(R_F(x, y, z)
+              - \tfrac{z}{3} R_D(x, y, z)\big)
+
+    (and cyclically).  The derivative is infinite where the other two eigenvalues vanish (a
+    rank-1 covariance); they are floored at 1e-12 of the largest, which keeps it finite.
+    """
+    lam = np.maximum(np.asarray(lam, float), 0.0)
+    floor = 1e-12 * np.maximum(lam.max(axis=-1, keepdims=True), 1e-300)
+    lf = np.maximum(lam, floor)
+    out = np.empty_like(lf)
+    for i, (j, k) in enumerate(((1, 2), (0, 2), (0, 1))):
+        x, y, z = lf[..., j], lf[..., k], lf[..., i]
+        out[..., i] = 0.25 * (elliprf(x, y, z) - z * elliprd(x, y, z) / 3.0)
+    return 2 * _SQRT_2_PI * out
+
+
+def chi3_pdf(x) -> np.ndarray:
+    r"""Density of the :math:`\chi_3` law, :math:`\sqrt{2/\pi}\,x^2 e^{-x^2/2}`."""
+    x = np.asarray(x, float)
+    return _SQRT_2_PI * x * x * np.exp(-0.5 * x * x)
+
+
 def exact_norm_stats(C, percentile: float = PERCENTILE, rtol: float = 1e-12) -> dict[str, np.ndarray]:
     r"""Mean, RMS and a percentile of :math:`\lVert x \rVert`, :math:`x \sim N(0, C)`, C (..., 3, 3).
 
@@ -213,11 +256,12 @@ def exact_norm_stats(C, percentile: float = PERCENTILE, rtol: float = 1e-12) -> 
         P(\lVert x\rVert \le r) = \overline{F_{\chi_3}(r / b(w))},\qquad
         E\lVert x\rVert = 2\sqrt{2/\pi}\;\overline{b(w)},
 
-    means over directions taken by a Gauss rule on the sphere; smooth even for a singular
-    C.  The percentile by Halley's method (:func:`_norm_percentile`), started from the
-    moment-matched :math:`c\,\chi^2_\nu` approximation of :math:`\lVert x\rVert^2`, to the
-    relative tolerance ``rtol``.  ``RMS = sqrt(tr C)``.  The last results are kept by the
-    content of ``C`` (:class:`_Memo`).
+    the mean exactly (:func:`norm_mean`, Carlson's :math:`R_G`), the distribution's mean
+    over directions by a Gauss rule on the sphere; smooth even for a singular C.  The
+    percentile by Halley's method (:func:`_norm_percentile`), started from the moment-matched
+    :math:`c\,\chi^2_\nu` approximation of :math:`\lVert x\rVert^2`, to the relative tolerance
+    ``rtol``.  ``RMS = sqrt(tr C)``.  The last results are kept by the content of ``C``
+    (:class:`_Memo`).
 
     Returns
     -------
@@ -231,7 +275,7 @@ def exact_norm_stats(C, percentile: float = PERCENTILE, rtol: float = 1e-12) -> 
             batch = lam.shape[:-1]
             lam = lam.reshape(-1, 3)
             b = np.sqrt(lam @ _U2.T)  # (P, k): b(w) at the nodes
-            mean = 2 * _SQRT_2_PI * (b @ _W)
+            mean = norm_mean(lam)
             p = _norm_percentile(lam, b, percentile / 100.0, rtol).reshape(batch)
         return {"stats": {"mean": mean.reshape(batch), "rms": np.sqrt(np.trace(C, axis1=-2, axis2=-1)), "p": p}}
 

@@ -11,11 +11,12 @@ left over *after* compensation or calibration is Gaussian with covariance
 
 .. math:: C(v) = \sum_k v_k\, G_k G_k^T,\qquad v_k = \sigma_k^2,
 
-where ``G`` is the error map ``J`` (nothing removed), the residual map ``R`` of a
-compensation method (:func:`hkmu.compensation.residual_maps`).  (After calibration the
-covariance is ``M P(v) M^T`` with the posterior ``P(v)`` of a campaign, which is not linear in
-``v``: :class:`CalibrationErrorMap`.)  So ``E sigma_T^2 = tr C_T`` is linear in ``v``, and every statistic of the composite indices (Eq 25) comes from the eigenvalues of
-the 3 x 3 blocks of ``C`` (:func:`hkmu.accuracy.exact_norm_stats`).
+where ``G`` is the error map ``J`` (nothing removed) or the residual map ``R`` of a
+compensation method (:func:`hkmu.compensation.residual_maps`).  So ``E sigma_T^2 = tr C_T`` is
+linear in ``v``, and every statistic of the composite indices (Eq 25) comes from the
+eigenvalues of the 3 x 3 blocks of ``C`` (:func:`hkmu.accuracy.exact_norm_stats`).  After
+calibration the covariance is ``M P(v) M^T`` with the posterior ``P(v)`` of a campaign, which
+is not linear in ``v`` (:class:`CalibrationErrorMap`).
 
 Sensitivities (:func:`sensitivities`) are exact derivatives of those statistics: a
 perturbation of ``C`` moves its eigenvalues by ``d lambda_i = q_i^T dC q_i``, and the mean and
@@ -78,9 +79,20 @@ import numpy as np
 from scipy.optimize import least_squares, minimize, nnls
 
 from . import paper
-from .accuracy import _U2, _W, PERCENTILE, _chi3_pdf, exact_norm_stats, monte_carlo, study_grid
+from .accuracy import (
+    PERCENTILE,
+    chi3_pdf,
+    exact_norm_stats,
+    monte_carlo,
+    norm_mean,
+    norm_mean_gradient,
+    sphere_rule,
+    study_grid,
+)
 from .exceptions import DataFileError, UsageError
 from .screws import ANGULAR, LINEAR
+
+_U2, _W = sphere_rule()  # the quadrature of exact_norm_stats, differentiated here
 
 INDICES = ("sigma_T", "sigma_R")
 """The composite error indices of Eq 25: tool-point position (m) and tool orientation (rad)."""
@@ -335,8 +347,7 @@ def norm_values(C, statistic: str = "mean", threshold=None) -> np.ndarray:
     if statistic == "rms":
         return np.sqrt(np.maximum(np.trace(C, axis1=-2, axis2=-1), 0.0))
     if statistic == "mean":
-        lam = np.maximum(np.linalg.eigvalsh(C), 0.0)
-        return 2 * _SQRT_2_PI * (np.sqrt(lam @ _U2.T) @ _W)
+        return norm_mean(np.linalg.eigvalsh(C))
     if threshold is None:
         return exact_norm_stats(C)["p"]
     upper = P_OVER_RMS[1] * np.sqrt(np.maximum(np.trace(C, axis1=-2, axis2=-1), 0.0))
@@ -352,7 +363,8 @@ def norm_stat_gradient(C, G, statistic: str = "mean") -> tuple[np.ndarray, np.nd
 
     ``C = sum_k v_k G_k G_k^T`` (P, 3, 3) with columns ``G`` (P, 3, n).  With the
     eigen-decomposition ``C = Q diag(lambda) Q^T`` and ``b(w)^2 = sum_i lambda_i w_i^2`` on the
-    sphere rule of :func:`hkmu.accuracy.exact_norm_stats`:
+    sphere rule of :func:`hkmu.accuracy.exact_norm_stats` (the mean exactly,
+    :func:`hkmu.accuracy.norm_mean_gradient`):
 
     .. math::
         \frac{\partial\lambda_i}{\partial v_k} = (q_i\cdot G_k)^2,\qquad
@@ -385,7 +397,7 @@ def norm_stat_gradient(C, G, statistic: str = "mean") -> tuple[np.ndarray, np.nd
     if statistic == "rms":
         value = np.sqrt(lam.sum(-1))
     elif statistic == "mean":
-        value = 2 * _SQRT_2_PI * (b @ _W)
+        value = norm_mean(lam)
     else:
         value = exact_norm_stats(C)["p"]
     ok = value > 0
@@ -394,9 +406,9 @@ def norm_stat_gradient(C, G, statistic: str = "mean") -> tuple[np.ndarray, np.nd
     if statistic == "rms":
         dlam = np.broadcast_to((0.5 / safe)[:, None], lam.shape)
     elif statistic == "mean":
-        dlam = _SQRT_2_PI * ((_W / b) @ _U2)
+        dlam = norm_mean_gradient(lam)
     else:
-        f = _chi3_pdf(safe[:, None] / b) * _W
+        f = chi3_pdf(safe[:, None] / b) * _W
         den = (f / b).sum(-1)
         dlam = 0.5 * safe[:, None] * ((f / b**3) @ _U2) / np.where(den > 0, den, 1.0)[:, None]
     grad = np.einsum("pj,pjk->pk", dlam, A)
