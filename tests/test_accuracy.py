@@ -202,9 +202,9 @@ def test_exact_mean_gradient_against_finite_differences():
 
     lam = np.array([[0.3, 0.2, 0.01], [1.0, 1e-3, 0.5], [2.0, 2.0, 2.0]])
     grad = norm_mean_gradient(lam)
+    h = 1e-5 * lam.min(axis=1)  # central differences: truncation (h / lambda)^2, round-off 1e-16 / h
     for i in range(3):
-        h = 1e-7 * lam[:, i]
         up, dn = lam.copy(), lam.copy()
         up[:, i] += h
         dn[:, i] -= h
-        assert np.allclose((norm_mean(up) - norm_mean(dn)) / (2 * h), grad[:, i], rtol=1e-6)
+        assert np.allclose((norm_mean(up) - norm_mean(dn)) / (2 * h), grad[:, i], rtol=1e-7)
