@@ -1,6 +1,6 @@
 """Compare two ``summary.json`` files of ``hkmu reproduce``, timings aside.
 
-Run: ``python benchmarks/compare_summaries.py before/summary.json after/summary.json``.
+Run: ``python benchmarks/compare_summaries.py before/summary.json after/summary.json [--allow-new]``.
 
 Every key must be in both files; strings, booleans, integers and ``null`` must be equal;
 floats must be equal to ``--rtol`` (default 1e-9) relative to the larger magnitude, or
@@ -8,7 +8,9 @@ within ``--atol`` (default 1e-9: the summary holds um, deg, % and ratios) where 
 round-off (the residual of the whole-machine compensation, 2e-12 um against 0, is zero).
 In rankings (``[[name, value], ...]``) entries of equal value may come in either order, and
 the last may be any of those tied with it.  Prints every difference and a one-line verdict;
-exit code 0 when the summaries agree, 1 otherwise.
+exit code 0 when the summaries agree, 1 otherwise.  With ``--allow-new``, keys only in the
+second file (a stage or a setting added since the first was written) are listed, not counted
+as differences: the numbers both files hold must still agree.
 """
 
 from __future__ import annotations
@@ -22,23 +24,24 @@ from collections.abc import Iterator
 IGNORED_KEYS = frozenset({"timings_s", "timings"})
 
 
-def differences(a, b, rtol: float, atol: float, path: str = "") -> Iterator[tuple[str, str]]:
-    """Paths where ``a`` and ``b`` differ, with a description (timings skipped)."""
+def differences(a, b, rtol: float, atol: float, path: str = "", allow_new: bool = False) -> Iterator[tuple[str, str]]:
+    """Paths where ``a`` and ``b`` differ, with a description (timings skipped; with ``allow_new``,
+    keys only in ``b`` too)."""
     if isinstance(a, dict) and isinstance(b, dict):
         for key in sorted(set(a) | set(b)):
-            if key in IGNORED_KEYS:
+            if key in IGNORED_KEYS or (allow_new and key not in a):
                 continue
             if key not in a or key not in b:
                 yield f"{path}/{key}", "only in " + ("the second" if key not in a else "the first")
                 continue
-            yield from differences(a[key], b[key], rtol, atol, f"{path}/{key}")
+            yield from differences(a[key], b[key], rtol, atol, f"{path}/{key}", allow_new)
     elif isinstance(a, list) and isinstance(b, list):
         if len(a) != len(b):
             yield path, f"lengths {len(a)} and {len(b)}"
             return
         a, b = _tie_order(a), _tie_order(b)
         for k, (x, y) in enumerate(zip(a, b, strict=True)):
-            yield from differences(x, y, rtol, atol, f"{path}[{k}]")
+            yield from differences(x, y, rtol, atol, f"{path}[{k}]", allow_new)
     elif isinstance(a, float) or isinstance(b, float):
         if not (isinstance(a, (int, float)) and isinstance(b, (int, float))) or isinstance(a, bool):
             yield path, f"{a!r} and {b!r}"
@@ -93,6 +96,18 @@ def max_relative_difference(a, b, atol: float) -> float:
     return 0.0
 
 
+def added_keys(a, b, path: str = "") -> list[str]:
+    """Paths of the keys only in ``b`` (timings aside)."""
+    if not (isinstance(a, dict) and isinstance(b, dict)):
+        return []
+    out = []
+    for key in b:
+        if key in IGNORED_KEYS:
+            continue
+        out += [f"{path}/{key}"] if key not in a else added_keys(a[key], b[key], f"{path}/{key}")
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("first")
@@ -100,14 +115,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rtol", type=float, default=1e-9)
     ap.add_argument("--atol", type=float, default=1e-9,
                     help="summaries hold um, deg, %% and ratios: 1e-9 is round-off")
+    ap.add_argument("--allow-new", action="store_true",
+                    help="keys only in the second file (new stages or settings) are listed, not differences")
     args = ap.parse_args(argv)
     with open(args.first, encoding="utf-8") as f:
         a = json.load(f)
     with open(args.second, encoding="utf-8") as f:
         b = json.load(f)
-    diffs = list(differences(a, b, args.rtol, args.atol))
+    diffs = list(differences(a, b, args.rtol, args.atol, allow_new=args.allow_new))
     for path, what in diffs:
         print(f"{path}: {what}")
+    if args.allow_new and (new := added_keys(a, b)):
+        print(f"new in the second ({len(new)}, not compared): {', '.join(new)}")
     worst = max_relative_difference(a, b, args.atol)
     if diffs:
         print(f"DIFFERENT: {len(diffs)} values differ beyond rtol {args.rtol:g} / atol {args.atol:g}")

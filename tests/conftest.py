@@ -8,6 +8,7 @@ import pytest
 from hypothesis import settings
 from hypothesis import strategies as st
 
+from hkmu.calibration_study import StudySettings as CalibrationSettings
 from hkmu.machine import load_machine, machine_from_dict
 from hkmu.report import StudySettings
 
@@ -54,9 +55,13 @@ def pose_strategy(max_tilt_deg=30.0, z=(0.18, 0.40)):
 
 
 def coarse_settings(samples: int = 2000) -> StudySettings:
-    """Study sizes coarser than ``--quick``, for tests of what every stage writes (not its numbers)."""
+    """Study sizes far coarser than ``--quick`` (a few seconds), for tests that every stage runs and
+    writes its part (not of its numbers)."""
+    calibration = CalibrationSettings(machines=4, sweep_machines=2, candidates=60, grid=3, sweep_commands=(10,),
+                                      sweep_noise_um=())
     return StudySettings(samples=samples, grid=5, workspace_step_deg=6.0, workspace_step_m=0.05, validation_poses=2,
-                         identification_grid=3, nonlinear_machines=2, nonlinear_poses=2)
+                         identification_grid=3, nonlinear_machines=2, nonlinear_poses=2, correction_machines=2,
+                         calibration=calibration, paper_fit_starts=1)
 
 
 @pytest.fixture(scope="session")

@@ -36,6 +36,7 @@ import numpy as np
 from .accuracy import draw_samples
 from .errors import CLOSURES, ErrorModel
 from .exceptions import UsageError
+from .files import atomic_write
 from .machine import Machine, MachineFileError, is_angle_error, load_machine, machine_from_dict, reference_machine_path
 
 TABLE = "actual_errors"
@@ -291,8 +292,6 @@ def write_built_machine(built: BuiltMachine, out: str | Path, *, machine_path: s
 
     Refuses to overwrite the input machine file (:class:`~hkmu.exceptions.UsageError`).
     """
-    from .report import atomic_write  # here: the report will import this module for its stages
-
     src = Path(machine_path) if machine_path is not None else reference_machine_path()
     out = Path(out)
     if out.exists() and src.exists() and out.resolve() == src.resolve():

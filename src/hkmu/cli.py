@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import importlib
-import json
 import math
 import os
 import signal
@@ -27,14 +26,24 @@ import numpy as np
 from . import __version__
 from .accuracy import MAX_SAMPLES
 from .exceptions import HkmuError, UsageError, one_line
-from .machine import MAX_COORDINATE_M, load_machine
-from .report import (
-    accuracy_csv,
+from .files import (
+    MATRIX_SUFFIXES,
     check_output_dir,
     check_output_file,
     check_report_dir,
-    jsonable,
-    tables_csv,
+    json_text,
+    save_matrix,
+    write_csv,
+    write_json,
+    write_text,
+)
+from .machine import MAX_COORDINATE_M, load_machine
+from .tables import (
+    PAPER_COMPARISON_HEADER,
+    accuracy_table,
+    correction_table,
+    minimality_by_closure,
+    paper_comparison_rows,
     tables_markdown,
 )
 
@@ -196,19 +205,9 @@ def _m(text) -> str:
 
 
 def _print_json(obj) -> None:
-    """One JSON document on stdout; NaN and infinities (undefined values) become ``null``."""
-    plain = json.loads(json.dumps(obj, default=jsonable))
-    sys.stdout.write(json.dumps(_finite_or_null(plain), indent=2, allow_nan=False) + "\n")
-
-
-def _finite_or_null(obj):
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _finite_or_null(v) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [_finite_or_null(v) for v in obj]
-    return obj
+    """One JSON document on stdout; NaN and infinities (undefined values) become ``null``
+    (:func:`hkmu.files.json_text`)."""
+    sys.stdout.write(json_text(obj))
 
 
 def _finite_or_none(x):
@@ -443,7 +442,7 @@ def cmd_model(args) -> int:
     _tool_offset(args.tool_offset)
     if args.save:
         check_output_file(args.save, "--save")
-        if Path(args.save).suffix.lower() not in (".npy", ".csv", ".mat"):
+        if Path(args.save).suffix.lower() not in MATRIX_SUFFIXES:
             raise UsageError("--save", f"unsupported file type {Path(args.save).suffix!r} (use .npy, .csv or .mat)")
     machine = load_machine(args.machine)
     res = _model_poses(args, machine, pose)
@@ -460,7 +459,7 @@ def cmd_model(args) -> int:
         "reachable": bool(res.reachable), "condition_number": cond,
     }
     if args.save:
-        _save_matrix(Path(args.save), J, model.names, rows)
+        save_matrix(args.save, J, model.names, rows)
         out["saved"] = args.save
     if cond > SINGULAR_CONDITION:
         print(f"hkmu: warning: near a singularity (condition number {cond:.3g})", file=sys.stderr)
@@ -490,24 +489,8 @@ SINGULAR_CONDITION = 1e3
 """Condition number of J_e above which a pose is reported as near a singularity."""
 
 
-def _save_matrix(path: Path, J, names, rows) -> None:
-    from .report import atomic_write
-
-    suffix = path.suffix.lower()
-    if suffix == ".npy":
-        atomic_write(path, lambda f: np.save(f, J), binary=True)
-    elif suffix == ".csv":
-        lines = ["row," + ",".join(names)] + [r + "," + ",".join(f"{v:.17g}" for v in J[i]) for i, r in enumerate(rows)]
-        atomic_write(path, lambda f: f.write("\n".join(lines) + "\n"))
-    else:
-        from scipy.io import savemat
-
-        atomic_write(path, lambda f: savemat(f, {"J": J, "names": np.array(names, dtype=object),
-                                                 "rows": np.array(rows, dtype=object)}), binary=True)
-
-
 def cmd_validate(args) -> int:
-    from .errors import ErrorModel, minimality
+    from .errors import ErrorModel
     from .validation import random_reachable_poses, tolerance_check, validate
 
     check_range(args.poses, "--poses", 1, MAX_POSES)
@@ -522,8 +505,7 @@ def cmd_validate(args) -> int:
         update(1, 3)
         out["tolerance_sized"] = tolerance_check(model, poses, seed=args.seed)
         update(2, 3)
-        out["minimality"] = {cl: minimality(ErrorModel(machine, cl), random_reachable_poses(machine, 200, seed=1))
-                             for cl in ("paper", "lstsq")}
+        out["minimality"] = minimality_by_closure(machine)  # as in hkmu reproduce
         update(3, 3)
     ratios = [out["max_rel_disagreement"][k] / out["max_rel_disagreement"][k + 1]
               for k in range(len(out["sizes"]) - 1)]
@@ -582,7 +564,6 @@ def cmd_accuracy(args) -> int:
     from .accuracy import accuracy_study
     from .errors import ErrorModel
     from .plots import plot_accuracy_maps, plot_contributions
-    from .report import atomic_write
 
     check_range(args.grid, "--grid", 2, MAX_GRID)
     check_range(args.samples, "--samples", 1, MAX_SAMPLES, hint="--method exact gives exact statistics without "
@@ -607,10 +588,9 @@ def cmd_accuracy(args) -> int:
         "maps": plot_accuracy_maps(result, out_dir / f"{args.workspace}_cei_maps.png"),
         "contributions": plot_contributions(result, out_dir / f"{args.workspace}_contributions.png"),
     }
-    files["csv"] = atomic_write(out_dir / f"{args.workspace}_grid.csv", lambda f: f.write(accuracy_csv(result)))
+    files["csv"] = write_csv(out_dir / f"{args.workspace}_grid.csv", *accuracy_table(result))
     summary["files"] = {k: str(v) for k, v in files.items()}
-    atomic_write(out_dir / f"{args.workspace}_summary.json",
-                 lambda f: f.write(json.dumps(summary, indent=2, default=jsonable)))
+    write_json(out_dir / f"{args.workspace}_summary.json", summary)
     if args.json:
         _print_json(summary)
         return 0
@@ -644,21 +624,16 @@ def cmd_accuracy(args) -> int:
 
 
 def _write_identification(out_dir: Path, method: str, out: dict, tables: dict | None) -> None:
-    """``identify --out/--tables`` files; adds ``out["tables"]`` (the paths) when there are tables."""
-    from .report import atomic_write
-
-    atomic_write(out_dir / f"identify_{method}.json", lambda f: f.write(json.dumps(out, indent=2, default=jsonable)))
+    """``identify --out/--tables`` files (the same tables as the report's); adds ``out["tables"]``
+    (the paths) when there are tables."""
+    write_json(out_dir / f"identify_{method}.json", out)
     if "paper_comparison" in out:
-        rows = out["paper_comparison"]["rows"]
-        atomic_write(out_dir / f"identify_{method}_vs_paper.csv", lambda f: f.write(
-            "name,ours,paper,agree,kind,direction_home,reason\n" + "".join(
-                f"{r['name']},{r['ours']},{r['paper']},{int(r['agree'])},{r['kind']},"
-                f"\"{' '.join(f'{v:g}' for v in r['direction_home'])}\",\"{r['reason']}\"\n" for r in rows)))
+        write_csv(out_dir / f"identify_{method}_vs_paper.csv", PAPER_COMPARISON_HEADER,
+                  paper_comparison_rows(out["paper_comparison"]))
     if tables is not None:
-        out["tables"] = {k: str(atomic_write(out_dir / f"table_{k}.csv", lambda f, k=k: f.write(
-            tables_csv({k: tables[k]})))) for k in tables}
-        out["tables"]["markdown"] = str(atomic_write(out_dir / "tables_V_VII.md",
-                                                     lambda f: f.write(tables_markdown(tables))))
+        out["tables"] = {k: str(write_csv(out_dir / f"table_{k}.csv", *correction_table({k: tables[k]})))
+                         for k in tables}
+        out["tables"]["markdown"] = str(write_text(out_dir / "tables_V_VII.md", tables_markdown(tables)))
 
 
 def cmd_identify(args) -> int:
@@ -764,7 +739,7 @@ def cmd_reproduce(args) -> int:
 
 
 def _reproduce(args, machine, out_dir: Path, settings) -> dict:
-    from .report import STAGES, reproduce
+    from .report import STAGES, reproduce  # here: the report imports every stage's module and the plots
 
     if args.quiet:
         return reproduce(machine, out_dir, settings)
@@ -772,10 +747,10 @@ def _reproduce(args, machine, out_dir: Path, settings) -> dict:
 
     with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                   TimeElapsedColumn(), console=_stderr_console(), transient=True) as prog:
-        task = prog.add_task("study", total=len(STAGES))
+        task = prog.add_task("study", total=len(STAGES) + 1)
 
         def update(name, k, n):
-            prog.update(task, completed=k, description=f"stage: {name}")
+            prog.update(task, completed=k, total=n, description=f"stage: {name}")
 
         return reproduce(machine, out_dir, settings, progress=update)
 

@@ -16,6 +16,7 @@ import numpy as np
 
 from .cli import _print_json, _seed  # noqa: F401 (the commands' shared helpers, also used by cli_calibrate)
 from .exceptions import DataFileError, UsageError
+from .files import check_output_file
 
 MAX_RANDOM = 1_000_000
 
@@ -61,9 +62,7 @@ def _machine_file(args) -> Path:
 
 def _check_out(out: str, inputs: list) -> Path:
     """The output file, refused before any work when it cannot be written
-    (:func:`hkmu.report.check_output_file`) or is one of the command's input files."""
-    from .report import check_output_file
-
+    (:func:`hkmu.files.check_output_file`) or is one of the command's input files."""
     p = check_output_file(out, "--out")
     for src in inputs:
         if src is not None and p.exists() and Path(src).exists() and p.resolve() == Path(src).resolve():

@@ -10,15 +10,14 @@ are read as the first positional word, so a machine file literally named ``plan`
 
 from __future__ import annotations
 
-import csv
-import io
-import json
 import math
 
 import numpy as np
 
 from .cli_built import _check_out, _console, _print_json, _progress, _seed, parse_numbers
 from .exceptions import DataFileError, UsageError
+from .files import atomic_write, check_output_dir, csv_text, write_json
+from .tables import calibration_study_table
 
 MODES = ("identify", "plan", "study")
 STUDY_FILES = ("calibration_study.png", "calibration_errors.png", "calibration_study.csv", "calibration_study.json")
@@ -230,26 +229,14 @@ def _plan(args) -> int:
 
 
 def study_csv(table: list[dict]) -> str:
-    """The study's table as CSV text (um, deg), one row per case."""
-    head = ["case", "kind", "n_commands", "noise_um", "planned", "prior", "true_closure", "model_closure", "machines",
-            "tool_before_median_um", "tool_after_median_um", "tool_after_rms_um", "tool_after_p95_um",
-            "axis_after_median_deg", "predicted_floor_um", "after_over_floor", "seconds"]
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(head)
-    for r in table:
-        w.writerow([r["case"], r["kind"], r["n_commands"], r["noise_um"], int(r["planned"]), r["prior"],
-                    r["true_closure"], r["model_closure"], r["machines"], f"{r['tool_before_um']['median']:.6g}",
-                    f"{r['tool_after_um']['median']:.6g}", f"{r['tool_after_um']['rms']:.6g}",
-                    f"{r['tool_after_um']['p95']:.6g}", f"{r['axis_after_deg']['median']:.6g}",
-                    f"{r['predicted_floor_um']:.6g}", f"{r['after_over_floor']:.4g}", f"{r['seconds']:.3g}"])
-    return buf.getvalue()
+    """The study's table as CSV text (um, deg), one row per case (:func:`hkmu.tables.calibration_study_table`,
+    as in the report)."""
+    return csv_text(*calibration_study_table(table))
 
 
 def _study(args) -> int:
     from .calibration_study import StudySettings, calibration_study, cases
     from .plots import plot_calibration_errors, plot_calibration_study
-    from .report import atomic_write, check_output_dir, jsonable
 
     built = _built(args)
     s = StudySettings.quick() if args.quick else StudySettings()
@@ -265,7 +252,7 @@ def _study(args) -> int:
     files = {"figure": plot_calibration_study(table, png), "errors": plot_calibration_errors(study.main, errors_png),
              "csv": atomic_write(table_csv, lambda f: f.write(study_csv(table)))}
     doc = {"cases": table, "files": {k: str(v) for k, v in files.items()}}
-    atomic_write(table_json, lambda f: f.write(json.dumps(doc, indent=2, default=jsonable)))
+    write_json(table_json, doc)
     if args.json:
         _print_json(doc)
         return 0

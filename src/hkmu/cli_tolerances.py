@@ -16,13 +16,12 @@ import sys
 from pathlib import Path
 
 from .exceptions import UsageError
+from .files import atomic_write, jsonable
 
 DEFAULT_DIR = "hkmu-out/tolerances"
 
 
 def _print_json(obj) -> None:
-    from .report import jsonable
-
     sys.stdout.write(json.dumps(obj, indent=2, allow_nan=False, default=jsonable) + "\n")
 
 
@@ -166,7 +165,6 @@ def _sensitivity(args, model, tmap) -> int:
 
 def _allocate(args, model, tmap, costs) -> int:
     from .cli import progress_bar
-    from .report import atomic_write
     from .tolerancing import allocated_toml, design_tolerances
 
     spec = {"sigma_T": None if args.spec_um is None else args.spec_um * 1e-6,

@@ -30,7 +30,6 @@ check everything and stop with one line, ``<file>: row 7 (line 12): x_m: <what i
 from __future__ import annotations
 
 import csv
-import io
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from .exceptions import DataFileError
+from .files import write_csv
 from .screws import skew, so3_log
 
 KINDS = ("point", "pose", "distance")
@@ -240,19 +240,11 @@ def _num(v: float) -> str:
 
 
 def _write_csv(path: str | Path, header: list[str], columns: list, comments=()) -> Path:
-    """Write columns (each a sequence of numbers or strings) as a CSV file, atomically."""
-    from .report import atomic_write  # here: the report will import this module for its stages
-
-    buf = io.StringIO()
-    for c in comments:
-        buf.write(f"# {c}\n" if c else "#\n")
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(header)
+    """Write columns (each a sequence of numbers or strings) as a CSV file, atomically
+    (:func:`hkmu.files.write_csv`); every number as the shortest text that reads back to it."""
     cells = [[_num(v) if isinstance(v, (float, np.floating, int, np.integer)) and not isinstance(v, bool) else v
               for v in col] for col in columns]
-    w.writerows(zip(*cells, strict=True))
-    text = buf.getvalue()
-    return atomic_write(path, lambda f: f.write(text))
+    return write_csv(path, header, zip(*cells, strict=True), comments)
 
 
 def measurement_columns(meas: Measurements) -> tuple[list[str], list]:

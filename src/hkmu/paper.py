@@ -7,7 +7,6 @@ Robotica (2024).  Only the text and equations survived; tables and figures are l
 
 from __future__ import annotations
 
-
 WORKSPACE_RANGES = {
     "psi_deg": (-40.0, 40.0),
     "theta_deg": (-52.0, 52.0),

@@ -377,6 +377,7 @@ def plot_correction_distribution(study, path: str | Path) -> Path:
     ax.legend(fontsize=8)
     ax.set_title(f"{study.n_machines} machines drawn from the tolerances, each corrected with its own errors "
                  f"({study.sample_after_um.size} cases, exact model)", fontsize=10)
+    return save_figure(fig, path)
 
 
 def plot_calibration_study(table: list[dict], path: str | Path) -> Path:
@@ -558,8 +559,9 @@ def plot_paper_fit(fit, path: str | Path) -> Path:
 def plot_tolerance_report(report, out_dir: str | Path) -> dict:
     """The figures of :class:`hkmu.tolerancing.ToleranceReport`: ``{"sensitivity", "allocation", "paper_fit"}``."""
     out_dir = Path(out_dir)
-    out = {"sensitivity": plot_sensitivities(report.sensitivity, out_dir / "tolerance_sensitivity.png"),
-           "paper_fit": plot_paper_fit(report.fit, out_dir / "tolerance_paper_fit.png")}
+    out = {"sensitivity": plot_sensitivities(report.sensitivity, out_dir / "tolerance_sensitivity.png")}
+    if report.fit is not None:
+        out["paper_fit"] = plot_paper_fit(report.fit, out_dir / "tolerance_paper_fit.png")
     if report.design.allocation.feasible:
         out["allocation"] = plot_allocation(report.design, out_dir / "tolerance_allocation.png")
     return out

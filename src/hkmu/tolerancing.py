@@ -1567,6 +1567,15 @@ def tolerance_groups(errors, grouping: str = "module") -> tuple[list[str], np.nd
     return names, np.array(index), kinds
 
 
+def paper_lists_apply(model) -> bool:
+    """Whether every error named in the paper's compensable lists (Eqs 26 and 28) is one of the model's."""
+    names = set(model.names)
+    listed = set(paper.EQ26_COMPENSABLE) | set(paper.EQ28_COMPENSABLE) | {
+        member for name in paper.EQ28_NONCOMPENSABLE if "-" in name or "+" in name
+        for member in name.replace("+", "-").split("-")}
+    return listed <= names
+
+
 def paper_sets(model) -> dict[str, np.ndarray]:
     """Masks (n,) of the paper's compensable lists: ``eq26`` (projection) and ``eq28`` (modified).
 
@@ -1830,11 +1839,12 @@ def fit_paper(model, grouping: str = "module", n: int = 21, starts: int = 4, see
 @dataclass(frozen=True, eq=False)
 class ToleranceReport:
     """Tolerance design for the report: the sensitivity ranking, one allocation for a stated spec
-    against uniform scaling, and what the paper's numbers imply."""
+    against uniform scaling, and what the paper's numbers imply (``fit`` is ``None`` for a machine
+    without the paper's error names, :func:`paper_lists_apply`)."""
 
     sensitivity: Sensitivity
     design: ToleranceDesign
-    fit: PaperFit
+    fit: PaperFit | None
 
     def summary(self, top: int = 10) -> dict:
         """JSON-ready summary: the top of the ranking, the allocation and the paper fit."""
@@ -1846,7 +1856,7 @@ class ToleranceReport:
                              "elasticity_sigma_T_mean_avg": r["elasticity"]["both"]["sigma_T"]["mean"]["avg"],
                              "elasticity_sigma_R_mean_avg": r["elasticity"]["both"]["sigma_R"]["mean"]["avg"]}
                             for r in sens["errors"]]},
-                "allocation": alloc, "paper_fit": self.fit.to_dict()}
+                "allocation": alloc, "paper_fit": None if self.fit is None else self.fit.to_dict()}
 
     def report_section(self, rep, figures: dict) -> None:
         """Append the section to a :class:`hkmu.report.Report`.
@@ -1877,6 +1887,10 @@ class ToleranceReport:
         if "allocation" in figures:
             rep.figure(figures["allocation"], "Allocated tolerances relative to the machine's, and the per-pose "
                                               "statistic against the spec")
+        if self.fit is None:
+            rep.p("The paper fit is not shown: this machine's errors are not those of the paper's lists (Eqs 26 "
+                  "and 28).")
+            return
         fit = self.fit.to_dict()
         rep.table(["figure", "paper", "shipped tolerances", "best fit", "best plausible fit"],
                   [[f["key"], f["paper"], f["shipped"], f["free"], f["plausible"]] for f in fit["figures"]],
@@ -1897,5 +1911,6 @@ def tolerance_report(model, *, spec_um: float = 40.0, spec_deg: float | None = 0
     design = design_tolerances(model, tmap, default_costs(model.errors), spec, statistic, samples=samples, seed=seed,
                                progress=progress)
     fit = fit_paper(model, grouping, n=n, starts=starts,
-                    progress=None if progress is None else (lambda d, k: progress("paper fit", d, k)))
+                    progress=None if progress is None else (lambda d, k: progress("paper fit", d, k))) \
+        if paper_lists_apply(model) else None
     return ToleranceReport(sensitivity=sens, design=design, fit=fit)
