@@ -1,7 +1,13 @@
 """Shared fixtures: the shipped machine, a general (non-paper) machine, pose strategies, the
-quick study (run once per session) and coarse study settings."""
+quick study (run once per session, in the background) and coarse study settings."""
 
 import copy
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -55,20 +61,53 @@ def pose_strategy(max_tilt_deg=30.0, z=(0.18, 0.40)):
 
 
 def coarse_settings(samples: int = 2000) -> StudySettings:
-    """Study sizes far coarser than ``--quick`` (a few seconds), for tests that every stage runs and
-    writes its part (not of its numbers)."""
+    """Study sizes far coarser than ``--quick`` and no figures (seconds), for tests that every stage
+    runs and writes its part (not of its numbers; the quick study draws the figures)."""
     calibration = CalibrationSettings(machines=4, sweep_machines=2, candidates=60, grid=3, sweep_commands=(10,),
                                       sweep_noise_um=())
     return StudySettings(samples=samples, grid=5, workspace_step_deg=6.0, workspace_step_m=0.05, validation_poses=2,
                          identification_grid=3, nonlinear_machines=2, nonlinear_poses=2, correction_machines=2,
-                         calibration=calibration, paper_fit_starts=1)
+                         calibration=calibration, paper_fit_starts=1, figures=False)
+
+
+_QUICK_STUDY: dict = {}
+"""The background ``hkmu reproduce --quick`` of this session: its process and output folder."""
+
+
+def _start_quick_study() -> None:
+    """Start ``hkmu reproduce --quick`` in its own process (the second core), once."""
+    if _QUICK_STUDY:
+        return
+    root = Path(tempfile.mkdtemp(prefix="hkmu-quick-study-"))
+    out = root / "study"
+    proc = subprocess.Popen([sys.executable, "-m", "hkmu.cli", "reproduce", "--quick", "--quiet", "--out", str(out)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    _QUICK_STUDY.update(root=root, out=out, proc=proc)
+
+
+def pytest_collection_modifyitems(session, config, items):
+    """When a selected test needs the quick study, start it now: it runs while the other tests do
+    (not in pytest-xdist workers, which each collect every test: there it starts when first needed)."""
+    needed = any("quick_study" in getattr(item, "fixturenames", ()) for item in items)
+    if needed and os.environ.get("PYTEST_XDIST_WORKER") is None:
+        _start_quick_study()
+
+
+def pytest_sessionfinish(session, exitstatus):
+    proc = _QUICK_STUDY.get("proc")
+    if proc is not None and proc.poll() is None:
+        proc.kill()
+        proc.wait()
+    if "root" in _QUICK_STUDY:
+        shutil.rmtree(_QUICK_STUDY["root"], ignore_errors=True)
 
 
 @pytest.fixture(scope="session")
-def quick_study(tmp_path_factory):
-    """``hkmu reproduce --quick`` of the shipped machine, once per session: its output folder."""
-    from hkmu.cli import main
-
-    out = tmp_path_factory.mktemp("rep") / "study"
-    assert main(["reproduce", "--quick", "--out", str(out), "--quiet"]) == 0
-    return out
+def quick_study():
+    """``hkmu reproduce --quick`` of the shipped machine, once per session (started in the background
+    when the tests are collected): its output folder."""
+    _start_quick_study()
+    proc = _QUICK_STUDY["proc"]
+    _, stderr = proc.communicate(timeout=900)
+    assert proc.returncode == 0, f"hkmu reproduce --quick failed ({proc.returncode}): {stderr[-3000:]}"
+    return _QUICK_STUDY["out"]

@@ -21,6 +21,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
+from functools import partial
 from pathlib import Path
 from typing import Any, Protocol, TypeVar
 
@@ -190,7 +191,8 @@ class StudySettings:
     ``calibration`` sizes the calibration study (its seed is the study's ``seed``); the
     tolerance stage allocates for ``tolerance_spec_um`` / ``tolerance_spec_deg`` (the per-pose
     mean of sigma_T and sigma_R at every pose of both grids) and fits the paper's figures from
-    ``paper_fit_starts`` starts.
+    ``paper_fit_starts`` starts.  ``figures=False`` leaves the figures out (the numbers and
+    tables are the same).
     """
 
     samples: int = 100_000
@@ -207,6 +209,7 @@ class StudySettings:
     tolerance_spec_um: float = 40.0
     tolerance_spec_deg: float = 0.01
     paper_fit_starts: int = 4
+    figures: bool = True
 
     @classmethod
     def quick(cls, samples: int | None = None) -> StudySettings:
@@ -262,8 +265,8 @@ class StudyOutput:
     so that the report and its CSV files cannot disagree.
     """
 
-    def __init__(self, root: Path, doc: Report):
-        self.root, self.doc = root, doc
+    def __init__(self, root: Path, doc: Report, draw_figures: bool = True):
+        self.root, self.doc, self.draw_figures = root, doc, draw_figures
         self.figures, self.tables = root / "figures", root / "tables"
 
     def h(self, level: int, text: str) -> None:
@@ -275,11 +278,10 @@ class StudyOutput:
     def note(self, text: str) -> None:
         self.doc.note(text)
 
-    def figure(self, path: Path, caption: str) -> None:
-        self.doc.figure(path, caption)
-
-    def figure_path(self, name: str) -> Path:
-        return self.figures / name
+    def figure(self, name: str, draw: Callable[[Path], Path], caption: str) -> None:
+        """``draw(figures/<name>)`` and show it, unless the settings say ``figures=False``."""
+        if self.draw_figures:
+            self.doc.figure(draw(self.figures / name), caption)
 
     def table(self, headers, rows, caption: str = "", csv: str | None = None, csv_headers=None) -> None:
         self.doc.table(headers, rows, caption)
@@ -343,14 +345,14 @@ class WorkspaceSection:
                   "Table I analogue (reconstructed: the paper's Table I is lost)", csv="table_I_machine.csv")
         if m.notes:
             out.note(m.notes)
-        out.figure(plots.plot_machine(m, out.figure_path("fig1_2_machine_frames.png")),
+        out.figure("fig1_2_machine_frames.png", lambda path: plots.plot_machine(m, path),
                    "Figures 1-2 analogue: the unit and the local frames that define the source errors")
         out.h(2, "Workspace (Figure 3)")
         rows = [[k, scan.ranges[k][0], scan.ranges[k][1], v[0], v[1]] for k, v in paper.WORKSPACE_RANGES.items()]
         out.table(["coordinate", "ours min", "ours max", "paper min", "paper max"], rows, "Reachable ranges",
                   csv="workspace_ranges.csv", csv_headers=["coordinate", "ours_min", "ours_max", "paper_min",
                                                            "paper_max"])
-        out.figure(plots.plot_workspace(m, scan, out.figure_path("fig3_workspace.png")),
+        out.figure("fig3_workspace.png", lambda path: plots.plot_workspace(m, scan, path),
                    "Figure 3 analogue: workspace")
         out.note(f"The orientation grid is not fully reachable: at psi = 40 deg the parasitic motion y = -r_b s(psi) "
                  f"s(theta) changes limb 1's link tilt by {self.link_tilt_deg:.1f} deg over theta in [-52, 52] deg, "
@@ -496,7 +498,7 @@ class ValidationSection:
         out.table(["error size (m or rad)", "worst relative disagreement, paper closure", "lstsq closure"], rows,
                   csv="validation.csv", csv_headers=["size", "max_rel_disagreement_paper",
                                                      "max_rel_disagreement_lstsq"])
-        out.figure(plots.plot_validation(val, out.figure_path("validation.png")),
+        out.figure("validation.png", lambda path: plots.plot_validation(val, path),
                    "Every error at every sampled pose: the disagreement shrinks linearly with the error size")
         ts = val["tolerance_sized"]
         out.p(f"At tolerance size the worst single error disagrees by {ts['max_rel_single']:.1e} and all errors at "
@@ -544,9 +546,9 @@ class AccuracySection:
         out.h(1, "Composite error indices over the workspaces (Eq 25, Figures 4-5)")
         for k, (ws, res) in enumerate(self.mc.items()):
             fig_no = 4 + k
-            out.figure(plots.plot_accuracy_maps(res, out.figure_path(f"fig{fig_no}_{ws}_cei.png")),
+            out.figure(f"fig{fig_no}_{ws}_cei.png", partial(plots.plot_accuracy_maps, res),
                        f"Figure {fig_no} analogue: mean sigma_T and sigma_R over the {ws} workspace")
-            out.figure(plots.plot_contributions(res, out.figure_path(f"{ws}_contributions.png")),
+            out.figure(f"{ws}_contributions.png", partial(plots.plot_contributions, res),
                        f"Which tolerances matter: shares of E sigma^2 over the {ws} workspace")
             write_csv(out.tables / f"{ws}_cei_grid.csv", *accuracy_table(res))
             sm = self.mc_summary[ws]
@@ -664,11 +666,10 @@ class IdentificationSection:
                   csv="identification_counts.csv", csv_headers=["method", "compensable", "noncompensable",
                                                                 "paper_compensable", "paper_noncompensable"])
         c = self.summary()
-        out.figure(plots.plot_identification({"projection": c["projection"], "modified": c["modified"],
-                                              "modified (all actuators)": c["modified_actuators"],
-                                              "whole machine": c["machine"]},
-                                             out.figure_path("fig6_7_identification.png"),
-                                             {"projection": pc["compensable"], "modified": pm["compensable"]}),
+        counts = {"projection": c["projection"], "modified": c["modified"],
+                  "modified (all actuators)": c["modified_actuators"], "whole machine": c["machine"]}
+        out.figure("fig6_7_identification.png", lambda path: plots.plot_identification(
+            counts, path, {"projection": pc["compensable"], "modified": pm["compensable"]}),
                    "Figures 6-7 analogue: what each identification step finds")
 
     def _against_paper_text(self) -> str:
@@ -785,7 +786,7 @@ class CompensationSection:
     def render(self, out: StudyOutput) -> None:
         out.h(1, "Compensation and comparison of the methods (Tables VIII-IX)")
         for ws, res in self.stroke_limited.items():
-            out.figure(plots.plot_stroke_limited(res, out.figure_path(f"{ws}_stroke_limited.png")),
+            out.figure(f"{ws}_stroke_limited.png", partial(plots.plot_stroke_limited, res),
                        f"Poses of the {ws} grid where a 3-sigma whole-machine correction runs out of stroke")
         headers = ["workspace", "method", "sigma_T avg (um)", "sigma_T max (um)", "sigma_R avg (deg)",
                    "sigma_R max (deg)", "sigma_R roll-discounted avg (deg)", "sigma_R roll-discounted max (deg)",
@@ -801,7 +802,7 @@ class CompensationSection:
         out.table(["workspace", "method", "sigma_T avg (um)", "sigma_T max (um)", "sigma_R avg (deg)",
                    "sigma_R max (deg)"], nz_rows, "The same with the zero offsets left uncalibrated (exact statistics)",
                   csv="compensation_without_zero_offsets.csv")
-        out.figure(plots.plot_compensation(self.mc, out.figure_path("tables_VIII_IX_compensation.png")),
+        out.figure("tables_VIII_IX_compensation.png", lambda path: plots.plot_compensation(self.mc, path),
                    "Residual indices after compensating each method's compensable set")
         out.table(["quantity", "paper", "ours (rule as stated)", "ours (all actuators)"], self._headline_rows(),
                   "The paper's headline numbers next to ours")
@@ -879,9 +880,9 @@ class CorrectionSection:
               f"{st.n_machines} more machines, each corrected with its own errors at random poses of both grids.")
         out.table(list(CorrectionStudy.TABLE_HEADER), st.table_rows(),
                   "Tool error of built machines before and after correction (exact model)", csv="correction.csv")
-        out.figure(plots.plot_correction_maps(st, out.figure_path("correction_maps.png")),
+        out.figure("correction_maps.png", lambda path: plots.plot_correction_maps(st, path),
                    "The drawn machine's tool-point error with the nominal commands, and after correction")
-        out.figure(plots.plot_correction_distribution(st, out.figure_path("correction_distribution.png")),
+        out.figure("correction_distribution.png", lambda path: plots.plot_correction_distribution(st, path),
                    "Machines corrected with their own errors: the tool-point error left is round-off")
         after = max(w["tool_point_um"]["after"]["max"] for w in s["workspaces"].values() if w["tool_point_um"]["after"])
         out.note(f"With its errors known, the exact correction leaves at most {after:.2g} um of the drawn machine's "
@@ -962,9 +963,9 @@ class CalibrationSection:
         out.table(["target (issue 12)", "required", "ours", "met"],
                   [[t["target"], t["required"], t["value"], "yes" if t["met"] else "no"] for t in self.targets()],
                   "The calibration targets, computed from the table", csv="calibration_targets.csv")
-        out.figure(plots.plot_calibration_study(table, out.figure_path("calibration_study.png")),
+        out.figure("calibration_study.png", lambda path: plots.plot_calibration_study(table, path),
                    "Error after calibration against the number of commands, the noise and the campaign design")
-        out.figure(plots.plot_calibration_errors(self.study.main, out.figure_path("calibration_errors.png")),
+        out.figure("calibration_errors.png", lambda path: plots.plot_calibration_errors(self.study.main, path),
                    "Main case: distribution of the tool-point and tool-axis error over machines and poses")
 
 
@@ -989,7 +990,7 @@ class ToleranceSection:
 
     def render(self, out: StudyOutput) -> None:
         rep = self.report
-        figures = plots.plot_tolerance_report(rep, out.figures)
+        figures = plots.plot_tolerance_report(rep, out.figures) if out.draw_figures else {}
         rep.report_section(out.doc, figures)
         s = rep.sensitivity.to_dict()
         out.csv("tolerance_sensitivity.csv", ["rank", "name", "class", "tolerance", "unit", "share_sigma_T_mean_avg",
@@ -1075,7 +1076,7 @@ def _run_study(machine: Machine, out: Path, s: StudySettings, progress, paper_mo
     (out / "figures").mkdir()
     (out / "tables").mkdir()
     doc = Report(f"Geometric accuracy study: {machine.name}", numbered=True)
-    output = StudyOutput(out, doc)
+    output = StudyOutput(out, doc, s.figures)
     _introduction(doc, s)
     summary: dict = {"machine": machine.name, "settings": s.to_dict()}
     timings: dict[str, float] = {}
