@@ -95,7 +95,8 @@ def test_validate_json_contract(capsys):
 
 
 @pytest.mark.parametrize("argv,msg", [
-    (["model", "--pose", "10,20,0.05,0.07,0.26", "--tool-offset", "nan"], "--tool-offset: must be in [0, 1,000] m, got nan"),
+    (["model", "--pose", "10,20,0.05,0.07,0.26", "--tool-offset", "nan"],
+     "--tool-offset: must be in [0, 1,000] m, got nan"),
     (["workspace", "--step-deg", "0.001", "--quiet"], "too fine"),
     (["accuracy", "--workspace", "orientation", "--seed", "-1"], "--seed"),
     (["accuracy", "--workspace", "orientation", "--grid", "1000"], "--grid: must be in [2, 101], got 1,000"),

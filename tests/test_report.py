@@ -194,7 +194,8 @@ def test_adding_a_stage_is_one_function_and_one_line(tmp_path, monkeypatch):
 
     monkeypatch.setattr(report, "STAGES", (report.Stage("extra", stage_extra, "extra"),))
     steps = []
-    s = report.reproduce(None, tmp_path / "r", coarse_settings(), progress=lambda name, k, n: steps.append((name, k, n)))
+    s = report.reproduce(None, tmp_path / "r", coarse_settings(),
+                         progress=lambda name, k, n: steps.append((name, k, n)))
     assert steps == [("extra", 0, 2), ("report", 1, 2)]
     assert s["extra"] == {"machine_name_length": len(s["machine"])} == _summary(tmp_path / "r")["extra"]
     assert list(s["timings_s"]) == ["extra", "report"]

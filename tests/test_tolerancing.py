@@ -13,7 +13,7 @@ from hkmu import tolerancing as tl
 from hkmu.accuracy import exact_norm_stats, exact_stats, monte_carlo, variance_shares
 from hkmu.cli import main
 from hkmu.errors import ErrorModel
-from hkmu.exceptions import DataFileError, UsageError
+from hkmu.exceptions import DataFileError
 from hkmu.machine import load_machine, load_tolerances
 
 GRID = 7

@@ -1,5 +1,7 @@
 """The linear error model against the exact nonlinear model (hkmu.validation)."""
 
+from itertools import pairwise
+
 import numpy as np
 import pytest
 from hypothesis import given
@@ -25,7 +27,7 @@ def test_first_order_agreement_for_every_error():
     rel = out["max_rel_disagreement"]
     assert out["max_closure_residual"] < 1e-13
     assert rel[0] < 1e-3
-    for a, b in zip(rel, rel[1:]):
+    for a, b in pairwise(rel):
         assert 8.0 < b / a < 12.0  # shrinks linearly: about 10x per decade
     assert len(out["per_error"]) == 94
     # errors without first-order effect have (at most) a second-order one
