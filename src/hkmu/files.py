@@ -67,7 +67,7 @@ def atomic_write(path: str | Path, writer: Callable[[IO[Any]], object], binary: 
     except OSError as exc:
         raise HkmuError(str(path), f"cannot write ({exc.strerror or exc})") from None
     try:
-        with os.fdopen(fd, "wb" if binary else "w", **({} if binary else {"encoding": "utf-8"})) as f:
+        with (os.fdopen(fd, "wb") if binary else os.fdopen(fd, "w", encoding="utf-8")) as f:
             writer(f)
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the usual permissions
         os.replace(tmp, path)

@@ -34,7 +34,7 @@ import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import numpy as np
 
@@ -240,8 +240,8 @@ class Machine:
             (l1.platform_axis, ey), (l2.platform_axis, ey),
             (l1.slider_axis, -ez), (l2.slider_axis, -ez), (l3.slider_axis, -ez),
         ]
-        ok = all(np.allclose(u, v, atol=1e-12) for u, v in expected)
-        ok = ok and np.isclose(l2.link_length, a) and np.isclose(l3.link_length, a) and r_a > 0 and r_b > 0
+        ok = all(np.allclose(u, np.asarray(v, float), atol=1e-12) for u, v in expected)
+        ok = ok and bool(np.isclose(l2.link_length, a) and np.isclose(l3.link_length, a)) and r_a > 0 and r_b > 0
         return {"r_a": float(r_a), "r_b": float(r_b), "a": float(a)} if ok else None
 
     def to_dict(self) -> dict[str, Any]:
@@ -363,7 +363,7 @@ class _Reader:
             return self.where or "<top>"
         return f"{self.where}.{_key_text(key)}" if self.where else _key_text(key)
 
-    def fail(self, key: str, message: str):
+    def fail(self, key: str, message: str) -> NoReturn:
         raise MachineFileError(self.source, self.path(key), message)
 
     def has(self, key: str) -> bool:
@@ -428,7 +428,7 @@ class _Reader:
         vals = [_float_or_none(c) for c in v] if isinstance(v, list) else []
         if not isinstance(v, list) or len(v) != n or any(c is None or not math.isfinite(c) for c in vals):
             self.fail(key, f"must be {what}, got {_show(v)}")
-        return vals
+        return [float(c) for c in vals if c is not None]  # all finite (checked above)
 
     def vector(self, key: str, default=None, *, unit_length: bool = False) -> np.ndarray:
         """A point (m, each component within :data:`MAX_COORDINATE_M`) or, with ``unit_length``,
@@ -468,11 +468,10 @@ class _Reader:
     def stroke(self, key: str) -> tuple[float, float]:
         return self.interval(key, unit="m", low=-MAX_COORDINATE_M, high=MAX_COORDINATE_M)
 
-    def sub(self, key: str, allowed: set[str], *, required: bool = True) -> _Reader | None:
+    def sub(self, key: str, allowed: set[str]) -> _Reader:
+        """The table ``key`` (required), whose keys must be among ``allowed``."""
         if key not in self.table:
-            if required:
-                self.fail(key, "missing table")
-            return None
+            self.fail(key, "missing table")
         return _Reader(self.source, self.table[key], self.path(key), allowed)
 
     def array_of_tables(self, key: str) -> list:
@@ -616,7 +615,8 @@ def _parse_joint_limits(top: _Reader) -> JointLimits:
         vals = [_float_or_none(c) for c in u] if isinstance(u, list) else []
         if len(vals) != 2 or any(c is None or not (0 < c <= 180) for c in vals):
             jl.fail("universal_deg", f"must be a number or [first_axis, second_axis] in (0, 180] deg, got {_show(u)}")
-        u_lim = (vals[0], vals[1])
+        first, second = (float(c) for c in vals if c is not None)  # both in (0, 180] (checked above)
+        u_lim = (first, second)
     return JointLimits(
         revolute=math.radians(jl.number("revolute_deg", positive=True, low=0, high=180, unit="deg")),
         universal=(math.radians(u_lim[0]), math.radians(u_lim[1])),

@@ -873,7 +873,7 @@ class CorrectionSection:
         st = self.study
         s = st.summary()
         out.h(1, "Built machines: exact motion and corrected commands (not in the paper)")
-        out.p(f"A machine drawn from the tolerances (Monte Carlo machine 0 of seed {st.seed}, {st.built.closure} "
+        out.p(f"A machine drawn from the tolerances (Monte Carlo machine 0 of seed {st.seed}, {s['closure']} "
               "closure) is moved by the nominal commands of every reachable pose of both grids, then by the commands "
               "hkmu correct computes for it; the tool point and tool axis are compared with the targets in the exact "
               "nonlinear model (the roll about the spindle axis is free). Then "
