@@ -91,15 +91,17 @@ def write_text(path: str | Path, text: str) -> Path:
 
 
 def cell_text(value: object) -> str:
-    """One CSV field: text as it is, numbers as the shortest text that reads back to the same
-    float (``repr``), booleans as ``1`` / ``0``, ``None`` as an empty field."""
+    """One CSV field: text as it is, integers in decimal, floats as the shortest text that reads
+    back to the same float (``repr``), booleans as ``1`` / ``0``, ``None`` as an empty field."""
     if isinstance(value, str):
         return value
     if value is None:
         return ""
     if isinstance(value, (bool, np.bool_)):
         return str(int(value))
-    if isinstance(value, (int, float, np.integer, np.floating)):
+    if isinstance(value, (int, np.integer)):
+        return str(int(value))
+    if isinstance(value, (float, np.floating)):
         return repr(float(value))
     return str(value)
 
