@@ -877,6 +877,16 @@ def build_parser() -> argparse.ArgumentParser:
         p.set_defaults(func=func)
         return p
 
+    _add_geometry_commands(add)
+    _add_accuracy_commands(add)
+    _add_identification_commands(add)
+    for module in COMMAND_MODULES:
+        importlib.import_module(f".{module}", __package__).register(add)
+    return parser
+
+
+def _add_geometry_commands(add) -> None:
+    """``info``, ``ik``, ``workspace``, ``errors``, ``model``."""
     add("info", cmd_info, "summary of the machine's parameters")
     p = add("ik", cmd_ik, "inverse kinematics d1..d5 of one pose")
     p.add_argument("--pose", required=True,
@@ -899,6 +909,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"tool point below O' along the spindle, m (0..{MAX_COORDINATE_M:g})")
     p.add_argument("--save", help="also write J to FILE (.npy, .csv or .mat; an existing file is replaced)")
     p.add_argument("--allow-unreachable", action="store_true", help="compute even outside the workspace")
+
+
+def _add_accuracy_commands(add) -> None:
+    """``validate``, ``accuracy``."""
     p = add("validate", cmd_validate, "check the linear error model against the exact nonlinear model")
     p.add_argument("--poses", type=int, default=12, help=f"random reachable poses (default 12; 1..{MAX_POSES})")
     p.add_argument("--closure", choices=("paper", "lstsq"), default="paper",
@@ -923,6 +937,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="output folder (default ./hkmu-out/accuracy-WORKSPACE)")
     p.add_argument("--no-plot", action="store_true", help="do not write the figures (CSV and JSON only)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def _add_identification_commands(add) -> None:
+    """``identify``, ``compensate``, ``reproduce``."""
     p = add("identify", cmd_identify, "sort the source errors into compensable and noncompensable ones")
     p.add_argument("--method", choices=("projection", "modified", "machine"), default="modified")
     p.add_argument("--parallel-rule", choices=("gantries", "actuators"), default="gantries",
@@ -955,10 +973,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--quick", action="store_true", help="coarse grids and 10^4 samples (seconds)")
     p.add_argument("--quiet", action="store_true", help="no progress display")
-    for module in COMMAND_MODULES:
-        importlib.import_module(f".{module}", __package__).register(add)
-    return parser
-
 
 COMMAND_MODULES: tuple[str, ...] = ("cli_built", "cli_calibrate", "cli_tolerances")
 """Modules of ``hkmu`` that add commands: each has ``register(add)``, where
