@@ -20,7 +20,7 @@ machines.  Methods:
   members of a partner pair, whose common mode is then cancelled and the differential mode
   stays);
 * ``machine``: S = all source errors, ``A`` extended by the free rotation about the spindle
-  axis (docs/architecture.md, section 3), which is discounted from the residual.
+  axis (docs/architecture.md, section 4), which is discounted from the residual.
 
 For a like-for-like comparison every method's table also gives ``sigma_R_cut``: the
 angular index with the rotation about the spindle axis discounted (exact statistics).

@@ -29,7 +29,7 @@ Three methods sort the 89 source errors into compensable and noncompensable ones
     kinematics to first order; :func:`corrections` does the latter exactly) keep d1..d5
     inside the strokes.  The share of sampled poses where they do is recorded as evidence.
 
-``machine`` (ours, docs/architecture.md, section 3)
+``machine`` (ours, docs/architecture.md, section 4)
     At each pose the five actuators and the free rotation about the spindle axis span all
     six directions of the terminal twist: ``min |t + A dd + rho s_w|``.  Per error: the
     share of its effect that cancels, the stroke use, whether it strains the overconstrained
@@ -471,7 +471,7 @@ def modified_projection_method(model: ErrorModel, poses=None, projection: Identi
 
 
 def machine_method(model: ErrorModel, poses=None) -> Identification:
-    """Whole-machine compensability: five actuators plus the free spindle roll (docs/architecture.md, section 3).
+    """Whole-machine compensability: five actuators plus the free spindle roll (docs/architecture.md, section 4).
 
     Parameters
     ----------

@@ -96,7 +96,7 @@ SERIAL_TRANSFORMABLE = _names("dz_4_1 dx_4_2 dx_4_3 dpsi_4_1 dphi_4_2 dtheta_4_3
 """Sec 4.1: serial errors found transformable (compensable through the parallel module)."""
 
 PARALLEL_TRANSFORMABLE = _names("dy_3_1 dz_3_3 dx_3_4 dx_3_5 dy_3_5 dx_3_6 dy_3_6 dz_3_6")
-"""Sec 4.2: limb-3 errors found transformable (``dy_3_5`` is not in Eq 14; see docs/architecture.md, section 3)."""
+"""Sec 4.2: limb-3 errors found transformable (``dy_3_5`` is not in Eq 14; see docs/architecture.md, section 4)."""
 
 PARTNER_TRANSFORMABLE = _names("dx_1_1 dz_1_3 dz_1_4 dx_1_5 dz_1_5")
 """Sec 4.2: limb-1 errors made compensable, leaving the difference with limb 2 noncompensable."""
@@ -116,4 +116,4 @@ KNOWN_INCONSISTENCIES = {
                               "a compensable error",
     ("modified", "dz_3_5"): "Sec 4.2 names dy_3_5, which Eq 14 does not have (dz_3_5 fits the count of 18)",
 }
-"""Inconsistencies of the paper's own lists (docs/architecture.md, section 3), keyed by (method, error)."""
+"""Inconsistencies of the paper's own lists (docs/architecture.md, section 4), keyed by (method, error)."""
