@@ -129,3 +129,20 @@ def test_study_quick_writes_its_files(capsys, tmp_path):
         table = list(csv.reader(f))
     assert len(table) == len(doc["cases"]) + 1 and all(len(r) == len(table[0]) for r in table)
     assert (tmp_path / "calibration_study.png").stat().st_size > 10_000
+
+
+def test_measurements_in_the_wrong_unit_are_refused_not_fitted(capsys, loop, tmp_path):
+    """Positions written in mm instead of m would need absurd errors: one line, no calibrated file."""
+    lines = open(loop / "m.csv").read().splitlines()
+    head = next(k for k, line in enumerate(lines) if not line.startswith("#"))
+    cols = lines[head].split(",")
+    ix = cols.index("x_m")
+    for k in range(head + 1, len(lines)):
+        cells = lines[k].split(",")
+        cells[ix] = repr(float(cells[ix]) * 1000)
+        lines[k] = ",".join(cells)
+    bad = tmp_path / "mm.csv"
+    bad.write_text("\n".join(lines) + "\n")
+    code, out, err = run(capsys, "calibrate", "--measurements", bad, "--out", tmp_path / "cal.toml", "--quiet")
+    assert code == 2 and out == "" and err.count("\n") == 1
+    assert "do not describe this machine" in err and not (tmp_path / "cal.toml").exists()

@@ -116,6 +116,7 @@ def _identify(args) -> int:
         cal = calibrate(machine, campaign, closure=closure, frame=args.frame or "table",
                         prior=args.prior or "tolerances", loss=args.loss or "linear", holdout=holdout, seed=args.seed)
         update(1, 1)
+    _check_plausible(args, machine, cal)
     result = BuiltMachine(machine, cal.theta, closure, std=cal.std,
                           source=f"calibrated from {', '.join(args.measurements)}")
     from .built import write_built_machine
@@ -127,6 +128,24 @@ def _identify(args) -> int:
     else:
         _print_calibration(doc, out)
     return 0
+
+
+def _check_plausible(args, machine, cal) -> None:
+    """Refuse a fit that needs errors a machine file cannot hold (beyond 100 times their tolerance):
+    the measurements do not describe this machine (units, frame, commands, a gross outlier)."""
+    from .built import MAX_TOLERANCE_MULTIPLE
+    from .errors import ErrorModel
+
+    tol = ErrorModel(machine).tolerances
+    ratio = np.abs(cal.theta) / np.where(tol > 0, tol, np.inf)
+    k = int(np.argmax(ratio))
+    if ratio[k] > MAX_TOLERANCE_MULTIPLE:
+        rms = ", ".join(f"{kind} {1e6 * v['m']:.4g} um" for kind, v in cal.residual_rms["after"].items())
+        hint = f"; outlier rows: {'; '.join(cal.outliers[:3])}" if cal.outliers else ""
+        raise DataFileError(", ".join(args.measurements), "fit",
+                            f"the measurements need {cal.names[k]} at {ratio[k]:.3g} times its tolerance (at most "
+                            f"{MAX_TOLERANCE_MULTIPLE:g}): they do not describe this machine (check units, frame, "
+                            f"commands; try --loss soft_l1 or --frame unknown); residual RMS {rms}{hint}")
 
 
 def _comment(args, cal) -> str:
