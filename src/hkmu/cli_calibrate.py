@@ -25,6 +25,8 @@ STUDY_FILES = ("calibration_study.png", "calibration_errors.png", "calibration_s
 MAX_COMMANDS = 5_000
 MAX_CANDIDATES = 20_000
 MAX_MACHINES = 5_000
+MAX_NOISE_FACTOR = 1e4
+"""A fit whose residuals stay above 100 times the stated sigma (s^2 > 1e4) describes no machine."""
 OPTIONS = {
     "identify": ("measurements", "frame", "prior", "loss", "holdout", "sigma_um", "sigma_deg"),
     "plan": ("n", "measure", "offsets", "pivot", "candidates", "criterion", "noise_um", "noise_deg"),
@@ -139,13 +141,16 @@ def _check_plausible(args, machine, cal) -> None:
     tol = ErrorModel(machine).tolerances
     ratio = np.abs(cal.theta) / np.where(tol > 0, tol, np.inf)
     k = int(np.argmax(ratio))
+    rms = ", ".join(f"{kind} {1e6 * v['m']:.4g} um" for kind, v in cal.residual_rms["after"].items())
+    hint = (f"they do not describe this machine (check units, frame, commands; try --loss soft_l1 or --frame "
+            f"unknown); residual RMS {rms}" + (f"; outlier rows: {'; '.join(cal.outliers[:3])}" if cal.outliers else ""))
+    files = ", ".join(args.measurements)
     if ratio[k] > MAX_TOLERANCE_MULTIPLE:
-        rms = ", ".join(f"{kind} {1e6 * v['m']:.4g} um" for kind, v in cal.residual_rms["after"].items())
-        hint = f"; outlier rows: {'; '.join(cal.outliers[:3])}" if cal.outliers else ""
-        raise DataFileError(", ".join(args.measurements), "fit",
-                            f"the measurements need {cal.names[k]} at {ratio[k]:.3g} times its tolerance (at most "
-                            f"{MAX_TOLERANCE_MULTIPLE:g}): they do not describe this machine (check units, frame, "
-                            f"commands; try --loss soft_l1 or --frame unknown); residual RMS {rms}{hint}")
+        raise DataFileError(files, "fit", f"the measurements need {cal.names[k]} at {ratio[k]:.3g} times its "
+                                          f"tolerance (at most {MAX_TOLERANCE_MULTIPLE:g}): {hint}")
+    if cal.noise_factor is not None and cal.noise_factor > MAX_NOISE_FACTOR:
+        raise DataFileError(files, "fit", f"the residuals are {np.sqrt(cal.noise_factor):.3g} times the stated "
+                                          f"sigma after the fit (at most {np.sqrt(MAX_NOISE_FACTOR):g}): {hint}")
 
 
 def _comment(args, cal) -> str:
