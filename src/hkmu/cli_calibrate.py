@@ -142,8 +142,9 @@ def _check_plausible(args, machine, cal) -> None:
     ratio = np.abs(cal.theta) / np.where(tol > 0, tol, np.inf)
     k = int(np.argmax(ratio))
     rms = ", ".join(f"{kind} {1e6 * v['m']:.4g} um" for kind, v in cal.residual_rms["after"].items())
+    outliers = f"; outlier rows: {'; '.join(cal.outliers[:3])}" if cal.outliers else ""
     hint = (f"they do not describe this machine (check units, frame, commands; try --loss soft_l1 or --frame "
-            f"unknown); residual RMS {rms}" + (f"; outlier rows: {'; '.join(cal.outliers[:3])}" if cal.outliers else ""))
+            f"unknown); residual RMS {rms}{outliers}")
     files = ", ".join(args.measurements)
     if ratio[k] > MAX_TOLERANCE_MULTIPLE:
         raise DataFileError(files, "fit", f"the measurements need {cal.names[k]} at {ratio[k]:.3g} times its "
