@@ -6,7 +6,10 @@
   rotations count as lengths (identification and compensation);
 * :func:`stacked_rank`: the numerical rank of an error map stacked over poses (minimality
   and identifiability);
-* :func:`single_threaded_blas`: the BLAS thread setting of these small problems.
+* :func:`single_threaded_blas`: the BLAS thread setting of these small problems;
+* :func:`inv3`, :func:`sym_eig3`, :func:`matvec`, :func:`solve_small`: closed forms and
+  vectorised elimination for batches of small systems (no LAPACK call per system; the exact
+  model and the forward kinematics solve millions of them).
 
 Every function takes leading batch axes and never loops over them in Python.
 """
@@ -126,3 +129,64 @@ def stacked_rank(A: np.ndarray, columns: np.ndarray | None = None, rtol: float =
         else:
             s, vt = np.linalg.svd(B, compute_uv=False), None
     return int((s > rtol * s[0]).sum()), s / s[0], vt
+
+
+def inv3(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Inverse of (N, 3, 3) matrices by the adjugate, and their determinants (N,)."""
+    a, b, c = A[:, 0], A[:, 1], A[:, 2]  # rows
+    adj = np.stack([cross(b, c), cross(c, a), cross(a, b)], axis=-1)  # columns of the adjugate
+    det = np.einsum("ni,ni->n", a, adj[:, :, 0])
+    safe = np.where(det != 0, det, np.nan)
+    return adj / safe[:, None, None], det
+
+
+def matvec(A, x):
+    """Batched matrix-vector product (N, m, k) @ (N, k) -> (N, m)."""
+    return np.einsum("nij,nj->ni", A, x)
+
+
+def sym_eig3(S: np.ndarray) -> np.ndarray:
+    """Eigenvalues (ascending) of symmetric (N, 3, 3) matrices, closed form (trigonometric)."""
+    p1 = S[:, 0, 1] ** 2 + S[:, 0, 2] ** 2 + S[:, 1, 2] ** 2
+    q = np.trace(S, axis1=1, axis2=2) / 3
+    p2 = (S[:, 0, 0] - q) ** 2 + (S[:, 1, 1] - q) ** 2 + (S[:, 2, 2] - q) ** 2 + 2 * p1
+    p = np.sqrt(p2 / 6)
+    Bm = (S - q[:, None, None] * np.eye(3)) / np.where(p > 0, p, 1.0)[:, None, None]
+    r = np.clip(np.linalg.det(Bm) / 2, -1.0, 1.0)
+    phi = np.arccos(r) / 3
+    e1 = q + 2 * p * np.cos(phi)
+    e3 = q + 2 * p * np.cos(phi + 2 * np.pi / 3)
+    return np.sort(np.stack([e3, 3 * q - e1 - e3, e1], axis=-1), axis=-1)
+
+
+def solve_small(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Batched ``A x = b`` for small systems: A (N, n, n), b (N, n) or (N, n, k) -> x of b's shape.
+
+    Gaussian elimination with partial pivoting, vectorised over the batch (a loop over the n
+    columns, none over the systems, the batch axis innermost): for n up to ~10 much faster
+    than one LAPACK call per system.  Singular systems give non-finite rows, not an exception.
+    """
+    b = np.asarray(b, float)
+    vector = b.ndim == 2
+    A = np.ascontiguousarray(np.moveaxis(np.asarray(A, float), 0, -1))  # (n, n, N)
+    B = np.ascontiguousarray(np.moveaxis(b[..., None] if vector else b, 0, -1))  # (n, k, N)
+    n, _, N = B.shape
+    cols = np.arange(N)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for k in range(n):
+            piv = k + np.argmax(np.abs(A[k:, k]), axis=0)
+            swap = np.flatnonzero(piv != k)
+            if swap.size:
+                c, pk = cols[swap], piv[swap]
+                for M in (A, B):
+                    row_k = M[k][:, c]
+                    M[k][:, c] = M[pk, :, c].T
+                    M[pk, :, c] = row_k.T
+            f = A[k + 1:, k] / A[k, k]  # (n-k-1, N)
+            A[k + 1:, k:] -= f[:, None, :] * A[k, k:][None]
+            B[k + 1:] -= f[:, None, :] * B[k][None]
+        X = np.empty_like(B)
+        for k in range(n - 1, -1, -1):
+            X[k] = (B[k] - (A[k, k + 1:, None] * X[k + 1:]).sum(axis=0)) / A[k, k]
+    X = np.moveaxis(X, -1, 0)
+    return X[..., 0] if vector else X

@@ -38,9 +38,10 @@ from .kinematics import (
     platform_pose,
     table_origin,
 )
+from .linalg import inv3, matvec, solve_small, sym_eig3
 from .machine import Machine
 from .screws import angles_xyz, cross, so3_log
-from .validation import exact_commands, exact_pose, solve_small, tangent_basis
+from .validation import exact_commands, exact_pose, tangent_basis
 
 FK_TOLERANCE_M = 1e-13
 """Nominal forward kinematics has converged when every actuator agrees with its command to this (m)."""
@@ -51,20 +52,6 @@ POLISH_M = 1e-15
 # ---------------------------------------------------------------------------------------
 # small batched linear algebra (3 x 3, closed forms: no per-matrix LAPACK calls)
 # ---------------------------------------------------------------------------------------
-
-
-def _inv3(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Inverse of (N, 3, 3) matrices by the adjugate, and their determinants (N,)."""
-    a, b, c = A[:, 0], A[:, 1], A[:, 2]  # rows
-    adj = np.stack([cross(b, c), cross(c, a), cross(a, b)], axis=-1)  # columns of the adjugate
-    det = np.einsum("ni,ni->n", a, adj[:, :, 0])
-    safe = np.where(det != 0, det, np.nan)
-    return adj / safe[:, None, None], det
-
-
-def _mv(A, x):
-    """Batched matrix-vector product (N, m, k) @ (N, k) -> (N, m)."""
-    return np.einsum("nij,nj->ni", A, x)
 
 
 # ---------------------------------------------------------------------------------------
@@ -137,7 +124,7 @@ def _independent_jacobian(geo: dict, R, p, psi, theta, state) -> tuple[np.ndarra
     ind, dep = T[:, :, [2, 3, 4]], T[:, :, [0, 1, 5]]
     G = _constraint_rows(geo, R, state.B)
     Gd, Gi = G @ dep, G @ ind  # (N, c, 3)
-    inv, _ = _inv3(np.swapaxes(Gd, -1, -2) @ Gd)
+    inv, _ = inv3(np.swapaxes(Gd, -1, -2) @ Gd)
     rates = -inv @ (np.swapaxes(Gd, -1, -2) @ Gi)  # (N, 3, 3): d(x, y, phi) / d(z, psi, theta)
     twists = ind + dep @ rates
     return twists, _actuation_rows(geo, state) @ twists
@@ -277,8 +264,8 @@ def nominal_fk(machine: Machine, d, guess=None, *, tol: float = FK_TOLERANCE_M, 
         iterations += 1
         sub = _Rows(st, rows)
         _, Jd = _independent_jacobian(geo, sub.R, sub.p, c[rows, 1], c[rows, 2], sub)
-        inv, _ = _inv3(Jd)
-        step = _mv(inv, dp[rows] - sub.d)
+        inv, _ = inv3(Jd)
+        step = matvec(inv, dp[rows] - sub.d)
         step = np.where(np.isfinite(step), step, 0.0)
         halvings = np.where(err[rows] < tol, 0, 12)  # a converged row only tries the full (polishing) step
         new_c, new_st, new_phi, new_err = _damped(partial(evaluate, rows=rows), c[rows], step, err[rows], halvings)
@@ -356,20 +343,6 @@ EXACT_TOLERANCE = 1e-13
 """Newton's method on the exact model's loops stops on a row below this residual (m or rad)."""
 
 
-def _sym_eig3(S: np.ndarray) -> np.ndarray:
-    """Eigenvalues (ascending) of symmetric (N, 3, 3) matrices, closed form (trigonometric)."""
-    p1 = S[:, 0, 1] ** 2 + S[:, 0, 2] ** 2 + S[:, 1, 2] ** 2
-    q = np.trace(S, axis1=1, axis2=2) / 3
-    p2 = (S[:, 0, 0] - q) ** 2 + (S[:, 1, 1] - q) ** 2 + (S[:, 2, 2] - q) ** 2 + 2 * p1
-    p = np.sqrt(p2 / 6)
-    Bm = (S - q[:, None, None] * np.eye(3)) / np.where(p > 0, p, 1.0)[:, None, None]
-    r = np.clip(np.linalg.det(Bm) / 2, -1.0, 1.0)
-    phi = np.arccos(r) / 3
-    e1 = q + 2 * p * np.cos(phi)
-    e3 = q + 2 * p * np.cos(phi + 2 * np.pi / 3)
-    return np.sort(np.stack([e3, 3 * q - e1 - e3, e1], axis=-1), axis=-1)
-
-
 def condition_number(machine: Machine, R, p, psi, theta) -> np.ndarray:
     """Condition number of ``d(d1..d3) / d(z, L psi, L theta)`` at nominal poses (N,); inf where singular.
 
@@ -380,7 +353,7 @@ def condition_number(machine: Machine, R, p, psi, theta) -> np.ndarray:
     _, Jd = _independent_jacobian(geo, R, p, psi, theta, state)
     L = float(np.mean([np.linalg.norm(lb.platform_point) for lb in machine.limbs]))
     Jd = Jd / np.array([1.0, L, L])
-    ev = _sym_eig3(np.swapaxes(Jd, -1, -2) @ Jd)
+    ev = sym_eig3(np.swapaxes(Jd, -1, -2) @ Jd)
     with np.errstate(divide="ignore", invalid="ignore"):
         cond = np.sqrt(ev[:, 2] / ev[:, 0])
     return np.where(np.isfinite(cond) & (ev[:, 0] > 0), cond, np.inf)
@@ -549,7 +522,7 @@ def actuator_jacobian(machine: Machine, pose, offset: float | None = None) -> np
     R, p, _, _ = platform_pose(machine, pose[:, 4] - machine.base_height, pose[:, 0], pose[:, 1])
     state = limb_state(machine, R, p)
     tw, Jd = _independent_jacobian(_limb_geometry(machine), R, p, pose[:, 0], pose[:, 1], state)
-    T = tw @ _inv3(Jd)[0]  # (N, 6, 3) platform twists about the fixed origin
+    T = tw @ inv3(Jd)[0]  # (N, 6, 3) platform twists about the fixed origin
     P = p + L * (R @ machine.spindle_axis)
     w = T[:, :3]
     par = np.concatenate([w, T[:, 3:] + np.swapaxes(cross(np.swapaxes(w, 1, 2), P[:, None, :]), 1, 2)], axis=1)

@@ -45,6 +45,7 @@ from .kinematics import (
     limb_wrenches,
     serial_joint_axes,
 )
+from .linalg import solve_small
 from .machine import COMPONENTS, Machine
 from .screws import adjoint, cross, se3_exp, skew, so3_exp, so3_log, transform, transform_inverse
 
@@ -236,39 +237,6 @@ def _moved(R_X, p_X, twist):
     """Frames (N, 3, 3), (N, 3) moved by small fixed-frame twists (N, 6): rotation Exp(omega), then translation v."""
     Rw = so3_exp(twist[:, :3])
     return Rw @ R_X, _apply(Rw, p_X) + twist[:, 3:6]
-
-
-def solve_small(A: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Batched ``A x = b`` for small systems: A (N, n, n), b (N, n) or (N, n, k) -> x of b's shape.
-
-    Gaussian elimination with partial pivoting, vectorised over the batch (a loop over the n
-    columns, none over the systems, the batch axis innermost): for n up to ~10 much faster
-    than one LAPACK call per system.  Singular systems give non-finite rows, not an exception.
-    """
-    b = np.asarray(b, float)
-    vector = b.ndim == 2
-    A = np.ascontiguousarray(np.moveaxis(np.asarray(A, float), 0, -1))  # (n, n, N)
-    B = np.ascontiguousarray(np.moveaxis(b[..., None] if vector else b, 0, -1))  # (n, k, N)
-    n, _, N = B.shape
-    cols = np.arange(N)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        for k in range(n):
-            piv = k + np.argmax(np.abs(A[k:, k]), axis=0)
-            swap = np.flatnonzero(piv != k)
-            if swap.size:
-                c, pk = cols[swap], piv[swap]
-                for M in (A, B):
-                    row_k = M[k][:, c]
-                    M[k][:, c] = M[pk, :, c].T
-                    M[pk, :, c] = row_k.T
-            f = A[k + 1:, k] / A[k, k]  # (n-k-1, N)
-            A[k + 1:, k:] -= f[:, None, :] * A[k, k:][None]
-            B[k + 1:] -= f[:, None, :] * B[k][None]
-        X = np.empty_like(B)
-        for k in range(n - 1, -1, -1):
-            X[k] = (B[k] - (A[k, k + 1:, None] * X[k + 1:]).sum(axis=0)) / A[k, k]
-    X = np.moveaxis(X, -1, 0)
-    return X[..., 0] if vector else X
 
 
 def _orthonormal_columns(J: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
