@@ -1,0 +1,45 @@
+"""Shared small linear algebra (hkmu.linalg) against numpy's general routines."""
+
+import numpy as np
+from hypothesis import given
+from hypothesis import strategies as st
+
+from hkmu.linalg import inv3, matvec, solve_small, sym_eig3, unit_normal, weighted_lstsq
+
+
+@given(st.integers(0, 2**31))
+def test_small_solvers_equal_lapack(seed):
+    rng = np.random.default_rng(seed)
+    A3 = rng.normal(size=(50, 3, 3))
+    inv, det = inv3(A3)
+    assert np.allclose(inv, np.linalg.inv(A3), rtol=1e-8, atol=1e-8 * np.abs(np.linalg.inv(A3)).max())
+    assert np.allclose(det, np.linalg.det(A3))
+    S = A3 + np.swapaxes(A3, -1, -2)
+    assert np.allclose(sym_eig3(S), np.linalg.eigvalsh(S), atol=1e-10 * np.abs(S).max())
+    n = int(rng.integers(1, 9))
+    A = rng.normal(size=(40, n, n)) + 3 * np.eye(n)
+    b = rng.normal(size=(40, n))
+    assert np.allclose(solve_small(A, b), np.linalg.solve(A, b[..., None])[..., 0], atol=1e-9)
+    B = rng.normal(size=(40, n, 2))
+    assert np.allclose(solve_small(A, B), np.linalg.solve(A, B), atol=1e-9)
+    assert np.allclose(matvec(A, b), (A @ b[..., None])[..., 0])
+
+
+def test_singular_systems_give_non_finite_rows_not_an_exception():
+    A = np.zeros((2, 3, 3))
+    A[1] = np.eye(3)
+    x = solve_small(A, np.ones((2, 3)))
+    assert not np.isfinite(x[0]).all() and np.allclose(x[1], 1.0)
+
+
+def test_unit_normal_and_weighted_lstsq():
+    a, b = np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]])
+    assert np.allclose(np.abs(unit_normal(a, b)), [[0, 0, 1.0]])
+    rng = np.random.default_rng(1)
+    A, t, w = rng.normal(size=(6, 4)), rng.normal(size=(6, 2)), np.array([2.0, 2, 2, 1, 1, 1])
+    rel, x = weighted_lstsq(A, t, w)
+    ref = -np.linalg.lstsq(A * w[:, None], t * w[:, None], rcond=None)[0]  # min |w (t + A x)|
+    assert np.allclose(x, ref)
+    r = (t + A @ x) * w[:, None]
+    assert np.allclose(rel, np.linalg.norm(r, axis=0) / np.linalg.norm(t * w[:, None], axis=0))
+    assert np.allclose((A * w[:, None]).T @ r, 0.0, atol=1e-12)  # normal equations: the residual is orthogonal
