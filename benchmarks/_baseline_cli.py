@@ -20,7 +20,10 @@ for name in REPLACED:
     sys.modules[f"hkmu.{name}"] = module
     setattr(hkmu, name, module)
 
+import hkmu.cli  # noqa: E402
 from hkmu.cli import main  # noqa: E402
+
+hkmu.cli.COMMAND_MODULES = ()  # the newer commands need the current core; the baseline runs only reproduce
 
 if __name__ == "__main__":
     sys.exit(main(sys.argv[1:]))
