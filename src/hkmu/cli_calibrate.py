@@ -24,6 +24,8 @@ STUDY_FILES = ("calibration_study.png", "calibration_errors.png", "calibration_s
 MAX_COMMANDS = 5_000
 MAX_CANDIDATES = 20_000
 MAX_MACHINES = 5_000
+MAX_NOISE_FACTOR = 1e4
+"""A fit whose residuals stay above 100 times the stated sigma (s^2 > 1e4) describes no machine."""
 OPTIONS = {
     "identify": ("measurements", "frame", "prior", "loss", "holdout", "sigma_um", "sigma_deg"),
     "plan": ("n", "measure", "offsets", "pivot", "candidates", "criterion", "noise_um", "noise_deg"),
@@ -115,6 +117,7 @@ def _identify(args) -> int:
         cal = calibrate(machine, campaign, closure=closure, frame=args.frame or "table",
                         prior=args.prior or "tolerances", loss=args.loss or "linear", holdout=holdout, seed=args.seed)
         update(1, 1)
+    _check_plausible(args, machine, cal)
     result = BuiltMachine(machine, cal.theta, closure, std=cal.std,
                           source=f"calibrated from {', '.join(args.measurements)}")
     from .built import write_built_machine
@@ -126,6 +129,28 @@ def _identify(args) -> int:
     else:
         _print_calibration(doc, out)
     return 0
+
+
+def _check_plausible(args, machine, cal) -> None:
+    """Refuse a fit that needs errors a machine file cannot hold (beyond 100 times their tolerance):
+    the measurements do not describe this machine (units, frame, commands, a gross outlier)."""
+    from .built import MAX_TOLERANCE_MULTIPLE
+    from .errors import ErrorModel
+
+    tol = ErrorModel(machine).tolerances
+    ratio = np.abs(cal.theta) / np.where(tol > 0, tol, np.inf)
+    k = int(np.argmax(ratio))
+    rms = ", ".join(f"{kind} {1e6 * v['m']:.4g} um" for kind, v in cal.residual_rms["after"].items())
+    outliers = f"; outlier rows: {'; '.join(cal.outliers[:3])}" if cal.outliers else ""
+    hint = (f"they do not describe this machine (check units, frame, commands; try --loss soft_l1 or --frame "
+            f"unknown); residual RMS {rms}{outliers}")
+    files = ", ".join(args.measurements)
+    if ratio[k] > MAX_TOLERANCE_MULTIPLE:
+        raise DataFileError(files, "fit", f"the measurements need {cal.names[k]} at {ratio[k]:.3g} times its "
+                                          f"tolerance (at most {MAX_TOLERANCE_MULTIPLE:g}): {hint}")
+    if cal.noise_factor is not None and cal.noise_factor > MAX_NOISE_FACTOR:
+        raise DataFileError(files, "fit", f"the residuals are {np.sqrt(cal.noise_factor):.3g} times the stated "
+                                          f"sigma after the fit (at most {np.sqrt(MAX_NOISE_FACTOR):g}): {hint}")
 
 
 def _comment(args, cal) -> str:
