@@ -251,3 +251,13 @@ def test_reproduce_a_3prs_head(tmp_path, prs3_machine):
     assert main_case["tool_after_um"]["median"] < 0.1 * main_case["tool_before_um"]["median"]
     assert s["tolerances"]["paper_fit"] is None  # the paper's lists name errors this machine does not have
     assert "The paper fit is not shown" in (tmp_path / "prs" / "report.md").read_text()
+
+
+def test_the_command_prints_the_newer_stages_from_the_summary(quick_study):
+    from hkmu.cli import _newer_stages_lines
+
+    s = _summary(quick_study)
+    lines = _newer_stages_lines(s)
+    met = sum(t["met"] for t in s["calibration"]["targets"])
+    assert len(lines) == 3 and f"{met} of {len(s['calibration']['targets'])} targets met" in lines[1]
+    assert f"{s['tolerances']['allocation']['cost']:.1f}" in lines[2]

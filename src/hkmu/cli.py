@@ -781,8 +781,30 @@ def _print_reproduce_summary(args, summary: dict, out_dir: Path) -> int:
         o = comp[m]["orientation"]
         out.print(f"compensation {m:10s}: orientation sigma_T {o['sigma_T_um']['mean']:.2f} / "
                   f"{o['sigma_T_um']['max']:.2f} um")
+    for line in _newer_stages_lines(summary):
+        out.print(line)
     out.print("timings (s): " + ", ".join(f"{k} {v:.1f}" for k, v in summary["timings_s"].items()))
     return 0
+
+
+def _newer_stages_lines(summary: dict) -> list[str]:
+    """One line each for the corrected motion, calibration and tolerance stages of a summary."""
+    lines = []
+    if "correction" in summary:
+        w = summary["correction"]["workspaces"]["orientation"]["tool_point_um"]
+        lines.append(f"corrected motion: drawn machine's tool point {w['before']['mean']:.1f} um (mean, orientation "
+                     f"grid) before, {w['after']['max']:.2g} um (max) after hkmu correct")
+    if "calibration" in summary:
+        cal = summary["calibration"]
+        main_case, met = cal["cases"][0], sum(t["met"] for t in cal["targets"])
+        lines.append(f"calibration: median tool-point error {main_case['tool_before_um']['median']:.1f} um before, "
+                     f"{main_case['tool_after_um']['median']:.2f} um after ({main_case['machines']} machines); "
+                     f"{met} of {len(cal['targets'])} targets met")
+    alloc = summary.get("tolerances", {}).get("allocation")
+    if alloc:
+        lines.append(f"tolerance allocation: cost {alloc['cost']:.1f} against {alloc['uniform_cost']:.1f} for "
+                     "uniform scaling" if alloc["feasible"] else "tolerance allocation: the spec cannot be met")
+    return lines
 
 
 def cmd_compensate(args) -> int:
