@@ -150,7 +150,7 @@ class ToolErrorMap:
     def covariance(self, v, rows=None) -> np.ndarray:
         """``C`` (P, 6, 6) for variances ``v`` (n,), SI; ``rows`` selects poses."""
         M = self.M if rows is None else self.M[rows]
-        return np.einsum("pik,k,pjk->pij", M, np.asarray(v, float), M)
+        return (M * np.asarray(v, float)) @ np.swapaxes(M, -1, -2)
 
     def columns(self, v, rows=None) -> np.ndarray:
         """``G`` (P, 6, n) with ``dC/dv_k = G_k G_k^T``."""
