@@ -528,3 +528,19 @@ def test_report_piece(model, tmp_path):
     summary = rep.summary()
     assert summary["allocation"]["feasible"] and len(summary["sensitivity"]["top"]) == 10
     json.dumps(summary, allow_nan=False, default=float)
+
+
+def test_cli_fit_paper_needs_the_papers_error_names(capsys, tmp_path):
+    """A machine without the paper's error names (here the serial frame 2 loses its dy, which
+    Eq 26 lists) cannot be fitted to the paper's figures: one line, exit 2, nothing written."""
+    from hkmu.machine import reference_machine_path
+
+    text = reference_machine_path().read_text()
+    serial = 'errors = ["x y z psi theta phi", "x y psi theta phi", "x y psi theta phi"]'
+    assert text.count(serial) == 1
+    path = tmp_path / "no_dy_4_2.toml"
+    path.write_text(text.replace(serial, 'errors = ["x y z psi theta phi", "x psi theta phi", "x y psi theta phi"]'))
+    code, out, err = run(capsys, "tolerances", str(path), "--fit-paper", "--grid", "5", "--quiet", "--no-plot")
+    assert code == 2 and out == "" and err.strip().count("\n") == 0
+    assert f"hkmu: error: --fit-paper: {path}: needs the paper's machine (its error names, such as dy_4_2" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["no_dy_4_2.toml"]

@@ -1584,6 +1584,13 @@ def paper_sets(model) -> dict[str, np.ndarray]:
     :func:`hkmu.compensation.compensated_sets`; the zero offsets are counted as calibrated in both.
     """
     col = {n: k for k, n in enumerate(model.names)}
+    listed = {m for name in (*paper.EQ26_COMPENSABLE, *paper.EQ28_COMPENSABLE, *paper.EQ28_NONCOMPENSABLE)
+              for m in name.replace("+", "-").split("-")}
+    missing = sorted(listed - set(col))
+    if missing:
+        raise UsageError("--fit-paper", model.machine.source,
+                         f"needs the paper's machine (its error names, such as {missing[0]}; "
+                         f"{len(missing)} of the paper's names are not errors of this machine)")
     zero = np.array([e.kind == "zero_offset" for e in model.errors])
     out = {}
     for key, comp, non in (("eq26", paper.EQ26_COMPENSABLE, ()), ("eq28", paper.EQ28_COMPENSABLE,
