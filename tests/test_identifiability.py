@@ -156,6 +156,18 @@ def test_greedy_takes_the_best_single_addition(criterion):
     assert first == best
 
 
+@pytest.mark.parametrize("criterion", ["D", "O1"])
+def test_greedy_each_step_is_the_best_addition_by_the_full_criterion(criterion):
+    """The Woodbury-updated greedy picks, at every step, the candidate whose addition gives the
+    largest criterion recomputed from scratch."""
+    blocks = candidate_blocks(seed=5, K=25, r=3, n=6)
+    chosen = greedy(blocks, 8, criterion)
+    for k in range(len(chosen)):
+        values = [criterion_value(blocks, [*chosen[:k], c], criterion) if c not in chosen[:k] else -np.inf
+                  for c in range(len(blocks))]
+        assert chosen[k] == int(np.argmax(values))
+
+
 @pytest.mark.parametrize("criterion", ["D", "prediction"])
 def test_detmax_is_never_worse_than_greedy_and_close_to_exhaustive(criterion):
     blocks = candidate_blocks(seed=2)

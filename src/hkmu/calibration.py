@@ -798,8 +798,7 @@ def simulate_values(model0: ErrorModel, state: NominalState, campaign: Campaign,
     """
     thetas = np.atleast_2d(np.asarray(thetas, float))
     M, N = thetas.shape[0], campaign.n_rows
-    big = _tiled_state(state, M)
-    R, p = actual_platform(model0, big, np.repeat(thetas, N, axis=0))
+    R, p = machines_platform(model0, state, campaign.d, thetas)
     rep = with_values(campaign, np.zeros((M, N, SLOTS)))
     pred = predict(rep, R, p, model0.machine.spindle_axis, T)
     if rng is not None:  # independent Gaussian noise of each value's sigma (hkmu.measurement.add_noise)
@@ -808,8 +807,20 @@ def simulate_values(model0: ErrorModel, state: NominalState, campaign: Campaign,
     return pred.reshape(M, N, SLOTS)
 
 
-def _tiled_state(state: NominalState, M: int) -> NominalState:
-    return state.take(np.tile(np.arange(state.poses.shape[0]), M))
+def machines_platform(model0: ErrorModel, state: NominalState, d, thetas) -> tuple[np.ndarray, np.ndarray]:
+    """Exact platform frames of machines ``thetas`` (M, n) at every row of ``state`` (commands
+    ``d`` (N, 5)): ``R`` (M*N, 3, 3) and ``p`` (M*N, 3), machine-major.
+
+    Rows that share a command (targets at several offsets, several kinds at one command) share
+    the platform, so each distinct command is solved once per machine.
+    """
+    thetas = np.atleast_2d(np.asarray(thetas, float))
+    M = thetas.shape[0]
+    _, first, inverse = np.unique(np.asarray(d, float), axis=0, return_index=True, return_inverse=True)
+    U = len(first)
+    R, p = actual_platform(model0, state.take(np.tile(first, M)), np.repeat(thetas, U, axis=0))
+    rows = (np.arange(M)[:, None] * U + np.ravel(inverse)[None, :]).ravel()
+    return R[rows], p[rows]
 
 
 def fit_many(problem: Problem, values, *, max_iter: int = 30, tol: float = 1e-8
@@ -839,9 +850,8 @@ def fit_many(problem: Problem, values, *, max_iter: int = 30, tol: float = 1e-8
     if problem.layout.frame:
         raise ValueError("fit_many does not estimate a frame")
     values = np.asarray(values, float)
-    M, N = values.shape[:2]
+    M = values.shape[0]
     camp = with_values(problem.campaign, values)
-    big = _tiled_state(problem.state, M)
     pinv = np.linalg.pinv(problem.jacobian())
     k = len(problem.layout.free)
     X = np.zeros((M, k))
@@ -852,7 +862,7 @@ def fit_many(problem: Problem, values, *, max_iter: int = 30, tol: float = 1e-8
         iterations += 1
         theta = np.zeros((M, len(sig)))
         theta[:, problem.layout.free] = X * sig[problem.layout.free]
-        R, p = actual_platform(problem.model0, big, np.repeat(theta, N, axis=0))
+        R, p = machines_platform(problem.model0, problem.state, problem.campaign.d, theta)
         r = -weighted_residuals(camp, predict(camp, R, p, problem.model0.machine.spindle_axis)).reshape(M, -1)
         if problem.prior:
             r = np.concatenate([r, X], axis=1)

@@ -31,6 +31,7 @@ from threadpoolctl import threadpool_limits
 
 from .accuracy import draw_samples
 from .calibration import (
+    NominalState,
     build_problem,
     estimation_error_covariance,
     fit_many,
@@ -154,6 +155,7 @@ class _Context:
         self.poses = study_poses(machine, s.grid)
         self.candidates = candidate_poses(machine, s.candidates, s.seed)
         self._models, self._maps, self._weights = {}, {}, {}
+        self._blocks, self._plans, self._states = {}, {}, {}
         model = self.model("paper", 0.0)
         self.thetas = draw_samples(model.sigmas, max(s.machines, s.sweep_machines), seed=s.seed + 12)
 
@@ -175,15 +177,36 @@ class _Context:
             self._weights[closure] = prediction_weights(self.model(closure), self.poses)
         return self._weights[closure]
 
+    def blocks(self, case: Case):
+        """The candidates' information blocks and commands for the campaign of ``case``."""
+        key = (case.model_closure, case.kind, case.offsets, case.noise_um, case.noise_deg)
+        if key not in self._blocks:
+            pivots = DISTANCE_PIVOTS if case.kind == "distance" else None
+            self._blocks[key] = candidate_blocks(self.model(case.model_closure, 0.0), self.candidates, case.kind,
+                                                 case.offsets, pivots, case.noise_um * 1e-6,
+                                                 np.radians(case.noise_deg))
+        return key, self._blocks[key]
+
+    def planned(self, case: Case) -> np.ndarray:
+        """Indices of the candidates the D-optimal plan of ``case`` selects."""
+        key, (blocks, _) = self.blocks(case)
+        if (key, case.n_commands) not in self._plans:
+            G, _ = self.weights(case.model_closure)
+            self._plans[key, case.n_commands] = plan(blocks, case.n_commands, "D", G).selected
+        return self._plans[key, case.n_commands]
+
+    def state(self, closure, d) -> NominalState:
+        """The nominal state of the model of ``closure`` (tool offset 0) at commands ``d``."""
+        key = (closure, np.asarray(d, float).tobytes())
+        if key not in self._states:
+            self._states[key] = nominal_state(self.model(closure, 0.0), d)
+        return self._states[key]
+
 
 def _commands(ctx: _Context, case: Case) -> np.ndarray:
-    model0 = ctx.model(case.model_closure, 0.0)
-    noise_m, noise_rad = case.noise_um * 1e-6, np.radians(case.noise_deg)
-    pivots = DISTANCE_PIVOTS if case.kind == "distance" else None
-    blocks, d = candidate_blocks(model0, ctx.candidates, case.kind, case.offsets, pivots, noise_m, noise_rad)
+    _, (_, d) = ctx.blocks(case)
     if case.planned:
-        G, _ = ctx.weights(case.model_closure)
-        return d[plan(blocks, case.n_commands, "D", G).selected]
+        return d[ctx.planned(case)]
     rng = np.random.default_rng(ctx.s.seed + case.n_commands)
     return d[rng.choice(len(d), case.n_commands, replace=False)]
 
@@ -197,8 +220,9 @@ def run_case(ctx: _Context, case: Case, n_machines: int) -> CaseResult:
                             np.radians(case.noise_deg))
     true0, model0 = ctx.model(case.true_closure, 0.0), ctx.model(case.model_closure, 0.0)
     rng = np.random.default_rng([ctx.s.seed, n_machines, case.n_commands, int(case.noise_um * 1000)])
-    values = simulate_values(true0, nominal_state(true0, camp.d), camp, thetas, rng)
-    problem = build_problem(model0, camp, frame=False, prior=case.prior == "tolerances")
+    values = simulate_values(true0, ctx.state(case.true_closure, camp.d), camp, thetas, rng)
+    problem = build_problem(model0, camp, frame=False, prior=case.prior == "tolerances",
+                            state=ctx.state(case.model_closure, camp.d))
     if case.prior == "none":
         from .identifiability import identifiability
 

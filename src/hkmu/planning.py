@@ -117,12 +117,33 @@ def greedy(blocks, n_select: int, criterion: str = "D", G=None, start=()) -> np.
     chosen = list(start)
     M = information_of(blocks, chosen, _ridge(criterion))
     Gp = G if criterion == "prediction" else None
+    if Gp is None:
+        return _greedy_logdet(blocks, n_select, chosen, np.linalg.inv(M))
     while len(chosen) < n_select:
         g = _gains(blocks, np.linalg.inv(M), Gp, +1.0)
         g[chosen] = -np.inf
         best = int(np.argmax(g))
         chosen.append(best)
         M += blocks[best].T @ blocks[best]
+    return np.array(chosen, int)
+
+
+def _greedy_logdet(blocks, n_select: int, chosen: list, Minv) -> np.ndarray:
+    """:func:`greedy` for D and O1, updating ``W_c = A_c M^-1 A_c^T`` of every candidate by
+    Woodbury after each addition (``K r^2 n`` per step instead of ``K r n^2``)."""
+    W = (blocks @ Minv) @ np.swapaxes(blocks, -1, -2)  # (K, r, r)
+    eye = np.eye(blocks.shape[1])
+    while len(chosen) < n_select:
+        sgn, g = np.linalg.slogdet(eye + W)
+        g = np.where(sgn > 0, g, -np.inf)
+        g[chosen] = -np.inf
+        best = int(np.argmax(g))
+        chosen.append(best)
+        u = Minv @ blocks[best].T  # M^-1 a^T, (n, r)
+        S_inv = np.linalg.inv(eye + blocks[best] @ u)
+        V = blocks @ u  # A_c M^-1 a^T, (K, r, r)
+        W -= V @ S_inv @ np.swapaxes(V, -1, -2)
+        Minv = Minv - u @ S_inv @ u.T
     return np.array(chosen, int)
 
 
