@@ -530,6 +530,13 @@ def test_report_piece(model, tmp_path):
     json.dumps(summary, allow_nan=False, default=float)
 
 
+def test_more_starts_reach_the_same_optimum(model):
+    """The study fits from one start; on the shipped machine more starts find the same misfit."""
+    one, three = (tl.fit_paper(model, "module", n=5, starts=k) for k in (1, 3))
+    for bounds in ("free", "plausible"):
+        assert getattr(three, bounds).cost == pytest.approx(getattr(one, bounds).cost, rel=1e-6)
+
+
 def test_cli_fit_paper_needs_the_papers_error_names(capsys, tmp_path):
     """A machine without the paper's error names (here the serial frame 2 loses its dy, which
     Eq 26 lists) cannot be fitted to the paper's figures: one line, exit 2, nothing written."""

@@ -191,8 +191,10 @@ class StudySettings:
     ``calibration`` sizes the calibration study (its seed is the study's ``seed``); the
     tolerance stage allocates for ``tolerance_spec_um`` / ``tolerance_spec_deg`` (the per-pose
     mean of sigma_T and sigma_R at every pose of both grids) and fits the paper's figures from
-    ``paper_fit_starts`` starts.  ``figures=False`` leaves the figures out (the numbers and
-    tables are the same).
+    ``paper_fit_starts`` starts (one: on the shipped machine four starts, the default of
+    ``hkmu tolerances --fit-paper``, reach the same optimum, misfit 1.62384176425 from each, in
+    four times the time).  ``figures=False`` leaves the figures out (the numbers and tables are
+    the same).
     """
 
     samples: int = 100_000
@@ -208,7 +210,7 @@ class StudySettings:
     calibration: CalibrationSettings = field(default_factory=CalibrationSettings)
     tolerance_spec_um: float = 40.0
     tolerance_spec_deg: float = 0.01
-    paper_fit_starts: int = 4
+    paper_fit_starts: int = 1
     figures: bool = True
 
     @classmethod
