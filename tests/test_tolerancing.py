@@ -123,6 +123,22 @@ def test_convexity_claims_on_random_segments():
 # ---------------------------------------------------------------------------------------
 
 
+def test_monte_carlo_by_workspace_is_the_monte_carlo_of_both_grids(model, tmap):
+    """Sampled workspace by workspace on the same machines, the statistics are bit for bit those of
+    one run over both grids, and the accuracy study's results of a grid are reused as they are."""
+    from hkmu.accuracy import _MEMO, monte_carlo
+
+    _MEMO.clear()
+    together = monte_carlo(tmap.M, model.sigmas, 3000, 4)
+    parts = tmap.monte_carlo(model.sigmas, 3000, 4)
+    for name in tl.INDICES:
+        for key in together[name]:
+            assert np.array_equal(parts[name][key], together[name][key]), (name, key)
+    rows = tmap.workspace == 1
+    alone = monte_carlo(tmap.M[rows], model.sigmas, 3000, 4)
+    assert np.array_equal(alone["sigma_T"]["p"], together["sigma_T"]["p"][rows])
+
+
 @pytest.fixture(scope="module")
 def sens(model, tmap):
     return tl.sensitivities(model, tmap)

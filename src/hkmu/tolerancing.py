@@ -162,8 +162,32 @@ class ToolErrorMap:
                 "both": np.ones(self.n_poses, bool)}
 
     def monte_carlo(self, sigmas, samples: int, seed: int = 0, progress=None) -> dict:
-        """Monte Carlo statistics (:func:`hkmu.accuracy.monte_carlo`) of the linear map over built machines."""
-        return monte_carlo(self.M, sigmas, samples, seed, progress=progress)
+        """Monte Carlo statistics (:func:`hkmu.accuracy.monte_carlo`) of the linear map over built machines.
+
+        Workspace by workspace, on the same machines: a pose's statistics do not depend on the
+        other poses, and the maps are those of the accuracy study's grids, whose results
+        :func:`hkmu.accuracy.monte_carlo` keeps (the shipped tolerances are not sampled twice).
+        """
+        parts = [np.flatnonzero(self.workspace == k) for k in range(len(WORKSPACES))]
+        parts = [rows for rows in parts if rows.size]
+        out = {name: {} for name in INDICES}
+        results = []
+        for k, rows in enumerate(parts):
+            sub = None if progress is None else _progress_share(progress, parts, k)
+            results.append(monte_carlo(self.M[rows], sigmas, samples, seed, progress=sub))
+        for name in INDICES:
+            for key in results[0][name]:
+                vals = np.empty(self.n_poses)
+                for rows, res in zip(parts, results, strict=True):
+                    vals[rows] = res[name][key]
+                out[name][key] = vals
+        return out
+
+
+def _progress_share(progress, parts: list, k: int):
+    """``progress(done, total)`` of part ``k`` of ``parts`` (index arrays), reported on the whole."""
+    before, total = sum(len(p) for p in parts[:k]), sum(len(p) for p in parts)
+    return lambda done, _n: progress(before + done, total)
 
 
 def _ident(model):
