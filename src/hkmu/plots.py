@@ -22,12 +22,16 @@ from .workspace import ORIENTATION_PLANES_M, PAPER_RANGES, WorkspaceScan, orient
 
 
 def save_figure(fig, path: str | Path, dpi: int = 130) -> Path:
-    """Save ``fig`` atomically to ``path`` (PNG) and close it."""
+    """Save ``fig`` atomically to ``path`` (PNG) and close it.
+
+    A figure with a layout engine (``layout="constrained"``) is laid out already; only the others
+    are cropped with ``bbox_inches="tight"``, which draws the whole figure once more to measure it.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}.png")
     try:
-        fig.savefig(tmp, dpi=dpi, bbox_inches="tight")
+        fig.savefig(tmp, dpi=dpi, bbox_inches=None if fig.get_layout_engine() is not None else "tight")
         os.replace(tmp, path)
     finally:
         plt.close(fig)
