@@ -43,3 +43,22 @@ def test_unit_normal_and_weighted_lstsq():
     r = (t + A @ x) * w[:, None]
     assert np.allclose(rel, np.linalg.norm(r, axis=0) / np.linalg.norm(t * w[:, None], axis=0))
     assert np.allclose((A * w[:, None]).T @ r, 0.0, atol=1e-12)  # normal equations: the residual is orthogonal
+
+
+def test_single_threaded_blas_limits_every_blas_and_restores_it():
+    """numpy's and scipy's BLAS both run on one thread inside, and as before outside (the
+    controller is found once and reused)."""
+    from threadpoolctl import threadpool_info
+
+    from hkmu.linalg import single_threaded_blas
+
+    def blas_threads():
+        return {d["filepath"]: d["num_threads"] for d in threadpool_info() if d["user_api"] == "blas"}
+
+    before = blas_threads()
+    assert before, "no BLAS library found"
+    for _ in range(2):
+        with single_threaded_blas():
+            inside = blas_threads()
+        assert set(inside) == set(before) and set(inside.values()) == {1}
+        assert blas_threads() == before

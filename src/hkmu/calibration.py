@@ -31,11 +31,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
 from . import measurement
 from .errors import ErrorModel
 from .kinematics import inverse_kinematics
+from .linalg import single_threaded_blas
 from .motion import nominal_fk
 from .screws import skew, so3_exp, so3_log
 from .validation import NominalMachine, exact_pose, prepare_exact
@@ -678,7 +678,7 @@ def calibrate(machine, campaign: Campaign, *, closure: str = "paper", frame: str
     grid : int
         Points per axis of the study grids over which ``predicted_rms_m`` is averaged.
     """
-    with threadpool_limits(1):  # small dense matrices: one BLAS thread is fastest, and never oversubscribes
+    with single_threaded_blas():  # small dense matrices: one BLAS thread is fastest, and never oversubscribes
         return _calibrate(machine, campaign, closure, frame, prior, loss, holdout, seed, grid)
 
 

@@ -27,7 +27,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
 from .accuracy import draw_samples
 from .calibration import (
@@ -42,6 +41,7 @@ from .calibration import (
 )
 from .errors import ErrorModel
 from .kinematics import inverse_kinematics
+from .linalg import single_threaded_blas
 from .planning import candidate_blocks, candidate_poses, command_campaign, plan
 
 DISTANCE_PIVOTS = ((0.0, 0.0, 0.0), (0.08, 0.0, 0.0), (0.0, 0.08, 0.0))
@@ -263,7 +263,7 @@ def calibration_study(machine, settings: StudySettings | None = None,
                       progress: Callable[[int, int], None] | None = None) -> CalibrationStudy:
     """Run the main case and the sweeps (module docstring); ``progress(done, total)`` per case."""
     s = settings or StudySettings()
-    with threadpool_limits(1):
+    with single_threaded_blas():
         ctx = _Context(machine, s)
         todo = cases(s)
         results = []

@@ -16,20 +16,31 @@ Every function takes leading batch axes and never loops over them in Python.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
-from threadpoolctl import threadpool_limits
+from threadpoolctl import ThreadpoolController
 
 from .screws import cross
 
 
-def single_threaded_blas() -> threadpool_limits:
+@functools.cache
+def _blas_controller() -> ThreadpoolController:
+    """The BLAS libraries of this process (numpy's and scipy's), found once: finding them scans
+    every loaded library, 1-4 ms, which the statistics' inner calls must not pay each time."""
+    import scipy.linalg  # noqa: F401  (loads scipy's BLAS, so the controller sees it too)
+
+    return ThreadpoolController()
+
+
+def single_threaded_blas():
     """Context in which BLAS runs on one thread.
 
     The products and decompositions here are small or many small ones: BLAS threads only add
     synchronisation, and on a busy machine they wait for each other (a 1200 x 94 SVD took
     100 times longer with two threads than with one on a loaded 2-core machine).
     """
-    return threadpool_limits(limits=1, user_api="blas")
+    return _blas_controller().limit(limits=1, user_api="blas")
 
 
 def unit_normal(a: np.ndarray, b: np.ndarray, rtol: float = 1e-12) -> np.ndarray:

@@ -90,6 +90,7 @@ from .accuracy import (
     study_grid,
 )
 from .exceptions import DataFileError, UsageError
+from .linalg import single_threaded_blas
 from .screws import ANGULAR, LINEAR
 
 _U2, _W = sphere_rule()  # the quadrature of exact_norm_stats, differentiated here
@@ -1179,14 +1180,13 @@ def allocate(tmap: ToolErrorMap, costs: Costs, spec: dict, statistic: str = "mea
         the best achievable figure (every statistic is increasing in every tolerance, so the
         tightest bounds minimise all of them at once).
     """
-    from threadpoolctl import threadpool_limits
 
     _check_statistic(statistic)
     if solver not in SOLVERS:
         raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
     if solver == "auto":  # the linearisation needs a map linear in the variances
         solver = "slsqp" if statistic == P_KEY or isinstance(tmap, CalibrationErrorMap) else "mm"
-    with threadpool_limits(limits=1, user_api="blas"):  # small dense products: one thread is fastest and steady
+    with single_threaded_blas():  # small dense products: one thread is fastest and steady
         return _allocate(tmap, costs, spec, statistic, sigma_fraction, solver)
 
 
@@ -1822,7 +1822,6 @@ def fit_paper(model, grouping: str = "module", n: int = 21, starts: int = 4, see
     with any tolerances, and within :data:`PLAUSIBLE`.  The improvements use the paper's own
     compensable lists (:func:`paper_sets`); each fit also gives the improvements with our sets.
     """
-    from threadpoolctl import threadpool_limits
 
     from .compensation import compensated_sets
 
@@ -1845,7 +1844,7 @@ def fit_paper(model, grouping: str = "module", n: int = 21, starts: int = 4, see
     results = {"shipped": PaperFitResult("shipped", ref.copy(), pm.evaluate(np.zeros(len(groups)), jac=False)[0],
                                          _our_improvements(pm, ours_model, np.zeros(len(groups))), math.nan, 1)}
     total, done = len(boxes) * len(y_starts), 0
-    with threadpool_limits(limits=1, user_api="blas"):
+    with single_threaded_blas():
         for bounds, (lo, hi) in boxes.items():
             best = None
             for y0 in y_starts:
