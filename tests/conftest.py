@@ -2,6 +2,7 @@
 quick study (run once per session, in the background) and coarse study settings."""
 
 import copy
+import json
 import os
 import shutil
 import subprocess
@@ -13,10 +14,19 @@ import numpy as np
 import pytest
 from hypothesis import settings
 from hypothesis import strategies as st
+from threadpoolctl import threadpool_limits
 
+import background
 from hkmu.calibration_study import StudySettings as CalibrationSettings
 from hkmu.machine import load_machine, machine_from_dict
 from hkmu.report import StudySettings
+
+# The tests and the background worker (tests/background.py) share the two cores: BLAS runs on one
+# thread in each (and in the commands the tests start), so that their threads do not wait for each
+# other.  Results do not depend on it.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+_ONE_BLAS_THREAD = threadpool_limits(1, user_api="blas")
 
 settings.register_profile("ci", max_examples=40, deadline=None, derandomize=True)
 settings.load_profile("ci")
@@ -70,44 +80,73 @@ def coarse_settings(samples: int = 2000) -> StudySettings:
                          calibration=calibration, paper_fit_starts=1, figures=False)
 
 
-_QUICK_STUDY: dict = {}
-"""The background ``hkmu reproduce --quick`` of this session: its process and output folder."""
+QUICK_STUDY = ("quick_study", [["reproduce", "--quick", "--quiet", "--out", "{out}/study"]])
+"""``hkmu reproduce --quick`` of the shipped machine: the first job of the background worker."""
+
+_BACKGROUND: dict = {}
+"""This session's background jobs: their folder (``root``), steps by name, and the worker process."""
 
 
-def _start_quick_study() -> None:
-    """Start ``hkmu reproduce --quick`` in its own process (the second core), once."""
-    if _QUICK_STUDY:
-        return
-    root = Path(tempfile.mkdtemp(prefix="hkmu-quick-study-"))
-    out = root / "study"
-    proc = subprocess.Popen([sys.executable, "-m", "hkmu.cli", "reproduce", "--quick", "--quiet", "--out", str(out)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    _QUICK_STUDY.update(root=root, out=out, proc=proc)
+def pytest_configure(config):
+    config.addinivalue_line("markers", "background(name, *steps): the test reads the background job `name` "
+                                       "(tests/background.py); steps are hkmu command lines or 'module:function'")
+
+
+def _jobs_of(items) -> list[tuple[str, list]]:
+    """The background jobs the selected tests read, in the order they are first needed."""
+    jobs: dict[str, list] = {}
+    for item in items:
+        if "quick_study" in getattr(item, "fixturenames", ()):
+            jobs.setdefault(*QUICK_STUDY)
+        for mark in item.iter_markers("background"):
+            name, *steps = mark.args
+            assert jobs.setdefault(name, steps) == steps, f"two definitions of the background job {name!r}"
+    return list(jobs.items())
 
 
 def pytest_collection_modifyitems(session, config, items):
-    """When a selected test needs the quick study, start it now: it runs while the other tests do
-    (not in pytest-xdist workers, which each collect every test: there it starts when first needed)."""
-    needed = any("quick_study" in getattr(item, "fixturenames", ()) for item in items)
-    if needed and os.environ.get("PYTEST_XDIST_WORKER") is None:
-        _start_quick_study()
+    """Start the worker of the selected tests' jobs now: the quick study first (the longest), then the
+    others from the last needed to the first, while the first ones are run by the tests themselves if
+    the worker has not reached them (not in pytest-xdist workers, which each collect every test:
+    there every job runs in the test that needs it)."""
+    jobs = _jobs_of(items)
+    root = Path(tempfile.mkdtemp(prefix="hkmu-test-jobs-"))
+    _BACKGROUND.update(root=root, steps=dict(jobs), worker=None)
+    if not jobs or os.environ.get("PYTEST_XDIST_WORKER") is not None:
+        return
+    order = [job for job in jobs if job[0] == QUICK_STUDY[0]] + [job for job in jobs[::-1] if job[0] != QUICK_STUDY[0]]
+    (root / "jobs.json").write_text(json.dumps(order))
+    _BACKGROUND["worker"] = subprocess.Popen([sys.executable, str(Path(__file__).with_name("background.py")),
+                                              str(root)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                             text=True)
 
 
 def pytest_sessionfinish(session, exitstatus):
-    proc = _QUICK_STUDY.get("proc")
-    if proc is not None and proc.poll() is None:
-        proc.kill()
-        proc.wait()
-    if "root" in _QUICK_STUDY:
-        shutil.rmtree(_QUICK_STUDY["root"], ignore_errors=True)
+    worker = _BACKGROUND.get("worker")
+    if worker is not None and worker.poll() is None:
+        worker.kill()
+        worker.wait()
+    if "root" in _BACKGROUND:
+        shutil.rmtree(_BACKGROUND["root"], ignore_errors=True)
+
+
+def background_job(name: str) -> background.Job:
+    """The finished job ``name`` (see tests/background.py)."""
+    steps = _BACKGROUND["steps"][name]
+    return background.get(_BACKGROUND["root"], name, steps, _BACKGROUND["worker"])
+
+
+@pytest.fixture
+def job(request) -> background.Job:
+    """The background job named by the test's ``background`` mark, finished."""
+    return background_job(request.node.get_closest_marker("background").args[0])
 
 
 @pytest.fixture(scope="session")
 def quick_study():
-    """``hkmu reproduce --quick`` of the shipped machine, once per session (started in the background
-    when the tests are collected): its output folder."""
-    _start_quick_study()
-    proc = _QUICK_STUDY["proc"]
-    _, stderr = proc.communicate(timeout=900)
-    assert proc.returncode == 0, f"hkmu reproduce --quick failed ({proc.returncode}): {stderr[-3000:]}"
-    return _QUICK_STUDY["out"]
+    """``hkmu reproduce --quick`` of the shipped machine, once per session (the background worker's first
+    job): its output folder."""
+    study = background_job(QUICK_STUDY[0])
+    code, _, stderr = study.run()
+    assert code == 0, f"hkmu reproduce --quick failed ({code}): {stderr[-3000:]}"
+    return study.out / "study"

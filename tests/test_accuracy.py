@@ -169,17 +169,19 @@ def test_tolerance_files(tmp_path):
         load_tolerances(m, c)
 
 
-def test_accuracy_cli_contract(capsys, tmp_path):
-    code = main(["accuracy", "--workspace", "orientation", "--samples", "2000", "--grid", "5", "--json",
-                 "--out", str(tmp_path), "--quiet"])
-    out = json.loads(capsys.readouterr().out)
+@pytest.mark.background("accuracy_contract", ["accuracy", "--workspace", "orientation", "--samples", "2000", "--grid",
+                                              "5", "--json", "--out", "{out}", "--quiet"])
+def test_accuracy_cli_contract(job):
+    code, stdout, _ = job.run()
+    out = json.loads(stdout)
+    folder = job.out
     assert code == 0
     for key in ("workspace", "method", "samples", "sigma_T_um", "sigma_R_deg", "planes", "masked", "evaluated",
                 "contributions"):
         assert key in out
     assert set(out["planes"]) == {"0.15", "0.25", "0.35"}
     assert {"mean", "max"} <= set(out["sigma_T_um"]) and {"parallel", "serial", "top"} <= set(out["contributions"])
-    assert (tmp_path / "orientation_cei_maps.png").exists() and (tmp_path / "orientation_grid.csv").exists()
+    assert (folder / "orientation_cei_maps.png").exists() and (folder / "orientation_grid.csv").exists()
 
 
 def test_accuracy_cli_bad_input(capsys, tmp_path):

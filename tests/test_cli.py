@@ -29,13 +29,15 @@ def test_ik_negative_angle_and_unreachable(capsys):
     assert code == 0 and data["reachable"] is False and "U (first axis)" in data["reason"]
 
 
-def test_workspace_json_contract(capsys, tmp_path):
-    code, out, _ = run(capsys, "workspace", "--json", "--out", str(tmp_path), "--step-deg", "3", "--quiet")
+@pytest.mark.background("workspace_contract", ["workspace", "--json", "--out", "{out}", "--step-deg", "3", "--quiet"])
+def test_workspace_json_contract(job):
+    code, out, _ = job.run()
+    folder = job.out
     assert code == 0
     data = json.loads(out)
     for key in ("psi_deg", "theta_deg", "x_m", "y_m", "z_m"):
         assert len(data[key]) == 2 and data[key][0] < data[key][1]
-    assert (tmp_path / "workspace.png").stat().st_size > 10_000
+    assert (folder / "workspace.png").stat().st_size > 10_000
 
 
 def test_info_json(capsys):

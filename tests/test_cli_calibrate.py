@@ -118,17 +118,19 @@ def test_options_of_another_mode_are_refused(capsys, tmp_path):
     assert code == 2 and "--n: required" in err
 
 
-def test_study_quick_writes_its_files(capsys, tmp_path):
-    code, out, _ = run(capsys, "calibrate", "study", "--quick", "--machines", "6", "--out", tmp_path, "--json",
-                       "--quiet")
+@pytest.mark.background("calibrate_study", ["calibrate", "study", "--quick", "--machines", "6", "--out", "{out}",
+                                            "--json", "--quiet"])
+def test_study_quick_writes_its_files(job):
+    code, out, _ = job.run()
+    folder = job.out
     assert code == 0
     doc = json.loads(out)
     main_case = doc["cases"][0]
     assert main_case["tool_after_um"]["median"] < 0.1 * main_case["tool_before_um"]["median"]
-    with open(tmp_path / "calibration_study.csv") as f:
+    with open(folder / "calibration_study.csv") as f:
         table = list(csv.reader(f))
     assert len(table) == len(doc["cases"]) + 1 and all(len(r) == len(table[0]) for r in table)
-    assert (tmp_path / "calibration_study.png").stat().st_size > 10_000
+    assert (folder / "calibration_study.png").stat().st_size > 10_000
 
 
 def test_measurements_in_the_wrong_unit_are_refused_not_fitted(capsys, loop, tmp_path):

@@ -17,8 +17,9 @@ from hypothesis import strategies as st
 
 from fuzz_campaign import MUTATIONS, POSES, check_load, classify, mutate, run_case, run_cli
 
-EXAMPLES = 200
-"""Mutated files per test run (5-15 s on the shared 2-core machine; the suite's budget is 20 s)."""
+EXAMPLES = 80
+"""Mutated files per test run (3-6 s on the shared 2-core machine); every kind also goes through every
+command once in ``test_every_mutation_kind_once_and_figures_of_an_odd_machine``."""
 
 
 def _problems(runs, path):
@@ -42,11 +43,12 @@ def test_mutated_machine_file_ends_in_exit_0_or_one_error_line(tmp_path_factory,
 
 
 def test_every_mutation_kind_once_and_figures_of_an_odd_machine(tmp_path):
-    """Each kind once; then accuracy with its figures on a perturbed machine that loads."""
+    """Each kind once through every command (accuracy when the file loads); then accuracy with its
+    figures on a perturbed machine that loads."""
     for k, kind in enumerate(MUTATIONS):
         path = tmp_path / f"m{k}.toml"
         path.write_bytes(mutate(kind, random.Random(k)))
-        runs = run_case(str(path), str(tmp_path / "out"), POSES[k % len(POSES)], accuracy=False, plots=False)
+        runs = run_case(str(path), str(tmp_path / "out"), POSES[k % len(POSES)], accuracy=True, plots=False)
         assert not _problems(runs, str(path)), kind
     seeds = (s for s in range(50) if check_load(_write(tmp_path / "p.toml", mutate("perturb", random.Random(s))))
              ["loaded"])

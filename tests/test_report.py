@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import coarse_settings
+from conftest import coarse_settings, three_prs_machine
 from hkmu import report
 from hkmu.cli import main
 from hkmu.report import CALIBRATION_TARGETS, STAGES
@@ -137,18 +137,22 @@ def test_tolerance_stage_allocation_meets_the_spec_for_less_than_uniform_scaling
     assert s["tolerances"]["paper_fit"]["verdict"] in (quick_study / "report.md").read_text()
 
 
-def test_report_numbers_equal_the_commands(quick_study, capsys, tmp_path):
+_QUICK = report.StudySettings.quick()
+
+
+@pytest.mark.background("report_commands",
+                        ["accuracy", "--workspace", "orientation", "--samples", str(_QUICK.samples), "--grid",
+                         str(_QUICK.grid), "--seed", "0", "--json", "--quiet", "--out", "{out}/acc"],
+                        ["identify", "--method", "projection", "--json", "--quiet", "--out", "{out}/id"])
+def test_report_numbers_equal_the_commands(quick_study, job):
     s = _summary(quick_study)
-    st = report.StudySettings.quick()
-    main(["accuracy", "--workspace", "orientation", "--samples", str(st.samples), "--grid", str(st.grid), "--seed",
-          "0", "--json", "--quiet", "--out", str(tmp_path / "acc")])
-    acc = json.loads(capsys.readouterr().out)
+    tmp_path = job.out
+    acc = json.loads(job.run(0)[1])
     assert acc["sigma_T_um"] == s["accuracy"]["orientation"]["mc"]["sigma_T_um"]
     assert acc["sigma_R_deg"] == s["accuracy"]["orientation"]["mc"]["sigma_R_deg"]
     assert _read_csv(tmp_path / "acc" / "orientation_grid.csv") == _read_csv(quick_study / "tables" /
                                                                              "orientation_cei_grid.csv")
-    main(["identify", "--method", "projection", "--json", "--quiet", "--out", str(tmp_path / "id")])
-    ident = json.loads(capsys.readouterr().out)
+    ident = json.loads(job.run(1)[1])
     assert ident["counts"] == s["counts"]["projection"]
     assert _read_csv(tmp_path / "id" / "identify_projection_vs_paper.csv") == _read_csv(
         quick_study / "tables" / "projection_vs_paper.csv")
@@ -235,14 +239,23 @@ def test_docs_tour_runs(capsys):
     assert "d1..d5" in out and "residual sigma_T" in out
 
 
-def test_reproduce_a_3prs_head(tmp_path, prs3_machine):
+def prs3_study(out: Path) -> int:
+    """The study of the 3-PRS head with coarse settings (a background job): ``out/prs``."""
+    report.reproduce(three_prs_machine(), out / "prs", coarse_settings())
+    return 0
+
+
+@pytest.mark.background("prs3_study", "test_report:prs3_study")
+def test_reproduce_a_3prs_head(job, prs3_machine):
     """Machines of the same class work end to end, every stage: e.g. a 3-PRS head (no PRU limb, not
     overconstrained, none of the paper's error names after the first frames)."""
     from hkmu.errors import source_errors
 
     n_source = sum(e.kind == "source" for e in source_errors(prs3_machine))
     assert n_source == 3 * 26 + 16  # the rules of Sec 2.2 keep dy after each slider
-    s = report.reproduce(prs3_machine, tmp_path / "prs", coarse_settings())
+    assert job.run()[0] == 0
+    tmp_path = job.out
+    s = _summary(tmp_path / "prs")
     assert s["counts"]["machine"]["compensable"] + s["counts"]["machine"]["noncompensable"] == n_source
     machine_method = json.loads((tmp_path / "prs" / "tables" / "identify_machine.json").read_text())
     assert machine_method["strain_inducing"] == []  # three constraint forces: nothing to strain

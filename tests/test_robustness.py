@@ -498,25 +498,45 @@ def test_stale_temporary_folders_of_killed_runs_are_removed(capsys, tmp_path, mo
     assert not dead.exists() and live.exists() and other.exists() and mine.exists()
 
 
-def _start_reproduce(out):
+def _spawn_reproduce(out):
     env = {k: v for k, v in os.environ.items() if k != "PYTHONWARNINGS"}  # what a user sees
-    p = subprocess.Popen([sys.executable, "-m", "hkmu.cli", "reproduce", "--quick", "--quiet", "--out", str(out)],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    return subprocess.Popen([sys.executable, "-m", "hkmu.cli", "reproduce", "--quick", "--quiet", "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+
+
+def _wait_inside_the_study(p, out):
     deadline = time.monotonic() + 60
     pattern = str(out.parent / f".{out.name}{report.TMP_TAG}*")
     while not glob.glob(pattern) and p.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.05)
-    time.sleep(0.5)  # inside the study
+        time.sleep(0.02)
+    time.sleep(0.2)  # inside the study
     assert p.poll() is None and glob.glob(pattern), "the study did not start"
-    return p, pattern
+    return pattern
+
+
+SIGNALS = [(signal.SIGINT, 130, "hkmu: interrupted\n"), (signal.SIGTERM, 143, "hkmu: terminated\n")]
+
+
+@pytest.fixture(scope="module")
+def reproduce_processes(request, tmp_path_factory):
+    """One real ``hkmu reproduce --quick`` process per signal the selected tests send, started together
+    (their start-up overlaps) and each inside its study: {signal: (process, folder)}."""
+    wanted = {item.callspec.params["sig"] for item in request.session.items
+              if getattr(item, "originalname", None) == "test_signal_during_reproduce_in_a_real_process"}
+    outs = {sig: tmp_path_factory.mktemp(f"signal{int(sig)}") / "study" for sig in sorted(wanted)}
+    procs = {sig: _spawn_reproduce(out) for sig, out in outs.items()}
+    yield {sig: (p, outs[sig]) for sig, p in procs.items()}
+    for p in procs.values():
+        if p.poll() is None:
+            p.kill()
+            p.communicate()
 
 
 @pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
-@pytest.mark.parametrize("sig,code,line", [(signal.SIGINT, 130, "hkmu: interrupted\n"),
-                                           (signal.SIGTERM, 143, "hkmu: terminated\n")])
-def test_signal_during_reproduce_in_a_real_process(tmp_path, sig, code, line):
-    out = tmp_path / "study"
-    p, pattern = _start_reproduce(out)
+@pytest.mark.parametrize("sig,code,line", SIGNALS)
+def test_signal_during_reproduce_in_a_real_process(reproduce_processes, sig, code, line):
+    p, out = reproduce_processes[sig]
+    pattern = _wait_inside_the_study(p, out)
     p.send_signal(sig)
     stdout, stderr = p.communicate(timeout=60)
     assert (p.returncode, stdout, stderr) == (code, "", line), stderr[-2000:]

@@ -470,17 +470,21 @@ def run(capsys, *argv):
     return code, out, err
 
 
-def test_cli_allocation_json_contract(capsys, tmp_path):
-    out_file = tmp_path / "allocated.toml"
-    code, out, _ = run(capsys, "tolerances", "--spec-um", "60", "--grid", str(GRID), "--samples", "2000",
-                       "--out", str(out_file), "--figures", str(tmp_path), "--json", "--quiet")
+@pytest.mark.background("tolerances_allocation",
+                        ["tolerances", "--spec-um", "60", "--grid", str(GRID), "--samples", "2000",
+                         "--out", "{out}/allocated.toml", "--figures", "{out}", "--json", "--quiet"],
+                        ["accuracy", "--tolerances", "{out}/allocated.toml", "--workspace", "position", "--method",
+                         "exact", "--grid", str(GRID), "--out", "{out}/acc", "--json", "--quiet"])
+def test_cli_allocation_json_contract(job):
+    folder = job.out
+    out_file = folder / "allocated.toml"
+    code, out, _ = job.run(0)
     assert code == 0
     d = json.loads(out)
     assert d["feasible"] is True and len(d["tolerances"]) == 94 and d["cost"] < d["uniform_cost"]
     assert d["worst"]["sigma_T_um"] <= 60 and set(d["binding"].values()) <= {"tightest", "loosest"}
-    assert out_file.exists() and (tmp_path / "allocation.png").stat().st_size > 10_000
-    code, out, _ = run(capsys, "accuracy", "--tolerances", str(out_file), "--workspace", "position", "--method",
-                       "exact", "--grid", str(GRID), "--out", str(tmp_path / "acc"), "--json", "--quiet")
+    assert out_file.exists() and (folder / "allocation.png").stat().st_size > 10_000
+    code, out, _ = job.run(1)  # accuracy with the allocated file
     assert code == 0 and json.loads(out)["sigma_T_um"]["max"] <= 60 * (1 + 1e-9)
 
 
@@ -506,12 +510,15 @@ def test_cli_bad_input(capsys, argv, msg):
     assert code == 2 and out == "" and msg in err and err.strip().count("\n") == 0
 
 
-def test_cli_sensitivity_after_compensation(capsys, tmp_path):
-    code, out, _ = run(capsys, "tolerances", "--sensitivity", "--after", "compensation", "--method", "modified",
-                       "--grid", "5", "--figures", str(tmp_path), "--json", "--quiet")
+@pytest.mark.background("tolerances_sensitivity",
+                        ["tolerances", "--sensitivity", "--after", "compensation", "--method", "modified", "--grid",
+                         "5", "--figures", "{out}", "--json", "--quiet"])
+def test_cli_sensitivity_after_compensation(job):
+    code, out, _ = job.run()
+    folder = job.out
     d = json.loads(out)
     assert code == 0 and d["after"] == "compensation" and d["method"] == "modified"
-    assert (tmp_path / "sensitivity.png").exists()
+    assert (folder / "sensitivity.png").exists()
 
 
 def test_report_piece(model, tmp_path):
