@@ -2,6 +2,7 @@
 
 import json
 import math
+import pickle
 
 import numpy as np
 import pytest
@@ -9,6 +10,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from scipy.optimize import linprog, minimize
 
+from conftest import background_job
 from hkmu import tolerancing as tl
 from hkmu.accuracy import exact_norm_stats, exact_stats, monte_carlo, variance_shares
 from hkmu.cli import main
@@ -269,15 +271,36 @@ def test_interior_point_against_slsqp():
     assert fun(x)[0] == pytest.approx(ref.fun, rel=1e-8)
 
 
-@pytest.fixture(scope="module", params=[("mean", "reciprocal"), (tl.P_KEY, "exponential"), ("rms", "reciprocal")])
-def allocation(request, model, tmap, f):
-    statistic, cost_model = request.param
-    costs = tl.default_costs(model.errors, cost_model)
-    scale = {"mean": 1.0, tl.P_KEY: 2.6, "rms": 1.1}[statistic]
-    spec = {"sigma_T": SPEC_T * scale, "sigma_R": SPEC_R * scale}
-    return tl.allocate(tmap, costs, spec, statistic, f), costs
+ALLOCATION_CASES = [("mean", "reciprocal"), (tl.P_KEY, "exponential"), ("rms", "reciprocal")]
+"""(statistic, cost model) of the allocations checked for optimality."""
 
 
+def allocations_job(out) -> int:
+    """The allocations of :data:`ALLOCATION_CASES` on the shipped machine (a background job; seconds
+    each): pickled to ``out/allocations.pickle``."""
+    model = ErrorModel(load_machine())
+    tmap, f = tl.tool_error_map(model, n=GRID), model.machine.tolerances.sigma_fraction
+    done = []
+    for statistic, cost_model in ALLOCATION_CASES:
+        costs = tl.default_costs(model.errors, cost_model)
+        scale = {"mean": 1.0, tl.P_KEY: 2.6, "rms": 1.1}[statistic]
+        spec = {"sigma_T": SPEC_T * scale, "sigma_R": SPEC_R * scale}
+        done.append((tl.allocate(tmap, costs, spec, statistic, f), costs))
+    (out / "allocations.pickle").write_bytes(pickle.dumps(done))
+    return 0
+
+
+ALLOCATIONS = pytest.mark.background("tolerancing_allocations", "test_tolerancing:allocations_job")
+
+
+@pytest.fixture(scope="module", params=range(len(ALLOCATION_CASES)), ids=[s for s, _ in ALLOCATION_CASES])
+def allocation(request):
+    job = background_job("tolerancing_allocations")
+    assert job.run()[0] == 0
+    return pickle.loads((job.out / "allocations.pickle").read_bytes())[request.param]
+
+
+@ALLOCATIONS
 def test_allocation_is_feasible_at_every_pose(allocation, model, tmap, f):
     alloc, costs = allocation
     assert alloc.feasible
@@ -288,6 +311,7 @@ def test_allocation_is_feasible_at_every_pose(allocation, model, tmap, f):
     assert max(alloc.worst[i] / s for i, s in alloc.spec.items()) == pytest.approx(1.0, abs=1e-6)  # it binds
 
 
+@ALLOCATIONS
 def test_allocation_passes_the_kkt_check(allocation):
     alloc, _ = allocation
     assert alloc.kkt["residual"] < 1e-5
@@ -295,6 +319,7 @@ def test_allocation_passes_the_kkt_check(allocation):
     assert all(np.all(m >= 0) for m in alloc.kkt["multipliers"].values())
 
 
+@ALLOCATIONS
 def test_no_small_feasible_step_lowers_the_cost(allocation, tmap, f):
     """Linearised: no direction keeps the active constraints and the bounds and lowers the cost (an LP);
     nonlinear: small random steps, pulled back into the feasible set, never cost less."""
@@ -521,16 +546,27 @@ def test_cli_sensitivity_after_compensation(job):
     assert (folder / "sensitivity.png").exists()
 
 
-def test_report_piece(model, tmp_path):
+def report_piece_job(out) -> int:
+    """The tolerance stage's results and figures with small sizes (a background job): the results
+    pickled to ``out/report.pickle``, the figures in ``out``."""
     from hkmu.plots import plot_tolerance_report
+
+    rep = tl.tolerance_report(ErrorModel(load_machine()), spec_um=60.0, spec_deg=0.02, n=5, samples=2000, starts=1)
+    figures = plot_tolerance_report(rep, out)
+    (out / "report.pickle").write_bytes(pickle.dumps((rep, figures)))
+    return 0
+
+
+@pytest.mark.background("tolerance_report_piece", "test_tolerancing:report_piece_job")
+def test_report_piece(job):
     from hkmu.report import Report
 
-    rep = tl.tolerance_report(model, spec_um=60.0, spec_deg=0.02, n=5, samples=2000, starts=1)
-    figures = plot_tolerance_report(rep, tmp_path)
+    assert job.run()[0] == 0
+    rep, figures = pickle.loads((job.out / "report.pickle").read_bytes())
     assert set(figures) == {"sensitivity", "allocation", "paper_fit"} and all(p.exists() for p in figures.values())
     doc = Report("t")
     rep.report_section(doc, figures)
-    text = doc.markdown(tmp_path)
+    text = doc.markdown(job.out)
     assert "Tolerance design" in text and "saving of" in text and rep.fit.verdict() in text
     summary = rep.summary()
     assert summary["allocation"]["feasible"] and len(summary["sensitivity"]["top"]) == 10
