@@ -37,6 +37,7 @@ class Job:
     out: Path
     runs: list[dict]
     ran_in: str  # "worker" or "test"
+    seconds: float = 0.0
 
     def run(self, k: int = 0) -> tuple[int | None, str, str]:
         """(code, stdout, stderr) of step ``k``; a step that raised fails here with its traceback."""
@@ -84,11 +85,13 @@ def _step(step, out: Path) -> dict:
 def run_job(root: Path, name: str, steps: list, ran_in: str) -> Job:
     """Run a claimed job and write its result (the file appears whole: written, then renamed)."""
     out = job_dir(root, name)
+    t0 = time.perf_counter()
     runs = [_step(step, out) for step in steps]
+    seconds = time.perf_counter() - t0
     tmp = out / f".{RESULT}.tmp"
-    tmp.write_text(json.dumps({"runs": runs, "ran_in": ran_in}))
+    tmp.write_text(json.dumps({"runs": runs, "ran_in": ran_in, "seconds": seconds}))
     os.replace(tmp, out / RESULT)
-    return Job(name, out, runs, ran_in)
+    return Job(name, out, runs, ran_in, seconds)
 
 
 def read_job(root: Path, name: str) -> Job | None:
@@ -96,7 +99,7 @@ def read_job(root: Path, name: str) -> Job | None:
     if not path.exists():
         return None
     doc = json.loads(path.read_text())
-    return Job(name, job_dir(root, name), doc["runs"], doc["ran_in"])
+    return Job(name, job_dir(root, name), doc["runs"], doc["ran_in"], doc["seconds"])
 
 
 def get(root: Path, name: str, steps: list, worker=None, timeout: float = 900.0) -> Job:

@@ -121,7 +121,17 @@ def pytest_collection_modifyitems(session, config, items):
                                              text=True)
 
 
-def pytest_sessionfinish(session, exitstatus):
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    """With -v: where each background job ran and how long it took (to balance the two processes)."""
+    if config.option.verbose < 0 or "root" not in _BACKGROUND:
+        return
+    for name in _BACKGROUND["steps"]:
+        job = background.read_job(_BACKGROUND["root"], name)
+        state = f"{job.ran_in}, {job.seconds:.1f} s" if job else "not run"
+        terminalreporter.write_line(f"background job {name}: {state}")
+
+
+def pytest_unconfigure(config):
     worker = _BACKGROUND.get("worker")
     if worker is not None and worker.poll() is None:
         worker.kill()
