@@ -105,10 +105,12 @@ def _jobs_of(items) -> list[tuple[str, list]]:
 
 
 def pytest_collection_modifyitems(session, config, items):
-    """Start the worker of the selected tests' jobs now: the quick study first (the longest), then the
+    """Run the tests that read the quick study last, and start the worker of the selected tests' jobs
+    now: the quick study first (the longest), then the
     others from the last needed to the first, while the first ones are run by the tests themselves if
     the worker has not reached them (not in pytest-xdist workers, which each collect every test:
     there every job runs in the test that needs it)."""
+    items.sort(key=lambda item: "quick_study" in getattr(item, "fixturenames", ()))  # last: the longest job
     jobs = _jobs_of(items)
     root = Path(tempfile.mkdtemp(prefix="hkmu-test-jobs-"))
     _BACKGROUND.update(root=root, steps=dict(jobs), worker=None)
