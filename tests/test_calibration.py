@@ -66,6 +66,30 @@ def drawn(seed, n=1):
     return np.random.default_rng(seed).normal(size=(n, len(s["sig"]))) * s["sig"]
 
 
+def test_machines_platform_solves_each_command_once_and_equals_the_row_by_row_solve(monkeypatch):
+    """Rows sharing a command (two offsets here) get the platform solved once per machine; the frames
+    are those of solving every row of every machine on its own."""
+    import hkmu.calibration as cal
+    from hkmu.calibration import actual_platform, machines_platform
+
+    s = setup()
+    camp = template("point", n_commands=5)
+    state = nominal_state(s["model0"], camp.d)
+    thetas = drawn(8, n=3)
+    solved = []
+    monkeypatch.setattr(cal, "actual_platform",
+                        lambda m0, st, th: solved.append(len(th)) or actual_platform(m0, st, th))
+    R, p = machines_platform(s["model0"], state, camp.d, thetas)
+    monkeypatch.undo()
+    assert solved == [3 * 5] and camp.n_rows == 2 * 5
+    N = camp.n_rows
+    for m, theta in enumerate(thetas):
+        R1, p1 = actual_platform(s["model0"], state, np.tile(theta, (N, 1)))
+        np.testing.assert_allclose(R[m * N:(m + 1) * N], R1, rtol=0, atol=1e-14)
+        np.testing.assert_allclose(p[m * N:(m + 1) * N], p1, rtol=0, atol=1e-14)
+    assert not np.allclose(R[:N], R[N:2 * N])  # different machines, different frames
+
+
 @pytest.mark.parametrize("kind", ["point", "pose", "distance"])
 def test_measurement_jacobian_is_the_derivative_of_the_exact_predictions(kind):
     s = setup()
