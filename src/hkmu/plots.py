@@ -46,14 +46,17 @@ def plot_workspace(machine: Machine, scan: WorkspaceScan, path: str | Path,
 
     (a) reachable (psi, theta) region at several heights z0 with the paper's ranges;
     (b) extreme psi and theta against z0; (c) reachable (x0, y0) region, level platform
-    and union over all reachable orientations.
+    and union over all reachable orientations.  The slices of (a) are sampled at half the
+    scan's angular step, at least 0.5 deg (a coarse scan, ``--quick``, gets coarse slices).
     """
     fig, axes = plt.subplots(1, 3, figsize=(16, 5.2))
     ax = axes[0]
     cmap = plt.get_cmap("viridis")
     styles = ["-", "--", "-.", ":", (0, (1, 3))]
+    scan_step = float(np.degrees(np.abs(scan.psi[1] - scan.psi[0]))) if len(scan.psi) > 1 else 1.0
+    slice_step = max(0.5, round(scan_step / 2.0, 6))
     for k, z in enumerate(planes):
-        psi, theta, ok = orientation_slice(machine, z)
+        psi, theta, ok = orientation_slice(machine, z, step_deg=slice_step)
         color = cmap(k / max(len(planes) - 1, 1))
         if ok.any():
             ax.contourf(psi, theta, ok.T.astype(float), levels=[0.5, 1.5], colors=[color], alpha=0.08)
