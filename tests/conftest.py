@@ -138,6 +138,8 @@ def pytest_unconfigure(config):
     if worker is not None and worker.poll() is None:
         worker.kill()
         worker.wait()
+    if worker is not None and worker.stderr is not None:
+        worker.stderr.close()
     if "root" in _BACKGROUND:
         shutil.rmtree(_BACKGROUND["root"], ignore_errors=True)
 

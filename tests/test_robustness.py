@@ -607,6 +607,7 @@ def test_huge_tolerances_are_refused_at_the_boundary(capsys, tmp_path, raw):
     (["accuracy", "--workspace", "position", "--chunk", "100000"], "--chunk: must be in [1, 1,024], got 100,000"),
     (["compensate", "--workspace", "position", "--grid", "101"], "--grid: must be in [2, 61], got 101"),
     (["reproduce", "--samples", "1000000000"], "--samples: must be in [1, 2,000,000], got 1,000,000,000"),
+    (["reproduce", "--figure-processes", "-1"], "--figure-processes: must be in [0, 64], got -1"),
     (["workspace", "--step-deg", "0.001"], f"--step-deg: a grid of {scan_size(step_deg=0.001):,} poses is too fine "
                                            "(at most 20,000,000); use larger steps"),
     (["workspace", "--step-m", "nan"], "--step-m: must be > 0 and <= 0.6 m, got nan"),

@@ -65,6 +65,8 @@ MAX_STEP_DEG = 30.0
 MAX_STEP_M = 0.6
 """``workspace --step-deg`` / ``--step-m`` upper bounds; the scan is bounded in poses (too fine a grid)."""
 MAX_SEED = 2**63 - 1
+MAX_FIGURE_PROCESSES = 64
+"""At most this many processes draw the study's figures (each holds a copy-on-write view of the study)."""
 
 
 # ---------------------------------------------------------------------------------------
@@ -725,6 +727,8 @@ def cmd_reproduce(args) -> int:
 
     if args.samples is not None:
         check_range(args.samples, "--samples", 1, MAX_SAMPLES)
+    if args.figure_processes is not None:
+        check_range(args.figure_processes, "--figure-processes", 0, MAX_FIGURE_PROCESSES)
     settings = StudySettings.quick(args.samples) if args.quick else StudySettings(
         **({"samples": args.samples} if args.samples else {}))
     settings.seed = args.seed
@@ -741,8 +745,9 @@ def cmd_reproduce(args) -> int:
 def _reproduce(args, machine, out_dir: Path, settings) -> dict:
     from .report import STAGES, reproduce  # here: the report imports every stage's module and the plots
 
+    jobs = args.figure_processes
     if args.quiet:
-        return reproduce(machine, out_dir, settings)
+        return reproduce(machine, out_dir, settings, figure_processes=jobs)
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
@@ -752,7 +757,7 @@ def _reproduce(args, machine, out_dir: Path, settings) -> dict:
         def update(name, k, n):
             prog.update(task, completed=k, total=n, description=f"stage: {name}")
 
-        return reproduce(machine, out_dir, settings, progress=update)
+        return reproduce(machine, out_dir, settings, progress=update, figure_processes=jobs)
 
 
 def _print_reproduce_summary(args, summary: dict, out_dir: Path) -> int:
@@ -995,6 +1000,9 @@ def _add_identification_commands(add) -> None:
     p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--quick", action="store_true", help="coarse grids and 10^4 samples (seconds)")
     p.add_argument("--quiet", action="store_true", help="no progress display")
+    p.add_argument("--figure-processes", type=int, default=None, metavar="N",
+                   help="processes drawing the figures while the study goes on (default: one per usable core, on "
+                        f"Linux; 0 draws them in this process; 0..{MAX_FIGURE_PROCESSES})")
 
 COMMAND_MODULES: tuple[str, ...] = ("cli_built", "cli_calibrate", "cli_tolerances")
 """Modules of ``hkmu`` that add commands: each has ``register(add)``, where

@@ -20,18 +20,24 @@ from . import paper  # noqa: E402
 from .machine import Machine  # noqa: E402
 from .workspace import ORIENTATION_PLANES_M, PAPER_RANGES, WorkspaceScan, orientation_slice, serial_corners  # noqa: E402
 
+PNG_COMPRESS_LEVEL = 1
+"""zlib level of the PNG files (1 fastest .. 9 smallest)."""
+
 
 def save_figure(fig, path: str | Path, dpi: int = 130) -> Path:
     """Save ``fig`` atomically to ``path`` (PNG) and close it.
 
     A figure with a layout engine (``layout="constrained"``) is laid out already; only the others
     are cropped with ``bbox_inches="tight"``, which draws the whole figure once more to measure it.
+    PNG compression level 1 (of 9): the study's figures are 10 % larger than at the default 6 and
+    encoded in 30 % less time (the encoder is a tenth of the time spent on figures).
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}.png")
     try:
-        fig.savefig(tmp, dpi=dpi, bbox_inches=None if fig.get_layout_engine() is not None else "tight")
+        fig.savefig(tmp, dpi=dpi, bbox_inches=None if fig.get_layout_engine() is not None else "tight",
+                    pil_kwargs={"compress_level": PNG_COMPRESS_LEVEL})
         os.replace(tmp, path)
     finally:
         plt.close(fig)
@@ -565,10 +571,14 @@ def plot_paper_fit(fit, path: str | Path) -> Path:
 
 def plot_tolerance_report(report, out_dir: str | Path) -> dict:
     """The figures of :class:`hkmu.tolerancing.ToleranceReport`: ``{"sensitivity", "allocation", "paper_fit"}``."""
-    out_dir = Path(out_dir)
-    out = {"sensitivity": plot_sensitivities(report.sensitivity, out_dir / "tolerance_sensitivity.png")}
+    return {key: draw(Path(out_dir) / name) for key, (name, draw) in tolerance_report_figures(report).items()}
+
+
+def tolerance_report_figures(report) -> dict:
+    """``{key: (file name, draw(path))}`` of the figures :func:`plot_tolerance_report` draws."""
+    out = {"sensitivity": ("tolerance_sensitivity.png", lambda p: plot_sensitivities(report.sensitivity, p))}
     if report.fit is not None:
-        out["paper_fit"] = plot_paper_fit(report.fit, out_dir / "tolerance_paper_fit.png")
+        out["paper_fit"] = ("tolerance_paper_fit.png", lambda p: plot_paper_fit(report.fit, p))
     if report.design.allocation.feasible:
-        out["allocation"] = plot_allocation(report.design, out_dir / "tolerance_allocation.png")
+        out["allocation"] = ("tolerance_allocation.png", lambda p: plot_allocation(report.design, p))
     return out

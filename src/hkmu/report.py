@@ -32,6 +32,7 @@ from .accuracy import AccuracyResult, accuracy_study, exact_stats
 from .calibration_study import CalibrationStudy, calibration_study
 from .calibration_study import StudySettings as CalibrationSettings
 from .compensation import compensation_study, exact_machine_compensation
+from .drawing import FigurePool
 from .errors import ErrorModel, rule_differences
 from .files import (  # noqa: F401 (re-exported: where they lived before hkmu.files)
     REPORT_MARKERS,
@@ -267,9 +268,10 @@ class StudyOutput:
     so that the report and its CSV files cannot disagree.
     """
 
-    def __init__(self, root: Path, doc: Report, draw_figures: bool = True):
+    def __init__(self, root: Path, doc: Report, draw_figures: bool = True, pool: FigurePool | None = None):
         self.root, self.doc, self.draw_figures = root, doc, draw_figures
         self.figures, self.tables = root / "figures", root / "tables"
+        self.pool = pool or FigurePool(0)
 
     def h(self, level: int, text: str) -> None:
         self.doc.h(level, text)
@@ -283,7 +285,11 @@ class StudyOutput:
     def figure(self, name: str, draw: Callable[[Path], Path], caption: str) -> None:
         """``draw(figures/<name>)`` and show it, unless the settings say ``figures=False``."""
         if self.draw_figures:
-            self.doc.figure(draw(self.figures / name), caption)
+            self.doc.figure(self.draw(name, draw), caption)
+
+    def draw(self, name: str, draw: Callable[[Path], object]) -> Path:
+        """``figures/<name>``, drawn by ``draw(path)`` in the figure pool (it may still be drawing)."""
+        return self.pool.draw(draw, self.figures / name)
 
     def table(self, headers, rows, caption: str = "", csv: str | None = None, csv_headers=None) -> None:
         self.doc.table(headers, rows, caption)
@@ -992,7 +998,8 @@ class ToleranceSection:
 
     def render(self, out: StudyOutput) -> None:
         rep = self.report
-        figures = plots.plot_tolerance_report(rep, out.figures) if out.draw_figures else {}
+        figures = ({key: out.draw(name, draw) for key, (name, draw) in plots.tolerance_report_figures(rep).items()}
+                   if out.draw_figures else {})
         rep.report_section(out.doc, figures)
         s = rep.sensitivity.to_dict()
         out.csv("tolerance_sensitivity.csv", ["rank", "name", "class", "tolerance", "unit", "share_sigma_T_mean_avg",
@@ -1036,7 +1043,7 @@ STAGES: tuple[Stage, ...] = (
 
 
 def reproduce(machine_path=None, out_dir: str | Path = "hkmu-out/reproduce", settings: StudySettings | None = None,
-              progress=None) -> dict:
+              progress=None, figure_processes: int | None = None) -> dict:
     """The whole study of the paper on one machine, written to ``out_dir``.
 
     Produces ``report.html`` (figures embedded), ``report.md``, every figure as PNG, every table
@@ -1055,6 +1062,10 @@ def reproduce(machine_path=None, out_dir: str | Path = "hkmu-out/reproduce", set
     progress : callable(stage_name, stage_index, n_steps), optional
         Called before each stage and before the final ``report`` step (``n_steps`` is
         ``len(STAGES) + 1``).
+    figure_processes : int, optional
+        Child processes drawing the figures while the stages go on (:mod:`hkmu.drawing`; default
+        one per usable core, on Linux); 0 draws them in this process.  The ``report`` step's
+        time includes waiting for the last figures.
 
     Returns
     -------
@@ -1066,11 +1077,11 @@ def reproduce(machine_path=None, out_dir: str | Path = "hkmu-out/reproduce", set
     machine = machine_path if isinstance(machine_path, Machine) else load_machine(machine_path)  # validate first
     out_dir = check_report_dir(out_dir, "out_dir")
     with replaced_dir(out_dir) as tmp:
-        summary = _run_study(machine, tmp, settings, progress, paper)
+        summary = _run_study(machine, tmp, settings, progress, figure_processes)
     return summary
 
 
-def _run_study(machine: Machine, out: Path, s: StudySettings, progress, paper_module=paper) -> dict:
+def _run_study(machine: Machine, out: Path, s: StudySettings, progress, figure_processes=None) -> dict:
     """Run :data:`STAGES` into the folder ``out``, then write the report and ``summary.json``."""
     ctx = StudyContext(machine, s)
     n_steps = len(STAGES) + 1
@@ -1078,20 +1089,23 @@ def _run_study(machine: Machine, out: Path, s: StudySettings, progress, paper_mo
     (out / "figures").mkdir()
     (out / "tables").mkdir()
     doc = Report(f"Geometric accuracy study: {machine.name}", numbered=True)
-    output = StudyOutput(out, doc, s.figures)
     _introduction(doc, s)
     summary: dict = {"machine": machine.name, "settings": s.to_dict()}
     timings: dict[str, float] = {}
-    for k, stage in enumerate(STAGES):
-        report_progress(stage.name, k, n_steps)
+    with FigurePool(figure_processes) as pool:  # an exception kills the children before ``out`` is removed
+        output = StudyOutput(out, doc, s.figures, pool)
+        for k, stage in enumerate(STAGES):
+            report_progress(stage.name, k, n_steps)
+            t = time.perf_counter()
+            result = stage.run(ctx)
+            ctx.results[type(result)] = result
+            result.render(output)
+            summary[stage.key] = result.summary()
+            timings[stage.name] = time.perf_counter() - t
+            pool.poll()
+        report_progress("report", len(STAGES), n_steps)
         t = time.perf_counter()
-        result = stage.run(ctx)
-        ctx.results[type(result)] = result
-        result.render(output)
-        summary[stage.key] = result.summary()
-        timings[stage.name] = time.perf_counter() - t
-    report_progress("report", len(STAGES), n_steps)
-    t = time.perf_counter()
+        pool.wait()
     doc.h(1, "Run", number=False)
     doc.table(["stage", "time (s)"], [[k, v] for k, v in timings.items()])
     write_text(out / "report.md", doc.markdown(out))

@@ -1,0 +1,108 @@
+"""Figures drawn by forked children (hkmu.drawing): the same files as drawn here, failures and
+warnings carried back to the parent, children killed when the parent's block fails."""
+
+import os
+import time
+import warnings
+
+import matplotlib.pyplot as plt
+import numpy as np
+import pytest
+
+from hkmu.drawing import CAN_FORK, FigureError, FigurePool, default_processes
+from hkmu.plots import save_figure
+
+needs_fork = pytest.mark.skipif(not CAN_FORK, reason="figures are drawn in forked children on Linux only")
+
+
+def _line_figure(k: int):
+    """A figure with text, a legend and a colour map: ``draw(path)``."""
+    def draw(path):
+        fig, ax = plt.subplots(figsize=(4, 3), layout="constrained")
+        x = np.linspace(0.0, 1.0, 50)
+        ax.plot(x, np.sin((k + 1) * x), label=f"k = {k}")
+        ax.imshow(np.outer(x, x), extent=(0, 1, -1, 0))
+        ax.set_title(f"figure {k}")
+        ax.legend()
+        return save_figure(fig, path)
+    return draw
+
+
+def _fail(path):
+    raise ValueError("no such column: sigma_Q")
+
+
+def _warn_then_draw(path):
+    warnings.warn("a thin colour bar", UserWarning, stacklevel=2)
+    return _line_figure(0)(path)
+
+
+@needs_fork
+def test_children_draw_the_same_files_as_this_process(tmp_path):
+    here, there = tmp_path / "here", tmp_path / "there"
+    with FigurePool(0) as pool:
+        for k in range(3):
+            pool.draw(_line_figure(k), here / f"f{k}.png")
+    with FigurePool(2) as pool:
+        for k in range(3):
+            assert pool.draw(_line_figure(k), there / f"f{k}.png") == there / f"f{k}.png"
+    for k in range(3):
+        assert (there / f"f{k}.png").read_bytes() == (here / f"f{k}.png").read_bytes()
+
+
+def test_no_processes_draws_at_once(tmp_path):
+    pool = FigurePool(0)
+    pool.draw(_line_figure(0), tmp_path / "f.png")
+    assert (tmp_path / "f.png").stat().st_size > 0 and pool.processes == 0
+
+
+@needs_fork
+def test_a_busy_child_queues_the_figures_and_draws_them_all(tmp_path):
+    with FigurePool(1) as pool:
+        for k in range(4):
+            pool.draw(_line_figure(k), tmp_path / f"f{k}.png")
+        assert len(pool._children) == 1  # one child at most; the rest waits in the queue
+    assert sorted(p.name for p in tmp_path.iterdir()) == [f"f{k}.png" for k in range(4)]
+
+
+@needs_fork
+def test_a_failing_figure_raises_with_the_childs_traceback(tmp_path):
+    with pytest.raises(FigureError) as info:
+        with FigurePool(1) as pool:
+            pool.draw(_fail, tmp_path / "bad.png")
+    message = str(info.value)
+    assert message.startswith("bad.png: drawing failed in a child process")
+    assert "in _fail" in message and "ValueError: no such column: sigma_Q" in message
+
+
+@needs_fork
+def test_warnings_of_a_child_are_issued_in_the_parent(tmp_path):
+    with pytest.warns(UserWarning, match="a thin colour bar"):
+        with FigurePool(1) as pool:
+            pool.draw(_warn_then_draw, tmp_path / "w.png")
+    assert (tmp_path / "w.png").exists()
+
+
+def _slow(path):
+    time.sleep(30)
+    path.write_text("late")
+
+
+@needs_fork
+def test_an_error_in_the_parent_kills_the_children(tmp_path):
+    t0 = time.perf_counter()
+    with pytest.raises(KeyboardInterrupt):
+        with FigurePool(2) as pool:
+            pool.draw(_slow, tmp_path / "late.txt")
+            pids = [c.pid for c in pool._children]
+            raise KeyboardInterrupt
+    assert time.perf_counter() - t0 < 10 and not (tmp_path / "late.txt").exists()
+    for pid in pids:
+        with pytest.raises(ChildProcessError):  # killed and reaped: no zombie left
+            os.waitpid(pid, os.WNOHANG)
+
+
+def test_default_processes_is_one_per_core_or_none():
+    n = default_processes()
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
+    assert n == (cores if CAN_FORK and cores > 1 else 0)
