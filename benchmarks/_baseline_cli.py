@@ -6,6 +6,9 @@ report, the plots and the command line are today's and only the core is the base
 study runs the stages that existed before issue 14 (:data:`BASELINE_STAGES`); the newer ones
 (corrected motion, calibration, tolerance design) need the current core, so their modules are
 imported before the swap and their stages left out.
+
+``python benchmarks/_baseline_cli.py --current-core reproduce ...`` runs the same stages with
+today's core: the two commands then do the same work, and their wall times compare.
 """
 
 import importlib
@@ -23,10 +26,14 @@ REPLACED = ("screws", "kinematics", "errors", "accuracy", "identification", "com
 BASELINE_STAGES = ("workspace", "error model", "validation", "accuracy", "identification", "compensation")
 """The stages of ``hkmu reproduce`` before issue 14, by name."""
 
-for name in REPLACED:
-    module = importlib.import_module(f"baseline.{name}")
-    sys.modules[f"hkmu.{name}"] = module
-    setattr(hkmu, name, module)
+CURRENT_CORE = sys.argv[1:2] == ["--current-core"]
+if CURRENT_CORE:
+    del sys.argv[1]
+else:
+    for name in REPLACED:
+        module = importlib.import_module(f"baseline.{name}")
+        sys.modules[f"hkmu.{name}"] = module
+        setattr(hkmu, name, module)
 
 import hkmu.cli  # noqa: E402
 import hkmu.report  # noqa: E402

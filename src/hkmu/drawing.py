@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import os
 import pickle
+import select
 import signal
 import sys
 import traceback
@@ -102,25 +103,27 @@ class FigurePool:
         self.poll()
         return path
 
-    def poll(self) -> None:
-        """Reap the children that are done, and give the queue to a free one."""
+    def poll(self, one_each: bool = False) -> None:
+        """Reap the children that are done and share the queue among the free slots: in equal
+        batches, or (``one_each``, while :meth:`wait` is watching) one figure per new child."""
         for child in [c for c in self._children if c.finished()]:
             self._children.remove(child)
             self._reap(child)
-        if self._queue and len(self._children) < self.processes:
-            batch, self._queue = self._queue, []
-            self._children.append(_fork(batch))
+        free = self.processes - len(self._children)
+        if not self._queue or free <= 0:
+            return
+        n = free if one_each else min(free, len(self._queue))
+        batches = [self._queue[k::n] for k in range(n)] if not one_each else [[f] for f in self._queue[:n]]
+        self._queue = [] if not one_each else self._queue[n:]
+        self._children += [_fork(batch) for batch in batches if batch]
 
     def wait(self) -> None:
         """Draw the queue and reap every child; the first failure is raised."""
         try:
             while self._children or self._queue:
-                self.poll()
-                if self._children:
-                    child = self._children.pop(0)
-                    os.set_blocking(child.fd, True)
-                    child.finished()
-                    self._reap(child)
+                self.poll(one_each=True)
+                if self._children:  # until one of them writes or ends
+                    select.select([c.fd for c in self._children], [], [])
         except BaseException:
             self.kill()
             raise
