@@ -26,9 +26,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.special import elliprd, elliprf, elliprg, erf
-from scipy.stats import chi2
 
 from . import paper
+from .distributions import chi2_quantile
 from .errors import ErrorModel
 from .kinematics import inverse_kinematics
 from .linalg import single_threaded_blas
@@ -299,8 +299,8 @@ def _norm_percentile(lam: np.ndarray, b: np.ndarray, p: float, rtol: float, rule
     r = np.zeros(len(lam))
     c = np.where(pos, s2 / np.where(pos, s1, 1.0), 1.0)
     nu = np.where(pos, s1**2 / np.where(pos, s2, 1.0), 1.0)
-    r[pos] = np.sqrt(c[pos] * chi2.ppf(p, nu[pos]))
-    q3 = chi2.ppf(p, 3)
+    r[pos] = np.sqrt(c[pos] * chi2_quantile(p, nu[pos]))
+    q3 = chi2_quantile(p, 3)
     lo, hi = np.sqrt(lam[:, 0] * q3), np.sqrt(lam[:, 2] * q3)
     active = np.flatnonzero(pos)
     lam, lo, hi, ra = lam[active], lo[active], hi[active], r[active]

@@ -34,9 +34,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.stats import norm
 
 from .accuracy import PERCENTILE, exact_norm_stats, exact_stats, monte_carlo, study_grid, twist_covariance
+from .distributions import normal_sf
 from .errors import ErrorModel
 from .identification import Identification
 from .kinematics import inverse_kinematics, stroke_margin
@@ -327,4 +327,4 @@ def exact_machine_compensation(model: ErrorModel, poses, n_machines: int = 20, s
 
 def stroke_probability(sd: np.ndarray, margin: np.ndarray) -> np.ndarray:
     """Probability that a N(0, sd^2) correction exceeds ``margin`` in magnitude."""
-    return 2.0 * norm.sf(margin / np.maximum(sd, 1e-300))
+    return 2.0 * normal_sf(margin / np.maximum(sd, 1e-300))

@@ -34,7 +34,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.linalg import qr
-from scipy.stats import chi2
+
+from .distributions import chi2_quantile
 
 RANK_TOLERANCE = 1e-9
 """Singular values below this fraction of the largest count as zero (structural rank)."""
@@ -313,5 +314,5 @@ def outlier_rows(weighted_residuals, row_of_equation, noise_factor: float = 1.0,
         return np.zeros(0, int)
     ss = np.bincount(rows, weights=r**2, minlength=n_rows)
     k = np.bincount(rows, minlength=n_rows)
-    limit = noise_factor * chi2.ppf(1.0 - family_rate / n_rows, np.maximum(k, 1))
+    limit = noise_factor * chi2_quantile(1.0 - family_rate / n_rows, np.maximum(k, 1))
     return np.flatnonzero(ss > limit)

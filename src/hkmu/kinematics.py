@@ -33,7 +33,6 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
-from scipy.optimize import brentq
 
 from .linalg import unit_normal
 from .machine import Machine
@@ -467,6 +466,8 @@ def _home_reference(machine: Machine) -> dict[str, np.ndarray]:
     if sign_change.size == 0:
         raise ValueError(f"{machine.source}: limb 1 cannot reach mid stroke at psi = theta = 0")
     k = sign_change[0]
+    from scipy.optimize import brentq  # here: scipy.optimize is a third of hkmu's import time, this its one use
+
     z = brentq(lambda t: float(d1(np.array(t)) - target), zs[k], zs[k + 1], xtol=1e-14)
     R0, p0, _, _ = platform_pose(machine, z, 0.0, 0.0)
     st = limb_state(machine, R0, p0)

@@ -1,0 +1,26 @@
+"""hkmu.distributions against scipy.stats (which the library no longer imports: start-up time)."""
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.stats import chi2, norm
+
+from hkmu.distributions import chi2_quantile, normal_sf
+
+
+@settings(max_examples=200, deadline=None)
+@given(p=st.floats(0.0, 1.0), nu=st.floats(0.05, 500.0))
+def test_chi2_quantile_is_scipy_stats_bit_for_bit(p, nu):
+    assert np.array_equal(chi2_quantile(p, nu), chi2.ppf(p, nu), equal_nan=True)
+
+
+def test_chi2_quantile_broadcasts_and_inverts_the_cdf():
+    p, nu = np.array([0.5, 0.9973, 0.99]), np.array([[1.3], [3.0], [7.7]])
+    x = chi2_quantile(p, nu)
+    assert x.shape == (3, 3)
+    assert np.allclose(chi2.cdf(x, nu), p, rtol=1e-12, atol=0)
+
+
+def test_normal_sf_is_scipy_stats_bit_for_bit():
+    z = np.concatenate([np.linspace(-40.0, 40.0, 4001), [0.0, np.inf, -np.inf]])
+    assert np.array_equal(normal_sf(z), norm.sf(z))
