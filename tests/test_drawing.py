@@ -2,6 +2,7 @@
 warnings carried back to the parent, children killed when the parent's block fails."""
 
 import os
+import re
 import time
 import warnings
 
@@ -9,7 +10,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 
-from hkmu.drawing import CAN_FORK, FigureError, FigurePool, default_processes
+from hkmu.drawing import CAN_FORK, ENV_PROCESSES, FigureError, FigurePool, default_processes
+from hkmu.exceptions import UsageError
 from hkmu.plots import save_figure
 
 needs_fork = pytest.mark.skipif(not CAN_FORK, reason="figures are drawn in forked children on Linux only")
@@ -102,7 +104,26 @@ def test_an_error_in_the_parent_kills_the_children(tmp_path):
             os.waitpid(pid, os.WNOHANG)
 
 
-def test_default_processes_is_one_per_core_or_none():
-    n = default_processes()
+def test_default_processes_is_one_per_core_or_none(monkeypatch):
+    monkeypatch.delenv(ENV_PROCESSES, raising=False)
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1
-    assert n == (cores if CAN_FORK and cores > 1 else 0)
+    assert default_processes() == (cores if CAN_FORK and cores > 1 else 0)
+
+
+@needs_fork
+def test_the_environment_sets_the_default(monkeypatch):
+    monkeypatch.setenv(ENV_PROCESSES, "3")
+    assert default_processes() == 3 and FigurePool().processes == 3
+
+
+@pytest.mark.parametrize("text", ["-1", "65", "two", "", "1.5"])
+def test_a_bad_environment_value_is_one_line_before_any_work(monkeypatch, capsys, tmp_path, text):
+    from hkmu.cli import main
+
+    monkeypatch.setenv(ENV_PROCESSES, text)
+    with pytest.raises(UsageError, match=rf"must be an integer in \[0, 64\], got '{re.escape(text)}'"):
+        default_processes()
+    assert main(["reproduce", "--quick", "--quiet", "--out", str(tmp_path / "study")]) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and err == f"hkmu: error: {ENV_PROCESSES}: must be an integer in [0, 64], got {text!r}\n"
+    assert list(tmp_path.iterdir()) == []

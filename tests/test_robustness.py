@@ -499,17 +499,19 @@ def test_stale_temporary_folders_of_killed_runs_are_removed(capsys, tmp_path, mo
 
 
 def _spawn_reproduce(out):
+    """``hkmu reproduce --quick`` as a user runs it, its figures drawn by two forked children."""
     env = {k: v for k, v in os.environ.items() if k != "PYTHONWARNINGS"}  # what a user sees
-    return subprocess.Popen([sys.executable, "-m", "hkmu.cli", "reproduce", "--quick", "--quiet", "--out", str(out)],
+    return subprocess.Popen([sys.executable, "-m", "hkmu.cli", "reproduce", "--quick", "--quiet", "--out", str(out),
+                             "--figure-processes", "2"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
 
 
 def _wait_inside_the_study(p, out):
+    """Until the study's first figure is written (children are drawing): the pattern of its folder."""
     deadline = time.monotonic() + 60
     pattern = str(out.parent / f".{out.name}{report.TMP_TAG}*")
-    while not glob.glob(pattern) and p.poll() is None and time.monotonic() < deadline:
+    while not glob.glob(pattern + "/figures/*.png") and p.poll() is None and time.monotonic() < deadline:
         time.sleep(0.02)
-    time.sleep(0.2)  # inside the study
     assert p.poll() is None and glob.glob(pattern), "the study did not start"
     return pattern
 
@@ -540,6 +542,8 @@ def test_signal_during_reproduce_in_a_real_process(reproduce_processes, sig, cod
     p.send_signal(sig)
     stdout, stderr = p.communicate(timeout=60)
     assert (p.returncode, stdout, stderr) == (code, "", line), stderr[-2000:]
+    assert not glob.glob(pattern) and not out.exists()
+    time.sleep(0.5)  # a child left drawing would write its figure (and its folder) again
     assert not glob.glob(pattern) and not out.exists()
 
 

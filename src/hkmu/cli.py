@@ -25,6 +25,7 @@ import numpy as np
 
 from . import __version__
 from .accuracy import MAX_SAMPLES
+from .drawing import MAX_PROCESSES, default_processes
 from .exceptions import HkmuError, UsageError, one_line
 from .files import (
     MATRIX_SUFFIXES,
@@ -65,7 +66,7 @@ MAX_STEP_DEG = 30.0
 MAX_STEP_M = 0.6
 """``workspace --step-deg`` / ``--step-m`` upper bounds; the scan is bounded in poses (too fine a grid)."""
 MAX_SEED = 2**63 - 1
-MAX_FIGURE_PROCESSES = 64
+MAX_FIGURE_PROCESSES = MAX_PROCESSES
 """At most this many processes draw the study's figures (each holds a copy-on-write view of the study)."""
 
 
@@ -729,6 +730,8 @@ def cmd_reproduce(args) -> int:
         check_range(args.samples, "--samples", 1, MAX_SAMPLES)
     if args.figure_processes is not None:
         check_range(args.figure_processes, "--figure-processes", 0, MAX_FIGURE_PROCESSES)
+    else:
+        args.figure_processes = default_processes()  # checks HKMU_FIGURE_PROCESSES before any work
     settings = StudySettings.quick(args.samples) if args.quick else StudySettings(
         **({"samples": args.samples} if args.samples else {}))
     settings.seed = args.seed
@@ -1001,8 +1004,9 @@ def _add_identification_commands(add) -> None:
     p.add_argument("--quick", action="store_true", help="coarse grids and 10^4 samples (seconds)")
     p.add_argument("--quiet", action="store_true", help="no progress display")
     p.add_argument("--figure-processes", type=int, default=None, metavar="N",
-                   help="processes drawing the figures while the study goes on (default: one per usable core, on "
-                        f"Linux; 0 draws them in this process; 0..{MAX_FIGURE_PROCESSES})")
+                   help="processes drawing the figures while the study goes on (default: $HKMU_FIGURE_PROCESSES, "
+                        f"else one per usable core, on Linux; 0 draws them in this process; "
+                        f"0..{MAX_FIGURE_PROCESSES})")
 
 COMMAND_MODULES: tuple[str, ...] = ("cli_built", "cli_calibrate", "cli_tolerances")
 """Modules of ``hkmu`` that add commands: each has ``register(add)``, where

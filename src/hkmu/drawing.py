@@ -27,18 +27,33 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from .exceptions import UsageError
+
 CAN_FORK = hasattr(os, "fork") and sys.platform.startswith("linux")
 """Whether figures can be drawn in forked children here."""
 
 
+MAX_PROCESSES = 64
+"""At most this many children (each holds a copy-on-write view of the study)."""
+ENV_PROCESSES = "HKMU_FIGURE_PROCESSES"
+"""Environment variable that sets the default number of children (an integer, 0 to :data:`MAX_PROCESSES`)."""
+
+
 def default_processes() -> int:
-    """Children drawing figures by default: one per core this process may use (none on one core).
+    """Children drawing figures by default: :data:`ENV_PROCESSES` if set, else one per core this
+    process may use (none on one core).
 
     As many children as cores, not one fewer: a child idles whenever its queue is empty while the
     study computes, so the cores are busiest (and ``reproduce --quick`` on two cores fastest:
     26 s in one process, 22 s with one child, 17 s with two) when the children outnumber the
     spare cores.
     """
+    text = os.environ.get(ENV_PROCESSES)
+    if text is not None:
+        n = int(text) if text.strip().isdigit() else -1
+        if not 0 <= n <= MAX_PROCESSES:
+            raise UsageError(ENV_PROCESSES, f"must be an integer in [0, {MAX_PROCESSES}], got {text!r}")
+        return n if CAN_FORK else 0
     if not CAN_FORK:
         return 0
     cores = len(os.sched_getaffinity(0))
