@@ -109,18 +109,16 @@ def _jobs_of(items) -> list[tuple[str, list]]:
 
 def pytest_collection_modifyitems(session, config, items):
     """Run the tests that read the quick study last, and start the worker of the selected tests' jobs
-    now: the quick study first (the longest), then the
-    others from the last needed to the first, while the first ones are run by the tests themselves if
-    the worker has not reached them (not in pytest-xdist workers, which each collect every test:
-    there every job runs in the test that needs it)."""
+    now, in the order the tests need them: whichever of the worker and the tests reaches a job first
+    runs it, so the two processes share the work (not in pytest-xdist workers, which each collect every
+    test: there every job runs in the test that needs it)."""
     items.sort(key=lambda item: "quick_study" in getattr(item, "fixturenames", ()))  # last: the longest job
     jobs = _jobs_of(items)
     root = Path(tempfile.mkdtemp(prefix="hkmu-test-jobs-"))
     _BACKGROUND.update(root=root, steps=dict(jobs), worker=None)
     if not jobs or os.environ.get("PYTEST_XDIST_WORKER") is not None:
         return
-    order = [job for job in jobs if job[0] == QUICK_STUDY[0]] + [job for job in jobs[::-1] if job[0] != QUICK_STUDY[0]]
-    (root / "jobs.json").write_text(json.dumps(order))
+    (root / "jobs.json").write_text(json.dumps(jobs))
     _BACKGROUND["worker"] = subprocess.Popen([sys.executable, str(Path(__file__).with_name("background.py")),
                                               str(root)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                                              text=True)

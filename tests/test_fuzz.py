@@ -11,7 +11,10 @@ mutations on thousands of files by hand.
 """
 
 import random
+import tempfile
+from pathlib import Path
 
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -27,10 +30,11 @@ def _problems(runs, path):
             if classify(run, path)}
 
 
-@settings(max_examples=EXAMPLES, deadline=None)
+@settings(max_examples=EXAMPLES, deadline=None, derandomize=True)
 @given(kind=st.sampled_from(MUTATIONS), rnd=st.randoms(use_true_random=False), pose=st.sampled_from(POSES))
-def test_mutated_machine_file_ends_in_exit_0_or_one_error_line(tmp_path_factory, kind, rnd, pose):
-    work = tmp_path_factory.mktemp("fuzz")
+def check_mutated_machine_file(root: Path, kind, rnd, pose):
+    """One mutated file through every command (the property; ``root``: where its folders go)."""
+    work = Path(tempfile.mkdtemp(prefix="fuzz", dir=root))
     path = work / "machine.toml"
     path.write_bytes(mutate(kind, rnd))
     runs = run_case(str(path), str(work / "out"), pose, accuracy=True, plots=False)
@@ -40,6 +44,18 @@ def test_mutated_machine_file_ends_in_exit_0_or_one_error_line(tmp_path_factory,
         if run["code"] == 2:
             assert run["stderr"].startswith(f"hkmu: error: {path}: ") and run["stderr"].count("\n") == 1
     assert runs["load"]["loaded"] == (runs["info"]["code"] == 0)  # info fails exactly when loading fails
+
+
+def mutated_machine_files_job(out: Path) -> int:
+    """The hypothesis search of :func:`check_mutated_machine_file`, a background job (it runs where a
+    core is free); a falsifying example raises, with hypothesis' report, in the test that reads it."""
+    check_mutated_machine_file(root=Path(out))
+    return 0
+
+
+@pytest.mark.background("fuzz_machine_files", "test_fuzz:mutated_machine_files_job")
+def test_mutated_machine_file_ends_in_exit_0_or_one_error_line(job):
+    assert job.run() == (0, "", "")
 
 
 def test_every_mutation_kind_once_and_figures_of_an_odd_machine(tmp_path):
