@@ -154,6 +154,30 @@ def test_batched_gauss_newton_reaches_the_least_squares_estimate():
     assert np.abs((est[0] - cal.theta) / s["sig"]).max() < 1e-7
 
 
+def test_a_machines_estimate_does_not_depend_on_its_batch(monkeypatch):
+    """fit_many stops each machine on its own step: the batch gives each machine's fit alone (to
+    round-off, far below ``tol``), and evaluates each machine only as often as its own fit needs."""
+    import hkmu.calibration as calibration
+
+    s = setup()
+    camp = template()
+    state = nominal_state(s["model0"], camp.d)
+    problem = build_problem(s["model0"], camp, frame=False, prior=True, state=state)
+    thetas = drawn(11, n=4) * np.array([[0.1], [1.0], [3.0], [10.0]])  # from near-linear to far
+    values = simulate_values(s["model0"], state, camp, thetas, np.random.default_rng(12))
+    alone = [fit_many(problem, values[k:k + 1]) for k in range(4)]
+    evaluated = []
+    exact = calibration.machines_platform
+    monkeypatch.setattr(calibration, "machines_platform", lambda m, st, d, th: evaluated.append(len(th))
+                        or exact(m, st, d, th))
+    est, converged, iterations = fit_many(problem, values)
+    assert converged.all() and iterations == max(a[2] for a in alone)
+    assert len({a[2] for a in alone}) > 1  # the machines need different numbers of iterations
+    assert sum(evaluated) == sum(a[2] for a in alone)
+    for k, (e, c, _) in enumerate(alone):
+        assert c.all() and np.abs((e[0] - est[k]) / s["sig"]).max() < 1e-10
+
+
 def test_posterior_matches_the_scatter_over_machines_and_campaigns():
     """Machines drawn from the prior, each measured with fresh noise: the covariance of the
     estimation error is the posterior (checked on its trace and on the predicted tool error)."""

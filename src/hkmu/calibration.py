@@ -828,10 +828,11 @@ def fit_many(problem: Problem, values, *, max_iter: int = 30, tol: float = 1e-8
     """Gauss-Newton fits of many machines measured by the same campaign (linear loss, no frame).
 
     Every machine has the same constant Jacobian (the linear map at the nominal poses), so one
-    pseudo-inverse serves all; each iteration evaluates the exact model for all machines and
-    rows in one batch.  This is the iteration ``least_squares`` performs, without its trust
-    region (the tests check both reach the same estimate).  It stops when no scaled parameter
-    moves by more than ``tol`` (1e-8 of its prior sigma; the round-off floor is about 3e-11).
+    pseudo-inverse serves all; each iteration evaluates the exact model for the machines still
+    moving, all their rows in one batch.  This is the iteration ``least_squares`` performs,
+    without its trust region (the tests check both reach the same estimate).  A machine stops
+    when none of its scaled parameters moves by more than ``tol`` (1e-8 of its prior sigma; the
+    round-off floor is about 3e-11), so its estimate does not depend on the other machines.
 
     Parameters
     ----------
@@ -846,29 +847,33 @@ def fit_many(problem: Problem, values, *, max_iter: int = 30, tol: float = 1e-8
         Identified errors, SI.
     converged : ndarray of bool (M,)
     iterations : int
+        Of the machine that took the most.
     """
     if problem.layout.frame:
         raise ValueError("fit_many does not estimate a frame")
     values = np.asarray(values, float)
     M = values.shape[0]
-    camp = with_values(problem.campaign, values)
     pinv = np.linalg.pinv(problem.jacobian())
-    k = len(problem.layout.free)
-    X = np.zeros((M, k))
+    free = problem.layout.free
+    X = np.zeros((M, len(free)))
     sig = problem.sigma0
     converged = np.zeros(M, bool)
+    active = np.arange(M)  # the machines still moving
     iterations = 0
-    while iterations < max_iter and not converged.all():
+    while iterations < max_iter and active.size:
         iterations += 1
-        theta = np.zeros((M, len(sig)))
-        theta[:, problem.layout.free] = X * sig[problem.layout.free]
+        theta = np.zeros((active.size, len(sig)))
+        theta[:, free] = X[active] * sig[free]
         R, p = machines_platform(problem.model0, problem.state, problem.campaign.d, theta)
-        r = -weighted_residuals(camp, predict(camp, R, p, problem.model0.machine.spindle_axis)).reshape(M, -1)
+        camp = with_values(problem.campaign, values[active])
+        r = -weighted_residuals(camp, predict(camp, R, p, problem.model0.machine.spindle_axis)).reshape(active.size, -1)
         if problem.prior:
-            r = np.concatenate([r, X], axis=1)
+            r = np.concatenate([r, X[active]], axis=1)
         step = -r @ pinv.T
-        X += step
-        converged = np.abs(step).max(axis=1) < tol
+        X[active] += step
+        done = np.abs(step).max(axis=1) < tol
+        converged[active[done]] = True
+        active = active[~done]
     theta = np.zeros((M, len(sig)))
     theta[:, problem.layout.free] = X * sig[problem.layout.free]
     return theta, converged, iterations
