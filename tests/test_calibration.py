@@ -173,7 +173,7 @@ def test_a_machines_estimate_does_not_depend_on_its_batch(monkeypatch):
     est, converged, iterations = fit_many(problem, values)
     assert converged.all() and iterations == max(a[2] for a in alone)
     assert len({a[2] for a in alone}) > 1  # the machines need different numbers of iterations
-    assert sum(evaluated) == sum(a[2] for a in alone)
+    assert sum(evaluated) == sum(a[2] - 1 for a in alone)  # the first step starts from the nominal state
     for k, (e, c, _) in enumerate(alone):
         assert c.all() and np.abs((e[0] - est[k]) / s["sig"]).max() < 1e-10
 

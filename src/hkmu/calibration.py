@@ -829,7 +829,8 @@ def fit_many(problem: Problem, values, *, max_iter: int = 30, tol: float = 1e-8
 
     Every machine has the same constant Jacobian (the linear map at the nominal poses), so one
     pseudo-inverse serves all; each iteration evaluates the exact model for the machines still
-    moving, all their rows in one batch.  This is the iteration ``least_squares`` performs,
+    moving, all their rows in one batch (none in the first: at zero errors the exact model is the
+    nominal state, to round-off).  This is the iteration ``least_squares`` performs,
     without its trust region (the tests check both reach the same estimate).  A machine stops
     when none of its scaled parameters moves by more than ``tol`` (1e-8 of its prior sigma; the
     round-off floor is about 3e-11), so its estimate does not depend on the other machines.
@@ -862,9 +863,12 @@ def fit_many(problem: Problem, values, *, max_iter: int = 30, tol: float = 1e-8
     iterations = 0
     while iterations < max_iter and active.size:
         iterations += 1
-        theta = np.zeros((active.size, len(sig)))
-        theta[:, free] = X[active] * sig[free]
-        R, p = machines_platform(problem.model0, problem.state, problem.campaign.d, theta)
+        if iterations == 1:  # every machine at zero errors: the exact model there is the nominal state
+            R, p = np.tile(problem.state.R, (M, 1, 1)), np.tile(problem.state.p, (M, 1))
+        else:
+            theta = np.zeros((active.size, len(sig)))
+            theta[:, free] = X[active] * sig[free]
+            R, p = machines_platform(problem.model0, problem.state, problem.campaign.d, theta)
         camp = with_values(problem.campaign, values[active])
         r = -weighted_residuals(camp, predict(camp, R, p, problem.model0.machine.spindle_axis)).reshape(active.size, -1)
         if problem.prior:
