@@ -273,3 +273,22 @@ def test_frame_jacobian_is_the_derivative_of_the_predictions(kind):
         xi[k] = h
         y1 = predict(camp, state.R, state.p, s["machine"].spindle_axis, frame_from_twist(xi, T0))
         assert np.abs((y1 - y0)[camp.mask] / h - F[:, k]).max() < 1e-5
+
+
+def test_implausible_measurements_are_refused_before_the_nonlinear_fit(monkeypatch):
+    """Positions in mm read as m: the linearised fit already needs errors of about 1e6 tolerances,
+    so refuse_beyond stops the calibration before any exact evaluation of the fit; plausible data
+    (and a robust loss, which may discount gross outliers) pass."""
+    import hkmu.calibration as calibration
+
+    s = setup()
+    good = measured(template(), drawn(13)[0], seed=14)
+    bad = calibration.with_values(good, good.values[None] * 1000.0)
+    fits = []
+    monkeypatch.setattr(calibration, "fit", lambda *a, **k: fits.append(1) or pytest.fail("fitted"))
+    with pytest.raises(calibration.ImplausibleMeasurements) as info:
+        calibrate(s["machine"], bad, refuse_beyond=1e4)
+    assert info.value.multiple > 1e4 and info.value.name in {e.name for e in s["model0"].errors}
+    assert not fits
+    monkeypatch.undo()
+    assert calibrate(s["machine"], good, refuse_beyond=1e4).converged

@@ -2,11 +2,14 @@
 
 import csv
 import json
+import re
 
 import numpy as np
 import pytest
 
+from hkmu.built import MAX_TOLERANCE_MULTIPLE
 from hkmu.cli import main
+from hkmu.cli_calibrate import LINEAR_REFUSAL
 
 CALIBRATE_KEYS = {"identified", "rank", "base_groups", "condition_number", "observability", "correlations",
                   "residual_rms_m", "iterations", "converged", "outliers", "frame", "predicted_rms_m",
@@ -148,3 +151,6 @@ def test_measurements_in_the_wrong_unit_are_refused_not_fitted(capsys, loop, tmp
     code, out, err = run(capsys, "calibrate", "--measurements", bad, "--out", tmp_path / "cal.toml", "--quiet")
     assert code == 2 and out == "" and err.count("\n") == 1
     assert "do not describe this machine" in err and not (tmp_path / "cal.toml").exists()
+    # refused by the linearised fit, before the nonlinear one: far beyond the limit
+    multiple = float(re.search(r"the linearised fit needs \S+ at (\S+) times its tolerance \(at most 100\)", err)[1])
+    assert multiple > LINEAR_REFUSAL * MAX_TOLERANCE_MULTIPLE

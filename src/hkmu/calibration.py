@@ -659,9 +659,18 @@ def _without_frame(A, Af) -> np.ndarray:
     return A - Q @ (Q.T @ A)
 
 
+class ImplausibleMeasurements(ValueError):
+    """The linearised fit of the measurements needs an error far beyond its tolerance: the data
+    describe another machine, unit or frame.  Raised by :func:`calibrate` before the nonlinear fit."""
+
+    def __init__(self, name: str, multiple: float, residual_rms: dict):
+        super().__init__(f"the linearised fit needs {name} at {multiple:.3g} times its tolerance")
+        self.name, self.multiple, self.residual_rms = name, multiple, residual_rms
+
+
 def calibrate(machine, campaign: Campaign, *, closure: str = "paper", frame: str = "table",
               prior: str = "tolerances", loss: str = "linear", holdout: float = 0.0, seed: int = 0,
-              grid: int = 21) -> Calibration:
+              grid: int = 21, refuse_beyond: float | None = None) -> Calibration:
     """Identify the errors of one machine from a measurement campaign (module docstring).
 
     Parameters
@@ -677,12 +686,30 @@ def calibrate(machine, campaign: Campaign, *, closure: str = "paper", frame: str
         Share of rows kept out of the fit to check its predictions (0 for none).
     grid : int
         Points per axis of the study grids over which ``predicted_rms_m`` is averaged.
+    refuse_beyond : float, optional
+        With the linear loss: raise :class:`ImplausibleMeasurements` at once, without the
+        nonlinear fit, when the linearised fit (one Gauss-Newton step from zero errors) needs an
+        error beyond this multiple of its tolerance (data in mm read as m need about 1e6).
     """
     with single_threaded_blas():  # small dense matrices: one BLAS thread is fastest, and never oversubscribes
-        return _calibrate(machine, campaign, closure, frame, prior, loss, holdout, seed, grid)
+        return _calibrate(machine, campaign, closure, frame, prior, loss, holdout, seed, grid, refuse_beyond)
 
 
-def _calibrate(machine, campaign, closure, frame, prior, loss, holdout, seed, grid) -> Calibration:
+def _refuse_implausible(problem: Problem, r0: np.ndarray, limit: float) -> None:
+    """:class:`ImplausibleMeasurements` if the linearised estimate from residuals ``r0`` at zero
+    errors needs an error beyond ``limit`` times its tolerance."""
+    x = -np.linalg.lstsq(problem.jacobian(), r0, rcond=None)[0]
+    theta, _ = problem.frames(x)
+    tol = problem.model0.tolerances
+    ratio = np.abs(theta) / np.where(tol > 0, tol, np.inf)
+    k = int(np.argmax(ratio))
+    if ratio[k] > limit:
+        m = problem.campaign.n_equations
+        raise ImplausibleMeasurements(problem.model0.errors[k].name, float(ratio[k]),
+                                      kind_rms(problem.campaign, r0[:m]))
+
+
+def _calibrate(machine, campaign, closure, frame, prior, loss, holdout, seed, grid, refuse_beyond) -> Calibration:
     model0 = ErrorModel(machine, closure, tool_offset=0.0)
     fit_rows, held = split_holdout(campaign.n_rows, holdout, seed) if holdout else (np.arange(campaign.n_rows), None)
     train = campaign.subset(fit_rows)
@@ -695,7 +722,10 @@ def _calibrate(machine, campaign, closure, frame, prior, loss, holdout, seed, gr
                     frame_scale=base.layout.frame_scale)
     problem = Problem(model0=model0, state=base.state, campaign=train, layout=layout, T0=base.T0,
                       prior=use_prior, A=base.A, Af=base.Af)
-    before = problem.residuals(np.zeros(layout.size))[:train.n_equations]
+    r0 = problem.residuals(np.zeros(layout.size))
+    before = r0[:train.n_equations]
+    if refuse_beyond is not None and loss == "linear":  # a robust loss may still discount gross outliers
+        _refuse_implausible(problem, r0, refuse_beyond)
     res = fit(problem, loss)
     theta, T = problem.frames(res.x)
     r = res.fun[:train.n_equations]

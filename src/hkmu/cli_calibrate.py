@@ -25,6 +25,10 @@ MAX_COMMANDS = 5_000
 MAX_CANDIDATES = 20_000
 MAX_MACHINES = 5_000
 MAX_NOISE_FACTOR = 1e4
+LINEAR_REFUSAL = 100.0
+"""Measurements whose linearised fit needs an error beyond this multiple of the refusal limit
+(``MAX_TOLERANCE_MULTIPLE`` times its tolerance) are refused before the nonlinear fit: far
+enough out that the fit could not bring it back within the limit."""
 """A fit whose residuals stay above 100 times the stated sigma (s^2 > 1e4) describes no machine."""
 OPTIONS = {
     "identify": ("measurements", "frame", "prior", "loss", "holdout", "sigma_um", "sigma_deg"),
@@ -99,8 +103,8 @@ def _check_reachable(campaign, state):
 
 
 def _identify(args) -> int:
-    from .built import BuiltMachine
-    from .calibration import calibrate, nominal_state
+    from .built import MAX_TOLERANCE_MULTIPLE, BuiltMachine
+    from .calibration import ImplausibleMeasurements, calibrate, nominal_state
     from .errors import ErrorModel
 
     built = _built(args)
@@ -114,8 +118,14 @@ def _identify(args) -> int:
         raise UsageError("--holdout", f"{holdout:g} of {campaign.n_rows} rows holds out no row")
     with _progress(args, "calibrating") as update:
         update(0, 1)
-        cal = calibrate(machine, campaign, closure=closure, frame=args.frame or "table",
-                        prior=args.prior or "tolerances", loss=args.loss or "linear", holdout=holdout, seed=args.seed)
+        try:
+            cal = calibrate(machine, campaign, closure=closure, frame=args.frame or "table",
+                            prior=args.prior or "tolerances", loss=args.loss or "linear", holdout=holdout,
+                            seed=args.seed, refuse_beyond=LINEAR_REFUSAL * MAX_TOLERANCE_MULTIPLE)
+        except ImplausibleMeasurements as e:
+            raise DataFileError(", ".join(args.measurements), "fit", f"the linearised fit needs {e.name} at "
+                                f"{e.multiple:.3g} times its tolerance (at most {MAX_TOLERANCE_MULTIPLE:g}): "
+                                f"{_implausible_hint(e.residual_rms, [], 'before')}") from None
         update(1, 1)
     _check_plausible(args, machine, cal)
     result = BuiltMachine(machine, cal.theta, closure, std=cal.std,
@@ -140,10 +150,7 @@ def _check_plausible(args, machine, cal) -> None:
     tol = ErrorModel(machine).tolerances
     ratio = np.abs(cal.theta) / np.where(tol > 0, tol, np.inf)
     k = int(np.argmax(ratio))
-    rms = ", ".join(f"{kind} {1e6 * v['m']:.4g} um" for kind, v in cal.residual_rms["after"].items())
-    outliers = f"; outlier rows: {'; '.join(cal.outliers[:3])}" if cal.outliers else ""
-    hint = (f"they do not describe this machine (check units, frame, commands; try --loss soft_l1 or --frame "
-            f"unknown); residual RMS {rms}{outliers}")
+    hint = _implausible_hint(cal.residual_rms["after"], cal.outliers, "after")
     files = ", ".join(args.measurements)
     if ratio[k] > MAX_TOLERANCE_MULTIPLE:
         raise DataFileError(files, "fit", f"the measurements need {cal.names[k]} at {ratio[k]:.3g} times its "
@@ -151,6 +158,13 @@ def _check_plausible(args, machine, cal) -> None:
     if cal.noise_factor is not None and cal.noise_factor > MAX_NOISE_FACTOR:
         raise DataFileError(files, "fit", f"the residuals are {np.sqrt(cal.noise_factor):.3g} times the stated "
                                           f"sigma after the fit (at most {np.sqrt(MAX_NOISE_FACTOR):g}): {hint}")
+
+
+def _implausible_hint(residual_rms: dict, outliers: list, when: str) -> str:
+    rms = ", ".join(f"{kind} {1e6 * v['m']:.4g} um" for kind, v in residual_rms.items())
+    rows = f"; outlier rows: {'; '.join(outliers[:3])}" if outliers else ""
+    return (f"they do not describe this machine (check units, frame, commands; try --loss soft_l1 or --frame "
+            f"unknown); residual RMS {when} the fit {rms}{rows}")
 
 
 def _comment(args, cal) -> str:
