@@ -134,7 +134,11 @@ def test_tolerance_stage_allocation_meets_the_spec_for_less_than_uniform_scaling
     spec = s["settings"]["tolerance_spec_um"]
     assert alloc["feasible"] and alloc["cost"] < alloc["uniform_cost"]
     assert alloc["worst"]["sigma_T_um"] <= spec * (1 + 1e-6)
-    assert s["tolerances"]["paper_fit"]["verdict"] in (quick_study / "report.md").read_text()
+    text = (quick_study / "report.md").read_text()
+    assert "Tolerance design" in text and "saving of" in text and s["tolerances"]["paper_fit"]["verdict"] in text
+    assert len(s["tolerances"]["sensitivity"]["top"]) == 10
+    figures = {"tolerance_sensitivity.png", "tolerance_allocation.png", "tolerance_paper_fit.png"}
+    assert all(f"figures/{f}" in text and (quick_study / "figures" / f).stat().st_size > 10_000 for f in figures)
 
 
 _QUICK = report.StudySettings.quick()

@@ -562,33 +562,6 @@ def test_cli_sensitivity_after_compensation(job):
     assert (folder / "sensitivity.png").exists()
 
 
-def report_piece_job(out) -> int:
-    """The tolerance stage's results and figures with small sizes (a background job): the results
-    pickled to ``out/report.pickle``, the figures in ``out``."""
-    from hkmu.plots import plot_tolerance_report
-
-    rep = tl.tolerance_report(ErrorModel(load_machine()), spec_um=60.0, spec_deg=0.02, n=5, samples=2000, starts=1)
-    figures = plot_tolerance_report(rep, out)
-    (out / "report.pickle").write_bytes(pickle.dumps((rep, figures)))
-    return 0
-
-
-@pytest.mark.background("tolerance_report_piece", "test_tolerancing:report_piece_job")
-def test_report_piece(job):
-    from hkmu.report import Report
-
-    assert job.run()[0] == 0
-    rep, figures = pickle.loads((job.out / "report.pickle").read_bytes())
-    assert set(figures) == {"sensitivity", "allocation", "paper_fit"} and all(p.exists() for p in figures.values())
-    doc = Report("t")
-    rep.report_section(doc, figures)
-    text = doc.markdown(job.out)
-    assert "Tolerance design" in text and "saving of" in text and rep.fit.verdict() in text
-    summary = rep.summary()
-    assert summary["allocation"]["feasible"] and len(summary["sensitivity"]["top"]) == 10
-    json.dumps(summary, allow_nan=False, default=float)
-
-
 def test_more_starts_reach_the_same_optimum(model):
     """The study fits from one start; on the shipped machine more starts find the same misfit."""
     one, three = (tl.fit_paper(model, "module", n=5, starts=k) for k in (1, 3))

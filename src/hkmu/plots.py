@@ -569,13 +569,9 @@ def plot_paper_fit(fit, path: str | Path) -> Path:
     return save_figure(fig, path)
 
 
-def plot_tolerance_report(report, out_dir: str | Path) -> dict:
-    """The figures of :class:`hkmu.tolerancing.ToleranceReport`: ``{"sensitivity", "allocation", "paper_fit"}``."""
-    return {key: draw(Path(out_dir) / name) for key, (name, draw) in tolerance_report_figures(report).items()}
-
-
 def tolerance_report_figures(report) -> dict:
-    """``{key: (file name, draw(path))}`` of the figures :func:`plot_tolerance_report` draws."""
+    """The figures of :class:`hkmu.tolerancing.ToleranceReport`, to be drawn: ``{key: (file name,
+    draw(path))}`` for the keys ``"sensitivity"``, ``"allocation"`` (a feasible one), ``"paper_fit"``."""
     out = {"sensitivity": ("tolerance_sensitivity.png", lambda p: plot_sensitivities(report.sensitivity, p))}
     if report.fit is not None:
         out["paper_fit"] = ("tolerance_paper_fit.png", lambda p: plot_paper_fit(report.fit, p))

@@ -1891,7 +1891,7 @@ class ToleranceReport:
     def report_section(self, rep, figures: dict) -> None:
         """Append the section to a :class:`hkmu.report.Report`.
 
-        ``figures``: paths from :func:`hkmu.plots.plot_tolerance_report`.
+        ``figures``: ``{key: path}`` of the figures of :func:`hkmu.plots.tolerance_report_figures`.
         """
         d = self.design.to_dict()
         rep.h(1, "Tolerance design")
