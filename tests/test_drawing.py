@@ -3,6 +3,7 @@ warnings carried back to the parent, children killed when the parent's block fai
 
 import os
 import re
+import signal
 import time
 import warnings
 
@@ -127,3 +128,32 @@ def test_a_bad_environment_value_is_one_line_before_any_work(monkeypatch, capsys
     out, err = capsys.readouterr()
     assert out == "" and err == f"hkmu: error: {ENV_PROCESSES}: must be an integer in [0, 64], got {text!r}\n"
     assert list(tmp_path.iterdir()) == []
+
+
+@needs_fork
+def test_an_interruption_while_forking_still_kills_the_child(tmp_path, monkeypatch):
+    """A signal that arrives just as a child is forked is held until the child is recorded, so
+    the child is killed with the others (else it would go on drawing into a removed folder)."""
+    real_fork, pids = os.fork, []
+
+    def fork_then_interrupted():
+        pid = real_fork()
+        if pid:
+            pids.append(pid)
+            os.kill(os.getpid(), signal.SIGINT)  # delivered when the pool lets it
+        return pid
+
+    monkeypatch.setattr(os, "fork", fork_then_interrupted)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            with FigurePool(1) as pool:
+                pool.draw(_slow, tmp_path / "late.txt")
+        with pytest.raises(ChildProcessError):  # killed and reaped
+            os.waitpid(pids[0], os.WNOHANG)
+    finally:
+        for pid in pids:  # a child the pool lost: do not leave it behind
+            try:
+                os.kill(pid, signal.SIGKILL)
+                os.waitpid(pid, 0)
+            except (ProcessLookupError, ChildProcessError):
+                pass

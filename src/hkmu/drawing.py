@@ -15,6 +15,7 @@ block ends, so none writes into a folder that its caller is about to remove.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import pickle
 import select
@@ -130,7 +131,10 @@ class FigurePool:
         n = free if one_each else min(free, len(self._queue))
         batches = [self._queue[k::n] for k in range(n)] if not one_each else [[f] for f in self._queue[:n]]
         self._queue = [] if not one_each else self._queue[n:]
-        self._children += [_fork(batch) for batch in batches if batch]
+        with _signals_held():  # an interruption lands after the child is recorded (and so killed)
+            for batch in batches:
+                if batch:
+                    self._children.append(_fork(batch))
 
     def wait(self) -> None:
         """Draw the queue and reap every child; the first failure is raised."""
@@ -145,15 +149,16 @@ class FigurePool:
 
     def kill(self) -> None:
         """Kill and reap the children still running, drop the queue (those figures are lost)."""
-        children, self._children, self._queue = self._children, [], []
-        for c in children:
-            try:
-                os.kill(c.pid, signal.SIGKILL)
-            except ProcessLookupError:  # already gone: reaped below
-                pass
-        for c in children:
-            os.waitpid(c.pid, 0)
-            os.close(c.fd)
+        with _signals_held():  # a second interruption must not leave a child drawing
+            children, self._children, self._queue = self._children, [], []
+            for c in children:
+                try:
+                    os.kill(c.pid, signal.SIGKILL)
+                except ProcessLookupError:  # already gone: reaped below
+                    pass
+            for c in children:
+                os.waitpid(c.pid, 0)
+                os.close(c.fd)
 
     @staticmethod
     def _reap(child: _Child) -> None:
@@ -167,6 +172,20 @@ class FigurePool:
             warnings.warn(message, category, stacklevel=3)
         if report["error"] is not None:
             raise FigureError(f"{report['path']}: drawing failed in a child process:\n{report['error']}")
+
+
+HELD_SIGNALS = {signal.SIGINT, signal.SIGTERM}
+"""Held while a child is forked and recorded, and while children are killed."""
+
+
+@contextlib.contextmanager
+def _signals_held():
+    """Hold :data:`HELD_SIGNALS` (delivered when the block ends: the handlers run then)."""
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, HELD_SIGNALS)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 def _fork(batch: list[tuple[Callable[[Path], object], Path]]) -> _Child:
@@ -187,6 +206,7 @@ def _child(batch, fd: int) -> None:  # pragma: no cover - runs in the child
     (no cleanup of the parent's state: ``os._exit``)."""
     signal.signal(signal.SIGINT, signal.SIG_DFL)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, HELD_SIGNALS)  # held by the parent while it forked
     code = 0
     report: dict[str, Any] = {"warnings": [], "error": None, "path": None}
     try:
