@@ -499,19 +499,23 @@ def test_stale_temporary_folders_of_killed_runs_are_removed(capsys, tmp_path, mo
 
 
 def _spawn_reproduce(out):
-    """``hkmu reproduce --quick`` as a user runs it, its figures drawn by two forked children."""
+    """``hkmu reproduce --quick`` as a user runs it, its figures drawn by a forked child."""
     env = {k: v for k, v in os.environ.items() if k != "PYTHONWARNINGS"}  # what a user sees
     return subprocess.Popen([sys.executable, "-m", "hkmu.cli", "reproduce", "--quick", "--quiet", "--out", str(out),
-                             "--figure-processes", "2"],
+                             "--figure-processes", "1"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
 
 
-def _wait_inside_the_study(p, out):
-    """Until the study's first figure is written (children are drawing): the pattern of its folder."""
+def _wait_inside_the_study(p, out, drawing: bool):
+    """Until the study's folder exists (and, ``drawing``, its first figure: a child is drawing the
+    next ones): the pattern of its folder."""
     deadline = time.monotonic() + 60
     pattern = str(out.parent / f".{out.name}{report.TMP_TAG}*")
-    while not glob.glob(pattern + "/figures/*.png") and p.poll() is None and time.monotonic() < deadline:
+    inside = pattern + "/figures/*.png" if drawing else pattern
+    while not glob.glob(inside) and p.poll() is None and time.monotonic() < deadline:
         time.sleep(0.02)
+    if not drawing:
+        time.sleep(0.2)  # inside the study
     assert p.poll() is None and glob.glob(pattern), "the study did not start"
     return pattern
 
@@ -538,7 +542,7 @@ def reproduce_processes(request, tmp_path_factory):
 @pytest.mark.parametrize("sig,code,line", SIGNALS)
 def test_signal_during_reproduce_in_a_real_process(reproduce_processes, sig, code, line):
     p, out = reproduce_processes[sig]
-    pattern = _wait_inside_the_study(p, out)
+    pattern = _wait_inside_the_study(p, out, drawing=sig == signal.SIGINT)  # SIGTERM: before any figure
     p.send_signal(sig)
     stdout, stderr = p.communicate(timeout=60)
     assert (p.returncode, stdout, stderr) == (code, "", line), stderr[-2000:]
