@@ -450,6 +450,23 @@ def _signed_angle(a, b, axis) -> np.ndarray:
 
 
 @lru_cache(maxsize=32)
+def _bisect(f, a: float, b: float, xtol: float) -> float:
+    """A root of the scalar ``f`` in ``[a, b]``, where it changes sign, to ``xtol`` (bisection:
+    about 50 evaluations for the home pose; ``scipy.optimize`` would cost every command 0.2 s
+    to import for this one root)."""
+    fa = f(a)
+    while b - a > xtol:
+        m = 0.5 * (a + b)
+        fm = f(m)
+        if fm == 0.0:
+            return m
+        if (fm < 0.0) == (fa < 0.0):
+            a, fa = m, fm
+        else:
+            b = m
+    return 0.5 * (a + b)
+
+
 def _home_reference(machine: Machine) -> dict[str, np.ndarray]:
     """Joint references at the home pose: psi = theta = 0 with limb 1 at mid stroke."""
     L = _limb_arrays(machine)
@@ -466,9 +483,7 @@ def _home_reference(machine: Machine) -> dict[str, np.ndarray]:
     if sign_change.size == 0:
         raise ValueError(f"{machine.source}: limb 1 cannot reach mid stroke at psi = theta = 0")
     k = sign_change[0]
-    from scipy.optimize import brentq  # here: scipy.optimize is a third of hkmu's import time, this its one use
-
-    z = brentq(lambda t: float(d1(np.array(t)) - target), zs[k], zs[k + 1], xtol=1e-14)
+    z = _bisect(lambda t: float(d1(np.array(t)) - target), zs[k], zs[k + 1], xtol=1e-14)
     R0, p0, _, _ = platform_pose(machine, z, 0.0, 0.0)
     st = limb_state(machine, R0, p0)
     n_w = _unit_or_nan(cross(L["sR"], np.einsum("ij,kj->ki", R0, L["u"])))

@@ -76,7 +76,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from scipy.optimize import least_squares, minimize, nnls
 
 from . import paper
 from .accuracy import (
@@ -938,6 +937,8 @@ def _solve_rows(costs, cons: _Constraints, y0, lo, hi, maxiter: int):
         t = ref * np.exp(y)
         return costs.value(t) / scale, costs.gradient(t) * t / scale
 
+    from scipy.optimize import minimize  # here: scipy.optimize costs every hkmu command 0.3 s to import
+
     return minimize(objective, y0, jac=True, method="SLSQP", bounds=list(zip(lo, hi, strict=True)),
                     constraints=[{"type": "ineq", "fun": cons.fun, "jac": cons.jac}],
                     options={"maxiter": maxiter, "ftol": 1e-14})
@@ -1255,6 +1256,8 @@ def kkt_check(tmap: ToolErrorMap, costs: Costs, alloc: Allocation, sigma_fractio
     eye = np.eye(len(t))
     cols += [-eye[:, at == -1], eye[:, at == 1]]
     A = np.concatenate(cols, axis=1) if cols else np.zeros((len(t), 0))
+    from scipy.optimize import nnls  # here: see _solve_rows
+
     y, _ = nnls(A, -gc, maxiter=50 * max(A.shape[1], 1)) if A.shape[1] else (np.zeros(0), 0.0)
     residual = float(np.linalg.norm(A @ y + gc) / max(np.linalg.norm(gc), 1e-300))
     mult, k = {}, 0
@@ -1802,6 +1805,8 @@ def _fit_once(pm: _PaperModel, paper_vals, y0, lo, hi):
     def jac(y):
         J = pm.evaluate(y)[1]
         return np.vstack([J / paper_vals[:, None], FIT_REGULARISATION * np.eye(len(y))])
+
+    from scipy.optimize import least_squares  # here: see _solve_rows
 
     return least_squares(fun, np.clip(y0, lo, hi), jac=jac, bounds=(lo, hi), method="trf", x_scale=1.0,
                          max_nfev=60, xtol=1e-10, ftol=1e-10)
