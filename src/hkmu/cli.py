@@ -66,8 +66,6 @@ MAX_STEP_DEG = 30.0
 MAX_STEP_M = 0.6
 """``workspace --step-deg`` / ``--step-m`` upper bounds; the scan is bounded in poses (too fine a grid)."""
 MAX_SEED = 2**63 - 1
-MAX_FIGURE_PROCESSES = MAX_PROCESSES
-"""At most this many processes draw the study's figures (each holds a copy-on-write view of the study)."""
 
 
 # ---------------------------------------------------------------------------------------
@@ -729,7 +727,7 @@ def cmd_reproduce(args) -> int:
     if args.samples is not None:
         check_range(args.samples, "--samples", 1, MAX_SAMPLES)
     if args.figure_processes is not None:
-        check_range(args.figure_processes, "--figure-processes", 0, MAX_FIGURE_PROCESSES)
+        check_range(args.figure_processes, "--figure-processes", 0, MAX_PROCESSES)
     else:
         args.figure_processes = default_processes()  # checks HKMU_FIGURE_PROCESSES before any work
     settings = StudySettings.quick(args.samples) if args.quick else StudySettings(
@@ -748,9 +746,8 @@ def cmd_reproduce(args) -> int:
 def _reproduce(args, machine, out_dir: Path, settings) -> dict:
     from .report import STAGES, reproduce  # here: the report imports every stage's module and the plots
 
-    jobs = args.figure_processes
     if args.quiet:
-        return reproduce(machine, out_dir, settings, figure_processes=jobs)
+        return reproduce(machine, out_dir, settings, figure_processes=args.figure_processes)
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
@@ -760,7 +757,7 @@ def _reproduce(args, machine, out_dir: Path, settings) -> dict:
         def update(name, k, n):
             prog.update(task, completed=k, total=n, description=f"stage: {name}")
 
-        return reproduce(machine, out_dir, settings, progress=update, figure_processes=jobs)
+        return reproduce(machine, out_dir, settings, progress=update, figure_processes=args.figure_processes)
 
 
 def _print_reproduce_summary(args, summary: dict, out_dir: Path) -> int:
@@ -1006,7 +1003,7 @@ def _add_identification_commands(add) -> None:
     p.add_argument("--figure-processes", type=int, default=None, metavar="N",
                    help="processes drawing the figures while the study goes on (default: $HKMU_FIGURE_PROCESSES, "
                         f"else one per usable core, on Linux; 0 draws them in this process; "
-                        f"0..{MAX_FIGURE_PROCESSES})")
+                        f"0..{MAX_PROCESSES})")
 
 COMMAND_MODULES: tuple[str, ...] = ("cli_built", "cli_calibrate", "cli_tolerances")
 """Modules of ``hkmu`` that add commands: each has ``register(add)``, where
