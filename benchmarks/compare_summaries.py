@@ -21,7 +21,7 @@ import math
 import sys
 from collections.abc import Iterator
 
-IGNORED_KEYS = frozenset({"timings_s", "timings"})
+IGNORED_KEYS = frozenset({"timings_s", "timings", "child_timings_s"})
 
 
 def differences(a, b, rtol: float, atol: float, path: str = "", allow_new: bool = False) -> Iterator[tuple[str, str]]:

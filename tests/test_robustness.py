@@ -23,6 +23,7 @@ import pytest
 from hkmu import cli, report
 from hkmu.cli import main
 from hkmu.exceptions import HkmuError, UsageError
+from hkmu.forked import CAN_FORK
 from hkmu.machine import (
     MAX_FILE_BYTES,
     MachineFileError,
@@ -499,23 +500,37 @@ def test_stale_temporary_folders_of_killed_runs_are_removed(capsys, tmp_path, mo
 
 
 def _spawn_reproduce(out):
-    """``hkmu reproduce --quick`` as a user runs it, its figures drawn by a forked child."""
+    """``hkmu reproduce --quick`` as a user runs it, its figures drawn by a forked child (and two stages
+    in children of their own)."""
     env = {k: v for k, v in os.environ.items() if k != "PYTHONWARNINGS"}  # what a user sees
     return subprocess.Popen([sys.executable, "-m", "hkmu.cli", "reproduce", "--quick", "--quiet", "--out", str(out),
-                             "--figure-processes", "1"],
+                             "--processes", "1"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
 
 
-def _wait_inside_the_study(p, out, drawing: bool):
-    """Until the study's folder exists (and, ``drawing``, its first figure: a child is drawing the
-    next ones): the pattern of its folder."""
+def _children_of(pid: int) -> list[int]:
+    """The processes whose parent is ``pid`` (Linux ``/proc``; none elsewhere)."""
+    out = []
+    for stat in glob.glob("/proc/[0-9]*/stat"):
+        try:
+            with open(stat) as f:
+                state_and_ppid = f.read().rsplit(")", 1)[1].split()[:2]
+        except OSError:  # gone meanwhile
+            continue
+        if int(state_and_ppid[1]) == pid:
+            out.append(int(stat.split("/")[2]))
+    return out
+
+
+def _wait_inside_the_study(p, out, children: bool):
+    """Until the study's folder exists (and, ``children``, the study's first children: the stages
+    that run alone): the pattern of its folder."""
     deadline = time.monotonic() + 60
     pattern = str(out.parent / f".{out.name}{report.TMP_TAG}*")
-    inside = pattern + "/figures/*.png" if drawing else pattern
-    while not glob.glob(inside) and p.poll() is None and time.monotonic() < deadline:
+    while (not glob.glob(pattern) or (children and not _children_of(p.pid))) and p.poll() is None \
+            and time.monotonic() < deadline:
         time.sleep(0.02)
-    if not drawing:
-        time.sleep(0.2)  # inside the study
+    time.sleep(0.2)  # inside the study
     assert p.poll() is None and glob.glob(pattern), "the study did not start"
     return pattern
 
@@ -542,13 +557,16 @@ def reproduce_processes(request, tmp_path_factory):
 @pytest.mark.parametrize("sig,code,line", SIGNALS)
 def test_signal_during_reproduce_in_a_real_process(reproduce_processes, sig, code, line):
     p, out = reproduce_processes[sig]
-    pattern = _wait_inside_the_study(p, out, drawing=sig == signal.SIGINT)  # SIGTERM: before any figure
+    pattern = _wait_inside_the_study(p, out, children=sig == signal.SIGINT)
+    children = _children_of(p.pid)
+    assert children or sig != signal.SIGINT or not CAN_FORK
     p.send_signal(sig)
     stdout, stderr = p.communicate(timeout=60)
     assert (p.returncode, stdout, stderr) == (code, "", line), stderr[-2000:]
     assert not glob.glob(pattern) and not out.exists()
-    time.sleep(0.5)  # a child left drawing would write its figure (and its folder) again
-    assert not glob.glob(pattern) and not out.exists()
+    for pid in children:  # killed and reaped by the study before it exited
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
 
 
 # ---------------------------------------------------------------------------------------
@@ -615,7 +633,7 @@ def test_huge_tolerances_are_refused_at_the_boundary(capsys, tmp_path, raw):
     (["accuracy", "--workspace", "position", "--chunk", "100000"], "--chunk: must be in [1, 1,024], got 100,000"),
     (["compensate", "--workspace", "position", "--grid", "101"], "--grid: must be in [2, 61], got 101"),
     (["reproduce", "--samples", "1000000000"], "--samples: must be in [1, 2,000,000], got 1,000,000,000"),
-    (["reproduce", "--figure-processes", "-1"], "--figure-processes: must be in [0, 64], got -1"),
+    (["reproduce", "--processes", "-1"], "--processes: must be in [0, 64], got -1"),
     (["workspace", "--step-deg", "0.001"], f"--step-deg: a grid of {scan_size(step_deg=0.001):,} poses is too fine "
                                            "(at most 20,000,000); use larger steps"),
     (["workspace", "--step-m", "nan"], "--step-m: must be > 0 and <= 0.6 m, got nan"),

@@ -25,7 +25,6 @@ import numpy as np
 
 from . import __version__
 from .accuracy import MAX_SAMPLES
-from .drawing import MAX_PROCESSES, default_processes
 from .exceptions import HkmuError, UsageError, one_line
 from .files import (
     MATRIX_SUFFIXES,
@@ -38,6 +37,7 @@ from .files import (
     write_json,
     write_text,
 )
+from .forked import MAX_PROCESSES, default_processes
 from .machine import MAX_COORDINATE_M, load_machine
 from .tables import (
     PAPER_COMPARISON_HEADER,
@@ -726,10 +726,10 @@ def cmd_reproduce(args) -> int:
 
     if args.samples is not None:
         check_range(args.samples, "--samples", 1, MAX_SAMPLES)
-    if args.figure_processes is not None:
-        check_range(args.figure_processes, "--figure-processes", 0, MAX_PROCESSES)
+    if args.processes is not None:
+        check_range(args.processes, "--processes", 0, MAX_PROCESSES)
     else:
-        args.figure_processes = default_processes()  # checks HKMU_FIGURE_PROCESSES before any work
+        args.processes = default_processes()  # checks HKMU_PROCESSES before any work
     settings = StudySettings.quick(args.samples) if args.quick else StudySettings(
         **({"samples": args.samples} if args.samples else {}))
     settings.seed = args.seed
@@ -747,7 +747,7 @@ def _reproduce(args, machine, out_dir: Path, settings) -> dict:
     from .report import STAGES, reproduce  # here: the report imports every stage's module and the plots
 
     if args.quiet:
-        return reproduce(machine, out_dir, settings, figure_processes=args.figure_processes)
+        return reproduce(machine, out_dir, settings, processes=args.processes)
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
@@ -757,7 +757,7 @@ def _reproduce(args, machine, out_dir: Path, settings) -> dict:
         def update(name, k, n):
             prog.update(task, completed=k, total=n, description=f"stage: {name}")
 
-        return reproduce(machine, out_dir, settings, progress=update, figure_processes=args.figure_processes)
+        return reproduce(machine, out_dir, settings, progress=update, processes=args.processes)
 
 
 def _print_reproduce_summary(args, summary: dict, out_dir: Path) -> int:
@@ -1000,10 +1000,10 @@ def _add_identification_commands(add) -> None:
     p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--quick", action="store_true", help="coarse grids and 10^4 samples (seconds)")
     p.add_argument("--quiet", action="store_true", help="no progress display")
-    p.add_argument("--figure-processes", type=int, default=None, metavar="N",
-                   help="processes drawing the figures while the study goes on (default: $HKMU_FIGURE_PROCESSES, "
-                        f"else one per usable core, on Linux; 0 draws them in this process; "
-                        f"0..{MAX_PROCESSES})")
+    p.add_argument("--processes", type=int, default=None, metavar="N",
+                   help="child processes drawing the figures while the study goes on, besides one per stage that "
+                        "needs nothing from the others (default: $HKMU_PROCESSES, else one per usable core, on "
+                        f"Linux; 0 does everything in this process; 0..{MAX_PROCESSES})")
 
 COMMAND_MODULES: tuple[str, ...] = ("cli_built", "cli_calibrate", "cli_tolerances")
 """Modules of ``hkmu`` that add commands: each has ``register(add)``, where

@@ -32,7 +32,6 @@ from .accuracy import AccuracyResult, accuracy_study, exact_stats
 from .calibration_study import CalibrationStudy, calibration_study
 from .calibration_study import StudySettings as CalibrationSettings
 from .compensation import compensation_study, exact_machine_compensation
-from .drawing import FigurePool
 from .errors import ErrorModel, rule_differences
 from .files import (  # noqa: F401 (re-exported: where they lived before hkmu.files)
     REPORT_MARKERS,
@@ -47,6 +46,7 @@ from .files import (  # noqa: F401 (re-exported: where they lived before hkmu.fi
     write_json,
     write_text,
 )
+from .forked import ChildPool
 from .identification import (
     Identification,
     compare_with_paper,
@@ -268,10 +268,10 @@ class StudyOutput:
     so that the report and its CSV files cannot disagree.
     """
 
-    def __init__(self, root: Path, doc: Report, draw_figures: bool = True, pool: FigurePool | None = None):
+    def __init__(self, root: Path, doc: Report, draw_figures: bool = True, pool: ChildPool | None = None):
         self.root, self.doc, self.draw_figures = root, doc, draw_figures
         self.figures, self.tables = root / "figures", root / "tables"
-        self.pool = pool or FigurePool(0)
+        self.pool = pool or ChildPool(0)
 
     def h(self, level: int, text: str) -> None:
         self.doc.h(level, text)
@@ -288,7 +288,7 @@ class StudyOutput:
             self.doc.figure(self.draw(name, draw), caption)
 
     def draw(self, name: str, draw: Callable[[Path], object]) -> Path:
-        """``figures/<name>``, drawn by ``draw(path)`` in the figure pool (it may still be drawing)."""
+        """``figures/<name>``, drawn by ``draw(path)`` in the pool's children (it may still be drawing)."""
         return self.pool.draw(draw, self.figures / name)
 
     def table(self, headers, rows, caption: str = "", csv: str | None = None, csv_headers=None) -> None:
@@ -310,11 +310,16 @@ class StudyOutput:
 
 @dataclass(frozen=True)
 class Stage:
-    """One stage of the study: ``run(ctx)`` returns its typed result; ``key`` is its place in ``summary.json``."""
+    """One stage of the study: ``run(ctx)`` returns its typed result; ``key`` is its place in ``summary.json``.
+
+    ``alone``: the stage reads only the machine and the settings (no earlier result), so it may
+    run in a child process from the start of the study, alongside the others (:mod:`hkmu.forked`).
+    """
 
     name: str
     run: Callable[[StudyContext], StageResult]
     key: str
+    alone: bool = False
 
 
 # ---------------------------------------------------------------------------------------
@@ -1035,15 +1040,15 @@ STAGES: tuple[Stage, ...] = (
     Stage("accuracy", stage_accuracy, "accuracy"),
     Stage("identification", stage_identification, "counts"),
     Stage("compensation", stage_compensation, "compensation"),
-    Stage("correction", stage_correction, "correction"),
-    Stage("calibration", stage_calibration, "calibration"),
+    Stage("correction", stage_correction, "correction", alone=True),
+    Stage("calibration", stage_calibration, "calibration", alone=True),
     Stage("tolerances", stage_tolerances, "tolerances"),
 )
 """The stages in order; the study ends with a last step, ``report``, that writes the documents."""
 
 
 def reproduce(machine_path=None, out_dir: str | Path = "hkmu-out/reproduce", settings: StudySettings | None = None,
-              progress=None, figure_processes: int | None = None) -> dict:
+              progress=None, processes: int | None = None) -> dict:
     """The whole study of the paper on one machine, written to ``out_dir``.
 
     Produces ``report.html`` (figures embedded), ``report.md``, every figure as PNG, every table
@@ -1062,26 +1067,29 @@ def reproduce(machine_path=None, out_dir: str | Path = "hkmu-out/reproduce", set
     progress : callable(stage_name, stage_index, n_steps), optional
         Called before each stage and before the final ``report`` step (``n_steps`` is
         ``len(STAGES) + 1``).
-    figure_processes : int, optional
-        Child processes drawing the figures while the stages go on (:mod:`hkmu.drawing`; default
-        one per usable core, on Linux); 0 draws them in this process.  The ``report`` step's
-        time includes waiting for the last figures.
+    processes : int, optional
+        Child processes drawing the figures while the stages go on (:mod:`hkmu.forked`; default
+        one per usable core, on Linux), and the stages that need nothing from the others
+        (:attr:`Stage.alone`) each start in a child of its own; 0 does everything in this
+        process, in order.  ``timings_s`` holds each stage's wall time in the study's loop (for a
+        stage that ran in a child: the wait for it and its report; its own time is in
+        ``child_timings_s``); the ``report`` step's includes waiting for the last figures.
 
     Returns
     -------
     dict
         The summary (also written as ``summary.json``): one key per stage (:attr:`Stage.key`),
-        ``machine``, ``settings`` and ``timings_s``.
+        ``machine``, ``settings``, ``timings_s`` and, when stages ran in children, ``child_timings_s``.
     """
     settings = settings or StudySettings()
     machine = machine_path if isinstance(machine_path, Machine) else load_machine(machine_path)  # validate first
     out_dir = check_report_dir(out_dir, "out_dir")
     with replaced_dir(out_dir) as tmp:
-        summary = _run_study(machine, tmp, settings, progress, figure_processes)
+        summary = _run_study(machine, tmp, settings, progress, processes)
     return summary
 
 
-def _run_study(machine: Machine, out: Path, s: StudySettings, progress, figure_processes=None) -> dict:
+def _run_study(machine: Machine, out: Path, s: StudySettings, progress, processes=None) -> dict:
     """Run :data:`STAGES` into the folder ``out``, then write the report and ``summary.json``."""
     ctx = StudyContext(machine, s)
     n_steps = len(STAGES) + 1
@@ -1092,16 +1100,20 @@ def _run_study(machine: Machine, out: Path, s: StudySettings, progress, figure_p
     _introduction(doc, s)
     summary: dict = {"machine": machine.name, "settings": s.to_dict()}
     timings: dict[str, float] = {}
-    with FigurePool(figure_processes) as pool:  # an exception kills the children before ``out`` is removed
+    in_children: dict[str, float] = {}
+    with ChildPool(processes) as pool:  # an exception kills the children before ``out`` is removed
         output = StudyOutput(out, doc, s.figures, pool)
+        early = {st.name: pool.call(st.name, _timed, st.run, ctx) for st in STAGES if st.alone}
         for k, stage in enumerate(STAGES):
             report_progress(stage.name, k, n_steps)
             t = time.perf_counter()
-            result = stage.run(ctx)
+            result, seconds = early[stage.name].result() if stage.name in early else _timed(stage.run, ctx)
             ctx.results[type(result)] = result
             result.render(output)
             summary[stage.key] = result.summary()
             timings[stage.name] = time.perf_counter() - t
+            if stage.name in early and pool.processes:
+                in_children[stage.name] = seconds
             pool.poll()
         report_progress("report", len(STAGES), n_steps)
         t = time.perf_counter()
@@ -1112,8 +1124,16 @@ def _run_study(machine: Machine, out: Path, s: StudySettings, progress, figure_p
     write_text(out / "report.html", doc.html())
     timings["report"] = time.perf_counter() - t
     summary["timings_s"] = timings
+    if in_children:
+        summary["child_timings_s"] = in_children
     write_json(out / "summary.json", summary)
     return summary
+
+
+def _timed(run: Callable[[StudyContext], StageResult], ctx: StudyContext) -> tuple[StageResult, float]:
+    """``run(ctx)`` and the seconds it took where it ran (here or in a child)."""
+    t = time.perf_counter()
+    return run(ctx), time.perf_counter() - t
 
 
 def _introduction(doc: Report, s: StudySettings) -> None:

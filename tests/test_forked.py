@@ -1,5 +1,6 @@
-"""Figures drawn by forked children (hkmu.drawing): the same files as drawn here, failures and
-warnings carried back to the parent, children killed when the parent's block fails."""
+"""Work done by forked children (hkmu.forked): figures the same files as drawn here, calls the same
+values, failures and warnings carried back to the parent, children killed when the parent's block
+fails, stages that need nothing from the others run alongside them with the same results."""
 
 import os
 import re
@@ -11,8 +12,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 
-from hkmu.drawing import CAN_FORK, ENV_PROCESSES, FigureError, FigurePool, default_processes
 from hkmu.exceptions import UsageError
+from hkmu.forked import CAN_FORK, ENV_PROCESSES, ChildError, ChildPool, default_processes
 from hkmu.plots import save_figure
 
 needs_fork = pytest.mark.skipif(not CAN_FORK, reason="figures are drawn in forked children on Linux only")
@@ -43,10 +44,10 @@ def _warn_then_draw(path):
 @needs_fork
 def test_children_draw_the_same_files_as_this_process(tmp_path):
     here, there = tmp_path / "here", tmp_path / "there"
-    with FigurePool(0) as pool:
+    with ChildPool(0) as pool:
         for k in range(3):
             pool.draw(_line_figure(k), here / f"f{k}.png")
-    with FigurePool(2) as pool:
+    with ChildPool(2) as pool:
         for k in range(3):
             assert pool.draw(_line_figure(k), there / f"f{k}.png") == there / f"f{k}.png"
     for k in range(3):
@@ -54,14 +55,14 @@ def test_children_draw_the_same_files_as_this_process(tmp_path):
 
 
 def test_no_processes_draws_at_once(tmp_path):
-    pool = FigurePool(0)
+    pool = ChildPool(0)
     pool.draw(_line_figure(0), tmp_path / "f.png")
     assert (tmp_path / "f.png").stat().st_size > 0 and pool.processes == 0
 
 
 @needs_fork
 def test_a_busy_child_queues_the_figures_and_draws_them_all(tmp_path):
-    with FigurePool(1) as pool:
+    with ChildPool(1) as pool:
         for k in range(4):
             pool.draw(_line_figure(k), tmp_path / f"f{k}.png")
         assert len(pool._children) == 1  # one child at most; the rest waits in the queue
@@ -70,18 +71,18 @@ def test_a_busy_child_queues_the_figures_and_draws_them_all(tmp_path):
 
 @needs_fork
 def test_a_failing_figure_raises_with_the_childs_traceback(tmp_path):
-    with pytest.raises(FigureError) as info:
-        with FigurePool(1) as pool:
+    with pytest.raises(ChildError) as info:
+        with ChildPool(1) as pool:
             pool.draw(_fail, tmp_path / "bad.png")
     message = str(info.value)
-    assert message.startswith("bad.png: drawing failed in a child process")
+    assert message.startswith("bad.png: failed in a child process")
     assert "in _fail" in message and "ValueError: no such column: sigma_Q" in message
 
 
 @needs_fork
 def test_warnings_of_a_child_are_issued_in_the_parent(tmp_path):
     with pytest.warns(UserWarning, match="a thin colour bar"):
-        with FigurePool(1) as pool:
+        with ChildPool(1) as pool:
             pool.draw(_warn_then_draw, tmp_path / "w.png")
     assert (tmp_path / "w.png").exists()
 
@@ -95,7 +96,7 @@ def _slow(path):
 def test_an_error_in_the_parent_kills_the_children(tmp_path):
     t0 = time.perf_counter()
     with pytest.raises(KeyboardInterrupt):
-        with FigurePool(2) as pool:
+        with ChildPool(2) as pool:
             pool.draw(_slow, tmp_path / "late.txt")
             pids = [c.pid for c in pool._children]
             raise KeyboardInterrupt
@@ -114,7 +115,7 @@ def test_default_processes_is_one_per_core_or_none(monkeypatch):
 @needs_fork
 def test_the_environment_sets_the_default(monkeypatch):
     monkeypatch.setenv(ENV_PROCESSES, "3")
-    assert default_processes() == 3 and FigurePool().processes == 3
+    assert default_processes() == 3 and ChildPool().processes == 3
 
 
 @pytest.mark.parametrize("text", ["-1", "65", "two", "", "1.5"])
@@ -146,7 +147,7 @@ def test_an_interruption_while_forking_still_kills_the_child(tmp_path, monkeypat
     monkeypatch.setattr(os, "fork", fork_then_interrupted)
     try:
         with pytest.raises(KeyboardInterrupt):
-            with FigurePool(1) as pool:
+            with ChildPool(1) as pool:
                 pool.draw(_slow, tmp_path / "late.txt")
         with pytest.raises(ChildProcessError):  # killed and reaped
             os.waitpid(pids[0], os.WNOHANG)
@@ -157,3 +158,86 @@ def test_an_interruption_while_forking_still_kills_the_child(tmp_path, monkeypat
                 os.waitpid(pid, 0)
             except (ProcessLookupError, ChildProcessError):
                 pass
+
+
+def _pid_and(value):
+    return os.getpid(), value
+
+
+def _user_error():
+    raise UsageError("--grid", "must be in [2, 101], got 1")
+
+
+def _bug():
+    raise ValueError("shapes (3,) and (4,) not aligned")
+
+
+@needs_fork
+def test_a_call_runs_in_a_child_and_returns_its_value():
+    value = np.arange(12.0).reshape(3, 4)
+    with ChildPool(1) as pool:
+        pending = pool.call("arrays", _pid_and, value)
+        pid, back = pending.result()
+    assert pid != os.getpid() and np.array_equal(back, value)
+
+
+def test_without_processes_a_call_is_made_when_its_result_is_asked_for():
+    made = []
+    pool = ChildPool(0)
+    pending = pool.call("later", lambda: made.append(os.getpid()) or 7)
+    assert made == []
+    assert pending.result() == 7 and made == [os.getpid()]
+
+
+@needs_fork
+def test_a_calls_user_error_is_itself_and_a_bug_keeps_its_traceback():
+    with ChildPool(1) as pool:
+        user, bug = pool.call("grid", _user_error), pool.call("stage x", _bug)
+        with pytest.raises(UsageError, match=r"--grid: must be in \[2, 101\], got 1"):
+            user.result()
+        with pytest.raises(ChildError) as info:
+            bug.result()
+    message = str(info.value)
+    assert message.startswith("stage x: failed in a child process") and "in _bug" in message
+    assert "ValueError: shapes (3,) and (4,) not aligned" in message
+
+
+class _Where:
+    """A stage result that says where it was computed."""
+
+    def __init__(self, name: str, pid: int):
+        self.name, self.pid = name, pid
+
+    def summary(self) -> dict:
+        return {"name": self.name}
+
+    def render(self, out) -> None:
+        out.p(f"stage {self.name}")
+
+
+@needs_fork
+@pytest.mark.parametrize("processes", [0, 2])
+def test_stages_that_need_nothing_run_alongside_with_the_same_report(tmp_path, monkeypatch, processes):
+    from conftest import coarse_settings
+    from hkmu import report
+
+    where = {}
+
+    def stage(name):
+        def run(ctx):
+            where[name] = os.getpid()  # seen here only when run here
+            return _Where(name, os.getpid())
+        return run
+
+    stages = (report.Stage("first", stage("first"), "first"),
+              report.Stage("alone", stage("alone"), "alone", alone=True),
+              report.Stage("last", stage("last"), "last"))
+    monkeypatch.setattr(report, "STAGES", stages)
+    s = report.reproduce(None, tmp_path / "r", coarse_settings(), processes=processes)
+    assert [s[k] for k in ("first", "alone", "last")] == [{"name": k} for k in ("first", "alone", "last")]
+    assert list(s["timings_s"]) == ["first", "alone", "last", "report"]
+    text = (tmp_path / "r" / "report.md").read_text()
+    assert text.index("stage first") < text.index("stage alone") < text.index("stage last")
+    assert where["first"] == where["last"] == os.getpid()
+    assert ("alone" in where) == (processes == 0)  # with processes it ran in a child
+    assert ("child_timings_s" in s) == (processes > 0)
