@@ -195,13 +195,12 @@ class ChildPool:
             raise
 
     def _wait_for(self, pending: Pending) -> None:
-        """Until ``pending``'s child has reported (figures go on meanwhile)."""
-        child = next((c for c in self._children if c.pending is pending), None)
-        if child is None:
+        """Until some child writes or ends, then :meth:`poll` (the queue goes on while ``pending``'s
+        child computes)."""
+        if not any(c.pending is pending for c in self._children):
             raise ChildError("the child process of this call was killed")
+        select.select([c.fd for c in self._children], [], [])
         self.poll()
-        if child in self._children:
-            select.select([child.fd], [], [])
 
     def kill(self) -> None:
         """Kill and reap the children still running, drop the queue (that work is lost)."""
