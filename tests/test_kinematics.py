@@ -176,3 +176,14 @@ def test_second_u_angle_equals_theta(machine):
 def test_bad_pose_shape(machine):
     with pytest.raises(ValueError, match=r"pose: expected shape \(\.\.\., 5\)"):
         K.inverse_kinematics(machine, np.zeros(4))
+
+
+def test_bisection_ends_where_floats_are_coarser_than_the_tolerance():
+    """The home pose's root finder stops at the spacing of floats (a root near 1e3 m cannot be
+    located to 1e-14 m) and finds roots to the tolerance elsewhere."""
+    from hkmu.kinematics import _bisect
+
+    root = 1000.0 + 1.0 / 3.0
+    x = _bisect(lambda t: t - root, 999.0, 1001.0, xtol=1e-14)
+    assert abs(x - root) <= 4 * np.spacing(root)
+    assert abs(_bisect(lambda t: t**3 - 2.0, 0.0, 2.0, xtol=1e-14) - 2.0 ** (1 / 3)) < 1e-14

@@ -451,14 +451,14 @@ def _signed_angle(a, b, axis) -> np.ndarray:
 
 @lru_cache(maxsize=32)
 def _bisect(f, a: float, b: float, xtol: float) -> float:
-    """A root of the scalar ``f`` in ``[a, b]``, where it changes sign, to ``xtol`` (bisection:
-    about 50 evaluations for the home pose; ``scipy.optimize`` would cost every command 0.2 s
-    to import for this one root)."""
+    """A root of the scalar ``f`` in ``[a, b]``, where it changes sign, to ``xtol`` plus the
+    spacing of floats there (bisection: about 50 evaluations for the home pose;
+    ``scipy.optimize`` would cost every command 0.2 s to import for this one root)."""
     fa = f(a)
-    while b - a > xtol:
+    while b - a > xtol + 4.0 * np.finfo(float).eps * max(abs(a), abs(b)):
         m = 0.5 * (a + b)
         fm = f(m)
-        if fm == 0.0:
+        if fm == 0.0 or m in (a, b):
             return m
         if (fm < 0.0) == (fa < 0.0):
             a, fa = m, fm
