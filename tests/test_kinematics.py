@@ -187,3 +187,26 @@ def test_bisection_ends_where_floats_are_coarser_than_the_tolerance():
     x = _bisect(lambda t: t - root, 999.0, 1001.0, xtol=1e-14)
     assert abs(x - root) <= 4 * np.spacing(root)
     assert abs(_bisect(lambda t: t**3 - 2.0, 0.0, 2.0, xtol=1e-14) - 2.0 ** (1 / 3)) < 1e-14
+
+
+def test_parasitic_numerical_stops_at_the_least_squares_point_of_an_inconsistent_head(monkeypatch):
+    """A head whose constraints cannot all hold (limb 2's second U axis tilted out of the platform
+    plane, as a fuzzed machine file had it) has a least-squares point with a nonzero residual: the
+    iteration stops once its steps vanish, in a few steps instead of max_iter, at the point a
+    longer iteration reaches, and says the poses are not converged."""
+    import copy
+
+    import hkmu.kinematics as kinematics
+    from hkmu.machine import load_machine, machine_from_dict
+
+    raw = copy.deepcopy(load_machine().raw)
+    raw["limbs"][1]["platform_axis"][2] = -0.3
+    m = machine_from_dict(raw, "<tilted U axis>")
+    z, psi, theta = np.full(40, 0.3), np.linspace(-0.3, 0.3, 40), np.linspace(-0.2, 0.2, 40)
+    long_q, long_ok = kinematics.parasitic_numerical(m, z, psi, theta, max_iter=60)
+    evaluations = []
+    residuals = kinematics.constraint_residuals
+    monkeypatch.setattr(kinematics, "constraint_residuals", lambda *a: evaluations.append(1) or residuals(*a))
+    q, ok = kinematics.parasitic_numerical(m, z, psi, theta)
+    assert not ok.any() and not long_ok.any()
+    assert len(evaluations) < 12 and np.abs(q - long_q).max() < 1e-14

@@ -150,7 +150,10 @@ def parasitic_numerical(machine: Machine, z, psi, theta, *, tol: float = 1e-14, 
     Solves :func:`constraint_residuals` = 0 for ``(x, y, phi)`` given ``(z, psi, theta)``
     (least squares over all constraints, which the overconstrained 2PRU-PRS makes
     redundant but consistent), with the Jacobian of :func:`_constraint_jacobian`.
-    General for any machine of the class.
+    General for any machine of the class.  The iteration stops when every residual is below
+    ``tol`` or no step moves a coordinate by more than 1e-15 (m or rad): the least-squares
+    point of constraints that cannot all hold (a head whose geometry is inconsistent, which
+    is then not converged) is reached in a few steps, not ``max_iter``.
 
     Returns
     -------
@@ -168,8 +171,17 @@ def parasitic_numerical(machine: Machine, z, psi, theta, *, tol: float = 1e-14, 
         J = _constraint_jacobian(machine, R)
         JtJ = np.einsum("...ki,...kj->...ij", J, J)
         Jtr = np.einsum("...ki,...k->...i", J, r)
-        q = q - np.linalg.solve(JtJ, Jtr[..., None])[..., 0]
+        step = np.linalg.solve(JtJ, Jtr[..., None])[..., 0]
+        q = q - step
+        if not np.any(np.abs(step) > STEP_FLOOR):  # NaN steps (singular rows) do not hold it up
+            R = platform_rotation(psi, theta, q[..., 2])
+            r = constraint_residuals(machine, R, np.stack([q[..., 0], q[..., 1], z], axis=-1))
+            break
     return q, np.all(np.abs(r) < 1e-10, axis=-1)
+
+
+STEP_FLOOR = 1e-15
+"""A Gauss-Newton step below this (m or rad) in every coordinate ends :func:`parasitic_numerical`."""
 
 
 def _constraint_jacobian(machine: Machine, R: np.ndarray) -> np.ndarray:
