@@ -210,3 +210,21 @@ def test_parasitic_numerical_stops_at_the_least_squares_point_of_an_inconsistent
     q, ok = kinematics.parasitic_numerical(m, z, psi, theta)
     assert not ok.any() and not long_ok.any()
     assert len(evaluations) < 12 and np.abs(q - long_q).max() < 1e-14
+
+
+def test_the_home_reference_is_computed_once_per_machine(monkeypatch):
+    """Every inverse kinematics reads the joint references at the home pose: they are found once
+    per machine (a root search of ~50 platform poses), not at each call."""
+    import copy
+
+    import hkmu.kinematics as kinematics
+    from hkmu.machine import load_machine, machine_from_dict
+
+    m = machine_from_dict(copy.deepcopy(load_machine().raw), "<fresh>")
+    kinematics.home_pose(m)
+    calls = []
+    pose = kinematics.platform_pose
+    monkeypatch.setattr(kinematics, "platform_pose", lambda *a, **k: calls.append(1) or pose(*a, **k))
+    kinematics.home_pose(m)
+    kinematics.inverse_kinematics(m, kinematics.home_pose(m))
+    assert len(calls) == 1  # the inverse kinematics' own platform pose

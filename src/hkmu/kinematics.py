@@ -461,7 +461,6 @@ def _signed_angle(a, b, axis) -> np.ndarray:
     return np.arctan2(np.einsum("...i,...i->...", cross(a, b), axis), np.einsum("...i,...i->...", a, b))
 
 
-@lru_cache(maxsize=32)
 def _bisect(f, a: float, b: float, xtol: float) -> float:
     """A root of the scalar ``f`` in ``[a, b]``, where it changes sign, to ``xtol`` plus the
     spacing of floats there (bisection: about 50 evaluations for the home pose;
@@ -479,6 +478,7 @@ def _bisect(f, a: float, b: float, xtol: float) -> float:
     return 0.5 * (a + b)
 
 
+@lru_cache(maxsize=32)
 def _home_reference(machine: Machine) -> dict[str, np.ndarray]:
     """Joint references at the home pose: psi = theta = 0 with limb 1 at mid stroke."""
     L = _limb_arrays(machine)
