@@ -8,6 +8,8 @@ traceback, no warning, no multi-line message, and an error line names the file o
 """
 
 import random
+import tempfile
+from pathlib import Path
 
 import pytest
 from hypothesis import given, settings
@@ -21,7 +23,11 @@ NASTY = ["nan", "inf", "-inf", "1e400", "-1e308", "", " ", "x", "0x10", "1,2", "
 
 @pytest.fixture(scope="module")
 def files(tmp_path_factory):
-    d = tmp_path_factory.mktemp("cmds")
+    return write_inputs(tmp_path_factory.mktemp("cmds"))
+
+
+def write_inputs(d: Path) -> Path:
+    """A drawn machine, its simulated measurements, targets and commands in ``d``."""
     assert run_cli(["draw", "--seed", "2", "--out", str(d / "built.toml")])["code"] == 0
     assert run_cli(["simulate", str(d / "built.toml"), "--random", "6", "--measure", "point", "--offsets", "0,0.1",
                     "--noise-um", "5", "--seed", "1", "--out", str(d / "m.csv")])["code"] == 0
@@ -69,10 +75,12 @@ def _mutate_text(text: str, rnd: random.Random) -> str:
     return "\n".join(lines)
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=40, deadline=None, derandomize=True)
 @given(rnd=st.randoms(use_true_random=False), which=st.sampled_from(["commands", "targets", "measurements"]))
-def test_mutated_csv_inputs(files, tmp_path_factory, rnd, which):
-    d = tmp_path_factory.mktemp("csv")
+def check_mutated_csv_input(files: Path, rnd, which):
+    """One mutated input CSV through the commands that read it (the property; ``files``: the
+    inputs of :func:`write_inputs`, where each example's folder goes too)."""
+    d = Path(tempfile.mkdtemp(prefix="csv", dir=files))
     src = {"commands": "c.csv", "targets": "t.csv", "measurements": "m.csv"}[which]
     bad = d / "bad.csv"
     bad.write_text(_mutate_text((files / src).read_text(), rnd), encoding="utf-8", errors="surrogateescape")
@@ -87,6 +95,18 @@ def test_mutated_csv_inputs(files, tmp_path_factory, rnd, which):
         runs = [run_cli(["calibrate", built, "--measurements", str(bad), "--out", str(d / "o.toml"), "--quiet"])]
     for run in runs:
         _assert_clean(run, str(bad))
+
+
+def mutated_csv_inputs_job(out: Path) -> int:
+    """The hypothesis search of :func:`check_mutated_csv_input`, a background job; a falsifying
+    example raises, with hypothesis' report, in the test that reads it."""
+    check_mutated_csv_input(files=write_inputs(Path(out)))
+    return 0
+
+
+@pytest.mark.background("fuzz_csv_inputs", "test_fuzz_commands:mutated_csv_inputs_job")
+def test_mutated_csv_inputs(job):
+    assert job.run() == (0, "", "")
 
 
 ACTUAL_VALUES = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-10**30, 10**30),
@@ -132,6 +152,9 @@ HOSTILE = [
     ["simulate", "--random", "-4", "--measure", "point", "--out", "{d}/s.csv"],
     ["simulate", "--random", "3", "--measure", "point", "--noise-um", "inf", "--out", "{d}/s.csv"],
     ["simulate", "--random", "3", "--measure", "distance", "--pivot", "x,y,z", "--out", "{d}/s.csv"],
+    ["simulate", "--random", "3", "--measure", "point", "--offsets", "0,1e308", "--out", "{d}/s.csv"],
+    ["simulate", "--random", "3", "--measure", "distance", "--pivot", "1e308,0,0", "--out", "{d}/s.csv"],
+    ["calibrate", "plan", "--n", "3", "--measure", "distance", "--pivot", "0,0,1e300", "--out", "{d}/p.csv"],
     ["correct", "--targets", "{d}/nothing.csv", "--out", "{d}/o.csv"],
     ["draw", "--seed", "-1", "--out", "{d}/b.toml"],
     ["draw", "--seed", "1", "--out", "{d}"],

@@ -129,6 +129,17 @@ GOOD_POINT = "# c\nd1_m,d2_m,d3_m,d4_m,d5_m,offset_m,x_m,y_m,z_m\n0.2,0.2,0.2,0,
      "row 1 (line 2): sigma_m", "must be > 0"),
     ("d1_m,d2_m,d3_m,d4_m,d5_m,px_m,py_m,pz_m,offset_m,distance_m\n0.2,0.2,0.2,0,0,0,0,0,0,-1\n",
      "row 1 (line 2): distance_m", "must be >= 0"),
+    # magnitudes whose products overflow (a fuzzed file had offset_m = -1e308: a LinAlgError traceback)
+    ("d1_m,d2_m,d3_m,d4_m,d5_m,offset_m,x_m,y_m,z_m\n0.2,0.2,0.2,0,0,-1e308,0,0,0.3\n", "row 1 (line 2): offset_m",
+     "must be in [-1000, 1000], got -1e308"),
+    ("d1_m,d2_m,d3_m,d4_m,d5_m,offset_m,x_m,y_m,z_m\n0.2,0.2,0.2,0,0,0,0,2e3,0.3\n", "row 1 (line 2): y_m",
+     "must be in [-1000, 1000], got 2e3"),
+    ("d1_m,d2_m,d3_m,d4_m,d5_m,px_m,py_m,pz_m,offset_m,distance_m\n0.2,0.2,0.2,0,0,1e300,0,0,0,0.3\n",
+     "row 1 (line 2): px_m", "must be in [-1000, 1000], got 1e300"),
+    ("d1_m,d2_m,d3_m,d4_m,d5_m,x_m,y_m,z_m,rx_rad,ry_rad,rz_rad\n0.2,0.2,0.2,0,0,0,0,0.3,0,50,0\n",
+     "row 1 (line 2): ry_rad", "must be in [-10, 10], got 50"),
+    ("d1_m,d2_m,d3_m,d4_m,d5_m,offset_m,x_m,y_m,z_m,sigma_m\n0.2,0.2,0.2,0,0,0,0,0,0.3,1e-300\n",
+     "row 1 (line 2): sigma_m", "must be in [1e-12, 1000], got 1e-300"),
 ])
 def test_bad_measurement_files(tmp_path, machine, text, where, what):
     path = tmp_path / "bad.csv"

@@ -17,6 +17,7 @@ import numpy as np
 from .cli import _print_json, _seed  # noqa: F401 (the commands' shared helpers, also used by cli_calibrate)
 from .exceptions import DataFileError, UsageError
 from .files import check_output_file
+from .machine import MAX_COORDINATE_M
 
 MAX_RANDOM = 1_000_000
 
@@ -323,10 +324,22 @@ def _simulation_geometry(args):
     if any(v < 0 for v in offsets):
         raise UsageError("--offsets", f"offsets along the spindle axis towards the workpiece must be >= 0 m, "
                                       f"got {args.offsets}")
+    if any(v > MAX_COORDINATE_M for v in offsets):
+        raise UsageError("--offsets", f"offsets must be at most {MAX_COORDINATE_M:g} m, got {args.offsets}")
     if len(set(offsets)) != len(offsets):
         raise UsageError("--offsets", f"repeated offset in {args.offsets}")
-    pivots = [parse_numbers("--pivot", p, 3, "x,y,z (m)") for p in (args.pivot or ["0,0,0"])]
-    return offsets, pivots
+    return offsets, pivot_points(args.pivot)
+
+
+def pivot_points(texts) -> list:
+    """The ``--pivot`` options as points (default the worktable origin), each within
+    ``MAX_COORDINATE_M`` of it."""
+    pivots = [parse_numbers("--pivot", p, 3, "x,y,z (m)") for p in (texts or ["0,0,0"])]
+    for p in pivots:
+        if max(abs(v) for v in p) > MAX_COORDINATE_M:
+            raise UsageError("--pivot", f"coordinates must be within {MAX_COORDINATE_M:g} m, got "
+                                        f"{','.join(f'{v:g}' for v in p)}")
+    return pivots
 
 
 def cmd_simulate(args) -> int:

@@ -38,6 +38,7 @@ import numpy as np
 
 from .exceptions import DataFileError
 from .files import write_csv
+from .machine import MAX_COORDINATE_M
 from .screws import skew, so3_log
 
 KINDS = ("point", "pose", "distance")
@@ -51,6 +52,12 @@ VALUE_COLUMNS = {
 OBSERVED = {"point": ("x_m", "y_m", "z_m"), "pose": ("x_m", "y_m", "z_m", "rx_rad", "ry_rad", "rz_rad"),
             "distance": ("distance_m",)}
 """The observed values of each kind, in the order of :func:`predict`."""
+LENGTH_RANGE = (-MAX_COORDINATE_M, MAX_COORDINATE_M)
+"""Measured positions, distances, target offsets and pivots, m (beyond, the products overflow)."""
+ROTATION_RANGE = (-10.0, 10.0)
+"""Measured rotation-vector components, rad."""
+SIGMA_RANGES = {"m": (1e-12, MAX_COORDINATE_M), "rad": (1e-15, 10.0)}
+"""Stated standard deviations: at least a picometre (or 1e-15 rad), so that the weights stay finite."""
 SIGMA_COLUMNS = {"point": ("sigma_m",), "pose": ("sigma_m", "sigma_rad"), "distance": ("sigma_m",)}
 _MARKERS = {"pose": ("rx_rad", "ry_rad", "rz_rad"), "distance": ("distance_m", "px_m", "py_m", "pz_m")}
 POSE_TARGET_COLUMNS = ("psi_deg", "theta_deg", "x_m", "y_m", "z_m")
@@ -293,8 +300,10 @@ class Table:
         k = self.header.index(name)
         return [r[k] for r in self.rows]
 
-    def numbers(self, name: str, *, low: float | None = None, positive: bool = False, allow_nan=None) -> np.ndarray:
-        """A column as floats, each finite (and >= low / > 0); ``allow_nan`` (N,) bool: rows where nan is allowed."""
+    def numbers(self, name: str, *, low: float | None = None, positive: bool = False, allow_nan=None,
+                within: tuple[float, float] | None = None) -> np.ndarray:
+        """A column as floats, each finite (and >= low / > 0 / in ``within``); ``allow_nan`` (N,) bool:
+        rows where nan is allowed."""
         out = np.empty(len(self.rows))
         for i, text in enumerate(self.column(name)):
             t = text.strip()
@@ -308,6 +317,8 @@ class Table:
                 self.fail(i, name, f"must be >= {low:g}, got {t}")
             if positive and not v > 0:
                 self.fail(i, name, f"must be > 0, got {t}")
+            if within is not None and not within[0] <= v <= within[1]:
+                self.fail(i, name, f"must be in [{within[0]:g}, {within[1]:g}], got {t}")
             out[i] = v
         return out
 
@@ -451,11 +462,14 @@ def read_measurements(path: str | Path, machine=None) -> Measurements:
     d, flagged = _commands(t, machine)
     if flagged.any():
         t.fail(int(np.flatnonzero(flagged)[0]), "reachable", "a measurement row cannot be flagged unreachable")
-    values = np.stack([t.numbers(c, low=0.0 if c == "distance_m" else None) for c in OBSERVED[kind]], axis=-1)
-    offset = t.numbers("offset_m") if kind != "pose" else None
-    pivot = np.stack([t.numbers(c) for c in ("px_m", "py_m", "pz_m")], axis=-1) if kind == "distance" else None
-    sig_m = t.numbers("sigma_m", positive=True) if "sigma_m" in t.header else None
-    sig_rad = t.numbers("sigma_rad", positive=True) if "sigma_rad" in t.header else None
+    values = np.stack([t.numbers(c, low=0.0 if c == "distance_m" else None,
+                                 within=ROTATION_RANGE if c.endswith("_rad") else LENGTH_RANGE)
+                       for c in OBSERVED[kind]], axis=-1)
+    offset = t.numbers("offset_m", within=LENGTH_RANGE) if kind != "pose" else None
+    pivot = (np.stack([t.numbers(c, within=LENGTH_RANGE) for c in ("px_m", "py_m", "pz_m")], axis=-1)
+             if kind == "distance" else None)
+    sig_m = t.numbers("sigma_m", positive=True, within=SIGMA_RANGES["m"]) if "sigma_m" in t.header else None
+    sig_rad = t.numbers("sigma_rad", positive=True, within=SIGMA_RANGES["rad"]) if "sigma_rad" in t.header else None
     if sig_rad is not None and kind != "pose":
         raise DataFileError(t.source, "header", "sigma_rad belongs to pose measurements only")
     if kind == "pose" and (sig_m is None) != (sig_rad is None):
