@@ -107,21 +107,27 @@ def test_closed_form_wrenches_equal_the_eigen_decomposition():
             np.testing.assert_allclose(v, old_kinematics.serial_wrenches(m, d)[key], rtol=0, atol=1e-15)
 
 
-def test_limb_columns_equal_the_map_applied_to_the_error_twists():
-    """The columns are a 6 x 6 map applied to the error twists, computed without forming them."""
+def test_error_twists_equal_the_baseline_for_every_chain():
+    """The twists gathered from the frames laid out vectors first (what the map multiplies)."""
+    for m in machines().values():
+        model = ErrorModel(m)
+        ik = K.inverse_kinematics(m, workspace_poses(50), check=False)
+        chains = K.limb_joint_axes(m, ik.state) + [K.serial_joint_axes(m, ik.d[:, 3:])]
+        for k, chain in enumerate(chains):
+            frames = chain_frames(chain)
+            np.testing.assert_array_equal(error_twists(*frames, model.components[k]),
+                                          old_errors.error_twists(*frames, model.components[k]))
+
+
+def test_the_map_does_not_depend_on_threads_or_chunks():
     m = machines()["paper"]
-    model = ErrorModel(m)
-    ik = K.inverse_kinematics(m, workspace_poses(50), check=False)
-    chains = K.limb_joint_axes(m, ik.state) + [K.serial_joint_axes(m, ik.d[:, 3:])]
-    for k, chain in enumerate(chains):
-        N = np.random.default_rng(k).normal(size=(50, 6, 6))
-        frames = chain_frames(chain)
-        out = np.full((50, 6, len(model.errors)), np.nan)
-        model._apply(out, N, frames, k)
-        cols = model._cols[k]
-        np.testing.assert_allclose(out[..., cols], N @ np.swapaxes(error_twists(*frames, model.components[k]), -1, -2),
-                                   rtol=0, atol=1e-14)
-        assert np.isnan(np.delete(out, np.arange(cols.start, cols.stop), axis=-1)).all()  # nothing else written
+    poses = workspace_poses(2 * MAP_CHUNK + 7)
+    for closure in ("paper", "lstsq"):
+        model = ErrorModel(m, closure)
+        one, two = model.at(poses, workers=1), model.at(poses, workers=2)
+        np.testing.assert_array_equal(one.J, two.J)
+        np.testing.assert_array_equal(one.incompatibility, two.incompatibility)
+        np.testing.assert_array_equal(model.at(poses[:5], workers=2).J, one.J[:5])
 
 
 def test_unit_normal_is_the_null_space_and_flags_parallel_vectors():

@@ -21,7 +21,6 @@ import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -31,7 +30,7 @@ from . import paper
 from .distributions import chi2_quantile
 from .errors import ErrorModel
 from .kinematics import inverse_kinematics
-from .linalg import single_threaded_blas
+from .linalg import run_chunks, single_threaded_blas
 from .screws import ANGULAR, LINEAR
 
 PERCENTILE = 99.73
@@ -374,15 +373,10 @@ def draw_samples(sigmas, n_samples: int, seed: int = 0, *, workers: int = 1) -> 
     n_blocks = -(-n_samples // SAMPLE_BLOCK)
     D = np.empty((n_blocks * SAMPLE_BLOCK, len(sigmas)))
 
-    def draw(k: int) -> None:
-        np.random.default_rng([seed, k]).standard_normal(out=D[k * SAMPLE_BLOCK:(k + 1) * SAMPLE_BLOCK])
+    def draw(rows: slice) -> None:
+        np.random.default_rng([seed, rows.start // SAMPLE_BLOCK]).standard_normal(out=D[rows])
 
-    if workers <= 1 or n_blocks == 1:
-        for k in range(n_blocks):
-            draw(k)
-    else:
-        with ThreadPoolExecutor(max_workers=workers) as ex:
-            list(ex.map(draw, range(n_blocks)))
+    run_chunks(len(D), SAMPLE_BLOCK, draw, workers)
     D = D[:n_samples]
     D *= sigmas
     return D
@@ -438,11 +432,9 @@ def _monte_carlo(J: np.ndarray, sigmas, n_samples: int, seed: int, percentile: f
     order = _OrderStatistic.of(n_samples, percentile / 100.0)
     thresholds = _tail_thresholds(J, sigmas, percentile)
     out = {name: {k: np.empty(P) for k in ("mean", "rms", "p", "max", "sem")} for name in INDICES}
-    starts = list(range(0, P, max(int(chunk), 1)))
     done = [0]
 
-    def run(start: int) -> None:
-        rows = slice(start, min(start + max(int(chunk), 1), P))
+    def run(rows: slice) -> None:
         tallies = _sample_chunk(J[rows], D, {name: thresholds[name][rows] for name in INDICES})
         for name, tally in tallies.items():
             for key, value in tally.statistics(order, lambda i, name=name: _all_values(J[rows][i], D, name)).items():
@@ -451,12 +443,7 @@ def _monte_carlo(J: np.ndarray, sigmas, n_samples: int, seed: int, percentile: f
         if progress is not None:
             progress(done[0], P)
 
-    if workers <= 1 or len(starts) == 1:
-        for s0 in starts:
-            run(s0)
-    else:
-        with ThreadPoolExecutor(max_workers=workers) as ex:
-            list(ex.map(run, starts))
+    run_chunks(P, chunk, run, workers)
     return out
 
 

@@ -44,13 +44,15 @@ from .kinematics import (
     limb_wrenches,
     serial_joint_axes,
 )
-from .linalg import stacked_rank
+from .linalg import run_chunks, stacked_rank
 from .machine import COMPONENTS, Machine, MachineFileError
 from .screws import cross, shift_twist, to_paper_order
 
 CLOSURES = ("paper", "lstsq")
 MAP_CHUNK = 1024
 """Poses per chunk of :meth:`ErrorModel.from_state` (working arrays of a few MB)."""
+MAP_WORKERS = 2
+"""Threads of :meth:`ErrorModel.from_state` over its chunks (maps of more than one chunk)."""
 _ROT = {"psi": 0, "theta": 1, "phi": 2}
 _LIN = {"x": 0, "y": 1, "z": 2}
 
@@ -103,11 +105,16 @@ class SourceError:
 
 
 def _dot(a, b):
-    return np.einsum("...i,...i->...", a, b)
+    """Dot products of the 3-vectors along axis 0 of ``a`` and ``b`` (3, ...)."""
+    out = a[0] * b[0]
+    out += a[1] * b[1]
+    out += a[2] * b[2]
+    return out
 
 
-def _unit(a):
-    return a / np.linalg.norm(a, axis=-1, keepdims=True)
+def _norm(a):
+    """Lengths of the 3-vectors along axis 0, (...)."""
+    return np.sqrt(_dot(a, a))
 
 
 def common_normal(p1, d1, p2, d2, ref1=None, eps: float = 1e-9):
@@ -131,39 +138,42 @@ def common_normal(p1, d1, p2, d2, ref1=None, eps: float = 1e-9):
     distance : (...)
         Distance between the lines, m.
     """
+    p1, d1, p2, d2, ref = (np.moveaxis(np.asarray(a, float), -1, 0)
+                           for a in np.broadcast_arrays(p1, d1, p2, d2, p1 if ref1 is None else ref1))
     direction, foot, distance, parallel = _skew_normal(p1, d1, p2, d2, eps)
     if np.any(parallel):
-        _parallel_normal(p1 if ref1 is None else ref1, p2, d2, parallel, direction, foot, distance, eps)
-    return direction, foot, distance
+        _parallel_normal(ref, p2, d2, parallel, direction, foot, distance, eps)
+    return np.moveaxis(direction, 0, -1), np.moveaxis(foot, 0, -1), distance
 
 
 def _skew_normal(p1, d1, p2, d2, eps: float):
     """:func:`common_normal` of lines that are not parallel, and which are parallel, (...) bool
-    (where they are, the direction, foot and distance returned are meaningless)."""
-    c = cross(d1, d2)
-    nc = np.linalg.norm(c, axis=-1)
+    (where they are, the direction, foot and distance returned are meaningless).  Vectors
+    along axis 0: points and directions (3, ...), the direction and foot returned too."""
+    c = cross(d1, d2, axis=0)
+    nc = _norm(c)
     parallel = nc < eps
     w = p2 - p1
     b = _dot(d1, d2)
     wd1 = _dot(w, d1)
     t2 = (b * wd1 - _dot(w, d2)) / np.where(parallel, 1.0, 1.0 - b**2)
-    foot = p2 + t2[..., None] * d2
-    r = foot - (p1 + (wd1 + t2 * b)[..., None] * d1)
-    dist = np.linalg.norm(r, axis=-1)
-    direction = c / np.where(parallel, 1.0, nc)[..., None]
+    foot = p2 + t2 * d2
+    r = foot - (p1 + (wd1 + t2 * b) * d1)
+    dist = _norm(r)
+    direction = c / np.where(parallel, 1.0, nc)
     flip = (dist > eps) & (_dot(r, direction) < 0)  # from line 1 to line 2
-    return np.where(flip[..., None], -direction, direction), foot, dist, parallel
+    np.negative(direction, out=direction, where=flip)
+    return direction, foot, dist, parallel
 
 
 def _parallel_normal(ref1, p2, d2, parallel, direction, foot, distance, eps: float) -> None:
     """Overwrite, where the lines are ``parallel``, the common normal by the perpendicular from
     ``ref1`` (a point of line 1) to line 2 (arrays of :func:`_skew_normal`, in place)."""
-    foot_par = p2 + _dot(ref1 - p2, d2)[..., None] * d2
+    foot_par = p2 + _dot(ref1 - p2, d2) * d2
     perp = foot_par - ref1
-    dist_par = np.linalg.norm(perp, axis=-1)
-    P = parallel[..., None]
-    np.copyto(direction, perp / np.where(dist_par > eps, dist_par, 1.0)[..., None], where=P)
-    np.copyto(foot, foot_par, where=P)
+    dist_par = _norm(perp)
+    np.copyto(direction, perp / np.where(dist_par > eps, dist_par, 1.0), where=parallel)
+    np.copyto(foot, foot_par, where=parallel)
     np.copyto(distance, dist_par, where=parallel)
 
 
@@ -184,29 +194,49 @@ def chain_frames(chain: JointAxes) -> tuple[np.ndarray, np.ndarray]:
     O : ndarray (..., n + 2, 3)
         Origins of frames 0 .. n+1, m.
     """
+    batch = chain.axes.shape[:-2]
+    R, O = _chain_frames(chain)
+    n2 = O.shape[1]
+    return (np.ascontiguousarray(R.transpose(3, 2, 0, 1)).reshape(batch + (n2, 3, 3)),
+            np.ascontiguousarray(O.transpose(2, 1, 0)).reshape(batch + (n2, 3)))
+
+
+def _vectors_first(a, batch: tuple[int, ...], tail: tuple[int, ...]) -> np.ndarray:
+    """``a`` broadcast to ``batch + tail`` (tail ending with the 3 of a vector or the 3 x 3 of a
+    matrix) as a contiguous array with the batch flattened and last: (3, ..., B)."""
+    a = np.broadcast_to(np.asarray(a, float), batch + tail).reshape((-1,) + tail)
+    order = {(3,): (1, 0), (3, 3): (1, 2, 0)}.get(tail, (2, 1, 0))  # (B, n, 3) -> (3, n, B)
+    return np.ascontiguousarray(a.transpose(order))
+
+
+def _chain_frames(chain: JointAxes) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`chain_frames` with the vectors first and the batch (flattened) last: R (3, 3, n+2, B)
+    (``R[i, c, j]`` is row ``i`` of column ``c`` of frame ``j``), O (3, n+2, B).  Every operation
+    runs over contiguous (n, B) blocks, not over trailing axes of length 3."""
     n = len(chain.kinds)
-    z, pts = chain.axes, chain.points
-    batch = z.shape[:-2]
-    R = np.empty(batch + (n + 2, 3, 3))
-    O = np.empty(batch + (n + 2, 3))
-    x = np.empty(batch + (n, 3))
-    O[..., 0, :] = 0.0
-    O[..., 1, :] = chain.origin
+    batch = chain.axes.shape[:-2]
+    z = _vectors_first(chain.axes, batch, (n, 3))
+    pts = _vectors_first(chain.points, batch, (n, 3))
+    B = z.shape[-1]
+    R = np.empty((3, 3, n + 2, B))
+    O = np.empty((3, n + 2, B))
+    x = np.empty((3, n, B))
+    O[:, 0] = 0.0
+    O[:, 1] = _vectors_first(chain.origin, batch, (3,))
     if n > 1:  # every pair of consecutive axes at once, then the parallel pairs in order
-        xs, O[..., 2:n + 1, :], dist, parallel = _skew_normal(pts[..., :-1, :], z[..., :-1, :], pts[..., 1:, :],
-                                                              z[..., 1:, :], 1e-9)
-        for j in np.flatnonzero(parallel.reshape(-1, n - 1).any(axis=0)):  # the normal through O_j
-            _parallel_normal(O[..., j + 1, :], pts[..., j + 1, :], z[..., j + 1, :], parallel[..., j], xs[..., j, :],
-                             O[..., j + 2, :], dist[..., j], 1e-9)
-        x[..., :-1, :] = xs
-    lx, zn = chain.last_x, z[..., n - 1, :]
-    x[..., n - 1, :] = _unit(lx - _dot(lx, zn)[..., None] * zn)
-    R[..., 0, :, :] = np.eye(3)
-    R[..., 1:n + 1, :, 0] = x
-    R[..., 1:n + 1, :, 1] = cross(z, x)
-    R[..., 1:n + 1, :, 2] = z
-    R[..., n + 1, :, :] = chain.end_R
-    O[..., n + 1, :] = chain.end_p
+        xs, O[:, 2:n + 1], dist, parallel = _skew_normal(pts[:, :-1], z[:, :-1], pts[:, 1:], z[:, 1:], 1e-9)
+        for j in np.flatnonzero(parallel.any(axis=-1)):  # the normal through O_j
+            _parallel_normal(O[:, j + 1], pts[:, j + 1], z[:, j + 1], parallel[j], xs[:, j], O[:, j + 2], dist[j], 1e-9)
+        x[:, :-1] = xs
+    lx, zn = _vectors_first(chain.last_x, batch, (3,)), z[:, n - 1]
+    xn = lx - _dot(lx, zn) * zn
+    x[:, n - 1] = xn / _norm(xn)
+    R[:, :, 0] = np.eye(3)[:, :, None]
+    R[:, 0, 1:n + 1] = x
+    R[:, 1, 1:n + 1] = cross(z, x, axis=0)
+    R[:, 2, 1:n + 1] = z
+    R[:, :, n + 1] = _vectors_first(chain.end_R, batch, (3, 3))
+    O[:, n + 1] = _vectors_first(chain.end_p, batch, (3,))
     return R, O
 
 
@@ -355,62 +385,50 @@ def source_errors(machine: Machine) -> tuple[SourceError, ...]:
 
 @dataclass(frozen=True, eq=False)
 class _ComponentIndex:
-    """Where the errors of one chain take their directions and points from the flattened frames.
+    """Where the errors of one chain take their directions and points from the frames.
 
     ``rot`` / ``lin``: positions (within the chain's errors) of the rotations and of the
-    translations; ``rot_dir`` / ``lin_dir`` (k, 3): indices of ``R_{j-1} e_k`` in
-    ``R.reshape(..., -1)``; ``rot_point`` (k, 3): indices of ``O_j`` in ``O.reshape(..., -1)``.
+    translations; ``*_axis`` / ``*_frame``: the column ``k`` and the frame ``j-1`` of the
+    direction ``R_{j-1} e_k``; ``rot_origin``: the frame ``j`` of the point ``O_j``.
     """
 
     rot: np.ndarray
     lin: np.ndarray
-    rot_dir: np.ndarray
-    lin_dir: np.ndarray
-    rot_point: np.ndarray
+    rot_axis: np.ndarray
+    rot_frame: np.ndarray
+    rot_origin: np.ndarray
+    lin_axis: np.ndarray
+    lin_frame: np.ndarray
 
 
 @lru_cache(maxsize=64)
 def _component_index(comps: tuple[tuple[str, ...], ...]) -> _ComponentIndex:
-    rot, lin, rot_dir, lin_dir, rot_point = [], [], [], [], []
+    rot: list[tuple[int, int, int, int]] = []  # (error, axis, frame j-1, frame j)
+    lin: list[tuple[int, int, int]] = []
     e = 0
     for j, cs in enumerate(comps, start=1):
         for c in cs:
-            column = [9 * (j - 1) + 3 * i + (_ROT[c] if c in _ROT else _LIN[c]) for i in range(3)]  # of R_{j-1}
             if c in _ROT:
-                rot.append(e)
-                rot_dir.append(column)
-                rot_point.append([3 * j + i for i in range(3)])
+                rot.append((e, _ROT[c], j - 1, j))
             else:
-                lin.append(e)
-                lin_dir.append(column)
+                lin.append((e, _LIN[c], j - 1))
             e += 1
-    arr = lambda v: np.array(v, dtype=np.intp).reshape(len(v), -1)  # noqa: E731
-    return _ComponentIndex(rot=np.array(rot, dtype=np.intp), lin=np.array(lin, dtype=np.intp), rot_dir=arr(rot_dir),
-                           lin_dir=arr(lin_dir), rot_point=arr(rot_point))
+    r = np.array(rot, dtype=np.intp).reshape(-1, 4).T
+    t = np.array(lin, dtype=np.intp).reshape(-1, 3).T
+    return _ComponentIndex(rot=r[0], lin=t[0], rot_axis=r[1], rot_frame=r[2], rot_origin=r[3], lin_axis=t[1],
+                           lin_frame=t[2])
 
 
-def error_twist_parts(R: np.ndarray, O: np.ndarray, comps) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    r"""The nonzero parts of the unit error twists of one chain (see :func:`error_twists`), as columns.
-
-    Returns
-    -------
-    rot_axis : (..., 3, n_rot)
-        :math:`R_{j-1} e_k` of the rotation errors (their angular part).
-    rot_moment : (..., 3, n_rot)
-        :math:`O_j \times R_{j-1} e_k` (their linear part).
-    lin_dir : (..., 3, n_lin)
-        :math:`R_{j-1} e_k` of the translation errors (their linear part; no angular part).
-
-    Rotations and translations each in the chain's error order (``_component_index``).
-    Columns, not rows: the maps applied to them (:meth:`ErrorModel._apply`) multiply
-    contiguous matrices.
-    """
+def _unit_twists(R: np.ndarray, O: np.ndarray, comps: tuple[tuple[str, ...], ...]) -> np.ndarray:
+    """:func:`error_twists` from the frames of :func:`_chain_frames` (R (3, 3, n+2, B), O (3, n+2, B)),
+    twists first: (6, n_errors, B)."""
     idx = _component_index(tuple(tuple(c) for c in comps))
-    batch = R.shape[:-3]
-    Rf = R.reshape(batch + (-1,))
-    rot_axis = np.take(Rf, idx.rot_dir.T, axis=-1)
-    rot_moment = cross(np.take(O.reshape(batch + (-1,)), idx.rot_point.T, axis=-1), rot_axis, axis=-2)
-    return rot_axis, rot_moment, np.take(Rf, idx.lin_dir.T, axis=-1)
+    G = np.zeros((6, len(idx.rot) + len(idx.lin), R.shape[-1]))
+    axis = R[:, idx.rot_axis, idx.rot_frame]  # (3, n_rot, B)
+    G[:3, idx.rot] = axis
+    G[3:, idx.rot] = cross(O[:, idx.rot_origin], axis, axis=0)
+    G[3:, idx.lin] = R[:, idx.lin_axis, idx.lin_frame]
+    return G
 
 
 def error_twists(R: np.ndarray, O: np.ndarray, comps: tuple[tuple[str, ...], ...]) -> np.ndarray:
@@ -432,13 +450,9 @@ def error_twists(R: np.ndarray, O: np.ndarray, comps: tuple[tuple[str, ...], ...
     -------
     ndarray, shape (..., n_errors, 6)
     """
-    idx = _component_index(tuple(tuple(c) for c in comps))
-    rot_axis, rot_moment, lin_dir = error_twist_parts(R, O, comps)
-    G = np.zeros(R.shape[:-3] + (len(idx.rot) + len(idx.lin), 6))
-    G[..., idx.rot, :3] = np.swapaxes(rot_axis, -1, -2)
-    G[..., idx.rot, 3:] = np.swapaxes(rot_moment, -1, -2)
-    G[..., idx.lin, 3:] = np.swapaxes(lin_dir, -1, -2)
-    return G
+    batch, n2 = R.shape[:-3], R.shape[-3]
+    G = _unit_twists(R.reshape(-1, n2, 3, 3).transpose(2, 3, 1, 0), O.reshape(-1, n2, 3).transpose(2, 1, 0), comps)
+    return np.ascontiguousarray(G.transpose(2, 1, 0)).reshape(batch + G.shape[1::-1])
 
 
 # ---------------------------------------------------------------------------------------
@@ -581,24 +595,25 @@ class ErrorModel:
         """Error mapping at poses ``(psi, theta, x0, y0, z0)`` (..., 5), rad and m."""
         return self.at(pose)
 
-    def at(self, pose) -> ErrorMap:
+    def at(self, pose, *, workers: int = MAP_WORKERS) -> ErrorMap:
         """Error mapping at poses ``(psi, theta, x0, y0, z0)`` (..., 5), rad and m."""
         ik = inverse_kinematics(self.machine, pose, check=False)
-        return self.from_state(ik)
+        return self.from_state(ik, workers=workers)
 
-    def from_state(self, ik: IKResult) -> ErrorMap:
+    def from_state(self, ik: IKResult, *, workers: int = MAP_WORKERS) -> ErrorMap:
         """Error mapping from an :class:`~hkmu.kinematics.IKResult` (no reachability check).
 
         The parallel module's wrenches (Eqs 18-20) and the closure (Eq 21 or least squares)
         give, per limb, the terminal twist per unit error twist of that limb (a 6 x 6 map at
         each pose); applied to the limb's error twists (Eq 17) it gives the limb's columns.
         The serial module's columns are its error twists at the tool point (Eqs 22-23).
+        Chunks of ``MAP_CHUNK`` poses on ``workers`` threads (the map does not depend on either).
         """
         batch = ik.state.p.shape[:-1]
-        J, Je, tool = self._evaluate(ik, incompatibility=False)
+        J, Je, tool = self._evaluate(ik, incompatibility=False, workers=workers)
         if self.closure == "lstsq":
             def incompat() -> np.ndarray:
-                out = self._evaluate(ik, incompatibility=True)[0]
+                out = self._evaluate(ik, incompatibility=True, workers=workers)[0]
                 return out.reshape(batch + out.shape[1:])
         else:
             def incompat() -> np.ndarray:
@@ -607,11 +622,12 @@ class ErrorModel:
                         Je=Je.reshape(batch + Je.shape[1:]), couple_length=self.couple_length,
                         tool_point=tool.reshape(batch + (3,)), compute_incompatibility=incompat)
 
-    def _evaluate(self, ik: IKResult, incompatibility: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _evaluate(self, ik: IKResult, incompatibility: bool, workers: int = 1
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(J, J_e, tool point)`` at the poses of ``ik`` flattened to (P, ...), or with
         ``incompatibility`` (``lstsq``) the residual of the wrench equations (P, r, n) instead
         of ``J``.  Chunks of ``MAP_CHUNK`` poses, whose working arrays stay in the
-        processor's cache (the results do not depend on the chunking)."""
+        processor's cache, on ``workers`` threads (the results do not depend on either)."""
         state = ik.state.flat()
         P, n = state.p.shape[0], len(self.errors)
         d_serial = ik.d.reshape(P, -1)[:, len(self.machine.limbs):]
@@ -619,8 +635,9 @@ class ErrorModel:
         n_rows = 1 + max(max(r) for r in self._limb_rows)
         out = np.empty((P, n_rows if incompatibility else 6, n))
         Je = np.empty((P, n_rows, 6))
-        for start in range(0, P, MAP_CHUNK):
-            rows = slice(start, min(start + MAP_CHUNK, P))
+        self._cols, self._zero_col, self._component_index  # noqa: B018 - cached before the threads read them
+
+        def chunk(rows: slice) -> None:
             sub = state.rows(rows)
             chains = limb_joint_axes(self.machine, sub)
             Je[rows] = self._stacked_wrenches(sub, chains)
@@ -634,6 +651,8 @@ class ErrorModel:
                 Jt = shift_twist(np.swapaxes(Jinv, -1, -2), tool[rows, None, :])  # (..., r, 6) at the tool point
                 self._parallel_columns(out[rows], chains, Je[rows], np.swapaxes(Jt, -1, -2))
                 self._serial_columns(out[rows], d_serial[rows], tool[rows])
+
+        run_chunks(P, MAP_CHUNK, chunk, workers)
         return out, Je, tool
 
     def _stacked_wrenches(self, state: LimbState, chains: list[JointAxes]) -> np.ndarray:
@@ -672,7 +691,8 @@ class ErrorModel:
         """
         for k, chain in enumerate(chains):
             rows = self._limb_rows[k]
-            self._apply(out, X[..., :, rows] @ Je[..., rows, :], chain_frames(chain), k)
+            G = _unit_twists(*_chain_frames(chain), self.components[k])  # (6, n_k, P)
+            out[..., self._cols[k]] = (X[..., :, rows] @ Je[..., rows, :]) @ np.ascontiguousarray(G.transpose(2, 0, 1))
             out[..., self._zero_col[k]] = X[..., :, k]
 
     def _serial_columns(self, J, d_serial, tool) -> None:
@@ -680,27 +700,11 @@ class ErrorModel:
         point, with a minus sign (Eq 23: the platform relative to the worktable)."""
         schain = serial_joint_axes(self.machine, d_serial)
         k = len(self.machine.limbs)
-        idx = self._component_index[k]
-        rot_axis, rot_moment, lin_dir = error_twist_parts(*chain_frames(schain), self.components[k])
-        cols = self._cols[k].start
-        rot = np.empty(rot_axis.shape[:-2] + (6, rot_axis.shape[-1]))  # -(w, m + w x tool): at the tool point
-        np.negative(rot_axis, out=rot[..., :3, :])
-        np.subtract(cross(tool[..., :, None], rot_axis, axis=-2), rot_moment, out=rot[..., 3:, :])
-        J[..., cols + idx.rot] = rot
-        J[..., :3, cols + idx.lin] = 0.0
-        J[..., 3:, cols + idx.lin] = -lin_dir
+        G = _unit_twists(*_chain_frames(schain), self.components[k])  # (6, n_k, P) about the origin
+        G[3:] -= cross(tool.T[:, None, :], G[:3], axis=0)  # ... at the tool point
+        np.negative(G.transpose(2, 0, 1), out=J[..., self._cols[k]])
         zero = shift_twist(joint_twists(schain), tool[..., None, :])  # (0, -s): the table moves by -d
         J[..., self._zero_col[k:]] = -np.swapaxes(zero, -1, -2)
-
-    def _apply(self, out: np.ndarray, N: np.ndarray, frames: tuple[np.ndarray, np.ndarray], k: int) -> None:
-        """``out[..., cols of chain k] = N @ G_k^T``: a map N (..., m, 6) of twists applied to the
-        unit error twists G_k of chain ``k`` (:func:`error_twists`), rotations and translations
-        apart (a translation's twist has no angular part)."""
-        idx = self._component_index[k]
-        rot_axis, rot_moment, lin_dir = error_twist_parts(frames[0], frames[1], self.components[k])
-        cols = self._cols[k].start
-        out[..., cols + idx.rot] = N @ np.concatenate([rot_axis, rot_moment], axis=-2)
-        out[..., cols + idx.lin] = N[..., 3:] @ lin_dir
 
     @cached_property
     def _component_index(self) -> list[_ComponentIndex]:

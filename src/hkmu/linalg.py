@@ -7,6 +7,8 @@
 * :func:`stacked_rank`: the numerical rank of an error map stacked over poses (minimality
   and identifiability);
 * :func:`single_threaded_blas`: the BLAS thread setting of these small problems;
+  :func:`run_chunks`: a batch cut into chunks, the chunks on threads (each with one BLAS
+  thread);
 * :func:`inv3`, :func:`sym_eig3`, :func:`matvec`, :func:`solve_small`: closed forms and
   vectorised elimination for batches of small systems (no LAPACK call per system; the exact
   model and the forward kinematics solve millions of them).
@@ -17,6 +19,8 @@ Every function takes leading batch axes and never loops over them in Python.
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 from threadpoolctl import ThreadpoolController
@@ -41,6 +45,26 @@ def single_threaded_blas():
     100 times longer with two threads than with one on a loaded 2-core machine).
     """
     return _blas_controller().limit(limits=1, user_api="blas")
+
+
+def run_chunks(n: int, chunk: int, work: Callable[[slice], object], workers: int = 1) -> None:
+    """Call ``work(rows)`` for the consecutive slices ``rows`` of ``chunk`` items of ``range(n)``.
+
+    With ``workers`` > 1 and more than one chunk the calls share that many threads, with BLAS on
+    one thread (numpy releases the interpreter lock inside its loops and LAPACK, so the threads
+    overlap there).  ``work`` must write only its own rows; the order of the calls is then
+    irrelevant and the results do not depend on ``workers``.  An exception raised by a call
+    is raised here.
+    """
+    chunk = max(int(chunk), 1)
+    slices = [slice(start, min(start + chunk, n)) for start in range(0, n, chunk)]
+    if workers <= 1 or len(slices) <= 1:
+        for rows in slices:
+            work(rows)
+        return
+    with single_threaded_blas(), ThreadPoolExecutor(max_workers=min(workers, len(slices))) as ex:
+        for _ in ex.map(work, slices):
+            pass
 
 
 def unit_normal(a: np.ndarray, b: np.ndarray, rtol: float = 1e-12) -> np.ndarray:
