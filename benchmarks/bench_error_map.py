@@ -18,6 +18,9 @@ from hkmu.errors import ErrorModel
 from hkmu.machine import load_machine
 
 TARGETS = {"paper": 100_000, "lstsq": 60_000}
+REPEAT = 7
+"""Calls timed per implementation (the best is kept): one call is ~0.2 s, and on a shared
+machine single calls of both vary by a factor of 1.5."""
 
 
 def random_poses(n: int, seed: int = 0) -> np.ndarray:
@@ -34,8 +37,8 @@ def run(n: int = 20_000) -> list[Row]:
     for closure in ("paper", "lstsq"):
         new, base = ErrorModel(machine, closure), old.ErrorModel(machine, closure)
         diff = float(np.abs(new(poses[:500]).J - base(poses[:500]).J).max())
-        t_new = best_time(lambda new=new: new(poses))
-        t_old = best_time(lambda base=base: base(poses))
+        t_new = best_time(lambda new=new: new(poses), repeat=REPEAT)
+        t_old = best_time(lambda base=base: base(poses), repeat=REPEAT)
         rows.append(Row(f"error map, {closure} closure ({n:,} poses)", n / t_new, n / t_old, "poses/s",
                         TARGETS[closure], higher_is_better=True,
                         note=f"largest difference from the baseline map {diff:.1e}"))

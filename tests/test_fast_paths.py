@@ -128,6 +128,9 @@ def test_the_map_does_not_depend_on_threads_or_chunks():
         np.testing.assert_array_equal(one.J, two.J)
         np.testing.assert_array_equal(one.incompatibility, two.incompatibility)
         np.testing.assert_array_equal(model.at(poses[:5], workers=2).J, one.J[:5])
+        from_ik = model.from_state(K.inverse_kinematics(m, poses, check=False), workers=2)
+        np.testing.assert_array_equal(from_ik.J, one.J)  # the kinematics solved chunk by chunk or at once
+        np.testing.assert_array_equal(from_ik.incompatibility, one.incompatibility)
 
 
 def test_unit_normal_is_the_null_space_and_flags_parallel_vectors():

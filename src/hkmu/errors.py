@@ -37,6 +37,7 @@ from .kinematics import (
     IKResult,
     JointAxes,
     LimbState,
+    check_poses,
     home_pose,
     inverse_kinematics,
     joint_twists,
@@ -596,9 +597,17 @@ class ErrorModel:
         return self.at(pose)
 
     def at(self, pose, *, workers: int = MAP_WORKERS) -> ErrorMap:
-        """Error mapping at poses ``(psi, theta, x0, y0, z0)`` (..., 5), rad and m."""
-        ik = inverse_kinematics(self.machine, pose, check=False)
-        return self.from_state(ik, workers=workers)
+        """Error mapping at poses ``(psi, theta, x0, y0, z0)`` (..., 5), rad and m: :meth:`from_state`
+        of their inverse kinematics (no reachability check), solved chunk by chunk on the threads."""
+        pose = check_poses(pose)
+        flat = pose.reshape(-1, 5)
+        n_limbs = len(self.machine.limbs)
+
+        def states(rows: slice) -> tuple[LimbState, np.ndarray]:
+            ik = inverse_kinematics(self.machine, flat[rows], check=False)
+            return ik.state, ik.d[:, n_limbs:]
+
+        return self._map(pose.shape[:-1], states, workers)
 
     def from_state(self, ik: IKResult, *, workers: int = MAP_WORKERS) -> ErrorMap:
         """Error mapping from an :class:`~hkmu.kinematics.IKResult` (no reachability check).
@@ -609,11 +618,18 @@ class ErrorModel:
         The serial module's columns are its error twists at the tool point (Eqs 22-23).
         Chunks of ``MAP_CHUNK`` poses on ``workers`` threads (the map does not depend on either).
         """
-        batch = ik.state.p.shape[:-1]
-        J, Je, tool = self._evaluate(ik, incompatibility=False, workers=workers)
+        state = ik.state.flat()
+        d_serial = ik.d.reshape(state.p.shape[0], -1)[:, len(self.machine.limbs):]
+        return self._map(ik.state.p.shape[:-1], lambda rows: (state.rows(rows), d_serial[rows]), workers)
+
+    def _map(self, batch: tuple[int, ...], states: Callable[[slice], tuple[LimbState, np.ndarray]],
+             workers: int) -> ErrorMap:
+        """The :class:`ErrorMap` of the poses whose flat rows ``states(rows)`` gives (the limb state
+        and the serial axes' displacements)."""
+        J, Je, tool = self._evaluate(batch, states, incompatibility=False, workers=workers)
         if self.closure == "lstsq":
             def incompat() -> np.ndarray:
-                out = self._evaluate(ik, incompatibility=True, workers=workers)[0]
+                out = self._evaluate(batch, states, incompatibility=True, workers=workers)[0]
                 return out.reshape(batch + out.shape[1:])
         else:
             def incompat() -> np.ndarray:
@@ -622,23 +638,22 @@ class ErrorModel:
                         Je=Je.reshape(batch + Je.shape[1:]), couple_length=self.couple_length,
                         tool_point=tool.reshape(batch + (3,)), compute_incompatibility=incompat)
 
-    def _evaluate(self, ik: IKResult, incompatibility: bool, workers: int = 1
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(J, J_e, tool point)`` at the poses of ``ik`` flattened to (P, ...), or with
+    def _evaluate(self, batch: tuple[int, ...], states: Callable[[slice], tuple[LimbState, np.ndarray]],
+                  incompatibility: bool, workers: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(J, J_e, tool point)`` at the poses of ``states`` flattened to (P, ...), or with
         ``incompatibility`` (``lstsq``) the residual of the wrench equations (P, r, n) instead
         of ``J``.  Chunks of ``MAP_CHUNK`` poses, whose working arrays stay in the
         processor's cache, on ``workers`` threads (the results do not depend on either)."""
-        state = ik.state.flat()
-        P, n = state.p.shape[0], len(self.errors)
-        d_serial = ik.d.reshape(P, -1)[:, len(self.machine.limbs):]
-        tool = self.tool_point(state.R, state.p)
+        P, n = int(np.prod(batch, dtype=int)), len(self.errors)
         n_rows = 1 + max(max(r) for r in self._limb_rows)
         out = np.empty((P, n_rows if incompatibility else 6, n))
         Je = np.empty((P, n_rows, 6))
+        tool = np.empty((P, 3))
         self._cols, self._zero_col, self._component_index  # noqa: B018 - cached before the threads read them
 
         def chunk(rows: slice) -> None:
-            sub = state.rows(rows)
+            sub, d_serial = states(rows)
+            tool[rows] = self.tool_point(sub.R, sub.p)
             chains = limb_joint_axes(self.machine, sub)
             Je[rows] = self._stacked_wrenches(sub, chains)
             Jinv, Q = self._closure_solve(Je[rows])
@@ -650,7 +665,7 @@ class ErrorModel:
             else:
                 Jt = shift_twist(np.swapaxes(Jinv, -1, -2), tool[rows, None, :])  # (..., r, 6) at the tool point
                 self._parallel_columns(out[rows], chains, Je[rows], np.swapaxes(Jt, -1, -2))
-                self._serial_columns(out[rows], d_serial[rows], tool[rows])
+                self._serial_columns(out[rows], d_serial, tool[rows])
 
         run_chunks(P, MAP_CHUNK, chunk, workers)
         return out, Je, tool
@@ -692,7 +707,8 @@ class ErrorModel:
         for k, chain in enumerate(chains):
             rows = self._limb_rows[k]
             G = _unit_twists(*_chain_frames(chain), self.components[k])  # (6, n_k, P)
-            out[..., self._cols[k]] = (X[..., :, rows] @ Je[..., rows, :]) @ np.ascontiguousarray(G.transpose(2, 0, 1))
+            np.matmul(X[..., :, rows] @ Je[..., rows, :], np.ascontiguousarray(G.transpose(2, 0, 1)),
+                      out=out[..., self._cols[k]])
             out[..., self._zero_col[k]] = X[..., :, k]
 
     def _serial_columns(self, J, d_serial, tool) -> None:
