@@ -591,7 +591,7 @@ def _singular(*a, **k):
 def test_singular_pose_is_a_result_of_ik_and_one_line_elsewhere(capsys, tmp_path, monkeypatch):
     from hkmu.errors import ErrorModel
 
-    monkeypatch.setattr(ErrorModel, "from_state", _singular)  # J_e not invertible at every pose
+    monkeypatch.setattr(ErrorModel, "_closure_solve", _singular)  # J_e not invertible at every pose
     code, out, err = run(capsys, "ik", "--pose", POSE, "--json")
     data = json.loads(out)
     assert code == 0 and err == "" and data["near_singular"] is True and data["condition_number"] is None

@@ -22,22 +22,48 @@ from .workspace import ORIENTATION_PLANES_M, PAPER_RANGES, WorkspaceScan, orient
 
 PNG_COMPRESS_LEVEL = 1
 """zlib level of the PNG files (1 fastest .. 9 smallest)."""
+CHAR_WIDTH_EM = 0.62
+"""Width of a character of the labels' font in ems, on the wide side (DejaVu Sans averages ~0.55):
+what a margin needs per character of the labels it holds."""
+
+
+def subplots(nrows: int = 1, ncols: int = 1, *, figsize: tuple[float, float], left: float = 0.8,
+             right: float = 0.25, bottom: float = 0.6, top: float = 0.45, wgap: float = 0.8, hgap: float = 0.8,
+             **kwargs):
+    """``plt.subplots`` with the grid placed by fixed margins and gaps, inches.
+
+    The figures are laid out by these numbers, not by a layout engine: constrained layout (or a
+    ``bbox_inches="tight"`` crop) measures every label of the figure before it is drawn, which
+    costs as much CPU as drawing it.  ``left``/``right``/``bottom``/``top``: figure edge to the
+    grid (room for tick labels, axis labels, titles and a suptitle); ``wgap``/``hgap``: between
+    neighbouring axes.  ``gridspec_kw`` entries other than the spacing are passed on.
+    """
+    W, H = figsize
+    width = (W - left - right - (ncols - 1) * wgap) / ncols  # of an average axes
+    height = (H - bottom - top - (nrows - 1) * hgap) / nrows
+    grid = {"left": left / W, "right": 1.0 - right / W, "bottom": bottom / H, "top": 1.0 - top / H,
+            "wspace": wgap / width, "hspace": hgap / height}
+    grid.update(kwargs.pop("gridspec_kw", {}))
+    return plt.subplots(nrows, ncols, figsize=figsize, gridspec_kw=grid, **kwargs)
+
+
+def text_width(labels, fontsize: float = 10.0) -> float:
+    """Width (inches, generous) of the longest of ``labels`` set at ``fontsize`` points."""
+    return max((len(str(t)) for t in labels), default=0) * CHAR_WIDTH_EM * fontsize / 72.0
 
 
 def save_figure(fig, path: str | Path, dpi: int = 130) -> Path:
     """Save ``fig`` atomically to ``path`` (PNG) and close it.
 
-    A figure with a layout engine (``layout="constrained"``) is laid out already; only the others
-    are cropped with ``bbox_inches="tight"``, which draws the whole figure once more to measure it.
+    The figure is saved as laid out (see :func:`subplots`): no crop, which would draw it twice.
     PNG compression level 1 (of 9): the study's figures are 10 % larger than at the default 6 and
-    encoded in 30 % less time (the encoder is a tenth of the time spent on figures).
+    encoded in 30 % less time.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}.png")
     try:
-        fig.savefig(tmp, dpi=dpi, bbox_inches=None if fig.get_layout_engine() is not None else "tight",
-                    pil_kwargs={"compress_level": PNG_COMPRESS_LEVEL})
+        fig.savefig(tmp, dpi=dpi, pil_kwargs={"compress_level": PNG_COMPRESS_LEVEL})
         os.replace(tmp, path)
     finally:
         plt.close(fig)
@@ -55,7 +81,7 @@ def plot_workspace(machine: Machine, scan: WorkspaceScan, path: str | Path,
     and union over all reachable orientations.  The slices of (a) are sampled at half the
     scan's angular step, at least 0.5 deg (a coarse scan, ``--quick``, gets coarse slices).
     """
-    fig, axes = plt.subplots(1, 3, figsize=(16, 5.2))
+    fig, axes = subplots(1, 3, figsize=(16, 5.2), left=0.75, right=0.25, bottom=0.6, top=0.75, wgap=0.9)
     ax = axes[0]
     cmap = plt.get_cmap("viridis")
     styles = ["-", "--", "-.", ":", (0, (1, 3))]
@@ -134,7 +160,8 @@ def plot_accuracy_maps(result, path: str | Path, key: str = "mean") -> Path:
     """
     g = result.grid
     n_planes = len(g.planes)
-    fig, axes = plt.subplots(2, n_planes, figsize=(4.8 * n_planes, 8.6), squeeze=False, layout="constrained")
+    fig, axes = subplots(2, n_planes, figsize=(4.8 * n_planes, 8.6), squeeze=False, left=0.7, right=0.95,
+                         bottom=0.55, top=0.75, wgap=1.05, hgap=0.85)
     rows = (("sigma_T", 1e6, "sigma_T (um)"), ("sigma_R", 180.0 / np.pi, "sigma_R (deg)"))
     label = {"mean": "mean", "rms": "RMS", "p": "99.73th percentile"}[key]
     for r, (name, scale, title) in enumerate(rows):
@@ -155,7 +182,7 @@ def plot_accuracy_maps(result, path: str | Path, key: str = "mean") -> Path:
             ax.set_ylabel(g.b_label)
             if g.workspace == "orientation":
                 ax.set_aspect("equal")
-        fig.colorbar(im, ax=axes[r, :].tolist(), shrink=0.9, label=f"{title}, {label}")
+        fig.colorbar(im, ax=axes[r, :].tolist(), shrink=0.9, pad=0.03, label=f"{title}, {label}")
     how = f"Monte Carlo, {result.samples:,} machines" if result.method == "mc" else "exact Gaussian statistics"
     fig.suptitle(f"{label} of the composite error indices over the {g.workspace} workspace ({how}); "
                  f"blank: unreachable ({int((~g.reachable).sum())} of {g.reachable.size})", fontsize=11)
@@ -166,7 +193,9 @@ def plot_contributions(result, path: str | Path, top: int = 15) -> Path:
     """Bar charts of the largest contributors to E sigma_T^2 and E sigma_R^2 over a grid, with limb shares."""
     from .accuracy import grouped_shares
 
-    fig, axes = plt.subplots(1, 3, figsize=(16, 5.5), gridspec_kw={"width_ratios": [3, 3, 1.6]}, layout="constrained")
+    names_width = text_width(result.names) + 0.2
+    fig, axes = subplots(1, 3, figsize=(16, 5.5), gridspec_kw={"width_ratios": [3, 3, 1.6]}, left=names_width,
+                         right=0.2, bottom=0.65, top=0.45, wgap=max(names_width, 0.85))
     colors = {"1": "C0", "2": "C1", "3": "C2", "4": "C3"}
     limb_of = {e.name: e.limb for e in result.errors}
     for ax, name, title in ((axes[0], "sigma_T", "share of E sigma_T^2"), (axes[1], "sigma_R", "share of E sigma_R^2")):
@@ -199,7 +228,7 @@ def plot_contributions(result, path: str | Path, top: int = 15) -> Path:
 def plot_validation(result: dict, path: str | Path) -> Path:
     """Linear vs exact model: worst relative disagreement per error against the error size (log-log)."""
     sizes = np.array(result["sizes"])
-    fig, ax = plt.subplots(figsize=(6.4, 4.6), layout="constrained")
+    fig, ax = subplots(figsize=(6.4, 4.6), left=0.85, right=0.2, bottom=0.6, top=0.4)
     for vals in result["per_error"].values():
         if vals is not None:
             ax.loglog(sizes, vals, color="C0", alpha=0.25, lw=0.8)
@@ -216,7 +245,7 @@ def plot_validation(result: dict, path: str | Path) -> Path:
 
 def plot_identification(counts: dict, path: str | Path, paper_counts: dict | None = None) -> Path:
     """Figures 6-7 analogue: how many of the source errors each step finds compensable."""
-    fig, ax = plt.subplots(figsize=(9, 4.2), layout="constrained")
+    fig, ax = subplots(figsize=(9, 4.2), left=0.7, right=0.2, bottom=0.45, top=0.4)
     labels = list(counts)
     comp = [counts[k]["compensable"] for k in labels]
     non = [counts[k]["noncompensable"] for k in labels]
@@ -243,7 +272,8 @@ def plot_identification(counts: dict, path: str | Path, paper_counts: dict | Non
 def plot_compensation(tables: dict, path: str | Path) -> Path:
     """Tables VIII-IX analogue: residual sigma_T and sigma_R (mean and max over the grid) per method."""
     workspaces = list(tables)
-    fig, axes = plt.subplots(1, 2 * len(workspaces), figsize=(4.2 * 2 * len(workspaces), 4.4), layout="constrained")
+    fig, axes = subplots(1, 2 * len(workspaces), figsize=(4.2 * 2 * len(workspaces), 4.4), left=0.75, right=0.2,
+                         bottom=0.8, top=0.75, wgap=0.8)
     axes = np.atleast_1d(axes)
     for w, ws in enumerate(workspaces):
         methods = list(tables[ws])
@@ -276,8 +306,8 @@ def plot_machine(machine, path: str | Path, pose=None) -> Path:
     pose = np.array([0.0, 0.0, 0.0, 0.0, 0.3]) if pose is None else np.asarray(pose, float)
     ik = inverse_kinematics(machine, pose, check=False)
     st = ik.state
-    fig = plt.figure(figsize=(9, 8), layout="constrained")
-    ax = fig.add_subplot(projection="3d")
+    fig = plt.figure(figsize=(9, 8))
+    ax = fig.add_axes((0.02, 0.06, 0.96, 0.84), projection="3d")
     A = np.array([lb.base_point for lb in machine.limbs])
     B = st.B
     M = st.M
@@ -325,7 +355,8 @@ def plot_stroke_limited(result, path: str | Path, method: str = "machine") -> Pa
     g = result.grid
     lim = result.stroke_limited[method]
     n_planes = len(g.planes)
-    fig, axes = plt.subplots(1, n_planes, figsize=(4.6 * n_planes, 4.4), squeeze=False, layout="constrained")
+    fig, axes = subplots(1, n_planes, figsize=(4.6 * n_planes, 4.4), squeeze=False, left=0.75, right=0.2,
+                         bottom=0.55, top=0.75, wgap=0.8)
     A, B = np.meshgrid(g.a, g.b, indexing="ij")
     for c in range(n_planes):
         ax = axes[0, c]
@@ -353,8 +384,8 @@ def plot_correction_maps(study, path: str | Path) -> Path:
     the largest error left after ``hkmu correct`` in each panel's title (exact model both times)."""
     workspaces = list(study.grids)
     n_planes = max(len(study.grids[ws].planes) for ws in workspaces)
-    fig, axes = plt.subplots(len(workspaces), n_planes, figsize=(4.8 * n_planes, 4.4 * len(workspaces)),
-                             squeeze=False, layout="constrained")
+    fig, axes = subplots(len(workspaces), n_planes, figsize=(4.8 * n_planes, 4.4 * len(workspaces)), squeeze=False,
+                         left=0.7, right=0.95, bottom=0.55, top=0.85, wgap=1.05, hgap=1.0)
     for r, ws in enumerate(workspaces):
         g = study.grids[ws]
         before, after = study.before_um[ws], study.after_um[ws]
@@ -370,7 +401,7 @@ def plot_correction_maps(study, path: str | Path) -> Path:
             ax.set_ylabel(g.b_label)
             if ws == "orientation":
                 ax.set_aspect("equal")
-        fig.colorbar(im, ax=axes[r, :].tolist(), shrink=0.9, label="tool-point error, nominal commands (um)")
+        fig.colorbar(im, ax=axes[r, :].tolist(), shrink=0.9, pad=0.03, label="tool-point error, nominal commands (um)")
     fig.suptitle(f"Drawn machine (seed {study.seed}, {study.built.closure} closure): tool-point error before "
                  "correction (colour) and after (titles); blank: unreachable", fontsize=11)
     return save_figure(fig, path)
@@ -378,7 +409,7 @@ def plot_correction_maps(study, path: str | Path) -> Path:
 
 def plot_correction_distribution(study, path: str | Path) -> Path:
     """Tool-point error of machines corrected with their own errors, before and after (log scale, um)."""
-    fig, ax = plt.subplots(figsize=(8, 4.6), layout="constrained")
+    fig, ax = subplots(figsize=(8, 4.6), left=0.7, right=0.2, bottom=0.55, top=0.4)
     for data, label, color in ((study.sample_before_um, "nominal commands", "C3"),
                                (study.sample_after_um, "corrected commands", "C0")):
         v = data[np.isfinite(data) & (data > 0)]
@@ -398,8 +429,11 @@ def plot_calibration_study(table: list[dict], path: str | Path) -> Path:
     commands (planned / random), the noise, and by campaign design, each with its predicted floor.
 
     ``table`` is :meth:`hkmu.calibration_study.CalibrationStudy.table` (um)."""
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.4), layout="constrained")
     main = table[0]
+    designs = [main] + [r for r in table if not r["case"].startswith(("planned N=", "random N=", "noise "))][1:]
+    design_labels = ["point (main)"] + [r["case"] for r in designs[1:]]
+    fig, axes = subplots(1, 3, figsize=(15, 4.4), left=0.85, right=0.2, top=0.75, wgap=1.1,
+                         bottom=0.5 + 0.45 * text_width(design_labels, 8))
 
     def series(rows, key):
         rows = sorted(rows, key=lambda r: r[key])
@@ -432,11 +466,10 @@ def plot_calibration_study(table: list[dict], path: str | Path) -> Path:
     ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
     ax.legend(fontsize=8)
     ax = axes[2]
-    rows = [main] + [r for r in table if not r["case"].startswith(("planned N=", "random N=", "noise "))][1:]
-    x = np.arange(len(rows))
-    ax.bar(x - 0.2, [r["tool_after_um"]["median"] for r in rows], 0.4, label="median after")
-    ax.bar(x + 0.2, [r["predicted_floor_um"] for r in rows], 0.4, label="predicted floor (RMS)")
-    ax.set_xticks(x, ["point (main)"] + [r["case"] for r in rows[1:]], rotation=25, ha="right", fontsize=8)
+    x = np.arange(len(designs))
+    ax.bar(x - 0.2, [r["tool_after_um"]["median"] for r in designs], 0.4, label="median after")
+    ax.bar(x + 0.2, [r["predicted_floor_um"] for r in designs], 0.4, label="predicted floor (RMS)")
+    ax.set_xticks(x, design_labels, rotation=25, ha="right", fontsize=8)
     ax.set(ylabel="tool-point error after (um)",
            title=f"before: median {main['tool_before_um']['median']:.0f} um")
     ax.legend(fontsize=8)
@@ -448,7 +481,7 @@ def plot_calibration_study(table: list[dict], path: str | Path) -> Path:
 def plot_calibration_errors(result, path: str | Path) -> Path:
     """Main case of a calibration study: distribution of the tool-point and tool-axis error over
     machines and poses, before and after calibration and correction (log scale)."""
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), layout="constrained")
+    fig, axes = subplots(1, 2, figsize=(11, 4.2), left=0.8, right=0.2, bottom=0.55, top=0.5, wgap=0.85)
     for ax, (before, after, unit, scale, name) in zip(axes, (
             (result.before_m, result.after_m, "um", 1e6, "tool point"),
             (result.axis_before_rad, result.axis_after_rad, "deg", 180 / np.pi, "tool axis")), strict=True):
@@ -480,7 +513,9 @@ def plot_sensitivities(sens, path: str | Path, top: int = 20) -> Path:
     """
     from .tolerancing import P_KEY, error_class
 
-    fig, axes = plt.subplots(1, 2, figsize=(14, 0.32 * top + 1.8), layout="constrained")
+    names_width = text_width([e.name for e in sens.errors], 8) + 0.2
+    fig, axes = subplots(1, 2, figsize=(14, 0.32 * top + 1.8), left=names_width, right=0.2, bottom=0.6, top=0.75,
+                         wgap=names_width + 0.1)
     for ax, index, label in ((axes[0], "sigma_T", "sigma_T"), (axes[1], "sigma_R", "sigma_R")):
         avg = sens.elasticity("both", index, "mean", "avg")
         mx = sens.elasticity("both", index, P_KEY, "max")
@@ -510,7 +545,8 @@ def plot_allocation(design, path: str | Path) -> Path:
     from .tolerancing import INDICES
 
     a = design.allocation
-    fig, axes = plt.subplots(1, 2, figsize=(17, 5.2), gridspec_kw={"width_ratios": [3, 1.3]}, layout="constrained")
+    fig, axes = subplots(1, 2, figsize=(17, 5.2), gridspec_kw={"width_ratios": [3, 1.3]}, left=0.8, right=0.2,
+                         bottom=0.5 + text_width([e.name for e in design.errors], 6), top=0.4, wgap=0.8)
     ax = axes[0]
     ratio = a.tolerances / np.where(design.shipped > 0, design.shipped, np.nan)
     x = np.arange(len(ratio))
@@ -529,7 +565,8 @@ def plot_allocation(design, path: str | Path) -> Path:
 
     fig.legend(handles=[Patch(color=c, label=k) for k, c in _CLASS_COLORS.items()]
                + ([plt.Line2D([], [], color="k", ls="--", label=f"uniform scale {design.uniform_scale:.3f}")]
-                  if design.uniform_scale is not None else []), fontsize=8, ncol=6, loc="outside lower center")
+                  if design.uniform_scale is not None else []), fontsize=8, ncol=6, loc="lower center",
+               bbox_to_anchor=(0.5, 0.0), frameon=False)
     ax.grid(axis="y", alpha=0.3, which="both")
     ax = axes[1]
     uniform = design.uniform_values()
@@ -550,7 +587,9 @@ def plot_allocation(design, path: str | Path) -> Path:
 def plot_paper_fit(fit, path: str | Path) -> Path:
     """The paper's figures (ratio 1) against our model at the shipped tolerances and at the fits."""
     figs = fit.figures
-    fig, ax = plt.subplots(figsize=(13, 5), layout="constrained")
+    labels = [f.key.replace(" improvement", "\nimprovement") for f in figs]
+    fig, ax = subplots(figsize=(13, 5), left=0.8, right=0.2, top=0.4,
+                       bottom=0.3 + 0.87 * text_width([w for t in labels for w in t.split("\n")], 7))
     x = np.arange(len(figs))
     paper_vals = np.array([f.paper for f in figs])
     series = (("shipped tolerances", fit.shipped.values, "C7"), ("best fit", fit.free.values, "C0"),
@@ -559,8 +598,7 @@ def plot_paper_fit(fit, path: str | Path) -> Path:
     for k, (label, vals, color) in enumerate(series):
         ax.bar(x + (k - 1.5) * 0.2, vals / paper_vals, 0.2, color=color, label=label)
     ax.axhline(1.0, color="k", lw=1, label="paper")
-    ax.set_xticks(x, [f.key.replace(" improvement", "\nimprovement") for f in figs], rotation=60, ha="right",
-                  fontsize=7)
+    ax.set_xticks(x, labels, rotation=60, ha="right", fontsize=7)
     ax.set_ylabel("our value / the paper's")
     ax.set_title(f"What the paper's numbers imply (tolerance groups by {fit.grouping}; improvements with the "
                  "paper's lists, Eqs 26 and 28)")
