@@ -202,12 +202,16 @@ def chain_frames(chain: JointAxes) -> tuple[np.ndarray, np.ndarray]:
             np.ascontiguousarray(O.transpose(2, 1, 0)).reshape(batch + (n2, 3)))
 
 
+_VECTORS_FIRST = {(3,): (1, 0), (3, 3): (1, 2, 0)}
+"""Axis orders that take (B, 3) to (3, B) and (B, 3, 3) to (3, 3, B); (B, n, 3) goes to (3, n, B)."""
+
+
 def _vectors_first(a, batch: tuple[int, ...], tail: tuple[int, ...]) -> np.ndarray:
-    """``a`` broadcast to ``batch + tail`` (tail ending with the 3 of a vector or the 3 x 3 of a
-    matrix) as a contiguous array with the batch flattened and last: (3, ..., B)."""
+    """``a`` broadcast to ``batch + tail`` -- ``tail`` one of (3,) a vector, (3, 3) a matrix, (n, 3)
+    n vectors -- as a contiguous array with the batch flattened and last: (3,) -> (3, B),
+    (3, 3) -> (3, 3, B) (row, column, pose), (n, 3) -> (3, n, B)."""
     a = np.broadcast_to(np.asarray(a, float), batch + tail).reshape((-1,) + tail)
-    order = {(3,): (1, 0), (3, 3): (1, 2, 0)}.get(tail, (2, 1, 0))  # (B, n, 3) -> (3, n, B)
-    return np.ascontiguousarray(a.transpose(order))
+    return np.ascontiguousarray(a.transpose(_VECTORS_FIRST.get(tail, (2, 1, 0))))
 
 
 def _chain_frames(chain: JointAxes) -> tuple[np.ndarray, np.ndarray]:

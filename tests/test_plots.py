@@ -1,0 +1,41 @@
+"""The fixed figure layout: margins where they are asked for, and margins wide enough for the labels."""
+
+from __future__ import annotations
+
+import matplotlib.pyplot as plt
+import numpy as np
+import pytest
+from matplotlib.font_manager import FontProperties
+
+from hkmu.errors import ErrorModel
+from hkmu.machine import load_machine
+from hkmu.plots import subplots, text_width
+
+
+def test_the_grid_has_the_margins_and_gaps_asked_for():
+    W, H = 10.0, 6.0
+    fig, axes = subplots(2, 3, figsize=(W, H), left=1.0, right=0.5, bottom=0.7, top=0.9, wgap=0.8, hgap=0.6)
+    try:
+        box = np.array([[ax.get_position().bounds for ax in row] for row in axes])  # (2, 3, [x, y, w, h])
+        x0, y0, w, h = (box[..., k] for k in range(4))
+        assert np.allclose(x0[:, 0] * W, 1.0) and np.allclose((x0[:, -1] + w[:, -1]) * W, W - 0.5)
+        assert np.allclose(y0[-1] * H, 0.7) and np.allclose((y0[0] + h[0]) * H, H - 0.9)
+        assert np.allclose((x0[:, 1:] - (x0[:, :-1] + w[:, :-1])) * W, 0.8)  # between columns
+        assert np.allclose((y0[0] - (y0[1] + h[1])) * H, 0.6)  # between rows
+    finally:
+        plt.close(fig)
+
+
+@pytest.mark.parametrize("fontsize", [6, 8, 10])
+def test_the_label_margin_holds_the_drawn_labels(fontsize):
+    """Margins for error names (bar charts, rotated ticks) come from ``text_width``: it must not be
+    narrower than what the renderer draws, for every name of the shipped machine."""
+    names = ErrorModel(load_machine()).names + ["drawn paper, calibrated lstsq", "no prior (base parameters)"]
+    fig = plt.figure()
+    try:
+        renderer = fig.canvas.get_renderer()
+        prop = FontProperties(size=fontsize)
+        drawn = max(renderer.get_text_width_height_descent(n, prop, ismath=False)[0] for n in names) / fig.dpi
+        assert drawn <= text_width(names, fontsize) <= 1.5 * drawn
+    finally:
+        plt.close(fig)
