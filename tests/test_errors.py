@@ -12,6 +12,7 @@ from hkmu import paper
 from hkmu.errors import (
     ErrorModel,
     chain_frames,
+    common_normal,
     eliminate_redundant,
     error_directions,
     minimality,
@@ -235,3 +236,22 @@ def test_directions_cover_every_error(machine):
     assert set(dirs) == {e.name for e in source_errors(machine)}
     for d in dirs.values():
         assert np.linalg.norm(d["direction"]) == pytest.approx(1.0)
+
+
+def test_common_normal_of_skew_and_parallel_lines():
+    """The normal is perpendicular to both lines, its foot lies on line 2 at the lines' distance
+    from line 1; parallel lines take the perpendicular through the reference point."""
+    rng = np.random.default_rng(5)
+    p1, p2 = rng.normal(size=(2, 50, 3))
+    d1, d2 = (v / np.linalg.norm(v, axis=-1, keepdims=True) for v in rng.normal(size=(2, 50, 3)))
+    n, foot, dist = common_normal(p1, d1, p2, d2)
+    assert np.allclose(np.einsum("ki,ki->k", n, d1), 0, atol=1e-12)
+    assert np.allclose(np.einsum("ki,ki->k", n, d2), 0, atol=1e-12)
+    assert np.allclose(np.linalg.norm(np.cross(foot - p2, d2), axis=-1), 0, atol=1e-12)  # on line 2
+    assert np.allclose(dist, np.abs(np.einsum("ki,ki->k", p2 - p1, n)), atol=1e-12)
+    back = foot - dist[:, None] * n  # the normal's other end lies on line 1
+    assert np.allclose(np.linalg.norm(np.cross(back - p1, d1), axis=-1), 0, atol=1e-10)
+    ref = p1 + 0.7 * d1
+    n, foot, dist = common_normal(p1[0], d1[0], p2[0], d1[0], ref1=ref[0])  # one pair, parallel
+    assert np.isclose(n @ d1[0], 0, atol=1e-12) and np.allclose(foot, ref[0] + dist * n, atol=1e-12)
+    assert np.isclose(dist, np.linalg.norm(np.cross(p2[0] - p1[0], d1[0])), atol=1e-12)

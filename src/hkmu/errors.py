@@ -143,6 +143,7 @@ def common_normal(p1, d1, p2, d2, ref1=None, eps: float = 1e-9):
                            for a in np.broadcast_arrays(p1, d1, p2, d2, p1 if ref1 is None else ref1))
     direction, foot, distance, parallel = _skew_normal(p1, d1, p2, d2, eps)
     if np.any(parallel):
+        distance = np.array(distance)  # writable, also for one pair of lines
         _parallel_normal(ref, p2, d2, parallel, direction, foot, distance, eps)
     return np.moveaxis(direction, 0, -1), np.moveaxis(foot, 0, -1), distance
 
