@@ -1,10 +1,14 @@
 """Shared small linear algebra (hkmu.linalg) against numpy's general routines."""
 
+import threading
+import warnings
+
 import numpy as np
+import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from hkmu.linalg import inv3, matvec, solve_small, sym_eig3, unit_normal, weighted_lstsq
+from hkmu.linalg import inv3, matvec, run_chunks, solve_small, sym_eig3, unit_normal, weighted_lstsq
 
 
 @given(st.integers(0, 2**31))
@@ -62,3 +66,29 @@ def test_single_threaded_blas_limits_every_blas_and_restores_it():
             inside = blas_threads()
         assert set(inside) == set(before) and set(inside.values()) == {1}
         assert blas_threads() == before
+
+
+@pytest.mark.parametrize("workers", [1, 2, 3])
+def test_run_chunks_covers_every_row_once_in_the_callers_errstate(workers):
+    """Every row once whatever the threads; the caller's ``np.errstate`` holds in them (a 0/0 in a
+    chunk warns nowhere), and an exception raised in a chunk is raised to the caller."""
+    seen = np.zeros(1000, int)
+    threads = set()
+
+    def work(rows):
+        threads.add(threading.get_ident())
+        seen[rows] += 1
+        np.zeros(2)[rows.start % 2:] / 0.0  # 0/0: invalid, silenced by the caller only
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with np.errstate(all="ignore"):
+            run_chunks(1000, 64, work, workers)
+    assert (seen == 1).all() and len(threads) <= workers
+
+    def fail(rows):
+        if rows.start == 128:
+            raise ValueError("chunk 3")
+
+    with pytest.raises(ValueError, match="chunk 3"):
+        run_chunks(1000, 64, fail, workers)

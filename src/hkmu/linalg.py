@@ -18,6 +18,7 @@ Every function takes leading batch axes and never loops over them in Python.
 
 from __future__ import annotations
 
+import contextvars
 import functools
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -52,9 +53,10 @@ def run_chunks(n: int, chunk: int, work: Callable[[slice], object], workers: int
 
     With ``workers`` > 1 and more than one chunk the calls share that many threads, with BLAS on
     one thread (numpy releases the interpreter lock inside its loops and LAPACK, so the threads
-    overlap there).  ``work`` must write only its own rows; the order of the calls is then
-    irrelevant and the results do not depend on ``workers``.  An exception raised by a call
-    is raised here.
+    overlap there).  Each call runs in a copy of the caller's context, so the caller's
+    ``np.errstate`` holds in the threads too.  ``work`` must write only its own rows; the order
+    of the calls is then irrelevant and the results do not depend on ``workers``.  An exception
+    raised by a call is raised here.
     """
     chunk = max(int(chunk), 1)
     slices = [slice(start, min(start + chunk, n)) for start in range(0, n, chunk)]
@@ -62,8 +64,9 @@ def run_chunks(n: int, chunk: int, work: Callable[[slice], object], workers: int
         for rows in slices:
             work(rows)
         return
+    contexts = [contextvars.copy_context() for _ in slices]  # one each: a context runs in one thread at a time
     with single_threaded_blas(), ThreadPoolExecutor(max_workers=min(workers, len(slices))) as ex:
-        for _ in ex.map(work, slices):
+        for _ in ex.map(lambda context, rows: context.run(work, rows), contexts, slices):
             pass
 
 
