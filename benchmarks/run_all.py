@@ -28,7 +28,9 @@ def test_suite() -> Row:
                           stdout=subprocess.PIPE, text=True)
     wall = time.perf_counter() - t0
     lines = done.stdout.strip().splitlines()
-    note = (lines[-1] if lines else "") + f" (exit code {done.returncode})"
+    failed = [line for line in lines if line.startswith(("FAILED", "ERROR"))]
+    note = (f"{len(failed)} failed, the first: {failed[0]}" if failed else (lines[-1] if lines else "")) \
+        + f" (exit code {done.returncode})"
     return Row("test suite", wall, None, "s", 40.0, note=note)
 
 

@@ -501,11 +501,21 @@ def test_stale_temporary_folders_of_killed_runs_are_removed(capsys, tmp_path, mo
 
 def _spawn_reproduce(out):
     """``hkmu reproduce --quick`` as a user runs it, its figures drawn by a forked child (and two stages
-    in children of their own)."""
+    in children of their own), with Ctrl-C's default disposition: a shell's background job (``... &``)
+    starts with SIGINT ignored, the tests with it, and a command started from them would rightly
+    ignore the SIGINT these tests send (a caught signal is reset to the default in the new program,
+    an ignored one stays ignored)."""
     env = {k: v for k, v in os.environ.items() if k != "PYTHONWARNINGS"}  # what a user sees
-    return subprocess.Popen([sys.executable, "-m", "hkmu.cli", "reproduce", "--quick", "--quiet", "--out", str(out),
-                             "--processes", "1"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    ignored = signal.getsignal(signal.SIGINT) == signal.SIG_IGN
+    if ignored:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        return subprocess.Popen([sys.executable, "-m", "hkmu.cli", "reproduce", "--quick", "--quiet", "--out",
+                                 str(out), "--processes", "1"],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    finally:
+        if ignored:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _children_of(pid: int) -> list[int]:
