@@ -145,13 +145,15 @@ def test_an_interruption_while_forking_still_kills_the_child(tmp_path, monkeypat
         return pid
 
     monkeypatch.setattr(os, "fork", fork_then_interrupted)
-    try:
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)  # also when the suite runs as a
+    try:  # shell's background job, which starts with SIGINT ignored
         with pytest.raises(KeyboardInterrupt):
             with ChildPool(1) as pool:
                 pool.draw(_slow, tmp_path / "late.txt")
         with pytest.raises(ChildProcessError):  # killed and reaped
             os.waitpid(pids[0], os.WNOHANG)
     finally:
+        signal.signal(signal.SIGINT, previous)
         for pid in pids:  # a child the pool lost: do not leave it behind
             try:
                 os.kill(pid, signal.SIGKILL)
