@@ -654,7 +654,7 @@ class ErrorModel:
         out = np.empty((P, n_rows if incompatibility else 6, n))
         Je = np.empty((P, n_rows, 6))
         tool = np.empty((P, 3))
-        self._cols, self._zero_col, self._component_index  # noqa: B018 - cached before the threads read them
+        self._cols, self._zero_col  # noqa: B018 - cached before the threads read them
 
         def chunk(rows: slice) -> None:
             sub, d_serial = states(rows)
@@ -726,10 +726,6 @@ class ErrorModel:
         np.negative(G.transpose(2, 0, 1), out=J[..., self._cols[k]])
         zero = shift_twist(joint_twists(schain), tool[..., None, :])  # (0, -s): the table moves by -d
         J[..., self._zero_col[k:]] = -np.swapaxes(zero, -1, -2)
-
-    @cached_property
-    def _component_index(self) -> list[_ComponentIndex]:
-        return [_component_index(tuple(tuple(c) for c in comps)) for comps in self.components]
 
     @cached_property
     def _limb_rows(self) -> list[list[int]]:
