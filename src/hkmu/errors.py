@@ -211,7 +211,10 @@ def _vectors_first(a, batch: tuple[int, ...], tail: tuple[int, ...]) -> np.ndarr
     """``a`` broadcast to ``batch + tail`` -- ``tail`` one of (3,) a vector, (3, 3) a matrix, (n, 3)
     n vectors -- as a contiguous array with the batch flattened and last: (3,) -> (3, B),
     (3, 3) -> (3, 3, B) (row, column, pose), (n, 3) -> (3, n, B)."""
-    a = np.broadcast_to(np.asarray(a, float), batch + tail).reshape((-1,) + tail)
+    a = np.asarray(a, float)
+    if a.shape != batch + tail:
+        a = np.broadcast_to(a, batch + tail)
+    a = a.reshape((-1,) + tail)
     return np.ascontiguousarray(a.transpose(_VECTORS_FIRST.get(tail, (2, 1, 0))))
 
 

@@ -96,6 +96,10 @@ def cross(a, b, axis: int = -1) -> np.ndarray:
         a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
         b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
         o0, o1, o2 = out[..., 0], out[..., 1], out[..., 2]
+    elif axis == 0 and a.ndim == b.ndim > 1:  # components first: rows (no axis moved)
+        a0, a1, a2 = a
+        b0, b1, b2 = b
+        o0, o1, o2 = out
     else:
         a0, a1, a2 = np.moveaxis(a, axis, 0)
         b0, b1, b2 = np.moveaxis(b, axis, 0)
