@@ -264,6 +264,10 @@ def test_correct_writes_a_commands_file_fk_reads(tmp_path, capsys, built_file, m
     (["simulate", "--random", "3", "--measure", "distance", "--pivot", "0,0"], "--pivot: expected 3"),
     (["simulate", "--random", "3", "--measure", "point", "--noise-um", "nan"], "--noise-um: must be a finite"),
     (["simulate", "--random", "3", "--measure", "pose", "--noise-deg", "0"], "need both --noise-um and --noise-deg"),
+    (["calibrate", "plan", "--n", "5", "--measure", "pose", "--offsets", "0.1"], "pose measurements have no targets"),
+    (["calibrate", "plan", "--n", "5", "--measure", "point", "--pivot", "0,0,0"], "only distance (ballbar)"),
+    (["calibrate", "plan", "--n", "5", "--measure", "point", "--offsets", "0,0"], "--offsets: repeated offset"),
+    (["calibrate", "plan", "--n", "5", "--measure", "point", "--offsets", "0,-0.1"], "must be >= 0 m"),
 ])
 def test_bad_arguments_one_line_no_output(tmp_path, capsys, argv, text):
     out = tmp_path / "o.csv"

@@ -313,7 +313,9 @@ def _simulation_commands(args, machine):
                                                   f"reachable poses (seed {args.seed})")
 
 
-def _simulation_geometry(args):
+def measurement_geometry(args) -> tuple[list[float], list]:
+    """``--offsets`` (targets along the spindle axis, m) and ``--pivot`` (ballbar pivots) of
+    ``simulate`` and ``calibrate plan``, checked against ``--measure`` and each other."""
     if args.measure == "pose" and (args.offsets is not None or args.pivot):
         raise UsageError("--offsets" if args.offsets is not None else "--pivot",
                          "pose measurements have no targets or pivots (point and distance have)")
@@ -353,7 +355,7 @@ def cmd_simulate(args) -> int:
         raise UsageError("--noise-deg" if noise_deg == 0 else "--noise-um",
                          "pose measurements need both --noise-um and --noise-deg > 0 (the rows carry sigma_m and "
                          "sigma_rad), or both 0 for exact values")
-    offsets, pivots = _simulation_geometry(args)
+    offsets, pivots = measurement_geometry(args)
     out = _check_out(args.out, [args.commands, args.poses, _machine_file(args)])
     d, described = _simulation_commands(args, built.machine)
     with _progress(args, f"simulating {args.measure} measurements at {len(d)} commands") as update:

@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from .cli_built import _check_out, _console, _print_json, _progress, _seed, parse_numbers, pivot_points
+from .cli_built import _check_out, _console, _print_json, _progress, _seed, measurement_geometry
 from .exceptions import DataFileError, UsageError
 from .files import atomic_write, check_output_dir, csv_text, write_json
 from .tables import calibration_study_table
@@ -224,10 +224,7 @@ def _plan(args) -> int:
     out = _check_out(args.out, [args.machine])
     K = int(_in_range("--candidates", args.candidates or 1000, 10, MAX_CANDIDATES))
     n = int(_in_range("--n", args.n, 1, min(K, MAX_COMMANDS)))
-    offsets = parse_numbers("--offsets", args.offsets or "0,0.1", what="(m)")
-    if any(not 0 <= o <= 1 for o in offsets):
-        raise UsageError("--offsets", "offsets must be in [0, 1] m along the spindle axis")
-    pivots = pivot_points(args.pivot)
+    offsets, pivots = measurement_geometry(args)  # the checks of simulate's
     noise_m = _in_range("--noise-um", args.noise_um if args.noise_um is not None else 5.0, 1e-3, 1e4, "um") * 1e-6
     noise_rad = math.radians(_in_range("--noise-deg", args.noise_deg if args.noise_deg is not None else 0.001,
                                        1e-7, 10.0, "deg"))
