@@ -1,5 +1,8 @@
 """Shared small linear algebra (hkmu.linalg) against numpy's general routines."""
 
+import os
+import subprocess
+import sys
 import threading
 import warnings
 
@@ -8,6 +11,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from hkmu import linalg
 from hkmu.linalg import inv3, matvec, run_chunks, solve_small, sym_eig3, unit_normal, weighted_lstsq
 
 
@@ -92,3 +96,12 @@ def test_run_chunks_covers_every_row_once_in_the_callers_errstate(workers):
 
     with pytest.raises(ValueError, match="chunk 3"):
         run_chunks(1000, 64, fail, workers)
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="processor affinity (Linux)")
+def test_threads_follow_the_cores_the_process_may_use():
+    code = ("import os; os.sched_setaffinity(0, {min(os.sched_getaffinity(0))}); "
+            "from hkmu import errors, linalg; print(linalg.usable_cores(), linalg.THREADS, errors.MAP_WORKERS)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out == ["1", "1", "1"]
+    assert linalg.THREADS == min(2, len(os.sched_getaffinity(0)))

@@ -30,7 +30,7 @@ from . import paper
 from .distributions import chi2_quantile
 from .errors import ErrorModel
 from .kinematics import inverse_kinematics
-from .linalg import run_chunks, single_threaded_blas
+from .linalg import THREADS, run_chunks, single_threaded_blas
 from .screws import ANGULAR, LINEAR
 
 PERCENTILE = 99.73
@@ -383,7 +383,7 @@ def draw_samples(sigmas, n_samples: int, seed: int = 0, *, workers: int = 1) -> 
 
 
 def monte_carlo(J, sigmas, n_samples: int = 100_000, seed: int = 0, *, percentile: float = PERCENTILE,
-                chunk: int = 32, workers: int = 2, progress: Callable[[int, int], None] | None = None
+                chunk: int = 32, workers: int = THREADS, progress: Callable[[int, int], None] | None = None
                 ) -> dict[str, dict[str, np.ndarray]]:
     """Monte Carlo statistics of sigma_T and sigma_R at every pose against the same machines.
 
@@ -686,7 +686,7 @@ class AccuracyResult:
 
 
 def accuracy_study(model: ErrorModel, workspace: str, *, method: str = "mc", samples: int = 100_000,
-                   seed: int = 0, n: int = 21, planes=paper.WORKING_PLANES_M, chunk: int = 32, workers: int = 2,
+                   seed: int = 0, n: int = 21, planes=paper.WORKING_PLANES_M, chunk: int = 32, workers: int = THREADS,
                    progress: Callable[[int, int], None] | None = None, grid: Grid | None = None) -> AccuracyResult:
     """Statistics of the composite error indices (Eq 25) over the paper's orientation or position
     workspace grid (Figures 4-5 analogues).

@@ -45,14 +45,14 @@ from .kinematics import (
     limb_wrenches,
     serial_joint_axes,
 )
-from .linalg import run_chunks, stacked_rank
+from .linalg import THREADS, run_chunks, stacked_rank
 from .machine import COMPONENTS, Machine, MachineFileError
 from .screws import cross, shift_twist, to_paper_order
 
 CLOSURES = ("paper", "lstsq")
 MAP_CHUNK = 1024
 """Poses per chunk of :meth:`ErrorModel.from_state` (working arrays of a few MB)."""
-MAP_WORKERS = 2
+MAP_WORKERS = THREADS
 """Threads of :meth:`ErrorModel.from_state` over its chunks (maps of more than one chunk)."""
 _ROT = {"psi": 0, "theta": 1, "phi": 2}
 _LIN = {"x": 0, "y": 1, "z": 2}

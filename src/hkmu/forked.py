@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any
 
 from .exceptions import HkmuError, UsageError
+from .linalg import usable_cores
 
 CAN_FORK = hasattr(os, "fork") and sys.platform.startswith("linux")
 """Whether work can be done in forked children here."""
@@ -62,7 +63,7 @@ def default_processes() -> int:
         return n if CAN_FORK else 0
     if not CAN_FORK:
         return 0
-    cores = len(os.sched_getaffinity(0))
+    cores = usable_cores()
     return cores if cores > 1 else 0
 
 

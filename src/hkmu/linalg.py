@@ -7,8 +7,8 @@
 * :func:`stacked_rank`: the numerical rank of an error map stacked over poses (minimality
   and identifiability);
 * :func:`single_threaded_blas`: the BLAS thread setting of these small problems;
-  :func:`run_chunks`: a batch cut into chunks, the chunks on threads (each with one BLAS
-  thread);
+  :func:`run_chunks`: a batch cut into chunks, the chunks on ``THREADS`` threads (each with
+  one BLAS thread);
 * :func:`inv3`, :func:`sym_eig3`, :func:`matvec`, :func:`solve_small`: closed forms and
   vectorised elimination for batches of small systems (no LAPACK call per system; the exact
   model and the forward kinematics solve millions of them).
@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import contextvars
 import functools
+import os
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 
@@ -46,6 +47,18 @@ def single_threaded_blas():
     100 times longer with two threads than with one on a loaded 2-core machine).
     """
     return _blas_controller().limit(limits=1, user_api="blas")
+
+
+def usable_cores() -> int:
+    """The processor cores this process may run on (its affinity; all cores where it is unknown)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
+THREADS = min(2, usable_cores())
+"""Threads of the batched computations (:func:`run_chunks`): two where two cores are there (more
+gain little: the threads share the interpreter between numpy calls)."""
 
 
 def run_chunks(n: int, chunk: int, work: Callable[[slice], object], workers: int = 1) -> None:
