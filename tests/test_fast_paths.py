@@ -21,7 +21,8 @@ import baseline.compensation as old_compensation  # noqa: E402
 import baseline.errors as old_errors  # noqa: E402
 import baseline.identification as old_identification  # noqa: E402
 import baseline.kinematics as old_kinematics  # noqa: E402
-from hkmu import accuracy, compensation, identification  # noqa: E402
+import baseline.screws as old_screws  # noqa: E402
+from hkmu import accuracy, compensation, identification, screws  # noqa: E402
 from hkmu import kinematics as K  # noqa: E402
 from hkmu.errors import MAP_CHUNK, ErrorModel, chain_frames, error_twists  # noqa: E402
 from hkmu.linalg import stacked_rank, unit_normal, weighted_lstsq  # noqa: E402
@@ -287,3 +288,13 @@ def test_compensation_tables_equal_the_baseline():
                                                err_msg=f"{method} {key} {stat}")  # um, deg, %: 1e-7 is round-off
             else:
                 assert tables["new"][method][key] == stats
+
+
+@pytest.mark.parametrize("shape", [(), (7,), (20, 30)])
+def test_rotations_equal_the_baseline_bit_for_bit(shape):
+    """Eq (A3) written out for R_x R_y is the matrix product exactly: the same bits as before."""
+    psi, theta, phi = np.random.default_rng(len(shape)).uniform(-3.2, 3.2, (3,) + shape)
+    for name in ("rot_x", "rot_y", "rot_z"):
+        np.testing.assert_array_equal(getattr(screws, name)(psi), getattr(old_screws, name)(psi))
+    np.testing.assert_array_equal(screws.rotation_xyz(psi, theta, phi), old_screws.rotation_xyz(psi, theta, phi))
+    np.testing.assert_array_equal(screws.rotation_xyz(psi, 0.2, phi), old_screws.rotation_xyz(psi, 0.2, phi))
