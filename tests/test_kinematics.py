@@ -189,6 +189,61 @@ def test_bisection_ends_where_floats_are_coarser_than_the_tolerance():
     assert abs(_bisect(lambda t: t**3 - 2.0, 0.0, 2.0, xtol=1e-14) - 2.0 ** (1 / 3)) < 1e-14
 
 
+def sequential_bisection(f, a, b, xtol):
+    """The plain bisection (one scalar evaluation per halving) that ``_bisect`` replaces."""
+    fa = f(a)
+    while b - a > xtol + 4.0 * np.finfo(float).eps * max(abs(a), abs(b)):
+        m = 0.5 * (a + b)
+        fm = f(m)
+        if fm == 0.0 or m in (a, b):
+            return m
+        if (fm < 0.0) == (fa < 0.0):
+            a, fa = m, fm
+        else:
+            b = m
+    return 0.5 * (a + b)
+
+
+@given(st.floats(-50.0, 50.0), st.floats(1e-3, 10.0), st.floats(1e-3, 10.0), st.integers(1, 9))
+def test_tree_bisection_takes_the_steps_of_the_sequential_one(root, left, right, levels):
+    """Several halvings per (batched) evaluation: the same float as one halving per scalar call."""
+    from hkmu.kinematics import _bisect
+
+    def f(t):
+        return (t - root) * (1.0 + 0.3 * np.sin(t))  # sign changes once in the bracket
+
+    a, b = root - left, root + right
+    assert _bisect(f, a, b, 1e-14, levels=levels) == sequential_bisection(f, a, b, 1e-14)
+
+
+def test_home_pose_equals_the_sequential_bisection(machine, prs3_machine):
+    """The home height of the shipped, the 3-PRS and perturbed heads is the float the scalar
+    bisection finds (the tree evaluates the same midpoints in batches)."""
+    import copy
+
+    from hkmu.machine import machine_from_dict
+
+    rng = np.random.default_rng(3)
+    machines = [machine, prs3_machine]
+    for _ in range(6):
+        raw = copy.deepcopy(machine.raw)
+        for limb in raw["limbs"]:
+            limb["link_length_m"] *= 1.0 + rng.normal(0.0, 0.02)
+            limb["base_point_m"] = list(np.array(limb["base_point_m"]) + rng.normal(0.0, 0.005, 3))
+        machines.append(machine_from_dict(raw, "<perturbed>"))
+    for m in machines:
+        target = 0.5 * sum(m.limbs[0].stroke)
+
+        def d1(z, m=m, target=target):
+            R, p, _, _ = K.platform_pose(m, z, 0.0, 0.0)
+            return K.limb_state(m, R, p).d[..., 0] - target
+
+        z = K.home_pose(m)[4] - m.base_height
+        lo, hi = z - 1e-3, z + 1e-3
+        assert K._bisect(d1, lo, hi, 1e-14) == sequential_bisection(lambda t, d1=d1: float(d1(np.array(t))), lo, hi,
+                                                                    1e-14)
+
+
 def test_parasitic_numerical_stops_at_the_least_squares_point_of_an_inconsistent_head(monkeypatch):
     """A head whose constraints cannot all hold (limb 2's second U axis tilted out of the platform
     plane, as a fuzzed machine file had it) has a least-squares point with a nonzero residual: the

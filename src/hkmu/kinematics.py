@@ -461,21 +461,37 @@ def _signed_angle(a, b, axis) -> np.ndarray:
     return np.arctan2(np.einsum("...i,...i->...", cross(a, b), axis), np.einsum("...i,...i->...", a, b))
 
 
-def _bisect(f, a: float, b: float, xtol: float) -> float:
-    """A root of the scalar ``f`` in ``[a, b]``, where it changes sign, to ``xtol`` plus the
-    spacing of floats there (bisection: about 50 evaluations for the home pose;
-    ``scipy.optimize`` would cost every command 0.2 s to import for this one root)."""
-    fa = f(a)
-    while b - a > xtol + 4.0 * np.finfo(float).eps * max(abs(a), abs(b)):
-        m = 0.5 * (a + b)
-        fm = f(m)
-        if fm == 0.0 or m in (a, b):
-            return m
-        if (fm < 0.0) == (fa < 0.0):
-            a, fa = m, fm
-        else:
-            b = m
-    return 0.5 * (a + b)
+def _bisect(f, a: float, b: float, xtol: float, levels: int = 6) -> float:
+    """A root of ``f`` in ``[a, b]``, where it changes sign, to ``xtol`` plus the spacing of floats
+    there (``scipy.optimize`` would cost every command 0.2 s to import for this one root).
+
+    Bisection, ``levels`` halvings per call of ``f``: ``f`` takes an array of points (k,) and
+    returns their values (k,); each call evaluates every midpoint the next ``levels`` halvings
+    can visit (``2**levels - 1`` points), and the walk down that tree takes the same steps, and
+    returns the same float, as one halving per scalar call (about 50 for the home pose; 9 calls).
+    """
+    fa = f(np.array([a]))[0]
+    width = 2 ** levels
+    while True:
+        lo, hi = np.empty(width), np.empty(width)  # the intervals of the tree's nodes, heap order
+        lo[1], hi[1] = a, b
+        for node in range(1, width // 2):
+            m = 0.5 * (lo[node] + hi[node])
+            lo[2 * node], hi[2 * node], lo[2 * node + 1], hi[2 * node + 1] = lo[node], m, m, hi[node]
+        mids = 0.5 * (lo[1:] + hi[1:])
+        values = np.empty(width)
+        values[1:] = f(mids)
+        node = 1
+        for _ in range(levels):
+            if not b - a > xtol + 4.0 * np.finfo(float).eps * max(abs(a), abs(b)):
+                return 0.5 * (a + b)
+            m, fm = mids[node - 1], values[node]
+            if fm == 0.0 or m in (a, b):
+                return float(m)
+            if (fm < 0.0) == (fa < 0.0):
+                a, fa, node = float(m), fm, 2 * node + 1
+            else:
+                b, node = float(m), 2 * node
 
 
 @lru_cache(maxsize=32)
@@ -495,7 +511,7 @@ def _home_reference(machine: Machine) -> dict[str, np.ndarray]:
     if sign_change.size == 0:
         raise ValueError(f"{machine.source}: limb 1 cannot reach mid stroke at psi = theta = 0")
     k = sign_change[0]
-    z = _bisect(lambda t: float(d1(np.array(t)) - target), zs[k], zs[k + 1], xtol=1e-14)
+    z = _bisect(lambda t: d1(t) - target, zs[k], zs[k + 1], xtol=1e-14)
     R0, p0, _, _ = platform_pose(machine, z, 0.0, 0.0)
     st = limb_state(machine, R0, p0)
     n_w = _unit_or_nan(cross(L["sR"], np.einsum("ij,kj->ki", R0, L["u"])))
