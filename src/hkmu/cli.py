@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import importlib
 import math
 import os
@@ -887,7 +888,20 @@ def usage_message(message: str) -> str:
     return one_line(message)
 
 
+def _late_bound(func):
+    """``func`` looked up by name in its module when the command runs, so that the parser, built once
+    per process (:func:`build_parser`), calls what the module holds then."""
+    module, name = func.__module__, func.__name__
+
+    def command(args):
+        return getattr(sys.modules[module], name)(args)
+
+    return command
+
+
+@functools.cache
 def build_parser() -> argparse.ArgumentParser:
+    """The command-line parser, built once per process (5 ms): parsing leaves it unchanged."""
     parser = OneLineParser(
         prog="hkmu",
         description="Geometric accuracy of serial-parallel hybrid kinematic machining units "
@@ -901,7 +915,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("machine", nargs="?", default=None, metavar="MACHINE",
                        help="machine file (TOML); default: the shipped reference machine")
         p.add_argument("--json", action="store_true", help="print JSON on stdout")
-        p.set_defaults(func=func)
+        p.set_defaults(func=_late_bound(func))
         return p
 
     _add_geometry_commands(add)
