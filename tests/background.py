@@ -2,9 +2,10 @@
 
 A test names such a run (a *job*) with ``@pytest.mark.background(name, step, ...)``: each step is
 a command line of ``hkmu`` (a list of arguments, ``{out}`` standing for the job's own folder)
-or ``"module:function"``, called as ``function(out)``.  When the tests are collected,
-``conftest.py`` writes the selected jobs to ``jobs.json`` and starts this file as one worker
-process: it runs the jobs one after another on the second core while the other tests run.
+or ``"module:function"``, called as ``function(out)``.  ``conftest.py`` starts this file
+as one worker process when pytest starts (its imports overlap the collection) and, once the tests
+are collected, writes the selected jobs to ``jobs.json``: the worker runs them one after another on
+the second core while the other tests run.
 A test that needs a job the worker has not started yet runs it itself, in-process (so a job
 is never waited for behind others); one the worker is running, it waits for.  Either way the
 job's runs are the same calls of ``hkmu.cli.main`` and its files land in its folder.
@@ -25,6 +26,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+JOBS = "jobs.json"
 CLAIM = "claimed"
 RESULT = "result.json"
 
@@ -116,9 +118,22 @@ def get(root: Path, name: str, steps: list, worker=None, timeout: float = 900.0)
     return job
 
 
+def _wait_for_jobs(path: Path, timeout: float = 900.0) -> list:
+    """The jobs, once the tests' collection has written them; none if the tests went away first."""
+    parent, deadline = os.getppid(), time.monotonic() + timeout
+    while not path.exists():
+        if os.getppid() != parent or time.monotonic() > deadline:
+            return []
+        time.sleep(0.02)
+    return json.loads(path.read_text())
+
+
 def main(root: str) -> int:
+    import hkmu.cli  # noqa: F401 - imported while the tests are collected: every job needs it
+    import hkmu.report  # noqa: F401
+
     base = Path(root)
-    for name, steps in json.loads((base / "jobs.json").read_text()):
+    for name, steps in _wait_for_jobs(base / JOBS):
         if claim(base, name):
             run_job(base, name, steps, "worker")
     return 0

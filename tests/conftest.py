@@ -8,6 +8,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -93,6 +94,12 @@ _BACKGROUND: dict = {}
 def pytest_configure(config):
     config.addinivalue_line("markers", "background(name, *steps): the test reads the background job `name` "
                                        "(tests/background.py); steps are hkmu command lines or 'module:function'")
+    root = Path(tempfile.mkdtemp(prefix="hkmu-test-jobs-"))
+    _BACKGROUND.update(root=root, steps={}, worker=None, started=time.time())
+    if os.environ.get("PYTEST_XDIST_WORKER") is None:  # started now: its imports overlap the collection
+        _BACKGROUND["worker"] = subprocess.Popen([sys.executable, str(Path(__file__).with_name("background.py")),
+                                                  str(root)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                                 text=True)
 
 
 def _jobs_of(items) -> list[tuple[str, list]]:
@@ -108,29 +115,30 @@ def _jobs_of(items) -> list[tuple[str, list]]:
 
 
 def pytest_collection_modifyitems(session, config, items):
-    """Run the tests that read the quick study last, and start the worker of the selected tests' jobs
-    now, in the order the tests need them: whichever of the worker and the tests reaches a job first
-    runs it, so the two processes share the work (not in pytest-xdist workers, which each collect every
-    test: there every job runs in the test that needs it)."""
+    """Run the tests that read the quick study last, and hand the worker (started by
+    :func:`pytest_configure`) the selected tests' jobs, in the order the tests need them: whichever
+    of the worker and the tests reaches a job first runs it, so the two processes share the work
+    (not in pytest-xdist workers, which each collect every test: there every job runs in the test
+    that needs it)."""
     items.sort(key=lambda item: "quick_study" in getattr(item, "fixturenames", ()))  # last: the longest job
     jobs = _jobs_of(items)
-    root = Path(tempfile.mkdtemp(prefix="hkmu-test-jobs-"))
-    _BACKGROUND.update(root=root, steps=dict(jobs), worker=None)
-    if not jobs or os.environ.get("PYTEST_XDIST_WORKER") is not None:
-        return
-    (root / "jobs.json").write_text(json.dumps(jobs))
-    _BACKGROUND["worker"] = subprocess.Popen([sys.executable, str(Path(__file__).with_name("background.py")),
-                                              str(root)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                                             text=True)
+    _BACKGROUND["steps"] = dict(jobs)
+    if _BACKGROUND["worker"] is not None:  # the worker waits for this file (no jobs: it stops)
+        tmp = _BACKGROUND["root"] / ".jobs.json"
+        tmp.write_text(json.dumps(jobs))
+        os.replace(tmp, _BACKGROUND["root"] / background.JOBS)
 
 
 def pytest_terminal_summary(terminalreporter, exitstatus, config):
-    """With -v: where each background job ran and how long it took (to balance the two processes)."""
+    """Without -q: where each background job ran, how long it took and when it ended, seconds after
+    pytest started (to balance the two processes)."""
     if config.option.verbose < 0 or "root" not in _BACKGROUND:
         return
     for name in _BACKGROUND["steps"]:
         job = background.read_job(_BACKGROUND["root"], name)
-        state = f"{job.ran_in}, {job.seconds:.1f} s" if job else "not run"
+        ended = (background.job_dir(_BACKGROUND["root"], name) / background.RESULT).stat().st_mtime if job else 0.0
+        state = f"{job.ran_in}, {job.seconds:.1f} s, ended at {ended - _BACKGROUND['started']:.1f} s" if job \
+            else "not run"
         terminalreporter.write_line(f"background job {name}: {state}")
 
 

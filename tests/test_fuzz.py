@@ -58,20 +58,27 @@ def test_mutated_machine_file_ends_in_exit_0_or_one_error_line(job):
     assert job.run() == (0, "", "")
 
 
-def test_every_mutation_kind_once_and_figures_of_an_odd_machine(tmp_path):
+def every_mutation_kind_job(out: Path) -> int:
     """Each kind once through every command (accuracy when the file loads); then accuracy with its
-    figures on a perturbed machine that loads."""
+    figures on a perturbed machine that loads.  A background job: a problem raises, with the kind,
+    in the test that reads it."""
     for k, kind in enumerate(MUTATIONS):
-        path = tmp_path / f"m{k}.toml"
+        path = out / f"m{k}.toml"
         path.write_bytes(mutate(kind, random.Random(k)))
-        runs = run_case(str(path), str(tmp_path / "out"), POSES[k % len(POSES)], accuracy=True, plots=False)
+        runs = run_case(str(path), str(out / "out"), POSES[k % len(POSES)], accuracy=True, plots=False)
         assert not _problems(runs, str(path)), kind
-    seeds = (s for s in range(50) if check_load(_write(tmp_path / "p.toml", mutate("perturb", random.Random(s))))
+    seeds = (s for s in range(50) if check_load(_write(out / "p.toml", mutate("perturb", random.Random(s))))
              ["loaded"])
-    path = str(tmp_path / "p.toml")
+    path = str(out / "p.toml")
     _write(path, mutate("perturb", random.Random(next(seeds))))
-    runs = run_case(path, str(tmp_path / "out"), POSES[0], accuracy=True, plots=True)
+    runs = run_case(path, str(out / "out"), POSES[0], accuracy=True, plots=True)
     assert "accuracy" in runs and not _problems(runs, path)
+    return 0
+
+
+@pytest.mark.background("fuzz_every_kind", "test_fuzz:every_mutation_kind_job")
+def test_every_mutation_kind_once_and_figures_of_an_odd_machine(job):
+    assert job.run() == (0, "", "")
 
 
 def _write(path, data: bytes) -> str:

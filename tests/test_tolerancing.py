@@ -562,11 +562,19 @@ def test_cli_sensitivity_after_compensation(job):
     assert (folder / "sensitivity.png").exists()
 
 
-def test_more_starts_reach_the_same_optimum(model):
-    """The study fits from one start; on the shipped machine more starts find the same misfit."""
+def more_starts_job(out) -> int:
+    """The study fits from one start; on the shipped machine more starts find the same misfit
+    (a background job: a difference raises in the test that reads it)."""
+    model = ErrorModel(load_machine())
     one, three = (tl.fit_paper(model, "module", n=5, starts=k) for k in (1, 3))
     for bounds in ("free", "plausible"):
-        assert getattr(three, bounds).cost == pytest.approx(getattr(one, bounds).cost, rel=1e-6)
+        assert getattr(three, bounds).cost == pytest.approx(getattr(one, bounds).cost, rel=1e-6), bounds
+    return 0
+
+
+@pytest.mark.background("tolerancing_more_starts", "test_tolerancing:more_starts_job")
+def test_more_starts_reach_the_same_optimum(job):
+    assert job.run() == (0, "", "")
 
 
 def test_cli_fit_paper_needs_the_papers_error_names(capsys, tmp_path):
