@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import resource
 import subprocess
 import sys
 import time
@@ -21,16 +22,23 @@ import time
 from _common import HERE, Row, table
 
 
+def _children_cpu() -> float:
+    """User and system CPU time of the finished child processes (and theirs), s."""
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
 def test_suite() -> Row:
-    """Wall time of the whole test suite (target 40 s)."""
-    t0 = time.perf_counter()
-    done = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider"], cwd=HERE.parent,
+    """Wall time of the whole test suite (target 40 s), and the CPU time of its processes (which
+    varies less with the load of a shared machine)."""
+    t0, cpu0 = time.perf_counter(), _children_cpu()
+    done = subprocess.run([sys.executable, "-m", "pytest", "-p", "no:cacheprovider"], cwd=HERE.parent,
                           stdout=subprocess.PIPE, text=True)
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, _children_cpu() - cpu0
     lines = done.stdout.strip().splitlines()
     failed = [line for line in lines if line.startswith(("FAILED", "ERROR"))]
     note = (f"{len(failed)} failed, the first: {failed[0]}" if failed else (lines[-1] if lines else "")) \
-        + f" (exit code {done.returncode})"
+        + f" (exit code {done.returncode}); {cpu:.0f} s of CPU ({cpu / wall:.2f} cores busy)"
     return Row("test suite", wall, None, "s", 40.0, note=note)
 
 
