@@ -320,7 +320,14 @@ def _tolerance(machine: Machine, name: str, module: str, component: str) -> floa
 
 def rule_components(machine: Machine) -> list[tuple[tuple[str, ...], ...]]:
     """Components the elimination rules keep, per chain (limbs, then the serial module)."""
-    return [eliminate_redundant(ch.kinds, axes_intersect(ch)) for ch in _home_chains(machine)]
+    return list(_rule_components(machine))
+
+
+@lru_cache(maxsize=32)
+def _rule_components(machine: Machine) -> tuple[tuple[tuple[str, ...], ...], ...]:
+    """:func:`rule_components`, once per machine (a machine is immutable; every error model and
+    error list of it asks)."""
+    return tuple(eliminate_redundant(ch.kinds, axes_intersect(ch)) for ch in _home_chains(machine))
 
 
 def kept_components(machine: Machine) -> list[tuple[tuple[str, ...], ...]]:
