@@ -130,7 +130,7 @@ def pytest_collection_modifyitems(session, config, items):
 
 
 def pytest_terminal_summary(terminalreporter, exitstatus, config):
-    """Without -q: where each background job ran, how long it took and when it ended, seconds after
+    """With -v: where each background job ran, how long it took and when it ended, seconds after
     pytest started (to balance the two processes)."""
     if config.option.verbose < 0 or "root" not in _BACKGROUND:
         return
