@@ -119,10 +119,38 @@ def test_options_of_another_mode_are_refused(capsys, tmp_path):
     assert code == 2 and "--loss: belongs to 'hkmu calibrate'" in err and err.count("\n") == 1
     code, _, err = run(capsys, "calibrate", "plan", "--measure", "point", "--out", tmp_path / "c.csv")
     assert code == 2 and "--n: required" in err
+    code, _, err = run(capsys, "calibrate", "plan", "--n", "5", "--measure", "point", "--processes", "2",
+                       "--out", tmp_path / "c.csv")
+    assert code == 2 and "--processes: belongs to 'hkmu calibrate study'" in err and err.count("\n") == 1
+    code, _, err = run(capsys, "calibrate", "study", "--quick", "--processes", "65", "--out", tmp_path / "s")
+    assert code == 2 and err == "hkmu: error: --processes: must be in [0, 64], got 65\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+def test_cases_in_forked_processes_are_the_cases_in_one(machine):
+    """Cases shared among two forked children give what one process gives, in the same order
+    (the first three cases of the coarse study)."""
+    from conftest import coarse_settings
+    from hkmu.calibration_study import _cases_here, _cases_in_children, _Context, cases
+    from hkmu.forked import CAN_FORK
+
+    if not CAN_FORK:
+        pytest.skip("no fork here")
+    s = coarse_settings().calibration
+    todo = cases(s)[:3]
+    seen = []
+    one = _cases_here(_Context(machine, s), todo, None)
+    two = _cases_in_children(_Context(machine, s), todo, 2, lambda done, total: seen.append((done, total)))
+    assert [r.case for r in two] == [case for case, _ in todo]
+    for a, b in zip(one, two, strict=True):
+        for name in ("before_m", "after_m", "axis_before_rad", "axis_after_rad", "converged"):
+            assert np.array_equal(getattr(a, name), getattr(b, name)), (a.case.name, name)
+        assert (a.predicted_rms_m, a.predicted_axis_rms_rad) == (b.predicted_rms_m, b.predicted_axis_rms_rad)
+    assert seen[0] == (0, 3) and seen[-1] == (3, 3)
 
 
 @pytest.mark.background("calibrate_study", ["calibrate", "study", "--quick", "--machines", "6", "--out", "{out}",
-                                            "--json", "--quiet"])
+                                            "--json", "--quiet", "--processes", "2"])
 def test_study_quick_writes_its_files(job):
     code, out, _ = job.run()
     folder = job.out

@@ -40,6 +40,7 @@ from .calibration import (
     study_poses,
 )
 from .errors import ErrorModel
+from .forked import CAN_FORK, ChildPool
 from .kinematics import inverse_kinematics
 from .linalg import single_threaded_blas
 from .planning import candidate_blocks, candidate_poses, command_campaign, plan
@@ -260,17 +261,74 @@ class CalibrationStudy:
 
 
 def calibration_study(machine, settings: StudySettings | None = None,
-                      progress: Callable[[int, int], None] | None = None) -> CalibrationStudy:
-    """Run the main case and the sweeps (module docstring); ``progress(done, total)`` per case."""
+                      progress: Callable[[int, int], None] | None = None, processes: int = 0) -> CalibrationStudy:
+    """Run the main case and the sweeps (module docstring); ``progress(done, total)`` per case.
+
+    ``processes`` >= 2 (where :mod:`hkmu.forked` can fork): the cases shared among that many
+    forked children (:func:`_cases_in_children`); every case draws its own random numbers from
+    its parameters, so the results are those of one process.
+    """
     s = settings or StudySettings()
     with single_threaded_blas():
         ctx = _Context(machine, s)
         todo = cases(s)
-        results = []
-        for k, (case, n) in enumerate(todo):
-            if progress:
-                progress(k, len(todo))
-            results.append(run_case(ctx, case, n))
-        if progress:
-            progress(len(todo), len(todo))
+        if processes >= 2 and CAN_FORK and len(todo) > 1:
+            results = _cases_in_children(ctx, todo, processes, progress)
+        else:
+            results = _cases_here(ctx, todo, progress)
     return CalibrationStudy(results=results, settings=s)
+
+
+def _cases_here(ctx: _Context, todo: list[tuple[Case, int]], progress) -> list[CaseResult]:
+    results = []
+    for k, (case, n) in enumerate(todo):
+        if progress:
+            progress(k, len(todo))
+        results.append(run_case(ctx, case, n))
+    if progress:
+        progress(len(todo), len(todo))
+    return results
+
+
+def case_cost(case: Case, n_machines: int) -> float:
+    """Relative cost of a case, for sharing the cases among processes: machines times commands,
+    five times that for the lstsq closure (its exact model, at every fit iteration), 1.5 times
+    for distances (three pivots); measured on the shipped machine within ~30 %."""
+    lstsq = 5.0 if "lstsq" in (case.true_closure, case.model_closure) else 1.0
+    return n_machines * case.n_commands * lstsq * (1.5 if case.kind == "distance" else 1.0) + 500.0
+
+
+def _cases_in_children(ctx: _Context, todo: list[tuple[Case, int]], processes: int, progress) -> list[CaseResult]:
+    """The cases in ``processes`` forked children, each a share of about equal :func:`case_cost`
+    (the costliest case first to the least loaded).  What every case uses (the grid maps, the
+    prediction weights, the main case's candidates and plan) is computed here first, so the
+    children inherit it instead of computing it each."""
+    main = todo[0][0]
+    for closure in sorted({c.model_closure for c, _ in todo} | {c.true_closure for c, _ in todo}):
+        ctx.grid_map(closure)
+    ctx.weights(main.model_closure)
+    ctx.planned(main)
+    shares: list[list[int]] = [[] for _ in range(min(processes, len(todo)))]
+    loads = [0.0] * len(shares)
+    for i in sorted(range(len(todo)), key=lambda i: -case_cost(*todo[i])):
+        k = loads.index(min(loads))
+        shares[k].append(i)
+        loads[k] += case_cost(*todo[i])
+    results: list = [None] * len(todo)
+    done = 0
+    if progress:
+        progress(0, len(todo))
+    with ChildPool(len(shares)) as pool:
+        pending = [pool.call(f"calibration cases {', '.join(todo[i][0].name for i in share)}", _run_cases, ctx,
+                             [todo[i] for i in share]) for share in shares]
+        for share, part in zip(shares, pending, strict=True):
+            for i, result in zip(share, part.result(), strict=True):
+                results[i] = result
+            done += len(share)
+            if progress:
+                progress(done, len(todo))
+    return results
+
+
+def _run_cases(ctx: _Context, todo: list[tuple[Case, int]]) -> list[CaseResult]:
+    return [run_case(ctx, case, n) for case, n in todo]

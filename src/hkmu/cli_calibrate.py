@@ -14,9 +14,11 @@ import math
 
 import numpy as np
 
+from .cli import check_range
 from .cli_built import _check_out, _console, _print_json, _progress, _seed, measurement_geometry
 from .exceptions import DataFileError, UsageError
 from .files import atomic_write, check_output_dir, csv_text, write_json
+from .forked import MAX_PROCESSES, default_processes
 from .tables import calibration_study_table
 
 MODES = ("identify", "plan", "study")
@@ -33,7 +35,7 @@ enough out that the fit could not bring it back within the limit."""
 OPTIONS = {
     "identify": ("measurements", "frame", "prior", "loss", "holdout", "sigma_um", "sigma_deg"),
     "plan": ("n", "measure", "offsets", "pivot", "candidates", "criterion", "noise_um", "noise_deg"),
-    "study": ("machines", "quick"),
+    "study": ("machines", "quick", "processes"),
 }
 """Options that belong to one mode only (the others are shared)."""
 
@@ -281,8 +283,10 @@ def _study(args) -> int:
         s.sweep_machines = min(s.sweep_machines, s.machines)
     s.seed = args.seed
     out_dir = check_output_dir(args.out or "hkmu-out/calibration-study", "--out", STUDY_FILES)
+    processes = default_processes() if args.processes is None else check_range(args.processes, "--processes", 0,
+                                                                                   MAX_PROCESSES)
     with _progress(args, f"calibration study ({len(cases(s))} cases)") as update:
-        study = calibration_study(built.machine, s, progress=update)
+        study = calibration_study(built.machine, s, progress=update, processes=processes)
     table = study.table()
     png, errors_png, table_csv, table_json = (out_dir / f for f in STUDY_FILES)
     files = {"figure": plot_calibration_study(table, png), "errors": plot_calibration_errors(study.main, errors_png),
@@ -359,6 +363,9 @@ def register(add) -> None:
     g.add_argument("--machines", type=int, default=None,
                    help=f"machines of the main case (default 200; quick 20; at most {MAX_MACHINES})")
     g.add_argument("--quick", action="store_true", help="20 machines, coarse grids (seconds)")
+    g.add_argument("--processes", type=int, default=None, metavar="N",
+                   help="forked processes sharing the cases (default: $HKMU_PROCESSES, else one per usable core, "
+                        f"on Linux; 0 or 1: this process only; 0..{MAX_PROCESSES})")
 
 
 def argparse_suppress():
