@@ -113,7 +113,7 @@ def test_bad_measurements_one_line_exit_2_no_output(capsys, tmp_path, text, matc
     assert not (tmp_path / "o.toml").exists()
 
 
-def test_options_of_another_mode_are_refused(capsys, tmp_path):
+def test_options_of_another_mode_are_refused(capsys, tmp_path, monkeypatch):
     code, _, err = run(capsys, "calibrate", "plan", "--n", "5", "--measure", "point", "--loss", "huber",
                        "--out", tmp_path / "c.csv")
     assert code == 2 and "--loss: belongs to 'hkmu calibrate'" in err and err.count("\n") == 1
@@ -124,6 +124,9 @@ def test_options_of_another_mode_are_refused(capsys, tmp_path):
     assert code == 2 and "--processes: belongs to 'hkmu calibrate study'" in err and err.count("\n") == 1
     code, _, err = run(capsys, "calibrate", "study", "--quick", "--processes", "65", "--out", tmp_path / "s")
     assert code == 2 and err == "hkmu: error: --processes: must be in [0, 64], got 65\n"
+    monkeypatch.setenv("HKMU_PROCESSES", "many")
+    code, _, err = run(capsys, "calibrate", "study", "--quick", "--out", tmp_path / "s")
+    assert code == 2 and err == "hkmu: error: HKMU_PROCESSES: must be an integer in [0, 64], got 'many'\n"
     assert sorted(p.name for p in tmp_path.iterdir()) == []
 
 

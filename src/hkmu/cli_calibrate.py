@@ -282,9 +282,9 @@ def _study(args) -> int:
         s.machines = int(_in_range("--machines", args.machines, 2, MAX_MACHINES))
         s.sweep_machines = min(s.sweep_machines, s.machines)
     s.seed = args.seed
-    out_dir = check_output_dir(args.out or "hkmu-out/calibration-study", "--out", STUDY_FILES)
     processes = default_processes() if args.processes is None else check_range(args.processes, "--processes", 0,
                                                                                    MAX_PROCESSES)
+    out_dir = check_output_dir(args.out or "hkmu-out/calibration-study", "--out", STUDY_FILES)
     with _progress(args, f"calibration study ({len(cases(s))} cases)") as update:
         study = calibration_study(built.machine, s, progress=update, processes=processes)
     table = study.table()
