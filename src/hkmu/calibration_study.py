@@ -291,11 +291,13 @@ def _cases_here(ctx: _Context, todo: list[tuple[Case, int]], progress) -> list[C
 
 
 def case_cost(case: Case, n_machines: int) -> float:
-    """Relative cost of a case, for sharing the cases among processes: machines times commands,
-    five times that for the lstsq closure (its exact model, at every fit iteration), 1.5 times
-    for distances (three pivots); measured on the shipped machine within ~30 %."""
-    lstsq = 5.0 if "lstsq" in (case.true_closure, case.model_closure) else 1.0
-    return n_machines * case.n_commands * lstsq * (1.5 if case.kind == "distance" else 1.0) + 500.0
+    """Relative cost of a case, for sharing the cases among processes: machines times commands
+    (plus 500), five times that when the model fitted has the lstsq closure (its exact model at
+    every fit iteration), 1.5 times when only the drawn machines have it (one evaluation) and for
+    distances (three pivots).  On the shipped machine's default study the seconds per unit of
+    cost of the 20 cases lie within 30 % of their mean (0.74-1.27 times)."""
+    lstsq = 5.0 if case.model_closure == "lstsq" else 1.5 if case.true_closure == "lstsq" else 1.0
+    return (n_machines * case.n_commands + 500.0) * lstsq * (1.5 if case.kind == "distance" else 1.0)
 
 
 def _cases_in_children(ctx: _Context, todo: list[tuple[Case, int]], processes: int, progress) -> list[CaseResult]:
