@@ -145,6 +145,8 @@ HOSTILE = [
     ["calibrate", "--measurements", "{d}", "--out", "{d}/c.toml"],
     ["calibrate", "study", "--machines", "0", "--quick", "--out", "{d}/s"],
     ["calibrate", "study", "--quick", "--out", "{m}"],
+    ["calibrate", "study", "--quick", "--processes", "-1", "--out", "{d}/s"],
+    ["calibrate", "study", "--quick", "--processes", "two", "--out", "{d}/s"],
     ["calibrate", "--n", "5", "--measurements", "{m}", "--out", "{d}/c.toml"],
     ["fk", "--d", "1e300,0,0,0,0"],
     ["fk", "--d", "0.2,0.2,0.2,0"],
