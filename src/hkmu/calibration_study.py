@@ -22,6 +22,7 @@ random), the noise, the kind of measurement, the prior and the closure.
 
 from __future__ import annotations
 
+import mmap
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -316,21 +317,35 @@ def _cases_in_children(ctx: _Context, todo: list[tuple[Case, int]], processes: i
         k = loads.index(min(loads))
         shares[k].append(i)
         loads[k] += case_cost(*todo[i])
-    results: list = [None] * len(todo)
-    done = 0
+    done = np.frombuffer(mmap.mmap(-1, 8 * len(shares)), dtype=np.int64)  # shared: cases each child finished
     if progress:
         progress(0, len(todo))
     with ChildPool(len(shares)) as pool:
         pending = [pool.call(f"calibration cases {', '.join(todo[i][0].name for i in share)}", _run_cases, ctx,
-                             [todo[i] for i in share]) for share in shares]
+                             [todo[i] for i in share], done, k) for k, share in enumerate(shares)]
+        reported = 0
+        while not all(part.done for part in pending):
+            if progress and done.sum() > reported:
+                reported = int(done.sum())
+                progress(reported, len(todo))
+            pool.wait_briefly(PROGRESS_INTERVAL_S)
+        results: list = [None] * len(todo)
         for share, part in zip(shares, pending, strict=True):
             for i, result in zip(share, part.result(), strict=True):
                 results[i] = result
-            done += len(share)
-            if progress:
-                progress(done, len(todo))
+    if progress:
+        progress(len(todo), len(todo))
     return results
 
 
-def _run_cases(ctx: _Context, todo: list[tuple[Case, int]]) -> list[CaseResult]:
-    return [run_case(ctx, case, n) for case, n in todo]
+PROGRESS_INTERVAL_S = 0.1
+"""How often (at least) the parent looks at the cases its children finished, s."""
+
+
+def _run_cases(ctx: _Context, todo: list[tuple[Case, int]], done: np.ndarray, k: int) -> list[CaseResult]:
+    """The cases of one child; ``done[k]`` counts those finished (memory shared with the parent)."""
+    results = []
+    for case, n in todo:
+        results.append(run_case(ctx, case, n))
+        done[k] += 1
+    return results

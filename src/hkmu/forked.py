@@ -195,6 +195,13 @@ class ChildPool:
             self.kill()
             raise
 
+    def wait_briefly(self, timeout: float) -> None:
+        """Until some child writes or ends, at most ``timeout`` s, then :meth:`poll`: for a caller
+        that reports progress while its calls run (a child's report is read as it arrives)."""
+        if self._children:
+            select.select([c.fd for c in self._children], [], [], timeout)
+        self.poll()
+
     def _wait_for(self, pending: Pending) -> None:
         """Until some child writes or ends, then :meth:`poll` (the queue goes on while ``pending``'s
         child computes)."""
