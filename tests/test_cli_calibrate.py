@@ -1,6 +1,7 @@
 """``hkmu calibrate``, ``calibrate plan``, ``calibrate study``: contracts, the whole loop, bad input."""
 
 import csv
+import itertools
 import json
 import re
 
@@ -150,7 +151,7 @@ def test_cases_in_forked_processes_are_the_cases_in_one(machine):
             assert np.array_equal(getattr(a, name), getattr(b, name)), (a.case.name, name)
         assert (a.predicted_rms_m, a.predicted_axis_rms_rad) == (b.predicted_rms_m, b.predicted_axis_rms_rad)
     assert seen[0] == (0, 3) and seen[-1] == (3, 3)  # and in between the cases the children finished
-    assert all(a[0] <= b[0] and b[1] == 3 for a, b in zip(seen, seen[1:]))
+    assert all(a[0] < b[0] and b[1] == 3 for a, b in itertools.pairwise(seen))  # reported once per count
 
 
 @pytest.mark.background("calibrate_study", ["calibrate", "study", "--quick", "--machines", "6", "--out", "{out}",
