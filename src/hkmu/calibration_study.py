@@ -333,7 +333,7 @@ def _cases_in_children(ctx: _Context, todo: list[tuple[Case, int]], processes: i
         for share, part in zip(shares, pending, strict=True):
             for i, result in zip(share, part.result(), strict=True):
                 results[i] = result
-    if progress:
+    if progress and reported < len(todo):
         progress(len(todo), len(todo))
     return results
 
