@@ -1,11 +1,14 @@
 """hkmu.distributions against scipy.stats (which the library no longer imports: start-up time)."""
 
+import subprocess
+import sys
+
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.stats import chi2, norm
 
-from hkmu.distributions import chi2_quantile, normal_sf
+from hkmu.distributions import chi2_quantile, normal_sf, special
 
 
 @settings(max_examples=200, deadline=None)
@@ -24,3 +27,13 @@ def test_chi2_quantile_broadcasts_and_inverts_the_cdf():
 def test_normal_sf_is_scipy_stats_bit_for_bit():
     z = np.concatenate([np.linspace(-40.0, 40.0, 4001), [0.0, np.inf, -np.inf]])
     assert np.array_equal(normal_sf(z), norm.sf(z))
+
+
+def test_the_commands_start_without_scipy():
+    """``scipy.special`` (0.25 s) is imported when a distribution or an integral is first needed:
+    the command-line parser and the statistics' module load without any of scipy."""
+    code = ("import sys; from hkmu import accuracy, cli; cli.build_parser(); "
+            "print(sorted({m.split('.')[0] + '.' + m.split('.')[1] for m in sys.modules if m.startswith('scipy.')}))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
+    assert float(special().erf(0.0)) == 0.0 and special() is special()  # imported once, on first use

@@ -24,10 +24,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.special import elliprd, elliprf, elliprg, erf
 
 from . import paper
-from .distributions import chi2_quantile
+from .distributions import chi2_quantile, special
 from .errors import ErrorModel
 from .kinematics import inverse_kinematics
 from .linalg import THREADS, run_chunks, single_threaded_blas
@@ -216,7 +215,7 @@ def norm_mean(lam) -> np.ndarray:
     a quadrature on the sphere loses digits near a rank-1 covariance (a kink of ``b``).
     """
     lam = np.maximum(np.asarray(lam, float), 0.0)
-    return 2 * _SQRT_2_PI * elliprg(lam[..., 0], lam[..., 1], lam[..., 2])
+    return 2 * _SQRT_2_PI * special().elliprg(lam[..., 0], lam[..., 1], lam[..., 2])
 
 
 def norm_mean_gradient(lam) -> np.ndarray:
@@ -234,7 +233,7 @@ def norm_mean_gradient(lam) -> np.ndarray:
     out = np.empty_like(lf)
     for i, (j, k) in enumerate(((1, 2), (0, 2), (0, 1))):
         x, y, z = lf[..., j], lf[..., k], lf[..., i]
-        out[..., i] = 0.25 * (elliprf(x, y, z) - z * elliprd(x, y, z) / 3.0)
+        out[..., i] = 0.25 * (special().elliprf(x, y, z) - z * special().elliprd(x, y, z) / 3.0)
     return 2 * _SQRT_2_PI * out
 
 
@@ -329,7 +328,7 @@ def _halley(r: np.ndarray, inv_b: np.ndarray, weights: np.ndarray, p: float, lo:
         x = rr[:, None] * ib
         x2 = x * x
         g = _SQRT_2_PI * x * np.exp(-0.5 * x2)
-        F = (erf(x * _SQRT_HALF) - g) @ weights - p
+        F = (special().erf(x * _SQRT_HALF) - g) @ weights - p
         gx = g * ib
         f = (gx * x) @ weights
         fp = (gx * ib * (2.0 - x2)) @ weights
