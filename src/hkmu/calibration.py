@@ -516,9 +516,8 @@ def prediction_weights(model: ErrorModel, poses) -> tuple[np.ndarray, np.ndarray
     axis = emap_axis(model, poses)  # (P, 3) unit tool axis, worktable axes
     perp = np.eye(3) - axis[:, :, None] * axis[:, None, :]
     Jw = perp @ J[:, :3, :]
-    P, n = J.shape[0], J.shape[-1]
-    Jx, Jw = Jx.reshape(-1, n), Jw.reshape(-1, n)  # rows of every pose: one product each
-    return Jx.T @ Jx / P, Jw.T @ Jw / P
+    P = J.shape[0]
+    return (np.einsum("pin,pim->nm", Jx, Jx) / P, np.einsum("pin,pim->nm", Jw, Jw) / P)
 
 
 def emap_axis(model: ErrorModel, poses) -> np.ndarray:
