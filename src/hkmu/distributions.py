@@ -16,7 +16,7 @@ import numpy as np
 def special():
     """``scipy.special``, imported when a distribution or an integral is first evaluated: it costs
     0.25 s, a third of the start-up of the commands that never evaluate one (``info``, ``ik``,
-    ``model``, ``fk``, ...)."""
+    ``errors``, ``model``)."""
     import scipy.special
 
     return scipy.special
