@@ -175,3 +175,78 @@ def test_info_reports_chain_order_and_overrides_in_degrees(raw):
     d = machine_from_dict(raw).to_dict()
     assert d["serial"]["chain_order"] == ["d5", "d4"]
     assert d["tolerances"]["errors"]["dpsi_1_1"] == pytest.approx(0.02)
+
+
+def _variant(raw, edit, name="<variant>"):
+    r = copy.deepcopy(raw)
+    edit(r)
+    return machine_from_dict(r, name)
+
+
+def test_every_field_is_geometry_or_named_as_not(machine):
+    """A field added to :class:`Machine` must be classified: part of the geometry key or not."""
+    from dataclasses import fields
+
+    from hkmu.machine import GEOMETRY_FIELDS, Machine
+
+    assert set(GEOMETRY_FIELDS) | {"name", "source", "notes", "tolerances", "raw"} == {f.name for f in fields(Machine)}
+    assert len(set(GEOMETRY_FIELDS)) == len(GEOMETRY_FIELDS)
+
+
+GEOMETRY_EDITS = {
+    "link length": lambda r: r["limbs"][1].update(link_length_m=0.317),
+    "stroke": lambda r: r["limbs"][2].update(stroke_m=[0.0, 0.48]),
+    "base point": lambda r: r["limbs"][0].update(base_point_m=[0.0, 0.201, 0.0]),
+    "error list": lambda r: r["limbs"][0].update(errors=["x y z", "x", "x", "x", "x"]),
+    "joint limit": lambda r: r["joint_limits"].update(revolute_deg=31.0),
+    "base height": lambda r: r["serial"].update(base_height_m=0.86),
+    "serial axis": lambda r: r["serial"]["axes"][0].update(stroke_m=[-0.1, 0.11]),
+    "tool offset": lambda r: r["platform"].update(tool_offset_m=0.01),
+}
+
+
+def test_geometry_key_ignores_names_and_tolerances_and_sees_every_geometry_change(raw):
+    from hkmu.kinematics import _home_reference
+
+    base = machine_from_dict(copy.deepcopy(raw), "a.toml")
+    same = _variant(raw, lambda r: (r["machine"].update(name="other", notes="n"),
+                                    r["tolerances"].update(zero_offset_m=1e-4)), "b.toml")
+    assert same.geometry_key == base.geometry_key and same.tolerances.zero_offset != base.tolerances.zero_offset
+    assert _home_reference(same) is _home_reference(base)  # one result for the two
+    for what, edit in GEOMETRY_EDITS.items():
+        other = _variant(raw, edit)
+        assert other.geometry_key != base.geometry_key, what
+    longer = _variant(raw, GEOMETRY_EDITS["link length"])
+    ref = _home_reference(longer)
+    assert ref is not _home_reference(base) and float(ref["z"]) != float(_home_reference(base)["z"])
+    fresh = _home_reference.__wrapped__(longer)  # computed without the cache
+    assert all(np.array_equal(ref[k], fresh[k], equal_nan=True) for k in fresh)
+
+
+def test_the_geometry_cache_keeps_its_newest_entries_and_does_not_keep_failures():
+    from hkmu.machine import cached_per_geometry
+
+    calls = []
+
+    class M:
+        def __init__(self, key):
+            self.geometry_key = key
+
+    @cached_per_geometry(maxsize=2)
+    def f(machine, scale=1):
+        calls.append(machine.geometry_key)
+        if machine.geometry_key == b"bad":
+            raise ValueError("no")
+        return machine.geometry_key * scale
+
+    assert [f(M(b"a")), f(M(b"a")), f(M(b"a"), 2), f(M(b"b"))] == [b"a", b"a", b"aa", b"b"]
+    assert calls == [b"a", b"a", b"b"]  # (a,) left when b came: the oldest of three
+    f(M(b"a"), 2)  # a hit: (a, 2) is now newer than b
+    f(M(b"c"))  # b leaves
+    assert f(M(b"a"), 2) == b"aa" and len(calls) == 4
+    f(M(b"b"))
+    assert len(calls) == 5
+    for _ in range(2):
+        with pytest.raises(ValueError):
+            f(M(b"bad"))
+    assert calls.count(b"bad") == 2

@@ -46,7 +46,7 @@ from .kinematics import (
     serial_joint_axes,
 )
 from .linalg import THREADS, run_chunks, stacked_rank
-from .machine import COMPONENTS, Machine, MachineFileError
+from .machine import COMPONENTS, Machine, MachineFileError, cached_per_geometry
 from .screws import cross, shift_twist, to_paper_order
 
 CLOSURES = ("paper", "lstsq")
@@ -323,10 +323,10 @@ def rule_components(machine: Machine) -> list[tuple[tuple[str, ...], ...]]:
     return list(_rule_components(machine))
 
 
-@lru_cache(maxsize=32)
+@cached_per_geometry(maxsize=32)
 def _rule_components(machine: Machine) -> tuple[tuple[tuple[str, ...], ...], ...]:
-    """:func:`rule_components`, once per machine (a machine is immutable; every error model and
-    error list of it asks)."""
+    """:func:`rule_components`, once per machine geometry (every error model and error list of a
+    machine asks)."""
     return tuple(eliminate_redundant(ch.kinds, axes_intersect(ch)) for ch in _home_chains(machine))
 
 

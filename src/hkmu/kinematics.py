@@ -35,7 +35,7 @@ from functools import lru_cache
 import numpy as np
 
 from .linalg import unit_normal
-from .machine import Machine
+from .machine import Machine, cached_per_geometry
 from .screws import couple_wrench, cross, force_wrench, rotation_xyz
 
 # Reachability reasons, as bit flags so that a batch carries them in one int array.
@@ -494,7 +494,7 @@ def _bisect(f, a: float, b: float, xtol: float, levels: int = 6) -> float:
                 b, node = float(m), 2 * node
 
 
-@lru_cache(maxsize=32)
+@cached_per_geometry(maxsize=32)
 def _home_reference(machine: Machine) -> dict[str, np.ndarray]:
     """Joint references at the home pose: psi = theta = 0 with limb 1 at mid stroke."""
     L = _limb_arrays(machine)

@@ -26,11 +26,16 @@ Field names carry their unit (``_m``, ``_deg``).
 
 from __future__ import annotations
 
+import functools
 import math
 import os
+import pickle
 import re
 import stat
+import threading
 import tomllib
+from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -46,6 +51,10 @@ COMPONENTS = ("x", "y", "z", "psi", "theta", "phi")
 SUPPORTED_JOINTS = ("PRU", "PRS")
 JOINT_LETTERS = "PRUS"
 REFERENCE_MACHINE = "hkmu_2pru_prs_xy.toml"
+GEOMETRY_FIELDS = ("limbs", "serial_axes", "serial_chain", "serial_last_frame_x", "serial_errors", "base_height",
+                   "spindle_axis", "tool_offset", "joint_limits")
+"""The fields of :class:`Machine` that its kinematics and error lists depend on: all but the name,
+source, notes, tolerances and the parsed file."""
 
 
 class MachineFileError(HkmuError, ValueError):
@@ -193,6 +202,13 @@ class Machine:
     tolerances: Tolerances
     notes: str = ""
     raw: dict = field(default_factory=dict, repr=False)
+
+    @functools.cached_property
+    def geometry_key(self) -> bytes:
+        """The fields of :data:`GEOMETRY_FIELDS` as bytes: machines with equal keys have the same
+        kinematics, joint limits and error lists (they may differ in name, source, notes and
+        tolerances).  The key of :func:`cached_per_geometry`."""
+        return pickle.dumps(tuple(getattr(self, f) for f in GEOMETRY_FIELDS), protocol=pickle.HIGHEST_PROTOCOL)
 
     @property
     def actuator_names(self) -> tuple[str, ...]:
@@ -723,6 +739,37 @@ def machine_from_dict(data: dict, source: str = "<dict>") -> Machine:
     )
     _check_home_pose(machine)
     return machine
+
+
+def cached_per_geometry(maxsize: int) -> Callable:
+    """Decorator: cache ``f(machine, *args)`` by ``(machine.geometry_key, args)``, least recently used
+    first out, for functions of a machine's geometry only (the home reference, the start table of the
+    forward kinematics, the elimination rules' components).  Machines that differ only in name,
+    source or tolerances (every load of one file; the variants of a tolerance study) share one
+    result.  Thread-safe; a call that raises is not cached.  ``f.cache_clear()`` empties it."""
+
+    def decorate(f: Callable) -> Callable:
+        cache: OrderedDict = OrderedDict()
+        lock = threading.Lock()
+
+        @functools.wraps(f)
+        def cached(machine: Machine, *args):
+            key = (machine.geometry_key, args)
+            with lock:
+                if key in cache:
+                    cache.move_to_end(key)
+                    return cache[key]
+            value = f(machine, *args)
+            with lock:
+                cache[key] = value
+                while len(cache) > maxsize:
+                    cache.popitem(last=False)
+            return value
+
+        cached.cache_clear = cache.clear  # type: ignore[attr-defined]
+        return cached
+
+    return decorate
 
 
 def _check_home_pose(machine: Machine) -> None:

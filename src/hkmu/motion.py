@@ -20,7 +20,7 @@ worktable frame.
 from __future__ import annotations
 
 from dataclasses import dataclass, fields, replace
-from functools import lru_cache, partial
+from functools import partial
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -39,7 +39,7 @@ from .kinematics import (
     table_origin,
 )
 from .linalg import inv3, matvec, solve_small, sym_eig3
-from .machine import Machine
+from .machine import Machine, cached_per_geometry
 from .screws import angles_xyz, cross, so3_log
 from .validation import exact_commands, exact_pose, tangent_basis
 
@@ -155,10 +155,10 @@ START_GRID_DEG = 4.0
 """Tilt step of the table of starting points of :func:`nominal_fk` (deg)."""
 
 
-@lru_cache(maxsize=16)
+@cached_per_geometry(maxsize=16)
 def _start_table(machine: Machine):
     """Starting points of :func:`nominal_fk`: ``(z, psi, theta)`` on a grid over the strokes and
-    +-60 deg of tilt, with a k-d tree of their slider values (built once per machine)."""
+    +-60 deg of tilt, with a k-d tree of their slider values (built once per machine geometry)."""
 
     strokes = machine.strokes[:len(machine.limbs)]
     ends = _start_height(machine, np.array([[strokes[:, 0].min()] * 3, [strokes[:, 1].max()] * 3]))
