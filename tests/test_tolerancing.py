@@ -80,6 +80,27 @@ def test_gradient_is_homogeneous():
         assert np.allclose(grad @ v, val / 2, rtol=1e-9)
 
 
+@given(st.integers(0, 2**32 - 1), st.integers(1, 6))
+def test_group_gradient_is_the_sum_of_the_error_gradients_over_the_group(seed, n_groups):
+    """Variances equal within groups: the derivative by a group's variance is the sum of the
+    derivatives by its errors' variances, from the group covariances alone."""
+    rng = np.random.default_rng(seed)
+    G, _, _ = random_covariance(rng, P=40)
+    group_of = rng.integers(0, n_groups, G.shape[-1])
+    G[:3, :, :] *= group_of == 0  # poses that only group 0 moves (a zero statistic if group 0 is empty)
+    G[3:6, 1:, :] = 0.0  # rank-1 covariances (b vanishes on a great circle of the sphere rule)
+    v_group = np.exp(rng.normal(0, 1, n_groups))
+    C = np.einsum("pik,k,pjk->pij", G, v_group[group_of], G)
+    C_groups = np.stack([G[:, :, group_of == g] @ np.swapaxes(G[:, :, group_of == g], -1, -2)
+                         for g in range(n_groups)], axis=1)
+    for statistic in tl.STATISTICS:
+        val, grad = tl.norm_stat_gradient(C, G, statistic)
+        val_g, grad_g = tl.norm_stat_group_gradient(C, C_groups, statistic)
+        summed = np.stack([grad[:, group_of == g].sum(-1) for g in range(n_groups)], axis=-1)
+        assert np.array_equal(val_g, val) and np.isfinite(grad_g).all()
+        assert np.allclose(grad_g, summed, rtol=1e-12, atol=1e-12 * np.abs(summed).max())
+
+
 def test_norm_values_match_exact_stats_and_the_screening_is_exact_above_the_threshold():
     _, _, C = random_covariance(np.random.default_rng(5), P=200)
     ref = exact_norm_stats(C)

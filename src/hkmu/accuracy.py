@@ -225,21 +225,29 @@ def norm_mean_gradient(lam) -> np.ndarray:
               - \tfrac{z}{3} R_D(x, y, z)\big)
 
     (and cyclically).  The derivative is infinite where the other two eigenvalues vanish (a
-    rank-1 covariance); they are floored at 1e-12 of the largest, which keeps it finite.
+    rank-1 covariance); they are floored at 1e-12 of the largest, which keeps it finite.  Where
+    all three vanish it is reported as infinite (computed at 1, without overflow).
     """
     lam = np.maximum(np.asarray(lam, float), 0.0)
-    floor = 1e-12 * np.maximum(lam.max(axis=-1, keepdims=True), 1e-300)
+    zero = lam.max(axis=-1, keepdims=True) <= 0.0
+    lam = np.where(zero, 1.0, lam)
+    floor = 1e-12 * lam.max(axis=-1, keepdims=True)
     lf = np.maximum(lam, floor)
     out = np.empty_like(lf)
     for i, (j, k) in enumerate(((1, 2), (0, 2), (0, 1))):
         x, y, z = lf[..., j], lf[..., k], lf[..., i]
         out[..., i] = 0.25 * (special().elliprf(x, y, z) - z * special().elliprd(x, y, z) / 3.0)
-    return 2 * _SQRT_2_PI * out
+    return np.where(zero, np.inf, 2 * _SQRT_2_PI * out)
+
+
+CHI3_PDF_ZERO_ABOVE = 40.0
+"""``x^2 exp(-x^2/2)`` is below the smallest double from about x = 38.9: :func:`chi3_pdf` evaluates
+larger arguments at this one (0.0) instead of overflowing ``x * x``."""
 
 
 def chi3_pdf(x) -> np.ndarray:
     r"""Density of the :math:`\chi_3` law, :math:`\sqrt{2/\pi}\,x^2 e^{-x^2/2}`."""
-    x = np.asarray(x, float)
+    x = np.minimum(np.asarray(x, float), CHI3_PDF_ZERO_ABOVE)  # beyond it the density is 0.0 in doubles
     return _SQRT_2_PI * x * x * np.exp(-0.5 * x * x)
 
 

@@ -413,11 +413,37 @@ def norm_stat_gradient(C, G, statistic: str = "mean") -> tuple[np.ndarray, np.nd
     value : ndarray (P,)   same unit as sqrt(C).
     grad : ndarray (P, n)  d value / d v_k.
     """
+    value, Q, dlam = _norm_stat_eigen_gradient(C, statistic)
+    A = np.einsum("pij,pik->pjk", Q, G) ** 2  # (P, 3, n): d lambda_j / d v_k
+    return value, np.einsum("pj,pjk->pk", dlam, A)
+
+
+def norm_stat_group_gradient(C, C_groups, statistic: str = "mean") -> tuple[np.ndarray, np.ndarray]:
+    r""":func:`norm_stat_gradient` for variances that are equal within groups of errors.
+
+    ``C = sum_g v_g C_g`` with the group covariances ``C_g = sum_{k in g} G_k G_k^T``
+    (P, n_groups, 3, 3): ``d lambda_i / d v_g = q_i^T C_g q_i`` (the sum over the group of
+    :func:`norm_stat_gradient`'s ``(q_i . G_k)^2``), at a cost that does not grow with the
+    number of errors.
+
+    Returns
+    -------
+    value : ndarray (P,)   same unit as sqrt(C).
+    grad : ndarray (P, n_groups)  d value / d v_g.
+    """
+    value, Q, dlam = _norm_stat_eigen_gradient(C, statistic)
+    P, n_groups = C_groups.shape[:2]
+    QQ = (Q[:, :, None, :] * Q[:, None, :, :]).reshape(P, 9, 3)  # [p, (i, k), j] = Q_ij Q_kj
+    A = C_groups.reshape(P, n_groups, 9) @ QQ  # (P, n_groups, 3): d lambda_j / d v_g = q_j^T C_g q_j
+    return value, (A * dlam[:, None, :]).sum(axis=-1)
+
+
+def _norm_stat_eigen_gradient(C, statistic: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The statistic of ``|x|``, x ~ N(0, C) (P, 3, 3), the eigenvectors Q (P, 3, 3) of C and the
+    statistic's derivatives with respect to the eigenvalues (P, 3) (see :func:`norm_stat_gradient`)."""
     _check_statistic(statistic)
     lam, Q = np.linalg.eigh(C)
     lam = np.maximum(lam, 0.0)
-    A = np.einsum("pij,pik->pjk", Q, G) ** 2  # (P, 3, n): d lambda_j / d v_k
-    b = np.sqrt(lam @ _U2.T)  # (P, K): b(w) at the nodes of the sphere rule
     if statistic == "rms":
         value = np.sqrt(lam.sum(-1))
     elif statistic == "mean":
@@ -426,18 +452,17 @@ def norm_stat_gradient(C, G, statistic: str = "mean") -> tuple[np.ndarray, np.nd
         value = exact_norm_stats(C)["p"]
     ok = value > 0
     safe = np.where(ok, value, 1.0)
-    b = np.maximum(b, 1e-300)
     if statistic == "rms":
         dlam = np.broadcast_to((0.5 / safe)[:, None], lam.shape)
     elif statistic == "mean":
         dlam = norm_mean_gradient(lam)
     else:
+        b = np.maximum(np.sqrt(lam @ _U2.T), 1e-300)  # (P, K): b(w) at the nodes of the sphere rule
         f = chi3_pdf(safe[:, None] / b) * _W
         den = (f / b).sum(-1)
-        dlam = 0.5 * safe[:, None] * ((f / b**3) @ _U2) / np.where(den > 0, den, 1.0)[:, None]
-    grad = np.einsum("pj,pjk->pk", dlam, A)
-    grad[~ok] = 0.0
-    return value, grad
+        f_b3 = np.where(f > 0, f / np.maximum(b, 1e-100) ** 3, 0.0)  # f vanishes (x > 40) before b**3 underflows
+        dlam = 0.5 * safe[:, None] * (f_b3 @ _U2) / np.where(den > 0, den, 1.0)[:, None]
+    return value, Q, np.where(ok[:, None], dlam, 0.0)  # where the statistic vanishes: reported as 0
 
 
 def index_statistics(tmap: ToolErrorMap, v, statistic: str = "mean", rows=None, grad: bool = True,
@@ -1634,24 +1659,37 @@ def paper_sets(model) -> dict[str, np.ndarray]:
 
 
 class _PaperModel:
-    """The paper's figures as functions of group log-tolerances ``y`` (``t_g = ref_g e^y_g``), with Jacobian."""
+    """The paper's figures as functions of group log-tolerances ``y`` (``t_g = ref_g e^y_g``), with Jacobian.
+
+    The variances are equal within a group, so each map's covariance is ``C = sum_g v_g C_g``
+    with the group covariances ``C_g = sum_{k in g} M_k M_k^T`` of its linear and angular rows,
+    formed once (:func:`norm_stat_group_gradient`): an evaluation costs the same for 5 groups
+    of 94 errors as for 5 errors.
+    """
 
     def __init__(self, maps: dict, figures, group_of, ref, f, lists=("eq26", "eq28")):
         self.maps, self.figures, self.group_of, self.ref, self.f = maps, figures, group_of, ref, f
         self.lists = lists
         self.n_groups = len(ref)
+        self.group_covariances = {name: _group_covariances(maps[name].M, group_of, self.n_groups)
+                                  for name in ("none",) + tuple(lists)}
 
     def tolerances(self, y) -> np.ndarray:
         return (self.ref * np.exp(y))[self.group_of]
 
-    def _aggregates(self, t, jac: bool) -> dict:
-        """``agg[(map, index, workspace, avg|max)] = (value SI, d value / d v (n,))``."""
-        v = variances(t, self.f)
+    def _aggregates(self, y, jac: bool) -> dict:
+        """``agg[(map, index, workspace, avg|max)] = (value SI, d value / d v_g (n_groups,))``."""
+        v = variances(self.ref * np.exp(y), self.f)
         out = {}
-        for name in ("none",) + tuple(self.lists):
-            tmap = self.maps[name]
-            for index, (val, grad) in index_statistics(tmap, v, "mean", grad=jac).items():
-                for ws, mask in (("orientation", tmap.workspace == 0), ("position", tmap.workspace == 1)):
+        for name, Cg in self.group_covariances.items():
+            workspace = self.maps[name].workspace
+            C = np.tensordot(v, Cg, axes=(0, 1))
+            for b, index in enumerate(INDICES):
+                if jac:
+                    val, grad = norm_stat_group_gradient(C[:, b], Cg[:, :, b], "mean")
+                else:
+                    val, grad = norm_mean(np.linalg.eigvalsh(C[:, b])), None
+                for ws, mask in (("orientation", workspace == 0), ("position", workspace == 1)):
                     idx = np.flatnonzero(mask)
                     k = idx[np.argmax(val[idx])]
                     out[(name, index, ws, "avg")] = (val[idx].mean(), grad[idx].mean(0) if jac else None)
@@ -1660,10 +1698,9 @@ class _PaperModel:
 
     def evaluate(self, y, jac: bool = True):
         """Figure values (um, deg or %) and their Jacobian with respect to ``y`` (n_figures, n_groups)."""
-        t = self.tolerances(y)
-        agg = self._aggregates(t, jac)
+        agg = self._aggregates(y, jac)
         vals = np.empty(len(self.figures))
-        J = np.zeros((len(self.figures), len(t))) if jac else None
+        J = np.zeros((len(self.figures), self.n_groups)) if jac else None
         for r, fig in enumerate(self.figures):
             if fig.kind == "cei":
                 val, grad = agg[("none", fig.index, fig.workspace, fig.agg)]
@@ -1678,10 +1715,7 @@ class _PaperModel:
                 J[r] = 100.0 * (b * da / a**2 - db / a)
         if not jac:
             return vals, None
-        dv_dy = 2.0 * variances(t, self.f)  # v = (f ref e^y)^2
-        Jg = np.zeros((len(self.figures), self.n_groups))
-        np.add.at(Jg.T, self.group_of, (J * dv_dy).T)
-        return vals, Jg
+        return vals, J * (2.0 * variances(self.ref * np.exp(y), self.f))  # v_g = (f ref_g e^y_g)^2
 
 
 @dataclass(frozen=True, eq=False)
@@ -1795,6 +1829,17 @@ class PaperFit:
 def _span(x) -> str:
     x = np.asarray(x, float)
     return f"{x.min():.1f}-{x.max():.1f}"
+
+
+def _group_covariances(M, group_of, n_groups: int) -> np.ndarray:
+    """``C_g = sum_{k in g} M_k M_k^T`` of the linear and the angular rows of a map M (P, 6, n):
+    (P, n_groups, 2, 3, 3), in the order of :data:`INDICES`."""
+    out = np.empty((M.shape[0], n_groups, 2, 3, 3))
+    for g in range(n_groups):
+        for b, rows in enumerate((LINEAR, ANGULAR)):
+            Mg = M[:, rows][:, :, group_of == g]
+            out[:, g, b] = Mg @ np.swapaxes(Mg, -1, -2)
+    return out
 
 
 def _fit_once(pm: _PaperModel, paper_vals, y0, lo, hi):
