@@ -414,6 +414,7 @@ def test_design_meets_the_spec_in_monte_carlo_and_the_file_round_trips(model, tm
     mc = monte_carlo(tmap.M, design.allocation.tolerances * f, 8000, seed=3)
     assert mc["sigma_T"]["mean"].max() <= SPEC_T * (1 + 1e-12)
     assert design.monte_carlo["uniform_worst"]["sigma_T"] <= SPEC_T * (1 + 1e-12)
+    assert design.monte_carlo["worst"]["sigma_T"] == mc["sigma_T"]["mean"].max()  # the screening lost nothing
     d = design.to_dict()
     for key in ("tolerances", "cost", "uniform_cost", "uniform_scale", "feasible", "worst", "binding"):
         assert key in d
@@ -424,6 +425,44 @@ def test_design_meets_the_spec_in_monte_carlo_and_the_file_round_trips(model, tm
     loaded = ErrorModel(load_tolerances(model.machine, path))
     assert np.allclose(loaded.tolerances, design.allocation.tolerances, rtol=1e-14)
     assert exact_stats(tmap.M, loaded.sigmas)["sigma_T"]["mean"].max() <= SPEC_T * (1 + 1e-9)
+
+
+@pytest.mark.parametrize("statistic", tl.STATISTICS)
+def test_monte_carlo_estimates_leave_their_bounds_no_more_often_than_promised(statistic):
+    """The interval of :func:`mc_estimate_bounds` at a loose ``eps`` against the scatter of the estimates
+    over 400 independent runs of 2000 machines (each side at most eps, up to three standard errors)."""
+    rng = np.random.default_rng(11)
+    G, _, C = random_covariance(rng, P=4, n=5)
+    C[3] = np.diag([4.0, 1e-4, 0.0]) * np.trace(C[0])  # nearly rank 1
+    runs, n, eps = 400, 2000, 0.05
+    lo, hi = tl.mc_estimate_bounds(C, statistic, n, eps=eps)
+    assert np.all(lo < hi)
+    L = np.linalg.cholesky(C + 1e-30 * np.eye(3))
+    z = rng.standard_normal((runs * n, 3))
+    r = np.stack([np.sqrt(((z @ Lp.T) ** 2).sum(-1)).reshape(runs, n) for Lp in L], axis=1)  # (runs, P, n)
+    est = {"mean": lambda: r.mean(-1), "rms": lambda: np.sqrt((r**2).mean(-1)),
+           tl.P_KEY: lambda: np.quantile(r, tl.PERCENTILE / 100.0, axis=-1)}[statistic]()
+    allowed = eps + 3 * np.sqrt(eps * (1 - eps) / runs)
+    assert np.all((est > hi).mean(0) <= allowed) and np.all((est < lo).mean(0) <= allowed)
+    exact = exact_norm_stats(C)[tl._STAT_KEY[statistic]]
+    assert np.all((lo <= exact) & (exact <= hi))
+
+
+def test_the_monte_carlo_check_samples_only_poses_that_can_hold_the_largest_estimate(model, tmap, f):
+    """The screened worst equals the worst over every pose bit for bit, at a fraction of the poses;
+    a subset's statistics are the full run's at those poses."""
+    t = model.tolerances * np.where(np.arange(len(model.tolerances)) % 3 == 0, 0.5, 1.0)
+    for statistic in tl.STATISTICS:
+        worst, sampled = tl._mc_worst(tmap, t, f, statistic, 20_000, 5, None)
+        full = tmap.monte_carlo(t * f, 20_000, 5)
+        assert worst == {i: float(np.max(full[i][tl._STAT_KEY[statistic]])) for i in tl.INDICES}
+        assert sampled < tmap.n_poses
+    rows = np.array([3, 1, tmap.n_poses - 1])
+    part = tmap.monte_carlo(t * f, 20_000, 5, rows=rows)
+    outside = np.setdiff1d(np.arange(tmap.n_poses), rows)
+    assert all(np.array_equal(part[i][k][rows], full[i][k][rows]) and np.isnan(part[i][k][outside]).all()
+               for i in part for k in part[i])
+    assert tl.mc_candidate_rows(tmap, (t * f) ** 2, "mean", tl.MC_SCREEN_MIN_SAMPLES - 1).size == tmap.n_poses
 
 
 @pytest.fixture(scope="module")

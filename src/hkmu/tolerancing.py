@@ -77,7 +77,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import paper
+from . import distributions, paper
 from .accuracy import (
     PERCENTILE,
     chi3_pdf,
@@ -161,25 +161,30 @@ class ToolErrorMap:
         return {"orientation": self.workspace == 0, "position": self.workspace == 1,
                 "both": np.ones(self.n_poses, bool)}
 
-    def monte_carlo(self, sigmas, samples: int, seed: int = 0, progress=None) -> dict:
+    def monte_carlo(self, sigmas, samples: int, seed: int = 0, progress=None, rows=None) -> dict:
         """Monte Carlo statistics (:func:`hkmu.accuracy.monte_carlo`) of the linear map over built machines.
 
         Workspace by workspace, on the same machines: a pose's statistics do not depend on the
-        other poses, and the maps are those of the accuracy study's grids, whose results
-        :func:`hkmu.accuracy.monte_carlo` keeps (the shipped tolerances are not sampled twice).
+        other poses (bit for bit), and the maps are those of the accuracy study's grids, whose
+        results :func:`hkmu.accuracy.monte_carlo` keeps (the shipped tolerances are not sampled
+        twice).  ``rows`` (indices): only those poses, NaN at the others.
         """
-        parts = [np.flatnonzero(self.workspace == k) for k in range(len(WORKSPACES))]
-        parts = [rows for rows in parts if rows.size]
-        out = {name: {} for name in INDICES}
-        results = []
-        for k, rows in enumerate(parts):
-            sub = None if progress is None else _progress_share(progress, parts, k)
-            results.append(monte_carlo(self.M[rows], sigmas, samples, seed, progress=sub))
+        return self._per_workspace(lambda M, sub: monte_carlo(M, sigmas, samples, seed, progress=sub), self.M,
+                                   progress, rows)
+
+    def _per_workspace(self, run, M, progress, rows) -> dict:
+        """``run(M[part], progress)`` for each workspace's part of ``rows`` (default all), gathered into (P,) arrays."""
+        selected = np.arange(self.n_poses) if rows is None else np.asarray(rows, dtype=int)
+        parts = [selected[self.workspace[selected] == k] for k in range(len(WORKSPACES))]
+        parts = [part for part in parts if part.size]
+        results = [run(M[part], None if progress is None else _progress_share(progress, parts, k))
+                   for k, part in enumerate(parts)]
+        out: dict = {name: {} for name in INDICES}
         for name in INDICES:
-            for key in results[0][name]:
-                vals = np.empty(self.n_poses)
-                for rows, res in zip(parts, results, strict=True):
-                    vals[rows] = res[name][key]
+            for key in (results[0][name] if results else ()):
+                vals = np.full(self.n_poses, np.nan)
+                for part, res in zip(parts, results, strict=True):
+                    vals[part] = res[name][key]
                 out[name][key] = vals
         return out
 
@@ -288,12 +293,15 @@ class CalibrationErrorMap(ToolErrorMap):
         s, K = self._factors(v)
         return M @ (s[:, None] * K / s[None, :])  # M P diag(1/v) = M S K S^-1
 
-    def monte_carlo(self, sigmas, samples: int, seed: int = 0, progress=None) -> dict:
-        """Monte Carlo over calibrated machines: estimation errors drawn from ``N(0, P)``."""
+    def monte_carlo(self, sigmas, samples: int, seed: int = 0, progress=None, rows=None) -> dict:
+        """Monte Carlo over calibrated machines: estimation errors drawn from ``N(0, P)``; ``rows`` as
+        :meth:`ToolErrorMap.monte_carlo`."""
         P = self.posterior(np.asarray(sigmas, float) ** 2)
         w, U = np.linalg.eigh(P)
         L = U * np.sqrt(np.clip(w, 0.0, None))
-        return monte_carlo(self.M @ L, np.ones(L.shape[1]), samples, seed, progress=progress)
+        ones = np.ones(L.shape[1])
+        return self._per_workspace(lambda M, sub: monte_carlo(M @ L, ones, samples, seed, progress=sub), self.M,
+                                   progress, rows)
 
 
 def calibration_map(model, n: int = 21, campaign: dict | None = None) -> CalibrationErrorMap:
@@ -1352,7 +1360,9 @@ class ToleranceDesign:
                                   Carlo) and its cost; ``None`` when the tolerances have no effect.
     uniform_within_bounds : bool  whether ``s * shipped`` lies within the bounds.
     monte_carlo : dict or None    ``samples``, ``seed``, ``worst`` and ``uniform_worst`` {index: SI} at the
-                                  final designs, ``rounds`` of tightening.
+                                  final designs, ``rounds`` of tightening, ``poses_sampled`` {run: count}
+                                  of the ``poses`` (only those that can hold the largest estimate,
+                                  :func:`mc_candidate_rows`).
     """
 
     allocation: Allocation
@@ -1416,7 +1426,8 @@ class ToleranceDesign:
             m = self.monte_carlo
             mc = {"samples": m["samples"], "seed": m["seed"], "rounds": m["rounds"],
                   "worst": {_user_key(i): _user_value(i, v) for i, v in m["worst"].items()},
-                  "uniform_worst": {_user_key(i): _user_value(i, v) for i, v in m["uniform_worst"].items()}}
+                  "uniform_worst": {_user_key(i): _user_value(i, v) for i, v in m["uniform_worst"].items()},
+                  "poses_sampled": dict(m["poses_sampled"]), "poses": m["poses"]}
         return {
             "spec": {_user_key(i): (_user_value(i, self.spec[i]) if i in self.spec else None) for i in INDICES},
             "target": {_user_key(i): _user_value(i, s) for i, s in self.target.items()},
@@ -1445,9 +1456,70 @@ class ToleranceDesign:
         }
 
 
-def _mc_worst(tmap, t, f, statistic, samples, seed, progress) -> dict:
-    mc = tmap.monte_carlo(t * f, samples, seed, progress=progress)
-    return {i: float(np.max(mc[i][_STAT_KEY[statistic]])) for i in INDICES}
+MC_SCREEN_EPS = 1e-15
+"""Probability, per pose and side, that a Monte Carlo estimate falls outside the interval of
+:func:`mc_estimate_bounds` (a pose the screening of :func:`_mc_worst` skips could hold the
+largest estimate with a probability below ``2 x poses x`` this)."""
+MC_SCREEN_MIN_SAMPLES = 1000
+"""Fewer machines than this: every pose is sampled (the intervals would cover nearly everything)."""
+
+
+def mc_estimate_bounds(C, statistic: str, samples: int, eps: float = MC_SCREEN_EPS) -> tuple[np.ndarray, np.ndarray]:
+    r"""An interval (lo, hi), each (P,), that the Monte Carlo estimate of ``statistic`` of ``|x|``,
+    x ~ N(0, C) (P, 3, 3), over ``samples`` machines leaves with probability below ``eps`` on each side.
+
+    * ``mean`` and ``rms``: the sample mean of ``|x_i|`` and the sample RMS are
+      :math:`\sqrt{\lambda_{max}/N}`-Lipschitz functions of the N standard normal vectors
+      behind the samples, so by Gaussian concentration they exceed their expectation by ``t``
+      (or fall short of it) with probability at most :math:`e^{-N t^2 / (2\lambda_{max})}`; the
+      sample mean's expectation is the exact mean, the sample RMS's lies in
+      :math:`[\sqrt{RMS^2 - \lambda_{max}/N}, RMS]` (Poincare's inequality, Jensen's).
+    * the percentile (numpy's interpolation between the order statistics ``k_lo``, ``k_hi``):
+      it exceeds the exact quantile at level ``1 - q`` only if at least ``N - k_hi`` samples
+      do, a binomial tail :math:`I_q(N - k_{hi}, k_{hi} + 1)`; ``q`` is where that tail is
+      ``eps`` (``scipy.special.betaincinv``), and likewise below.
+    """
+    from .accuracy import _OrderStatistic
+
+    _check_statistic(statistic)
+    C = np.asarray(C, float)
+    N = int(samples)
+    if statistic != P_KEY:
+        lam_max = np.maximum(np.linalg.eigvalsh(C)[..., -1], 0.0)
+        t = np.sqrt(2.0 * lam_max * math.log(1.0 / eps) / N)
+        exact = exact_norm_stats(C)
+        if statistic == "mean":
+            return exact["mean"] - t, exact["mean"] + t
+        return np.sqrt(np.maximum(exact["rms"] ** 2 - lam_max / N, 0.0)) - t, exact["rms"] + t
+    order = _OrderStatistic.of(N, PERCENTILE / 100.0)
+    special = distributions.special()
+    m_up, m_lo = N - order.k_hi, N - order.k_lo - 1  # samples above the bound needed / allowed
+    level_hi = 1.0 - float(special.betaincinv(m_up, N - m_up + 1, eps))
+    level_lo = float(special.betaincinv(N - m_lo, m_lo + 1, eps)) if m_lo < N else 0.0
+    hi = exact_norm_stats(C, percentile=100.0 * level_hi)["p"]
+    lo = exact_norm_stats(C, percentile=100.0 * level_lo)["p"] if level_lo > 0 else np.zeros(hi.shape)
+    return lo, hi
+
+
+def mc_candidate_rows(tmap: ToolErrorMap, v, statistic: str, samples: int) -> np.ndarray:
+    """The poses (indices) whose Monte Carlo estimate of ``statistic`` can be the largest of its index
+    over all poses (:func:`mc_estimate_bounds`): the interval's top reaches the largest bottom."""
+    if samples < MC_SCREEN_MIN_SAMPLES:
+        return np.arange(tmap.n_poses)
+    C = tmap.covariance(v)
+    keep = np.zeros(tmap.n_poses, bool)
+    for rows in (LINEAR, ANGULAR):
+        lo, hi = mc_estimate_bounds(C[:, rows, rows], statistic, samples)
+        keep |= hi >= np.max(lo)
+    return np.flatnonzero(keep)
+
+
+def _mc_worst(tmap, t, f, statistic, samples, seed, progress) -> tuple[dict, int]:
+    """The largest Monte Carlo estimate of each index over all poses, sampling only the poses that can hold it
+    (:func:`mc_candidate_rows`), and how many poses that was."""
+    rows = mc_candidate_rows(tmap, (t * f) ** 2, statistic, samples)
+    mc = tmap.monte_carlo(t * f, samples, seed, progress=progress, rows=rows)
+    return {i: float(np.nanmax(mc[i][_STAT_KEY[statistic]])) for i in INDICES}, int(rows.size)
 
 
 def design_tolerances(model, tmap: ToolErrorMap, costs: Costs, spec: dict, statistic: str = "mean", *,
@@ -1456,7 +1528,9 @@ def design_tolerances(model, tmap: ToolErrorMap, costs: Costs, spec: dict, stati
     """Allocate for a spec, check by Monte Carlo and tighten, and compare with uniform scaling.
 
     1. :func:`allocate` on the exact statistic.
-    2. Monte Carlo (``samples`` machines, fixed ``seed``) of the allocated set at every pose: if
+    2. Monte Carlo (``samples`` machines, fixed ``seed``) of the allocated set at every pose that
+       can hold the largest estimate (:func:`mc_candidate_rows`: the others' estimates are those
+       of a full run, and below the largest but with probability ~1e-12): if
        its estimate exceeds the spec somewhere, the limits are tightened by spec / estimate and
        the allocation solved again (at most ``max_rounds`` times), so that the exact statistic
        and its Monte Carlo estimate both meet the spec.
@@ -1479,9 +1553,10 @@ def design_tolerances(model, tmap: ToolErrorMap, costs: Costs, spec: dict, stati
 
     if samples and alloc.feasible:
         t1 = time.perf_counter()
-        rounds = 0
+        rounds, sampled = 0, {}
         while True:
-            worst = _mc_worst(tmap, alloc.tolerances, f, statistic, samples, seed, stage("Monte Carlo check"))
+            worst, sampled["allocation"] = _mc_worst(tmap, alloc.tolerances, f, statistic, samples, seed,
+                                                     stage("Monte Carlo check"))
             over = {i: s / worst[i] for i, s in spec.items() if worst[i] > s}
             if not over or rounds >= max_rounds:
                 break
@@ -1490,8 +1565,10 @@ def design_tolerances(model, tmap: ToolErrorMap, costs: Costs, spec: dict, stati
             alloc = allocate(tmap, costs, target, statistic, f, solver=solver)
             if not alloc.feasible:
                 break
-        shipped_worst = _mc_worst(tmap, model.tolerances, f, statistic, samples, seed, stage("Monte Carlo, uniform"))
-        mc = {"samples": samples, "seed": seed, "rounds": rounds, "worst": worst, "shipped_worst": shipped_worst}
+        shipped_worst, sampled["shipped"] = _mc_worst(tmap, model.tolerances, f, statistic, samples, seed,
+                                                      stage("Monte Carlo, uniform"))
+        mc = {"samples": samples, "seed": seed, "rounds": rounds, "worst": worst, "shipped_worst": shipped_worst,
+              "poses_sampled": sampled, "poses": tmap.n_poses}
         timings["monte_carlo_s"] = time.perf_counter() - t1
     scale = uniform_scale(tmap, model.tolerances, spec, statistic, f)
     if scale is not None and mc is not None and tmap.homogeneous:
@@ -1499,8 +1576,9 @@ def design_tolerances(model, tmap: ToolErrorMap, costs: Costs, spec: dict, stati
     if mc is not None and tmap.homogeneous:
         mc["uniform_worst"] = {i: v * (scale if scale is not None else 1.0) for i, v in mc["shipped_worst"].items()}
     elif mc is not None:  # not homogeneous: the uniform design needs its own Monte Carlo run
-        mc["uniform_worst"] = _mc_worst(tmap, (scale if scale is not None else 1.0) * model.tolerances, f, statistic,
-                                        samples, seed, stage("Monte Carlo, uniform"))
+        mc["uniform_worst"], sampled["uniform"] = _mc_worst(tmap, (scale if scale is not None else 1.0)
+                                                            * model.tolerances, f, statistic, samples, seed,
+                                                            stage("Monte Carlo, uniform"))
     uniform = None if scale is None else scale * model.tolerances
     within = uniform is not None and bool(np.all((uniform >= costs.tightest * (1 - 1e-12))
                                                  & (uniform <= costs.loosest * (1 + 1e-12))))
