@@ -1485,12 +1485,13 @@ def mc_estimate_bounds(C, statistic: str, samples: int, eps: float = MC_SCREEN_E
     C = np.asarray(C, float)
     N = int(samples)
     if statistic != P_KEY:
-        lam_max = np.maximum(np.linalg.eigvalsh(C)[..., -1], 0.0)
-        t = np.sqrt(2.0 * lam_max * math.log(1.0 / eps) / N)
-        exact = exact_norm_stats(C)
+        lam = np.maximum(np.linalg.eigvalsh(C), 0.0)
+        t = np.sqrt(2.0 * lam[..., -1] * math.log(1.0 / eps) / N)
         if statistic == "mean":
-            return exact["mean"] - t, exact["mean"] + t
-        return np.sqrt(np.maximum(exact["rms"] ** 2 - lam_max / N, 0.0)) - t, exact["rms"] + t
+            mean = norm_mean(lam)
+            return mean - t, mean + t
+        ms = lam.sum(-1)
+        return np.sqrt(np.maximum(ms - lam[..., -1] / N, 0.0)) - t, np.sqrt(ms) + t
     order = _OrderStatistic.of(N, PERCENTILE / 100.0)
     special = distributions.special()
     m_up, m_lo = N - order.k_hi, N - order.k_lo - 1  # samples above the bound needed / allowed
