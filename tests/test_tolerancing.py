@@ -651,3 +651,71 @@ def test_cli_fit_paper_needs_the_papers_error_names(capsys, tmp_path):
     assert code == 2 and out == "" and err.strip().count("\n") == 0
     assert f"hkmu: error: --fit-paper: {path}: needs the paper's machine (its error names, such as dy_4_2" in err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["no_dy_4_2.toml"]
+
+
+# ---------------------------------------------------------------------------------------
+# a machine that holds a class of errors at zero tolerance
+# ---------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def zero_angle_model():
+    """The shipped machine with its parallel angle tolerances at -0.0 (read as 0): 38 errors held exactly."""
+    import copy
+
+    from hkmu.machine import machine_from_dict
+
+    raw = copy.deepcopy(load_machine().raw)
+    raw["tolerances"]["angle_deg"]["parallel"] = -0.0
+    return ErrorModel(machine_from_dict(raw, "zero.toml"))
+
+
+def test_a_zero_tolerance_costs_without_bound_and_reads_as_plus_zero(zero_angle_model):
+    t = zero_angle_model.tolerances
+    assert (t == 0).sum() == 38 and not np.signbit(t).any()  # -0.0 in the file is 0
+    costs = tl.default_costs(zero_angle_model.errors)
+    per = costs.per_error(t)
+    assert np.all(np.isinf(per[t == 0]) & (per[t == 0] > 0)) and np.isfinite(per[t > 0]).all()
+    assert np.all(np.isinf(costs.gradient(t)[t == 0]))
+
+
+def test_allocation_and_paper_fit_of_a_machine_with_zero_tolerances(zero_angle_model):
+    """The allocation's JSON has no infinite cost (null: uniform scaling keeps the zeros, an infinite
+    reciprocal cost); the paper fit parametrises a group held at zero from its plausible range and
+    reports the shipped group at zero."""
+    model = zero_angle_model
+    tmap = tl.tool_error_map(model, n=5)
+    design = tl.design_tolerances(model, tmap, tl.default_costs(model.errors), {"sigma_T": SPEC_T}, "mean",
+                                  samples=2000)
+    d = design.to_dict()
+    assert design.feasible and d["shipped_cost"] is None and d["uniform_cost"] is None and d["saving_pct"] is None
+    json.dumps(d, allow_nan=False, default=float)
+    fit = tl.fit_paper(model, "module", n=5, starts=1)
+    zero_groups = [k for k, g in enumerate(fit.groups) if g == "parallel_angle"]
+    assert fit.shipped_groups[zero_groups[0]] == 0.0 and fit.shipped.group_tolerances[zero_groups[0]] == 0.0
+    assert np.isfinite(fit.plausible.values).all() and fit.plausible.group_tolerances[zero_groups[0]] > 0
+    json.dumps(fit.to_dict(), allow_nan=False)
+
+
+def test_the_tolerance_check_skips_errors_held_at_zero(zero_angle_model):
+    from hkmu.validation import tolerance_check
+
+    poses = np.array([[0.1, -0.1, 0.0, 0.0, 0.3], [0.0, 0.2, 0.02, 0.0, 0.28]])
+    out = tolerance_check(zero_angle_model, poses, samples_per_pose=2)
+    assert np.isfinite(out["max_rel_single"]) and out["worst_single"] not in {
+        e.name for e, t in zip(zero_angle_model.errors, zero_angle_model.tolerances, strict=True) if t == 0}
+
+
+def test_the_allocation_prints_a_dash_for_the_cost_it_cannot_give(tmp_path, capsys):
+    from hkmu.machine import reference_machine_path
+
+    text = reference_machine_path().read_text()
+    path = tmp_path / "zero.toml"
+    path.write_text(text.replace("angle_deg = { parallel = 0.05,", "angle_deg = { parallel = -0.0,", 1))
+    code = main(["tolerances", str(path), "--spec-um", "60", "--grid", "5", "--samples", "0", "--no-plot", "--quiet",
+                 "--out", str(tmp_path / "allocated.toml")])
+    out = capsys.readouterr()
+    assert code == 0 and out.err == ""
+    text = " ".join(out.out.split())
+    assert "scaling of the machine's tolerances meeting the same spec: scale 0.9" in text
+    assert all(piece in text for piece in ("cost - (", "saving -%", "tolerances as they are: -)"))

@@ -808,7 +808,8 @@ def _newer_stages_lines(summary: dict) -> list[str]:
                      f"{met} of {len(cal['targets'])} targets met")
     alloc = summary.get("tolerances", {}).get("allocation")
     if alloc:
-        lines.append(f"tolerance allocation: cost {alloc['cost']:.1f} against {alloc['uniform_cost']:.1f} for "
+        uniform = "-" if alloc["uniform_cost"] is None else f"{alloc['uniform_cost']:.1f}"
+        lines.append(f"tolerance allocation: cost {alloc['cost']:.1f} against {uniform} for "
                      "uniform scaling" if alloc["feasible"] else "tolerance allocation: the spec cannot be met")
     return lines
 

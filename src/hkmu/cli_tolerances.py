@@ -203,6 +203,12 @@ def _infeasible_message(args, design, out) -> tuple[str, str, str]:
                           f"{mc['sigma_T_um']:.2f} um, sigma_R {mc['sigma_R_deg']:.4f} deg)")
 
 
+def _shown(value: float | None, fmt: str) -> str:
+    """A number of the allocation's output, or ``-`` where there is none (no uniform scaling meets the
+    spec; an infinite cost: a zero tolerance in the machine's set)."""
+    return "-" if value is None else format(value, fmt)
+
+
 def _print_allocation(args, out) -> None:
     from rich.table import Table
 
@@ -221,9 +227,10 @@ def _print_allocation(args, out) -> None:
     mc = out["monte_carlo"]
     worst = ", ".join(f"{k} {v:.4g}" for k, v in out["worst"].items())
     con.print(f"[bold]cost {out['cost']:.2f}[/bold]; cheapest uniform scaling of the machine's tolerances meeting the "
-              f"same spec: scale {out['uniform_scale']:.4f}, cost {out['uniform_cost']:.2f}"
+              f"same spec: scale {_shown(out['uniform_scale'], '.4f')}, cost {_shown(out['uniform_cost'], '.2f')}"
               + ("" if out["uniform_within_bounds"] else " (outside the bounds)")
-              + f"; saving {out['saving_pct']:.1f}%  (machine's tolerances as they are: {out['shipped_cost']:.2f})")
+              + f"; saving {_shown(out['saving_pct'], '.1f')}%  (machine's tolerances as they are: "
+                f"{_shown(out['shipped_cost'], '.2f')})")
     con.print(f"worst pose (exact): {worst}"
               + ("" if mc is None else f"; Monte Carlo ({mc['samples']:,} machines, seed {mc['seed']}): "
                  + ", ".join(f"{k} {v:.4g}" for k, v in mc["worst"].items())

@@ -431,7 +431,7 @@ class _Reader:
             self.fail(key, f"must be >= {low:g}{u}, got {v:g}")
         if high is not None and low is None and v > high:
             self.fail(key, f"must be <= {high:g}{u}, got {v:g}")
-        return v
+        return v + 0.0 if nonnegative else v  # -0.0 is 0 (a cost 1/t of -inf otherwise)
 
     def length(self, key: str, default: float | None = None) -> float:
         """A dimension in m, within :data:`LENGTH_M`."""

@@ -713,9 +713,10 @@ class Costs:
     source: str = "defaults"
 
     def per_error(self, t) -> np.ndarray:
+        """``c_k(t_k)`` (n,); a zero tolerance costs ``inf`` in the reciprocal model."""
         t = np.asarray(t, float)
         if self.model == "reciprocal":
-            return self.a + self.b / t
+            return self.a + np.divide(self.b, t, out=np.full(np.broadcast(self.b, t).shape, np.inf), where=t > 0)
         return self.a * np.exp(-self.b * t)
 
     def value(self, t) -> float:
@@ -726,7 +727,7 @@ class Costs:
         """``dc_k / dt_k`` (n,)."""
         t = np.asarray(t, float)
         if self.model == "reciprocal":
-            return -self.b / t**2
+            return -np.divide(self.b, t**2, out=np.full(np.broadcast(self.b, t).shape, np.inf), where=t > 0)
         return -self.a * self.b * np.exp(-self.b * t)
 
     def in_variances(self, v, sigma_fraction: float) -> tuple[float, np.ndarray, np.ndarray]:
@@ -1357,7 +1358,8 @@ class ToleranceDesign:
     spec, target : dict           the spec and the (possibly tightened) limits it was solved for, SI.
     shipped : ndarray (n,)        the machine's tolerances, SI.
     uniform_scale, uniform_cost   the largest ``s`` with ``s * shipped`` within the spec (exact and Monte
-                                  Carlo) and its cost; ``None`` when the tolerances have no effect.
+                                  Carlo) and its cost; ``None`` when the tolerances have no effect (the
+                                  cost also when it is infinite: a zero tolerance, reciprocal costs).
     uniform_within_bounds : bool  whether ``s * shipped`` lies within the bounds.
     monte_carlo : dict or None    ``samples``, ``seed``, ``worst`` and ``uniform_worst`` {index: SI} at the
                                   final designs, ``rounds`` of tightening, ``poses_sampled`` {run: count}
@@ -1439,7 +1441,7 @@ class ToleranceDesign:
             "cost": a.cost, "uniform_cost": self.uniform_cost, "uniform_scale": self.uniform_scale,
             "uniform_within_bounds": self.uniform_within_bounds,
             "saving_pct": None if self.saving is None else 100.0 * self.saving,
-            "shipped_cost": self.costs.value(self.shipped),
+            "shipped_cost": _finite_or_none(self.costs.value(self.shipped)),
             "worst": {_user_key(i): _user_value(i, a.worst[i]) for i in INDICES},
             "worst_pose": worst_pose,
             "binding": {e.name: {-1: "tightest", 1: "loosest"}[int(b)]
@@ -1515,6 +1517,10 @@ def mc_candidate_rows(tmap: ToolErrorMap, v, statistic: str, samples: int) -> np
     return np.flatnonzero(keep)
 
 
+def _finite_or_none(x: float) -> float | None:
+    return x if math.isfinite(x) else None
+
+
 def _mc_worst(tmap, t, f, statistic, samples, seed, progress) -> tuple[dict, int]:
     """The largest Monte Carlo estimate of each index over all poses, sampling only the poses that can hold it
     (:func:`mc_candidate_rows`), and how many poses that was."""
@@ -1585,7 +1591,7 @@ def design_tolerances(model, tmap: ToolErrorMap, costs: Costs, spec: dict, stati
                                                  & (uniform <= costs.loosest * (1 + 1e-12))))
     return ToleranceDesign(allocation=alloc, errors=model.errors, costs=costs, sigma_fraction=f, tmap=tmap,
                            spec=spec, target=target, shipped=model.tolerances.copy(), uniform_scale=scale,
-                           uniform_cost=None if uniform is None else costs.value(uniform),
+                           uniform_cost=None if uniform is None else _finite_or_none(costs.value(uniform)),
                            uniform_within_bounds=within, monte_carlo=mc, timings=timings)
 
 
@@ -1960,7 +1966,11 @@ def fit_paper(model, grouping: str = "module", n: int = 21, starts: int = 4, see
     maps = compensation_maps(model, {**paper_sets(model), "ours_projection": ours["projection"],
                                      "ours_modified": ours["modified"]}, n)
     f = model.machine.tolerances.sigma_fraction
-    ref = np.array([model.tolerances[group_of == g].mean() for g in range(len(groups))])
+    shipped = np.array([model.tolerances[group_of == g].mean() for g in range(len(groups))])
+    # the fit's unit per group: the machine's tolerance, or where the machine holds a group at zero the middle of
+    # its plausible range (the log-tolerances have no zero; the shipped set keeps it: y = -inf, t = 0)
+    ref = np.where(shipped > 0, shipped, [math.sqrt(PLAUSIBLE[k][0] * PLAUSIBLE[k][1]) for k in kinds])
+    y_shipped = np.where(shipped > 0, 0.0, -np.inf)
     figures = paper_figures()
     pm = _PaperModel(maps, figures, group_of, ref, f)
     ours_model = _PaperModel(maps, figures, group_of, ref, f, lists=("ours_projection", "ours_modified"))
@@ -1970,8 +1980,8 @@ def fit_paper(model, grouping: str = "module", n: int = 21, starts: int = 4, see
     boxes = {"free": (np.full(len(groups), -12.0), np.full(len(groups), 12.0)),
              "plausible": (np.log(np.array([PLAUSIBLE[k][0] for k in kinds]) / ref),
                            np.log(np.array([PLAUSIBLE[k][1] for k in kinds]) / ref))}
-    results = {"shipped": PaperFitResult("shipped", ref.copy(), pm.evaluate(np.zeros(len(groups)), jac=False)[0],
-                                         _our_improvements(pm, ours_model, np.zeros(len(groups))), math.nan, 1)}
+    results = {"shipped": PaperFitResult("shipped", shipped, pm.evaluate(y_shipped, jac=False)[0],
+                                         _our_improvements(pm, ours_model, y_shipped), math.nan, 1)}
     total, done = len(boxes) * len(y_starts), 0
     with single_threaded_blas():
         for bounds, (lo, hi) in boxes.items():
@@ -1985,7 +1995,7 @@ def fit_paper(model, grouping: str = "module", n: int = 21, starts: int = 4, see
             results[bounds] = PaperFitResult(bounds, ref * np.exp(best.x), pm.evaluate(best.x, jac=False)[0],
                                              _our_improvements(pm, ours_model, best.x), float(2 * best.cost),
                                              int(best.nfev))
-    return PaperFit(grouping=grouping, groups=groups, kinds=kinds, figures=figures, shipped_groups=ref,
+    return PaperFit(grouping=grouping, groups=groups, kinds=kinds, figures=figures, shipped_groups=shipped,
                     shipped=results["shipped"], free=results["free"], plausible=results["plausible"],
                     timings={"fit_s": time.perf_counter() - t0})
 
@@ -2037,9 +2047,12 @@ class ToleranceReport:
         if "sensitivity" in figures:
             rep.figure(figures["sensitivity"], "Largest shares of the study statistics")
         spec = ", ".join(f"{k} <= {v:g}" for k, v in d["spec"].items() if v is not None)
+        uniform = (f"against {d['uniform_cost']:.1f} for the cheapest uniform scaling of the machine's tolerances "
+                   f"(scale {d['uniform_scale']:.3f}), a saving of {d['saving_pct']:.1f} %"
+                   if d["saving_pct"] is not None else "(no uniform scaling of the machine's tolerances to compare "
+                   "with: none meets the spec, or its cost is infinite, a zero tolerance)")
         rep.p(f"Allocation for the per-pose {d['statistic']} {spec} ({d['cost_model']} costs): cost "
-              f"{d['cost']:.1f} against {d['uniform_cost']:.1f} for the cheapest uniform scaling of the machine's "
-              f"tolerances (scale {d['uniform_scale']:.3f}), a saving of {d['saving_pct']:.1f} %; "
+              f"{d['cost']:.1f} {uniform}; "
               f"{len(d['binding'])} errors at a bound; KKT residual {d['kkt']['residual']:.1e}."
               if d["feasible"] else f"The spec {spec} cannot be met within the tightest bounds (best achievable: "
               f"{d['worst']}).")

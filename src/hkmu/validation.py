@@ -874,14 +874,18 @@ def tolerance_check(model: ErrorModel, poses: np.ndarray, seed: int = 0, samples
     * single: every error alone at its full tolerance (m or rad);
     * combined: all errors at once, drawn from ``N(0, sigma^2)`` with ``sigma = tol/6``.
 
-    Returns ``max_rel_single``, ``max_rel_combined`` and the worst single error's name.
+    Returns ``max_rel_single``, ``max_rel_combined`` and the worst single error's name; errors with a
+    zero tolerance are not displaced (with every tolerance zero there is nothing to compare: 0 and
+    ``None``).
     """
     w = model.twist_weights
     n_err, P = len(model.errors), len(poses)
     J = model(poses).J
     tol = model.tolerances
     col_norm = np.linalg.norm(J * w[:, None], axis=-2).max(axis=0)
-    effect = col_norm > 1e-9 * col_norm.max()
+    effect = (col_norm > 1e-9 * col_norm.max()) & (tol > 0)
+    if not effect.any():
+        return {"max_rel_single": 0.0, "worst_single": None, "max_rel_combined": 0.0, "n_combined": 0}
     idx = np.flatnonzero(effect)
     err_idx = np.repeat(idx, P)
     pose_idx = np.tile(np.arange(P), len(idx))
