@@ -39,3 +39,23 @@ def test_the_label_margin_holds_the_drawn_labels(fontsize):
         assert drawn <= text_width(names, fontsize) <= 1.5 * drawn
     finally:
         plt.close(fig)
+
+
+def test_the_calibration_figures_of_a_machine_without_errors(tmp_path):
+    """Every error zero (a machine whose tolerances are all 0): the log-scale figures fall back to
+    what they can show, without a warning (warnings fail the tests)."""
+    from types import SimpleNamespace
+
+    from hkmu.plots import plot_calibration_errors, plot_calibration_study
+
+    zeros = np.zeros((3, 40))
+    result = SimpleNamespace(before_m=zeros, after_m=zeros, axis_before_rad=zeros, axis_after_rad=zeros,
+                             case=SimpleNamespace(n_commands=40, noise_um=5.0))
+    row = {"n_commands": 40, "noise_um": 5.0, "tool_before_um": {"median": 0.0},
+           "tool_after_um": {"median": 0.0, "rms": 0.0}, "predicted_floor_um": 0.0}
+    table = [{**row, "case": "main"}, {**row, "case": "planned N=20", "n_commands": 20},
+             {**row, "case": "random N=20", "n_commands": 20}, {**row, "case": "noise 1 um", "noise_um": 1.0},
+             {**row, "case": "pose targets"}]
+    for path in (plot_calibration_errors(result, tmp_path / "errors.png"),
+                 plot_calibration_study(table, tmp_path / "study.png")):
+        assert path.stat().st_size > 10_000

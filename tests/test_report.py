@@ -270,6 +270,32 @@ def test_reproduce_a_3prs_head(job, prs3_machine):
     assert "The paper fit is not shown" in (tmp_path / "prs" / "report.md").read_text()
 
 
+def perfect_machine_study(out: Path) -> int:
+    """The study of a machine without errors (every tolerance 0) with coarse settings (a background
+    job): ``out/perfect``."""
+    import copy
+
+    from hkmu.machine import load_machine, machine_from_dict
+
+    raw = copy.deepcopy(load_machine().raw)
+    raw["tolerances"].update(position_m={"parallel": 0.0, "serial": 0.0}, angle_deg={"parallel": 0.0, "serial": 0.0},
+                             zero_offset_m=0.0)
+    report.reproduce(machine_from_dict(raw, "perfect.toml"), out / "perfect", coarse_settings(500))
+    return 0
+
+
+@pytest.mark.background("perfect_study", "test_report:perfect_machine_study")
+def test_reproduce_a_machine_without_errors(job):
+    """Every tolerance zero is a machine, not an error: every stage runs (no warning: warnings fail the
+    tests), the errors are zero and the ratios to them are missing (its figures: test_plots)."""
+    assert job.run()[0] == 0
+    s = _summary(job.out / "perfect")
+    assert s["accuracy"]["orientation"]["mc"]["sigma_T_um"]["max"] == 0.0
+    main_case = s["calibration"]["cases"][0]
+    assert main_case["tool_before_um"]["median"] == 0.0 and main_case["after_over_floor"] is None
+    assert s["tolerances"]["allocation"]["uniform_cost"] is None
+
+
 def test_the_command_prints_the_newer_stages_from_the_summary(quick_study):
     from hkmu.cli import _newer_stages_lines
 

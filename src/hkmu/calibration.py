@@ -905,7 +905,7 @@ def fit_many(problem: Problem, values, *, max_iter: int = 30, tol: float = 1e-8
             r = np.concatenate([r, X[active]], axis=1)
         step = -r @ pinv.T
         X[active] += step
-        done = np.abs(step).max(axis=1) < tol
+        done = np.abs(step).max(axis=1, initial=0.0) < tol  # no free error: done at once
         converged[active[done]] = True
         active = active[~done]
     theta = np.zeros((M, len(sig)))

@@ -52,6 +52,15 @@ def text_width(labels, fontsize: float = 10.0) -> float:
     return max((len(str(t)) for t in labels), default=0) * CHAR_WIDTH_EM * fontsize / 72.0
 
 
+def _log_scale_if_positive(ax, values) -> None:
+    """A log y axis where the data (arrays, None for a missing value) have a positive finite value;
+    else it stays linear (a machine without errors: every value 0, which a log axis cannot show)."""
+    v = np.concatenate([np.asarray([np.nan if x is None else x for x in np.ravel(a)], float) for a in values] or
+                       [np.zeros(0)])
+    if np.any(np.isfinite(v) & (v > 0)):
+        ax.set_yscale("log")
+
+
 def save_figure(fig, path: str | Path, dpi: int = 130) -> Path:
     """Save ``fig`` atomically to ``path`` (PNG) and close it.
 
@@ -449,8 +458,9 @@ def plot_calibration_study(table: list[dict], path: str | Path) -> Path:
             ax.plot(n, med, "o-", color=color, label=f"{label}: median")
             ax.plot(n, rms, "s:", color=color, label=f"{label}: RMS")
             ax.plot(n, floor, "--", color=color, alpha=0.6, label=f"{label}: predicted floor (RMS)")
-    ax.set(xscale="log", yscale="log", xlabel="commands (point targets at 2 offsets)",
+    ax.set(xscale="log", xlabel="commands (point targets at 2 offsets)",
            ylabel="tool-point error after (um)", title=f"{main['noise_um']:g} um noise")
+    _log_scale_if_positive(ax, [line.get_ydata() for line in ax.get_lines()])
     ax.legend(fontsize=7)
     ax.yaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
     ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
@@ -460,8 +470,9 @@ def plot_calibration_study(table: list[dict], path: str | Path) -> Path:
     ax.plot(noise, med, "o-", label="median")
     ax.plot(noise, rms, "s:", label="RMS")
     ax.plot(noise, floor, "--", label="predicted floor (RMS)")
-    ax.set(xscale="log", yscale="log", xlabel="measurement noise (um)", ylabel="tool-point error after (um)",
+    ax.set(xscale="log", xlabel="measurement noise (um)", ylabel="tool-point error after (um)",
            title=f"{main['n_commands']} planned commands")
+    _log_scale_if_positive(ax, [med, rms, floor])
     ax.yaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
     ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
     ax.legend(fontsize=8)
@@ -486,8 +497,12 @@ def plot_calibration_errors(result, path: str | Path) -> Path:
             (result.before_m, result.after_m, "um", 1e6, "tool point"),
             (result.axis_before_rad, result.axis_after_rad, "deg", 180 / np.pi, "tool axis")), strict=True):
         b, a = before.ravel() * scale, after.ravel() * scale
+        top = max(b.max(), a.max())
+        if not top > 0:  # a machine without errors (every tolerance zero): nothing on a log scale
+            ax.text(0.5, 0.5, f"every {name} error is 0", transform=ax.transAxes, ha="center")
+            continue
         lo = 0.5 * min(np.percentile(a, 0.1), np.percentile(b, 0.1))
-        bins = np.geomspace(max(lo, 1e-6 * b.max()), max(b.max(), a.max()), 60)
+        bins = np.geomspace(max(lo, 1e-6 * top), top, 60)
         ax.hist(b, bins=bins, alpha=0.6, label=f"before (median {np.median(b):.3g} {unit})")
         ax.hist(a, bins=bins, alpha=0.6, label=f"after (median {np.median(a):.3g} {unit})")
         ax.set(xscale="log", xlabel=f"{name} error ({unit})", ylabel="machines x poses")
@@ -555,7 +570,7 @@ def plot_allocation(design, path: str | Path) -> Path:
            linewidth=[1.2 if b else 0 for b in a.at_bound])
     if design.uniform_scale is not None:
         ax.axhline(design.uniform_scale, color="k", ls="--", lw=1)
-    ax.set_yscale("log")
+    _log_scale_if_positive(ax, [ratio])
     ax.set_xticks(x, [e.name for e in design.errors], rotation=90, fontsize=6)
     ax.set_ylabel("allocated / machine's tolerance")
     uniform_cost = design.uniform_cost if design.uniform_cost is not None else float("nan")

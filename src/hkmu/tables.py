@@ -61,6 +61,11 @@ def _g6(v: float) -> str:
     return f"{v:.6g}" if np.isfinite(v) else ""
 
 
+def _num(v: float | None, fmt: str) -> str:
+    """A number of a table, empty where there is none (``None``, NaN: e.g. a ratio to a zero floor)."""
+    return "" if v is None or not np.isfinite(v) else format(v, fmt)
+
+
 def accuracy_csv(result) -> str:
     """:func:`accuracy_table` as CSV text."""
     return csv_text(*accuracy_table(result))
@@ -145,8 +150,9 @@ CALIBRATION_STUDY_HEADER = (
 def calibration_study_table(table: list[dict]) -> tuple[list[str], list[list[str]]]:
     """:meth:`hkmu.calibration_study.CalibrationStudy.table` (um, deg) as a header and one row per case."""
     rows = [[r["case"], r["kind"], str(r["n_commands"]), str(r["noise_um"]), str(int(r["planned"])), r["prior"],
-             r["true_closure"], r["model_closure"], str(r["machines"]), f"{r['tool_before_um']['median']:.6g}",
-             f"{r['tool_after_um']['median']:.6g}", f"{r['tool_after_um']['rms']:.6g}",
-             f"{r['tool_after_um']['p95']:.6g}", f"{r['axis_after_deg']['median']:.6g}",
-             f"{r['predicted_floor_um']:.6g}", f"{r['after_over_floor']:.4g}", f"{r['seconds']:.3g}"] for r in table]
+             r["true_closure"], r["model_closure"], str(r["machines"]), _num(r["tool_before_um"]["median"], ".6g"),
+             _num(r["tool_after_um"]["median"], ".6g"), _num(r["tool_after_um"]["rms"], ".6g"),
+             _num(r["tool_after_um"]["p95"], ".6g"), _num(r["axis_after_deg"]["median"], ".6g"),
+             _num(r["predicted_floor_um"], ".6g"), _num(r["after_over_floor"], ".4g"), _num(r["seconds"], ".3g")]
+            for r in table]
     return list(CALIBRATION_STUDY_HEADER), rows
