@@ -281,6 +281,15 @@ def m_tolerances(rng, data):
     return data
 
 
+def m_zero_tolerances(rng, data):
+    """Valid files whose machine holds some or all of its errors exactly: tolerance classes at 0 or -0.0."""
+    tol = data.setdefault("tolerances", {})
+    for key in rng.sample(["position_m", "angle_deg", "zero_offset_m"], rng.randint(1, 3)):
+        zero = rng.choice([0.0, -0.0])
+        tol[key] = zero if key == "zero_offset_m" else {"parallel": zero, "serial": rng.choice([zero, 1e-5])}
+    return data
+
+
 def m_perturb(rng, data):
     """Plausible edits that keep the file valid more often: a number scaled or nudged, so that the
     kinematics and the error model meet unusual (unreachable, singular, skewed) machines."""
@@ -310,7 +319,7 @@ STRUCTURAL = {
     "delete_key": m_delete_key, "change_type": m_change_type, "bad_number": m_bad_number,
     "swap_range": m_swap_range, "vector_length": m_vector_length, "huge_vector": m_huge_vector,
     "unknown_letters": m_unknown_letters, "duplicate_names": m_duplicate_names, "unicode": m_unicode,
-    "empty_errors": m_empty_errors, "tolerances": m_tolerances,
+    "empty_errors": m_empty_errors, "tolerances": m_tolerances, "zero_tolerances": m_zero_tolerances,
 }
 
 
@@ -452,6 +461,8 @@ MORE_COMMANDS = {
     "validate": ["validate", "--poses", "2", "--quiet", "--json"],
     "identify": ["identify", "--method", "projection", "--quiet", "--json"],
     "compensate": ["compensate", "--workspace", "position", "--method", "exact", "--grid", "3", "--quiet", "--json"],
+    "tolerances": ["tolerances", "--spec-um", "60", "--grid", "3", "--samples", "2000", "--no-plot", "--quiet",
+                   "--json", "--out", "{out}/allocated.toml"],
 }
 """With ``--more``: the other commands, run on the files that load (small sizes)."""
 
@@ -467,7 +478,7 @@ def run_case(path: str, out_dir: str, pose: str, accuracy: bool, plots: bool, mo
         runs["accuracy"] = run_cli(argv + ([] if plots else ["--no-plot"]))
     if more and runs["load"]["loaded"]:
         for name, argv in MORE_COMMANDS.items():
-            runs[name] = run_cli(argv[:1] + [path] + argv[1:])
+            runs[name] = run_cli(argv[:1] + [path] + [a.replace("{out}", out_dir) for a in argv[1:]])
     return runs
 
 
