@@ -187,3 +187,12 @@ def test_measurements_in_the_wrong_unit_are_refused_not_fitted(capsys, loop, tmp
     # refused by the linearised fit, before the nonlinear one: far beyond the limit
     multiple = float(re.search(r"the linearised fit needs \S+ at (\S+) times its tolerance \(at most 100\)", err)[1])
     assert multiple > LINEAR_REFUSAL * MAX_TOLERANCE_MULTIPLE
+
+
+def test_the_study_table_of_a_machine_without_errors_has_no_ratio():
+    from hkmu.cli_calibrate import _study_row
+
+    row = {"case": "main", "machines": 2, "tool_before_um": {"median": 0.0},
+           "tool_after_um": {"median": 0.0, "rms": 0.0}, "predicted_floor_um": 0.0, "after_over_floor": None}
+    assert _study_row(row) == ["main", "2", "0.0", "0.00", "0.00", "0.00", "-"]
+    assert _study_row({**row, "after_over_floor": 1.234})[-1] == "1.23"

@@ -214,6 +214,14 @@ def _print_calibration(doc: dict, out) -> None:
 # ---------------------------------------------------------------------------------------
 
 
+def _study_row(r: dict) -> list[str]:
+    """A case of the calibration study as the printed table's row; ``-`` for the ratio to a zero floor
+    (a machine without errors)."""
+    return [r["case"], str(r["machines"]), f"{r['tool_before_um']['median']:.1f}",
+            f"{r['tool_after_um']['median']:.2f}", f"{r['tool_after_um']['rms']:.2f}", f"{r['predicted_floor_um']:.2f}",
+            "-" if r["after_over_floor"] is None else f"{r['after_over_floor']:.2f}"]
+
+
 def _plan(args) -> int:
     from .kinematics import inverse_kinematics
     from .measurement import write_commands
@@ -303,9 +311,7 @@ def _study(args) -> int:
                 "after / floor"):
         t.add_column(col, justify="right")
     for r in table:
-        t.add_row(r["case"], str(r["machines"]), f"{r['tool_before_um']['median']:.1f}",
-                  f"{r['tool_after_um']['median']:.2f}", f"{r['tool_after_um']['rms']:.2f}",
-                  f"{r['predicted_floor_um']:.2f}", f"{r['after_over_floor']:.2f}")
+        t.add_row(*_study_row(r))
     con = _console()
     con.print(t)
     con.print("Files: " + ", ".join(doc["files"].values()))
