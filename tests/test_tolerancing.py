@@ -719,3 +719,24 @@ def test_the_allocation_prints_a_dash_for_the_cost_it_cannot_give(tmp_path, caps
     text = " ".join(out.out.split())
     assert "scaling of the machine's tolerances meeting the same spec: scale 0.9" in text
     assert all(piece in text for piece in ("cost - (", "saving -%", "tolerances as they are: -)"))
+
+
+def test_a_subnormal_tolerance_gives_no_infinite_number_and_no_warning(tmp_path):
+    """A machine's tolerance of 5e-324 m: its cost and ratio overflow; the JSON says null, the figure
+    leaves the bar out, nothing warns."""
+    import copy
+
+    from hkmu.machine import machine_from_dict
+    from hkmu.plots import plot_allocation
+
+    raw = copy.deepcopy(load_machine().raw)
+    raw["tolerances"]["zero_offset_m"] = 5e-324
+    model = ErrorModel(machine_from_dict(raw, "tiny.toml"))
+    tmap = tl.tool_error_map(model, n=3)
+    design = tl.design_tolerances(model, tmap, tl.default_costs(model.errors), {"sigma_T": SPEC_T}, "mean", samples=0)
+    d = design.to_dict()
+    json.dumps(d, allow_nan=False, default=float)
+    tiny = [r for r in d["errors"] if r["class"] == "zero_offset"]
+    assert tiny and all(r["ratio"] is None for r in tiny) and d["shipped_cost"] is None
+    assert np.isnan(design.ratios()[model.tolerances < 1e-300]).all()
+    assert plot_allocation(design, tmp_path / "allocation.png").stat().st_size > 10_000

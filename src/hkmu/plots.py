@@ -563,7 +563,7 @@ def plot_allocation(design, path: str | Path) -> Path:
     fig, axes = subplots(1, 2, figsize=(17, 5.2), gridspec_kw={"width_ratios": [3, 1.3]}, left=0.8, right=0.2,
                          bottom=0.5 + text_width([e.name for e in design.errors], 6), top=0.4, wgap=0.8)
     ax = axes[0]
-    ratio = a.tolerances / np.where(design.shipped > 0, design.shipped, np.nan)
+    ratio = design.ratios()
     x = np.arange(len(ratio))
     colors = [_CLASS_COLORS[c] for c in design.costs.classes]
     ax.bar(x, ratio, color=colors, edgecolor=["k" if b else c for b, c in zip(a.at_bound, colors, strict=True)],

@@ -713,10 +713,11 @@ class Costs:
     source: str = "defaults"
 
     def per_error(self, t) -> np.ndarray:
-        """``c_k(t_k)`` (n,); a zero tolerance costs ``inf`` in the reciprocal model."""
+        """``c_k(t_k)`` (n,); a zero (or subnormal) tolerance costs ``inf`` in the reciprocal model."""
         t = np.asarray(t, float)
         if self.model == "reciprocal":
-            return self.a + np.divide(self.b, t, out=np.full(np.broadcast(self.b, t).shape, np.inf), where=t > 0)
+            with np.errstate(over="ignore"):
+                return self.a + np.divide(self.b, t, out=np.full(np.broadcast(self.b, t).shape, np.inf), where=t > 0)
         return self.a * np.exp(-self.b * t)
 
     def value(self, t) -> float:
@@ -727,7 +728,8 @@ class Costs:
         """``dc_k / dt_k`` (n,)."""
         t = np.asarray(t, float)
         if self.model == "reciprocal":
-            return -np.divide(self.b, t**2, out=np.full(np.broadcast(self.b, t).shape, np.inf), where=t > 0)
+            with np.errstate(over="ignore", under="ignore"):
+                return -np.divide(self.b, t**2, out=np.full(np.broadcast(self.b, t).shape, np.inf), where=t > 0)
         return -self.a * self.b * np.exp(-self.b * t)
 
     def in_variances(self, v, sigma_fraction: float) -> tuple[float, np.ndarray, np.ndarray]:
@@ -1401,16 +1403,25 @@ class ToleranceDesign:
         return _all_values(self.tmap, self.uniform_scale * self.shipped, self.sigma_fraction,
                            self.allocation.statistic)
 
+    def ratios(self) -> np.ndarray:
+        """Allocated / the machine's tolerance (n,); NaN where that is not a finite number (a machine's
+        tolerance of 0, or so small that the ratio overflows)."""
+        with np.errstate(over="ignore"):
+            ratio = np.divide(self.allocation.tolerances, self.shipped, out=np.full(len(self.shipped), np.nan),
+                              where=self.shipped > 0)
+        return np.where(np.isfinite(ratio), ratio, np.nan)
+
     def rows(self) -> list[dict]:
         """One row per error: shipped and allocated tolerance (um or deg), ratio, bound, cost."""
         a = self.allocation
         per = self.costs.per_error(a.tolerances)
+        ratio = self.ratios()
         out = []
         for k, e in enumerate(self.errors):
             conv = math.degrees if e.unit == "rad" else (lambda x: x * 1e6)
             out.append({"name": e.name, "class": self.costs.classes[k], "unit": "deg" if e.unit == "rad" else "um",
                         "shipped": conv(self.shipped[k]), "allocated": conv(a.tolerances[k]),
-                        "ratio": float(a.tolerances[k] / self.shipped[k]) if self.shipped[k] > 0 else None,
+                        "ratio": _finite_or_none(ratio[k]),
                         "bound": {-1: "tightest", 1: "loosest"}.get(int(a.at_bound[k]), ""), "cost": float(per[k])})
         return out
 
@@ -1518,6 +1529,8 @@ def mc_candidate_rows(tmap: ToolErrorMap, v, statistic: str, samples: int) -> np
 
 
 def _finite_or_none(x: float) -> float | None:
+    """``x`` where it is finite, else ``None`` (JSON has no infinity)."""
+    x = float(x)
     return x if math.isfinite(x) else None
 
 
