@@ -51,3 +51,17 @@ def test_orientation_slice_mirror(machine):
     psi, theta, ok = orientation_slice(machine, 0.25, step_deg=2.0)
     np.testing.assert_array_equal(ok, ok[::-1, :])
     assert ok[np.argmin(np.abs(psi)), np.argmin(np.abs(theta))]
+
+
+def test_the_scan_does_not_depend_on_its_batches_or_threads(machine):
+    """Two threads over batches of 700 poses against one pass: the same grid bit for bit; the progress
+    counts every pose once, in increasing order."""
+    kw = dict(step_deg=4.0, step_m=0.05, refine=False)
+    calls = []
+    one = scan_workspace(machine, chunk=10**6, workers=1, **kw)
+    split = scan_workspace(machine, chunk=700, workers=2, progress=lambda done, n: calls.append((done, n)), **kw)
+    for name in ("reachable", "reasons", "parasitic_xy"):
+        assert np.array_equal(getattr(one, name), getattr(split, name), equal_nan=True)
+    n = one.reachable.size
+    assert len(calls) == -(-n // 700) and [c[0] for c in calls] == sorted(c[0] for c in calls) and calls[-1] == (n, n)
+    assert one.ranges == split.ranges

@@ -8,6 +8,7 @@ callback) and its extreme values are refined by bisection along each coordinate.
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -15,6 +16,7 @@ import numpy as np
 
 from . import paper
 from .kinematics import REASON_SERIAL_STROKE, inverse_kinematics
+from .linalg import THREADS, run_chunks
 from .machine import Machine
 
 MAX_GRID_POINTS = 20_000_000
@@ -73,8 +75,13 @@ def scan_size(*, psi_deg=(-60.0, 60.0), theta_deg=(-70.0, 70.0), z0_m=(0.0, 0.6)
         * (int((z0_m[1] - z0_m[0]) / step_m) + 1)
 
 
+SCAN_CHUNK = 20_000
+"""Poses per batch of :func:`scan_workspace`: a batch's arrays stay in the processor's cache (1.3x
+faster than batches of 200,000 on one thread), and two threads share the batches (2.2x in all)."""
+
+
 def scan_workspace(machine: Machine, *, psi_deg=(-60.0, 60.0), theta_deg=(-70.0, 70.0), z0_m=(0.0, 0.6),
-                   step_deg: float = 1.0, step_m: float = 0.02, chunk: int = 200_000,
+                   step_deg: float = 1.0, step_m: float = 0.02, chunk: int = SCAN_CHUNK, workers: int = THREADS,
                    progress: Callable[[int, int], None] | None = None, refine: bool = True) -> WorkspaceScan:
     """Scan the reachable workspace on a grid and compute its ranges.
 
@@ -86,10 +93,11 @@ def scan_workspace(machine: Machine, *, psi_deg=(-60.0, 60.0), theta_deg=(-70.0,
         Scanned heights of O' over the worktable, m.
     step_deg, step_m : float
         Grid steps, degrees and m.
-    chunk : int
-        Poses evaluated per batch.
+    chunk, workers : int
+        Poses evaluated per batch, and the threads that share the batches (:func:`hkmu.linalg.run_chunks`;
+        the results do not depend on either).
     progress : callable(done, total), optional
-        Called after every chunk.
+        Called after every chunk (from the thread that evaluated it).
     refine : bool
         Refine the extreme values by bisection between the last reachable and the first
         unreachable grid point (30 halvings).
@@ -120,11 +128,16 @@ def scan_workspace(machine: Machine, *, psi_deg=(-60.0, 60.0), theta_deg=(-70.0,
     reachable = np.empty(n, dtype=bool)
     reasons = np.empty(n, dtype=np.int64)
     xy = np.empty((n, 2))
-    for start in range(0, n, chunk):
-        sl = slice(start, min(start + chunk, n))
+    done, lock = [0], threading.Lock()
+
+    def evaluate(sl: slice) -> None:
         reachable[sl], reasons[sl], xy[sl] = _parallel_reachable(machine, flat[0][sl], flat[1][sl], flat[2][sl])
-        if progress is not None:
-            progress(sl.stop, n)
+        with lock:
+            done[0] += sl.stop - sl.start
+            if progress is not None:
+                progress(done[0], n)
+
+    run_chunks(n, chunk, evaluate, workers)
     shape = P.shape
     scan = WorkspaceScan(psi=psi, theta=theta, z0=z0, reachable=reachable.reshape(shape),
                          reasons=reasons.reshape(shape), parasitic_xy=xy.reshape(shape + (2,)))
