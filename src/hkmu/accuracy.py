@@ -436,7 +436,7 @@ def _monte_carlo(J: np.ndarray, sigmas, n_samples: int, seed: int, percentile: f
                  progress: Callable[[int, int], None] | None) -> dict[str, dict[str, np.ndarray]]:
     P = J.shape[0]
     D = draw_samples(sigmas, n_samples, seed, workers=workers)
-    order = _OrderStatistic.of(n_samples, percentile / 100.0)
+    order = OrderStatistic.of(n_samples, percentile / 100.0)
     thresholds = _tail_thresholds(J, sigmas, percentile)
     out = {name: {k: np.empty(P) for k in ("mean", "rms", "p", "max", "sem")} for name in INDICES}
     done = [0]
@@ -458,7 +458,7 @@ INDICES = ("sigma_T", "sigma_R")
 
 
 @dataclass(frozen=True)
-class _OrderStatistic:
+class OrderStatistic:
     """The sample percentile as numpy's linear interpolation between two order statistics."""
 
     n: int
@@ -467,7 +467,7 @@ class _OrderStatistic:
     frac: float
 
     @classmethod
-    def of(cls, n: int, p: float) -> _OrderStatistic:
+    def of(cls, n: int, p: float) -> OrderStatistic:
         h = (n - 1) * p
         k_lo = int(math.floor(h))
         return cls(n=n, k_lo=k_lo, k_hi=min(k_lo + 1, n - 1), frac=h - k_lo)
@@ -549,7 +549,7 @@ class _Tally:
             self.tail.append((r_idx, sq.ravel()[idx]))
             self.count += np.bincount(r_idx, minlength=len(self.count))
 
-    def statistics(self, order: _OrderStatistic, all_values: Callable[[int], np.ndarray]) -> dict[str, np.ndarray]:
+    def statistics(self, order: OrderStatistic, all_values: Callable[[int], np.ndarray]) -> dict[str, np.ndarray]:
         """``mean``, ``rms``, ``max``, ``sem`` and ``p``; ``all_values(i)`` gives every sample of
         pose ``i`` where too few values passed the threshold."""
         N = self.n
@@ -561,7 +561,7 @@ class _Tally:
             p, top = self._tail_statistics(order, all_values)
         return {"mean": mean, "rms": np.sqrt(mean_sq), "max": top, "sem": np.sqrt(var / N), "p": p}
 
-    def _tail_statistics(self, order: _OrderStatistic, all_values: Callable[[int], np.ndarray]
+    def _tail_statistics(self, order: OrderStatistic, all_values: Callable[[int], np.ndarray]
                          ) -> tuple[np.ndarray, np.ndarray]:
         """The percentile and the maximum from the kept tail (the maximum is in it)."""
         below = self.n - self.count

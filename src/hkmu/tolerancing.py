@@ -80,6 +80,7 @@ import numpy as np
 from . import distributions, paper
 from .accuracy import (
     PERCENTILE,
+    OrderStatistic,
     chi3_pdf,
     exact_norm_stats,
     monte_carlo,
@@ -1492,8 +1493,6 @@ def mc_estimate_bounds(C, statistic: str, samples: int, eps: float = MC_SCREEN_E
       do, a binomial tail :math:`I_q(N - k_{hi}, k_{hi} + 1)`; ``q`` is where that tail is
       ``eps`` (``scipy.special.betaincinv``), and likewise below.
     """
-    from .accuracy import _OrderStatistic
-
     _check_statistic(statistic)
     C = np.asarray(C, float)
     N = int(samples)
@@ -1505,7 +1504,7 @@ def mc_estimate_bounds(C, statistic: str, samples: int, eps: float = MC_SCREEN_E
             return mean - t, mean + t
         ms = lam.sum(-1)
         return np.sqrt(np.maximum(ms - lam[..., -1] / N, 0.0)) - t, np.sqrt(ms) + t
-    order = _OrderStatistic.of(N, PERCENTILE / 100.0)
+    order = OrderStatistic.of(N, PERCENTILE / 100.0)
     special = distributions.special()
     m_up, m_lo = N - order.k_hi, N - order.k_lo - 1  # samples above the bound needed / allowed
     level_hi = 1.0 - float(special.betaincinv(m_up, N - m_up + 1, eps))
