@@ -1523,6 +1523,8 @@ def mc_candidate_rows(tmap: ToolErrorMap, v, statistic: str, samples: int) -> np
     keep = np.zeros(tmap.n_poses, bool)
     for rows in (LINEAR, ANGULAR):
         lo, hi = mc_estimate_bounds(C[:, rows, rows], statistic, samples)
+        if not (np.isfinite(lo).all() and np.isfinite(hi).all()):  # no bound to screen with: every pose
+            return np.arange(tmap.n_poses)
         keep |= hi >= np.max(lo)
     return np.flatnonzero(keep)
 
