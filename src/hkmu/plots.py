@@ -55,8 +55,7 @@ def text_width(labels, fontsize: float = 10.0) -> float:
 def _log_scale_if_positive(ax, values) -> None:
     """A log y axis where the data (arrays, None for a missing value) have a positive finite value;
     else it stays linear (a machine without errors: every value 0, which a log axis cannot show)."""
-    v = np.concatenate([np.asarray([np.nan if x is None else x for x in np.ravel(a)], float) for a in values] or
-                       [np.zeros(0)])
+    v = np.array([np.nan if x is None else x for a in values for x in np.ravel(a)], float)
     if np.any(np.isfinite(v) & (v > 0)):
         ax.set_yscale("log")
 
