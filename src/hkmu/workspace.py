@@ -148,22 +148,30 @@ def scan_workspace(machine: Machine, *, psi_deg=(-60.0, 60.0), theta_deg=(-70.0,
     return scan
 
 
-def _bisect_extreme(machine: Machine, start: np.ndarray, axis: int, step: float) -> float:
-    """Largest reachable value of coordinate ``axis`` between ``start`` (reachable) and ``start + step``.
-
-    ``start`` is (k, 3) of (psi, theta, z0) candidates, all reachable; ``step`` signed.
-    Returns the extreme over the candidates.
-    """
-    lo = np.zeros(len(start))
-    hi = np.ones(len(start))
+def _bisect_extremes(machine: Machine, extremes: list[tuple[np.ndarray, int, float]]) -> list[float]:
+    """Largest reachable value of coordinate ``axis`` between ``start`` (reachable) and ``start + step``,
+    for each ``(start, axis, step)`` of ``extremes``: ``start`` (k, 3) of (psi, theta, z0) candidates, all
+    reachable, ``step`` signed.  Every candidate of every extreme is halved 30 times in one batch (one
+    inverse kinematics per halving); each returns the extreme over its candidates."""
+    starts = np.concatenate([start for start, _, _ in extremes])
+    axis = np.concatenate([np.full(len(start), a) for start, a, _ in extremes])
+    step = np.concatenate([np.full(len(start), st) for start, _, st in extremes])
+    rows = np.arange(len(starts))
+    lo, hi = np.zeros(len(starts)), np.ones(len(starts))
     for _ in range(30):
         mid = 0.5 * (lo + hi)
-        pts = start.copy()
-        pts[:, axis] += mid * step
+        pts = starts.copy()
+        pts[rows, axis] += mid * step
         ok, _, _ = _parallel_reachable(machine, pts[:, 0], pts[:, 1], pts[:, 2])
         lo = np.where(ok, mid, lo)
         hi = np.where(ok, hi, mid)
-    return float((start[:, axis] + lo * step).max() if step > 0 else (start[:, axis] + lo * step).min())
+    reached = starts[rows, axis] + lo * step
+    out, first = [], 0
+    for start, _, st in extremes:
+        part = reached[first:first + len(start)]
+        out.append(float(part.max() if st > 0 else part.min()))
+        first += len(start)
+    return out
 
 
 def _ranges(machine: Machine, scan: WorkspaceScan, refine: bool):
@@ -173,10 +181,11 @@ def _ranges(machine: Machine, scan: WorkspaceScan, refine: bool):
     out = {}
     edges = []
     names = ("psi_deg", "theta_deg", "z_m")
+    vals: dict[str, list] = {name: [] for name in names}
+    to_refine = []  # (name, slot, (start, axis, signed step))
     for axis, name in enumerate(names):
         g = grids[axis]
         step = g[1] - g[0] if len(g) > 1 else 0.0
-        vals = []
         for sign in (-1, +1):
             k = idx[:, axis].min() if sign < 0 else idx[:, axis].max()
             if k in (0, len(g) - 1):
@@ -184,10 +193,14 @@ def _ranges(machine: Machine, scan: WorkspaceScan, refine: bool):
             sel = idx[idx[:, axis] == k]
             start = np.stack([grids[a][sel[:, a]] for a in range(3)], axis=-1)
             if refine and step > 0 and 0 < k < len(g) - 1:
-                vals.append(_bisect_extreme(machine, start, axis, sign * step))
-            else:
-                vals.append(float(g[k]))
-        out[name] = (min(vals), max(vals))
+                to_refine.append((name, len(vals[name]), (start, axis, sign * step)))
+            vals[name].append(float(g[k]))
+    if to_refine:
+        for (name, slot, _), value in zip(to_refine, _bisect_extremes(machine, [r[2] for r in to_refine]),
+                                          strict=True):
+            vals[name][slot] = value
+    for name in names:
+        out[name] = (min(vals[name]), max(vals[name]))
     out["psi_deg"] = tuple(float(np.degrees(v)) for v in out["psi_deg"])
     out["theta_deg"] = tuple(float(np.degrees(v)) for v in out["theta_deg"])
     corners = serial_corners(machine)
