@@ -210,3 +210,19 @@ def test_exact_mean_gradient_against_finite_differences():
         up[:, i] += h
         dn[:, i] -= h
         assert np.allclose((norm_mean(up) - norm_mean(dn)) / (2 * h), grad[:, i], rtol=1e-7)
+
+
+def test_the_last_standard_normal_draws_are_kept_and_give_the_same_machines(monkeypatch):
+    import hkmu.accuracy as acc
+
+    acc.clear_cache()
+    sig = np.linspace(1e-6, 1e-5, 7)
+    first = acc.draw_samples(sig, 5000, seed=4)
+    Z = acc.standard_normals(5000, 7, seed=4)
+    assert acc.standard_normals(5000, 7, seed=4) is Z and not Z.flags.writeable  # kept, and nobody can change it
+    acc.clear_cache()
+    assert np.array_equal(acc.draw_samples(sig, 5000, seed=4), first)  # the same machines drawn afresh
+    assert np.array_equal(first, acc.standard_normals(5000, 7, seed=4) * sig)
+    assert not np.array_equal(acc.standard_normals(5000, 7, seed=5), Z)
+    monkeypatch.setattr(acc, "NORMALS_KEPT_BYTES", 1000)
+    assert acc.standard_normals(5000, 7, seed=6) is not acc.standard_normals(5000, 7, seed=6)  # too big to keep

@@ -170,8 +170,11 @@ _MEMO = _Memo()
 
 
 def clear_cache() -> None:
-    """Forget the stored statistics (see :class:`_Memo`); for timing the computations themselves."""
+    """Forget the stored statistics (see :class:`_Memo`) and the kept standard normal draws
+    (:func:`standard_normals`); for timing the computations themselves."""
     _MEMO.clear()
+    with _NORMALS_LOCK:
+        _NORMALS.clear()
 
 
 # ---------------------------------------------------------------------------------------
@@ -371,22 +374,46 @@ def draw_samples(sigmas, n_samples: int, seed: int = 0, *, workers: int = 1) -> 
     """Error vectors, shape (n_samples, n_errors): block k of SAMPLE_BLOCK samples from seed (seed, k).
 
     The same seed gives the same machines whatever is evaluated with them (and however many
-    ``workers`` threads draw the blocks).
+    ``workers`` threads draw the blocks): the standard normal draws scaled by ``sigmas``
+    (:func:`standard_normals`, kept for the next call with the same sizes and seed).
     """
     sigmas = np.asarray(sigmas, float)
     if not 1 <= n_samples <= MAX_SAMPLES:
         raise ValueError(f"samples must be in [1, {MAX_SAMPLES}] (use the exact method for exact statistics), "
                          f"got {n_samples}")
+    return standard_normals(n_samples, len(sigmas), seed, workers=workers) * sigmas
+
+
+NORMALS_KEPT_BYTES = 256 * 2**20
+"""The last standard normal draws are kept up to this size (10^5 machines x 94 errors: 75 MB): a
+study's Monte Carlo runs (both workspaces, the compensation's methods, the tolerance checks) draw
+the same machines from the same seed."""
+_NORMALS: dict = {}
+_NORMALS_LOCK = threading.Lock()
+
+
+def standard_normals(n_samples: int, n_errors: int, seed: int = 0, *, workers: int = 1) -> np.ndarray:
+    """Standard normal draws (n_samples, n_errors), block k of SAMPLE_BLOCK rows from the seed (seed, k);
+    read-only, the last ones kept (:data:`NORMALS_KEPT_BYTES`)."""
+    key = (int(n_samples), int(n_errors), seed)
+    with _NORMALS_LOCK:
+        hit = _NORMALS.get(key)
+    if hit is not None:
+        return hit
     n_blocks = -(-n_samples // SAMPLE_BLOCK)
-    D = np.empty((n_blocks * SAMPLE_BLOCK, len(sigmas)))
+    Z = np.empty((n_blocks * SAMPLE_BLOCK, n_errors))
 
     def draw(rows: slice) -> None:
-        np.random.default_rng([seed, rows.start // SAMPLE_BLOCK]).standard_normal(out=D[rows])
+        np.random.default_rng([seed, rows.start // SAMPLE_BLOCK]).standard_normal(out=Z[rows])
 
-    run_chunks(len(D), SAMPLE_BLOCK, draw, workers)
-    D = D[:n_samples]
-    D *= sigmas
-    return D
+    run_chunks(len(Z), SAMPLE_BLOCK, draw, workers)
+    Z = Z[:n_samples]
+    Z.flags.writeable = False
+    if Z.nbytes <= NORMALS_KEPT_BYTES:
+        with _NORMALS_LOCK:
+            _NORMALS.clear()
+            _NORMALS[key] = Z
+    return Z
 
 
 def monte_carlo(J, sigmas, n_samples: int = 100_000, seed: int = 0, *, percentile: float = PERCENTILE,
