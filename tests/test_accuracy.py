@@ -12,9 +12,11 @@ from scipy.integrate import quad
 from hkmu.accuracy import (
     accuracy_study,
     cei,
+    concentrate_columns,
     exact_norm_stats,
     exact_stats,
     monte_carlo,
+    row_plan,
     study_grid,
     variance_shares,
 )
@@ -226,3 +228,57 @@ def test_the_last_standard_normal_draws_are_kept_and_give_the_same_machines(monk
     assert not np.array_equal(acc.standard_normals(5000, 7, seed=5), Z)
     monkeypatch.setattr(acc, "NORMALS_KEPT_BYTES", 1000)
     assert acc.standard_normals(5000, 7, seed=6) is not acc.standard_normals(5000, 7, seed=6)  # too big to keep
+
+
+def _residual_like(J, columns, seed=0):
+    """Maps J (P, 6, n) whose ``columns`` are projected off five random directions per pose:
+    rank 1 in those columns, like a residual after compensation by the five actuators."""
+    rng = np.random.default_rng(seed)
+    A = rng.standard_normal((len(J), 6, 5))
+    P = np.eye(6) - A @ np.linalg.pinv(A)
+    R = J.copy()
+    R[..., columns] = P @ J[..., columns]
+    return R
+
+
+@given(st.integers(0, 2**32 - 1), st.integers(1, 93))
+def test_concentrated_columns_keep_both_twist_norms(seed, n_columns):
+    _, J = small_maps(4)
+    columns = np.zeros(J.shape[-1], bool)
+    columns[np.random.default_rng(seed).permutation(J.shape[-1])[:n_columns]] = True
+    R = _residual_like(J, columns, seed)
+    rotated, support = concentrate_columns(R, columns, 1e-12 * np.abs(J).max())
+    assert support is not None
+    np.testing.assert_array_equal(rotated[:, ~support], 0.0)  # exact zeros where the support says so
+    assert not support[[1, 2, 4, 5]][:, columns].any()  # rank 1 (or 0) in each part: only its first row uses them
+    x = np.random.default_rng(seed + 1).standard_normal((J.shape[-1], 7))
+    for part in (slice(0, 3), slice(3, 6)):
+        np.testing.assert_allclose(np.linalg.norm(rotated[:, part] @ x, axis=1),
+                                   np.linalg.norm(R[:, part] @ x, axis=1), rtol=1e-12, atol=1e-12 * np.abs(R).max())
+
+
+def test_row_plan_groups_nested_supports_and_falls_back_to_one_product():
+    support = np.ones((6, 5), bool)
+    assert row_plan(support).dense
+    support[[1, 2, 4, 5], :2] = False
+    support[3, 0] = False
+    plan = row_plan(support)
+    assert plan.groups == (((0,), 5), ((3,), 4), ((1, 2, 4, 5), 3))
+    np.testing.assert_array_equal(support[:, plan.order].sum(axis=1), [5, 3, 3, 4, 3, 3])
+    support[0, 4] = False  # rows 0 and 3 now miss different columns: not nested
+    assert row_plan(support).dense
+
+
+def test_monte_carlo_of_concentrated_maps_equals_the_plain_products():
+    _, J = small_maps()
+    columns = np.arange(J.shape[-1]) % 3 == 0
+    R = _residual_like(J, columns)
+    rotated, support = concentrate_columns(R, columns, 1e-12 * np.abs(J).max())
+    for n in (3000, 30_000):  # full partition and tail-selection paths
+        plain = monte_carlo(R, model().sigmas, n, seed=4)
+        fast = monte_carlo(rotated, model().sigmas, n, seed=4, support=support, chunk=7)
+        for name in plain:
+            for key in plain[name]:
+                np.testing.assert_allclose(fast[name][key], plain[name][key], rtol=1e-12, atol=0)
+    with pytest.raises(ValueError, match="not zero outside the given support"):
+        monte_carlo(R, model().sigmas, 100, support=support)

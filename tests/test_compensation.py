@@ -81,6 +81,25 @@ def test_study_uses_the_same_machines_as_the_accuracy_study():
     assert tab["projection"]["sigma_T_um"]["improvement_over_projection_mean_pct"] == pytest.approx(0.0)
 
 
+def test_every_method_samples_its_residual_maps_as_the_plain_monte_carlo():
+    """The concentrated products (accuracy.concentrate_columns) give the statistics of the residual
+    maps themselves: the same machines, round-off apart."""
+    from hkmu.accuracy import monte_carlo, study_grid
+
+    s = setup()
+    model = s["model"]
+    comp = compensation_study(model, s["ident"], "orientation", method="mc", samples=30_000, seed=3, n=5)
+    g = study_grid(model.machine, "orientation", 5)
+    ik = inverse_kinematics(model.machine, g.poses[g.reachable], check=False)
+    maps = residual_maps(model, ik, compensated_sets(model, s["ident"], True))
+    for method in ("projection", "modified"):
+        plain = monte_carlo(maps.R[method], model.sigmas, 30_000, seed=3)
+        for name in ("sigma_T", "sigma_R"):
+            for key in ("mean", "rms", "p", "max"):
+                np.testing.assert_allclose(comp.stats[method][name][key][g.reachable], plain[name][key],
+                                           rtol=1e-11, atol=1e-12 * plain[name][key].max())
+
+
 def test_exact_and_monte_carlo_compensation_agree():
     s = setup()
     a = compensation_study(s["model"], s["ident"], "position", method="mc", samples=20000, seed=2, n=5).table()

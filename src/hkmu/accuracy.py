@@ -370,18 +370,25 @@ def exact_stats(J, sigmas, percentile: float = PERCENTILE, rtol: float = 1e-12) 
 # ---------------------------------------------------------------------------------------
 
 
-def draw_samples(sigmas, n_samples: int, seed: int = 0, *, workers: int = 1) -> np.ndarray:
+def draw_samples(sigmas, n_samples: int, seed: int = 0, *, workers: int = 1, order: np.ndarray | None = None
+                 ) -> np.ndarray:
     """Error vectors, shape (n_samples, n_errors): block k of SAMPLE_BLOCK samples from seed (seed, k).
 
     The same seed gives the same machines whatever is evaluated with them (and however many
     ``workers`` threads draw the blocks): the standard normal draws scaled by ``sigmas``
-    (:func:`standard_normals`, kept for the next call with the same sizes and seed).
+    (:func:`standard_normals`, kept for the next call with the same sizes and seed); with
+    ``order`` (n_errors,), their columns in that order (the same numbers).
     """
     sigmas = np.asarray(sigmas, float)
     if not 1 <= n_samples <= MAX_SAMPLES:
         raise ValueError(f"samples must be in [1, {MAX_SAMPLES}] (use the exact method for exact statistics), "
                          f"got {n_samples}")
-    return standard_normals(n_samples, len(sigmas), seed, workers=workers) * sigmas
+    Z = standard_normals(n_samples, len(sigmas), seed, workers=workers)
+    if order is None:
+        return Z * sigmas
+    D = np.take(Z, order, axis=-1)  # one new array (first touches of its pages are slow), 20x Z[:, order]
+    D *= sigmas[order]
+    return D
 
 
 NORMALS_KEPT_BYTES = 256 * 2**20
@@ -417,8 +424,8 @@ def standard_normals(n_samples: int, n_errors: int, seed: int = 0, *, workers: i
 
 
 def monte_carlo(J, sigmas, n_samples: int = 100_000, seed: int = 0, *, percentile: float = PERCENTILE,
-                chunk: int = 32, workers: int = THREADS, progress: Callable[[int, int], None] | None = None
-                ) -> dict[str, dict[str, np.ndarray]]:
+                chunk: int = 32, workers: int = THREADS, progress: Callable[[int, int], None] | None = None,
+                support: np.ndarray | None = None) -> dict[str, dict[str, np.ndarray]]:
     """Monte Carlo statistics of sigma_T and sigma_R at every pose against the same machines.
 
     Every chunk of poses is multiplied with the samples block by block (one GEMM per block
@@ -438,6 +445,11 @@ def monte_carlo(J, sigmas, n_samples: int = 100_000, seed: int = 0, *, percentil
         Poses per matrix product; results do not depend on it.
     workers : int
         Threads, each with single-threaded BLAS.
+    support : ndarray (6, n) of bool, optional
+        The columns in which each row of the maps may be non-zero, the same at every pose (the
+        others are exactly 0 at every pose: checked).  Rows with fewer columns cost fewer
+        products when the supports are nested (:func:`row_plan`; :func:`concentrate_columns`
+        makes them so).  None: every column of every row, the products of the plain maps.
 
     Returns
     -------
@@ -447,11 +459,15 @@ def monte_carlo(J, sigmas, n_samples: int = 100_000, seed: int = 0, *, percentil
         ``J`` and ``sigmas`` and the settings (:class:`_Memo`).
     """
     J = np.ascontiguousarray(J, dtype=float)
-    key = _Memo.key(J, sigmas, kind="mc", n_samples=n_samples, seed=seed, percentile=percentile)
+    plan = row_plan(np.ones(J.shape[-2:], bool) if support is None else support)
+    if support is not None and np.any(J[:, ~np.asarray(support, bool)]):
+        raise ValueError("the error maps are not zero outside the given support")
+    key = _Memo.key(J, sigmas, kind="mc", n_samples=n_samples, seed=seed, percentile=percentile,
+                    **({} if plan.dense else {"plan": repr(plan)}))
 
     def compute() -> dict:
         with single_threaded_blas():  # the workers are the threads
-            return _monte_carlo(J, sigmas, n_samples, seed, percentile, chunk, workers, progress)
+            return _monte_carlo(J, sigmas, n_samples, seed, percentile, chunk, workers, progress, plan)
 
     out = _MEMO.get(key, compute)
     if progress is not None:
@@ -460,18 +476,21 @@ def monte_carlo(J, sigmas, n_samples: int = 100_000, seed: int = 0, *, percentil
 
 
 def _monte_carlo(J: np.ndarray, sigmas, n_samples: int, seed: int, percentile: float, chunk: int, workers: int,
-                 progress: Callable[[int, int], None] | None) -> dict[str, dict[str, np.ndarray]]:
+                 progress: Callable[[int, int], None] | None, plan: RowPlan) -> dict[str, dict[str, np.ndarray]]:
     P = J.shape[0]
-    D = draw_samples(sigmas, n_samples, seed, workers=workers)
-    order = OrderStatistic.of(n_samples, percentile / 100.0)
     thresholds = _tail_thresholds(J, sigmas, percentile)
+    D = draw_samples(sigmas, n_samples, seed, workers=workers, order=plan.order)
+    if plan.order is not None:  # the columns that most rows use first
+        J = np.take(J, plan.order, axis=-1)
+    order = OrderStatistic.of(n_samples, percentile / 100.0)
     out = {name: {k: np.empty(P) for k in ("mean", "rms", "p", "max", "sem")} for name in INDICES}
     done = [0]
 
     def run(rows: slice) -> None:
-        tallies = _sample_chunk(J[rows], D, {name: thresholds[name][rows] for name in INDICES})
+        tallies = _sample_chunk(plan.split(J[rows]), D, {name: thresholds[name][rows] for name in INDICES}, plan)
         for name, tally in tallies.items():
-            for key, value in tally.statistics(order, lambda i, name=name: _all_values(J[rows][i], D, name)).items():
+            for key, value in tally.statistics(
+                    order, lambda i, name=name: _all_values(plan.split(J[rows][i:i + 1]), D, name, plan)).items():
                 out[name][key][rows] = value
         done[0] += rows.stop - rows.start
         if progress is not None:
@@ -520,31 +539,114 @@ def _tail_thresholds(J, sigmas, percentile: float) -> dict[str, np.ndarray]:
     return out
 
 
-def _squared_norms(Jc: np.ndarray, D: np.ndarray) -> dict[str, np.ndarray]:
-    """Squared norms of the linear and angular parts of the twists of poses Jc (k, 6, n) for
-    samples D (m, n): ``{"sigma_T": (k, m), "sigma_R": (k, m)}``."""
-    T = (Jc.reshape(-1, Jc.shape[-1]) @ D.T).reshape(Jc.shape[0], 6, -1)
-    T *= T
-    sR = T[:, 0] + T[:, 1]
-    sR += T[:, 2]
-    sT = T[:, 3] + T[:, 4]
-    sT += T[:, 5]
+@dataclass(frozen=True)
+class RowPlan:
+    """How the rows of the error maps meet the samples: ``groups`` of (rows, columns), each
+    group's rows multiplied with the samples' first ``columns`` columns in one product, after
+    the maps' and the samples' columns are put in ``order`` (None: as they are)."""
+
+    order: np.ndarray | None
+    groups: tuple[tuple[tuple[int, ...], int], ...]
+
+    @property
+    def dense(self) -> bool:
+        return self.order is None
+
+    def split(self, Jc: np.ndarray) -> list[np.ndarray]:
+        """The groups' rows of the maps Jc (k, 6, n) (columns in ``order``): (k * rows, columns) each."""
+        if self.dense:
+            return [Jc.reshape(-1, Jc.shape[-1])]
+        return [np.ascontiguousarray(Jc[:, list(rows), :m]).reshape(-1, m) for rows, m in self.groups]
+
+    def __repr__(self) -> str:
+        order = None if self.order is None else self.order.tolist()
+        return f"RowPlan(order={order}, groups={self.groups})"
+
+
+def row_plan(support: np.ndarray) -> RowPlan:
+    """The products of maps whose rows are non-zero only in ``support`` (6, n) bool.
+
+    When the supports are nested (each row's columns include those of every row with fewer),
+    putting the columns of more rows first makes every row's support a leading block; rows with
+    the same support then form one product over those columns.  Otherwise (or when every row
+    uses every column) one product of all rows and columns.
+    """
+    support = np.asarray(support, bool)
+    n = support.shape[-1]
+    dense = RowPlan(order=None, groups=((tuple(range(support.shape[0])), n),))
+    if support.all():
+        return dense
+    order = np.argsort(-support.sum(axis=0), kind="stable")
+    s = support[:, order]
+    lengths = s.sum(axis=1)
+    if not all(s[r, :m].all() for r, m in enumerate(lengths)):
+        return dense
+    groups = tuple((tuple(int(r) for r in np.flatnonzero(lengths == m)), int(m))
+                   for m in sorted(set(lengths.tolist()), reverse=True))
+    return RowPlan(order=order, groups=groups)
+
+
+def concentrate_columns(J: np.ndarray, columns: np.ndarray, atol: float) -> tuple[np.ndarray, np.ndarray | None]:
+    """The maps J (P, 6, n) with each 3-row block (omega, v) rotated so that the ``columns`` (n,)
+    bool fill its first rows, and the support of the result for :func:`monte_carlo`.
+
+    In each block, the left singular vectors of the ``columns`` part become the rows, so its
+    rank (at most 3; 1 for a residual map projected off five actuator directions) is the number
+    of rows that use those columns: the others' entries there (singular values at or below
+    ``atol``, round-off) are set to 0.  A rotation within a block keeps the norms of the block's
+    twist parts, sigma_R and sigma_T (Eq 25), so the statistics are those of J to round-off.
+
+    Returns
+    -------
+    J : ndarray (P, 6, n)
+        The rotated maps (J itself when no column is named or there is no pose).
+    support : ndarray (6, n) of bool or None
+        The columns each row may use; None when every row uses every column.
+    """
+    columns = np.asarray(columns, bool)
+    if not columns.any() or J.shape[0] == 0:
+        return J, None
+    out = np.empty_like(J)
+    support = np.ones(J.shape[-2:], bool)
+    for block in (ANGULAR, LINEAR):
+        U, s, _ = np.linalg.svd(J[:, block][..., columns])
+        rank = int((s > atol).sum(axis=-1).max())
+        out[:, block] = np.swapaxes(U, -1, -2) @ J[:, block]
+        below = slice(block.start + rank, block.stop)
+        out[:, below, :] *= ~columns  # round-off of the columns' rank, exactly 0
+        support[below] = ~columns
+    return out, None if support.all() else support
+
+
+def _squared_norms(parts: list[np.ndarray], D: np.ndarray, plan: RowPlan) -> dict[str, np.ndarray]:
+    """Squared norms of the linear and angular parts of the twists of k poses (the maps' groups
+    of rows, :meth:`RowPlan.split`) for samples D (m, n): ``{"sigma_T": (k, m), "sigma_R": (k, m)}``."""
+    rows: dict[int, np.ndarray] = {}
+    for A, (group, columns) in zip(parts, plan.groups, strict=True):
+        T = (A @ D[:, :columns].T).reshape(-1, len(group), D.shape[0])
+        T *= T
+        rows.update((r, T[:, j]) for j, r in enumerate(group))
+    sR = rows[0] + rows[1]
+    sR += rows[2]
+    sT = rows[3] + rows[4]
+    sT += rows[5]
     return {"sigma_T": sT, "sigma_R": sR}
 
 
-def _sample_chunk(Jc: np.ndarray, D: np.ndarray, thresholds: dict[str, np.ndarray]) -> dict[str, _Tally]:
-    """Tallies of both indices over all samples for the poses Jc (k, 6, n), block by block."""
+def _sample_chunk(parts: list[np.ndarray], D: np.ndarray, thresholds: dict[str, np.ndarray], plan: RowPlan
+                  ) -> dict[str, _Tally]:
+    """Tallies of both indices over all samples for a chunk of poses (their groups of rows), block by block."""
     N = D.shape[0]
-    tallies = {name: _Tally(Jc.shape[0], N, thresholds[name]) for name in INDICES}
+    tallies = {name: _Tally(len(thresholds[name]), N, thresholds[name]) for name in INDICES}
     for b in range(0, N, SAMPLE_BLOCK):
-        for name, sq in _squared_norms(Jc, D[b:b + SAMPLE_BLOCK]).items():
+        for name, sq in _squared_norms(parts, D[b:b + SAMPLE_BLOCK], plan).items():
             tallies[name].add(sq, b)
     return tallies
 
 
-def _all_values(Jp: np.ndarray, D: np.ndarray, name: str) -> np.ndarray:
-    """All samples of one index at one pose Jp (6, n), block by block as in the tallies, (N,)."""
-    return np.sqrt(np.concatenate([_squared_norms(Jp[None], D[b:b + SAMPLE_BLOCK])[name][0]
+def _all_values(parts: list[np.ndarray], D: np.ndarray, name: str, plan: RowPlan) -> np.ndarray:
+    """All samples of one index at one pose (its groups of rows), block by block as in the tallies, (N,)."""
+    return np.sqrt(np.concatenate([_squared_norms(parts, D[b:b + SAMPLE_BLOCK], plan)[name][0]
                                    for b in range(0, D.shape[0], SAMPLE_BLOCK)]))
 
 

@@ -35,7 +35,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .accuracy import PERCENTILE, exact_norm_stats, exact_stats, monte_carlo, study_grid, twist_covariance
+from .accuracy import (
+    PERCENTILE,
+    concentrate_columns,
+    exact_norm_stats,
+    exact_stats,
+    monte_carlo,
+    study_grid,
+    twist_covariance,
+)
 from .distributions import normal_sf
 from .errors import ErrorModel
 from .identification import Identification
@@ -230,13 +238,14 @@ def compensation_study(model: ErrorModel, ident: dict[str, Identification], work
     if not g.reachable.any():
         raise ValueError(f"{model.machine.source}: no pose of the {workspace} grid is reachable")
     ik = inverse_kinematics(model.machine, g.poses[g.reachable], check=False)
-    maps = residual_maps(model, ik, compensated_sets(model, ident, zero_offsets))
+    sets = compensated_sets(model, ident, zero_offsets)
+    maps = residual_maps(model, ik, sets)
     t1 = time.perf_counter()
     stats, limited = {}, {}
     for k, m in enumerate(maps.R):  # method by method: a map met before gives its stored statistics
         sub = _progress_part(progress, k, len(maps.R))
-        flat = (_monte_carlo_residual(maps.R[m], maps.R["none"], model.sigmas, samples, seed, sub) if method == "mc"
-                else exact_stats(maps.R[m], model.sigmas))
+        flat = (_monte_carlo_residual(maps.R[m], maps.R["none"], sets[m], model.sigmas, samples, seed, sub)
+                if method == "mc" else exact_stats(maps.R[m], model.sigmas))
         # exact: cheap, and a like-for-like sigma_R (the discount changes only the angular part)
         flat["sigma_R_cut"] = exact_norm_stats(twist_covariance(maps.roll_discounted(m), model.sigmas)[..., :3, :3])
         stats[m] = {name: {key: g.fill(vals) for key, vals in d.items()} for name, d in flat.items()}
@@ -251,24 +260,39 @@ VANISHING = 1e-12
 zero but for round-off (the whole machine at a regular pose)."""
 
 
-def _monte_carlo_residual(R: np.ndarray, J: np.ndarray, sigmas, samples: int, seed: int,
+def _monte_carlo_residual(R: np.ndarray, J: np.ndarray, compensated: np.ndarray, sigmas, samples: int, seed: int,
                           progress: Callable[[int, int], None] | None) -> dict[str, dict[str, np.ndarray]]:
-    """Monte Carlo statistics of a residual map (P, 6, n); at the poses where it vanishes
-    (``VANISHING``) every statistic is 0 without sampling its round-off.  The statistics of a
-    pose do not depend on the other poses, so the others are those of :func:`monte_carlo`."""
+    """Monte Carlo statistics of a residual map (P, 6, n) of the ``compensated`` errors (n,) bool;
+    at the poses where it vanishes (``VANISHING``) every statistic is 0 without sampling its
+    round-off.  The statistics of a pose do not depend on the other poses, so the others are
+    those of :func:`monte_carlo`.
+
+    The compensated errors' columns of a residual ``(I - A A^+) J`` span the complement of the
+    actuator directions: rank 1 of 6 (0 with the free spindle roll), so after rotating each
+    twist part onto it (:func:`concentrate_columns`) one row of each part uses them and the
+    others only the uncompensated columns; the products cost that much less."""
     zero = np.abs(R).max(axis=(-2, -1)) <= VANISHING * np.abs(J).max()
     if not zero.any():
-        return monte_carlo(R, sigmas, samples, seed, progress=progress)
+        return _monte_carlo_concentrated(R, J, compensated, sigmas, samples, seed, progress)
     keys = ("mean", "rms", "p", "max", "sem")
     out = {name: {k: np.zeros(len(R)) for k in keys} for name in ("sigma_T", "sigma_R")}
     if not zero.all():
-        part = monte_carlo(R[~zero], sigmas, samples, seed, progress=progress)
+        part = _monte_carlo_concentrated(R[~zero], J, compensated, sigmas, samples, seed, progress)
         for name, d in part.items():
             for k, v in d.items():
                 out[name][k][~zero] = v
     elif progress is not None:
         progress(len(R), len(R))
     return out
+
+
+def _monte_carlo_concentrated(R: np.ndarray, J: np.ndarray, compensated: np.ndarray, sigmas, samples: int,
+                              seed: int, progress: Callable[[int, int], None] | None
+                              ) -> dict[str, dict[str, np.ndarray]]:
+    """:func:`monte_carlo` of the residual maps R (P, 6, n) rotated by :func:`concentrate_columns`
+    (their round-off below ``VANISHING`` times the largest entry of the uncompensated J dropped)."""
+    rotated, support = concentrate_columns(R, compensated, VANISHING * np.abs(J).max())
+    return monte_carlo(rotated, sigmas, samples, seed, progress=progress, support=support)
 
 
 def _progress_part(progress: Callable[[int, int], None] | None, k: int, parts: int
