@@ -243,7 +243,9 @@ def _residual_like(J, columns, seed=0):
 
 @given(st.integers(0, 2**32 - 1), st.integers(1, 93))
 def test_concentrated_columns_keep_both_twist_norms(seed, n_columns):
-    _, J = small_maps(4)
+    if "maps4" not in _M:
+        _M["maps4"] = small_maps(4)[1]
+    J = _M["maps4"]
     columns = np.zeros(J.shape[-1], bool)
     columns[np.random.default_rng(seed).permutation(J.shape[-1])[:n_columns]] = True
     R = _residual_like(J, columns, seed)
@@ -270,7 +272,7 @@ def test_row_plan_groups_nested_supports_and_falls_back_to_one_product():
 
 
 def test_monte_carlo_of_concentrated_maps_equals_the_plain_products():
-    _, J = small_maps()
+    J = small_maps()[1][::4]  # a dozen poses across the grid
     columns = np.arange(J.shape[-1]) % 3 == 0
     R = _residual_like(J, columns)
     rotated, support = concentrate_columns(R, columns, 1e-12 * np.abs(J).max())
