@@ -386,7 +386,7 @@ def draw_samples(sigmas, n_samples: int, seed: int = 0, *, workers: int = 1, ord
     Z = standard_normals(n_samples, len(sigmas), seed, workers=workers)
     if order is None:
         return Z * sigmas
-    D = np.take(Z, order, axis=-1)  # np.take: 20x faster than Z[:, order] (fancy indexing) at 10^5 x 94
+    D = np.take(Z, order, axis=-1)  # one new array, scaled in place (np.take: 1.7x Z[:, order] here)
     D *= sigmas[order]
     return D
 
