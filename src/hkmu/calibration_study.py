@@ -213,6 +213,17 @@ def _commands(ctx: _Context, case: Case) -> np.ndarray:
     return d[rng.choice(len(d), case.n_commands, replace=False)]
 
 
+def _twists(J: np.ndarray, errors: np.ndarray) -> np.ndarray:
+    """Tool twists (M, P, 6) of M machines' errors (M, n) at P poses of maps J (P, 6, n): one product."""
+    return np.moveaxis((J.reshape(-1, J.shape[-1]) @ errors.T).reshape(J.shape[0], 6, -1), -1, 0)
+
+
+def _tilt(omega: np.ndarray, axis: np.ndarray) -> np.ndarray:
+    """Norm of the rotations omega (M, P, 3) across the tool axes (P, 3) (unit): the tilt of the
+    spindle, rad (the roll about it does not move the cut)."""
+    return np.linalg.norm(omega - (omega * axis).sum(axis=-1)[..., None] * axis, axis=-1)
+
+
 def run_case(ctx: _Context, case: Case, n_machines: int) -> CaseResult:
     """Measure, calibrate and correct ``n_machines`` machines with the campaign of ``case``."""
     t0 = time.perf_counter()
@@ -233,15 +244,13 @@ def run_case(ctx: _Context, case: Case, n_machines: int) -> CaseResult:
     est, converged, _ = fit_many(problem, values)
     J_true, axis = ctx.grid_map(case.true_closure)
     J_model, _ = ctx.grid_map(case.model_closure)
-    before = np.einsum("pin,mn->mpi", J_true, thetas)
-    after = before - np.einsum("pin,mn->mpi", J_model, est)
-    perp = np.eye(3) - axis[:, :, None] * axis[:, None, :]
+    before = _twists(J_true, thetas)
+    after = before - _twists(J_model, est)
     E = estimation_error_covariance(problem.A, problem.prior, problem.layout.free)
     Gp, Ga = ctx.weights(case.model_closure)
     return CaseResult(
         case=case, before_m=np.linalg.norm(before[..., 3:], axis=-1), after_m=np.linalg.norm(after[..., 3:], axis=-1),
-        axis_before_rad=np.linalg.norm(np.einsum("pij,mpj->mpi", perp, before[..., :3]), axis=-1),
-        axis_after_rad=np.linalg.norm(np.einsum("pij,mpj->mpi", perp, after[..., :3]), axis=-1),
+        axis_before_rad=_tilt(before[..., :3], axis), axis_after_rad=_tilt(after[..., :3], axis),
         predicted_rms_m=float(np.sqrt(np.trace(Gp @ E))), predicted_axis_rms_rad=float(np.sqrt(np.trace(Ga @ E))),
         converged=converged, seconds=time.perf_counter() - t0)
 
