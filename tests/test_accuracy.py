@@ -284,3 +284,18 @@ def test_monte_carlo_of_concentrated_maps_equals_the_plain_products():
                 np.testing.assert_allclose(fast[name][key], plain[name][key], rtol=1e-12, atol=0)
     with pytest.raises(ValueError, match="not zero outside the given support"):
         monte_carlo(R, model().sigmas, 100, support=support)
+
+
+def test_monte_carlo_of_maps_with_rows_that_are_zero():
+    """Rows with no column at all (a residual whose compensated part has rank 0 in a block and no
+    uncompensated column) multiply nothing and count as 0."""
+    J = small_maps()[1][::4].copy()
+    J[:, [1, 2, 4, 5]] = 0.0
+    support = np.ones(J.shape[-2:], bool)
+    support[[1, 2, 4, 5]] = False
+    assert row_plan(support).groups == (((0, 3), J.shape[-1]), ((1, 2, 4, 5), 0))
+    plain = monte_carlo(J, model().sigmas, 3000, seed=5)
+    fast = monte_carlo(J, model().sigmas, 3000, seed=5, support=support)
+    for name in plain:
+        for key in plain[name]:
+            np.testing.assert_allclose(fast[name][key], plain[name][key], rtol=1e-12, atol=0)

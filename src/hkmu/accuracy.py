@@ -556,7 +556,7 @@ class RowPlan:
         """The groups' rows of the maps Jc (k, 6, n) (columns in ``order``): (k * rows, columns) each."""
         if self.dense:
             return [Jc.reshape(-1, Jc.shape[-1])]
-        return [np.ascontiguousarray(Jc[:, list(rows), :m]).reshape(-1, m) for rows, m in self.groups]
+        return [np.ascontiguousarray(Jc[:, list(rows), :m]).reshape(len(Jc) * len(rows), m) for rows, m in self.groups]
 
     def __repr__(self) -> str:
         order = None if self.order is None else self.order.tolist()
