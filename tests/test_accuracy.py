@@ -7,9 +7,11 @@ import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
+from scipy import stats as scipy_stats
 from scipy.integrate import quad
 
 from hkmu.accuracy import (
+    PERCENTILE,
     accuracy_study,
     cei,
     concentrate_columns,
@@ -62,13 +64,26 @@ def test_exact_mean_matches_the_1d_integral(lam, seed):
     assert float(exact_norm_stats(C)["mean"]) == pytest.approx(_mean_1d(lam), rel=1e-6)
 
 
-@pytest.mark.parametrize("lam", [[1, 1, 1], [0, 0, 1], [1, 0.1, 0.01], [0, 1, 1]])
-def test_exact_percentile_against_sampling(lam):
+_P = PERCENTILE / 100.0
+CLOSED_FORM_PERCENTILES = [
+    ([1.0, 1.0, 1.0], np.sqrt(scipy_stats.chi2.ppf(_P, 3)), 1e-12),  # chi with 3 degrees of freedom
+    ([0.0, 1.0, 1.0], np.sqrt(-2.0 * np.log1p(-_P)), 1e-10),  # Rayleigh
+    ([0.0, 0.0, 4.0], 2.0 * scipy_stats.norm.ppf(0.5 + _P / 2.0), 1e-8),  # |N(0, 2^2)|: about 3 sigma
+]
+"""Covariances whose norm has a closed-form distribution, its percentile and the accuracy the sphere
+rule reaches (singular covariances converge more slowly: 1.2e-11 for rank 2, 9.2e-10 for rank 1)."""
+
+
+@pytest.mark.parametrize("lam,exact,rtol", CLOSED_FORM_PERCENTILES)
+def test_exact_percentile_against_closed_forms(lam, exact, rtol):
+    assert float(exact_norm_stats(np.diag(lam))["p"]) == pytest.approx(exact, rel=rtol)
+
+
+def test_exact_percentile_against_sampling():
+    lam = [1.0, 0.1, 0.01]  # no closed form
     x = np.random.default_rng(3).normal(size=(2_000_000, 3)) * np.sqrt(lam)
-    q = np.quantile(np.linalg.norm(x, axis=1), 0.9973)
-    assert float(exact_norm_stats(np.diag(lam).astype(float))["p"]) == pytest.approx(q, rel=0.01)
-    if lam == [0, 0, 1]:  # |N(0,1)|: the 99.73 % point is 3 sigma
-        assert float(exact_norm_stats(np.diag([0.0, 0.0, 1.0]))["p"]) == pytest.approx(3.0, abs=2e-4)
+    q = np.quantile(np.linalg.norm(x, axis=1), _P)
+    assert float(exact_norm_stats(np.diag(lam))["p"]) == pytest.approx(q, rel=0.01)
 
 
 def test_monte_carlo_agrees_with_exact_within_standard_error():
