@@ -269,7 +269,9 @@ def exact_norm_stats(C, percentile: float = PERCENTILE, rtol: float = 1e-12) -> 
     over directions by a Gauss rule on the sphere; smooth even for a singular C.  The
     percentile by Halley's method (:func:`_norm_percentile`), started from the moment-matched
     :math:`c\,\chi^2_\nu` approximation of :math:`\lVert x\rVert^2`, to the relative tolerance
-    ``rtol``.  ``RMS = sqrt(tr C)``.  The last results are kept by the content of ``C``
+    ``rtol`` of the rule's equation; the rule itself is exact to round-off for an isotropic C and
+    within 1.2e-11 (rank 2) and 9.2e-10 (rank 1) of the closed forms of singular ones (tested).
+    ``RMS = sqrt(tr C)``.  The last results are kept by the content of ``C``
     (:class:`_Memo`).
 
     Returns
