@@ -461,6 +461,8 @@ MORE_COMMANDS = {
     "validate": ["validate", "--poses", "2", "--quiet", "--json"],
     "identify": ["identify", "--method", "projection", "--quiet", "--json"],
     "compensate": ["compensate", "--workspace", "position", "--method", "exact", "--grid", "3", "--quiet", "--json"],
+    "compensate_mc": ["compensate", "--workspace", "orientation", "--method", "mc", "--samples", "3000", "--grid", "5",
+                      "--quiet", "--json"],  # the residuals' concentrated products (accuracy.concentrate_columns)
     "tolerances": ["tolerances", "--spec-um", "60", "--grid", "3", "--samples", "2000", "--no-plot", "--quiet",
                    "--json", "--out", "{out}/allocated.toml"],
 }
