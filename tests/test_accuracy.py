@@ -67,8 +67,8 @@ def test_exact_mean_matches_the_1d_integral(lam, seed):
 _P = PERCENTILE / 100.0
 CLOSED_FORM_PERCENTILES = [
     ([1.0, 1.0, 1.0], np.sqrt(scipy_stats.chi2.ppf(_P, 3)), 1e-12),  # chi with 3 degrees of freedom
-    ([0.0, 1.0, 1.0], np.sqrt(-2.0 * np.log1p(-_P)), 1e-10),  # Rayleigh
-    ([0.0, 0.0, 4.0], 2.0 * scipy_stats.norm.ppf(0.5 + _P / 2.0), 1e-8),  # |N(0, 2^2)|: about 3 sigma
+    ([0.0, 1.0, 1.0], np.sqrt(-2.0 * np.log1p(-_P)), 3e-11),  # Rayleigh
+    ([0.0, 0.0, 4.0], 2.0 * scipy_stats.norm.ppf(0.5 + _P / 2.0), 2e-9),  # |N(0, 2^2)|: about 3 sigma
 ]
 """Covariances whose norm has a closed-form distribution, its percentile and the accuracy the sphere
 rule reaches (singular covariances converge more slowly: 1.2e-11 for rank 2, 9.2e-10 for rank 1)."""
@@ -299,6 +299,29 @@ def test_monte_carlo_of_concentrated_maps_equals_the_plain_products():
                 np.testing.assert_allclose(fast[name][key], plain[name][key], rtol=1e-12, atol=0)
     with pytest.raises(ValueError, match="not zero outside the given support"):
         monte_carlo(R, model().sigmas, 100, support=support)
+
+
+def test_concentrated_maps_redone_in_full_give_the_plain_products(monkeypatch):
+    """Where too few samples pass the threshold a pose is redone in full (``_all_values``): with the
+    columns in the plan's order, as in the tallies."""
+    import hkmu.accuracy as accuracy
+
+    J = small_maps()[1][::8]
+    columns = np.arange(J.shape[-1]) % 4 == 1
+    R = _residual_like(J, columns, seed=3)
+    rotated, support = concentrate_columns(R, columns, 1e-12 * np.abs(J).max())
+    high = accuracy._tail_thresholds
+    monkeypatch.setattr(accuracy, "_tail_thresholds", lambda *a: {k: 3.0 * v for k, v in high(*a).items()})
+    calls = []
+    all_values = accuracy._all_values
+    monkeypatch.setattr(accuracy, "_all_values", lambda *a: calls.append(1) or all_values(*a))
+    accuracy.clear_cache()
+    plain = monte_carlo(R, model().sigmas, 25_000, seed=6)
+    fast = monte_carlo(rotated, model().sigmas, 25_000, seed=6, support=support)
+    assert len(calls) == 2 * 2 * len(J)  # every pose, both indices, both runs
+    for name in plain:
+        for key in plain[name]:
+            np.testing.assert_allclose(fast[name][key], plain[name][key], rtol=1e-12, atol=0)
 
 
 def test_monte_carlo_of_maps_with_rows_that_are_zero():

@@ -605,7 +605,7 @@ def concentrate_columns(J: np.ndarray, columns: np.ndarray, atol: float) -> tupl
     support : ndarray (6, n) of bool or None
         The columns each row may use; None when every row uses every column.
     """
-    columns = np.asarray(columns, bool)
+    J, columns = np.asarray(J, float), np.asarray(columns, bool)
     if not columns.any() or J.shape[0] == 0:
         return J, None
     out = np.empty_like(J)

@@ -215,7 +215,7 @@ def _commands(ctx: _Context, case: Case) -> np.ndarray:
 
 def _twists(J: np.ndarray, errors: np.ndarray) -> np.ndarray:
     """Tool twists (M, P, 6) of M machines' errors (M, n) at P poses of maps J (P, 6, n): one product."""
-    return np.moveaxis((J.reshape(-1, J.shape[-1]) @ errors.T).reshape(J.shape[0], 6, -1), -1, 0)
+    return np.moveaxis((J.reshape(-1, J.shape[-1]) @ errors.T).reshape(J.shape[0], 6, len(errors)), -1, 0)
 
 
 def _tilt(omega: np.ndarray, axis: np.ndarray) -> np.ndarray:
