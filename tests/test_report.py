@@ -146,7 +146,7 @@ _QUICK = report.StudySettings.quick()
 
 @pytest.mark.background("report_commands",
                         ["accuracy", "--workspace", "orientation", "--samples", str(_QUICK.samples), "--grid",
-                         str(_QUICK.grid), "--seed", "0", "--json", "--quiet", "--out", "{out}/acc"],
+                         str(_QUICK.grid), "--seed", "0", "--json", "--quiet", "--no-plot", "--out", "{out}/acc"],
                         ["identify", "--method", "projection", "--json", "--quiet", "--out", "{out}/id"])
 def test_report_numbers_equal_the_commands(quick_study, job):
     s = _summary(quick_study)

@@ -575,7 +575,7 @@ def run(capsys, *argv):
                         ["tolerances", "--spec-um", "60", "--grid", str(GRID), "--samples", "2000",
                          "--out", "{out}/allocated.toml", "--figures", "{out}", "--json", "--quiet"],
                         ["accuracy", "--tolerances", "{out}/allocated.toml", "--workspace", "position", "--method",
-                         "exact", "--grid", str(GRID), "--out", "{out}/acc", "--json", "--quiet"])
+                         "exact", "--grid", str(GRID), "--out", "{out}/acc", "--json", "--quiet", "--no-plot"])
 def test_cli_allocation_json_contract(job):
     folder = job.out
     out_file = folder / "allocated.toml"
