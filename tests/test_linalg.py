@@ -12,7 +12,16 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from hkmu import linalg
-from hkmu.linalg import inv3, matvec, run_chunks, solve_small, sym_eig3, unit_normal, weighted_lstsq
+from hkmu.linalg import (
+    inv3,
+    matvec,
+    run_chunks,
+    solve_small,
+    solve_small_batch_last,
+    sym_eig3,
+    unit_normal,
+    weighted_lstsq,
+)
 
 
 @given(st.integers(0, 2**31))
@@ -31,6 +40,23 @@ def test_small_solvers_equal_lapack(seed):
     B = rng.normal(size=(40, n, 2))
     assert np.allclose(solve_small(A, B), np.linalg.solve(A, B), atol=1e-9)
     assert np.allclose(matvec(A, b), (A @ b[..., None])[..., 0])
+
+
+@pytest.mark.parametrize("N", [1, 2, 7])
+def test_solve_small_leaves_its_inputs_alone(N):
+    """A batch of one system once was eliminated in the caller's arrays (its batch-last view is
+    contiguous, so no copy was made)."""
+    rng = np.random.default_rng(N)
+    A = rng.normal(size=(N, 4, 4)) + 3 * np.eye(4)
+    b = rng.normal(size=(N, 4))
+    A0, b0 = A.copy(), b.copy()
+    x = solve_small(A, b)
+    assert np.array_equal(A, A0) and np.array_equal(b, b0)
+    assert np.allclose(x, np.linalg.solve(A0, b0[..., None])[..., 0], atol=1e-12)
+    At, Bt = np.ascontiguousarray(np.moveaxis(A, 0, -1)), np.ascontiguousarray(np.moveaxis(b[..., None], 0, -1))
+    At0, Bt0 = At.copy(), Bt.copy()
+    X = solve_small_batch_last(At, Bt)
+    assert np.array_equal(At, At0) and np.array_equal(Bt, Bt0) and np.array_equal(X[:, 0].T, x)
 
 
 def test_singular_systems_give_non_finite_rows_not_an_exception():

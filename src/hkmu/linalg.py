@@ -214,13 +214,25 @@ def solve_small(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Batched ``A x = b`` for small systems: A (N, n, n), b (N, n) or (N, n, k) -> x of b's shape.
 
     Gaussian elimination with partial pivoting, vectorised over the batch (a loop over the n
-    columns, none over the systems, the batch axis innermost): for n up to ~10 much faster
-    than one LAPACK call per system.  Singular systems give non-finite rows, not an exception.
+    columns, none over the systems, the batch axis innermost: :func:`solve_small_batch_last`):
+    for n up to ~10 much faster than one LAPACK call per system.  Singular systems give
+    non-finite rows, not an exception.  ``A`` and ``b`` are not modified.
     """
     b = np.asarray(b, float)
     vector = b.ndim == 2
-    A = np.ascontiguousarray(np.moveaxis(np.asarray(A, float), 0, -1))  # (n, n, N)
-    B = np.ascontiguousarray(np.moveaxis(b[..., None] if vector else b, 0, -1))  # (n, k, N)
+    X = solve_small_batch_last(np.moveaxis(np.asarray(A, float), 0, -1),
+                               np.moveaxis(b[..., None] if vector else b, 0, -1))
+    X = np.moveaxis(X, -1, 0)
+    return X[..., 0] if vector else X
+
+
+def solve_small_batch_last(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """:func:`solve_small` with the batch last: A (n, n, N), B (n, k, N) -> X (n, k, N).
+
+    Works on copies (``A`` and ``B`` are not modified, whatever their layout).
+    """
+    A = np.array(A, float, order="C")  # always a copy: the elimination works in place
+    B = np.array(B, float, order="C")
     n, _, N = B.shape
     cols = np.arange(N)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -239,5 +251,4 @@ def solve_small(A: np.ndarray, b: np.ndarray) -> np.ndarray:
         X = np.empty_like(B)
         for k in range(n - 1, -1, -1):
             X[k] = (B[k] - (A[k, k + 1:, None] * X[k + 1:]).sum(axis=0)) / A[k, k]
-    X = np.moveaxis(X, -1, 0)
-    return X[..., 0] if vector else X
+    return X
