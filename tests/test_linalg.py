@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 
 from hkmu import linalg
 from hkmu.linalg import (
+    eliminate_batch_last,
     inv3,
     matvec,
     run_chunks,
@@ -57,11 +58,16 @@ def test_solve_small_leaves_its_inputs_alone(N):
     At0, Bt0 = At.copy(), Bt.copy()
     X = solve_small_batch_last(At, Bt)
     assert np.array_equal(At, At0) and np.array_equal(Bt, Bt0) and np.array_equal(X[:, 0].T, x)
+    E = eliminate_batch_last(At, Bt)  # the fallback for batches with a singular system
+    assert np.array_equal(At, At0) and np.array_equal(Bt, Bt0) and np.allclose(E, X, rtol=0, atol=1e-12)
 
 
 def test_singular_systems_give_non_finite_rows_not_an_exception():
     A = np.zeros((2, 3, 3))
     A[1] = np.eye(3)
+    x = solve_small(A, np.ones((2, 3)))
+    assert not np.isfinite(x[0]).all() and np.allclose(x[1], 1.0)
+    A[0] = np.inf  # a non-finite system
     x = solve_small(A, np.ones((2, 3)))
     assert not np.isfinite(x[0]).all() and np.allclose(x[1], 1.0)
 

@@ -213,21 +213,32 @@ def sym_eig3(S: np.ndarray) -> np.ndarray:
 def solve_small(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Batched ``A x = b`` for small systems: A (N, n, n), b (N, n) or (N, n, k) -> x of b's shape.
 
-    Gaussian elimination with partial pivoting, vectorised over the batch (a loop over the n
-    columns, none over the systems, the batch axis innermost: :func:`solve_small_batch_last`):
-    for n up to ~10 much faster than one LAPACK call per system.  Singular systems give
-    non-finite rows, not an exception.  ``A`` and ``b`` are not modified.
+    LAPACK's batched solve (numpy loops over the systems in C: for n >= 3 as fast as the
+    vectorised elimination at N ~ 400 and up to 10x faster for smaller batches); a batch that
+    holds a singular or non-finite system is solved by :func:`eliminate_batch_last` instead,
+    which gives that system non-finite rows, not an exception.  ``A`` and ``b`` are not modified.
     """
+    A = np.asarray(A, float)
     b = np.asarray(b, float)
     vector = b.ndim == 2
-    X = solve_small_batch_last(np.moveaxis(np.asarray(A, float), 0, -1),
-                               np.moveaxis(b[..., None] if vector else b, 0, -1))
-    X = np.moveaxis(X, -1, 0)
+    B = b[..., None] if vector else b
+    try:
+        X = np.linalg.solve(A, B)
+    except np.linalg.LinAlgError:
+        X = np.moveaxis(eliminate_batch_last(np.moveaxis(A, 0, -1), np.moveaxis(B, 0, -1)), -1, 0)
     return X[..., 0] if vector else X
 
 
 def solve_small_batch_last(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """:func:`solve_small` with the batch last: A (n, n, N), B (n, k, N) -> X (n, k, N).
+    """:func:`solve_small` with the batch last: A (n, n, N), B (n, k, N) -> X (n, k, N), C-contiguous."""
+    X = solve_small(np.moveaxis(A, -1, 0), np.moveaxis(B, -1, 0))
+    return np.ascontiguousarray(np.moveaxis(X, 0, -1))
+
+
+def eliminate_batch_last(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Gaussian elimination with partial pivoting, vectorised over the batch (a loop over the n
+    columns, none over the systems): A (n, n, N), B (n, k, N) -> X (n, k, N); a singular system
+    gives non-finite rows.
 
     Works on copies (``A`` and ``B`` are not modified, whatever their layout).
     """

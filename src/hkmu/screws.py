@@ -244,6 +244,57 @@ def so3_log(R) -> np.ndarray:
     return w_half * scale[..., None]
 
 
+def so3_exp_batch_last(w) -> np.ndarray:
+    r""":func:`so3_exp` with the batch last: every component one contiguous row.
+
+    :math:`\exp([w]) = I + a [w] + b [w]^2` with :math:`a = \sin\theta/\theta`,
+    :math:`b = (1-\cos\theta)/\theta^2` and :math:`[w]^2 = w w^T - \theta^2 I`, written entry by
+    entry (the same numbers as :func:`so3_exp` to round-off).
+
+    Parameters
+    ----------
+    w : array_like, shape (..., 3, N)
+        Rotation vectors, rad, component axis second to last.
+
+    Returns
+    -------
+    ndarray, shape (..., 3, 3, N)
+    """
+    w = np.asarray(w, dtype=float)
+    if w.ndim < 2 or w.shape[-2] != 3:
+        raise ValueError(f"so3_exp_batch_last: expected shape (..., 3, N), got {w.shape}")
+    x, y, z = w[..., 0, :], w[..., 1, :], w[..., 2, :]
+    xx, yy, zz = x * x, y * y, z * z
+    th2 = xx + yy + zz
+    small = th2 < 1e-16  # theta < 1e-8: the series
+    th = np.sqrt(np.where(small, 1.0, th2))
+    a = np.where(small, 1.0 - th2 / 6.0, np.sin(th) / th)
+    b = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(th)) / (th * th))
+    R = np.empty(w.shape[:-2] + (3, 3, w.shape[-1]))
+    bxy, bxz, byz = b * x * y, b * x * z, b * y * z
+    ax, ay, az = a * x, a * y, a * z
+    R[..., 0, 0, :] = 1.0 - b * (yy + zz)
+    R[..., 1, 1, :] = 1.0 - b * (xx + zz)
+    R[..., 2, 2, :] = 1.0 - b * (xx + yy)
+    R[..., 0, 1, :], R[..., 1, 0, :] = bxy - az, bxy + az
+    R[..., 0, 2, :], R[..., 2, 0, :] = bxz + ay, bxz - ay
+    R[..., 1, 2, :], R[..., 2, 1, :] = byz - ax, byz + ax
+    return R
+
+
+def so3_log_batch_last(R) -> np.ndarray:
+    """:func:`so3_log` with the batch last: R (..., 3, 3, N) -> rotation vectors (..., 3, N), rad."""
+    R = np.asarray(R, dtype=float)
+    cos_t = np.clip((R[..., 0, 0, :] + R[..., 1, 1, :] + R[..., 2, 2, :] - 1.0) / 2.0, -1.0, 1.0)
+    w_half = 0.5 * np.stack([R[..., 2, 1, :] - R[..., 1, 2, :], R[..., 0, 2, :] - R[..., 2, 0, :],
+                             R[..., 1, 0, :] - R[..., 0, 1, :]], axis=-2)  # = sin(t) * axis
+    sin_t = np.sqrt((w_half * w_half).sum(axis=-2))
+    t = np.arctan2(sin_t, cos_t)
+    small = sin_t < 1e-8
+    scale = np.where(small, 1.0 + t**2 / 6.0, t / np.where(small, 1.0, sin_t))
+    return w_half * scale[..., None, :]
+
+
 def se3_exp(V) -> np.ndarray:
     r"""Homogeneous transform of a twist (screw motion) ``V = (omega, v)``, :math:`\exp([V])`.
 

@@ -24,6 +24,11 @@ loop equations (an equality-constrained least squares, Gauss-Newton on its KKT s
 
 Nothing here uses the wrenches or the error twists of the linear model, only the local
 frames that define what each error means.
+
+Layout: inside the loops the batch is the last axis (vectors (3, N), frames (3, 3, N), twists
+(6, N)), so that every component is one contiguous row and each operation runs over whole rows
+(about twice as fast as (N, 3, 3) stacks of small matrices); the results (:class:`ExactPose`,
+:class:`ExactCommands`) have the batch first, as everywhere else.
 """
 
 from __future__ import annotations
@@ -45,41 +50,90 @@ from .kinematics import (
     limb_wrenches,
     serial_joint_axes,
 )
-from .linalg import solve_small
+from .linalg import matvec, solve_small, solve_small_batch_last
 from .machine import COMPONENTS, Machine
-from .screws import adjoint, cross, se3_exp, skew, so3_exp, so3_log, transform, transform_inverse
+from .screws import (
+    adjoint,
+    cross,
+    se3_exp,
+    skew,
+    so3_exp_batch_last,
+    so3_log,
+    so3_log_batch_last,
+    transform,
+    transform_inverse,
+)
 
 VALIDATION_SIZES = (1e-6, 1e-5, 1e-4)
 """Error sizes of ``hkmu validate`` (m for translations and zero offsets, rad for rotations)."""
 
 
-def _turn_z(R, q):
-    """``R @ Rz(q)`` for (N, 3, 3) frames and (N,) angles, by columns."""
-    c, s = np.cos(q)[:, None], np.sin(q)[:, None]
-    x, y = R[..., 0], R[..., 1]
-    return np.stack([c * x + s * y, c * y - s * x, R[..., 2]], axis=-1)
+def _turned(R, q, first: int, second: int):
+    """``R`` (3, 3, N) with its columns ``first``, ``second`` turned by angles ``q`` (N,): ``R @ Rz(q)``
+    for columns 0, 1, ``R @ Rx(q)`` for 1, 2."""
+    c, s = np.cos(q), np.sin(q)
+    u, v = R[:, first], R[:, second]
+    out = np.empty(R.shape[:-1] + q.shape)
+    out[:, first] = c * u + s * v
+    out[:, second] = c * v - s * u
+    other = 3 - first - second
+    out[:, other] = R[:, other]
+    return out
 
 
-def _turn_x(R, q):
-    """``R @ Rx(q)`` for (N, 3, 3) frames and (N,) angles, by columns."""
-    c, s = np.cos(q)[:, None], np.sin(q)[:, None]
-    y, z = R[..., 1], R[..., 2]
-    return np.stack([R[..., 0], c * y + s * z, c * z - s * y], axis=-1)
+def _mul(A, B):
+    """``A @ B`` for frames (..., 3, 3, N) (batch last, broadcast)."""
+    return np.einsum("...ijn,...jkn->...ikn", A, B)
+
+
+def _tmul(A, B):
+    """``A^T @ B`` for frames (..., 3, 3, N)."""
+    return np.einsum("...jin,...jkn->...ikn", A, B)
+
+
+def _mul_t(A, B):
+    """``A @ B^T`` for frames (..., 3, 3, N)."""
+    return np.einsum("...ikn,...jkn->...ijn", A, B)
 
 
 def _apply(R, v):
-    """``R @ v`` for (N, 3, 3) and (N, 3)."""
-    return np.einsum("nij,nj->ni", R, v)
+    """``R @ v`` for frames (..., 3, 3, N) and vectors (..., 3, N)."""
+    return np.einsum("...ijn,...jn->...in", R, v)
+
+
+def _apply_t(R, v):
+    """``R^T @ v`` for frames (..., 3, 3, N) and vectors (..., 3, N)."""
+    return np.einsum("...jin,...jn->...in", R, v)
+
+
+def _batch_last(a: np.ndarray, axes: int) -> np.ndarray:
+    """(N, ...) with ``axes`` trailing axes -> (..., N) contiguous (the rows moved last)."""
+    return np.ascontiguousarray(np.moveaxis(a, -axes - 1, -1))
+
+
+def _take(a: np.ndarray, rows) -> np.ndarray:
+    """Rows ``rows`` (a slice, indices or a mask) of the batch (the last axis), C-contiguous: fancy
+    indexing would put the batch first in memory, and every operation on the result would then
+    run several times slower."""
+    if isinstance(rows, slice):
+        return a[..., rows]
+    rows = np.asarray(rows)
+    return np.compress(rows, a, axis=-1) if rows.dtype == bool else np.take(a, rows, axis=-1)
+
+
+def _batch_first(a: np.ndarray) -> np.ndarray:
+    """(..., N) -> (N, ...) contiguous."""
+    return np.ascontiguousarray(np.moveaxis(a, -1, 0))
 
 
 def _twist(axis, point):
-    """Unit twist ``(s, r x s)`` of a line, (N, 6)."""
-    return np.concatenate([axis, cross(point, axis)], axis=-1)
+    """Unit twist ``(s, r x s)`` of a line, (6, N)."""
+    return np.concatenate([axis, cross(point, axis, axis=0)], axis=0)
 
 
 def _force(direction, point):
-    """Unit force along a line as a wrench ``(r x f, f)``, (N, 6)."""
-    return np.concatenate([cross(point, direction), direction], axis=-1)
+    """Unit force along a line as a wrench ``(r x f, f)``, (6, N)."""
+    return np.concatenate([cross(point, direction, axis=0), direction], axis=0)
 
 
 @dataclass(frozen=True, eq=False)
@@ -87,20 +141,19 @@ class _Chain:
     """Nominal relative frames of one chain at a batch of poses, and where its errors sit.
 
     Frame ``j`` relative to frame ``j-1`` (j = 1 .. n+1) has orientation ``R_rel[j-1]``
-    and origin ``p_rel[j-1]`` (in frame ``j-1`` axes; joint-major so that each joint's block
-    is contiguous); the joints' deviations from the nominal are applied about (along) the z
-    axis of their frame.  ``wrenches`` (limbs only, (N, 2, 6)): the actuation force along the
-    link and the constraint force along the R axis, both through ``B_i`` -- at the nominal
-    pose they span the wrenches reciprocal to the limb's passive joints (the virtual rotation
-    of a PRU included).
+    and origin ``p_rel[j-1]`` (in frame ``j-1`` axes; joint-major, the batch last); the joints'
+    deviations from the nominal are applied about (along) the z axis of their frame.
+    ``wrenches`` (limbs only, (2, 6, N)): the actuation force along the link and the constraint
+    force along the R axis, both through ``B_i`` -- at the nominal pose they span the wrenches
+    reciprocal to the limb's passive joints (the virtual rotation of a PRU included).
     """
 
     kinds: str
     sign: np.ndarray  # (n,)
-    R_rel: np.ndarray  # (n+1, N, 3, 3)
-    p_rel: np.ndarray  # (n+1, N, 3)
-    R_end: np.ndarray  # (N, 3, 3) nominal end frame (fixed frame)
-    p_end: np.ndarray  # (N, 3)
+    R_rel: np.ndarray  # (n+1, 3, 3, N)
+    p_rel: np.ndarray  # (n+1, 3, N)
+    R_end: np.ndarray  # (3, 3, N) nominal end frame (fixed frame)
+    p_end: np.ndarray  # (3, N)
     slots: np.ndarray  # (n+1, 6): column of each (frame, component) in the error vector, -1 if not an error
     zero_cols: list  # (joint index, error column of its zero offset, actuator index)
     virtual_after: int | None  # joint index after which a virtual x-rotation is inserted (PRU)
@@ -120,11 +173,10 @@ class _Nominal:
 
 def _chain(axes: JointAxes, frames, name: str, col: dict, zero: list, virtual: int | None,
            wrenches: np.ndarray | None = None) -> _Chain:
-    R = np.ascontiguousarray(np.moveaxis(frames[0], 1, 0))  # (n+2, N, 3, 3), joint-major
-    O = np.ascontiguousarray(np.moveaxis(frames[1], 1, 0))
-    Rt = np.swapaxes(R[:-1], -1, -2)
-    R_rel = Rt @ R[1:]
-    p_rel = (Rt @ (O[1:] - O[:-1])[..., None])[..., 0]
+    R = _batch_last(frames[0], 3)  # (n+2, 3, 3, N), joint-major
+    O = _batch_last(frames[1], 2)  # (n+2, 3, N)
+    R_rel = _tmul(R[:-1], R[1:])
+    p_rel = _apply_t(R[:-1], O[1:] - O[:-1])
     n = len(axes.kinds)
     slots = -np.ones((n + 1, 6), dtype=int)
     for j in range(1, n + 2):
@@ -148,8 +200,8 @@ def _nominal(model: ErrorModel, pose: np.ndarray) -> _Nominal:
         if k < n_limbs:
             zero = [(0, col[f"dw_{name}_1"], k)]
             virtual = 2 if m.limbs[k].joints == "PRU" else None  # after the first U axis (joint index 2)
-            B, sR = st.B[:, k], np.broadcast_to(m.limbs[k].revolute_axis, st.B[:, k].shape)
-            wrenches = np.stack([_force(st.link[:, k], B), _force(sR, B)], axis=1)
+            B, sR = st.B[:, k].T, np.broadcast_to(np.reshape(m.limbs[k].revolute_axis, (3, 1)), (3, len(pose)))
+            wrenches = np.stack([_force(st.link[:, k].T, B), _force(sR, B)], axis=0)  # (2, 6, N)
         else:
             zero = [(j, col[f"dw_{name}_{j + 1}"], n_limbs + m.serial_chain[j]) for j in range(len(axes.kinds))]
             virtual, wrenches = None, None
@@ -159,84 +211,75 @@ def _nominal(model: ErrorModel, pose: np.ndarray) -> _Nominal:
 
 
 def _perturbed(chain: _Chain, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Relative frames with the finite errors applied: (n+1, N, 3, 3) and (n+1, N, 3)."""
+    """Relative frames with the finite errors applied: (n+1, 3, 3, N) and (n+1, 3, N) (N = 1 for one
+    error vector)."""
     d = np.where(chain.slots >= 0, delta[:, np.maximum(chain.slots, 0)], 0.0)  # (N or 1, n+1, 6)
-    d = np.moveaxis(d, 1, 0)
-    return so3_exp(d[..., 3:]) @ chain.R_rel, chain.p_rel + d[..., :3]
+    d = np.ascontiguousarray(np.transpose(d, (1, 2, 0)))  # (n+1, 6, N or 1)
+    return _mul(so3_exp_batch_last(d[:, 3:]), chain.R_rel), chain.p_rel + d[:, :3]
 
 
 def _actuated(chain: _Chain, delta: np.ndarray, actuators: np.ndarray | None) -> np.ndarray:
-    """Initial joint deviations (N, n): zero offsets (plus the extra actuator motion) on the actuated joints."""
-    q = np.zeros((chain.R_rel.shape[1], len(chain.kinds)))
+    """Initial joint deviations (n, N): zero offsets (plus the extra actuator motion) on the actuated joints."""
+    q = np.zeros((len(chain.kinds), chain.R_rel.shape[-1]))
     for j, col, act in chain.zero_cols:
-        q[:, j] = delta[:, col] + (actuators[:, act] if actuators is not None else 0.0)
+        q[j] = delta[:, col] + (actuators[:, act] if actuators is not None else 0.0)
     return q
 
 
 def _forward(chain: _Chain, R_rel, p_rel, q, qv=None, extra=None, ve=None):
-    """End frame and joint twists (fixed frame, about the origin) of a chain at joint deviations q (N, n).
+    """End frame and joint twists (fixed frame, about the origin) of a chain (n >= 1 joints) at joint
+    deviations q (n, N).
 
-    ``qv``: the paper closure's virtual rotation after the first U axis; ``extra`` (N, m, 6)
-    with values ``ve`` (N, m): the lstsq closure's virtual screw joints after the last joint,
+    ``R_rel``, ``p_rel``: the chain's relative frames (:func:`_perturbed`; batch N or 1).
+    ``qv`` (N,): the paper closure's virtual rotation after the first U axis; ``extra`` (m, 6, N)
+    with values ``ve`` (m, N): the lstsq closure's virtual screw joints after the last joint,
     twists in the last joint frame.
 
     Returns
     -------
-    R, p : (N, 3, 3), (N, 3)  the chain's end frame.
-    twists : (N, k, 6)  unit twists of the joints (then the virtual ones) at the current configuration.
+    R, p : (3, 3, N), (3, N)  the chain's end frame.
+    twists : (k, 6, N)  unit twists of the joints (then the virtual ones) at the current configuration.
     """
-    N = q.shape[0]
-    R = np.broadcast_to(np.eye(3), (N, 3, 3))
-    p = np.zeros((N, 3))
+    N = q.shape[-1]
+    R = np.broadcast_to(R_rel[0], (3, 3, N))  # frame 1 (frame 0 is the fixed frame)
+    p = np.broadcast_to(p_rel[0], (3, N))
     twists = []
     for j, kind in enumerate(chain.kinds):
-        p = p + _apply(R, p_rel[j])
-        R = R @ R_rel[j]
-        z = R[..., 2]
+        if j:
+            p = p + _apply(R, p_rel[j])
+            R = _mul(R, R_rel[j])
+        z = R[:, 2]
         if kind == "R":
             twists.append(_twist(z, p))
-            R = _turn_z(R, q[:, j])
+            R = _turned(R, q[j], 0, 1)
         else:
-            twists.append(np.concatenate([np.zeros_like(z), chain.sign[j] * z], axis=-1))
-            p = p + (chain.sign[j] * q[:, j])[:, None] * z
+            twists.append(np.concatenate([np.zeros_like(z), chain.sign[j] * z], axis=0))
+            p = p + (chain.sign[j] * q[j]) * z
         if chain.virtual_after == j and qv is not None:
-            twists.append(_twist(R[..., 0], p))
-            R = _turn_x(R, qv)
+            twists.append(_twist(R[:, 0], p))
+            R = _turned(R, qv, 1, 2)
     if extra is not None:
-        for k in range(extra.shape[1]):
-            w = _apply(R, extra[:, k, :3])
-            twists.append(np.concatenate([w, cross(p, w) + _apply(R, extra[:, k, 3:])], axis=-1))
-            E = se3_exp(extra[:, k] * ve[:, k, None])
-            p = p + _apply(R, E[:, :3, 3])
-            R = R @ E[:, :3, :3]
+        for k in range(extra.shape[0]):
+            w = _apply(R, extra[k, :3])
+            twists.append(np.concatenate([w, cross(p, w, axis=0) + _apply(R, extra[k, 3:])], axis=0))
+            E = se3_exp((extra[k] * ve[k]).T)  # (N, 4, 4)
+            p = p + _apply(R, E[:, :3, 3].T)
+            R = _mul(R, _batch_last(E[:, :3, :3], 2))
     p = p + _apply(R, p_rel[-1])
-    R = R @ R_rel[-1]
-    return R, p, np.stack(twists, axis=-2)
+    R = _mul(R, R_rel[-1])
+    return R, p, np.stack(twists, axis=0)
 
 
 def _pose_error(R_F, p_F, R_X, p_X):
-    """Twist-like residual of frame F relative to X: (log(R_F R_X^T), p_F - R_F R_X^T p_X), (N, 6)."""
-    Re = R_F @ np.swapaxes(R_X, -1, -2)
-    return np.concatenate([so3_log(Re), p_F - _apply(Re, p_X)], axis=-1)
-
-
-def _solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Batched ``A x = b`` for (N, k, k) and (N, k); NaN for the rows whose matrix is singular or not finite."""
-    try:
-        return np.linalg.solve(A, b[..., None])[..., 0]
-    except np.linalg.LinAlgError:
-        x = np.full(b.shape, np.nan)
-        ok = np.all(np.isfinite(A), axis=(-1, -2)) & np.all(np.isfinite(b), axis=-1)
-        ok[ok] = np.linalg.matrix_rank(A[ok]) == A.shape[-1]
-        if ok.any():
-            x[ok] = np.linalg.solve(A[ok], b[ok, :, None])[..., 0]
-        return x
+    """Twist-like residual of frame F relative to X: (log(R_F R_X^T), p_F - R_F R_X^T p_X), (6, N)."""
+    Re = _mul_t(R_F, R_X)
+    return np.concatenate([so3_log_batch_last(Re), p_F - _apply(Re, p_X)], axis=0)
 
 
 def _moved(R_X, p_X, twist):
-    """Frames (N, 3, 3), (N, 3) moved by small fixed-frame twists (N, 6): rotation Exp(omega), then translation v."""
-    Rw = so3_exp(twist[:, :3])
-    return Rw @ R_X, _apply(Rw, p_X) + twist[:, 3:6]
+    """Frames (3, 3, N), (3, N) moved by small fixed-frame twists (6, N): rotation Exp(omega), then translation v."""
+    Rw = so3_exp_batch_last(twist[:3])
+    return _mul(Rw, R_X), _apply(Rw, p_X) + twist[3:6]
 
 
 def _orthonormal_columns(J: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -273,26 +316,36 @@ def _newton_step(limbs: list[_Chain], twists: list[np.ndarray], res: list[np.nda
 
     Parameters
     ----------
-    twists : list of (n, m_i, 6)  passive joint twists per limb; res : list of (n, 6) loop residuals.
+    twists : list of (m_i, 6, n)  passive joint twists per limb; res : list of (6, n) loop residuals.
     rows : (n,)  rows of the batch (to pick the limbs' wrenches).
 
-    Returns ``dX`` (n, 6) and the per-limb joint steps (n, m_i).
+    Returns ``dX`` (6, n) and the per-limb joint steps (m_i, n).
     """
     bases, W_rows, rhs = [], [], []
     for c, tw, r in zip(limbs, twists, res, strict=True):
-        Q, U = _orthonormal_columns(np.ascontiguousarray(np.transpose(tw, (2, 1, 0))))  # (6, m, n)
-        W0 = np.transpose(c.wrenches[rows], (1, 2, 0))  # (2, 6, n)
+        Q, U = _orthonormal_columns(np.ascontiguousarray(np.swapaxes(tw, 0, 1)))  # (6, m, n)
+        W0 = _take(c.wrenches, rows)  # (2, 6, n)
         coef = (W0[:, :, None, :] * Q[None]).sum(axis=1)  # (2, m, n)
         W = W0 - (coef[:, None, :, :] * Q[None]).sum(axis=2)
         W_rows.append(W)
-        rhs.append((W * r.T[None]).sum(axis=1))
+        rhs.append((W * r[None]).sum(axis=1))
         bases.append((Q, U))
-    dX = solve_small(np.moveaxis(np.concatenate(W_rows, axis=0), -1, 0), np.concatenate(rhs, axis=0).T)
+    dX = solve_small_batch_last(np.concatenate(W_rows, axis=0), np.concatenate(rhs, axis=0)[:, None])[:, 0]
     steps = []
     for (Q, U), r in zip(bases, res, strict=True):
-        y = (Q * (dX - r).T[:, None, :]).sum(axis=0)  # Q^T (dX - r), (m, n)
-        steps.append(_back_substitute(U, y).T)
+        y = (Q * (dX - r)[:, None, :]).sum(axis=0)  # Q^T (dX - r), (m, n)
+        steps.append(_back_substitute(U, y))
     return dX, steps
+
+
+def _add_passive(chain: _Chain, q: np.ndarray, qv, rows, dq: np.ndarray) -> None:
+    """Add a Newton step (m, n) to a limb's passive joints q (n_joints, N) (and its virtual rotation), in place."""
+    if chain.virtual_after is not None:
+        split = chain.virtual_after  # free joints 1..n-1, the virtual one after joint index 2
+        q[1:, rows] += np.concatenate([dq[:split], dq[split + 1:]], axis=0)
+        qv[rows] += dq[split]
+    else:
+        q[1:, rows] += dq
 
 
 def close_parallel(limbs: list[_Chain], delta: np.ndarray, actuators: np.ndarray | None = None, *,
@@ -305,10 +358,10 @@ def close_parallel(limbs: list[_Chain], delta: np.ndarray, actuators: np.ndarray
 
     Returns
     -------
-    R, p : (N, 3, 3), (N, 3)  platform pose, fixed frame.
+    R, p : (3, 3, N), (3, N)  platform pose, fixed frame.
     residual : (N,)  largest loop residual (rad or m); NaN where the step failed.
     """
-    N = limbs[0].R_rel.shape[1]
+    N = limbs[0].R_rel.shape[-1]
     frames = [_perturbed(c, delta) for c in limbs]
     q = [_actuated(c, delta, actuators) for c in limbs]
     qv = [np.zeros(N) if c.virtual_after is not None else None for c in limbs]
@@ -319,30 +372,24 @@ def close_parallel(limbs: list[_Chain], delta: np.ndarray, actuators: np.ndarray
         twists, res = [], []
         sel = _selection(act, N)
         for i, c in enumerate(limbs):
-            sub = [f[:, sel] if f.shape[1] == N else f for f in frames[i]]
-            R_F, p_F, tw = _forward(c, *sub, q[i][sel], None if qv[i] is None else qv[i][sel])
-            res.append(_pose_error(R_F, p_F, R_X[sel], p_X[sel]))
-            twists.append(tw[:, 1:])  # the actuated slider is locked
-        worst[sel] = np.max([np.abs(r).max(axis=-1) for r in res], axis=0)
+            sub = [_rows_of(f, sel, N) for f in frames[i]]
+            R_F, p_F, tw = _forward(c, *sub, _take(q[i], sel), None if qv[i] is None else qv[i][sel])
+            res.append(_pose_error(R_F, p_F, _take(R_X, sel), _take(p_X, sel)))
+            twists.append(tw[1:])  # the actuated slider is locked
+        worst[sel] = np.max([np.abs(r).max(axis=0) for r in res], axis=0)
         keep = worst[act] >= tol  # Newton steps only where the loops are still open (NaN: failed, stop)
         if not keep.any():
             break
-        act, twists, res = act[keep], [t[keep] for t in twists], [r[keep] for r in res]
+        act, twists, res = act[keep], [_take(t, keep) for t in twists], [_take(r, keep) for r in res]
         dX, steps = _newton_step(limbs, twists, res, act)
-        R_X[act], p_X[act] = _moved(R_X[act], p_X[act], dX)
+        R_X[..., act], p_X[..., act] = _moved(_take(R_X, act), _take(p_X, act), dX)
         for i, c in enumerate(limbs):
-            dq = steps[i]
-            if c.virtual_after is not None:
-                split = c.virtual_after  # free joints 1..n-1, the virtual one after joint index 2
-                q[i][act, 1:] += np.concatenate([dq[:, :split], dq[:, split + 1:]], axis=-1)
-                qv[i][act] += dq[:, split]
-            else:
-                q[i][act, 1:] += dq
+            _add_passive(c, q[i], qv[i], act, steps[i])
     return R_X, p_X, worst
 
 
 def _lstsq_virtual_joints(model: ErrorModel, nom: _Nominal) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Per limb: twists (N, m, 6) of the virtual joints in the last joint frame and the row weights (m + 1,).
+    """Per limb: twists (m, 6, N) of the virtual joints in the last joint frame and the row weights (m + 1,).
 
     The virtual twists are dual to the limb's constraint wrenches and reciprocal to its
     actuation wrench (normalised as in Eq 18); the weights are 1 for the slider's slack and the
@@ -361,7 +408,7 @@ def _lstsq_virtual_joints(model: ErrorModel, nom: _Nominal) -> list[tuple[np.nda
         local = np.einsum("nij,njk->nki", adjoint(transform_inverse(F_last)), dual[..., 1:])  # (N, r-1, 6)
         weights = np.array([1.0] * (1 + W["constraint_forces"].shape[-2])
                            + [model.couple_length] * W["constraint_couples"].shape[-2])
-        out.append((local, weights))
+        out.append((_batch_last(local, 2), weights))
     return out
 
 
@@ -375,23 +422,23 @@ def _lstsq_step(blocks: list) -> tuple[np.ndarray, list]:
 
     Parameters
     ----------
-    blocks : list of (twists (n, 6, 6), residual (n, 6), cost values (n, k), weights (k,), cost columns (k,))
+    blocks : list of (twists (6, 6, n), residual (6, n), cost values (k, n), weights (k,), cost rows (k,))
 
-    Returns ``dX`` (n, 6) and the joint steps ``dz_i`` (n, 6) per limb.
+    Returns ``dX`` (6, n) and the joint steps ``dz_i`` (6, n) per limb.
     """
-    n = len(blocks[0][1])
-    AtA, Atb, sols = np.zeros((n, 6, 6)), np.zeros((n, 6)), []
-    eye = np.broadcast_to(np.eye(6), (n, 6, 6))
+    n = blocks[0][1].shape[-1]
+    AtA, Atb, sols = np.zeros((6, 6, n)), np.zeros((6, n)), []
+    eye = np.broadcast_to(np.eye(6)[..., None], (6, 6, n))
     for tw, r, cur, wts, sel in blocks:
-        sol = solve_small(np.swapaxes(tw, -1, -2), np.concatenate([eye, -r[..., None]], axis=-1))
-        M, z0 = sol[..., :6], sol[..., 6]  # dz = z0 + M dX
-        A = wts[None, :, None] * M[:, sel, :]
-        b = wts * (cur + z0[:, sel])
-        AtA += np.swapaxes(A, -1, -2) @ A
-        Atb += np.einsum("nki,nk->ni", A, b)
+        sol = solve_small_batch_last(np.swapaxes(tw, 0, 1), np.concatenate([eye, -r[:, None]], axis=1))
+        M, z0 = sol[:, :6], sol[:, 6]  # dz = z0 + M dX
+        A = wts[:, None, None] * M[sel]
+        b = wts[:, None] * (cur + z0[sel])
+        AtA += np.einsum("kin,kjn->ijn", A, A)
+        Atb += np.einsum("kin,kn->in", A, b)
         sols.append((M, z0))
-    dX = solve_small(AtA, -Atb)
-    return dX, [z0 + np.einsum("nij,nj->ni", M, dX) for M, z0 in sols]
+    dX = solve_small_batch_last(AtA, -Atb[:, None])[:, 0]
+    return dX, [z0 + np.einsum("ijn,jn->in", M, dX) for M, z0 in sols]
 
 
 def close_parallel_lstsq(limbs: list[_Chain], virtual, delta: np.ndarray, actuators: np.ndarray | None = None, *,
@@ -404,15 +451,15 @@ def close_parallel_lstsq(limbs: list[_Chain], virtual, delta: np.ndarray, actuat
 
     Returns
     -------
-    R, p : (N, 3, 3), (N, 3)  platform pose.
+    R, p : (3, 3, N), (3, N)  platform pose.
     residual : (N,)  largest loop residual.
     """
-    N = limbs[0].R_rel.shape[1]
+    N = limbs[0].R_rel.shape[-1]
     frames = [_perturbed(c, delta) for c in limbs]
     q = [_actuated(c, delta, actuators) for c in limbs]
-    target = [qq[:, 0].copy() for qq in q]
-    v = [np.zeros((N, loc.shape[1])) for loc, _ in virtual]
-    sel = [np.array([0] + list(range(len(c.kinds), len(c.kinds) + loc.shape[1])))
+    target = [qq[0].copy() for qq in q]
+    v = [np.zeros((loc.shape[0], N)) for loc, _ in virtual]
+    sel = [np.array([0] + list(range(len(c.kinds), len(c.kinds) + loc.shape[0])))
            for c, (loc, _) in zip(limbs, virtual, strict=True)]
     R_X, p_X = limbs[0].R_end.copy(), limbs[0].p_end.copy()
     act = np.arange(N)
@@ -421,26 +468,27 @@ def close_parallel_lstsq(limbs: list[_Chain], virtual, delta: np.ndarray, actuat
         rows = partial(_rows_of, act=ix, N=N)
         blocks, worst = [], np.zeros(len(act))
         for i, (c, (loc, wts)) in enumerate(zip(limbs, virtual, strict=True)):
-            R_F, p_F, tw = _forward(c, *(rows(f) for f in frames[i]), q[i][ix], extra=loc[ix], ve=v[i][ix])
-            r = _pose_error(R_F, p_F, R_X[ix], p_X[ix])
-            worst = np.maximum(worst, np.abs(r).max(axis=-1))
-            cur = np.concatenate([q[i][ix, :1] - target[i][ix, None], v[i][ix]], axis=-1)
+            R_F, p_F, tw = _forward(c, *(rows(f) for f in frames[i]), _take(q[i], ix), extra=_take(loc, ix),
+                                    ve=_take(v[i], ix))
+            r = _pose_error(R_F, p_F, _take(R_X, ix), _take(p_X, ix))
+            worst = np.maximum(worst, np.abs(r).max(axis=0))
+            cur = np.concatenate([_take(q[i][:1], ix) - target[i][ix][None], _take(v[i], ix)], axis=0)
             blocks.append((tw, r, cur, wts, sel[i]))
         dX, dz = _lstsq_step(blocks)
-        R_X[act], p_X[act] = _moved(R_X[act], p_X[act], dX)
-        big = np.abs(dX).max(axis=-1)
+        R_X[..., act], p_X[..., act] = _moved(_take(R_X, act), _take(p_X, act), dX)
+        big = np.abs(dX).max(axis=0)
         for i, c in enumerate(limbs):
             n_j = len(c.kinds)
-            q[i][act] += dz[i][:, :n_j]
-            v[i][act] += dz[i][:, n_j:]
-            big = np.maximum(big, np.abs(dz[i]).max(axis=-1))
+            q[i][:, act] += dz[i][:n_j]
+            v[i][:, act] += dz[i][n_j:]
+            big = np.maximum(big, np.abs(dz[i]).max(axis=0))
         act = act[~((worst < tol) & (big < 1e-15)) & np.isfinite(big)]
         if act.size == 0:
             break
     worst = np.zeros(N)
     for i, (c, (loc, _)) in enumerate(zip(limbs, virtual, strict=True)):
         R_F, p_F, _ = _forward(c, *frames[i], q[i], extra=loc, ve=v[i])
-        worst = np.maximum(worst, np.abs(_pose_error(R_F, p_F, R_X, p_X)).max(axis=-1))
+        worst = np.maximum(worst, np.abs(_pose_error(R_F, p_F, R_X, p_X)).max(axis=0))
     return R_X, p_X, worst
 
 
@@ -479,21 +527,21 @@ class NominalMachine:
 
     @property
     def n_rows(self) -> int:
-        return int(self.nominal.serial.R_end.shape[0])
+        return int(self.nominal.serial.R_end.shape[-1])
 
     def take(self, rows) -> NominalMachine:
         """The nominal machine at ``rows`` of this one (indices, repeats allowed)."""
         rows = np.asarray(rows, int)
         nom = self.nominal
-        virtual = None if self.virtual is None else [(local[rows], w) for local, w in self.virtual]
+        virtual = None if self.virtual is None else [(_take(local, rows), w) for local, w in self.virtual]
         taken = _Nominal(limbs=[_take_chain(c, rows) for c in nom.limbs], serial=_take_chain(nom.serial, rows),
                          ik=None, limb_axes=None, limb_frames=None)
         return NominalMachine(nominal=taken, virtual=virtual)
 
 
 def _take_chain(c: _Chain, rows) -> _Chain:
-    return replace(c, R_rel=c.R_rel[:, rows], p_rel=c.p_rel[:, rows], R_end=c.R_end[rows], p_end=c.p_end[rows],
-                   wrenches=None if c.wrenches is None else c.wrenches[rows])
+    return replace(c, R_rel=_take(c.R_rel, rows), p_rel=_take(c.p_rel, rows), R_end=_take(c.R_end, rows),
+                   p_end=_take(c.p_end, rows), wrenches=None if c.wrenches is None else _take(c.wrenches, rows))
 
 
 def prepare_exact(model: ErrorModel, pose) -> NominalMachine:
@@ -540,12 +588,17 @@ def exact_pose(model: ErrorModel, pose, delta, actuators=None, *, tol: float = 1
         R_X, p_X, residual = close_parallel_lstsq(nom.limbs, prepared.virtual, delta, actuators, tol=tol)
     else:
         R_X, p_X, residual = close_parallel(nom.limbs, delta, actuators, tol=tol)
-    serial = nom.serial
-    R_T, p_T, _ = _forward(serial, *_perturbed(serial, delta), _actuated(serial, delta, actuators))
-    Rt, Rt0 = np.swapaxes(R_T, -1, -2), np.swapaxes(serial.R_end, -1, -2)
-    X0 = nom.limbs[0]
-    return ExactPose(R=Rt @ R_X, p=_apply(Rt, p_X - p_T), R0=Rt0 @ X0.R_end, p0=_apply(Rt0, X0.p_end - serial.p_end),
-                     residual=residual)
+    R_T, p_T, _ = _forward(nom.serial, *_perturbed(nom.serial, delta), _actuated(nom.serial, delta, actuators))
+    return _relative_pose(nom, R_T, p_T, R_X, p_X, residual)
+
+
+def _relative_pose(nom: _Nominal, R_T, p_T, R_X, p_X, residual) -> ExactPose:
+    """The platform (R_X, p_X) relative to the worktable (R_T, p_T), both (3, 3, N), (3, N) in the fixed
+    frame, and the nominal one, batch first."""
+    T0, X0 = nom.serial, nom.limbs[0]
+    p0 = _apply_t(T0.R_end, X0.p_end - T0.p_end)
+    return ExactPose(R=_batch_first(_tmul(R_T, R_X)), p=_batch_first(_apply_t(R_T, p_X - p_T)),
+                     R0=_batch_first(_tmul(T0.R_end, X0.R_end)), p0=_batch_first(p0), residual=residual)
 
 
 def tangent_basis(axis: np.ndarray) -> np.ndarray:
@@ -582,27 +635,34 @@ def _selection(act: np.ndarray, N: int):
 
 
 def _rows_of(f: np.ndarray, act, N: int) -> np.ndarray:
-    """Rows ``act`` of joint-major frames (k, N, ...) (frames shared by all rows pass through)."""
-    return f[:, act] if f.shape[1] == N else f
+    """Rows ``act`` of frames (..., N) (frames shared by all rows, (..., 1), pass through)."""
+    return _take(f, act) if f.shape[-1] == N else f
 
 
 def _serial_actuated(serial: _Chain, zero: np.ndarray, dd: np.ndarray) -> np.ndarray:
-    """Gantry joint deviations (n, 2) in chain order: zero offsets plus the actuators' displacements."""
+    """Gantry joint deviations (2, n) in chain order: zero offsets (2, n) plus the actuators'
+    displacements (n, n_act)."""
     q = zero.copy()
     for j, _, a in serial.zero_cols:
-        q[:, j] += dd[:, a]
+        q[j] += dd[:, a]
     return q
 
 
 def _target_rows(serial: _Chain, R_T, p_T, tw_s, R_X, p_X, c, s, point, basis):
     """Tool-point and axis residual (n, 5) and their derivatives by the platform twist (n, 5, 6) and
-    the gantries (n, 5, n_act), for the exact closure with commands (:func:`exact_commands`)."""
+    the gantries (n, 5, n_act), for the exact closure with commands (:func:`exact_commands`).
+
+    ``R_T, p_T, R_X, p_X``: worktable and platform, (3, 3, n) and (3, n); ``tw_s`` (k, 6, n) the
+    gantries' twists; ``point`` (n, 3), ``basis`` (n, 2, 3): the targets.  The results batch first.
+    """
+    R_T, p_T, R_X, p_X = _batch_first(R_T), _batch_first(p_T), _batch_first(R_X), _batch_first(p_X)
+    tw_s = np.moveaxis(tw_s, -1, 0)
     n = len(p_X)
     Rt = np.swapaxes(R_T, -1, -2)
     P = p_X + R_X @ c  # tool point, fixed frame
     a_w = R_X @ s
-    y = _apply(Rt, P - p_T)
-    a = _apply(Rt, a_w)
+    y = matvec(Rt, P - p_T)
+    a = matvec(Rt, a_w)
     res = np.concatenate([y - point, np.einsum("nki,ni->nk", basis, a)], axis=-1)
     D_X = np.zeros((n, 5, 6))
     D_X[:, :3, :3] = -Rt @ skew(P)
@@ -611,7 +671,7 @@ def _target_rows(serial: _Chain, R_T, p_T, tw_s, R_X, p_X, c, s, point, basis):
     n_act = 1 + max(act for _, _, act in serial.zero_cols)
     D_g = np.zeros((n, 5, n_act))
     for j, _, act in serial.zero_cols:
-        D_g[:, :3, act] = -_apply(Rt, tw_s[:, j, 3:])
+        D_g[:, :3, act] = -matvec(Rt, tw_s[:, j, 3:])
     return res, D_X, D_g
 
 
@@ -663,22 +723,24 @@ def exact_commands(model: ErrorModel, pose, delta, point, axis, *, tol: float = 
         if not keep.any():
             break
         act = act[keep]
-        state.update(act, {k: ([x[keep] for x in v] if isinstance(v, list) else v[keep]) for k, v in ev.items()})
+        state.update(act, {k: ([_take(x, keep) for x in v] if isinstance(v, list) else v[keep]) for k, v in ev.items()})
     return state.result(iterations)
 
 
 class _CommandSolve:
-    """State of :func:`exact_commands`: joints, platform, worktable and commands of every row."""
+    """State of :func:`exact_commands`: joints, platform, worktable and commands of every row (the
+    joints, platform and worktable batch last)."""
 
     def __init__(self, model: ErrorModel, nom: _Nominal, delta, point, basis):
         N = len(point)
-        self.limbs, self.serial, self.point, self.basis, self.N = nom.limbs, nom.serial, point, basis, N
+        self.nominal, self.limbs, self.serial = nom, nom.limbs, nom.serial
+        self.point, self.basis, self.N = point, basis, N
         m = model.machine
         self.c, self.s, self.n_act = model.tool_offset * m.spindle_axis, m.spindle_axis, len(m.actuator_names)
         self.frames = [_perturbed(ch, delta) for ch in self.limbs]
         self.s_frames = _perturbed(self.serial, delta)
         self.q = [_actuated(ch, delta, None) for ch in self.limbs]
-        self.zero = [qq[:, 0].copy() for qq in self.q]
+        self.zero = [qq[0].copy() for qq in self.q]
         self.qs0 = _actuated(self.serial, delta, None)
         self.qv = [np.zeros(N) if ch.virtual_after is not None else None for ch in self.limbs]
         self.dd = np.zeros((N, self.n_act))
@@ -692,62 +754,55 @@ class _CommandSolve:
         rows = partial(_rows_of, act=act, N=self.N)
         twists, xis, res = [], [], []
         for i, ch in enumerate(self.limbs):
-            self.q[i][act, 0] = self.zero[i][act] + self.dd[act, i]
-            R_F, p_F, tw = _forward(ch, *(rows(f) for f in self.frames[i]), self.q[i][act],
+            self.q[i][0, act] = self.zero[i][act] + self.dd[act, i]
+            R_F, p_F, tw = _forward(ch, *(rows(f) for f in self.frames[i]), _take(self.q[i], act),
                                     None if self.qv[i] is None else self.qv[i][act])
-            res.append(_pose_error(R_F, p_F, self.R_X[act], self.p_X[act]))
-            twists.append(tw[:, 1:])
-            xis.append(tw[:, 0])
-        self.R_T[act], self.p_T[act], tw_s = _forward(self.serial, *(rows(f) for f in self.s_frames),
-                                                      _serial_actuated(self.serial, self.qs0[act], self.dd[act]))
-        r_t, D_X, D_g = _target_rows(self.serial, self.R_T[act], self.p_T[act], tw_s, self.R_X[act], self.p_X[act],
+            res.append(_pose_error(R_F, p_F, _take(self.R_X, act), _take(self.p_X, act)))
+            twists.append(tw[1:])
+            xis.append(tw[0])
+        R_T, p_T, tw_s = _forward(self.serial, *(rows(f) for f in self.s_frames),
+                                  _serial_actuated(self.serial, _take(self.qs0, act), self.dd[act]))
+        self.R_T[..., act], self.p_T[..., act] = R_T, p_T
+        r_t, D_X, D_g = _target_rows(self.serial, R_T, p_T, tw_s, _take(self.R_X, act), _take(self.p_X, act),
                                      self.c, self.s, self.point[act], self.basis[act])
         self.res_t[act] = r_t
-        self.worst[act] = np.max([np.abs(r).max(axis=-1) for r in res], axis=0)
+        self.worst[act] = np.max([np.abs(r).max(axis=0) for r in res], axis=0)
         return {"twists": twists, "xis": xis, "res": res, "r_t": r_t, "D_X": D_X, "D_g": D_g}
 
     def update(self, act, ev: dict) -> None:
         """One Newton step on the rows ``act`` (``ev``: :meth:`evaluate` at those rows)."""
         dX, steps, step_d = _command_step(self.limbs, ev["twists"], ev["xis"], ev["res"], ev["r_t"], ev["D_X"],
                                           ev["D_g"], act, self.n_act)
-        self.R_X[act], self.p_X[act] = _moved(self.R_X[act], self.p_X[act], dX)
+        self.R_X[..., act], self.p_X[..., act] = _moved(_take(self.R_X, act), _take(self.p_X, act), dX)
         self.dd[act] += step_d
         for i, ch in enumerate(self.limbs):
             _add_passive(ch, self.q[i], self.qv[i], act, steps[i])
 
     def result(self, iterations: int) -> ExactCommands:
-        Rt, Rt0 = np.swapaxes(self.R_T, -1, -2), np.swapaxes(self.serial.R_end, -1, -2)
-        X0 = self.limbs[0]
-        ex = ExactPose(R=Rt @ self.R_X, p=_apply(Rt, self.p_X - self.p_T), R0=Rt0 @ X0.R_end,
-                       p0=_apply(Rt0, X0.p_end - self.serial.p_end), residual=self.worst)
+        ex = _relative_pose(self.nominal, self.R_T, self.p_T, self.R_X, self.p_X, self.worst)
         axis_res = np.arcsin(np.clip(np.linalg.norm(self.res_t[:, 3:], axis=-1), 0.0, 1.0))
         return ExactCommands(actuators=self.dd, pose=ex, point_residual=np.linalg.norm(self.res_t[:, :3], axis=-1),
                              axis_residual=axis_res, iterations=iterations)
 
 
-def _add_passive(chain: _Chain, q: np.ndarray, qv, rows, dq: np.ndarray) -> None:
-    """Add a Newton step to a limb's passive joints (and its virtual rotation), in place."""
-    if chain.virtual_after is not None:
-        split = chain.virtual_after  # free joints 1..n-1, the virtual one after joint index 2
-        q[rows, 1:] += np.concatenate([dq[:, :split], dq[:, split + 1:]], axis=-1)
-        qv[rows] += dq[:, split]
-    else:
-        q[rows, 1:] += dq
-
-
 def _command_step(limbs, twists, xis, res, r_t, D_X, D_g, rows, n_act):
-    """Newton step of :func:`exact_commands`: platform twist (n, 6), passive joints per limb, actuators (n, n_act)."""
+    """Newton step of :func:`exact_commands`: platform twist (6, n), passive joints per limb (m_i, n),
+    actuators (n, n_act).
+
+    ``twists`` (m_i, 6, n), ``xis`` (6, n) (the sliders' twists) and ``res`` (6, n) per limb;
+    ``r_t``, ``D_X``, ``D_g``: :func:`_target_rows`.
+    """
     n, n_l = len(rows), len(limbs)
     W_rows, rhs, B_cols, bases = [], [], [], []
     for k, (ch, tw, r) in enumerate(zip(limbs, twists, res, strict=True)):
-        Q, U = _orthonormal_columns(np.ascontiguousarray(np.transpose(tw, (2, 1, 0))))
-        W0 = np.transpose(ch.wrenches[rows], (1, 2, 0))
+        Q, U = _orthonormal_columns(np.ascontiguousarray(np.swapaxes(tw, 0, 1)))
+        W0 = _take(ch.wrenches, rows)
         coef = (W0[:, :, None, :] * Q[None]).sum(axis=1)
         W = np.moveaxis(W0 - (coef[:, None, :, :] * Q[None]).sum(axis=2), -1, 0)  # (n, 2, 6)
         W_rows.append(W)
-        rhs.append(np.einsum("nwi,ni->nw", W, r))
+        rhs.append(np.einsum("nwi,in->nw", W, r))
         col = np.zeros((n, 2 * n_l))
-        col[:, 2 * k:2 * k + 2] = np.einsum("nwi,ni->nw", W, xis[k])
+        col[:, 2 * k:2 * k + 2] = np.einsum("nwi,in->nw", W, xis[k])
         B_cols.append(col)
         bases.append((Q, U))
     # loops: M dX = W r + B dd_parallel  ->  dX = x0 + X1 dd_parallel
@@ -758,12 +813,12 @@ def _command_step(limbs, twists, xis, res, r_t, D_X, D_g, rows, n_act):
     A = D_g.copy()
     A[:, :, :n_l] += D_X @ X1
     step_d = solve_small(A, -(r_t + np.einsum("nkj,nj->nk", D_X, x0)))
-    dX = x0 + np.einsum("nij,nj->ni", X1, step_d[:, :n_l])
+    dX = (x0 + np.einsum("nij,nj->ni", X1, step_d[:, :n_l])).T  # (6, n)
     steps = []
     for k, ((Q, U), r) in enumerate(zip(bases, res, strict=True)):
-        rest = dX - r - xis[k] * step_d[:, k, None]
-        steps.append(_back_substitute(U, (Q * rest.T[:, None, :]).sum(axis=0)).T)
-    return dX, steps, step_d
+        rest = dX - r - xis[k] * step_d[:, k]
+        steps.append(_back_substitute(U, (Q * rest[:, None, :]).sum(axis=0)))
+    return np.ascontiguousarray(dX), steps, step_d
 
 
 def terminal_error(model: ErrorModel, pose, delta) -> tuple[np.ndarray, np.ndarray]:
