@@ -35,6 +35,26 @@ def test_so3_log_small_angles_exact():
     np.testing.assert_allclose(S.so3_log(S.so3_exp(w)), w, rtol=1e-12, atol=0)
 
 
+@given(st.lists(small_vec, min_size=1, max_size=6), st.sampled_from([1e-12, 1e-7, 1.0]))
+def test_batch_last_exp_and_log_are_so3_exp_and_log(ws, scale):
+    """The batch-last kernels of the exact model against the batch-first ones, over both sides of
+    the small-angle series (theta 1e-8) and with a leading batch axis."""
+    w = np.array(ws) * scale  # (N, 3)
+    wb = np.stack([w.T, -w.T])  # (2, 3, N)
+    R = S.so3_exp_batch_last(wb)  # (2, 3, 3, N)
+    assert R.shape == (2, 3, 3, len(w))
+    for k, sign in enumerate((1.0, -1.0)):
+        np.testing.assert_allclose(np.moveaxis(R[k], -1, 0), S.so3_exp(sign * w), rtol=0, atol=4e-16)
+        np.testing.assert_allclose(S.so3_log_batch_last(R[k]).T, S.so3_log(S.so3_exp(sign * w)), rtol=0,
+                                   atol=4e-16 * max(1.0, np.abs(w).max()))
+    np.testing.assert_allclose(S.so3_log_batch_last(R), wb, rtol=1e-9, atol=1e-9 * scale)
+
+
+def test_batch_last_exp_names_the_shape():
+    with pytest.raises(ValueError, match=r"so3_exp_batch_last: expected shape \(\.\.\., 3, N\), got \(4, 3\)"):
+        S.so3_exp_batch_last(np.zeros((4, 3)))
+
+
 def test_rotation_xyz_matches_eq_a3():
     psi, theta, phi = 0.3, -0.5, 0.2
     cps, sps, ct, s_t, cph, sph = np.cos(psi), np.sin(psi), np.cos(theta), np.sin(theta), np.cos(phi), np.sin(phi)
