@@ -506,9 +506,26 @@ def test_after_calibration_monte_carlo_agrees_with_the_exact_statistics(model, c
     assert np.abs(mc["mean"] - exact).max() < 5 * np.max(mc["sem"])
 
 
-def test_after_calibration_allocation_beats_uniform_scaling(model, cal_map, costs):
-    spec = {"sigma_T": 2.6e-6}
-    design = tl.design_tolerances(model, cal_map, costs, spec, "mean", samples=0)
+AFTER_CALIBRATION_SPEC = {"sigma_T": 2.6e-6}
+"""A mean sigma_T spec (m) that only a calibrated machine meets with the tolerances' bounds."""
+
+
+def after_calibration_design_job(out) -> int:
+    """The design for :data:`AFTER_CALIBRATION_SPEC` after calibration (a background job: seconds):
+    pickled to ``out/design.pickle``."""
+    model = ErrorModel(load_machine())
+    cal_map = tl.tool_error_map(model, "calibration", n=GRID)
+    design = tl.design_tolerances(model, cal_map, tl.default_costs(model.errors), AFTER_CALIBRATION_SPEC, "mean",
+                                  samples=0)
+    (out / "design.pickle").write_bytes(pickle.dumps(design))
+    return 0
+
+
+@pytest.mark.background("after_calibration_design", "test_tolerancing:after_calibration_design_job")
+def test_after_calibration_allocation_beats_uniform_scaling(job, model, cal_map):
+    assert job.run()[0] == 0
+    spec = AFTER_CALIBRATION_SPEC
+    design = pickle.loads((job.out / "design.pickle").read_bytes())
     assert design.allocation.feasible
     vals = tl.norm_values(cal_map.covariance(tl.variances(design.allocation.tolerances, 1 / 6))[:, 3:, 3:], "mean")
     assert vals.max() <= spec["sigma_T"] * (1 + 1e-6)
@@ -721,22 +738,40 @@ def test_the_allocation_prints_a_dash_for_the_cost_it_cannot_give(tmp_path, caps
     assert all(piece in text for piece in ("cost - (", "saving -%", "tolerances as they are: -)"))
 
 
-def test_a_subnormal_tolerance_gives_no_infinite_number_and_no_warning(tmp_path):
-    """A machine's tolerance of 5e-324 m: its cost and ratio overflow; the JSON says null, the figure
-    leaves the bar out, nothing warns."""
+def subnormal_tolerance_job(out) -> int:
+    """The design and its figure for a machine whose zero offsets have a tolerance of 5e-324 m (a
+    background job), every warning recorded: ``(design, warnings)`` pickled to ``out/design.pickle``,
+    the figure ``out/allocation.png``."""
     import copy
+    import warnings
 
     from hkmu.machine import machine_from_dict
     from hkmu.plots import plot_allocation
 
-    raw = copy.deepcopy(load_machine().raw)
-    raw["tolerances"]["zero_offset_m"] = 5e-324
-    model = ErrorModel(machine_from_dict(raw, "tiny.toml"))
-    tmap = tl.tool_error_map(model, n=3)
-    design = tl.design_tolerances(model, tmap, tl.default_costs(model.errors), {"sigma_T": SPEC_T}, "mean", samples=0)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        raw = copy.deepcopy(load_machine().raw)
+        raw["tolerances"]["zero_offset_m"] = 5e-324
+        model = ErrorModel(machine_from_dict(raw, "tiny.toml"))
+        tmap = tl.tool_error_map(model, n=3)
+        design = tl.design_tolerances(model, tmap, tl.default_costs(model.errors), {"sigma_T": SPEC_T}, "mean",
+                                      samples=0)
+        design.to_dict()
+        plot_allocation(design, out / "allocation.png")
+    (out / "design.pickle").write_bytes(pickle.dumps((design, [f"{w.category.__name__}: {w.message}" for w in caught])))
+    return 0
+
+
+@pytest.mark.background("subnormal_tolerance", "test_tolerancing:subnormal_tolerance_job")
+def test_a_subnormal_tolerance_gives_no_infinite_number_and_no_warning(job):
+    """A machine's tolerance of 5e-324 m: its cost and ratio overflow; the JSON says null, the figure
+    leaves the bar out, nothing warns."""
+    assert job.run()[0] == 0
+    design, caught = pickle.loads((job.out / "design.pickle").read_bytes())
+    assert caught == []
     d = design.to_dict()
     json.dumps(d, allow_nan=False, default=float)
     tiny = [r for r in d["errors"] if r["class"] == "zero_offset"]
     assert tiny and all(r["ratio"] is None for r in tiny) and d["shipped_cost"] is None
-    assert np.isnan(design.ratios()[model.tolerances < 1e-300]).all()
-    assert plot_allocation(design, tmp_path / "allocation.png").stat().st_size > 10_000
+    assert np.isnan(design.ratios()[design.shipped < 1e-300]).all()
+    assert (job.out / "allocation.png").stat().st_size > 10_000
