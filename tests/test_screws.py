@@ -50,9 +50,20 @@ def test_batch_last_exp_and_log_are_so3_exp_and_log(ws, scale):
     np.testing.assert_allclose(S.so3_log_batch_last(R), wb, rtol=1e-9, atol=1e-9 * scale)
 
 
+@given(st.lists(st.tuples(small_vec, vec), min_size=1, max_size=6), st.sampled_from([1e-9, 1e-4, 1.0]))
+def test_batch_last_screw_motion_is_se3_exp(twists, scale):
+    V = np.array([np.concatenate([w * scale, v]) for w, v in twists])  # (N, 6), both sides of theta 1e-6
+    R, p = S.se3_exp_batch_last(V.T)
+    T = S.se3_exp(V)
+    np.testing.assert_allclose(np.moveaxis(R, -1, 0), T[:, :3, :3], rtol=0, atol=4e-16)
+    np.testing.assert_allclose(p.T, T[:, :3, 3], rtol=0, atol=1e-15)
+
+
 def test_batch_last_exp_names_the_shape():
     with pytest.raises(ValueError, match=r"so3_exp_batch_last: expected shape \(\.\.\., 3, N\), got \(4, 3\)"):
         S.so3_exp_batch_last(np.zeros((4, 3)))
+    with pytest.raises(ValueError, match=r"se3_exp_batch_last: expected shape \(\.\.\., 6, N\), got \(3, 6\)"):
+        S.se3_exp_batch_last(np.zeros((3, 6)))
 
 
 def test_rotation_xyz_matches_eq_a3():

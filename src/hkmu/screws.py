@@ -322,6 +322,23 @@ def se3_exp(V) -> np.ndarray:
     return transform(so3_exp(w), np.einsum("...ij,...j->...i", G, v))
 
 
+def se3_exp_batch_last(V) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`se3_exp` with the batch last: twists V (..., 6, N), rad and m -> rotation (..., 3, 3, N)
+    and translation (..., 3, N), with ``G v = v + b (w x v) + c (w x (w x v))`` (the coefficients of
+    :func:`se3_exp`)."""
+    V = np.asarray(V, dtype=float)
+    if V.ndim < 2 or V.shape[-2] != 6:
+        raise ValueError(f"se3_exp_batch_last: expected shape (..., 6, N), got {V.shape}")
+    w, v = V[..., :3, :], V[..., 3:, :]
+    th = np.sqrt((w * w).sum(axis=-2))
+    small = th < 1e-6
+    ts = np.where(small, 1.0, th)
+    b = np.where(small, 0.5 - th**2 / 24.0, (1.0 - np.cos(ts)) / ts**2)
+    c = np.where(small, 1.0 / 6.0 - th**2 / 120.0, (ts - np.sin(ts)) / ts**3)
+    wv = cross(w, v, axis=-2)
+    return so3_exp_batch_last(w), v + b[..., None, :] * wv + c[..., None, :] * cross(w, wv, axis=-2)
+
+
 def transform(R, p) -> np.ndarray:
     """Homogeneous transform from rotation (..., 3, 3) and translation (..., 3): (..., 4, 4)."""
     R = np.asarray(R, dtype=float)

@@ -55,7 +55,7 @@ from .machine import COMPONENTS, Machine
 from .screws import (
     adjoint,
     cross,
-    se3_exp,
+    se3_exp_batch_last,
     skew,
     so3_exp_batch_last,
     so3_log,
@@ -262,9 +262,9 @@ def _forward(chain: _Chain, R_rel, p_rel, q, qv=None, extra=None, ve=None):
         for k in range(extra.shape[0]):
             w = _apply(R, extra[k, :3])
             twists.append(np.concatenate([w, cross(p, w, axis=0) + _apply(R, extra[k, 3:])], axis=0))
-            E = se3_exp((extra[k] * ve[k]).T)  # (N, 4, 4)
-            p = p + _apply(R, E[:, :3, 3].T)
-            R = _mul(R, _batch_last(E[:, :3, :3], 2))
+            R_E, p_E = se3_exp_batch_last(extra[k] * ve[k])
+            p = p + _apply(R, p_E)
+            R = _mul(R, R_E)
     p = p + _apply(R, p_rel[-1])
     R = _mul(R, R_rel[-1])
     return R, p, np.stack(twists, axis=0)
