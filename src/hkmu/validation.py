@@ -291,9 +291,9 @@ def _orthonormal_columns(J: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     for k in range(m):
         v = J[:, k].copy()
         for j in range(k):
-            U[j, k] = (Q[:, j] * v).sum(axis=0)
+            U[j, k] = np.einsum("wn,wn->n", Q[:, j], v)
             v -= U[j, k] * Q[:, j]
-        U[k, k] = np.sqrt((v * v).sum(axis=0))
+        U[k, k] = np.sqrt(np.einsum("wn,wn->n", v, v))
         Q[:, k] = v / U[k, k]
     return Q, U
 
@@ -325,16 +325,14 @@ def _newton_step(limbs: list[_Chain], twists: list[np.ndarray], res: list[np.nda
     for c, tw, r in zip(limbs, twists, res, strict=True):
         Q, U = _orthonormal_columns(np.ascontiguousarray(np.swapaxes(tw, 0, 1)))  # (6, m, n)
         W0 = _take(c.wrenches, rows)  # (2, 6, n)
-        coef = (W0[:, :, None, :] * Q[None]).sum(axis=1)  # (2, m, n)
-        W = W0 - (coef[:, None, :, :] * Q[None]).sum(axis=2)
+        W = W0 - np.einsum("amn,wmn->awn", np.einsum("awn,wmn->amn", W0, Q), Q)  # the span of Q projected out
         W_rows.append(W)
-        rhs.append((W * r[None]).sum(axis=1))
+        rhs.append(np.einsum("awn,wn->an", W, r))
         bases.append((Q, U))
     dX = solve_small_batch_last(np.concatenate(W_rows, axis=0), np.concatenate(rhs, axis=0)[:, None])[:, 0]
     steps = []
     for (Q, U), r in zip(bases, res, strict=True):
-        y = (Q * (dX - r)[:, None, :]).sum(axis=0)  # Q^T (dX - r), (m, n)
-        steps.append(_back_substitute(U, y))
+        steps.append(_back_substitute(U, np.einsum("wmn,wn->mn", Q, dX - r)))  # U^-1 Q^T (dX - r), (m, n)
     return dX, steps
 
 
@@ -797,8 +795,7 @@ def _command_step(limbs, twists, xis, res, r_t, D_X, D_g, rows, n_act):
     for k, (ch, tw, r) in enumerate(zip(limbs, twists, res, strict=True)):
         Q, U = _orthonormal_columns(np.ascontiguousarray(np.swapaxes(tw, 0, 1)))
         W0 = _take(ch.wrenches, rows)
-        coef = (W0[:, :, None, :] * Q[None]).sum(axis=1)
-        W = np.moveaxis(W0 - (coef[:, None, :, :] * Q[None]).sum(axis=2), -1, 0)  # (n, 2, 6)
+        W = np.moveaxis(W0 - np.einsum("amn,wmn->awn", np.einsum("awn,wmn->amn", W0, Q), Q), -1, 0)  # (n, 2, 6)
         W_rows.append(W)
         rhs.append(np.einsum("nwi,in->nw", W, r))
         col = np.zeros((n, 2 * n_l))
@@ -817,7 +814,7 @@ def _command_step(limbs, twists, xis, res, r_t, D_X, D_g, rows, n_act):
     steps = []
     for k, ((Q, U), r) in enumerate(zip(bases, res, strict=True)):
         rest = dX - r - xis[k] * step_d[:, k]
-        steps.append(_back_substitute(U, (Q * rest[:, None, :]).sum(axis=0)))
+        steps.append(_back_substitute(U, np.einsum("wmn,wn->mn", Q, rest)))
     return np.ascontiguousarray(dX), steps, step_d
 
 
