@@ -87,6 +87,24 @@ def test_lstsq_closure_has_its_exact_counterpart():
     assert np.linalg.norm(a - b) > 0.1 * np.linalg.norm(b)
 
 
+def test_lstsq_closure_stops_at_round_off(monkeypatch):
+    """Gauss-Newton of the lstsq closure stops once its steps are round-off: a handful of steps for
+    tolerance-sized errors (waiting for every step to fall below 1e-15 took up to 17), and the
+    pose it stops at is the one a further step would not move."""
+    import hkmu.validation as V
+
+    model = ErrorModel(load_machine(), "lstsq")
+    poses = random_reachable_poses(model.machine, 200, seed=15)
+    delta = np.random.default_rng(16).normal(size=(200, 94)) * model.sigmas
+    steps = []
+    step = V._lstsq_step
+    monkeypatch.setattr(V, "_lstsq_step", lambda blocks: steps.append(blocks[0][1].shape[-1]) or step(blocks))
+    ex = V.exact_pose(model, poses, delta)
+    assert len(steps) <= 7 and ex.residual.max() < 1e-15
+    again = V.exact_pose(model, poses, delta, tol=0.0)  # every row to max_iter steps
+    assert np.abs(again.p - ex.p).max() < 2e-15 and np.abs(again.R - ex.R).max() < 2e-14
+
+
 def test_first_order_agreement_for_a_3prs_head(prs3_machine):
     """The exact model and the linear one agree for another machine of the class too."""
     model = ErrorModel(prs3_machine)

@@ -439,13 +439,21 @@ def _lstsq_step(blocks: list) -> tuple[np.ndarray, list]:
     return dX, [z0 + np.einsum("ijn,jn->in", M, dX) for M, z0 in sols]
 
 
+STEP_ROUND_OFF = 1e-15
+"""A Gauss-Newton step of the lstsq closure below this (m or rad) is round-off: the row has converged."""
+STEP_FLOOR = 1e-13
+"""Below this, a step that is not half the last one is round-off too (about 1e-15 m on the shipped machine)."""
+
+
 def close_parallel_lstsq(limbs: list[_Chain], virtual, delta: np.ndarray, actuators: np.ndarray | None = None, *,
                          tol: float = 1e-15, max_iter: int = 40):
     """Platform pose of the displaced machine under the lstsq closure (see the module docstring).
 
     Gauss-Newton on ``min |r|^2`` subject to the loop equations (:func:`_lstsq_step`), where
     ``r`` stacks, per limb, ``w (q_slider - dw)`` and ``w q_virtual``; each row stops when its
-    loops close to ``tol`` and its step is below 1e-15.
+    loops close to ``tol`` and its step is below :data:`STEP_ROUND_OFF` or, below
+    :data:`STEP_FLOOR`, shrinks by less than half: the steps have reached round-off (on the
+    shipped machine after 4-5 steps; waiting for a step below 1e-15 took up to 17).
 
     Returns
     -------
@@ -461,6 +469,7 @@ def close_parallel_lstsq(limbs: list[_Chain], virtual, delta: np.ndarray, actuat
            for c, (loc, _) in zip(limbs, virtual, strict=True)]
     R_X, p_X = limbs[0].R_end.copy(), limbs[0].p_end.copy()
     act = np.arange(N)
+    last = np.full(N, np.inf)  # each row's last step
     for _ in range(max_iter):
         ix = _selection(act, N)
         rows = partial(_rows_of, act=ix, N=N)
@@ -480,7 +489,9 @@ def close_parallel_lstsq(limbs: list[_Chain], virtual, delta: np.ndarray, actuat
             q[i][:, act] += dz[i][:n_j]
             v[i][:, act] += dz[i][n_j:]
             big = np.maximum(big, np.abs(dz[i]).max(axis=0))
-        act = act[~((worst < tol) & (big < 1e-15)) & np.isfinite(big)]
+        at_floor = (big < STEP_ROUND_OFF) | ((big < STEP_FLOOR) & (big > 0.5 * last[act]))
+        last[act] = big
+        act = act[~((worst < tol) & at_floor) & np.isfinite(big)]
         if act.size == 0:
             break
     worst = np.zeros(N)
