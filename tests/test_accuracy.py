@@ -80,10 +80,15 @@ def test_exact_percentile_against_closed_forms(lam, exact, rtol):
 
 
 def test_exact_percentile_against_sampling():
-    lam = [1.0, 0.1, 0.01]  # no closed form
-    x = np.random.default_rng(3).normal(size=(2_000_000, 3)) * np.sqrt(lam)
-    q = np.quantile(np.linalg.norm(x, axis=1), _P)
-    assert float(exact_norm_stats(np.diag(lam))["p"]) == pytest.approx(q, rel=0.01)
+    """No closed form for an anisotropic covariance: the share of 2e6 sampled norms below the exact
+    percentile is the percentile's probability within 5 of its binomial standard errors (1.8e-4 in
+    probability, distribution-free: a percentile 1 % low or 0.5 % high fails)."""
+    lam = np.array([1.0, 0.1, 0.01])
+    n = 2_000_000
+    z = np.random.default_rng(3).standard_normal((n, 3))
+    r = float(exact_norm_stats(np.diag(lam))["p"])
+    share = np.count_nonzero((z * z) @ lam <= r * r) / n
+    assert abs(share - _P) < 5 * np.sqrt(_P * (1 - _P) / n)
 
 
 def test_monte_carlo_agrees_with_exact_within_standard_error():
