@@ -72,6 +72,23 @@ def test_singular_systems_give_non_finite_rows_not_an_exception():
     assert not np.isfinite(x[0]).all() and np.allclose(x[1], 1.0)
 
 
+def test_singular_systems_that_lapack_misses_give_non_finite_rows_and_leave_the_others_alone():
+    """LAPACK finds a round-off pivot in a system with one row twice another and returns ~1e15s;
+    such solutions (condition above SINGULAR_CONDITION) are redone by elimination, which finds the
+    zero pivot.  A non-finite system gives non-finite rows without touching the others' bits."""
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(300, 1, 4, 4))
+    A[:, :, 2] = 2 * A[:, :, 0]
+    assert not any(np.isfinite(solve_small(a, np.ones((1, 4)))).all() for a in A)  # one at a time: LAPACK
+    # raises for a batch with an exact zero pivot (then the whole batch is eliminated)
+    A = rng.normal(size=(6, 3, 3)) + 3 * np.eye(3)
+    b = rng.normal(size=(6, 3))
+    x = solve_small(A, b)
+    A[2, 0, 1] = np.nan
+    y = solve_small(A, b)
+    assert np.isnan(y[2]).all() and np.array_equal(np.delete(y, 2, 0), np.delete(x, 2, 0))
+
+
 def test_unit_normal_and_weighted_lstsq():
     a, b = np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]])
     assert np.allclose(np.abs(unit_normal(a, b)), [[0, 0, 1.0]])

@@ -64,6 +64,8 @@ def test_batch_last_exp_names_the_shape():
         S.so3_exp_batch_last(np.zeros((4, 3)))
     with pytest.raises(ValueError, match=r"se3_exp_batch_last: expected shape \(\.\.\., 6, N\), got \(3, 6\)"):
         S.se3_exp_batch_last(np.zeros((3, 6)))
+    with pytest.raises(ValueError, match=r"so3_log_batch_last: expected shape \(\.\.\., 3, 3, N\), got \(3, 3\)"):
+        S.so3_log_batch_last(np.eye(3))
 
 
 def test_rotation_xyz_matches_eq_a3():

@@ -210,22 +210,38 @@ def sym_eig3(S: np.ndarray) -> np.ndarray:
     return np.sort(np.stack([e3, 3 * q - e1 - e3, e1], axis=-1), axis=-1)
 
 
+SINGULAR_CONDITION = 1e13
+"""A solution that shows a condition number above this (``|A| |x| / |b|``, max norms) is suspect:
+LAPACK finds a round-off pivot where elimination finds an exact zero; those systems are solved
+again by elimination."""
+
+
 def solve_small(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Batched ``A x = b`` for small systems: A (N, n, n), b (N, n) or (N, n, k) -> x of b's shape.
 
-    LAPACK's batched solve (numpy loops over the systems in C: for n >= 3 as fast as the
-    vectorised elimination at N ~ 400 and up to 10x faster for smaller batches); a batch that
-    holds a singular or non-finite system is solved by :func:`eliminate_batch_last` instead,
-    which gives that system non-finite rows, not an exception.  ``A`` and ``b`` are not modified.
+    LAPACK's batched solve (numpy loops over the systems in C: for n >= 3 as fast as a
+    vectorised elimination at N ~ 400 and up to 10x faster for smaller batches).  Systems with a
+    non-finite entry, and those whose solution shows a condition number above
+    :data:`SINGULAR_CONDITION`, are solved by :func:`eliminate_batch_last` instead (as is a batch
+    that LAPACK finds singular), which gives a singular system non-finite rows, not an exception;
+    the other systems' solutions do not depend on them.  ``A`` and ``b`` are not modified.
     """
     A = np.asarray(A, float)
     b = np.asarray(b, float)
     vector = b.ndim == 2
     B = b[..., None] if vector else b
+    X = np.empty(np.broadcast_shapes(A.shape[:-1], B.shape[:-2] + (A.shape[-1],)) + B.shape[-1:])
+    finite = np.isfinite(A).all(axis=(-2, -1)) & np.isfinite(B).all(axis=(-2, -1))
     try:
-        X = np.linalg.solve(A, B)
-    except np.linalg.LinAlgError:
-        X = np.moveaxis(eliminate_batch_last(np.moveaxis(A, 0, -1), np.moveaxis(B, 0, -1)), -1, 0)
+        X[finite] = np.linalg.solve(A[finite], B[finite])
+    except np.linalg.LinAlgError:  # an exactly singular system among them
+        finite[:] = False
+    suspect = ~finite
+    suspect[finite] = (np.abs(A[finite]).max(axis=(-2, -1)) * np.abs(X[finite]).max(axis=(-2, -1))
+                       > SINGULAR_CONDITION * np.abs(B[finite]).max(axis=(-2, -1)))
+    if suspect.any():
+        X[suspect] = np.moveaxis(eliminate_batch_last(np.moveaxis(A[suspect], 0, -1),
+                                                      np.moveaxis(B[suspect], 0, -1)), -1, 0)
     return X[..., 0] if vector else X
 
 

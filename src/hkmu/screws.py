@@ -285,6 +285,8 @@ def so3_exp_batch_last(w) -> np.ndarray:
 def so3_log_batch_last(R) -> np.ndarray:
     """:func:`so3_log` with the batch last: R (..., 3, 3, N) -> rotation vectors (..., 3, N), rad."""
     R = np.asarray(R, dtype=float)
+    if R.ndim < 3 or R.shape[-3:-1] != (3, 3):
+        raise ValueError(f"so3_log_batch_last: expected shape (..., 3, 3, N), got {R.shape}")
     cos_t = np.clip((R[..., 0, 0, :] + R[..., 1, 1, :] + R[..., 2, 2, :] - 1.0) / 2.0, -1.0, 1.0)
     w_half = 0.5 * np.stack([R[..., 2, 1, :] - R[..., 1, 2, :], R[..., 0, 2, :] - R[..., 2, 0, :],
                              R[..., 1, 0, :] - R[..., 0, 1, :]], axis=-2)  # = sin(t) * axis

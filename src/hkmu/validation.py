@@ -34,7 +34,6 @@ Layout: inside the loops the batch is the last axis (vectors (3, N), frames (3, 
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from functools import partial
 
 import numpy as np
 
@@ -211,8 +210,8 @@ def _nominal(model: ErrorModel, pose: np.ndarray) -> _Nominal:
 
 
 def _perturbed(chain: _Chain, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Relative frames with the finite errors applied: (n+1, 3, 3, N) and (n+1, 3, N) (N = 1 for one
-    error vector)."""
+    """Relative frames with the finite errors applied: (n+1, 3, 3, N) and (n+1, 3, N) (``delta`` (N, n_errors)
+    or one error vector (1, n_errors) for every row)."""
     d = np.where(chain.slots >= 0, delta[:, np.maximum(chain.slots, 0)], 0.0)  # (N or 1, n+1, 6)
     d = np.ascontiguousarray(np.transpose(d, (1, 2, 0)))  # (n+1, 6, N or 1)
     return _mul(so3_exp_batch_last(d[:, 3:]), chain.R_rel), chain.p_rel + d[:, :3]
@@ -230,7 +229,7 @@ def _forward(chain: _Chain, R_rel, p_rel, q, qv=None, extra=None, ve=None):
     """End frame and joint twists (fixed frame, about the origin) of a chain (n >= 1 joints) at joint
     deviations q (n, N).
 
-    ``R_rel``, ``p_rel``: the chain's relative frames (:func:`_perturbed`; batch N or 1).
+    ``R_rel``, ``p_rel``: the chain's relative frames (:func:`_perturbed`).
     ``qv`` (N,): the paper closure's virtual rotation after the first U axis; ``extra`` (m, 6, N)
     with values ``ve`` (m, N): the lstsq closure's virtual screw joints after the last joint,
     twists in the last joint frame.
@@ -370,7 +369,7 @@ def close_parallel(limbs: list[_Chain], delta: np.ndarray, actuators: np.ndarray
         twists, res = [], []
         sel = _selection(act, N)
         for i, c in enumerate(limbs):
-            sub = [_rows_of(f, sel, N) for f in frames[i]]
+            sub = [_take(f, sel) for f in frames[i]]
             R_F, p_F, tw = _forward(c, *sub, _take(q[i], sel), None if qv[i] is None else qv[i][sel])
             res.append(_pose_error(R_F, p_F, _take(R_X, sel), _take(p_X, sel)))
             twists.append(tw[1:])  # the actuated slider is locked
@@ -472,10 +471,9 @@ def close_parallel_lstsq(limbs: list[_Chain], virtual, delta: np.ndarray, actuat
     last = np.full(N, np.inf)  # each row's last step
     for _ in range(max_iter):
         ix = _selection(act, N)
-        rows = partial(_rows_of, act=ix, N=N)
         blocks, worst = [], np.zeros(len(act))
         for i, (c, (loc, wts)) in enumerate(zip(limbs, virtual, strict=True)):
-            R_F, p_F, tw = _forward(c, *(rows(f) for f in frames[i]), _take(q[i], ix), extra=_take(loc, ix),
+            R_F, p_F, tw = _forward(c, *(_take(f, ix) for f in frames[i]), _take(q[i], ix), extra=_take(loc, ix),
                                     ve=_take(v[i], ix))
             r = _pose_error(R_F, p_F, _take(R_X, ix), _take(p_X, ix))
             worst = np.maximum(worst, np.abs(r).max(axis=0))
@@ -532,7 +530,7 @@ class NominalMachine:
     """
 
     nominal: _Nominal
-    virtual: list | None  # lstsq closure: per limb (virtual twists (N, m, 6), weights)
+    virtual: list | None  # lstsq closure: per limb (virtual twists (m, 6, N), weights)
 
     @property
     def n_rows(self) -> int:
@@ -643,14 +641,9 @@ def _selection(act: np.ndarray, N: int):
     return slice(None) if act.size == N else act
 
 
-def _rows_of(f: np.ndarray, act, N: int) -> np.ndarray:
-    """Rows ``act`` of frames (..., N) (frames shared by all rows, (..., 1), pass through)."""
-    return _take(f, act) if f.shape[-1] == N else f
-
-
 def _serial_actuated(serial: _Chain, zero: np.ndarray, dd: np.ndarray) -> np.ndarray:
-    """Gantry joint deviations (2, n) in chain order: zero offsets (2, n) plus the actuators'
-    displacements (n, n_act)."""
+    """Serial joint deviations (n_joints, n) in chain order: zero offsets (n_joints, n) plus the
+    actuators' displacements (n, n_act)."""
     q = zero.copy()
     for j, _, a in serial.zero_cols:
         q[j] += dd[:, a]
@@ -760,16 +753,15 @@ class _CommandSolve:
 
     def evaluate(self, act) -> dict:
         """Loop and target residuals of the rows ``act``, with the twists of their joints."""
-        rows = partial(_rows_of, act=act, N=self.N)
         twists, xis, res = [], [], []
         for i, ch in enumerate(self.limbs):
             self.q[i][0, act] = self.zero[i][act] + self.dd[act, i]
-            R_F, p_F, tw = _forward(ch, *(rows(f) for f in self.frames[i]), _take(self.q[i], act),
+            R_F, p_F, tw = _forward(ch, *(_take(f, act) for f in self.frames[i]), _take(self.q[i], act),
                                     None if self.qv[i] is None else self.qv[i][act])
             res.append(_pose_error(R_F, p_F, _take(self.R_X, act), _take(self.p_X, act)))
             twists.append(tw[1:])
             xis.append(tw[0])
-        R_T, p_T, tw_s = _forward(self.serial, *(rows(f) for f in self.s_frames),
+        R_T, p_T, tw_s = _forward(self.serial, *(_take(f, act) for f in self.s_frames),
                                   _serial_actuated(self.serial, _take(self.qs0, act), self.dd[act]))
         self.R_T[..., act], self.p_T[..., act] = R_T, p_T
         r_t, D_X, D_g = _target_rows(self.serial, R_T, p_T, tw_s, _take(self.R_X, act), _take(self.p_X, act),
