@@ -230,15 +230,19 @@ def solve_small(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     b = np.asarray(b, float)
     vector = b.ndim == 2
     B = b[..., None] if vector else b
-    X = np.empty(np.broadcast_shapes(A.shape[:-1], B.shape[:-2] + (A.shape[-1],)) + B.shape[-1:])
     finite = np.isfinite(A).all(axis=(-2, -1)) & np.isfinite(B).all(axis=(-2, -1))
+    every = bool(finite.all())
+    X = np.full(np.broadcast_shapes(A.shape[:-1], B.shape[:-2] + (A.shape[-1],)) + B.shape[-1:], np.nan)
     try:
-        X[finite] = np.linalg.solve(A[finite], B[finite])
+        if every:
+            X = np.linalg.solve(A, B)
+        else:
+            X[finite] = np.linalg.solve(A[finite], B[finite])
     except np.linalg.LinAlgError:  # an exactly singular system among them
-        finite[:] = False
-    suspect = ~finite
-    suspect[finite] = (np.abs(A[finite]).max(axis=(-2, -1)) * np.abs(X[finite]).max(axis=(-2, -1))
-                       > SINGULAR_CONDITION * np.abs(B[finite]).max(axis=(-2, -1)))
+        finite[...] = False
+    with np.errstate(invalid="ignore"):  # the NaN rows of the systems left out
+        suspect = ~finite | (np.abs(A).max(axis=(-2, -1)) * np.abs(X).max(axis=(-2, -1))
+                             > SINGULAR_CONDITION * np.abs(B).max(axis=(-2, -1)))
     if suspect.any():
         X[suspect] = np.moveaxis(eliminate_batch_last(np.moveaxis(A[suspect], 0, -1),
                                                       np.moveaxis(B[suspect], 0, -1)), -1, 0)
