@@ -44,7 +44,10 @@ def subplots(nrows: int = 1, ncols: int = 1, *, figsize: tuple[float, float], le
     grid = {"left": left / W, "right": 1.0 - right / W, "bottom": bottom / H, "top": 1.0 - top / H,
             "wspace": wgap / width, "hspace": hgap / height}
     grid.update(kwargs.pop("gridspec_kw", {}))
-    return plt.subplots(nrows, ncols, figsize=figsize, gridspec_kw=grid, **kwargs)
+    with matplotlib.rc_context({"axes.titley": 1.0}):  # the height matplotlib's automatic placement
+        # gives a title when no tick labels are on top (none of these figures has any): the same
+        # pixels, without measuring the top of every axes at each draw (~6 % of the saving time)
+        return plt.subplots(nrows, ncols, figsize=figsize, gridspec_kw=grid, **kwargs)
 
 
 def text_width(labels, fontsize: float = 10.0) -> float:
