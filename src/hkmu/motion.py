@@ -22,6 +22,8 @@ from __future__ import annotations
 from dataclasses import dataclass, fields, replace
 from functools import partial
 
+# scipy.spatial at import on purpose: with scipy's base modules loading inside a study, a Ctrl-C there ended
+# the process by SIGINT (-2) instead of exit 130 (tests/test_robustness.py, the signal tests)
 import numpy as np
 from scipy.spatial import cKDTree
 
