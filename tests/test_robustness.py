@@ -579,6 +579,22 @@ def test_signal_during_reproduce_in_a_real_process(reproduce_processes, sig, cod
             os.kill(pid, 0)
 
 
+@pytest.mark.parametrize("code", [0, 2, 130, 143])
+def test_the_command_leaves_with_mains_code(monkeypatch, code):
+    """``hkmu`` (``cli.run``) exits with :func:`main`'s code; after an interruption by ``os._exit``, its
+    streams flushed (the real processes above: with SIGINT's -2 otherwise, at times)."""
+    import hkmu.cli as cli
+
+    def leave(c):
+        raise SystemExit(f"os._exit({c})")
+
+    monkeypatch.setattr(cli, "main", lambda: code)
+    monkeypatch.setattr(cli.os, "_exit", leave)
+    with pytest.raises(SystemExit) as e:
+        cli.run()
+    assert e.value.code == (f"os._exit({code})" if code in (130, 143) else code)
+
+
 # ---------------------------------------------------------------------------------------
 # 8. numerical failures are results or one clear line, never a LinAlgError text
 # ---------------------------------------------------------------------------------------

@@ -51,7 +51,9 @@ from .tables import (
 
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
-"""Exit code after Ctrl-C (128 + SIGINT); 143 after SIGTERM."""
+"""Exit code after Ctrl-C (128 + SIGINT); :data:`EXIT_TERMINATED` after SIGTERM."""
+EXIT_TERMINATED = 143
+"""Exit code after SIGTERM (128 + SIGTERM)."""
 
 MAX_GRID = 101
 """``accuracy --grid``: 3 planes x 101^2 poses; exact statistics take ~10 s and 0.8 GB."""
@@ -1068,7 +1070,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt as exc:
         terminated = isinstance(exc, Terminated)
         print(f"hkmu: {'terminated' if terminated else 'interrupted'}", file=sys.stderr)
-        return 143 if terminated else EXIT_INTERRUPTED
+        return EXIT_TERMINATED if terminated else EXIT_INTERRUPTED
     except BrokenPipeError:  # e.g. piped into head
         _quiet_broken_pipe()
         return 0
@@ -1083,5 +1085,23 @@ def _run(argv: list[str]) -> int:
     return int(args.func(args) or 0)
 
 
+def run() -> None:
+    """The ``hkmu`` command (and ``python -m hkmu.cli``): :func:`main`'s code as the process's exit code.
+
+    After Ctrl-C or SIGTERM (the message printed, temporary files and child processes gone) the
+    process leaves by ``os._exit`` once its streams are flushed: when the interruption came while
+    scipy's modules were loading inside a study, CPython 3.11 went on to end the process by SIGINT
+    (exit -2) instead of the 130 that :func:`main` returned (tests/test_robustness.py, the signal
+    tests, with a second process competing for the cores).
+    """
+    code = main()
+    if code in (EXIT_INTERRUPTED, EXIT_TERMINATED):
+        for stream in (sys.stdout, sys.stderr):
+            with contextlib.suppress(Exception):  # a closed or broken stream: leave anyway
+                stream.flush()
+        os._exit(code)
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

@@ -22,10 +22,7 @@ from __future__ import annotations
 from dataclasses import dataclass, fields, replace
 from functools import partial
 
-# scipy.spatial at import on purpose: with scipy's base modules loading inside a study, a Ctrl-C there ended
-# the process by SIGINT (-2) instead of exit 130 (tests/test_robustness.py, the signal tests)
 import numpy as np
-from scipy.spatial import cKDTree
 
 from .accuracy import draw_samples, study_grid
 from .built import draw, error_model
@@ -173,6 +170,9 @@ def _start_table(machine: Machine):
     ik = inverse_kinematics(machine, np.stack([PSI, TH, zero, zero, Z + machine.base_height], axis=-1))
     # only poses within the joint limits: the commands of another assembly mode must not start there
     keep = ((ik.reasons & ~(REASON_STROKE | REASON_SERIAL_STROKE)) == 0) & np.isfinite(ik.d).all(axis=-1)
+    from scipy.spatial import cKDTree  # here: scipy.spatial costs every command that imports this module 0.27 s
+    # (an interruption while it loads leaves by exit 130 too: hkmu.cli.run)
+
     return cKDTree(ik.d[keep, :len(machine.limbs)]), np.stack([Z, PSI, TH], axis=-1)[keep]
 
 
