@@ -205,6 +205,23 @@ def angles_xyz(R) -> np.ndarray:
     return np.stack([psi, theta, phi], axis=-1)
 
 
+ROTATION_SERIES_BELOW = 1e-8
+"""Rotation angle (rad) below which :func:`so3_exp` uses the series of its coefficients."""
+SCREW_SERIES_BELOW = 1e-6
+"""Rotation angle (rad) below which :func:`se3_exp` uses the series of its translation's coefficients."""
+
+
+def _exp_coefficients(th, below: float):
+    r""":math:`\sin\theta/\theta`, :math:`(1-\cos\theta)/\theta^2` and :math:`(\theta-\sin\theta)/\theta^3`
+    of angles ``th`` (rad, any shape), by their series below ``below``."""
+    small = th < below
+    ts = np.where(small, 1.0, th)
+    a = np.where(small, 1.0 - th**2 / 6.0, np.sin(ts) / ts)
+    b = np.where(small, 0.5 - th**2 / 24.0, (1.0 - np.cos(ts)) / ts**2)
+    c = np.where(small, 1.0 / 6.0 - th**2 / 120.0, (ts - np.sin(ts)) / ts**3)
+    return a, b, c
+
+
 def so3_exp(w) -> np.ndarray:
     r"""Rotation matrix of a rotation vector (Rodrigues), :math:`\exp([w])`.
 
@@ -220,11 +237,7 @@ def so3_exp(w) -> np.ndarray:
     w = check_vectors(w, 3, "so3_exp")
     th = np.linalg.norm(w, axis=-1)[..., None, None]
     K = skew(w)
-    small = th < 1e-8
-    # sin(t)/t and (1-cos t)/t^2 with series near zero
-    th_safe = np.where(small, 1.0, th)
-    a = np.where(small, 1.0 - th**2 / 6.0, np.sin(th_safe) / th_safe)
-    b = np.where(small, 0.5 - th**2 / 24.0, (1.0 - np.cos(th_safe)) / th_safe**2)
+    a, b, _ = _exp_coefficients(th, ROTATION_SERIES_BELOW)
     return np.eye(3) + a * K + b * (K @ K)
 
 
@@ -265,11 +278,7 @@ def so3_exp_batch_last(w) -> np.ndarray:
         raise ValueError(f"so3_exp_batch_last: expected shape (..., 3, N), got {w.shape}")
     x, y, z = w[..., 0, :], w[..., 1, :], w[..., 2, :]
     xx, yy, zz = x * x, y * y, z * z
-    th2 = xx + yy + zz
-    small = th2 < 1e-16  # theta < 1e-8: the series
-    th = np.sqrt(np.where(small, 1.0, th2))
-    a = np.where(small, 1.0 - th2 / 6.0, np.sin(th) / th)
-    b = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(th)) / (th * th))
+    a, b, _ = _exp_coefficients(np.sqrt(xx + yy + zz), ROTATION_SERIES_BELOW)
     R = np.empty(w.shape[:-2] + (3, 3, w.shape[-1]))
     bxy, bxz, byz = b * x * y, b * x * z, b * y * z
     ax, ay, az = a * x, a * y, a * z
@@ -316,10 +325,7 @@ def se3_exp(V) -> np.ndarray:
     w, v = V[..., :3], V[..., 3:]
     th = np.linalg.norm(w, axis=-1)[..., None, None]
     K = skew(w)
-    small = th < 1e-6
-    ts = np.where(small, 1.0, th)
-    b = np.where(small, 0.5 - th**2 / 24.0, (1.0 - np.cos(ts)) / ts**2)
-    c = np.where(small, 1.0 / 6.0 - th**2 / 120.0, (ts - np.sin(ts)) / ts**3)
+    _, b, c = _exp_coefficients(th, SCREW_SERIES_BELOW)
     G = np.eye(3) + b * K + c * (K @ K)
     return transform(so3_exp(w), np.einsum("...ij,...j->...i", G, v))
 
@@ -332,11 +338,7 @@ def se3_exp_batch_last(V) -> tuple[np.ndarray, np.ndarray]:
     if V.ndim < 2 or V.shape[-2] != 6:
         raise ValueError(f"se3_exp_batch_last: expected shape (..., 6, N), got {V.shape}")
     w, v = V[..., :3, :], V[..., 3:, :]
-    th = np.sqrt((w * w).sum(axis=-2))
-    small = th < 1e-6
-    ts = np.where(small, 1.0, th)
-    b = np.where(small, 0.5 - th**2 / 24.0, (1.0 - np.cos(ts)) / ts**2)
-    c = np.where(small, 1.0 / 6.0 - th**2 / 120.0, (ts - np.sin(ts)) / ts**3)
+    _, b, c = _exp_coefficients(np.sqrt((w * w).sum(axis=-2)), SCREW_SERIES_BELOW)
     wv = cross(w, v, axis=-2)
     return so3_exp_batch_last(w), v + b[..., None, :] * wv + c[..., None, :] * cross(w, wv, axis=-2)
 
