@@ -283,3 +283,67 @@ def eliminate_batch_last(A: np.ndarray, B: np.ndarray) -> np.ndarray:
         for k in range(n - 1, -1, -1):
             X[k] = (B[k] - (A[k, k + 1:, None] * X[k + 1:]).sum(axis=0)) / A[k, k]
     return X
+
+
+# ---------------------------------------------------------------------------------------
+# Frames and small systems with the batch last: (..., 3, 3, N) frames, (..., 3, N) vectors
+# ---------------------------------------------------------------------------------------
+
+
+def mul_last(A, B):
+    """``A @ B`` for frames (..., 3, 3, N) (batch last, broadcast)."""
+    return np.einsum("...ijn,...jkn->...ikn", A, B)
+
+
+def tmul_last(A, B):
+    """``A^T @ B`` for frames (..., 3, 3, N)."""
+    return np.einsum("...jin,...jkn->...ikn", A, B)
+
+
+def mul_t_last(A, B):
+    """``A @ B^T`` for frames (..., 3, 3, N)."""
+    return np.einsum("...ikn,...jkn->...ijn", A, B)
+
+
+def apply_last(R, v):
+    """``R @ v`` for frames (..., 3, 3, N) and vectors (..., 3, N)."""
+    return np.einsum("...ijn,...jn->...in", R, v)
+
+
+def apply_t_last(R, v):
+    """``R^T @ v`` for frames (..., 3, 3, N) and vectors (..., 3, N)."""
+    return np.einsum("...jin,...jn->...in", R, v)
+
+
+def take_last(a: np.ndarray, rows) -> np.ndarray:
+    """Rows ``rows`` (a slice, indices or a mask) of the batch (the last axis), C-contiguous: fancy
+    indexing would put the batch first in memory, and every operation on the result would then
+    run several times slower."""
+    if isinstance(rows, slice):
+        return a[..., rows]
+    rows = np.asarray(rows)
+    return np.compress(rows, a, axis=-1) if rows.dtype == bool else np.take(a, rows, axis=-1)
+
+
+def orthonormal_columns_last(J: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Modified Gram-Schmidt of the columns of (6, m, N) matrices (batch last): ``J = Q U``,
+    Q (6, m, N) orthonormal columns, U (m, m, N) upper triangular."""
+    _, m, N = J.shape
+    Q = np.empty(J.shape)
+    U = np.zeros((m, m, N))
+    for k in range(m):
+        v = J[:, k].copy()
+        for j in range(k):
+            U[j, k] = np.einsum("wn,wn->n", Q[:, j], v)
+            v -= U[j, k] * Q[:, j]
+        U[k, k] = np.sqrt(np.einsum("wn,wn->n", v, v))
+        Q[:, k] = v / U[k, k]
+    return Q, U
+
+
+def back_substitute_last(U: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Solve upper-triangular (m, m, N) systems ``U x = y``, y (m, N) -> (m, N)."""
+    x = np.empty_like(y)
+    for k in range(y.shape[0] - 1, -1, -1):
+        x[k] = (y[k] - (U[k, k + 1:] * x[k + 1:]).sum(axis=0)) / U[k, k]
+    return x

@@ -49,7 +49,15 @@ from .kinematics import (
     limb_wrenches,
     serial_joint_axes,
 )
+from .linalg import apply_last as _apply
+from .linalg import apply_t_last as _apply_t
+from .linalg import back_substitute_last as _back_substitute
 from .linalg import matvec, solve_small, solve_small_batch_last
+from .linalg import mul_last as _mul
+from .linalg import mul_t_last as _mul_t
+from .linalg import orthonormal_columns_last as _orthonormal_columns
+from .linalg import take_last as _take
+from .linalg import tmul_last as _tmul
 from .machine import COMPONENTS, Machine
 from .screws import (
     adjoint,
@@ -80,29 +88,14 @@ def _turned(R, q, first: int, second: int):
     return out
 
 
-def _mul(A, B):
-    """``A @ B`` for frames (..., 3, 3, N) (batch last, broadcast)."""
-    return np.einsum("...ijn,...jkn->...ikn", A, B)
 
 
-def _tmul(A, B):
-    """``A^T @ B`` for frames (..., 3, 3, N)."""
-    return np.einsum("...jin,...jkn->...ikn", A, B)
 
 
-def _mul_t(A, B):
-    """``A @ B^T`` for frames (..., 3, 3, N)."""
-    return np.einsum("...ikn,...jkn->...ijn", A, B)
 
 
-def _apply(R, v):
-    """``R @ v`` for frames (..., 3, 3, N) and vectors (..., 3, N)."""
-    return np.einsum("...ijn,...jn->...in", R, v)
 
 
-def _apply_t(R, v):
-    """``R^T @ v`` for frames (..., 3, 3, N) and vectors (..., 3, N)."""
-    return np.einsum("...jin,...jn->...in", R, v)
 
 
 def _batch_last(a: np.ndarray, axes: int) -> np.ndarray:
@@ -110,14 +103,6 @@ def _batch_last(a: np.ndarray, axes: int) -> np.ndarray:
     return np.ascontiguousarray(np.moveaxis(a, -axes - 1, -1))
 
 
-def _take(a: np.ndarray, rows) -> np.ndarray:
-    """Rows ``rows`` (a slice, indices or a mask) of the batch (the last axis), C-contiguous: fancy
-    indexing would put the batch first in memory, and every operation on the result would then
-    run several times slower."""
-    if isinstance(rows, slice):
-        return a[..., rows]
-    rows = np.asarray(rows)
-    return np.compress(rows, a, axis=-1) if rows.dtype == bool else np.take(a, rows, axis=-1)
 
 
 def _batch_first(a: np.ndarray) -> np.ndarray:
@@ -281,28 +266,8 @@ def _moved(R_X, p_X, twist):
     return _mul(Rw, R_X), _apply(Rw, p_X) + twist[3:6]
 
 
-def _orthonormal_columns(J: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Modified Gram-Schmidt of the columns of (6, m, N) matrices (batch last): ``J = Q U``,
-    Q (6, m, N) orthonormal columns, U (m, m, N) upper triangular."""
-    _, m, N = J.shape
-    Q = np.empty(J.shape)
-    U = np.zeros((m, m, N))
-    for k in range(m):
-        v = J[:, k].copy()
-        for j in range(k):
-            U[j, k] = np.einsum("wn,wn->n", Q[:, j], v)
-            v -= U[j, k] * Q[:, j]
-        U[k, k] = np.sqrt(np.einsum("wn,wn->n", v, v))
-        Q[:, k] = v / U[k, k]
-    return Q, U
 
 
-def _back_substitute(U: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Solve upper-triangular (m, m, N) systems ``U x = y``, y (m, N) -> (m, N)."""
-    x = np.empty_like(y)
-    for k in range(y.shape[0] - 1, -1, -1):
-        x[k] = (y[k] - (U[k, k + 1:] * x[k + 1:]).sum(axis=0)) / U[k, k]
-    return x
 
 
 def _newton_step(limbs: list[_Chain], twists: list[np.ndarray], res: list[np.ndarray], rows) -> tuple:
