@@ -2,23 +2,21 @@
 
 from __future__ import annotations
 
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-if str(HERE) not in sys.path:  # the frozen baseline package sits next to the benchmarks
-    sys.path.insert(0, str(HERE))
 
 
 @dataclass
 class Row:
     """One line of the benchmark table.
 
-    ``value`` and ``baseline`` are in ``unit``; ``ratio`` is the speed-up of the fast path
-    over the baseline measured in the same process; ``higher_is_better`` for rates.
+    ``value`` and ``baseline`` are in ``unit``; ``ratio`` is the speed-up of the current code
+    over the baseline (the code at commit ``BASELINE_COMMIT``, see ``_worktree.py``) measured in
+    the same run, the two alternated; ``higher_is_better`` for rates.
     """
 
     figure: str

@@ -1,67 +1,111 @@
-"""Benchmark: the paper-size accuracy study (issue 14: exact <= 0.3 s, Monte Carlo <= 4.5 s).
+"""Benchmark: the paper-size accuracy study (targets: exact <= 0.3 s, Monte Carlo <= 4.5 s).
 
 Both workspaces, 3 planes, 21 x 21 grids (2646 poses, reachable or not), 10^5 Monte Carlo
-machines, timed for ``exact_stats`` and ``monte_carlo`` against the pre-issue-14
-implementation (``baseline.accuracy``) on the same error maps in the same process.  The
-Monte Carlo statistics must be bit for bit the same; the exact ones the same to 1e-12.
-Run: ``python benchmarks/bench_accuracy.py [samples]``.
+machines: ``hkmu.accuracy.exact_stats`` and ``monte_carlo`` of the current code against the
+baseline, the code at commit ``BASELINE_COMMIT`` (``_worktree.py``; ``--baseline COMMIT`` or
+``$HKMU_BASELINE`` for another), each in its own process, alternated (current, baseline,
+current, baseline, ...: the best of each), on the same error maps (the current code's, computed
+once).  The Monte Carlo statistics must be bit for bit the same; the exact ones the same to 1e-12.
+Run: ``python benchmarks/bench_accuracy.py [samples] [--rounds N] [--baseline COMMIT]``.
 """
 
 from __future__ import annotations
 
+import argparse
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
-import baseline.accuracy as old
+import _worktree
 from _common import Row, best_time, table
-from hkmu.accuracy import clear_cache, exact_stats, monte_carlo, study_grid
-from hkmu.errors import ErrorModel
-from hkmu.machine import load_machine
+
+ROUNDS = 2
+"""Processes per implementation, alternated (each runs one Monte Carlo study: ~5 s)."""
 
 
-def study_maps() -> tuple[np.ndarray, np.ndarray]:
-    """Error maps of the 2646 poses of both study grids and the sigmas."""
+def save_study_maps(out: str) -> dict:
+    """In the child process: the error maps of the 2646 poses of both study grids and the sigmas,
+    saved as ``out/maps.npz``."""
+    from hkmu.accuracy import study_grid
+    from hkmu.errors import ErrorModel
+    from hkmu.machine import load_machine
+
     machine = load_machine()
     model = ErrorModel(machine)
     grids = [study_grid(machine, ws, 21) for ws in ("orientation", "position")]
     poses = np.concatenate([g.poses.reshape(-1, 5) for g in grids])
-    return model(poses).J, model.sigmas
+    np.savez(Path(out) / "maps.npz", J=model(poses).J, sigmas=model.sigmas)
+    return {}
 
 
-def largest_relative_difference(a: dict, b: dict) -> float:
-    return max(float(np.max(np.abs(a[n][k] - b[n][k]) / np.maximum(np.abs(b[n][k]), 1e-300)))
-               for n in a for k in a[n])
+def _save_stats(path: Path, stats: dict) -> None:
+    np.savez(path, **{f"{name}/{key}": v for name, s in stats.items() for key, v in s.items()})
 
 
-def run(samples: int = 100_000) -> list[Row]:
-    J, sig = study_maps()
-    P = len(J)
-    ex_new, ex_old = exact_stats(J, sig), old.exact_stats(J, sig)
-    t_ex = best_time(lambda: (clear_cache(), exact_stats(J, sig)))  # the computation, not the stored result
-    t_ex_old = best_time(lambda: old.exact_stats(J, sig))
-    monte_carlo(J[:64], sig, 2 * 4096, seed=1)  # warm both up (threads, allocator) before timing
-    old.monte_carlo(J[:64], sig, 2 * 4096, seed=1)
-    clear_cache()
+def measure(maps: str, samples: int, out: str) -> dict:
+    """In the child process: the exact statistics (best of three, cache cleared) and one Monte
+    Carlo study of the maps in ``maps``, both saved to ``out``."""
+    from hkmu import accuracy
+
+    with np.load(maps) as data:
+        J, sig = data["J"], data["sigmas"]
+    clear = getattr(accuracy, "clear_cache", lambda: None)
+    exact = accuracy.exact_stats(J, sig)
+    t_exact = best_time(lambda: (clear(), accuracy.exact_stats(J, sig)))  # the computation, not the stored result
+    accuracy.monte_carlo(J[:64], sig, 2 * 4096, seed=1)  # warm up (threads, allocator) before timing
+    clear()
     t0 = time.perf_counter()
-    mc_new = monte_carlo(J, sig, samples, seed=0)
+    mc = accuracy.monte_carlo(J, sig, samples, seed=0)
     t_mc = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    mc_old = old.monte_carlo(J, sig, samples, seed=0)
-    t_mc_old = time.perf_counter() - t0
-    same = all(np.array_equal(mc_new[n][k], mc_old[n][k]) for n in mc_old for k in mc_old[n])
-    d_exact = largest_relative_difference(ex_new, ex_old)
-    return [Row(f"exact study ({P} poses)", t_ex, t_ex_old, "s", 0.3,
-                note=f"largest relative difference from the baseline {d_exact:.1e}"),
-            Row(f"Monte Carlo study ({P} poses x {samples:,} machines)", t_mc, t_mc_old, "s", 4.5,
-                note="statistics bit for bit those of the baseline" if same else "STATISTICS DIFFER FROM THE BASELINE")]
+    _save_stats(Path(out) / "exact.npz", exact)
+    _save_stats(Path(out) / "mc.npz", mc)
+    return {"times": {"exact": t_exact, "mc": t_mc}, "poses": len(J)}
+
+
+def largest_relative_difference(a, b) -> float:
+    return max(float(np.max(np.abs(a[k] - b[k]) / np.maximum(np.abs(b[k]), 1e-300))) for k in a.files)
+
+
+def bit_for_bit(a, b) -> bool:
+    return sorted(a.files) == sorted(b.files) and all(np.array_equal(a[k], b[k]) for k in a.files)
+
+
+def run(samples: int = 100_000, rounds: int = ROUNDS) -> list[Row]:
+    with tempfile.TemporaryDirectory(prefix="hkmu-bench-") as tmp:
+        maps = Path(tmp) / "maps"
+        maps.mkdir()
+        _worktree.measure(_worktree.CURRENT_SRC, "bench_accuracy:save_study_maps", out=maps)
+        cur, base = _worktree.alternate("bench_accuracy:measure", {"maps": str(maps / "maps.npz"),
+                                                                   "samples": samples}, rounds, Path(tmp))
+        with np.load(cur.outs[0] / "exact.npz") as a, np.load(base.outs[0] / "exact.npz") as b:
+            d_exact = largest_relative_difference(a, b)
+        with np.load(cur.outs[0] / "mc.npz") as a, np.load(base.outs[0] / "mc.npz") as b:
+            same = bit_for_bit(a, b)
+    P = cur.result["poses"]
+    each = _worktree.rounds_note(rounds)
+    return [Row(f"exact study ({P} poses)", cur.times["exact"], base.times["exact"], "s", 0.3,
+                note=f"largest relative difference from the baseline {d_exact:.1e} ({each}, 3 calls in each)"),
+            Row(f"Monte Carlo study ({P} poses x {samples:,} machines)", cur.times["mc"], base.times["mc"], "s", 4.5,
+                note=("statistics bit for bit those of the baseline" if same else
+                      "STATISTICS DIFFER FROM THE BASELINE") + f" ({each})")]
 
 
 def rows(opts) -> list[Row]:
     """The rows of ``run_all.py``."""
-    return run(opts.samples)
+    return run(opts.samples, opts.rounds or ROUNDS)
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("samples", nargs="?", type=int, default=100_000)
+    _worktree.add_arguments(ap, ROUNDS)
+    opts = ap.parse_args(argv)
+    print(f"baseline: {_worktree.use_options(opts)}")
+    print(table(run(opts.samples, opts.rounds)))
 
 
 if __name__ == "__main__":
-    print(table(run(*(int(a) for a in sys.argv[1:]))))
+    main(sys.argv[1:])

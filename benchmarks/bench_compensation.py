@@ -1,33 +1,35 @@
-"""Benchmark: the identification and compensation stages of ``hkmu reproduce`` (issue 14:
-compensation <= 5 s).
+"""Benchmark: the identification and compensation stages of ``hkmu reproduce`` (targets: 5 s each).
 
 Both stages as the report runs them at the default sizes (identification on 7 x 7 grids;
-compensation on 21 x 21 grids, 10^5 machines), against the pre-issue-14 implementation
-(``baseline.identification``, ``baseline.compensation``) in the same process.  The tables
-must agree (compared to 1e-9).  Run: ``python benchmarks/bench_compensation.py [samples]``.
+compensation on 21 x 21 grids, 10^5 machines, after the accuracy stage, untimed, as in
+reproduce) on the current code and on the baseline, the code at commit ``BASELINE_COMMIT``
+(``_worktree.py``; ``--baseline COMMIT`` or ``$HKMU_BASELINE`` for another), each in its own
+process, alternated (current, baseline, current, baseline, ...: the best of each).  The
+identified sets must be the same and the tables agree (compared to 1e-9).
+Run: ``python benchmarks/bench_compensation.py [samples] [--rounds N] [--baseline COMMIT]``.
 """
 
 from __future__ import annotations
 
+import argparse
+import json
 import sys
+import tempfile
 import time
-from types import ModuleType
+from pathlib import Path
 
-import numpy as np
-
-import baseline.compensation as old_compensation
-import baseline.errors as old_errors
-import baseline.identification as old_identification
+import _worktree
 from _common import Row, table
-from hkmu import compensation, identification
-from hkmu.accuracy import accuracy_study, clear_cache
-from hkmu.errors import ErrorModel
-from hkmu.machine import load_machine
-from hkmu.validation import random_reachable_poses
+
+ROUNDS = 2
+"""Processes per implementation, alternated (each runs the accuracy and compensation stages: ~15 s)."""
+METHODS = ("projection", "modified", "machine")
 
 
-def identification_stage(model, ident: ModuleType, grid: int = 7) -> dict:
+def identification_stage(model, grid: int = 7) -> dict:
     """The report's identification calls: the three methods, the rule variant, Tables V-VII."""
+    from hkmu import identification as ident
+
     poses = ident.sample_poses(model.machine, grid)
     proj = ident.projection_method(model, poses)
     mod = ident.modified_projection_method(model, poses, projection=proj)
@@ -37,8 +39,11 @@ def identification_stage(model, ident: ModuleType, grid: int = 7) -> dict:
     return {"projection": proj, "modified": mod, "modified_actuators": mod_a, "machine": mach, "tables": tables}
 
 
-def compensation_stage(model, comp: ModuleType, ids: dict, samples: int, n: int = 21, seed: int = 0) -> dict:
+def compensation_stage(model, ids: dict, samples: int, n: int = 21, seed: int = 0) -> dict:
     """The report's compensation calls for both workspaces and the exact nonlinear check."""
+    from hkmu import compensation as comp
+    from hkmu.validation import random_reachable_poses
+
     ident = {"projection": ids["projection"], "modified": ids["modified"]}
     ident_a = {"projection": ids["projection"], "modified": ids["modified_actuators"]}
     out = {}
@@ -51,6 +56,27 @@ def compensation_stage(model, comp: ModuleType, ids: dict, samples: int, n: int 
     poses = random_reachable_poses(model.machine, 10, seed=seed + 5)
     out["nonlinear"] = comp.exact_machine_compensation(model, poses, n_machines=20, seed=seed + 1)
     return out
+
+
+def measure(samples: int, out: str) -> dict:
+    """In the child process: both stages timed, their results written to ``out/results.json``."""
+    from hkmu.accuracy import accuracy_study, clear_cache
+    from hkmu.errors import ErrorModel
+    from hkmu.machine import load_machine
+
+    model = ErrorModel(load_machine())
+    t0 = time.perf_counter()
+    ids = identification_stage(model)
+    t_id = time.perf_counter() - t0
+    clear_cache()
+    for ws in ("orientation", "position"):  # as in reproduce: the accuracy stage has run (untimed)
+        accuracy_study(model, ws, method="mc", samples=samples, seed=0, n=21)
+    t0 = time.perf_counter()
+    comp = compensation_stage(model, ids, samples)
+    t_comp = time.perf_counter() - t0
+    results = {"sets": {k: list(ids[k].compensable) for k in METHODS}, "tables": ids["tables"], "compensation": comp}
+    (Path(out) / "results.json").write_text(json.dumps(_worktree.plain(results)))
+    return {"times": {"identification": t_id, "compensation": t_comp}}
 
 
 def largest_difference(a, b, atol: float = 1e-9) -> float:
@@ -67,38 +93,35 @@ def largest_difference(a, b, atol: float = 1e-9) -> float:
     return 0.0 if a == b else float("inf")
 
 
-def run(samples: int = 100_000) -> list[Row]:
-    machine = load_machine()
-    new_model, old_model = ErrorModel(machine), old_errors.ErrorModel(machine)
-    t0 = time.perf_counter()
-    ids = identification_stage(new_model, identification)
-    t_id = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    ids_old = identification_stage(old_model, old_identification)
-    t_id_old = time.perf_counter() - t0
-    same_sets = all(ids[k].compensable == ids_old[k].compensable for k in ("projection", "modified", "machine"))
-    d_tables = largest_difference(ids["tables"], ids_old["tables"])
-    clear_cache()
-    for ws in ("orientation", "position"):  # as in reproduce: the accuracy stage has run (untimed)
-        accuracy_study(new_model, ws, method="mc", samples=samples, seed=0, n=21)
-    t0 = time.perf_counter()
-    new = compensation_stage(new_model, compensation, ids, samples)
-    t_comp = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    old = compensation_stage(old_model, old_compensation, ids_old, samples)
-    t_comp_old = time.perf_counter() - t0
-    return [Row("identification stage of reproduce", t_id, t_id_old, "s", 5.0,
-                note=f"same sets: {same_sets}; Tables V-VII differ by {d_tables:.1e}"),
-            Row(f"compensation stage of reproduce ({samples:,} machines)", t_comp, t_comp_old, "s", 5.0,
-                note=f"tables differ by {largest_difference(new, old):.1e}; after the accuracy stage, as in "
-                     "reproduce (no compensation is the accuracy study: its statistics are reused)")]
+def run(samples: int = 100_000, rounds: int = ROUNDS) -> list[Row]:
+    with tempfile.TemporaryDirectory(prefix="hkmu-bench-") as tmp:
+        cur, base = _worktree.alternate("bench_compensation:measure", {"samples": samples}, rounds, Path(tmp))
+        new, old = (json.loads((side.outs[0] / "results.json").read_text()) for side in (cur, base))
+    same_sets = all(new["sets"][k] == old["sets"][k] for k in METHODS)
+    d_tables = largest_difference(new["tables"], old["tables"])
+    each = _worktree.rounds_note(rounds)
+    return [Row("identification stage of reproduce", cur.times["identification"], base.times["identification"], "s",
+                5.0, note=f"same sets: {same_sets}; Tables V-VII differ by {d_tables:.1e} ({each})"),
+            Row(f"compensation stage of reproduce ({samples:,} machines)", cur.times["compensation"],
+                base.times["compensation"], "s", 5.0,
+                note=f"tables differ by {largest_difference(new['compensation'], old['compensation']):.1e}; after "
+                     "the accuracy stage, as in reproduce (no compensation is the accuracy study: its statistics "
+                     f"are reused) ({each})")]
 
 
 def rows(opts) -> list[Row]:
     """The rows of ``run_all.py``."""
-    return run(opts.samples)
+    return run(opts.samples, opts.rounds or ROUNDS)
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("samples", nargs="?", type=int, default=100_000)
+    _worktree.add_arguments(ap, ROUNDS)
+    opts = ap.parse_args(argv)
+    print(f"baseline: {_worktree.use_options(opts)}")
+    print(table(run(opts.samples, opts.rounds)))
 
 
 if __name__ == "__main__":
-    np.seterr(all="ignore")
-    print(table(run(*(int(a) for a in sys.argv[1:]))))
+    main(sys.argv[1:])
