@@ -1,27 +1,21 @@
-"""The fast paths of issue 14 against the implementation they replaced (benchmarks/baseline).
+"""The fast paths against the plain implementation they replaced (``tests/reference_core``).
 
-The baseline is the numerical core before issue 14, frozen; the results must not change:
+The reference is the numerical core before them, frozen; the results must not change:
 the error map to 1e-12, the frames bit for bit, the exact statistics to 1e-12, the Monte Carlo
 statistics bit for bit, the identification's sets and the compensation tables to round-off.
 """
-
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 from hypothesis import given
 
+import reference_core.accuracy as old_accuracy  # noqa: E402
+import reference_core.compensation as old_compensation  # noqa: E402
+import reference_core.errors as old_errors  # noqa: E402
+import reference_core.identification as old_identification  # noqa: E402
+import reference_core.kinematics as old_kinematics  # noqa: E402
+import reference_core.screws as old_screws  # noqa: E402
 from conftest import pose_strategy, three_prs_machine
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-
-import baseline.accuracy as old_accuracy  # noqa: E402
-import baseline.compensation as old_compensation  # noqa: E402
-import baseline.errors as old_errors  # noqa: E402
-import baseline.identification as old_identification  # noqa: E402
-import baseline.kinematics as old_kinematics  # noqa: E402
-import baseline.screws as old_screws  # noqa: E402
 from hkmu import accuracy, compensation, identification, screws  # noqa: E402
 from hkmu import kinematics as K  # noqa: E402
 from hkmu.errors import MAP_CHUNK, ErrorModel, chain_frames, error_twists  # noqa: E402
