@@ -248,15 +248,21 @@ def test_parasitic_numerical_stops_at_the_least_squares_point_of_an_inconsistent
     """A head whose constraints cannot all hold (limb 2's second U axis tilted out of the platform
     plane, as a fuzzed machine file had it) has a least-squares point with a nonzero residual: the
     iteration stops once its steps vanish, in a few steps instead of max_iter, at the point a
-    longer iteration reaches, and says the poses are not converged."""
+    longer iteration reaches, and says the poses are not converged.  (The loader refuses such a
+    file: its head has 2 degrees of freedom; the solver is tested on the machine built without it.)"""
     import copy
+    from dataclasses import replace
 
     import hkmu.kinematics as kinematics
-    from hkmu.machine import load_machine, machine_from_dict
+    from hkmu.machine import MachineFileError, load_machine, machine_from_dict
 
-    raw = copy.deepcopy(load_machine().raw)
+    m0 = load_machine()
+    raw = copy.deepcopy(m0.raw)
     raw["limbs"][1]["platform_axis"][2] = -0.3
-    m = machine_from_dict(raw, "<tilted U axis>")
+    with pytest.raises(MachineFileError, match=r"^<tilted U axis>: head.limbs: the platform has 2 degrees of freedom"):
+        machine_from_dict(raw, "<tilted U axis>")
+    axis = np.array([0.0, 1.0, -0.3]) / np.linalg.norm([0.0, 1.0, -0.3])
+    m = replace(m0, limbs=(m0.limbs[0], replace(m0.limbs[1], platform_axis=axis), m0.limbs[2]))
     z, psi, theta = np.full(40, 0.3), np.linspace(-0.3, 0.3, 40), np.linspace(-0.2, 0.2, 40)
     long_q, long_ok = kinematics.parasitic_numerical(m, z, psi, theta, max_iter=60)
     evaluations = []

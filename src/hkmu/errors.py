@@ -306,7 +306,7 @@ def eliminate_redundant(kinds: str, intersects: list[bool]) -> tuple[tuple[str, 
 
 def _home_chains(machine: Machine) -> list[JointAxes]:
     ik = inverse_kinematics(machine, home_pose(machine), check=False)
-    return limb_joint_axes(machine, ik.state) + [serial_joint_axes(machine, ik.d[len(machine.limbs):])]
+    return limb_joint_axes(machine, ik.state) + [serial_joint_axes(machine, ik.d[machine.n_head_actuators:])]
 
 
 def _tolerance(machine: Machine, name: str, module: str, component: str) -> float:
@@ -333,7 +333,7 @@ def _rule_components(machine: Machine) -> tuple[tuple[tuple[str, ...], ...], ...
 def kept_components(machine: Machine) -> list[tuple[tuple[str, ...], ...]]:
     """Components used per chain: the machine file's lists where given, else the rules."""
     rules = rule_components(machine)
-    files = [lb.errors for lb in machine.limbs] + [machine.serial_errors]
+    files = [lb.errors for lb in machine.head.limbs] + [machine.serial_errors]
     return [f if f is not None else r for f, r in zip(files, rules, strict=True)]
 
 
@@ -364,11 +364,12 @@ def source_errors(machine: Machine) -> tuple[SourceError, ...]:
         When a tolerance override names an error this machine does not have.
     """
     out = []
-    n_limbs = len(machine.limbs)
+    limbs = machine.head.limbs
+    n_limbs = len(limbs)
     serial_name = machine.chain_names[-1]
     for k, comps in enumerate(kept_components(machine)):
         module = "parallel" if k < n_limbs else "serial"
-        limb = machine.limbs[k].name if k < n_limbs else serial_name
+        limb = limbs[k].name if k < n_limbs else serial_name
         for j, cs in enumerate(comps, start=1):
             for c in cs:
                 name = f"d{c}_{limb}_{j}"
@@ -376,11 +377,13 @@ def source_errors(machine: Machine) -> tuple[SourceError, ...]:
                                        unit="rad" if c in _ROT else "m",
                                        tolerance=_tolerance(machine, name, module, c)))
     act = machine.actuator_names
-    for k, lb in enumerate(machine.limbs):
-        name = f"dw_{lb.name}_1"
-        out.append(SourceError(name=name, kind="zero_offset", module="parallel", limb=lb.name, frame=1,
+    for a, k in enumerate(machine.head.actuated_limbs):  # dw_<limb>_<frame of the driven joint>
+        lb = limbs[k]
+        frame = (lb.actuated_dof or 0) + 1
+        name = f"dw_{lb.name}_{frame}"
+        out.append(SourceError(name=name, kind="zero_offset", module="parallel", limb=lb.name, frame=frame,
                                component="w", unit="m", tolerance=_tolerance(machine, name, "parallel", "w"),
-                               actuator=act[k]))
+                               actuator=act[a]))
     for k, axis in enumerate(machine.serial_chain_axes):  # dw_4_k: the k-th gantry from the base
         name = f"dw_{serial_name}_{k + 1}"
         out.append(SourceError(name=name, kind="zero_offset", module="serial", limb=serial_name, frame=k + 1,
@@ -564,7 +567,7 @@ class ErrorModel:
         self.machine = machine
         self.closure = closure
         self.couple_length = float(couple_length if couple_length is not None else
-                                   np.mean([np.linalg.norm(lb.platform_point) for lb in machine.limbs]))
+                                   machine.head.couple_length)
         if self.couple_length <= 0:
             raise ValueError("couple_length must be > 0 m")
         self.tool_offset = machine.tool_offset if tool_offset is None else float(tool_offset)
@@ -616,7 +619,7 @@ class ErrorModel:
         of their inverse kinematics (no reachability check), solved chunk by chunk on the threads."""
         pose = check_poses(pose)
         flat = pose.reshape(-1, 5)
-        n_limbs = len(self.machine.limbs)
+        n_limbs = self.machine.n_head_actuators
 
         def states(rows: slice) -> tuple[LimbState, np.ndarray]:
             ik = inverse_kinematics(self.machine, flat[rows], check=False)
@@ -634,7 +637,7 @@ class ErrorModel:
         Chunks of ``MAP_CHUNK`` poses on ``workers`` threads (the map does not depend on either).
         """
         state = ik.state.flat()
-        d_serial = ik.d.reshape(state.p.shape[0], -1)[:, len(self.machine.limbs):]
+        d_serial = ik.d.reshape(state.p.shape[0], -1)[:, self.machine.n_head_actuators:]
         return self._map(ik.state.p.shape[:-1], lambda rows: (state.rows(rows), d_serial[rows]), workers)
 
     def _map(self, batch: tuple[int, ...], states: Callable[[slice], tuple[LimbState, np.ndarray]],
@@ -675,7 +678,7 @@ class ErrorModel:
             if incompatibility:
                 assert Q is not None, "the incompatibility exists for the lstsq closure only"
                 out[rows, :, self._cols[-1]] = 0.0  # the serial module's errors do not strain the head
-                out[rows, :, self._zero_col[len(chains):]] = 0.0
+                out[rows, :, self._zero_col[self.machine.n_head_actuators:]] = 0.0
                 self._parallel_columns(out[rows], chains, Je[rows], Q)
             else:
                 Jt = shift_twist(np.swapaxes(Jinv, -1, -2), tool[rows, None, :])  # (..., r, 6) at the tool point
@@ -686,9 +689,12 @@ class ErrorModel:
         return out, Je, tool
 
     def _stacked_wrenches(self, state: LimbState, chains: list[JointAxes]) -> np.ndarray:
-        """``J_e`` (..., r, 6) of Eq 20: per limb the actuation wrench normalised so that
-        ``W . xi_actuated = 1`` (Eq 18), then the constraint forces (Eq 19), then -- for
-        ``lstsq`` -- the constraint couples times the couple length."""
+        """``J_e`` (..., r, 6) of Eq 20: per actuated limb the actuation wrench normalised so that
+        ``W . xi_actuated = 1`` (Eq 18), then the constraint forces (Eq 19), then the constraint
+        couples times the couple length: for ``lstsq`` all of them, for ``paper`` those the closure
+        keeps (:func:`hkmu.head.mobility.released_couples`; none of the closed-form class's)."""
+        if not self.machine.classic:
+            return self._chain_wrenches(chains)
         act, forces, couples = [], [], []
         for chain, W in zip(chains, limb_wrenches(self.machine, state, chains), strict=True):
             # the slider's twist is (0, s): the reciprocal product is the force along s
@@ -699,6 +705,26 @@ class ErrorModel:
                         for c in range(W["constraint_couples"].shape[-2])]
         return np.stack(act + forces + (couples if self.closure == "lstsq" else []), axis=-2)
 
+    def _chain_wrenches(self, chains: list[JointAxes]) -> np.ndarray:
+        """:meth:`_stacked_wrenches` of a head of joint chains (:mod:`hkmu.head.mobility`)."""
+        from .head.inverse import wrenches
+
+        ws = wrenches(self.machine, chains)
+        act = [ws[k].actuation for k in self.machine.head.actuated_limbs]
+        forces = [w.forces[..., r, :] for w in ws for r in range(w.forces.shape[-2])]
+        couples = [w.couples[..., r, :] * self.couple_length for k, w in enumerate(ws)
+                   for r in range(self._released[k], w.couples.shape[-2])]
+        return np.stack(act + forces + couples, axis=-2)
+
+    @cached_property
+    def _released(self) -> list[int]:
+        """Cross-pin couples each limb's rows leave out: those the ``paper`` closure releases, none
+        for ``lstsq``."""
+        from .head.mobility import released_couples
+
+        dropped = released_couples(self.machine.head) if self.closure == "paper" else []
+        return [dropped.count(k) for k in range(len(self.machine.head.limbs))]
+
     def _closure_solve(self, Je: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """Platform twist per unit right-hand side of the wrench equations, (..., 6, r).
 
@@ -706,7 +732,7 @@ class ErrorModel:
         residual projector :math:`I - J_e J_e^+` (..., r, r): the part of a right-hand side
         the overconstrained head cannot follow.
         """
-        if self.closure == "paper":
+        if self.closure == "paper" and Je.shape[-2] == 6:
             return np.linalg.inv(Je), None
         Jinv = np.linalg.solve(np.einsum("...ri,...rj->...ij", Je, Je), np.swapaxes(Je, -1, -2))
         return Jinv, np.eye(Je.shape[-2]) - Je @ Jinv
@@ -724,32 +750,48 @@ class ErrorModel:
             G = _unit_twists(*_chain_frames(chain), self.components[k])  # (6, n_k, P)
             np.matmul(X[..., :, rows] @ Je[..., rows, :], np.ascontiguousarray(G.transpose(2, 0, 1)),
                       out=out[..., self._cols[k]])
-            out[..., self._zero_col[k]] = X[..., :, k]
+            a = self._actuator_of[k]
+            if a is not None:
+                out[..., self._zero_col[a]] = X[..., :, a]
 
     def _serial_columns(self, J, d_serial, tool) -> None:
         """Fill the serial module's columns: the worktable's error twists (Eq 22) at the tool
         point, with a minus sign (Eq 23: the platform relative to the worktable)."""
         schain = serial_joint_axes(self.machine, d_serial)
-        k = len(self.machine.limbs)
+        k = len(self.machine.head.limbs)
         G = _unit_twists(*_chain_frames(schain), self.components[k])  # (6, n_k, P) about the origin
         G[3:] -= cross(tool.T[:, None, :], G[:3], axis=0)  # ... at the tool point
         np.negative(G.transpose(2, 0, 1), out=J[..., self._cols[k]])
         zero = shift_twist(joint_twists(schain), tool[..., None, :])  # (0, -s): the table moves by -d
-        J[..., self._zero_col[k:]] = -np.swapaxes(zero, -1, -2)
+        J[..., self._zero_col[self.machine.n_head_actuators:]] = -np.swapaxes(zero, -1, -2)
 
     @cached_property
     def _limb_rows(self) -> list[list[int]]:
-        """Rows of ``J_e`` that belong to each limb: its actuation, its force, its couples (lstsq)."""
-        limbs = self.machine.limbs
-        n = len(limbs)
-        rows, next_couple = [], 2 * n
-        for k, limb in enumerate(limbs):
-            r = [k, n + k]
-            if self.closure == "lstsq" and limb.joints == "PRU":
-                r.append(next_couple)
-                next_couple += 1
-            rows.append(r)
+        """Rows of ``J_e`` that belong to each limb: its actuation, its forces, its couples (those kept)."""
+        head = self.machine.head
+        if self.machine.classic:
+            counts = [(1, 1 if self.closure == "lstsq" and lb.joints == "PRU" else 0) for lb in self.machine.limbs]
+        else:
+            from .head.mobility import limb_wrenches as chain_wrenches
+
+            home = [chain_wrenches(lb, lb.home_twists, head.couple_length) for lb in head.limbs]
+            counts = [(w.forces.shape[-2], w.couples.shape[-2] - self._released[k]) for k, w in enumerate(home)]
+        n_act = head.n_actuators
+        next_force, next_couple = n_act, n_act + sum(f for f, _ in counts)
+        rows = []
+        for k, (n_f, n_c) in enumerate(counts):
+            a = self._actuator_of[k]
+            rows.append(([] if a is None else [a]) + list(range(next_force, next_force + n_f))
+                        + list(range(next_couple, next_couple + n_c)))
+            next_force += n_f
+            next_couple += n_c
         return rows
+
+    @cached_property
+    def _actuator_of(self) -> list[int | None]:
+        """Each limb's actuator index (its actuation row of ``J_e``), or None for a passive limb."""
+        acted = self.machine.head.actuated_limbs
+        return [acted.index(k) if k in acted else None for k in range(len(self.machine.head.limbs))]
 
     @cached_property
     def _cols(self) -> list[slice]:
@@ -799,8 +841,10 @@ def error_directions(machine: Machine) -> dict[str, dict]:
                 d = R[j - 1][:, k]
                 out[f"d{c}_{limb}_{j}"] = {"direction": _clean(d),
                                            "point": _clean(O[j]) if c in _ROT else None}
-    for lb in machine.limbs:
-        out[f"dw_{lb.name}_1"] = {"direction": _clean(lb.slider_axis), "point": None}
+    for k in machine.head.actuated_limbs:  # the driven joint's direction at home
+        lb = machine.head.limbs[k]
+        j = lb.actuated_dof or 0
+        out[f"dw_{lb.name}_{j + 1}"] = {"direction": _clean(chains[k].axes[j]), "point": None}
     for k, a in enumerate(machine.serial_chain_axes):
         out[f"dw_{names[-1]}_{k + 1}"] = {"direction": _clean(a.direction), "point": None}
     return out

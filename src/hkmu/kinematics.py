@@ -34,16 +34,15 @@ from functools import lru_cache
 
 import numpy as np
 
+from .head.chains import REASON_CLOSURE
+from .head.chains import REASON_SINGULAR as REASON_HEAD_SINGULAR
+from .head.joints import REASON_PRISMATIC, REASON_REVOLUTE, REASON_SPHERICAL, REASON_STROKE, REASON_UNIVERSAL
 from .linalg import unit_normal
 from .machine import Machine, cached_per_geometry
 from .screws import couple_wrench, cross, force_wrench, rotation_xyz
 
-# Reachability reasons, as bit flags so that a batch carries them in one int array.
-REASON_CLOSURE = 1
-REASON_STROKE = 2
-REASON_REVOLUTE = 4
-REASON_UNIVERSAL = 8
-REASON_SPHERICAL = 16
+# Reachability reasons, as bit flags so that a batch carries them in one int array (the joint
+# types' own in hkmu.head.joints, the assembly's in hkmu.head.chains).
 REASON_SERIAL_STROKE = 32
 REASON_PARASITIC = 64
 REASON_TEXT = {
@@ -54,6 +53,8 @@ REASON_TEXT = {
     REASON_SPHERICAL: "S joint beyond its limit",
     REASON_SERIAL_STROKE: "gantry outside its stroke",
     REASON_PARASITIC: "parasitic motion did not converge",
+    REASON_HEAD_SINGULAR: "near a singularity of the head (actuators' condition number above 1000)",
+    REASON_PRISMATIC: "a passive prismatic joint outside its range",
 }
 
 
@@ -374,7 +375,9 @@ class IKResult:
     reachable : (...) bool
     reasons : (...) int  bit flags ``REASON_*`` (0 when reachable).
     joint_angles : dict of (..., n) arrays, rad (``revolute``, ``universal_1``,
-        ``universal_2``, ``spherical``; NaN where a limb has no such joint).
+        ``universal_2``, ``spherical``; NaN where a limb has no such joint); for a head of joint
+    chains ``deflections`` (per limb (..., n_i) one-DOF values from home, rad or m) and ``cones``
+    (per limb, S joint index -> (...) cone angle, rad).
     """
 
     d: np.ndarray
@@ -388,7 +391,8 @@ def inverse_kinematics(machine: Machine, pose, method: str = "auto", check: bool
     """Actuator values d1..d5 for poses ``(psi, theta, x0, y0, z0)`` in the worktable frame.
 
     Parallel module: ``z = z0 - base_height``, parasitic ``(x, y, phi)`` from
-    :func:`platform_pose`, then :func:`limb_state`.  Serial module:
+    :func:`platform_pose`, then :func:`limb_state` (the closed-form class); any other head, or
+    ``method="chains"``, is assembled from its joint chains (:mod:`hkmu.head.inverse`).  Serial module:
     :func:`serial_displacements`.  With ``check`` the reachability (strokes, link closure,
     joint limits) is evaluated too.
 
@@ -398,6 +402,10 @@ def inverse_kinematics(machine: Machine, pose, method: str = "auto", check: bool
         rad, rad, m, m, m.
     """
     pose = check_poses(pose)
+    if not machine.classic or method == "chains":
+        from .head.inverse import inverse_kinematics as chain_ik
+
+        return chain_ik(machine, pose, check)
     psi, theta, x0, y0, z0 = np.moveaxis(pose, -1, 0)
     R, p, _, converged = platform_pose(machine, z0 - machine.base_height, psi, theta, method)
     state = limb_state(machine, R, p)
@@ -530,6 +538,8 @@ def home_pose(machine: Machine) -> np.ndarray:
     The reference of the joint angles (:func:`joint_angles`) and of the error directions
     (:func:`hkmu.errors.error_directions`); rad and m, shape (5,).
     """
+    if not machine.classic:
+        return np.array([0.0, 0.0, 0.0, 0.0, machine.head.home_z + machine.base_height])
     z = float(_home_reference(machine)["z"])
     return np.array([0.0, 0.0, 0.0, 0.0, z + machine.base_height])
 
@@ -591,6 +601,10 @@ def _reasons(machine: Machine, state: LimbState, d, angles) -> np.ndarray:
 
 def explain(machine: Machine, result: IKResult, index=()) -> str:
     """One-line reason for the pose at ``index`` of an :class:`IKResult` ("" when reachable)."""
+    if not machine.classic:
+        from .head.inverse import explain as chain_explain
+
+        return chain_explain(machine, result, index)
     code = int(np.asarray(result.reasons)[index])
     if code == 0:
         return ""
@@ -779,8 +793,13 @@ def limb_joint_axes(machine: Machine, state: LimbState) -> list[JointAxes]:
     PRU: slider ``s`` at ``A``; R axis ``s_R`` at ``M``; U first axis ``s_R`` at ``B``;
     U second axis ``R u`` at ``B`` (platform-fixed).  PRS: slider; R; S split into the link
     direction ``p`` (a line through ``M`` and ``B``, so it meets the R axis), the normal
-    ``(R u) x p`` and the platform-fixed ``R u``, all at ``B``.
+    ``(R u) x p`` and the platform-fixed ``R u``, all at ``B``.  A head of joint chains: its
+    joints at the state's poses (:func:`hkmu.head.inverse.joint_axes`).
     """
+    if not machine.classic:
+        from .head.inverse import joint_axes
+
+        return joint_axes(machine, state)
     L = _limb_arrays(machine)
     out = []
     batch = state.p.shape[:-1]
@@ -884,10 +903,16 @@ def limb_wrenches(machine: Machine, state: LimbState, chains: list | None = None
     Signs: forces along ``+s_R`` and along the link from ``M_i`` to ``B_i``; couples along
     ``s_R x (R u)``.  The tests check these against the SVD null space of the joint twists
     (:func:`null_space`).  At a singular configuration (link normal to its slider) the
-    wrenches are NaN.
+    wrenches are NaN.  A head of joint chains: :func:`hkmu.head.mobility.limb_wrenches` (its
+    ``actuation`` None for a limb without an actuator).
     """
     out = []
     chains = limb_joint_axes(machine, state) if chains is None else chains
+    if not machine.classic:
+        from .head.inverse import wrenches
+
+        return [{"actuation": w.actuation, "constraint_forces": w.forces, "constraint_couples": w.couples}
+                for w in wrenches(machine, chains)]
     for k, (limb, chain) in enumerate(zip(machine.limbs, chains, strict=True)):
         B = state.B[..., k, :]
         s, sR = chain.axes[..., 0, :], chain.axes[..., 1, :]

@@ -44,6 +44,7 @@ from typing import Any, NoReturn
 import numpy as np
 
 from .exceptions import HkmuError
+from .head import Head
 
 COMPONENTS = ("x", "y", "z", "psi", "theta", "phi")
 """Components of a source error in the paper's order (Eq 12): position, then orientation."""
@@ -52,9 +53,10 @@ SUPPORTED_JOINTS = ("PRU", "PRS")
 JOINT_LETTERS = "PRUS"
 REFERENCE_MACHINE = "hkmu_2pru_prs_xy.toml"
 GEOMETRY_FIELDS = ("limbs", "serial_axes", "serial_chain", "serial_last_frame_x", "serial_errors", "base_height",
-                   "spindle_axis", "tool_offset", "joint_limits")
+                   "spindle_axis", "tool_offset", "joint_limits", "head")
 """The fields of :class:`Machine` that its kinematics and error lists depend on: all but the name,
-source, notes, tolerances and the parsed file."""
+source, notes, tolerances and the parsed file (``head`` enters the key as its table of the file:
+a head converted from ``[[limbs]]`` follows from the fields before it)."""
 
 
 class MachineFileError(HkmuError, ValueError):
@@ -198,27 +200,40 @@ class Machine:
     base_height: float
     spindle_axis: np.ndarray
     tool_offset: float
-    joint_limits: JointLimits
+    joint_limits: JointLimits | None
     tolerances: Tolerances
     notes: str = ""
     raw: dict = field(default_factory=dict, repr=False)
+    head: Head = field(default=None, repr=False)  # type: ignore[assignment]  # set by machine_from_dict
 
     @functools.cached_property
     def geometry_key(self) -> bytes:
         """The fields of :data:`GEOMETRY_FIELDS` as bytes: machines with equal keys have the same
         kinematics, joint limits and error lists (they may differ in name, source, notes and
         tolerances).  The key of :func:`cached_per_geometry`."""
-        return pickle.dumps(tuple(getattr(self, f) for f in GEOMETRY_FIELDS), protocol=pickle.HIGHEST_PROTOCOL)
+        values = tuple(self.raw.get("head") if f == "head" else getattr(self, f) for f in GEOMETRY_FIELDS)
+        return pickle.dumps(values, protocol=pickle.HIGHEST_PROTOCOL)
+
+    @property
+    def classic(self) -> bool:
+        """Whether the head is of the closed-form class (read from ``[[limbs]]``: P-R-U / P-R-S limbs);
+        the others are solved from their joint chains (:mod:`hkmu.head`)."""
+        return bool(self.limbs)
+
+    @property
+    def n_head_actuators(self) -> int:
+        """Actuators of the head (``d1 .. d<n>``); the serial module's follow."""
+        return self.head.n_actuators
 
     @property
     def actuator_names(self) -> tuple[str, ...]:
-        """``d1 .. d5``: parallel limbs in order, then the serial axes in the file's order."""
-        return tuple(f"d{i + 1}" for i in range(len(self.limbs))) + tuple(a.name for a in self.serial_axes)
+        """``d1 .. d5``: the head's actuated joints in limb order, then the serial axes in the file's order."""
+        return tuple(f"d{i + 1}" for i in range(self.head.n_actuators)) + tuple(a.name for a in self.serial_axes)
 
     @property
     def chain_names(self) -> tuple[str, ...]:
-        """Names of the chains in error names: the limbs', then the serial module's (``"4"``)."""
-        return tuple(lb.name for lb in self.limbs) + (str(len(self.limbs) + 1),)
+        """Names of the chains in error names: the limbs', then the serial module's (``"4"`` after three limbs)."""
+        return tuple(lb.name for lb in self.head.limbs) + (str(len(self.head.limbs) + 1),)
 
     @property
     def serial_chain_axes(self) -> tuple[SerialAxis, ...]:
@@ -228,7 +243,8 @@ class Machine:
     @property
     def strokes(self) -> np.ndarray:
         """Actuator ranges, shape (5, 2), m, in the order of :attr:`actuator_names`."""
-        return np.array([lb.stroke for lb in self.limbs] + [a.stroke for a in self.serial_axes])
+        head = [self.head.limbs[k].stroke for k in self.head.actuated_limbs]
+        return np.array(head + [a.stroke for a in self.serial_axes])
 
     @property
     def home_table_origin(self) -> np.ndarray:
@@ -484,6 +500,18 @@ class _Reader:
     def stroke(self, key: str) -> tuple[float, float]:
         return self.interval(key, unit="m", low=-MAX_COORDINATE_M, high=MAX_COORDINATE_M)
 
+    def vector_value(self, key: str, value: Any, *, unit_length: bool = False) -> np.ndarray:
+        """:meth:`vector` of a value that is not a key of this table (an item of a list), named ``key``."""
+        return self.vector(key, default=value, unit_length=unit_length)
+
+    def number_value(self, key: str, value: Any, **bounds) -> float:
+        """:meth:`number` of a value that is not a key of this table (an item of a list), named ``key``."""
+        return _Reader(self.source, {key: value}, self.where, {key}).number(key, **bounds)
+
+    def sub_at(self, key: str, index: int, allowed: set[str]) -> _Reader:
+        """Table ``index`` of the array of tables ``key``, whose keys must be among ``allowed``."""
+        return _Reader(self.source, self.table[key][index], f"{self.path(key)}[{index}]", allowed)
+
     def sub(self, key: str, allowed: set[str]) -> _Reader:
         """The table ``key`` (required), whose keys must be among ``allowed``."""
         if key not in self.table:
@@ -705,12 +733,17 @@ def machine_from_dict(data: dict, source: str = "<dict>") -> Machine:
     MachineFileError
         With one line naming ``source``, the field and the allowed values.
     """
-    top = _Reader(source, data, "", {"machine", "platform", "limbs", "joint_limits", "serial", "tolerances",
+    top = _Reader(source, data, "", {"machine", "platform", "limbs", "head", "joint_limits", "serial", "tolerances",
                                      "actual_errors"})  # actual_errors: read by hkmu.built (kept in raw)
     m = top.sub("machine", {"name", "notes", "format"})
-    fmt = m.number("format", default=1, unit="")
-    if fmt != 1:
-        m.fail("format", f"unsupported format {fmt:g} (this version reads format 1)")
+    fmt = m.number("format", default=2 if top.has("head") else 1, unit="")
+    if fmt not in (1, 2):
+        m.fail("format", f"unsupported format {fmt:g} (this version reads 1: [[limbs]], and 2: [head])")
+    if fmt == 2 and not top.has("head"):
+        top.fail("head", "missing table (format 2 describes the head as [[head.limbs]] of joints)")
+    if top.has("head") and (top.has("limbs") or top.has("joint_limits")):
+        top.fail("limbs" if top.has("limbs") else "joint_limits",
+                 "not with [head]: a file describes its head either as [head] (format 2) or as [[limbs]] (format 1)")
     name = m.string("name")
     if "$" in name:  # figure titles carry the name, and matplotlib reads $...$ as mathematics
         m.fail("name", f"must not contain '$' (figure titles would read it as mathematics), got {_show(name)}")
@@ -718,9 +751,11 @@ def machine_from_dict(data: dict, source: str = "<dict>") -> Machine:
     p = top.sub("platform", {"spindle_axis", "tool_offset_m"})
     spindle = p.vector("spindle_axis", default=[0.0, 0.0, -1.0], unit_length=True)
     tool_offset = p.number("tool_offset_m", default=0.0, nonnegative=True, high=MAX_COORDINATE_M, unit="m")
-    limbs = _parse_limbs(source, top)
-    joint_limits = _parse_joint_limits(top)
     axes, serial_chain, serial_last_x, serial_errors, base_height = _parse_serial(source, top)
+    if top.has("head"):
+        limbs, joint_limits, head = (), None, _parse_head(top, base_height)
+    else:
+        limbs, joint_limits, head = _parse_limbs(source, top), _parse_joint_limits(top), None
     machine = Machine(
         name=name,
         source=source,
@@ -736,9 +771,41 @@ def machine_from_dict(data: dict, source: str = "<dict>") -> Machine:
         tolerances=_parse_tolerances(source, top),
         notes=notes,
         raw=data,
+        head=head,  # type: ignore[arg-type]  # a file of [[limbs]] gets its head below
     )
-    _check_home_pose(machine)
-    return machine
+    return _checked_head(machine)
+
+
+def _parse_head(top: _Reader, base_height: float) -> Head:
+    """``[head]`` and its ``[[head.limbs]]`` of joints (:mod:`hkmu.head.topology`)."""
+    from .head.topology import HEAD_KEYS, LIMB_KEYS, mean_platform_radius, parse_limb
+
+    h = top.sub("head", HEAD_KEYS)
+    z0 = h.number("home_z0_m", low=-MAX_COORDINATE_M, high=MAX_COORDINATE_M, unit="m")
+    origin = np.array([0.0, 0.0, z0 - base_height])
+    tables = h.array_of_tables("limbs")
+    limbs = tuple(parse_limb(h.sub_at("limbs", k, LIMB_KEYS), k, origin, _LIMB_NAME, _parse_error_lists)
+                  for k in range(len(tables)))
+    names = [lb.name for lb in limbs]
+    serial_name = str(len(limbs) + 1)
+    if len(set(names)) != len(names) or serial_name in names:
+        h.fail("limbs", f"limb names must differ from each other and from the serial module's {serial_name!r} "
+                        f"(error names are dx_<name>_<frame>), got {names}")
+    couple = h.length("couple_length_m", default=mean_platform_radius(limbs, origin))
+    return Head(limbs=limbs, home_z=float(origin[2]), couple_length=couple)
+
+
+def _checked_head(machine: Machine) -> Machine:
+    """The machine with its head checked (a 1T2R head that assembles near home) and, for a file of
+    ``[[limbs]]``, converted to joint chains; refused with one line otherwise."""
+    from dataclasses import replace
+
+    if machine.head is None:
+        _check_home_pose(machine)
+    head, problem = _head_and_problem(machine)
+    if problem is not None:
+        raise MachineFileError(machine.source, *problem)
+    return machine if machine.head is head else replace(machine, head=head)
 
 
 def cached_per_geometry(maxsize: int) -> Callable:
@@ -770,6 +837,18 @@ def cached_per_geometry(maxsize: int) -> Callable:
         return cached
 
     return decorate
+
+
+@cached_per_geometry(maxsize=32)
+def _head_and_problem(machine: Machine) -> tuple[Head, tuple[str, str] | None]:
+    """The machine's head (converted from ``[[limbs]]`` where it has none) and the first reason it is
+    refused (:func:`hkmu.head.mobility.check_head`), once per geometry."""
+    from .head.classic import head_from_classic
+    from .head.mobility import check_head
+
+    head = machine.head if machine.head is not None else head_from_classic(machine)
+    with np.errstate(all="ignore"):  # a refused head may not assemble at all
+        return head, check_head(head)
 
 
 def _check_home_pose(machine: Machine) -> None:

@@ -1,0 +1,291 @@
+"""Kinematics of any head from its joint chains: loop closure, inverse and forward kinematics.
+
+Each limb is an open chain from the base to the platform, written as a product of exponentials
+about the home pose: with ``xi_j`` the unit twist of one-DOF joint ``j`` at home (fixed frame)
+and ``t_j = q_j - q_j,home`` its deviation,
+
+.. math:: T_i(q) = e^{[\\xi_1] t_1} \\cdots e^{[\\xi_n] t_n}\\, T_{home}
+
+and the head is assembled where every limb reaches the same platform pose ``T_X``.  The
+independent coordinates ``(z, psi, theta)`` of ``T_X`` are given; the parasitic ``(x, y, phi)``
+and every joint value are solved by Newton's method on the loop equations ``T_i(q_i) = T_X``,
+batched over poses (the loop runs over iterations and limbs, never over poses).  The step is
+reduced to the platform: with ``J_i`` the current joint twists of limb ``i`` and ``A`` the
+platform twists of ``(x, y, phi)``, the part of ``e_i + A dc`` outside the span of ``J_i`` must
+vanish (``e_i`` the twist from limb ``i``'s end to ``T_X``), which gives three normal equations
+for ``dc``; then ``dq_i = J_i^+ (e_i + A dc)``.  A limb with six joints does not constrain the
+platform and only follows.  Converged to 1e-13 (m, rad) in 4-7 steps from home for tilts of
+tens of degrees.
+
+Layout: the batch is the last axis inside (vectors (3, N), frames (3, 3, N), twists (6, N)),
+as in the exact model; the public results have the batch first.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..linalg import apply_last, mul_last, mul_t_last, orthonormal_columns_last, solve_small_batch_last
+from ..screws import cross, rotation_xyz, so3_exp_batch_last, so3_log_batch_last
+from .joints import JOINT_TYPES, REASON_PRISMATIC, REASON_STROKE
+from .topology import Head, Limb
+
+CLOSURE_TOLERANCE = 1e-13
+"""Largest loop residual (m, rad) of a converged pose."""
+REACHED = 1e-10
+"""Largest loop residual (m, rad) of a pose that closes; above it the pose is unreachable (no closure)."""
+MAX_STEPS = 40
+SINGULAR_CONDITION = 1e3
+"""Condition number of the actuators' Jacobian ``d(d) / d(z, psi L, theta L)`` (``L`` the couple length)
+above which a pose counts as singular: an actuator error then moves the platform 1000 times more
+in one direction than in another."""
+REASON_CLOSURE = 1
+REASON_SINGULAR = 4096
+
+
+@dataclass(frozen=True, eq=False)
+class ChainPose:
+    """One limb at a batch of poses (batch last).
+
+    Attributes
+    ----------
+    axes, points : (n, 3, N)  current one-DOF axes and a point of each, fixed frame, m.
+    R, p : (3, 3, N), (3, N)  the limb's end (the platform frame it reaches).
+    bodies : (n + 1, 3, 3, N)  rotation of the body after each one-DOF joint relative to home
+        (``bodies[0]`` the base: identity).
+    """
+
+    axes: np.ndarray
+    points: np.ndarray
+    R: np.ndarray
+    p: np.ndarray
+    bodies: np.ndarray
+
+    def twists(self, kinds: str) -> np.ndarray:
+        """Unit joint twists ``(omega, v)`` (6, n, N): ``(a, c x a)`` for R, ``(0, a)`` for P."""
+        is_r = np.array([k == "R" for k in kinds])[:, None, None]
+        w = self.axes * is_r
+        v = np.where(is_r, cross(self.points, self.axes, axis=1), self.axes)
+        return np.concatenate([w, v], axis=1).transpose(1, 0, 2)
+
+
+def chain_forward(head: Head, limb: Limb, q: np.ndarray) -> ChainPose:
+    """Product of exponentials of one limb at joint values ``q`` (n, N) (rad; m for P joints)."""
+    n, N = q.shape
+    R = np.broadcast_to(np.eye(3)[..., None], (3, 3, N))
+    p = np.zeros((3, N))
+    axes, points, bodies = np.empty((n, 3, N)), np.empty((n, 3, N)), np.empty((n + 1, 3, 3, N))
+    bodies[0] = R
+    a0, c0, t = limb.home_axes, limb.home_points, q - limb.q_home[:, None]
+    for j, kind in enumerate(limb.kinds):
+        axes[j] = apply_last(R, np.broadcast_to(a0[j][:, None], (3, N)))
+        points[j] = apply_last(R, np.broadcast_to(c0[j][:, None], (3, N))) + p
+        if kind == "R":
+            E = so3_exp_batch_last(a0[j][:, None] * t[j])
+            shift = c0[j][:, None] - apply_last(E, np.broadcast_to(c0[j][:, None], (3, N)))
+            p = apply_last(R, shift) + p
+            R = mul_last(R, E)
+        else:
+            p = p + axes[j] * t[j]
+        bodies[j + 1] = R
+    end = np.broadcast_to(head.home_rotation[..., None], (3, 3, N))
+    return ChainPose(axes=axes, points=points, R=mul_last(R, end),
+                     p=apply_last(R, np.broadcast_to(head.home_origin[:, None], (3, N))) + p, bodies=bodies)
+
+
+def platform_frames(psi, theta, phi, x, y, z) -> tuple[np.ndarray, np.ndarray]:
+    """Platform frames ``R = Rx(psi) Ry(theta) Rz(phi)`` (3, 3, N) and ``O' = (x, y, z)`` (3, N) (Eq A3)."""
+    R = np.ascontiguousarray(np.moveaxis(rotation_xyz(psi, theta, phi), 0, -1)) if np.ndim(psi) else \
+        rotation_xyz(psi, theta, phi)[..., None]
+    return R, np.stack([x, y, z])
+
+
+def _loop_residual(R_X, p_X, end: ChainPose) -> np.ndarray:
+    """Twist (6, N) that carries the limb's end onto the platform frame (first order)."""
+    Re = mul_t_last(R_X, end.R)
+    return np.concatenate([so3_log_batch_last(Re), p_X - apply_last(Re, end.p)], axis=0)
+
+
+def coordinate_twists(R_X: np.ndarray, p_X: np.ndarray, which: str) -> np.ndarray:
+    """Platform twists (6, k, N) per unit change of the coordinates ``which`` (letters of
+    ``"xyzabc"`` = x, y, z, psi, theta, phi), about the fixed origin.
+
+    Rotations: about ``e_x``, ``Rx(psi) e_y`` and ``R e_z`` through ``O'`` (the rates of Eq A3).
+    """
+    N = p_X.shape[-1]
+    out = np.zeros((6, len(which), N))
+    ex = np.broadcast_to(np.array([1.0, 0.0, 0.0])[:, None], (3, N))
+    for k, c in enumerate(which):
+        if c in "xyz":
+            out[3 + "xyz".index(c), k] = 1.0
+            continue
+        if c == "a":
+            w = ex
+        elif c == "b":
+            w = _second_axis(R_X)
+        else:
+            w = R_X[:, 2]
+        out[:3, k] = w
+        out[3:, k] = cross(p_X, w, axis=0)
+    return out
+
+
+def _second_axis(R_X: np.ndarray) -> np.ndarray:
+    """``Rx(psi) e_y = (0, cos psi, sin psi)`` from ``R = Rx(psi) Ry(theta) Rz(phi)``: with
+    ``R e_z = (s theta, -s psi c theta, c psi c theta)`` it is ``(0, R_zz, -R_yz) / c theta``."""
+    ez = R_X[:, 2]
+    w = np.stack([np.zeros_like(ez[0]), ez[2], -ez[1]])
+    return w / np.sqrt((w * w).sum(axis=0))
+
+
+@dataclass(frozen=True, eq=False)
+class Closure:
+    """The assembled head at a batch of poses (batch last).
+
+    Attributes
+    ----------
+    R, p : (3, 3, N), (3, N)  platform frame.
+    parasitic : (3, N)  ``(x, y, phi)``, m, m, rad.
+    q : list of (n_i, N)  joint values per limb.
+    chains : list of ChainPose
+    residual : (N,)  largest loop residual, m or rad.
+    steps : int
+    """
+
+    R: np.ndarray
+    p: np.ndarray
+    parasitic: np.ndarray
+    q: list
+    chains: list
+    residual: np.ndarray
+    steps: int
+
+
+def _projected(J: np.ndarray, vectors: np.ndarray) -> tuple[tuple, np.ndarray]:
+    """Gram-Schmidt of J (6, m, N), and ``vectors`` (6, k, N) with the span of J projected out."""
+    Q, U = orthonormal_columns_last(J)
+    return (Q, U), vectors - np.einsum("wmn,mkn->wkn", Q, np.einsum("wmn,wkn->mkn", Q, vectors))
+
+
+def _joint_steps(basis: tuple, rhs: np.ndarray) -> np.ndarray:
+    """``J^+ rhs`` (m, N) from the Gram-Schmidt ``J = Q U`` and rhs (6, N)."""
+    from ..linalg import back_substitute_last
+
+    Q, U = basis
+    return back_substitute_last(U, np.einsum("wmn,wn->mn", Q, rhs))
+
+
+def close_head(head: Head, z, psi, theta, q_start: list | None = None, parasitic_start=None, *,
+               tol: float = CLOSURE_TOLERANCE, max_steps: int = MAX_STEPS) -> Closure:
+    """Assemble the head at independent coordinates ``z, psi, theta`` (N,) (m, rad), by Newton's method.
+
+    Parameters
+    ----------
+    q_start : list of (n_i, N), optional
+        Starting joint values per limb; default home.
+    parasitic_start : (3, N), optional
+        Starting ``(x, y, phi)``; default 0.
+
+    Returns
+    -------
+    Closure
+        Rows that do not converge (no assembly, or a singular one) keep a residual above ``tol``.
+    """
+    z, psi, theta = (np.atleast_1d(np.asarray(v, float)) for v in (z, psi, theta))
+    N = z.shape[0]
+    limbs = head.limbs
+    q = [np.array(np.broadcast_to(lb.q_home[:, None], (lb.n_dof, N))) if q_start is None else
+         np.array(q_start[i], float) for i, lb in enumerate(limbs)]
+    c = np.array(np.broadcast_to(head.home_parasitic[:, None], (3, N)) if parasitic_start is None else
+                 parasitic_start, float)
+    constraining = [i for i, lb in enumerate(limbs) if lb.n_dof < 6]
+    residual = np.full(N, np.inf)
+    steps = 0
+    for steps in range(max_steps + 1):  # noqa: B007 - the count is reported
+        R_X, p_X = platform_frames(psi, theta, c[2], c[0], c[1], z)
+        chains = [chain_forward(head, lb, q[i]) for i, lb in enumerate(limbs)]
+        e = [_loop_residual(R_X, p_X, ch) for ch in chains]
+        residual = np.max([np.abs(r).max(axis=0) for r in e], axis=0)
+        if not np.any(residual >= tol) or steps == max_steps:
+            break
+        A = coordinate_twists(R_X, p_X, "xyc")
+        M, b, bases = np.zeros((3, 3, N)), np.zeros((3, N)), {}
+        for i in range(len(limbs)):
+            J = chains[i].twists(limbs[i].kinds)
+            if i in constraining:
+                basis, perp = _projected(J, np.concatenate([A, e[i][:, None]], axis=1))
+                M += np.einsum("wkn,wln->kln", perp[:, :3], perp[:, :3])
+                b -= np.einsum("wkn,wn->kn", perp[:, :3], perp[:, 3])
+            else:
+                basis = orthonormal_columns_last(J)
+            bases[i] = basis
+        dc = solve_small_batch_last(M, b[:, None])[:, 0] if constraining else np.zeros((3, N))
+        dc = np.where(np.isfinite(dc), dc, 0.0)
+        for i in range(len(limbs)):
+            dq = _joint_steps(bases[i], e[i] + np.einsum("wkn,kn->wn", A, dc))
+            q[i] += np.where(np.isfinite(dq), dq, 0.0)
+        c += dc
+    R_X, p_X = platform_frames(psi, theta, c[2], c[0], c[1], z)
+    return Closure(R=R_X, p=p_X, parasitic=c, q=q, chains=chains, residual=residual, steps=steps)
+
+
+def independent_rates(head: Head, cl: Closure, psi) -> tuple[np.ndarray, list]:
+    """Platform twists per unit ``(z, psi, theta)`` with the parasitic motion implied (6, 3, N), and per
+    limb the joint rates ``dq_i / d(z, psi, theta)`` (n_i, 3, N).
+
+    The parasitic rates keep every limb's loop closed: the part of the platform twist outside the
+    span of each constraining limb's joint twists vanishes (least squares over the limbs, exact at
+    an assembled pose).
+    """
+    N = cl.p.shape[-1]
+    A_ind = coordinate_twists(cl.R, cl.p, "zab")
+    A_dep = coordinate_twists(cl.R, cl.p, "xyc")
+    M, b, bases = np.zeros((3, 3, N)), np.zeros((3, 3, N)), []
+    for lb, ch in zip(head.limbs, cl.chains, strict=True):
+        J = ch.twists(lb.kinds)
+        basis, perp = _projected(J, np.concatenate([A_dep, A_ind], axis=1))
+        bases.append(basis)
+        if lb.n_dof < 6:
+            M += np.einsum("wkn,wln->kln", perp[:, :3], perp[:, :3])
+            b -= np.einsum("wkn,wln->kln", perp[:, :3], perp[:, 3:])
+    rates = solve_small_batch_last(M, b)  # d(x, y, phi) / d(z, psi, theta), (3, 3, N)
+    twists = A_ind + np.einsum("wkn,kln->wln", A_dep, rates)
+    joint = [np.stack([_joint_steps(basis, twists[:, k]) for k in range(3)], axis=1) for basis in bases]
+    return twists, joint
+
+
+def actuator_rates(head: Head, joint_rates: list) -> np.ndarray:
+    """``d(d_1..d_k) / d(z, psi, theta)`` (k, 3, N) from :func:`independent_rates`'s joint rates."""
+    return np.stack([joint_rates[i][head.limbs[i].actuated_dof] for i in head.actuated_limbs])
+
+
+def cone_angles(limb: Limb, chain: ChainPose) -> dict[int, np.ndarray]:
+    """Cone angle (N,) of each S joint of the limb (by joint index): the tilt of its stud (the link
+    that carries the ball) between the bodies before and after it, rad."""
+    out = {}
+    start = 0
+    for k, j in enumerate(limb.joints):
+        if j.type == "S":
+            rel = np.einsum("jin,jkn->ikn", chain.bodies[start], chain.bodies[start + 3])
+            c = np.einsum("i,ikn,k->n", j.stud, rel, j.stud)
+            out[k] = np.arccos(np.clip(c, -1.0, 1.0))
+        start += j.dof
+    return out
+
+
+def limit_reasons(head: Head, q: list, chains: list) -> np.ndarray:
+    """Reachability bits (N,) of the joint limits: strokes of the actuated joints, ranges of the
+    passive prismatic ones, and the R, U and S limits (deflections from home)."""
+    N = q[0].shape[-1]
+    reasons = np.zeros(N, dtype=int)
+    for lb, qi, ch in zip(head.limbs, q, chains, strict=True):
+        cones = cone_angles(lb, ch)
+        for k, j in enumerate(lb.joints):
+            rows = np.flatnonzero(lb.joint_of == k)
+            values = qi[rows].T if j.type == "P" else (qi[rows] - lb.q_home[rows, None]).T
+            bad = JOINT_TYPES[j.type].limit_exceeded(j, values, cones.get(k))
+            bit = (REASON_STROKE if j.actuated else REASON_PRISMATIC) if j.type == "P" else JOINT_TYPES[j.type].reason
+            reasons |= np.where(bad, bit, 0)
+    return reasons
