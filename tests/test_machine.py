@@ -189,7 +189,7 @@ def test_every_field_is_geometry_or_named_as_not(machine):
 
     from hkmu.machine import GEOMETRY_FIELDS, Machine
 
-    assert set(GEOMETRY_FIELDS) | {"name", "source", "notes", "tolerances", "raw"} == {f.name for f in fields(Machine)}
+    assert set(GEOMETRY_FIELDS) | {"name", "source", "notes", "tolerances", "raw", "study"} == {f.name for f in fields(Machine)}
     assert len(set(GEOMETRY_FIELDS)) == len(GEOMETRY_FIELDS)
 
 

@@ -92,26 +92,38 @@ class Grid:
         return arr
 
 
-def study_grid(machine, workspace: str, n: int = 21, planes=paper.WORKING_PLANES_M) -> Grid:
-    """The paper's grids: orientation psi, theta in [-40, 40] deg, or position x0 in [-0.10, 0.10],
-    y0 in [-0.17, 0.17] m, each at the planes z0 = 0.15, 0.25, 0.35 m, ``n x n`` points."""
+def study_grid(machine, workspace: str, n: int = 21, planes=None) -> Grid:
+    """The study's grids, ``n x n`` points per plane: the machine file's ``[study]`` ranges, or for a
+    file without one the paper's, orientation psi, theta in [-40, 40] deg, or position x0 in
+    [-0.10, 0.10], y0 in [-0.17, 0.17] m, each at the planes z0 = 0.15, 0.25, 0.35 m.  ``planes``
+    (m) replaces the heights."""
     if not 2 <= n <= 401:
         raise ValueError(f"grid resolution must be in [2, 401] points per axis, got {n}")
-    planes = np.asarray(planes, float)
+    study = getattr(machine, "study", None)
+    if workspace not in ("orientation", "position"):
+        raise ValueError(f"workspace must be orientation or position, got {workspace!r}")
+    if study is not None:
+        g = study.orientation if workspace == "orientation" else study.position
+        planes = np.asarray(g["z0"] if planes is None else planes, float)
+        if workspace == "orientation":
+            a, b = np.degrees(np.linspace(*g["psi"], n)), np.degrees(np.linspace(*g["theta"], n))
+        else:
+            a, b = np.linspace(*g["x0"], n), np.linspace(*g["y0"], n)
+    else:
+        planes = np.asarray(paper.WORKING_PLANES_M if planes is None else planes, float)
+        if workspace == "orientation":
+            a = b = np.linspace(-paper.ORIENTATION_GRID_DEG, paper.ORIENTATION_GRID_DEG, n)
+        else:
+            a, b = np.linspace(*paper.WORKSPACE_RANGES["x_m"], n), np.linspace(*paper.WORKSPACE_RANGES["y_m"], n)
     if workspace == "orientation":
-        lim = paper.ORIENTATION_GRID_DEG
-        a = b = np.linspace(-lim, lim, n)
         A, B, Z = np.meshgrid(np.radians(a), np.radians(b), planes, indexing="ij")
         poses = np.stack([A, B, 0 * A, 0 * A, Z], -1)
         labels = ("psi (deg)", "theta (deg)")
-    elif workspace == "position":
-        a = np.linspace(*paper.WORKSPACE_RANGES["x_m"], n)
-        b = np.linspace(*paper.WORKSPACE_RANGES["y_m"], n)
-        A, B, Z = np.meshgrid(a, b, planes, indexing="ij")
-        poses = np.stack([0 * A, 0 * A, A, B, Z], -1)
-        labels = ("x0 (m)", "y0 (m)")
     else:
-        raise ValueError(f"workspace must be orientation or position, got {workspace!r}")
+        A, B, Z = np.meshgrid(a, b, planes, indexing="ij")
+        tilt = (study.position["psi"], study.position["theta"]) if study is not None else (0.0, 0.0)
+        poses = np.stack([0 * A + tilt[0], 0 * A + tilt[1], A, B, Z], -1)
+        labels = ("x0 (m)", "y0 (m)")
     poses = np.moveaxis(poses, 2, 0)  # (n_planes, n, n, 5)
     reachable = inverse_kinematics(machine, poses).reachable
     return Grid(workspace=workspace, planes=planes, a=a, b=b, poses=poses, reachable=reachable,
@@ -824,7 +836,7 @@ class AccuracyResult:
 
 
 def accuracy_study(model: ErrorModel, workspace: str, *, method: str = "mc", samples: int = 100_000,
-                   seed: int = 0, n: int = 21, planes=paper.WORKING_PLANES_M, chunk: int = 32, workers: int = THREADS,
+                   seed: int = 0, n: int = 21, planes=None, chunk: int = 32, workers: int = THREADS,
                    progress: Callable[[int, int], None] | None = None, grid: Grid | None = None) -> AccuracyResult:
     """Statistics of the composite error indices (Eq 25) over the paper's orientation or position
     workspace grid (Figures 4-5 analogues).
@@ -842,7 +854,7 @@ def accuracy_study(model: ErrorModel, workspace: str, *, method: str = "mc", sam
     n : int
         Grid points per axis and plane (the paper: 21).
     planes : sequence of float
-        Heights z0, m.
+        Heights z0, m (default: the study grid's, see :func:`study_grid`).
     chunk, workers : int
         Monte Carlo batching (results do not depend on them).
     progress : callable(done, total), optional

@@ -243,29 +243,54 @@ def cmd_info(args) -> int:
     con.print(f"[bold]{_m(machine.name)}[/bold]  ({_m(machine.source)})")
     if machine.notes:
         con.print(_m(machine.notes))
-    t = Table(title="Parallel limbs (fixed frame, m)")
-    for col in ("limb", "joints", "A_i (m)", "B_i platform (m)", "slider", "R axis", "link a (m)", "stroke (m)"):
-        t.add_column(col)
-    for lb in machine.limbs:
-        t.add_row(lb.name, lb.joints, _vec(lb.base_point), _vec(lb.platform_point), _vec(lb.slider_axis),
-                  _vec(lb.revolute_axis), f"{lb.link_length:.4f}", f"[{lb.stroke[0]:g}, {lb.stroke[1]:g}]")
-    con.print(t)
+    if machine.classic:
+        t = Table(title="Parallel limbs (fixed frame, m)")
+        for col in ("limb", "joints", "A_i (m)", "B_i platform (m)", "slider", "R axis", "link a (m)", "stroke (m)"):
+            t.add_column(col)
+        for lb in machine.limbs:
+            t.add_row(lb.name, lb.joints, _vec(lb.base_point), _vec(lb.platform_point), _vec(lb.slider_axis),
+                      _vec(lb.revolute_axis), f"{lb.link_length:.4f}", f"[{lb.stroke[0]:g}, {lb.stroke[1]:g}]")
+        con.print(t)
+    con.print(_head_table(data["head"]))
+    head = data["head"]
+    released = ", ".join(head["paper_closure_releases"]) or "nothing (not overconstrained)"
+    con.print(f"Head {head['topology']}: free coordinates psi, theta, z; parasitic x, y, phi; home z0 = "
+              f"{head['home_z0_m']:.4f} m; {'closed-form' if head['closed_form'] else 'joint-chain'} kinematics; "
+              f"the paper closure releases {released}")
     t = Table(title="Serial module (ISO 841: +d moves the tool along +direction, the table by -d)")
     for col in ("axis", "direction", "point (m)", "stroke (m)"):
         t.add_column(col)
     for a in machine.serial_axes:
         t.add_row(a.name, _vec(a.direction), _vec(a.point), f"[{a.stroke[0]:g}, {a.stroke[1]:g}]")
     con.print(t)
-    jl = data["joint_limits"]
-    con.print(f"Joint limits (deg, from home): R {jl['revolute_deg']:g}, U {jl['universal_deg']}, "
-              f"S {jl['spherical_deg']:g};  base height {machine.base_height:g} m;  "
-              f"tool offset {machine.tool_offset:g} m")
+    if "joint_limits" in data:
+        jl = data["joint_limits"]
+        con.print(f"Joint limits (deg, from home): R {jl['revolute_deg']:g}, U {jl['universal_deg']}, "
+                  f"S {jl['spherical_deg']:g}")
+    con.print(f"Base height {machine.base_height:g} m;  tool offset {machine.tool_offset:g} m")
     if "derived" in data:
         d = data["derived"]
         con.print(f"Paper layout: r_a = {d['r_a_m']:g} m, r_b = {d['r_b_m']:g} m, a = {d['a_m']:g} m")
     for line in actual_errors_lines(machine):
         con.print(line)
     return 0
+
+
+def _head_table(head: dict):
+    """The head's joints at home (fixed frame), one row per joint."""
+    from rich.table import Table
+
+    t = Table(title="Head: joints from the base at the home pose (fixed frame; m, deg)")
+    for col in ("limb", "joint", "centre (m)", "axes", "limits", "driven"):
+        t.add_column(col)
+    for lb in head["limbs"]:
+        for k, j in enumerate(lb["chain"]):
+            axes = " ".join(_vec(np.round(a, 4) + 0.0) for a in j["axes"])
+            limits = (f"[{j['stroke_m'][0]:g}, {j['stroke_m'][1]:g}] m" if j["type"] == "P"
+                      else "+-" + "/".join(f"{x:g}" for x in j["limits_deg"]) + " deg")
+            t.add_row(lb["name"] if k == 0 else "", f"{k + 1} {j['type']}", _vec(np.round(j["point_m"], 4) + 0.0), axes,
+                      limits, lb["actuator"] if j["actuated"] else "")
+    return t
 
 
 def _vec(v) -> str:
@@ -667,7 +692,8 @@ def cmd_identify(args) -> int:
         update(1, 2)
         out = result.to_dict()
         if args.method in ("projection", "modified"):
-            out["paper_comparison"] = compare_with_paper(model, result)
+            out["paper_comparison"] = (compare_with_paper(model, result) if machine.reference_dimensions() is not None
+                                       else None)  # the paper's lists name its 2PRU-PRS unit's errors
         tables = None
         if args.tables:
             mod = result if args.method == "modified" else modified_projection_method(
@@ -685,7 +711,9 @@ def cmd_identify(args) -> int:
     c = out["counts"]
     con.print(f"[bold]{args.method}[/bold] ({model.closure} closure, {out.get('n_poses', '?')} sampled poses): "
               f"{c['compensable']} compensable, {c['noncompensable']} noncompensable source errors")
-    if "paper_comparison" in out:
+    if out.get("paper_comparison", 0) is None:
+        con.print("The paper's lists (Eqs 26, 28) are those of its 2PRU-PRS unit: no comparison for this head.")
+    if out.get("paper_comparison"):
         pc = out["paper_comparison"]
         cp = pc["counts_paper"]
         con.print(f"Paper ({pc['equation']}): {cp['compensable']} compensable, {cp['noncompensable']} noncompensable; "

@@ -67,8 +67,12 @@ TOLERANCE_LEVELS = (0.01, 0.02, 0.05, 0.1)
 METHODS = ("projection", "modified", "machine")
 
 
-def typical_pose() -> np.ndarray:
-    """The paper's typical pose of Tables V-VII: (psi, theta, x0, y0, z0) in rad and m."""
+def typical_pose(machine=None) -> np.ndarray:
+    """The typical pose of Tables V-VII: (psi, theta, x0, y0, z0) in rad and m -- the machine file's
+    ``[study] typical_pose``, or the paper's."""
+    study = getattr(machine, "study", None)
+    if study is not None:
+        return study.typical_pose.copy()
     t = paper.TYPICAL_POSE
     return np.array([math.radians(t["psi_deg"]), math.radians(t["theta_deg"]), t["x_m"], t["y_m"], t["z_m"]])
 
@@ -99,32 +103,34 @@ def own_module_projections(model: ErrorModel, poses) -> dict[str, dict[str, np.n
     m = model.machine
     L = model.couple_length
     ik = inverse_kinematics(m, poses, check=False)
-    n_limbs = len(m.limbs)
     out = {}
     chains = limb_joint_axes(m, ik.state)
     wrenches = limb_wrenches(m, ik.state, chains)
-    for k, (limb, chain, W) in enumerate(zip(m.limbs, chains, wrenches, strict=True)):
+    for k, (limb, chain, W) in enumerate(zip(m.head.limbs, chains, wrenches, strict=True)):
         R, O = chain_frames(chain)
         G = error_twists(R, O, model.components[k])  # (P, n_k, 6)
-        act = np.einsum("pi,pei->pe", W["actuation"], G)[..., None]
-        cons_rows = [W["constraint_forces"][:, 0]] + [W["constraint_couples"][:, c] * L
-                                                      for c in range(W["constraint_couples"].shape[1])]
-        cons = np.stack([np.einsum("pi,pei->pe", w, G) for w in cons_rows], axis=-1)
-        labels = ["force along the R axis through B"] + ["couple normal to the U axes"] * (len(cons_rows) - 1)
+        act = (np.einsum("pi,pei->pe", W["actuation"], G)[..., None] if W["actuation"] is not None
+               else np.zeros(G.shape[:2] + (0,)))
+        forces = [W["constraint_forces"][:, c] for c in range(W["constraint_forces"].shape[1])]
+        couples = [W["constraint_couples"][:, c] * L for c in range(W["constraint_couples"].shape[1])]
+        cons = np.stack([np.einsum("pi,pei->pe", w, G) for w in forces + couples], axis=-1) if forces + couples \
+            else np.zeros(G.shape[:2] + (0,))
+        force_label = "force along the R axis through B" if m.classic else "constraint force"
+        labels = [force_label] * len(forces) + ["couple normal to the U axes"] * len(couples)
         names = [f"d{c}_{limb.name}_{j}" for j, cs in enumerate(model.components[k], start=1) for c in cs]
         for e, name in enumerate(names):
             out[name] = {"actuation": act[:, e], "constraint": cons[:, e], "labels": labels}
-    d_serial = ik.d[..., n_limbs:]
+    d_serial = ik.d[..., m.n_head_actuators:]
     schain = serial_joint_axes(m, d_serial)
     R, O = chain_frames(schain)
-    G = error_twists(R, O, model.components[n_limbs])
+    G = error_twists(R, O, model.components[len(m.head.limbs)])
     W = serial_wrenches(m, d_serial)
     act = np.einsum("pai,pei->pea", W["actuation"], G)
     cons_rows = np.concatenate([W["constraint_forces"], W["constraint_couples"] * L], axis=1)
     cons = np.einsum("pci,pei->pec", cons_rows, G)
     labels = ["vertical force"] + [f"couple about {a}" for a in "xyz"]
     serial_name = m.chain_names[-1]
-    names = [f"d{c}_{serial_name}_{j}" for j, cs in enumerate(model.components[n_limbs], start=1) for c in cs]
+    names = [f"d{c}_{serial_name}_{j}" for j, cs in enumerate(model.components[len(m.head.limbs)], start=1) for c in cs]
     for e, name in enumerate(names):
         out[name] = {"actuation": act[:, e], "constraint": cons[:, e], "labels": labels}
     return out
@@ -187,17 +193,21 @@ def projection_method(model: ErrorModel, poses=None) -> Identification:
         s = _scale(model, e.name)
         cons = np.abs(p["constraint"]) / s  # (P, c)
         act = np.abs(p["actuation"]) / s
-        k_pose, k_row = np.unravel_index(int(np.argmax(cons)), cons.shape)
-        worst = float(cons[k_pose, k_row])
+        act_max = float(act.max()) if act.size else 0.0  # a passive limb has no actuation wrench
+        if cons.shape[-1]:
+            k_pose, k_row = np.unravel_index(int(np.argmax(cons)), cons.shape)
+            worst, label = float(cons[k_pose, k_row]), p["labels"][k_row]
+        else:  # a limb that does not constrain the platform (six joint freedoms)
+            k_pose, worst, label = 0, 0.0, "none (the limb does not constrain the platform)"
         is_comp = worst < THRESHOLD
         (comp if is_comp else non).append(e.name)
         evidence[e.name] = {
             "module": e.module,
             "max_constraint_projection": worst,
-            "constraint": p["labels"][k_row],
+            "constraint": label,
             "pose": _pose_dict(poses[k_pose]),
-            "max_actuation_projection": float(act.max()),
-            "no_effect_on_module": bool(worst < THRESHOLD and act.max() < THRESHOLD),
+            "max_actuation_projection": act_max,
+            "no_effect_on_module": bool(worst < THRESHOLD and act_max < THRESHOLD),
         }
     return Identification("projection", comp, non, evidence, {"n_poses": int(len(poses)), "threshold": THRESHOLD})
 
@@ -237,8 +247,8 @@ class _Spans:
     def __init__(self, model: ErrorModel, poses: np.ndarray):
         self.model = model
         self.w = model.twist_weights
-        self.maps = (_maps(model, poses), _maps(model, typical_pose()))
-        gantries = list(range(len(model.machine.limbs), len(model.machine.actuator_names)))
+        self.maps = (_maps(model, poses), _maps(model, typical_pose(model.machine)))
+        gantries = list(range(model.machine.n_head_actuators, len(model.machine.actuator_names)))
         self.spans = {"actuators": [mp.Jw for mp in self.maps], "gantries": [mp.Jw[..., gantries] for mp in self.maps]}
         self._pinv = {k: [weighted_pinv(A, self.w) for A in v] for k, v in self.spans.items()}
 
@@ -710,7 +720,7 @@ def correction_tables(model: ErrorModel, modified: Identification, levels=TOLERA
     Returns ``{"V": rows, "VI": rows, "VII": rows}``; the corrections are keyed
     ``dd_<actuator>_um`` (``dd_d1_um`` .. ``dd_d5_um``).
     """
-    pose = typical_pose()
+    pose = typical_pose(model.machine)
     col = {n: k for k, n in enumerate(model.names)}
     errs = {e.name: e for e in model.errors}
     w = model.twist_weights

@@ -205,6 +205,7 @@ class Machine:
     notes: str = ""
     raw: dict = field(default_factory=dict, repr=False)
     head: Head = field(default=None, repr=False)  # type: ignore[assignment]  # set by machine_from_dict
+    study: StudyGrids | None = None
 
     @functools.cached_property
     def geometry_key(self) -> bytes:
@@ -276,8 +277,35 @@ class Machine:
         ok = ok and bool(np.isclose(l2.link_length, a) and np.isclose(l3.link_length, a)) and r_a > 0 and r_b > 0
         return {"r_a": float(r_a), "r_b": float(r_b), "a": float(a)} if ok else None
 
+    def head_dict(self) -> dict[str, Any]:
+        """The head as joint chains at the home pose (fixed frame; m, deg), the topology and its
+        closure: what ``hkmu info`` shows for every head."""
+        from .head.mobility import released_couples
+
+        head = self.head
+        limbs = []
+        for lb in head.limbs:
+            joints = []
+            for j in lb.joints:
+                d: dict[str, Any] = {"type": j.type, "point_m": j.point.tolist(), "axes": j.axes.tolist(),
+                                     "actuated": j.actuated}
+                if j.type == "P":
+                    d |= {"stroke_m": list(j.limits), "value_at_home_m": j.value_home}
+                else:
+                    d["limits_deg"] = [math.degrees(x) for x in j.limits]
+                joints.append(d)
+            limbs.append({"name": lb.name, "joints": "".join(j.type for j in lb.joints), "chain": joints,
+                          "actuator": (self.actuator_names[head.actuated_limbs.index(k)]
+                                       if (k := head.limbs.index(lb)) in head.actuated_limbs else None)})
+        released = released_couples(head)
+        return {"topology": head.letters, "home_z0_m": head.home_z + self.base_height,
+                "couple_length_m": head.couple_length, "closed_form": self.classic, "limbs": limbs,
+                "paper_closure_releases": [f"U cross-pin of limb {head.limbs[k].name}" for k in released]}
+
     def to_dict(self) -> dict[str, Any]:
         """The machine's parameters by the names of the machine file (lengths in m, angles in deg)."""
+        if not self.classic:
+            return self._head_machine_dict()
         limbs = []
         for lb in self.limbs:
             d = {
@@ -329,7 +357,28 @@ class Machine:
         dims = self.reference_dimensions()
         if dims is not None:
             out["derived"] = {"r_a_m": dims["r_a"], "r_b_m": dims["r_b"], "a_m": dims["a"]}
+        out["head"] = self.head_dict()
         return out
+
+    def _serial_and_tolerances(self) -> dict[str, Any]:
+        serial = {
+            "base_height_m": self.base_height,
+            "chain_order": [a.name for a in self.serial_chain_axes],
+            "last_frame_x": self.serial_last_frame_x.tolist(),
+            "axes": [{"name": a.name, "direction": a.direction.tolist(), "point_m": a.point.tolist(),
+                      "stroke_m": list(a.stroke)} for a in self.serial_axes],
+        }
+        tol = self.tolerances
+        return {"serial": serial, "tolerances": {
+            "position_m": dict(tol.position), "angle_deg": {k: math.degrees(v) for k, v in tol.angle.items()},
+            "zero_offset_m": tol.zero_offset, "sigma_fraction": tol.sigma_fraction,
+            "errors": {k: (math.degrees(v) if is_angle_error(k) else v) for k, v in tol.overrides.items()}}}
+
+    def _head_machine_dict(self) -> dict[str, Any]:
+        """:meth:`to_dict` of a machine whose head is given as ``[head]``."""
+        return {"machine": {"name": self.name, "source": self.source},
+                "platform": {"spindle_axis": self.spindle_axis.tolist(), "tool_offset_m": self.tool_offset},
+                "head": self.head_dict(), **self._serial_and_tolerances()}
 
 
 # ---------------------------------------------------------------------------------------
@@ -734,7 +783,7 @@ def machine_from_dict(data: dict, source: str = "<dict>") -> Machine:
         With one line naming ``source``, the field and the allowed values.
     """
     top = _Reader(source, data, "", {"machine", "platform", "limbs", "head", "joint_limits", "serial", "tolerances",
-                                     "actual_errors"})  # actual_errors: read by hkmu.built (kept in raw)
+                                     "actual_errors", "study"})  # actual_errors: read by hkmu.built (kept in raw)
     m = top.sub("machine", {"name", "notes", "format"})
     fmt = m.number("format", default=2 if top.has("head") else 1, unit="")
     if fmt not in (1, 2):
@@ -771,9 +820,55 @@ def machine_from_dict(data: dict, source: str = "<dict>") -> Machine:
         tolerances=_parse_tolerances(source, top),
         notes=notes,
         raw=data,
+        study=_parse_study(top) if top.has("study") else None,
         head=head,  # type: ignore[arg-type]  # a file of [[limbs]] gets its head below
     )
     return _checked_head(machine)
+
+
+STUDY_KEYS = {"orientation", "position", "typical_pose"}
+
+
+@dataclass(frozen=True, eq=False)
+class StudyGrids:
+    """The grids a machine's study uses (the ``[study]`` table; angles rad, lengths m).
+
+    ``orientation``: ``psi``, ``theta`` ``(min, max)`` on ``n`` x ``n`` points at the heights
+    ``z0`` (x0 = y0 = 0); ``position``: ``x0``, ``y0`` ``(min, max)`` on ``n`` x ``n`` points at the
+    orientation ``(psi, theta)`` and the heights ``z0``; ``typical_pose``: ``(psi, theta, x0, y0, z0)``.
+    """
+
+    orientation: dict
+    position: dict
+    typical_pose: np.ndarray
+
+
+def _heights(r: _Reader) -> tuple[float, ...]:
+    """``z0_m``: the heights (working planes) of a study grid, m."""
+    zs = r.table.get("z0_m")
+    if not isinstance(zs, list) or not zs:
+        r.fail("z0_m", f"must be a list of heights (m), got {_show(zs)}")
+    return tuple(r.number_value(f"z0_m[{k}]", z, low=-MAX_COORDINATE_M, high=MAX_COORDINATE_M, unit="m")
+                 for k, z in enumerate(zs))
+
+
+def _parse_study(top: _Reader) -> StudyGrids:
+    st = top.sub("study", STUDY_KEYS)
+    o = st.sub("orientation", {"psi_deg", "theta_deg", "n", "z0_m"})
+    orientation = {"psi": tuple(np.radians(o.interval("psi_deg", unit="deg", low=-90, high=90))),
+                   "theta": tuple(np.radians(o.interval("theta_deg", unit="deg", low=-90, high=90))),
+                   "n": int(o.number("n", low=2, high=401, unit="")), "z0": _heights(o)}
+    q = st.sub("position", {"x0_m", "y0_m", "n", "z0_m", "psi_deg", "theta_deg"})
+    position = {"x0": q.stroke("x0_m"), "y0": q.stroke("y0_m"), "n": int(q.number("n", low=2, high=401, unit="")),
+                "z0": _heights(q),
+                "psi": float(np.radians(q.number("psi_deg", default=0.0, low=-90, high=90, unit="deg"))),
+                "theta": float(np.radians(q.number("theta_deg", default=0.0, low=-90, high=90, unit="deg")))}
+    t = st.sub("typical_pose", {"psi_deg", "theta_deg", "x0_m", "y0_m", "z0_m"})
+    typical = np.array([np.radians(t.number("psi_deg", low=-90, high=90, unit="deg")),
+                        np.radians(t.number("theta_deg", low=-90, high=90, unit="deg"))]
+                       + [t.number(k, low=-MAX_COORDINATE_M, high=MAX_COORDINATE_M, unit="m")
+                          for k in ("x0_m", "y0_m", "z0_m")])
+    return StudyGrids(orientation=orientation, position=position, typical_pose=typical)
 
 
 def _parse_head(top: _Reader, base_height: float) -> Head:
@@ -870,6 +965,26 @@ def reference_machine_path() -> Path:
     return Path(str(resources.files("hkmu") / "machines" / REFERENCE_MACHINE))
 
 
+def shipped_machines() -> dict[str, Path]:
+    """The shipped machine files by name (the file name without ``.toml``), sorted by name."""
+    folder = resources.files("hkmu") / "machines"
+    return {Path(f.name).stem: Path(str(f)) for f in sorted(folder.iterdir(), key=lambda f: f.name)
+            if f.name.endswith(".toml")}
+
+
+def machine_path(path: str | Path | None) -> tuple[Path, str]:
+    """The file a machine argument names and how messages name it: ``None`` is the shipped reference
+    machine, a shipped machine's name (``tricept_xy``) its file -- unless a file of that name exists
+    here -- and anything else a path."""
+    if path is None:
+        return reference_machine_path(), f"<shipped>/{REFERENCE_MACHINE}"
+    text = str(path)
+    shipped = shipped_machines()
+    if text in shipped and not Path(text).exists():
+        return shipped[text], f"<shipped>/{shipped[text].name}"
+    return Path(path), text
+
+
 def read_text_file(path: str | Path, source: str, max_bytes: int = MAX_FILE_BYTES) -> str:
     """The text of a small user file (machine, tolerances), refused with one line if it cannot be one.
 
@@ -920,7 +1035,8 @@ def parse_toml(text: str, source: str) -> dict:
 
 
 def load_machine(path: str | Path | None = None) -> Machine:
-    """Read and validate a machine file; ``None`` gives the shipped reference machine.
+    """Read and validate a machine file; ``None`` gives the shipped reference machine, a shipped
+    machine's name (:func:`shipped_machines`) that machine.
 
     Raises
     ------
@@ -928,8 +1044,7 @@ def load_machine(path: str | Path | None = None) -> Machine:
         When the file is missing, is not a small regular UTF-8 file (see
         :func:`read_text_file`), is not TOML, or a field is invalid.
     """
-    p = reference_machine_path() if path is None else Path(path)
-    source = str(path) if path is not None else f"<shipped>/{REFERENCE_MACHINE}"
+    p, source = machine_path(path)
     return machine_from_dict(parse_toml(read_text_file(p, source), source), source)
 
 

@@ -161,6 +161,9 @@ class Head:
 # Reading [head] and [[head.limbs]] of a machine file
 # ---------------------------------------------------------------------------------------
 
+U_NORMAL_COSINE = 1e-4
+"""Largest cosine between the two axes of a U joint in a file (0.006 deg: the digits written); the
+second axis is then made exactly normal to the first."""
 JOINT_KEYS = {"type", "frame", "point_m", "axis", "axes", "actuated", "stroke_m", "limit_deg", "limits_deg", "cone_deg"}
 LIMB_KEYS = {"name", "joints", "last_frame_x", "errors"}
 HEAD_KEYS = {"home_z0_m", "couple_length_m", "limbs"}
@@ -173,7 +176,7 @@ def _limit(r: Any, key: str) -> float:
 def _frame(r: Any) -> str:
     frame = r.string("frame", default="base")
     if frame not in ("base", "platform"):
-        r.fail("frame", f"must be \"base\" or \"platform\" (the frame point_m and the axes are given in), got {frame!r}")
+        r.fail("frame", f"must be \"base\" or \"platform\" (the frame of point_m and the axes), got {frame!r}")
     return frame
 
 
@@ -214,8 +217,10 @@ def _universal(r: Any) -> tuple[np.ndarray, tuple[float, float]]:
     if not isinstance(axes, list) or len(axes) != 2:
         r.fail("axes", f"must be [first_axis, second_axis], two directions (first on the base side), got {axes!r}")
     pair = [r.vector_value(f"axes[{k}]", axes[k], unit_length=True) for k in range(2)]
-    if abs(pair[0] @ pair[1]) > 1e-9:
-        r.fail("axes", f"the two U axes must be normal to each other at home (cosine {pair[0] @ pair[1]:.3g})")
+    if abs(pair[0] @ pair[1]) > U_NORMAL_COSINE:
+        r.fail("axes", f"the two U axes must be normal to each other at home (cosine {pair[0] @ pair[1]:.3g}, "
+                       f"at most {U_NORMAL_COSINE:g})")
+    pair[1] = unit(pair[1] - (pair[1] @ pair[0]) * pair[0])  # normal to round-off: the file's digits
     lim = r.table.get("limits_deg")
     if isinstance(lim, (int, float)) and not isinstance(lim, bool):
         limits = (_limit(r, "limits_deg"),) * 2
@@ -254,11 +259,15 @@ def _complete_prismatic(raw: list[dict], k: int, origin: np.ndarray) -> Joint:
 
 
 def _stud(raw: list[dict], k: int, origin: np.ndarray) -> np.ndarray:
-    """The link that carries an S joint's ball: from the previous joint's centre, else to the next one."""
+    """The link that carries an S joint's ball: from the nearest joint before it at another point,
+    else towards the nearest one after it (or ``O'``)."""
     here = raw[k]["point"]
-    for other, sign in ((raw[k - 1]["point"] if k else None, 1.0), (_centre(raw, k + 1, origin), -1.0)):
-        if other is not None and np.linalg.norm(here - other) > 1e-9:
-            return sign * unit(here - other)
+    before = [raw[i]["point"] for i in range(k - 1, -1, -1) if raw[i]["point"] is not None]
+    after = [raw[i]["point"] for i in range(k + 1, len(raw)) if raw[i]["point"] is not None] + [origin]
+    for others, sign in ((before, 1.0), (after, -1.0)):
+        for other in others:
+            if np.linalg.norm(here - other) > 1e-9:
+                return sign * unit(here - other)
     raw[k]["reader"].fail("point_m", "an S joint needs a neighbour joint (or O') at another point")
 
 
@@ -301,7 +310,8 @@ def parse_limb(r: Any, index: int, origin: np.ndarray, limb_name: tuple[str, str
 
 
 def mean_platform_radius(limbs: tuple[Limb, ...], origin: np.ndarray) -> float:
-    """Mean distance from ``O'`` of the limbs' last joint centres at home (the couple length), m."""
-    radii = [np.linalg.norm(lb.joints[-1].point - origin) for lb in limbs]
+    """Mean distance from ``O'`` of the centres of the joints that carry the platform (the last joints
+    that are not prismatic) at home: the platform radius, the default couple length, m."""
+    radii = [np.linalg.norm(lb.joints[-1].point - origin) for lb in limbs if lb.joints[-1].type != "P"]
     positive = [x for x in radii if x > 1e-9]
     return float(np.mean(positive)) if positive else 1.0
