@@ -37,7 +37,8 @@ from .accuracy import draw_samples
 from .errors import CLOSURES, ErrorModel
 from .exceptions import UsageError
 from .files import atomic_write
-from .machine import Machine, MachineFileError, is_angle_error, load_machine, machine_from_dict, reference_machine_path
+from .machine import Machine, MachineFileError, is_angle_error, load_machine, machine_from_dict
+from .machine import machine_path as resolve_machine_path
 
 TABLE = "actual_errors"
 KEYS = ("closure", "values", "std", "source", "note")
@@ -292,7 +293,7 @@ def write_built_machine(built: BuiltMachine, out: str | Path, *, machine_path: s
 
     Refuses to overwrite the input machine file (:class:`~hkmu.exceptions.UsageError`).
     """
-    src = Path(machine_path) if machine_path is not None else reference_machine_path()
+    src = resolve_machine_path(machine_path)[0]
     out = Path(out)
     if out.exists() and src.exists() and out.resolve() == src.resolve():
         raise UsageError("--out", f"{out}: is the input machine file; write the built machine to another file")

@@ -56,9 +56,9 @@ def _built(args):
 
 
 def _machine_file(args) -> Path:
-    from .machine import reference_machine_path
+    from .machine import machine_path
 
-    return Path(args.machine) if args.machine else reference_machine_path()
+    return machine_path(args.machine)[0]
 
 
 def _check_out(out: str, inputs: list) -> Path:

@@ -187,7 +187,9 @@ def chain_frames(chain: JointAxes) -> tuple[np.ndarray, np.ndarray]:
     ``O_1`` at the chain's origin (``A_i`` or ``P1``); ``O_j`` (j > 1) where the common
     normal ``x_{j-1}`` meets ``z_j``; ``y = z x x``.  Frame 0 is ``O-xyz``; frame ``n+1``
     is the chain's end (the platform ``O'`` or the worktable ``P``).  For parallel axes
-    ``j-1, j`` the common normal is the one through ``O_{j-1}``.
+    ``j-1, j`` the common normal is the one through ``O_{j-1}``; for coaxial ones (a prismatic and
+    a revolute joint on one line) ``x_j`` is ``x_{j-1}`` made normal to the line (``e_x`` for the
+    first pair) and ``O_{j+1} = O_j``.
 
     Returns
     -------
@@ -203,19 +205,16 @@ def chain_frames(chain: JointAxes) -> tuple[np.ndarray, np.ndarray]:
             np.ascontiguousarray(O.transpose(2, 1, 0)).reshape(batch + (n2, 3)))
 
 
-_VECTORS_FIRST = {(3,): (1, 0), (3, 3): (1, 2, 0)}
-"""Axis orders that take (B, 3) to (3, B) and (B, 3, 3) to (3, 3, B); (B, n, 3) goes to (3, n, B)."""
-
-
-def _vectors_first(a, batch: tuple[int, ...], tail: tuple[int, ...]) -> np.ndarray:
-    """``a`` broadcast to ``batch + tail`` -- ``tail`` one of (3,) a vector, (3, 3) a matrix, (n, 3)
-    n vectors -- as a contiguous array with the batch flattened and last: (3,) -> (3, B),
-    (3, 3) -> (3, 3, B) (row, column, pose), (n, 3) -> (3, n, B)."""
+def _vectors_first(a, batch: tuple[int, ...], tail: tuple[int, ...], *, stack: bool = False) -> np.ndarray:
+    """``a`` broadcast to ``batch + tail`` -- ``tail`` (3,) a vector, (3, 3) a matrix, or with ``stack``
+    (n, 3) n vectors (also for n = 3) -- as a contiguous array with the batch flattened and last:
+    (3,) -> (3, B), (3, 3) -> (3, 3, B) (row, column, pose), (n, 3) -> (3, n, B)."""
     a = np.asarray(a, float)
     if a.shape != batch + tail:
         a = np.broadcast_to(a, batch + tail)
     a = a.reshape((-1,) + tail)
-    return np.ascontiguousarray(a.transpose(_VECTORS_FIRST.get(tail, (2, 1, 0))))
+    order = (2, 1, 0) if stack else {(3,): (1, 0), (3, 3): (1, 2, 0)}[tail]
+    return np.ascontiguousarray(a.transpose(order))
 
 
 def _chain_frames(chain: JointAxes) -> tuple[np.ndarray, np.ndarray]:
@@ -224,8 +223,8 @@ def _chain_frames(chain: JointAxes) -> tuple[np.ndarray, np.ndarray]:
     runs over contiguous (n, B) blocks, not over trailing axes of length 3."""
     n = len(chain.kinds)
     batch = chain.axes.shape[:-2]
-    z = _vectors_first(chain.axes, batch, (n, 3))
-    pts = _vectors_first(chain.points, batch, (n, 3))
+    z = _vectors_first(chain.axes, batch, (n, 3), stack=True)
+    pts = _vectors_first(chain.points, batch, (n, 3), stack=True)
     B = z.shape[-1]
     R = np.empty((3, 3, n + 2, B))
     O = np.empty((3, n + 2, B))
@@ -236,6 +235,12 @@ def _chain_frames(chain: JointAxes) -> tuple[np.ndarray, np.ndarray]:
         xs, O[:, 2:n + 1], dist, parallel = _skew_normal(pts[:, :-1], z[:, :-1], pts[:, 1:], z[:, 1:], 1e-9)
         for j in np.flatnonzero(parallel.any(axis=-1)):  # the normal through O_j
             _parallel_normal(O[:, j + 1], pts[:, j + 1], z[:, j + 1], parallel[j], xs[:, j], O[:, j + 2], dist[j], 1e-9)
+            same = parallel[j] & (dist[j] <= 1e-9)
+            if same.any():  # coaxial joints (a P and an R on one line): x_j continues x_{j-1}
+                ref = xs[:, j - 1] if j else np.broadcast_to(np.array([[1.0], [0.0], [0.0]]), (3, B))
+                ref = np.where(np.abs(_dot(ref, z[:, j])) > 0.9, np.array([[0.0], [1.0], [0.0]]), ref)
+                normal = ref - _dot(ref, z[:, j]) * z[:, j]
+                np.copyto(xs[:, j], normal / _norm(normal), where=same)
         x[:, :-1] = xs
     lx, zn = _vectors_first(chain.last_x, batch, (3,)), z[:, n - 1]
     xn = lx - _dot(lx, zn) * zn

@@ -215,7 +215,8 @@ def platform_pose(machine: Machine, z, psi, theta, method: str = "auto"):
         Height of ``O'`` in the fixed frame (m, negative), tilt angles (rad).
     method : {"auto", "closed_form", "numerical"}
         ``auto`` takes the closed form (Eq A5) for the paper's layout and the numerical
-        loop closure otherwise.
+        loop closure otherwise; a head of joint chains is always closed from its chains
+        (:func:`hkmu.head.chains.close_head`).
 
     Returns
     -------
@@ -227,6 +228,13 @@ def platform_pose(machine: Machine, z, psi, theta, method: str = "auto"):
     converged : ndarray of bool (...)
     """
     z, psi, theta = np.broadcast_arrays(*(np.asarray(v, float) for v in (z, psi, theta)))
+    if not machine.classic:
+        from .head.chains import REACHED, close_head
+
+        cl = close_head(machine.head, z.ravel(), psi.ravel(), theta.ravel())
+        shape = z.shape
+        return (np.moveaxis(cl.R, -1, 0).reshape(shape + (3, 3)), cl.p.T.reshape(shape + (3,)),
+                cl.parasitic[2].reshape(shape), (cl.residual < REACHED).reshape(shape))
     if method == "auto":
         method = "closed_form" if _reference_dimensions(machine) is not None else "numerical"
     if method == "closed_form":

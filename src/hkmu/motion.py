@@ -238,6 +238,10 @@ def nominal_fk(machine: Machine, d, guess=None, *, tol: float = FK_TOLERANCE_M, 
     -------
     NominalFK
     """
+    if not machine.classic:
+        from .head.forward import nominal_fk as chain_fk
+
+        return chain_fk(machine, d, guess, tol=tol, polish=POLISH_M, max_iter=max_iter)
     d = np.atleast_2d(np.asarray(d, float))
     n = len(machine.limbs)
     geo = _limb_geometry(machine)
@@ -350,6 +354,11 @@ def condition_number(machine: Machine, R, p, psi, theta) -> np.ndarray:
 
     ``L`` is the mean platform radius, so that both kinds of column are lengths.
     """
+    if not machine.classic:
+        from .head.forward import condition_number as chain_condition
+
+        z = np.asarray(p)[:, 2] + machine.base_height
+        return chain_condition(machine, np.stack([psi, theta, 0 * z, 0 * z, z], axis=-1))
     geo = _limb_geometry(machine)
     state = limb_state(machine, R, p)
     _, Jd = _independent_jacobian(geo, R, p, psi, theta, state)
@@ -365,7 +374,7 @@ def stroke_reasons(machine: Machine, d: np.ndarray) -> np.ndarray:
     """Flags ``REASON_STROKE`` / ``REASON_SERIAL_STROKE`` of commands outside their strokes (N,)."""
     lo, hi = machine.strokes.T
     out = (d < lo - 1e-12) | (d > hi + 1e-12)
-    n = len(machine.limbs)
+    n = machine.n_head_actuators
     return np.where(out[:, :n].any(-1), REASON_STROKE, 0) | np.where(out[:, n:].any(-1), REASON_SERIAL_STROKE, 0)
 
 
@@ -521,10 +530,15 @@ def actuator_jacobian(machine: Machine, pose, offset: float | None = None) -> np
     """
     pose = np.atleast_2d(np.asarray(pose, float))
     L = machine.tool_offset if offset is None else float(offset)
-    R, p, _, _ = platform_pose(machine, pose[:, 4] - machine.base_height, pose[:, 0], pose[:, 1])
-    state = limb_state(machine, R, p)
-    tw, Jd = _independent_jacobian(_limb_geometry(machine), R, p, pose[:, 0], pose[:, 1], state)
-    T = tw @ inv3(Jd)[0]  # (N, 6, 3) platform twists about the fixed origin
+    if machine.classic:
+        R, p, _, _ = platform_pose(machine, pose[:, 4] - machine.base_height, pose[:, 0], pose[:, 1])
+        state = limb_state(machine, R, p)
+        tw, Jd = _independent_jacobian(_limb_geometry(machine), R, p, pose[:, 0], pose[:, 1], state)
+        T = tw @ inv3(Jd)[0]  # (N, 6, 3) platform twists about the fixed origin
+    else:
+        from .head.forward import actuator_twists
+
+        T, R, p = actuator_twists(machine, pose)
     P = p + L * (R @ machine.spindle_axis)
     w = T[:, :3]
     par = np.concatenate([w, T[:, 3:] + np.swapaxes(cross(np.swapaxes(w, 1, 2), P[:, None, :]), 1, 2)], axis=1)

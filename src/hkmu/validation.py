@@ -127,9 +127,9 @@ class _Chain:
     Frame ``j`` relative to frame ``j-1`` (j = 1 .. n+1) has orientation ``R_rel[j-1]``
     and origin ``p_rel[j-1]`` (in frame ``j-1`` axes; joint-major, the batch last); the joints'
     deviations from the nominal are applied about (along) the z axis of their frame.
-    ``wrenches`` (limbs only, (2, 6, N)): the actuation force along the link and the constraint
-    force along the R axis, both through ``B_i`` -- at the nominal pose they span the wrenches
-    reciprocal to the limb's passive joints (the virtual rotation of a PRU included).
+    ``wrenches`` (limbs only, (k, 6, N)): a basis of the wrenches reciprocal to the limb's passive
+    joints (the virtual rotation of a released U included) at the nominal pose -- for a P-R-U/S limb
+    the actuation force along the link and the constraint force along the R axis, through ``B_i``.
     """
 
     kinds: str
@@ -140,8 +140,28 @@ class _Chain:
     p_end: np.ndarray  # (3, N)
     slots: np.ndarray  # (n+1, 6): column of each (frame, component) in the error vector, -1 if not an error
     zero_cols: list  # (joint index, error column of its zero offset, actuator index)
-    virtual_after: int | None  # joint index after which a virtual x-rotation is inserted (PRU)
+    virtual_after: int | None  # joint index after which a virtual x-rotation is inserted (a released U)
     wrenches: np.ndarray | None = None
+    actuated: int | None = 0  # joint index of the driven joint (None: a passive limb)
+    actuator: int | None = None  # its actuator index (d1 = 0, ...)
+
+    @property
+    def stack(self) -> np.ndarray:
+        """Joint index of each twist :func:`_forward` stacks (the virtual rotation is -1), (k,)."""
+        joints = list(range(len(self.kinds)))
+        if self.virtual_after is not None:
+            joints.insert(self.virtual_after + 1, -1)
+        return np.array(joints)
+
+    @property
+    def passive(self) -> np.ndarray:
+        """Positions in :func:`_forward`'s twist stack of the passive joints (and the virtual one)."""
+        return np.flatnonzero(self.stack != (-2 if self.actuated is None else self.actuated))
+
+    @property
+    def driven(self) -> int | None:
+        """Position of the driven joint's twist in :func:`_forward`'s stack, or None."""
+        return None if self.actuated is None else int(np.flatnonzero(self.stack == self.actuated)[0])
 
 
 @dataclass(frozen=True, eq=False)
@@ -156,7 +176,7 @@ class _Nominal:
 
 
 def _chain(axes: JointAxes, frames, name: str, col: dict, zero: list, virtual: int | None,
-           wrenches: np.ndarray | None = None) -> _Chain:
+           wrenches: np.ndarray | None = None, actuated: int | None = 0, actuator: int | None = None) -> _Chain:
     R = _batch_last(frames[0], 3)  # (n+2, 3, 3, N), joint-major
     O = _batch_last(frames[1], 2)  # (n+2, 3, N)
     R_rel = _tmul(R[:-1], R[1:])
@@ -167,31 +187,77 @@ def _chain(axes: JointAxes, frames, name: str, col: dict, zero: list, virtual: i
         for c_idx, c in enumerate(COMPONENTS):
             slots[j - 1, c_idx] = col.get(f"d{c}_{name}_{j}", -1)
     return _Chain(kinds=axes.kinds, sign=axes.sign, R_rel=R_rel, p_rel=p_rel, R_end=R[-1], p_end=O[-1],
-                  slots=slots, zero_cols=zero, virtual_after=virtual, wrenches=wrenches)
+                  slots=slots, zero_cols=zero, virtual_after=virtual, wrenches=wrenches, actuated=actuated,
+                  actuator=actuator)
 
 
 def _nominal(model: ErrorModel, pose: np.ndarray) -> _Nominal:
     m = model.machine
     ik = inverse_kinematics(m, pose, check=False)
-    n_limbs = len(m.limbs)
+    n_act, limbs = m.n_head_actuators, m.head.limbs
     col = {e.name: k for k, e in enumerate(model.errors)}
     limb_axes = limb_joint_axes(m, ik.state)
-    all_axes = limb_axes + [serial_joint_axes(m, ik.d[..., n_limbs:])]
+    all_axes = limb_axes + [serial_joint_axes(m, ik.d[..., n_act:])]
     frames = [chain_frames(c) for c in all_axes]
     chains = []
-    st = ik.state
+    released = _released_pins(m)
     for k, (axes, fr, name) in enumerate(zip(all_axes, frames, m.chain_names, strict=True)):
-        if k < n_limbs:
-            zero = [(0, col[f"dw_{name}_1"], k)]
-            virtual = 2 if m.limbs[k].joints == "PRU" else None  # after the first U axis (joint index 2)
-            B, sR = st.B[:, k].T, np.broadcast_to(np.reshape(m.limbs[k].revolute_axis, (3, 1)), (3, len(pose)))
-            wrenches = np.stack([_force(st.link[:, k].T, B), _force(sR, B)], axis=0)  # (2, 6, N)
+        if k < len(limbs):
+            lb = limbs[k]
+            a = lb.actuated_dof
+            actuator = m.head.actuated_limbs.index(k) if a is not None else None
+            zero = [] if a is None else [(a, col[f"dw_{name}_{a + 1}"], actuator)]
+            virtual = released[k]
+            wrenches = _classic_wrenches(m, ik.state, k, len(pose)) if m.classic else \
+                _passive_wrenches(axes, a, virtual)
+            chains.append(_chain(axes, fr, name, col, zero, virtual, wrenches, a, actuator))
         else:
-            zero = [(j, col[f"dw_{name}_{j + 1}"], n_limbs + m.serial_chain[j]) for j in range(len(axes.kinds))]
-            virtual, wrenches = None, None
-        chains.append(_chain(axes, fr, name, col, zero, virtual, wrenches))
-    return _Nominal(limbs=chains[:n_limbs], serial=chains[n_limbs], ik=ik, limb_axes=limb_axes,
-                    limb_frames=frames[:n_limbs])
+            zero = [(j, col[f"dw_{name}_{j + 1}"], n_act + m.serial_chain[j]) for j in range(len(axes.kinds))]
+            chains.append(_chain(axes, fr, name, col, zero, None, None))
+    return _Nominal(limbs=chains[:len(limbs)], serial=chains[len(limbs)], ik=ik, limb_axes=limb_axes,
+                    limb_frames=frames[:len(limbs)])
+
+
+def _released_pins(m: Machine) -> list[int | None]:
+    """Per limb, the joint index after which the paper closure's virtual rotation sits (the first axis
+    of the U whose cross-pin couple it releases), or None: the closed-form class releases every
+    PRU limb's U (after joint index 2), a head of joint chains the couples of
+    :func:`hkmu.head.mobility.released_couples`."""
+    if m.classic:
+        return [2 if lb.joints == "PRU" else None for lb in m.limbs]
+    from .head.mobility import cross_pins, released_couples
+
+    dropped = released_couples(m.head)
+    out: list[int | None] = []
+    for k, lb in enumerate(m.head.limbs):
+        pins = cross_pins(lb, lb.home_twists)
+        if dropped.count(k) > 1:
+            raise HkmuError(m.source, f"head.limbs[{k}]", "the exact paper closure releases one U cross-pin per limb; "
+                                                          "this limb would need more")
+        out.append(pins[0][0] if dropped.count(k) else None)
+    return out
+
+
+def _classic_wrenches(m: Machine, st, k: int, N: int) -> np.ndarray:
+    """The closed-form class's reciprocal wrenches of limb ``k``: the forces along the link and along
+    the R axis through ``B`` (2, 6, N)."""
+    B, sR = st.B[:, k].T, np.broadcast_to(np.reshape(m.limbs[k].revolute_axis, (3, 1)), (3, N))
+    return np.stack([_force(st.link[:, k].T, B), _force(sR, B)], axis=0)
+
+
+def _passive_wrenches(axes: JointAxes, actuated: int | None, virtual: int | None) -> np.ndarray:
+    """A basis (k, 6, N) of the wrenches reciprocal to a limb's passive joints and its virtual rotation
+    (the null space of their twists, :func:`hkmu.head.mobility.null_space`) at the nominal poses."""
+    from .head.mobility import null_space, virtual_rotations
+
+    tw = joint_twists(axes)  # (N, n, 6)
+    rows = [np.delete(tw, actuated, axis=-2) if actuated is not None else tw]
+    if virtual is not None:
+        n = cross(tw[..., virtual, :3], tw[..., virtual + 1, :3])
+        n = n / np.linalg.norm(n, axis=-1, keepdims=True)
+        rows.append(virtual_rotations(tw, [(virtual, n)]))
+    passive = np.concatenate(rows, axis=-2)
+    return _batch_last(null_space(passive, 6 - passive.shape[-2]), 2)
 
 
 def _perturbed(chain: _Chain, delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -302,12 +368,11 @@ def _newton_step(limbs: list[_Chain], twists: list[np.ndarray], res: list[np.nda
 
 def _add_passive(chain: _Chain, q: np.ndarray, qv, rows, dq: np.ndarray) -> None:
     """Add a Newton step (m, n) to a limb's passive joints q (n_joints, N) (and its virtual rotation), in place."""
-    if chain.virtual_after is not None:
-        split = chain.virtual_after  # free joints 1..n-1, the virtual one after joint index 2
-        q[1:, rows] += np.concatenate([dq[:split], dq[split + 1:]], axis=0)
-        qv[rows] += dq[split]
-    else:
-        q[1:, rows] += dq
+    targets = chain.stack[chain.passive]
+    joints = targets >= 0
+    q[np.ix_(targets[joints], np.asarray(rows))] += dq[joints]
+    if not joints.all():
+        qv[rows] += dq[np.flatnonzero(~joints)[0]]
 
 
 def close_parallel(limbs: list[_Chain], delta: np.ndarray, actuators: np.ndarray | None = None, *,
@@ -337,7 +402,7 @@ def close_parallel(limbs: list[_Chain], delta: np.ndarray, actuators: np.ndarray
             sub = [_take(f, sel) for f in frames[i]]
             R_F, p_F, tw = _forward(c, *sub, _take(q[i], sel), None if qv[i] is None else qv[i][sel])
             res.append(_pose_error(R_F, p_F, _take(R_X, sel), _take(p_X, sel)))
-            twists.append(tw[1:])  # the actuated slider is locked
+            twists.append(np.take(tw, c.passive, axis=0))  # the driven joint is locked
         worst[sel] = np.max([np.abs(r).max(axis=0) for r in res], axis=0)
         keep = worst[act] >= tol  # Newton steps only where the loops are still open (NaN: failed, stop)
         if not keep.any():
@@ -360,15 +425,19 @@ def _lstsq_virtual_joints(model: ErrorModel, nom: _Nominal) -> list[tuple[np.nda
     m = model.machine
     out = []
     wrenches = limb_wrenches(m, nom.ik.state, nom.limb_axes)
-    for chain, (R, O), W in zip(nom.limb_axes, nom.limb_frames, wrenches, strict=True):
-        xi0 = joint_twists(chain)[..., 0, :]
-        wa = W["actuation"] / np.einsum("...i,...i->...", W["actuation"], xi0)[..., None]
-        rows = np.concatenate([wa[..., None, :], W["constraint_forces"], W["constraint_couples"]], axis=-2)
+    for chain, c, (R, O), W in zip(nom.limb_axes, nom.limbs, nom.limb_frames, wrenches, strict=True):
+        rows = [W["constraint_forces"], W["constraint_couples"]]
+        if c.actuated is not None:
+            xi = joint_twists(chain)[..., c.actuated, :]
+            wa = W["actuation"] / np.einsum("...i,...i->...", W["actuation"], xi)[..., None]
+            rows.insert(0, wa[..., None, :])
+        rows = np.concatenate(rows, axis=-2)
         dual = np.swapaxes(rows, -1, -2) @ np.linalg.inv(rows @ np.swapaxes(rows, -1, -2))  # (N, 6, r): W T = I
         n = len(chain.kinds)
         F_last = transform(R[..., n, :, :], O[..., n, :])
-        local = np.einsum("nij,njk->nki", adjoint(transform_inverse(F_last)), dual[..., 1:])  # (N, r-1, 6)
-        weights = np.array([1.0] * (1 + W["constraint_forces"].shape[-2])
+        first = 0 if c.actuated is None else 1  # the actuation's dual is the driven joint itself
+        local = np.einsum("nij,njk->nki", adjoint(transform_inverse(F_last)), dual[..., first:])  # (N, r-1, 6)
+        weights = np.array([1.0] * (first + W["constraint_forces"].shape[-2])
                            + [model.couple_length] * W["constraint_couples"].shape[-2])
         out.append((_batch_last(local, 2), weights))
     return out
@@ -427,10 +496,11 @@ def close_parallel_lstsq(limbs: list[_Chain], virtual, delta: np.ndarray, actuat
     N = limbs[0].R_rel.shape[-1]
     frames = [_perturbed(c, delta) for c in limbs]
     q = [_actuated(c, delta, actuators) for c in limbs]
-    target = [qq[0].copy() for qq in q]
+    driven = [[] if c.actuated is None else [c.actuated] for c in limbs]
+    target = [qq[d].copy() for qq, d in zip(q, driven, strict=True)]
     v = [np.zeros((loc.shape[0], N)) for loc, _ in virtual]
-    sel = [np.array([0] + list(range(len(c.kinds), len(c.kinds) + loc.shape[0])))
-           for c, (loc, _) in zip(limbs, virtual, strict=True)]
+    sel = [np.array(d + list(range(len(c.kinds), len(c.kinds) + loc.shape[0])), dtype=int)
+           for c, d, (loc, _) in zip(limbs, driven, virtual, strict=True)]
     R_X, p_X = limbs[0].R_end.copy(), limbs[0].p_end.copy()
     act = np.arange(N)
     last = np.full(N, np.inf)  # each row's last step
@@ -442,7 +512,7 @@ def close_parallel_lstsq(limbs: list[_Chain], virtual, delta: np.ndarray, actuat
                                     ve=_take(v[i], ix))
             r = _pose_error(R_F, p_F, _take(R_X, ix), _take(p_X, ix))
             worst = np.maximum(worst, np.abs(r).max(axis=0))
-            cur = np.concatenate([_take(q[i][:1], ix) - target[i][ix][None], _take(v[i], ix)], axis=0)
+            cur = np.concatenate([_take(q[i][driven[i]], ix) - _take(target[i], ix), _take(v[i], ix)], axis=0)
             blocks.append((tw, r, cur, wts, sel[i]))
         dX, dz = _lstsq_step(blocks)
         R_X[..., act], p_X[..., act] = _moved(_take(R_X, act), _take(p_X, act), dX)
@@ -690,7 +760,8 @@ def exact_commands(model: ErrorModel, pose, delta, point, axis, *, tol: float = 
         if not keep.any():
             break
         act = act[keep]
-        state.update(act, {k: ([_take(x, keep) for x in v] if isinstance(v, list) else v[keep]) for k, v in ev.items()})
+        state.update(act, {k: ([None if x is None else _take(x, keep) for x in v] if isinstance(v, list) else v[keep])
+                           for k, v in ev.items()})
     return state.result(iterations)
 
 
@@ -707,7 +778,8 @@ class _CommandSolve:
         self.frames = [_perturbed(ch, delta) for ch in self.limbs]
         self.s_frames = _perturbed(self.serial, delta)
         self.q = [_actuated(ch, delta, None) for ch in self.limbs]
-        self.zero = [qq[0].copy() for qq in self.q]
+        self.zero = [None if ch.actuated is None else qq[ch.actuated].copy() for ch, qq in zip(self.limbs, self.q,
+                                                                                                   strict=True)]
         self.qs0 = _actuated(self.serial, delta, None)
         self.qv = [np.zeros(N) if ch.virtual_after is not None else None for ch in self.limbs]
         self.dd = np.zeros((N, self.n_act))
@@ -720,12 +792,13 @@ class _CommandSolve:
         """Loop and target residuals of the rows ``act``, with the twists of their joints."""
         twists, xis, res = [], [], []
         for i, ch in enumerate(self.limbs):
-            self.q[i][0, act] = self.zero[i][act] + self.dd[act, i]
+            if ch.actuated is not None:
+                self.q[i][ch.actuated, act] = self.zero[i][act] + self.dd[act, ch.actuator]
             R_F, p_F, tw = _forward(ch, *(_take(f, act) for f in self.frames[i]), _take(self.q[i], act),
                                     None if self.qv[i] is None else self.qv[i][act])
             res.append(_pose_error(R_F, p_F, _take(self.R_X, act), _take(self.p_X, act)))
-            twists.append(tw[1:])
-            xis.append(tw[0])
+            twists.append(np.take(tw, ch.passive, axis=0))
+            xis.append(None if ch.driven is None else tw[ch.driven])
         R_T, p_T, tw_s = _forward(self.serial, *(_take(f, act) for f in self.s_frames),
                                   _serial_actuated(self.serial, _take(self.qs0, act), self.dd[act]))
         self.R_T[..., act], self.p_T[..., act] = R_T, p_T
@@ -755,24 +828,28 @@ def _command_step(limbs, twists, xis, res, r_t, D_X, D_g, rows, n_act):
     """Newton step of :func:`exact_commands`: platform twist (6, n), passive joints per limb (m_i, n),
     actuators (n, n_act).
 
-    ``twists`` (m_i, 6, n), ``xis`` (6, n) (the sliders' twists) and ``res`` (6, n) per limb;
-    ``r_t``, ``D_X``, ``D_g``: :func:`_target_rows`.
+    ``twists`` (m_i, 6, n), ``xis`` (6, n) (the driven joints' twists, None for a passive limb) and
+    ``res`` (6, n) per limb; ``r_t``, ``D_X``, ``D_g``: :func:`_target_rows`.
     """
-    n, n_l = len(rows), len(limbs)
-    W_rows, rhs, B_cols, bases = [], [], [], []
-    for k, (ch, tw, r) in enumerate(zip(limbs, twists, res, strict=True)):
+    n = len(rows)
+    n_l = sum(ch.actuated is not None for ch in limbs)  # the head's actuators
+    W_rows, rhs, bases = [], [], []
+    for ch, tw, r in zip(limbs, twists, res, strict=True):
         Q, U = _orthonormal_columns(np.ascontiguousarray(np.swapaxes(tw, 0, 1)))
         W0 = _take(ch.wrenches, rows)
-        W = np.moveaxis(W0 - np.einsum("amn,wmn->awn", np.einsum("awn,wmn->amn", W0, Q), Q), -1, 0)  # (n, 2, 6)
+        W = np.moveaxis(W0 - np.einsum("amn,wmn->awn", np.einsum("awn,wmn->amn", W0, Q), Q), -1, 0)  # (n, k, 6)
         W_rows.append(W)
         rhs.append(np.einsum("nwi,in->nw", W, r))
-        col = np.zeros((n, 2 * n_l))
-        col[:, 2 * k:2 * k + 2] = np.einsum("nwi,in->nw", W, xis[k])
-        B_cols.append(col)
         bases.append((Q, U))
+    B = np.zeros((n, sum(W.shape[1] for W in W_rows), n_l))  # the loops' rows per unit head actuator
+    start = 0
+    for ch, W, xi in zip(limbs, W_rows, xis, strict=True):
+        if ch.actuator is not None:
+            B[:, start:start + W.shape[1], ch.actuator] = np.einsum("nwi,in->nw", W, xi)
+        start += W.shape[1]
     # loops: M dX = W r + B dd_parallel  ->  dX = x0 + X1 dd_parallel
-    sol = solve_small(np.concatenate(W_rows, axis=1), np.concatenate([np.concatenate(rhs, axis=1)[..., None],
-                                                                      np.stack(B_cols, axis=-1)], axis=-1))
+    sol = solve_small(np.concatenate(W_rows, axis=1), np.concatenate([np.concatenate(rhs, axis=1)[..., None], B],
+                                                                     axis=-1))
     x0, X1 = sol[..., 0], sol[..., 1:]
     # targets: r_t + D_X dX + D_g dd = 0
     A = D_g.copy()
@@ -780,8 +857,8 @@ def _command_step(limbs, twists, xis, res, r_t, D_X, D_g, rows, n_act):
     step_d = solve_small(A, -(r_t + np.einsum("nkj,nj->nk", D_X, x0)))
     dX = (x0 + np.einsum("nij,nj->ni", X1, step_d[:, :n_l])).T  # (6, n)
     steps = []
-    for k, ((Q, U), r) in enumerate(zip(bases, res, strict=True)):
-        rest = dX - r - xis[k] * step_d[:, k]
+    for ch, (Q, U), r, xi in zip(limbs, bases, res, xis, strict=True):
+        rest = dX - r if ch.actuator is None else dX - r - xi * step_d[:, ch.actuator]
         steps.append(_back_substitute(U, np.einsum("wmn,wn->mn", Q, rest)))
     return np.ascontiguousarray(dX), steps, step_d
 
