@@ -189,7 +189,8 @@ def test_every_field_is_geometry_or_named_as_not(machine):
 
     from hkmu.machine import GEOMETRY_FIELDS, Machine
 
-    assert set(GEOMETRY_FIELDS) | {"name", "source", "notes", "tolerances", "raw", "study"} == {f.name for f in fields(Machine)}
+    not_geometry = {"name", "source", "notes", "tolerances", "raw", "study"}
+    assert set(GEOMETRY_FIELDS) | not_geometry == {f.name for f in fields(Machine)}
     assert len(set(GEOMETRY_FIELDS)) == len(GEOMETRY_FIELDS)
 
 

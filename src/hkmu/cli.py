@@ -276,6 +276,28 @@ def cmd_info(args) -> int:
     return 0
 
 
+
+def _print_paper_comparison(con, out: dict) -> None:
+    """The differences from the paper's lists (Eqs 26, 28), or one line saying there are none to compare."""
+    if out.get("paper_comparison", 0) is None:
+        con.print("The paper's lists (Eqs 26, 28) are those of its 2PRU-PRS unit: no comparison for this head.")
+    if not out.get("paper_comparison"):
+        return
+    pc = out["paper_comparison"]
+    cp = pc["counts_paper"]
+    con.print(f"Paper ({pc['equation']}): {cp['compensable']} compensable, {cp['noncompensable']} noncompensable; "
+              f"same class for {pc['n_agree']} of {pc['n_errors']} errors.")
+    from rich.table import Table
+
+    t = Table(title="Differences from the paper")
+    for col in ("error", "ours", "paper", "reason"):
+        t.add_column(col)
+    for r in pc["rows"]:
+        if not r["agree"]:
+            t.add_row(r["name"], r["ours"], r["paper"], r["reason"])
+    con.print(t)
+
+
 def _head_table(head: dict):
     """The head's joints at home (fixed frame), one row per joint."""
     from rich.table import Table
@@ -711,22 +733,7 @@ def cmd_identify(args) -> int:
     c = out["counts"]
     con.print(f"[bold]{args.method}[/bold] ({model.closure} closure, {out.get('n_poses', '?')} sampled poses): "
               f"{c['compensable']} compensable, {c['noncompensable']} noncompensable source errors")
-    if out.get("paper_comparison", 0) is None:
-        con.print("The paper's lists (Eqs 26, 28) are those of its 2PRU-PRS unit: no comparison for this head.")
-    if out.get("paper_comparison"):
-        pc = out["paper_comparison"]
-        cp = pc["counts_paper"]
-        con.print(f"Paper ({pc['equation']}): {cp['compensable']} compensable, {cp['noncompensable']} noncompensable; "
-                  f"same class for {pc['n_agree']} of {pc['n_errors']} errors.")
-        from rich.table import Table
-
-        t = Table(title="Differences from the paper")
-        for col in ("error", "ours", "paper", "reason"):
-            t.add_column(col)
-        for r in pc["rows"]:
-            if not r["agree"]:
-                t.add_row(r["name"], r["ours"], r["paper"], r["reason"])
-        con.print(t)
+    _print_paper_comparison(con, out)
     _print_method_details(con, args.method, out)
     if tables is not None:
         con.print("Tables V-VII analogues: " + _m(out["tables"]["markdown"]))

@@ -36,7 +36,7 @@ import numpy as np
 from .kinematics import (
     IKResult,
     JointAxes,
-    LimbState,
+    PoseState,
     check_poses,
     home_pose,
     inverse_kinematics,
@@ -626,7 +626,7 @@ class ErrorModel:
         flat = pose.reshape(-1, 5)
         n_limbs = self.machine.n_head_actuators
 
-        def states(rows: slice) -> tuple[LimbState, np.ndarray]:
+        def states(rows: slice) -> tuple[PoseState, np.ndarray]:
             ik = inverse_kinematics(self.machine, flat[rows], check=False)
             return ik.state, ik.d[:, n_limbs:]
 
@@ -645,7 +645,7 @@ class ErrorModel:
         d_serial = ik.d.reshape(state.p.shape[0], -1)[:, self.machine.n_head_actuators:]
         return self._map(ik.state.p.shape[:-1], lambda rows: (state.rows(rows), d_serial[rows]), workers)
 
-    def _map(self, batch: tuple[int, ...], states: Callable[[slice], tuple[LimbState, np.ndarray]],
+    def _map(self, batch: tuple[int, ...], states: Callable[[slice], tuple[PoseState, np.ndarray]],
              workers: int) -> ErrorMap:
         """The :class:`ErrorMap` of the poses whose flat rows ``states(rows)`` gives (the limb state
         and the serial axes' displacements)."""
@@ -661,7 +661,7 @@ class ErrorModel:
                         Je=Je.reshape(batch + Je.shape[1:]), couple_length=self.couple_length,
                         tool_point=tool.reshape(batch + (3,)), compute_incompatibility=incompat)
 
-    def _evaluate(self, batch: tuple[int, ...], states: Callable[[slice], tuple[LimbState, np.ndarray]],
+    def _evaluate(self, batch: tuple[int, ...], states: Callable[[slice], tuple[PoseState, np.ndarray]],
                   incompatibility: bool, workers: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(J, J_e, tool point)`` at the poses of ``states`` flattened to (P, ...), or with
         ``incompatibility`` (``lstsq``) the residual of the wrench equations (P, r, n) instead
@@ -693,7 +693,7 @@ class ErrorModel:
         run_chunks(P, MAP_CHUNK, chunk, workers)
         return out, Je, tool
 
-    def _stacked_wrenches(self, state: LimbState, chains: list[JointAxes]) -> np.ndarray:
+    def _stacked_wrenches(self, state: PoseState, chains: list[JointAxes]) -> np.ndarray:
         """``J_e`` (..., r, 6) of Eq 20: per actuated limb the actuation wrench normalised so that
         ``W . xi_actuated = 1`` (Eq 18), then the constraint forces (Eq 19), then the constraint
         couples times the couple length: for ``lstsq`` all of them, for ``paper`` those the closure
@@ -702,12 +702,13 @@ class ErrorModel:
             return self._chain_wrenches(chains)
         act, forces, couples = [], [], []
         for chain, W in zip(chains, limb_wrenches(self.machine, state, chains), strict=True):
+            wa, wf, wc = W["actuation"], W["constraint_forces"], W["constraint_couples"]
+            assert wa is not None and wf is not None and wc is not None, "every P-R-U/S limb is driven"
             # the slider's twist is (0, s): the reciprocal product is the force along s
-            work = np.einsum("...i,...i->...", W["actuation"][..., 3:], chain.axes[..., 0, :])
-            act.append(W["actuation"] / work[..., None])
-            forces.append(W["constraint_forces"][..., 0, :])
-            couples += [W["constraint_couples"][..., c, :] * self.couple_length
-                        for c in range(W["constraint_couples"].shape[-2])]
+            work = np.einsum("...i,...i->...", wa[..., 3:], chain.axes[..., 0, :])
+            act.append(wa / work[..., None])
+            forces.append(wf[..., 0, :])
+            couples += [wc[..., c, :] * self.couple_length for c in range(wc.shape[-2])]
         return np.stack(act + forces + (couples if self.closure == "lstsq" else []), axis=-2)
 
     def _chain_wrenches(self, chains: list[JointAxes]) -> np.ndarray:

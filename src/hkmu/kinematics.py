@@ -36,6 +36,7 @@ import numpy as np
 
 from .head.chains import REASON_CLOSURE
 from .head.chains import REASON_SINGULAR as REASON_HEAD_SINGULAR
+from .head.inverse import HeadState
 from .head.joints import REASON_PRISMATIC, REASON_REVOLUTE, REASON_SPHERICAL, REASON_STROKE, REASON_UNIVERSAL
 from .linalg import unit_normal
 from .machine import Machine, cached_per_geometry
@@ -372,6 +373,10 @@ def check_poses(pose, name: str = "pose") -> np.ndarray:
     return arr
 
 
+PoseState = LimbState | HeadState
+"""The geometry of the head at a batch of poses: the closed-form class's or a head of joint chains'."""
+
+
 @dataclass(frozen=True, eq=False)
 class IKResult:
     """Inverse kinematics of a batch of poses.
@@ -389,7 +394,7 @@ class IKResult:
     """
 
     d: np.ndarray
-    state: LimbState
+    state: PoseState
     reachable: np.ndarray
     reasons: np.ndarray
     joint_angles: dict
@@ -586,7 +591,7 @@ def joint_angles(machine: Machine, state: LimbState) -> dict[str, np.ndarray]:
 
 
 def _reasons(machine: Machine, state: LimbState, d, angles) -> np.ndarray:
-    lim = machine.joint_limits
+    lim = machine.limits
     strokes = machine.strokes
     n = len(machine.limbs)
     reasons = np.where(np.all(state.closes, axis=-1), 0, REASON_CLOSURE)
@@ -627,7 +632,7 @@ def explain(machine: Machine, result: IKResult, index=()) -> str:
         lo, hi = strokes[k]
         if np.isfinite(d[k]) and not (lo - 1e-12 <= d[k] <= hi + 1e-12):
             parts.append(f"{name} = {d[k]:.4f} m outside its stroke [{lo:g}, {hi:g}] m")
-    lim = machine.joint_limits
+    lim = machine.limits
     for key, limit, label in (("revolute", lim.revolute, "R"), ("universal_1", lim.universal[0], "U (first axis)"),
                               ("universal_2", lim.universal[1], "U (second axis)"),
                               ("spherical", lim.spherical, "S")):
@@ -795,7 +800,7 @@ class JointAxes:
     sign: np.ndarray
 
 
-def limb_joint_axes(machine: Machine, state: LimbState) -> list[JointAxes]:
+def limb_joint_axes(machine: Machine, state: PoseState) -> list[JointAxes]:
     """Joint axes of every parallel limb at the poses of ``state`` (Eqs 4, 7).
 
     PRU: slider ``s`` at ``A``; R axis ``s_R`` at ``M``; U first axis ``s_R`` at ``B``;
@@ -808,6 +813,7 @@ def limb_joint_axes(machine: Machine, state: LimbState) -> list[JointAxes]:
         from .head.inverse import joint_axes
 
         return joint_axes(machine, state)
+    assert isinstance(state, LimbState), "the closed-form class's state"
     L = _limb_arrays(machine)
     out = []
     batch = state.p.shape[:-1]
@@ -889,7 +895,8 @@ def _oriented(v: np.ndarray, ref: np.ndarray) -> np.ndarray:
     return v * np.where(np.einsum("...i,...i->...", v, ref) < 0, -1.0, 1.0)[..., None]
 
 
-def limb_wrenches(machine: Machine, state: LimbState, chains: list | None = None) -> list[dict[str, np.ndarray]]:
+def limb_wrenches(machine: Machine, state: PoseState, chains: list | None = None
+                  ) -> list[dict[str, np.ndarray | None]]:
     r"""Actuation and constraint wrenches of every limb by reciprocity (Eqs 5, 6, 8, 9).
 
     The limb ends in a U or S joint at ``B_i``, so a wrench reciprocal to its rotations is
@@ -914,13 +921,14 @@ def limb_wrenches(machine: Machine, state: LimbState, chains: list | None = None
     wrenches are NaN.  A head of joint chains: :func:`hkmu.head.mobility.limb_wrenches` (its
     ``actuation`` None for a limb without an actuator).
     """
-    out = []
+    out: list[dict[str, np.ndarray | None]] = []
     chains = limb_joint_axes(machine, state) if chains is None else chains
     if not machine.classic:
         from .head.inverse import wrenches
 
         return [{"actuation": w.actuation, "constraint_forces": w.forces, "constraint_couples": w.couples}
                 for w in wrenches(machine, chains)]
+    assert isinstance(state, LimbState), "the closed-form class's state"
     for k, (limb, chain) in enumerate(zip(machine.limbs, chains, strict=True)):
         B = state.B[..., k, :]
         s, sR = chain.axes[..., 0, :], chain.axes[..., 1, :]

@@ -222,6 +222,13 @@ class Machine:
         return bool(self.limbs)
 
     @property
+    def limits(self) -> JointLimits:
+        """The joint limits of the closed-form class (``[joint_limits]``); a head of joint chains has
+        its limits on its joints."""
+        assert self.joint_limits is not None, "a head of joint chains has no [joint_limits]"
+        return self.joint_limits
+
+    @property
     def n_head_actuators(self) -> int:
         """Actuators of the head (``d1 .. d<n>``); the serial module's follow."""
         return self.head.n_actuators
@@ -341,9 +348,9 @@ class Machine:
             "platform": {"spindle_axis": self.spindle_axis.tolist(), "tool_offset_m": self.tool_offset},
             "limbs": limbs,
             "joint_limits": {
-                "revolute_deg": math.degrees(self.joint_limits.revolute),
-                "universal_deg": [math.degrees(v) for v in self.joint_limits.universal],
-                "spherical_deg": math.degrees(self.joint_limits.spherical),
+                "revolute_deg": math.degrees(self.limits.revolute),
+                "universal_deg": [math.degrees(v) for v in self.limits.universal],
+                "spherical_deg": math.degrees(self.limits.spherical),
             },
             "serial": serial,
             "tolerances": {
@@ -801,10 +808,13 @@ def machine_from_dict(data: dict, source: str = "<dict>") -> Machine:
     spindle = p.vector("spindle_axis", default=[0.0, 0.0, -1.0], unit_length=True)
     tool_offset = p.number("tool_offset_m", default=0.0, nonnegative=True, high=MAX_COORDINATE_M, unit="m")
     axes, serial_chain, serial_last_x, serial_errors, base_height = _parse_serial(source, top)
+    limbs: tuple[Limb, ...] = ()
+    joint_limits: JointLimits | None = None
+    head: Head | None = None
     if top.has("head"):
-        limbs, joint_limits, head = (), None, _parse_head(top, base_height)
+        head = _parse_head(top, base_height)
     else:
-        limbs, joint_limits, head = _parse_limbs(source, top), _parse_joint_limits(top), None
+        limbs, joint_limits = _parse_limbs(source, top), _parse_joint_limits(top)
     machine = Machine(
         name=name,
         source=source,

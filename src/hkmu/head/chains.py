@@ -164,8 +164,10 @@ class Closure:
 
 
 def _projected(J: np.ndarray, vectors: np.ndarray) -> tuple[tuple, np.ndarray]:
-    """Gram-Schmidt of J (6, m, N), and ``vectors`` (6, k, N) with the span of J projected out."""
-    Q, U = orthonormal_columns_last(J)
+    """Gram-Schmidt of J (6, m, N), and ``vectors`` (6, k, N) with the span of J projected out (NaN
+    where J is singular: a pose that does not assemble, or a singular limb)."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        Q, U = orthonormal_columns_last(J)
     return (Q, U), vectors - np.einsum("wmn,mkn->wkn", Q, np.einsum("wmn,wkn->mkn", Q, vectors))
 
 
@@ -174,7 +176,8 @@ def _joint_steps(basis: tuple, rhs: np.ndarray) -> np.ndarray:
     from ..linalg import back_substitute_last
 
     Q, U = basis
-    return back_substitute_last(U, np.einsum("wmn,wn->mn", Q, rhs))
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        return back_substitute_last(U, np.einsum("wmn,wn->mn", Q, rhs))
 
 
 def close_head(head: Head, z, psi, theta, q_start: list | None = None, parasitic_start=None, *,
@@ -219,9 +222,10 @@ def close_head(head: Head, z, psi, theta, q_start: list | None = None, parasitic
                 M += np.einsum("wkn,wln->kln", perp[:, :3], perp[:, :3])
                 b -= np.einsum("wkn,wn->kn", perp[:, :3], perp[:, 3])
             else:
-                basis = orthonormal_columns_last(J)
+                basis, _ = _projected(J, A[:, :0])
             bases[i] = basis
-        dc = solve_small_batch_last(M, b[:, None])[:, 0] if constraining else np.zeros((3, N))
+        with np.errstate(invalid="ignore", over="ignore"):
+            dc = solve_small_batch_last(M, b[:, None])[:, 0] if constraining else np.zeros((3, N))
         dc = np.where(np.isfinite(dc), dc, 0.0)
         for i in range(len(limbs)):
             dq = _joint_steps(bases[i], e[i] + np.einsum("wkn,kn->wn", A, dc))
@@ -250,7 +254,8 @@ def independent_rates(head: Head, cl: Closure, psi) -> tuple[np.ndarray, list]:
         if lb.n_dof < 6:
             M += np.einsum("wkn,wln->kln", perp[:, :3], perp[:, :3])
             b -= np.einsum("wkn,wln->kln", perp[:, :3], perp[:, 3:])
-    rates = solve_small_batch_last(M, b)  # d(x, y, phi) / d(z, psi, theta), (3, 3, N)
+    with np.errstate(invalid="ignore", over="ignore"):
+        rates = solve_small_batch_last(M, b)  # d(x, y, phi) / d(z, psi, theta), (3, 3, N)
     twists = A_ind + np.einsum("wkn,kln->wln", A_dep, rates)
     joint = [np.stack([_joint_steps(basis, twists[:, k]) for k in range(3)], axis=1) for basis in bases]
     return twists, joint

@@ -24,12 +24,13 @@ if TYPE_CHECKING:
 
 def head_from_classic(machine: Machine) -> Head:
     """The head of a machine read from ``[[limbs]]`` (the closed-form class), as joint chains."""
-    from ..kinematics import home_pose, inverse_kinematics, joint_angles  # noqa: F401
+    from ..kinematics import LimbState, home_pose, inverse_kinematics
 
     ik = inverse_kinematics(machine, home_pose(machine), check=False)
     st = ik.state
+    assert isinstance(st, LimbState), "a file of [[limbs]] has the closed-form kinematics"
     R0, p0 = st.R, st.p
-    jl = machine.joint_limits
+    jl = machine.limits
     limbs = []
     for k, lb in enumerate(machine.limbs):
         M, B, link = st.M[k], st.B[k], st.link[k]

@@ -132,7 +132,7 @@ def _closure_of(head: Head, state: HeadState) -> chains.Closure:
                           residual=state.residual, steps=0)
 
 
-def joint_axes(machine: Machine, state: HeadState) -> list[JointAxes]:
+def joint_axes(machine: Machine, state) -> list[JointAxes]:
     """The one-DOF joints of every limb at the poses of ``state`` (batch (...)), as
     :class:`~hkmu.kinematics.JointAxes` (the local frames of the error model sit on them)."""
     from ..kinematics import JointAxes
@@ -165,6 +165,28 @@ def wrenches(machine: Machine, chains_: list[JointAxes]) -> list[mobility.LimbWr
             for lb, ax in zip(head.limbs, chains_, strict=True)]
 
 
+def _limit_parts(lb, dev: np.ndarray, cones: dict) -> list[str]:
+    """The joint limits one limb breaks, one phrase each (deflections ``dev`` (n,) from home, cone
+    angles by S joint index)."""
+    parts = []
+    for k, j in enumerate(lb.joints):
+        vals = dev[lb.joint_of == k]
+        where = f"{j.type} joint {k + 1} of limb {lb.name}"
+        if j.type == "P" and not j.actuated:
+            value = vals[0] + j.value_home
+            if not (j.limits[0] - 1e-12 <= value <= j.limits[1] + 1e-12):
+                parts.append(f"{where} at {value:.4f} m outside [{j.limits[0]:g}, {j.limits[1]:g}] m")
+        elif j.type in "RU":
+            for a, (v, lim) in enumerate(zip(vals, j.limits, strict=True)):
+                if abs(v) > lim + 1e-12:
+                    axis = f" (axis {a + 1})" if j.type == "U" else ""
+                    parts.append(f"{where}{axis} at {np.degrees(v):.1f} deg beyond +-{np.degrees(lim):.1f} deg")
+        elif j.type == "S" and cones.get(k, 0.0) > j.limits[0] + 1e-12:
+            parts.append(f"{where} at a cone angle of {np.degrees(cones[k]):.1f} deg beyond "
+                         f"{np.degrees(j.limits[0]):.1f} deg")
+    return parts
+
+
 def explain(machine: Machine, result: IKResult, index=()) -> str:
     """One-line reason for the pose at ``index`` of a head of joint chains ("" when reachable)."""
     from ..kinematics import REASON_TEXT
@@ -184,21 +206,7 @@ def explain(machine: Machine, result: IKResult, index=()) -> str:
     for i, lb in enumerate(head.limbs):
         dev = np.asarray(angles["deflections"][i])[index]
         cones = {k: float(np.asarray(v)[index]) for k, v in angles["cones"][i].items()}
-        for k, j in enumerate(lb.joints):
-            vals = dev[lb.joint_of == k]
-            where = f"{j.type} joint {k + 1} of limb {lb.name}"
-            if j.type == "P" and not j.actuated:
-                value = vals[0] + j.value_home
-                if not (j.limits[0] - 1e-12 <= value <= j.limits[1] + 1e-12):
-                    parts.append(f"{where} at {value:.4f} m outside [{j.limits[0]:g}, {j.limits[1]:g}] m")
-            elif j.type in "RU":
-                for a, (v, lim) in enumerate(zip(vals, j.limits, strict=True)):
-                    if abs(v) > lim + 1e-12:
-                        axis = f" (axis {a + 1})" if j.type == "U" else ""
-                        parts.append(f"{where}{axis} at {np.degrees(v):.1f} deg beyond +-{np.degrees(lim):.1f} deg")
-            elif j.type == "S" and cones.get(k, 0.0) > j.limits[0] + 1e-12:
-                parts.append(f"{where} at a cone angle of {np.degrees(cones[k]):.1f} deg beyond "
-                             f"{np.degrees(j.limits[0]):.1f} deg")
+        parts += _limit_parts(lb, dev, cones)
     if code & chains.REASON_SINGULAR:
         parts.append(REASON_TEXT[chains.REASON_SINGULAR])
     return "; ".join(parts)

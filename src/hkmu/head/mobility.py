@@ -224,13 +224,14 @@ def check_head(head: Head) -> tuple[str, str] | None:
     problem = _free_motion_problem(head, C)
     if problem:
         return "head.limbs", problem
+    rows = []
     for k in head.actuated_limbs:
         lb = head.limbs[k]
         W = limb_wrenches(lb, lb.home_twists, head.couple_length).actuation
         if W is None or not np.all(np.isfinite(W)):
             return f"head.limbs[{k}]", f"limb {lb.name}: its actuated joint does not act on the platform at home"
-    act = np.stack([limb_wrenches(head.limbs[k], head.limbs[k].home_twists, head.couple_length).actuation
-                    for k in head.actuated_limbs])
+        rows.append(W)
+    act = np.stack(rows)
     s = np.linalg.svd(np.concatenate([C, act], axis=0) * np.array([1 / head.couple_length] * 3 + [1.0] * 3),
                       compute_uv=False)
     if s[-1] < 1e-6 * s[0]:

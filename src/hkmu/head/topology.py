@@ -269,6 +269,7 @@ def _stud(raw: list[dict], k: int, origin: np.ndarray) -> np.ndarray:
             if np.linalg.norm(here - other) > 1e-9:
                 return sign * unit(here - other)
     raw[k]["reader"].fail("point_m", "an S joint needs a neighbour joint (or O') at another point")
+    raise AssertionError("fail raises")  # for the type checker
 
 
 def parse_limb(r: Any, index: int, origin: np.ndarray, limb_name: tuple[str, str], error_lists) -> Limb:
