@@ -228,6 +228,33 @@ def _out_dir(path: str | None, default: str) -> Path:
 # ---------------------------------------------------------------------------------------
 
 
+def cmd_machines(args) -> int:
+    from .head.mobility import released_couples
+    from .machine import shipped_machines
+
+    rows = []
+    for name in shipped_machines():
+        m = load_machine(name)
+        rows.append({"name": name, "machine": m.name, "head": m.head.letters, "limbs": len(m.head.limbs),
+                     "actuators": list(m.actuator_names), "overconstraint": len(released_couples(m.head)),
+                     "closed_form": m.classic, "file": str(shipped_machines()[name])})
+    if args.json:
+        _print_json({"machines": rows})
+        return 0
+    from rich.table import Table
+
+    t = Table(title="Shipped machines (use the name in place of a machine file: hkmu info tricept_xy)")
+    for col in ("name", "head", "extra constraints", "kinematics"):
+        t.add_column(col, no_wrap=True)
+    for r in rows:
+        t.add_row(r["name"], r["head"], str(r["overconstraint"]), "closed form" if r["closed_form"] else "joint chains")
+    con = _stdout_console()
+    con.print(t)
+    for r in rows:
+        con.print(f"{r['name']}: {_m(r['machine'])}")
+    return 0
+
+
 def cmd_info(args) -> int:
     machine = load_machine(args.machine)
     data = machine.to_dict()
@@ -332,8 +359,13 @@ def cmd_ik(args) -> int:
     cond = condition_at(machine, res)
     near_singular = cond is not None and cond > SINGULAR_CONDITION
     if args.json:
-        angles = {k: [_finite_or_none(math.degrees(x)) if math.isfinite(x) else None for x in v]
-                  for k, v in res.joint_angles.items()}
+        if machine.classic:
+            angles = {k: [_finite_or_none(math.degrees(x)) if math.isfinite(x) else None for x in v]
+                      for k, v in res.joint_angles.items()}
+        else:  # per limb and joint: deflections from home, prismatic values, cone angles
+            from .head.inverse import joint_report
+
+            angles = joint_report(machine, res)
         _print_json({
             "pose": {"psi_deg": math.degrees(pose[0]), "theta_deg": math.degrees(pose[1]),
                      "x_m": pose[2], "y_m": pose[3], "z_m": pose[4]},
@@ -956,6 +988,10 @@ def build_parser() -> argparse.ArgumentParser:
         p.set_defaults(func=_late_bound(func))
         return p
 
+    p = sub.add_parser("machines", help="the shipped machines (each name works where a machine file is taken)",
+                       description="the shipped machines (each name works where a machine file is taken)")
+    p.add_argument("--json", action="store_true", help="print JSON on stdout")
+    p.set_defaults(func=_late_bound(cmd_machines))
     _add_geometry_commands(add)
     _add_accuracy_commands(add)
     _add_identification_commands(add)

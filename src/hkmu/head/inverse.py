@@ -210,3 +210,26 @@ def explain(machine: Machine, result: IKResult, index=()) -> str:
     if code & chains.REASON_SINGULAR:
         parts.append(REASON_TEXT[chains.REASON_SINGULAR])
     return "; ".join(parts)
+
+
+def joint_report(machine: Machine, result: IKResult, index=()) -> list[dict]:
+    """Per limb and joint of the pose at ``index``: its deflection from home (deg; a prismatic
+    joint's value, m) and an S joint's cone angle, with the limits (``hkmu ik --json``)."""
+    head = machine.head
+    out = []
+    for i, lb in enumerate(head.limbs):
+        dev = np.asarray(result.joint_angles["deflections"][i])[index]
+        cones = result.joint_angles["cones"][i]
+        joints = []
+        for k, j in enumerate(lb.joints):
+            vals = dev[lb.joint_of == k]
+            if j.type == "P":
+                row = {"type": "P", "value_m": float(vals[0] + j.value_home), "range_m": list(j.limits)}
+            else:
+                row = {"type": j.type, "deflection_deg": [float(np.degrees(v)) for v in vals],
+                       "limits_deg": [float(np.degrees(x)) for x in j.limits]}
+                if j.type == "S":
+                    row["cone_deg"] = float(np.degrees(np.asarray(cones[k])[index]))
+            joints.append(row)
+        out.append({"limb": lb.name, "joints": joints})
+    return out
