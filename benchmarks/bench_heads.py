@@ -1,0 +1,55 @@
+"""Benchmark: inverse kinematics of the heads solved from their joint chains (target: >= 50,000
+poses/s on 2 cores), against the same solver called one pose at a time (the plain baseline, in
+the same process, extrapolated from 200 poses).
+
+Poses: psi, theta uniform in +-25 deg, z0 in 0.25..0.40 m, x0 = y0 = 0 (the shipped heads' study
+box).  Run: ``python benchmarks/bench_heads.py [n_poses]``.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+
+from _common import Row, best_time, table
+
+TARGET = 50_000
+HEADS = ("tricept_xy", "exechon_xy", "prs3_xy")
+LOOPED = 200
+"""Poses solved one at a time for the baseline."""
+
+
+def box(n: int, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return np.column_stack([np.radians(rng.uniform(-25, 25, (n, 2))), np.zeros((n, 2)), rng.uniform(0.25, 0.40, n)])
+
+
+def run(n: int = 50_000) -> list[Row]:
+    from hkmu.kinematics import inverse_kinematics
+    from hkmu.machine import load_machine
+
+    out = []
+    for name in HEADS:
+        m = load_machine(name)
+        poses = box(n)
+        inverse_kinematics(m, poses[:100])  # warm up the caches
+        t = best_time(lambda m=m, poses=poses: inverse_kinematics(m, poses), repeat=3)
+        t0 = time.perf_counter()
+        for p in poses[:LOOPED]:
+            inverse_kinematics(m, p)
+        looped = (time.perf_counter() - t0) / LOOPED * n
+        reach = float(inverse_kinematics(m, poses).reachable.mean())
+        out.append(Row(f"IK with reachability, {name} ({n:,} poses)", n / t, n / looped, "poses/s", TARGET,
+                       higher_is_better=True, note=f"{100 * reach:.1f} % reachable; baseline: one pose per call"))
+    return out
+
+
+def rows(opts) -> list[Row]:
+    """The rows of ``run_all.py``."""
+    return run()
+
+
+if __name__ == "__main__":
+    print(table(run(int(sys.argv[1]) if len(sys.argv) > 1 else 50_000)))
