@@ -34,7 +34,8 @@ from pathlib import Path
 import numpy as np
 
 from .accuracy import draw_samples
-from .errors import CLOSURES, ErrorModel
+from .closure import CLOSURES
+from .errors import ErrorModel
 from .exceptions import UsageError
 from .files import atomic_write
 from .machine import Machine, MachineFileError, is_angle_error, load_machine, machine_from_dict

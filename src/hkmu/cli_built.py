@@ -448,7 +448,7 @@ def cmd_correct(args) -> int:
 
 def register(add) -> None:
     """Add ``draw``, ``fk``, ``simulate`` and ``correct`` to the parser (see ``hkmu.cli.build_parser``)."""
-    from .errors import CLOSURES
+    from .closure import CLOSURES
 
     p = add("draw", cmd_draw, "write a built machine: the machine file with actual errors drawn from the tolerances")
     p.add_argument("--seed", type=_seed, default=0, help="seed (the same machine as Monte Carlo sample 0 of it)")

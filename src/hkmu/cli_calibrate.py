@@ -325,7 +325,7 @@ def _study(args) -> int:
 
 def register(add) -> None:
     """Add ``calibrate`` (with its modes ``plan`` and ``study``) to the parser."""
-    from .errors import CLOSURES
+    from .closure import CLOSURES
 
     p = add("calibrate", cmd_calibrate,
             "identify a built machine's errors from measurements (hkmu calibrate), plan a campaign "

@@ -33,6 +33,7 @@ from functools import cached_property, lru_cache
 
 import numpy as np
 
+from .closure import closure_named
 from .kinematics import (
     IKResult,
     JointAxes,
@@ -49,7 +50,6 @@ from .linalg import THREADS, run_chunks, stacked_rank
 from .machine import COMPONENTS, Machine, MachineFileError, cached_per_geometry
 from .screws import cross, shift_twist, to_paper_order
 
-CLOSURES = ("paper", "lstsq")
 MAP_CHUNK = 1024
 """Poses per chunk of :meth:`ErrorModel.from_state` (working arrays of a few MB)."""
 MAP_WORKERS = THREADS
@@ -567,10 +567,9 @@ class ErrorModel:
 
     def __init__(self, machine: Machine, closure: str = "paper", couple_length: float | None = None,
                  tool_offset: float | None = None):
-        if closure not in CLOSURES:
-            raise ValueError(f"closure must be one of {', '.join(CLOSURES)}, got {closure!r}")
+        self.rule = closure_named(closure)
         self.machine = machine
-        self.closure = closure
+        self.closure = self.rule.name
         self.couple_length = float(couple_length if couple_length is not None else
                                    machine.head.couple_length)
         if self.couple_length <= 0:
@@ -650,7 +649,7 @@ class ErrorModel:
         """The :class:`ErrorMap` of the poses whose flat rows ``states(rows)`` gives (the limb state
         and the serial axes' displacements)."""
         J, Je, tool = self._evaluate(batch, states, incompatibility=False, workers=workers)
-        if self.closure == "lstsq":
+        if self.rule.has_incompatibility:
             def incompat() -> np.ndarray:
                 out = self._evaluate(batch, states, incompatibility=True, workers=workers)[0]
                 return out.reshape(batch + out.shape[1:])
@@ -709,7 +708,7 @@ class ErrorModel:
             act.append(wa / work[..., None])
             forces.append(wf[..., 0, :])
             couples += [wc[..., c, :] * self.couple_length for c in range(wc.shape[-2])]
-        return np.stack(act + forces + (couples if self.closure == "lstsq" else []), axis=-2)
+        return np.stack(act + forces + (couples if self.rule.keeps_couples else []), axis=-2)
 
     def _chain_wrenches(self, chains: list[JointAxes]) -> np.ndarray:
         """:meth:`_stacked_wrenches` of a head of joint chains (:mod:`hkmu.head.mobility`)."""
@@ -726,22 +725,12 @@ class ErrorModel:
     def _released(self) -> list[int]:
         """Cross-pin couples each limb's rows leave out: those the ``paper`` closure releases, none
         for ``lstsq``."""
-        from .head.mobility import released_couples
-
-        dropped = released_couples(self.machine.head) if self.closure == "paper" else []
-        return [dropped.count(k) for k in range(len(self.machine.head.limbs))]
+        return self.rule.released(self.machine.head)
 
     def _closure_solve(self, Je: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        """Platform twist per unit right-hand side of the wrench equations, (..., 6, r).
-
-        ``paper``: :math:`J_e^{-1}` (Eq 21), no residual.  ``lstsq``: :math:`J_e^+` and the
-        residual projector :math:`I - J_e J_e^+` (..., r, r): the part of a right-hand side
-        the overconstrained head cannot follow.
-        """
-        if self.closure == "paper" and Je.shape[-2] == 6:
-            return np.linalg.inv(Je), None
-        Jinv = np.linalg.solve(np.einsum("...ri,...rj->...ij", Je, Je), np.swapaxes(Je, -1, -2))
-        return Jinv, np.eye(Je.shape[-2]) - Je @ Jinv
+        """Platform twist per unit right-hand side of the wrench equations, (..., 6, r), and for
+        ``lstsq`` the residual projector (:meth:`hkmu.closure.Closure.solve`)."""
+        return self.rule.solve(Je)
 
     def _parallel_columns(self, out: np.ndarray, chains: list[JointAxes], Je: np.ndarray, X: np.ndarray) -> None:
         """``out[..., cols of limb k] = X[..., :, rows k] @ W_k @ G_k^T`` for every limb, with
@@ -776,7 +765,7 @@ class ErrorModel:
         """Rows of ``J_e`` that belong to each limb: its actuation, its forces, its couples (those kept)."""
         head = self.machine.head
         if self.machine.classic:
-            counts = [(1, 1 if self.closure == "lstsq" and lb.joints == "PRU" else 0) for lb in self.machine.limbs]
+            counts = [(1, 1 if self.rule.keeps_couples and lb.joints == "PRU" else 0) for lb in self.machine.limbs]
         else:
             from .head.mobility import limb_wrenches as chain_wrenches
 

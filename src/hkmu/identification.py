@@ -558,7 +558,7 @@ def machine_method(model: ErrorModel, poses=None) -> Identification:
             "spindle_roll_used": float(np.abs(x[:, 5, j]).max()),
         }
     robust = [n for n in comp if n not in strain_list and evidence[n]["has_effect"]]
-    other = "lstsq" if model.closure == "paper" else "paper"
+    other = model.rule.other
     extra = {"compensable_fraction": fraction, "strain_inducing": strain_list, "stroke_limited": limited_frac,
              "compensable_without_strain": robust,
              "not_identifiable": [n for n in names if not evidence[n]["identifiable"]],
@@ -573,10 +573,10 @@ def _strain(model: ErrorModel, ik, T: np.ndarray, src: list[int]) -> tuple[np.nd
     stacked wrench equations in the ``lstsq`` closure (m per unit error, (n_src,)); the
     spread between the two closures' terminal twists relative to the effect (P, n_src); and
     the weighted effect itself (P, n_src)."""
-    other = ErrorModel(model.machine, "lstsq" if model.closure == "paper" else "paper",
-                       couple_length=model.couple_length, tool_offset=model.tool_offset)
+    other = ErrorModel(model.machine, model.rule.other, couple_length=model.couple_length,
+                       tool_offset=model.tool_offset)
     omap = other.from_state(ik)
-    lst = omap if other.closure == "lstsq" else model.from_state(ik)
+    lst = omap if other.rule.has_incompatibility else model.from_state(ik)
     strain = np.linalg.norm(lst.incompatibility[..., src], axis=-2).max(axis=0)
     w = model.twist_weights[:, None]
     eff = np.linalg.norm(T * w, axis=-2)

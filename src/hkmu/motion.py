@@ -682,7 +682,7 @@ def correct(built, targets: Targets, *, method: str = "auto") -> Correction:
     """
     m = built.machine
     if method == "auto":
-        method = "joint" if built.closure == "paper" else "iterate"
+        method = "joint" if built.model.rule.solves_commands else "iterate"
     model = built.model_at(targets.offset)
     N = len(targets.point)
     nominal_d = np.full((N, 5), np.nan)
@@ -895,7 +895,7 @@ def correction_study(machine: Machine, seed: int = 1, n_machines: int = 20, grid
     tg = targets_from_poses(machine, poses, L)
     ex = exact_pose(model, poses, delta)
     s_before = tool_errors(ex.R, ex.p, tg.point, tg.axis, machine.spindle_axis, L)[0]
-    if closure == "paper":
+    if model.rule.solves_commands:
         d = inverse_kinematics(machine, poses, check=False).d + exact_commands(model, poses, delta, tg.point,
                                                                               tg.axis).actuators
     else:  # each machine through the public path

@@ -37,6 +37,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from .closure import RULES
 from .errors import ErrorModel, chain_frames
 from .exceptions import HkmuError
 from .kinematics import (
@@ -589,7 +590,8 @@ def _take_chain(c: _Chain, rows) -> _Chain:
 def prepare_exact(model: ErrorModel, pose) -> NominalMachine:
     """The nominal machine of the exact model at poses ``(psi, theta, x0, y0, z0)`` (N, 5)."""
     nom = _nominal(model, np.atleast_2d(check_poses(pose)))
-    return NominalMachine(nominal=nom, virtual=_lstsq_virtual_joints(model, nom) if model.closure == "lstsq" else None)
+    prepare = model.rule.prepare
+    return NominalMachine(nominal=nom, virtual=None if prepare is None else prepare(model, nom))
 
 
 def exact_pose(model: ErrorModel, pose, delta, actuators=None, *, tol: float = 1e-15,
@@ -626,10 +628,8 @@ def exact_pose(model: ErrorModel, pose, delta, actuators=None, *, tol: float = 1
     if actuators is not None:
         actuators = np.broadcast_to(np.asarray(actuators, float), (N, len(model.machine.actuator_names)))
     nom = prepared.nominal
-    if model.closure == "lstsq":
-        R_X, p_X, residual = close_parallel_lstsq(nom.limbs, prepared.virtual, delta, actuators, tol=tol)
-    else:
-        R_X, p_X, residual = close_parallel(nom.limbs, delta, actuators, tol=tol)
+    assert model.rule.close is not None, "hkmu.validation registers each closure's exact counterpart"
+    R_X, p_X, residual = model.rule.close(nom.limbs, prepared.virtual, delta, actuators, tol=tol)
     R_T, p_T, _ = _forward(nom.serial, *_perturbed(nom.serial, delta), _actuated(nom.serial, delta, actuators))
     return _relative_pose(nom, R_T, p_T, R_X, p_X, residual)
 
@@ -740,8 +740,8 @@ def exact_commands(model: ErrorModel, pose, delta, point, axis, *, tol: float = 
     -------
     ExactCommands
     """
-    if model.closure != "paper":
-        raise ValueError("exact_commands solves the paper closure; use hkmu.motion.correct for lstsq")
+    if not model.rule.solves_commands:
+        raise ValueError(f"exact_commands solves the paper closure, not {model.closure}; use hkmu.motion.correct")
     delta = np.atleast_2d(np.asarray(delta, float))
     pose = np.atleast_2d(check_poses(pose))
     N = len(pose)
@@ -1000,3 +1000,14 @@ def tolerance_check(model: ErrorModel, poses: np.ndarray, seed: int = 0, samples
     rel_c = np.linalg.norm((exact_c - lin_c) * w, axis=-1) / np.linalg.norm(lin_c * w, axis=-1)
     return {"max_rel_single": float(rel.max()), "worst_single": model.names[err_idx[worst]],
             "max_rel_combined": float(rel_c.max()), "n_combined": int(len(pose_c))}
+
+
+def _close_paper(limbs: list[_Chain], virtual, delta: np.ndarray, actuators: np.ndarray | None = None, *,
+                 tol: float = 1e-15):
+    """The paper closure's exact counterpart (:func:`close_parallel`; ``virtual`` is not used)."""
+    return close_parallel(limbs, delta, actuators, tol=tol)
+
+
+RULES["paper"].close = _close_paper
+RULES["lstsq"].prepare = _lstsq_virtual_joints
+RULES["lstsq"].close = close_parallel_lstsq
