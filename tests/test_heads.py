@@ -195,13 +195,25 @@ def test_a_head_without_a_constraining_limb_is_refused():
     """The Tricept's three UPS legs without its central limb: the platform is free in six directions."""
     msg = _refused(lambda r: r["head"]["limbs"].pop(), "tricept_xy")
     assert msg == ("<edited>: head.limbs: the platform has 6 degrees of freedom at home, not 3 (psi, theta, z): "
-                   "the limbs constrain the platform too little (is there a constraining limb: one with fewer "
-                   "than 6 joint freedoms?)")
+                   "no limb constrains it (a constraining limb has fewer than 6 joint freedoms)")
+
+
+def test_concurrent_constraint_forces_are_refused_with_their_rank():
+    """3-PRS with limb 1's R axis radial: the three constraint forces meet in one point."""
+    msg = _refused(lambda r: r["head"]["limbs"][0]["joints"][1].update(axis=[1.0, 0.0, 0.0]))
+    assert msg == ("<edited>: head.limbs: the platform has 4 degrees of freedom at home, not 3 (psi, theta, z): "
+                   "the limbs' 3 constraint wrenches have rank 2 (forces through one point, or parallel, leave "
+                   "more freedom)")
+
+
+def test_format_one_with_a_head_table_is_refused():
+    msg = _refused(lambda r: r["machine"].update(format=1))
+    assert msg == "<edited>: machine.format: must be 2 for a file with [head] (format 1 describes the head as [[limbs]])"
 
 
 def test_an_actuated_revolute_joint_is_refused():
     msg = _refused(lambda r: r["head"]["limbs"][0]["joints"][1].update(actuated=True))
-    assert msg == "<edited>: head.limbs[0].joints[1].actuated: a R joint cannot be actuated (actuated joints: P)"
+    assert msg == "<edited>: head.limbs[0].joints[1].actuated: an R joint cannot be actuated (actuated joints: P)"
 
 
 def test_a_head_with_two_actuators_is_refused():

@@ -797,6 +797,8 @@ def machine_from_dict(data: dict, source: str = "<dict>") -> Machine:
         m.fail("format", f"unsupported format {fmt:g} (this version reads 1: [[limbs]], and 2: [head])")
     if fmt == 2 and not top.has("head"):
         top.fail("head", "missing table (format 2 describes the head as [[head.limbs]] of joints)")
+    if fmt == 1 and top.has("head"):
+        m.fail("format", "must be 2 for a file with [head] (format 1 describes the head as [[limbs]])")
     if top.has("head") and (top.has("limbs") or top.has("joint_limits")):
         top.fail("limbs" if top.has("limbs") else "joint_limits",
                  "not with [head]: a file describes its head either as [head] (format 2) or as [[limbs]] (format 1)")

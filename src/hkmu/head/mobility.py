@@ -195,9 +195,15 @@ def _free_motion_problem(head: Head, C: np.ndarray) -> str | None:
     T = null_space(C)  # (m, 6) free twists about the origin
     m = T.shape[0]
     if m != 3:
-        hint = ("the limbs constrain the platform too little (is there a constraining limb: one with "
-                "fewer than 6 joint freedoms?)" if m > 3 else "the limbs lock some of psi, theta, z")
-        return f"the platform has {m} degrees of freedom at home, not 3 (psi, theta, z): {hint}"
+        if m < 3:
+            hint = "the limbs lock some of psi, theta, z"
+        elif not C.shape[0]:
+            hint = "no limb constrains it (a constraining limb has fewer than 6 joint freedoms)"
+        else:
+            hint = (f"the limbs' {C.shape[0]} constraint wrenches have rank {6 - m} (forces through one point, "
+                    f"or parallel, leave more freedom)")
+        freedom = "degree" if m == 1 else "degrees"
+        return f"the platform has {m} {freedom} of freedom at home, not 3 (psi, theta, z): {hint}"
     o = head.home_origin
     at_o = np.concatenate([T[:, :3], T[:, 3:] + np.cross(T[:, :3], o)], axis=-1)  # motion of O'
     free = at_o[:, [0, 1, 5]]  # omega_x, omega_y, v_z

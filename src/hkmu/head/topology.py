@@ -190,7 +190,8 @@ def _raw_joint(r: Any, origin: np.ndarray) -> dict:
     if not isinstance(actuated, bool):
         r.fail("actuated", f"must be true or false, got {actuated!r}")
     if actuated and jtype not in ACTUATED_TYPES:
-        r.fail("actuated", f"a {jtype} joint cannot be actuated (actuated joints: {', '.join(ACTUATED_TYPES)})")
+        article = "an" if jtype in "RSU" else "a"  # the letters as read aloud: an R, an S, a P
+        r.fail("actuated", f"{article} {jtype} joint cannot be actuated (actuated joints: {', '.join(ACTUATED_TYPES)})")
     out: dict = {"type": jtype, "actuated": actuated, "reader": r,
                  "point": r.vector("point_m") + shift if r.has("point_m") or jtype != "P" else None}
     allowed = {"P": {"axis", "stroke_m"}, "R": {"axis", "limit_deg"}, "U": {"axes", "limits_deg"},
