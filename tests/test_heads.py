@@ -208,7 +208,8 @@ def test_concurrent_constraint_forces_are_refused_with_their_rank():
 
 def test_format_one_with_a_head_table_is_refused():
     msg = _refused(lambda r: r["machine"].update(format=1))
-    assert msg == "<edited>: machine.format: must be 2 for a file with [head] (format 1 describes the head as [[limbs]])"
+    assert msg == ("<edited>: machine.format: must be 2 for a file with [head] (format 1 describes the head as "
+                   "[[limbs]])")
 
 
 def test_an_actuated_revolute_joint_is_refused():
