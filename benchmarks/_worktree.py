@@ -40,8 +40,8 @@ CURRENT_SRC = REPO / "src"
 BASELINE_COMMIT = "e14a7f6c152999ca3ddd691430985edd71d65942"
 """The default baseline: commit e14a7f6 ("screws: one home for the exponentials'
 coefficients"), the last commit before the head was made generic.  Its public API for what the
-benchmarks time (``hkmu.errors.ErrorModel``, ``hkmu.accuracy``, ``hkmu.identification``,
-``hkmu.compensation``, ``hkmu reproduce``) is today's, so the same code runs on both."""
+benchmarks time (``hkmu.model.errors.ErrorModel``, ``hkmu.statistics.accuracy``, ``hkmu.statistics.identification``,
+``hkmu.statistics.compensation``, ``hkmu reproduce``) is today's, so the same code runs on both."""
 
 ENV_BASELINE = "HKMU_BASELINE"
 """Environment variable naming another baseline commit (any name git understands)."""

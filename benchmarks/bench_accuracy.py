@@ -1,7 +1,7 @@
 """Benchmark: the paper-size accuracy study (targets: exact <= 0.3 s, Monte Carlo <= 4.5 s).
 
 Both workspaces, 3 planes, 21 x 21 grids (2646 poses, reachable or not), 10^5 Monte Carlo
-machines: ``hkmu.accuracy.exact_stats`` and ``monte_carlo`` of the current code against the
+machines: ``hkmu.statistics.accuracy.exact_stats`` and ``monte_carlo`` of the current code against the
 baseline, the code at commit ``BASELINE_COMMIT`` (``_worktree.py``; ``--baseline COMMIT`` or
 ``$HKMU_BASELINE`` for another), each in its own process, alternated (current, baseline,
 current, baseline, ...: the best of each), on the same error maps (the current code's, computed
@@ -29,9 +29,9 @@ ROUNDS = 2
 def save_study_maps(out: str) -> dict:
     """In the child process: the error maps of the 2646 poses of both study grids and the sigmas,
     saved as ``out/maps.npz``."""
-    from hkmu.accuracy import study_grid
-    from hkmu.errors import ErrorModel
-    from hkmu.machine import load_machine
+    from hkmu.geometry.machine_file import load_machine
+    from hkmu.model.errors import ErrorModel
+    from hkmu.statistics.accuracy import study_grid
 
     machine = load_machine()
     model = ErrorModel(machine)
@@ -48,7 +48,7 @@ def _save_stats(path: Path, stats: dict) -> None:
 def measure(maps: str, samples: int, out: str) -> dict:
     """In the child process: the exact statistics (best of three, cache cleared) and one Monte
     Carlo study of the maps in ``maps``, both saved to ``out``."""
-    from hkmu import accuracy
+    from hkmu.statistics import accuracy
 
     with np.load(maps) as data:
         J, sig = data["J"], data["sigmas"]

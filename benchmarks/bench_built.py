@@ -20,11 +20,11 @@ import time
 
 import numpy as np
 
-from hkmu.built import draw
-from hkmu.kinematics import forward_kinematics_parallel, inverse_kinematics
-from hkmu.machine import load_machine
-from hkmu.motion import correct, forward_kinematics, nominal_fk, targets_from_poses
-from hkmu.validation import random_reachable_poses
+from hkmu.calibration.built import draw
+from hkmu.calibration.motion import correct, forward_kinematics, nominal_fk, targets_from_poses
+from hkmu.geometry.kinematics import forward_kinematics_parallel, inverse_kinematics
+from hkmu.geometry.machine_file import load_machine
+from hkmu.model.validation import random_reachable_poses
 
 TARGETS_S = {"fk": 1.0, "nominal fk": None, "correct": 2.0}
 

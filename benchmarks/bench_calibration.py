@@ -1,6 +1,6 @@
 """Benchmark: one calibration from 100 commands x 2 point targets (issue 12 target < 5 s).
 
-Prints the time of ``hkmu.calibration.calibrate`` (exact model, the linear error map chained
+Prints the time of ``hkmu.calibration.fit.calibrate`` (exact model, the linear error map chained
 with the measurement model as the Jacobian) and the ratio against a baseline run in the same
 process: the same fit with a finite-difference Jacobian of the exact model (one exact
 evaluation per error per Jacobian).  By default one finite-difference Jacobian is timed and the
@@ -15,12 +15,12 @@ import numpy as np
 from scipy.optimize import least_squares
 from threadpoolctl import threadpool_limits
 
-from hkmu.calibration import build_problem, calibrate, nominal_state, simulate_values, with_values
-from hkmu.errors import ErrorModel
-from hkmu.kinematics import inverse_kinematics
-from hkmu.machine import load_machine
-from hkmu.planning import command_campaign
-from hkmu.validation import random_reachable_poses
+from hkmu.calibration.fit import build_problem, calibrate, nominal_state, simulate_values, with_values
+from hkmu.calibration.planning import command_campaign
+from hkmu.geometry.kinematics import inverse_kinematics
+from hkmu.geometry.machine_file import load_machine
+from hkmu.model.errors import ErrorModel
+from hkmu.model.validation import random_reachable_poses
 
 TARGET_S = 5.0
 

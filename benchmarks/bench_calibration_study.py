@@ -10,9 +10,9 @@ from __future__ import annotations
 import sys
 import time
 
-from hkmu.calibration_study import StudySettings, calibration_study
-from hkmu.forked import default_processes
-from hkmu.machine import load_machine
+from hkmu.calibration.study import StudySettings, calibration_study
+from hkmu.core.forked import default_processes
+from hkmu.geometry.machine_file import load_machine
 
 
 def run(machines: int = 200) -> None:

@@ -40,8 +40,8 @@ def random_poses(n: int, seed: int = 0) -> np.ndarray:
 def measure(n: int, repeat: int, out: str) -> dict:
     """In the child process: the best of ``repeat`` maps of ``n`` poses per closure; the maps of
     the first poses saved to ``out``."""
-    from hkmu.errors import ErrorModel
-    from hkmu.machine import load_machine
+    from hkmu.geometry.machine_file import load_machine
+    from hkmu.model.errors import ErrorModel
 
     machine = load_machine()
     poses = random_poses(n)

@@ -27,8 +27,8 @@ def box(n: int, seed: int = 0) -> np.ndarray:
 
 
 def run(n: int = 50_000) -> list[Row]:
-    from hkmu.kinematics import inverse_kinematics
-    from hkmu.machine import load_machine
+    from hkmu.geometry.kinematics import inverse_kinematics
+    from hkmu.geometry.machine_file import load_machine
 
     out = []
     for name in HEADS:

@@ -37,11 +37,11 @@ STAGE = "stage: "
 def reproduce(out: str, quick: bool, stages: list[str] | None = None) -> dict:
     """In the child process: ``hkmu reproduce --out OUT --quiet [--quick]``, with only the stages
     named in ``stages`` (``None``: all); returns the summary and its stages' times."""
-    import hkmu.report
-    from hkmu.cli import main
+    import hkmu.io.report
+    from hkmu.cli.app import main
 
     if stages is not None:
-        hkmu.report.STAGES = tuple(s for s in hkmu.report.STAGES if s.name in stages)
+        hkmu.io.report.STAGES = tuple(s for s in hkmu.io.report.STAGES if s.name in stages)
     folder = Path(out) / "report"
     code = main(["reproduce", "--out", str(folder), "--quiet"] + (["--quick"] if quick else []))
     if code:

@@ -23,9 +23,9 @@ import numpy as np
 from scipy.optimize import minimize
 from threadpoolctl import threadpool_limits
 
-from hkmu import tolerancing as tl
-from hkmu.errors import ErrorModel
-from hkmu.machine import load_machine
+from hkmu.design import tolerancing as tl
+from hkmu.geometry.machine_file import load_machine
+from hkmu.model.errors import ErrorModel
 
 SPECS = {"mean": {"sigma_T": 40e-6, "sigma_R": math.radians(0.01)},
          tl.P_KEY: {"sigma_T": 100e-6, "sigma_R": math.radians(0.03)}}

@@ -8,9 +8,9 @@
 import numpy as np
 
 import hkmu
-from hkmu.accuracy import accuracy_study
-from hkmu.compensation import compensation_study
-from hkmu.identification import modified_projection_method, projection_method
+from hkmu.statistics.accuracy import accuracy_study
+from hkmu.statistics.compensation import compensation_study
+from hkmu.statistics.identification import modified_projection_method, projection_method
 
 machine = hkmu.load_machine()
 print(machine.name)

@@ -8,7 +8,7 @@ are collected, writes the selected jobs to ``jobs.json``: the worker runs them o
 the second core while the other tests run.
 A test that needs a job the worker has not started yet runs it itself, in-process (so a job
 is never waited for behind others); one the worker is running, it waits for.  Either way the
-job's runs are the same calls of ``hkmu.cli.main`` and its files land in its folder.
+job's runs are the same calls of ``hkmu.cli.app`` and its files land in its folder.
 
 Run as ``python tests/background.py ROOT``: ``ROOT/jobs.json`` lists the jobs in the order the
 worker takes them.
@@ -72,7 +72,7 @@ def _step(step, out: Path) -> dict:
                 module, func = step.split(":")
                 code = getattr(importlib.import_module(module), func)(out)
             else:
-                from hkmu.cli import main
+                from hkmu.cli.app import main
 
                 code = main([a.format(out=out) for a in step])
         except SystemExit as e:
@@ -129,8 +129,6 @@ def _wait_for_jobs(path: Path, timeout: float = 900.0) -> list:
 
 
 def main(root: str) -> int:
-    import hkmu.cli  # noqa: F401 - imported while the tests are collected: every job needs it
-    import hkmu.report  # noqa: F401
 
     base = Path(root)
     for name, steps in _wait_for_jobs(base / JOBS):

@@ -18,12 +18,12 @@ from hypothesis import strategies as st
 from threadpoolctl import threadpool_limits
 
 import background
-from hkmu.calibration_study import StudySettings as CalibrationSettings
-from hkmu.machine import load_machine, machine_from_dict
-from hkmu.report import StudySettings
+from hkmu.calibration.study import StudySettings as CalibrationSettings
+from hkmu.geometry.machine_file import load_machine, machine_from_dict
+from hkmu.io.report import StudySettings
 
 # The tests and the background worker fill the two cores: studies run in-process, figures and all
-# (hkmu.forked; tests/test_forked.py and the signal tests run the forked children).
+# (hkmu.core.forked; tests/test_forked.py and the signal tests run the forked children).
 os.environ["HKMU_PROCESSES"] = "0"
 # The tests and the background worker (tests/background.py) share the two cores: BLAS runs on one
 # thread in each (and in the commands the tests start), so that their threads do not wait for each

@@ -108,7 +108,7 @@ def dump_toml(data: dict) -> str:
 
 
 def reference_text() -> str:
-    from hkmu.machine import reference_machine_path
+    from hkmu.geometry.machine_file import reference_machine_path
 
     return reference_machine_path().read_text(encoding="utf-8")
 
@@ -395,8 +395,8 @@ def _alarm(signum, frame):
 
 
 def run_cli(argv: list[str]) -> dict:
-    """``hkmu.cli.main(argv)`` in-process: exit code, stdout, stderr and any escaping exception."""
-    from hkmu.cli import main
+    """``hkmu.cli.app(argv)`` in-process: exit code, stdout, stderr and any escaping exception."""
+    from hkmu.cli.app import main
 
     out, err = io.StringIO(), io.StringIO()
     code, exc = None, None
@@ -435,8 +435,8 @@ def classify(run: dict, source: str | None = None) -> list[str]:
 
 def check_load(path: str) -> dict:
     """``load_machine(path)``: ok, a one-line HkmuError naming the file, or an exception."""
-    from hkmu.exceptions import HkmuError
-    from hkmu.machine import load_machine
+    from hkmu.core.exceptions import HkmuError
+    from hkmu.geometry.machine_file import load_machine
 
     err = io.StringIO()
     with contextlib.redirect_stderr(err), warnings.catch_warnings():

@@ -1,4 +1,4 @@
-"""Composite error indices, exact and Monte Carlo statistics, variance shares (hkmu.accuracy)."""
+"""Composite error indices, exact and Monte Carlo statistics, variance shares (hkmu.statistics.accuracy)."""
 
 import copy
 import json
@@ -10,7 +10,11 @@ from hypothesis import strategies as st
 from scipy import stats as scipy_stats
 from scipy.integrate import quad
 
-from hkmu.accuracy import (
+from hkmu.cli.app import main
+from hkmu.geometry.machine import MachineFileError
+from hkmu.geometry.machine_file import load_machine, load_tolerances, machine_from_dict
+from hkmu.model.errors import ErrorModel
+from hkmu.statistics.accuracy import (
     PERCENTILE,
     accuracy_study,
     cei,
@@ -22,9 +26,6 @@ from hkmu.accuracy import (
     study_grid,
     variance_shares,
 )
-from hkmu.cli import main
-from hkmu.errors import ErrorModel
-from hkmu.machine import MachineFileError, load_machine, load_tolerances, machine_from_dict
 
 _M = {}
 
@@ -114,7 +115,7 @@ def test_results_do_not_depend_on_chunk_size_or_threads():
 
 
 def test_tail_selected_percentile_is_the_sample_quantile():
-    from hkmu.accuracy import draw_samples
+    from hkmu.statistics.accuracy import draw_samples
 
     _, J = small_maps(3)
     n = 30_000
@@ -216,13 +217,13 @@ def test_accuracy_cli_bad_input(capsys, tmp_path):
 def test_exact_mean_is_exact_near_rank_one(lam):
     """Carlson's R_G gives the mean to the 1-D integral's accuracy where a sphere rule loses
     digits (2.9e-6 for the first case with the old 20 x 20 rule)."""
-    from hkmu.accuracy import norm_mean
+    from hkmu.statistics.accuracy import norm_mean
 
     assert float(norm_mean(np.array(lam))) == pytest.approx(_mean_1d(lam), rel=1e-10)
 
 
 def test_exact_mean_gradient_against_finite_differences():
-    from hkmu.accuracy import norm_mean, norm_mean_gradient
+    from hkmu.statistics.accuracy import norm_mean, norm_mean_gradient
 
     lam = np.array([[0.3, 0.2, 0.01], [1.0, 1e-3, 0.5], [2.0, 2.0, 2.0]])
     grad = norm_mean_gradient(lam)
@@ -235,7 +236,7 @@ def test_exact_mean_gradient_against_finite_differences():
 
 
 def test_the_last_standard_normal_draws_are_kept_and_give_the_same_machines(monkeypatch):
-    import hkmu.accuracy as acc
+    import hkmu.statistics.accuracy as acc
 
     acc.clear_cache()
     sig = np.linspace(1e-6, 1e-5, 7)
@@ -309,7 +310,7 @@ def test_monte_carlo_of_concentrated_maps_equals_the_plain_products():
 def test_concentrated_maps_redone_in_full_give_the_plain_products(monkeypatch):
     """Where too few samples pass the threshold a pose is redone in full (``_all_values``): with the
     columns in the plan's order, as in the tallies."""
-    import hkmu.accuracy as accuracy
+    import hkmu.statistics.accuracy as accuracy
 
     J = small_maps()[1][::8]
     columns = np.arange(J.shape[-1]) % 4 == 1

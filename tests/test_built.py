@@ -1,4 +1,5 @@
-"""Built machines: the [actual_errors] table, drawing, writing, showing (hkmu.built, hkmu draw, hkmu info)."""
+"""Built machines: the [actual_errors] table, drawing, writing, showing (hkmu.calibration.built, hkmu draw,
+hkmu info)."""
 
 import json
 import math
@@ -7,8 +8,7 @@ import tomllib
 import numpy as np
 import pytest
 
-from hkmu.accuracy import draw_samples
-from hkmu.built import (
+from hkmu.calibration.built import (
     MAX_TOLERANCE_MULTIPLE,
     BuiltMachine,
     actual_errors_lines,
@@ -19,10 +19,12 @@ from hkmu.built import (
     with_actual_errors,
     write_built_machine,
 )
-from hkmu.cli import main
-from hkmu.errors import ErrorModel
-from hkmu.exceptions import UsageError
-from hkmu.machine import MachineFileError, load_machine, reference_machine_path
+from hkmu.cli.app import main
+from hkmu.core.exceptions import UsageError
+from hkmu.geometry.machine import MachineFileError
+from hkmu.geometry.machine_file import load_machine, reference_machine_path
+from hkmu.model.errors import ErrorModel
+from hkmu.statistics.accuracy import draw_samples
 
 REFERENCE_TEXT = reference_machine_path().read_text()
 

@@ -1,11 +1,11 @@
-"""Calibration of built machines (hkmu.calibration): the estimator against what it predicts."""
+"""Calibration of built machines (hkmu.calibration.fit): the estimator against what it predicts."""
 
 import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from hkmu.calibration import (
+from hkmu.calibration.fit import (
     Campaign,
     actual_platform,
     build_problem,
@@ -20,12 +20,12 @@ from hkmu.calibration import (
     study_poses,
     with_values,
 )
-from hkmu.errors import ErrorModel
-from hkmu.identifiability import identifiability, posterior_covariance
-from hkmu.kinematics import inverse_kinematics
-from hkmu.machine import load_machine
-from hkmu.screws import so3_log
-from hkmu.validation import random_reachable_poses
+from hkmu.calibration.identifiability import identifiability, posterior_covariance
+from hkmu.core.screws import so3_log
+from hkmu.geometry.kinematics import inverse_kinematics
+from hkmu.geometry.machine_file import load_machine
+from hkmu.model.errors import ErrorModel
+from hkmu.model.validation import random_reachable_poses
 
 NOISE_M = 5e-6
 NOISE_RAD = 1e-5
@@ -69,8 +69,8 @@ def drawn(seed, n=1):
 def test_machines_platform_solves_each_command_once_and_equals_the_row_by_row_solve(monkeypatch):
     """Rows sharing a command (two offsets here) get the platform solved once per machine; the frames
     are those of solving every row of every machine on its own."""
-    import hkmu.calibration as cal
-    from hkmu.calibration import actual_platform, machines_platform
+    import hkmu.calibration.fit as cal
+    from hkmu.calibration.fit import actual_platform, machines_platform
 
     s = setup()
     camp = template("point", n_commands=5)
@@ -157,7 +157,7 @@ def test_batched_gauss_newton_reaches_the_least_squares_estimate():
 def test_a_machines_estimate_does_not_depend_on_its_batch(monkeypatch):
     """fit_many stops each machine on its own step: the batch gives each machine's fit alone (to
     round-off, far below ``tol``), and evaluates each machine only as often as its own fit needs."""
-    import hkmu.calibration as calibration
+    import hkmu.calibration.fit as calibration
 
     s = setup()
     camp = template()
@@ -279,7 +279,7 @@ def test_implausible_measurements_are_refused_before_the_nonlinear_fit(monkeypat
     """Positions in mm read as m: the linearised fit already needs errors of about 1e6 tolerances,
     so refuse_beyond stops the calibration before any exact evaluation of the fit; plausible data
     (and a robust loss, which may discount gross outliers) pass."""
-    import hkmu.calibration as calibration
+    import hkmu.calibration.fit as calibration
 
     s = setup()
     good = measured(template(), drawn(13)[0], seed=14)

@@ -4,8 +4,8 @@ import json
 
 import pytest
 
-from hkmu.cli import main
-from hkmu.machine import reference_machine_path
+from hkmu.cli.app import main
+from hkmu.geometry.machine_file import reference_machine_path
 
 
 def run(capsys, *argv):

@@ -8,9 +8,9 @@ import re
 import numpy as np
 import pytest
 
-from hkmu.built import MAX_TOLERANCE_MULTIPLE
-from hkmu.cli import main
-from hkmu.cli_calibrate import LINEAR_REFUSAL
+from hkmu.calibration.built import MAX_TOLERANCE_MULTIPLE
+from hkmu.cli.app import main
+from hkmu.cli.calibrate import LINEAR_REFUSAL
 
 CALIBRATE_KEYS = {"identified", "rank", "base_groups", "condition_number", "observability", "correlations",
                   "residual_rms_m", "iterations", "converged", "outliers", "frame", "predicted_rms_m",
@@ -135,8 +135,8 @@ def test_cases_in_forked_processes_are_the_cases_in_one(machine):
     """Cases shared among two forked children give what one process gives, in the same order
     (the first three cases of the coarse study)."""
     from conftest import coarse_settings
-    from hkmu.calibration_study import _cases_here, _cases_in_children, _Context, cases
-    from hkmu.forked import CAN_FORK
+    from hkmu.calibration.study import _cases_here, _cases_in_children, _Context, cases
+    from hkmu.core.forked import CAN_FORK
 
     if not CAN_FORK:
         pytest.skip("no fork here")
@@ -190,7 +190,7 @@ def test_measurements_in_the_wrong_unit_are_refused_not_fitted(capsys, loop, tmp
 
 
 def test_the_study_table_of_a_machine_without_errors_has_no_ratio():
-    from hkmu.cli_calibrate import _study_row
+    from hkmu.cli.calibrate import _study_row
 
     row = {"case": "main", "machines": 2, "tool_before_um": {"median": 0.0},
            "tool_after_um": {"median": 0.0, "rms": 0.0}, "predicted_floor_um": 0.0, "after_over_floor": None}

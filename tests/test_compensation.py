@@ -1,20 +1,20 @@
-"""Compensation of each method's compensable set (hkmu.compensation)."""
+"""Compensation of each method's compensable set (hkmu.statistics.compensation)."""
 
 import numpy as np
 import pytest
 
-from hkmu.accuracy import accuracy_study, twist_covariance
-from hkmu.compensation import (
+from hkmu.geometry.kinematics import inverse_kinematics
+from hkmu.geometry.machine_file import load_machine
+from hkmu.model.errors import ErrorModel
+from hkmu.model.validation import random_reachable_poses
+from hkmu.statistics.accuracy import accuracy_study, twist_covariance
+from hkmu.statistics.compensation import (
     compensated_sets,
     compensation_study,
     exact_machine_compensation,
     residual_maps,
 )
-from hkmu.errors import ErrorModel
-from hkmu.identification import modified_projection_method, projection_method, sample_poses
-from hkmu.kinematics import inverse_kinematics
-from hkmu.machine import load_machine
-from hkmu.validation import random_reachable_poses
+from hkmu.statistics.identification import modified_projection_method, projection_method, sample_poses
 
 _S = {}
 
@@ -84,7 +84,7 @@ def test_study_uses_the_same_machines_as_the_accuracy_study():
 def test_every_method_samples_its_residual_maps_as_the_plain_monte_carlo():
     """The concentrated products (accuracy.concentrate_columns) give the statistics of the residual
     maps themselves: the same machines, round-off apart."""
-    from hkmu.accuracy import monte_carlo, study_grid
+    from hkmu.statistics.accuracy import monte_carlo, study_grid
 
     s = setup()
     model = s["model"]
@@ -122,7 +122,7 @@ def test_stroke_limits_bind_at_the_gantry_ends():
 
 def test_stroke_exceedance_against_a_hand_margin():
     """A pose 1 um inside the x stroke end: limited; 1 mm inside: not (corrections are a few um)."""
-    from hkmu.compensation import stroke_exceedance
+    from hkmu.statistics.compensation import stroke_exceedance
 
     s = setup()
     model = s["model"]

@@ -1,4 +1,4 @@
-"""hkmu.distributions against scipy.stats (which the library no longer imports: start-up time)."""
+"""hkmu.core.distributions against scipy.stats (which the library no longer imports: start-up time)."""
 
 import subprocess
 import sys
@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.stats import chi2, norm
 
-from hkmu.distributions import chi2_quantile, normal_sf, special
+from hkmu.core.distributions import chi2_quantile, normal_sf, special
 
 
 @settings(max_examples=200, deadline=None)
@@ -32,7 +32,7 @@ def test_normal_sf_is_scipy_stats_bit_for_bit():
 def test_the_commands_start_without_scipy():
     """``scipy.special`` (0.25 s) is imported when a distribution or an integral is first needed:
     the command-line parser and the statistics' module load without any of scipy."""
-    code = ("import sys; from hkmu import accuracy, cli; cli.build_parser(); "
+    code = ("import sys; from hkmu.statistics import accuracy; from hkmu import cli; cli.build_parser(); "
             "print(sorted({m.split('.')[0] + '.' + m.split('.')[1] for m in sys.modules if m.startswith('scipy.')}))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"

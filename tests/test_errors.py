@@ -1,4 +1,4 @@
-"""Screw-based error model (hkmu.errors, kinematics screw systems)."""
+"""Screw-based error model (hkmu.model.errors, kinematics screw systems)."""
 
 import copy
 
@@ -7,9 +7,12 @@ import pytest
 from hypothesis import given
 
 from conftest import pose_strategy
-from hkmu import kinematics as K
 from hkmu import paper
-from hkmu.errors import (
+from hkmu.core.screws import adjoint, transform, transform_inverse
+from hkmu.geometry import kinematics as K
+from hkmu.geometry import poses
+from hkmu.geometry.machine_file import load_machine, machine_from_dict
+from hkmu.model.errors import (
     ErrorModel,
     chain_frames,
     common_normal,
@@ -19,9 +22,7 @@ from hkmu.errors import (
     rule_differences,
     source_errors,
 )
-from hkmu.machine import load_machine, machine_from_dict
-from hkmu.screws import adjoint, transform, transform_inverse
-from hkmu.validation import random_reachable_poses
+from hkmu.model.validation import random_reachable_poses
 
 _CACHE = {}
 
@@ -89,13 +90,13 @@ def test_wrenches_are_reciprocal_to_the_joint_twists(pose):
     m = model().machine
     ik = K.inverse_kinematics(m, pose)
     for chain, W in zip(K.limb_joint_axes(m, ik.state), K.limb_wrenches(m, ik.state), strict=True):
-        xi = K.joint_twists(chain)
+        xi = poses.joint_twists(chain)
         cons = np.concatenate([W["constraint_forces"], W["constraint_couples"]], axis=-2)
         assert np.abs(cons @ xi.T).max() < 1e-12  # constraint: reciprocal to every joint
         assert np.abs(W["actuation"] @ xi[1:].T).max() < 1e-12  # actuation: to the passive joints
         assert W["actuation"] @ xi[0] > 0.5  # and it does work on the slider
         # they span the whole reciprocal space (SVD null space of the twists)
-        ns = K.null_space(xi, 6 - len(chain.kinds))
+        ns = poses.null_space(xi, 6 - len(chain.kinds))
         proj = cons @ ns.T @ ns
         np.testing.assert_allclose(proj, cons, atol=1e-12)
 
@@ -120,7 +121,7 @@ def test_wrenches_match_eqs_5_to_9(machine):
 
 
 def test_serial_wrenches_match_eqs_10_11(machine):
-    W = K.serial_wrenches(machine, np.array([0.03, -0.02]))
+    W = poses.serial_wrenches(machine, np.array([0.03, -0.02]))
     np.testing.assert_allclose(W["actuation"][:, 3:], [[0, 1, 0], [1, 0, 0]], atol=1e-15)
     np.testing.assert_allclose(np.abs(W["constraint_forces"][0, 3:]), [0, 0, 1], atol=1e-15)
     assert W["constraint_couples"].shape == (3, 6)

@@ -9,18 +9,20 @@ import numpy as np
 import pytest
 from hypothesis import given
 
-import reference_core.accuracy as old_accuracy  # noqa: E402
-import reference_core.compensation as old_compensation  # noqa: E402
-import reference_core.errors as old_errors  # noqa: E402
-import reference_core.identification as old_identification  # noqa: E402
-import reference_core.kinematics as old_kinematics  # noqa: E402
-import reference_core.screws as old_screws  # noqa: E402
+import reference_core.accuracy as old_accuracy
+import reference_core.compensation as old_compensation
+import reference_core.errors as old_errors
+import reference_core.identification as old_identification
+import reference_core.kinematics as old_kinematics
+import reference_core.screws as old_screws
 from conftest import pose_strategy, three_prs_machine
-from hkmu import accuracy, compensation, identification, screws  # noqa: E402
-from hkmu import kinematics as K  # noqa: E402
-from hkmu.errors import MAP_CHUNK, ErrorModel, chain_frames, error_twists  # noqa: E402
-from hkmu.linalg import stacked_rank, unit_normal, weighted_lstsq  # noqa: E402
-from hkmu.machine import load_machine  # noqa: E402
+from hkmu.core import screws
+from hkmu.core.linalg import stacked_rank, unit_normal, weighted_lstsq  # noqa: E402
+from hkmu.geometry import kinematics as K  # noqa: E402
+from hkmu.geometry import poses as pose_types  # noqa: E402
+from hkmu.geometry.machine_file import load_machine  # noqa: E402
+from hkmu.model.errors import MAP_CHUNK, ErrorModel, chain_frames, error_twists  # noqa: E402
+from hkmu.statistics import accuracy, compensation, identification  # noqa: E402
 
 MAP_TOL = 1e-12
 """Relative (or, for entries below 1, absolute) difference allowed between the map and the
@@ -83,7 +85,7 @@ def test_frames_are_the_baseline(which):
     ik = K.inverse_kinematics(m, poses, check=False)
     ik_old = old_kinematics.inverse_kinematics(m, poses, check=False)
     same(ik.d, ik_old.d)
-    chains = K.limb_joint_axes(m, ik.state) + [K.serial_joint_axes(m, ik.d[:, 3:])]
+    chains = K.limb_joint_axes(m, ik.state) + [pose_types.serial_joint_axes(m, ik.d[:, 3:])]
     chains_old = (old_kinematics.limb_joint_axes(m, ik_old.state)
                   + [old_kinematics.serial_joint_axes(m, ik_old.d[:, 3:])])
     for c, c_old in zip(chains, chains_old, strict=True):
@@ -98,7 +100,7 @@ def test_closed_form_wrenches_equal_the_eigen_decomposition():
             for key in W:
                 np.testing.assert_allclose(W[key], W_old[key], rtol=0, atol=1e-13)
         d = ik.d[:, 3:]
-        for key, v in K.serial_wrenches(m, d).items():
+        for key, v in pose_types.serial_wrenches(m, d).items():
             np.testing.assert_allclose(v, old_kinematics.serial_wrenches(m, d)[key], rtol=0, atol=1e-15)
 
 
@@ -107,7 +109,7 @@ def test_error_twists_equal_the_baseline_for_every_chain():
     for m in machines().values():
         model = ErrorModel(m)
         ik = K.inverse_kinematics(m, workspace_poses(50), check=False)
-        chains = K.limb_joint_axes(m, ik.state) + [K.serial_joint_axes(m, ik.d[:, 3:])]
+        chains = K.limb_joint_axes(m, ik.state) + [pose_types.serial_joint_axes(m, ik.d[:, 3:])]
         for k, chain in enumerate(chains):
             frames = chain_frames(chain)
             np.testing.assert_array_equal(error_twists(*frames, model.components[k]),

@@ -1,4 +1,4 @@
-"""Work done by forked children (hkmu.forked): figures the same files as drawn here, calls the same
+"""Work done by forked children (hkmu.core.forked): figures the same files as drawn here, calls the same
 values, failures and warnings carried back to the parent, children killed when the parent's block
 fails, stages that need nothing from the others run alongside them with the same results."""
 
@@ -12,9 +12,9 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 
-from hkmu.exceptions import UsageError
-from hkmu.forked import CAN_FORK, ENV_PROCESSES, ChildError, ChildPool, default_processes
-from hkmu.plots import save_figure
+from hkmu.core.exceptions import UsageError
+from hkmu.core.forked import CAN_FORK, ENV_PROCESSES, ChildError, ChildPool, default_processes
+from hkmu.io.plots import save_figure
 
 needs_fork = pytest.mark.skipif(not CAN_FORK, reason="figures are drawn in forked children on Linux only")
 
@@ -120,7 +120,7 @@ def test_the_environment_sets_the_default(monkeypatch):
 
 @pytest.mark.parametrize("text", ["-1", "65", "two", "", "1.5"])
 def test_a_bad_environment_value_is_one_line_before_any_work(monkeypatch, capsys, tmp_path, text):
-    from hkmu.cli import main
+    from hkmu.cli.app import main
 
     monkeypatch.setenv(ENV_PROCESSES, text)
     with pytest.raises(UsageError, match=rf"must be an integer in \[0, 64\], got '{re.escape(text)}'"):
@@ -221,7 +221,7 @@ class _Where:
 @pytest.mark.parametrize("processes", [0, 2])
 def test_stages_that_need_nothing_run_alongside_with_the_same_report(tmp_path, monkeypatch, processes):
     from conftest import coarse_settings
-    from hkmu import report
+    from hkmu.io import report
 
     where = {}
 

@@ -120,7 +120,7 @@ ACTUAL_VALUES = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.int
        extra=st.sampled_from(["", "std = { dx_1_1 = -1.0 }", "note = 3", "colour = 'red'", "values = 5",
                               "std = { dx_1_1 = 1e-7 }"]))
 def test_mutated_actual_errors(tmp_path_factory, name, value, closure, extra):
-    from hkmu.machine import reference_machine_path
+    from hkmu.geometry.machine_file import reference_machine_path
 
     d = tmp_path_factory.mktemp("built")
     path = d / "m.toml"

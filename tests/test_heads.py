@@ -12,14 +12,15 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from hkmu.calibration import Campaign, calibrate, nominal_state, simulate_values, study_poses, with_values
-from hkmu.errors import ErrorModel
+from hkmu.calibration.fit import Campaign, calibrate, nominal_state, simulate_values, study_poses, with_values
+from hkmu.calibration.motion import nominal_fk
+from hkmu.core.screws import so3_log
+from hkmu.geometry.kinematics import inverse_kinematics
+from hkmu.geometry.machine import MachineFileError
+from hkmu.geometry.machine_file import load_machine, machine_from_dict, shipped_machines
 from hkmu.head.mobility import check_head, null_space, released_couples
-from hkmu.kinematics import inverse_kinematics
-from hkmu.machine import MachineFileError, load_machine, machine_from_dict, shipped_machines
-from hkmu.motion import nominal_fk
-from hkmu.screws import so3_log
-from hkmu.validation import random_reachable_poses, validate
+from hkmu.model.errors import ErrorModel
+from hkmu.model.validation import random_reachable_poses, validate
 
 HEADS = ("hkmu_2pru_prs_xy", "tricept_xy", "exechon_xy", "prs3_xy")
 OVERCONSTRAINED = {"hkmu_2pru_prs_xy": 2, "tricept_xy": 0, "exechon_xy": 2, "prs3_xy": 0}

@@ -6,8 +6,8 @@ import os
 import numpy as np
 import pytest
 
-from hkmu.cli import main
-from hkmu.machine import load_machine, shipped_machines
+from hkmu.cli.app import main
+from hkmu.geometry.machine_file import load_machine, shipped_machines
 
 HEADS = ("tricept_xy", "exechon_xy", "prs3_xy")
 

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from hkmu.identifiability import (
+from hkmu.calibration.identifiability import (
     base_groups,
     effective_parameters,
     identifiability,
@@ -17,7 +17,7 @@ from hkmu.identifiability import (
     residual_variance,
     strong_correlations,
 )
-from hkmu.planning import criterion_value, detmax, greedy, plan
+from hkmu.calibration.planning import criterion_value, detmax, greedy, plan
 
 
 def structured_jacobian(seed=0, m=40):

@@ -1,4 +1,4 @@
-"""Source error identification: projection, modified projection, whole-machine (hkmu.identification)."""
+"""Source error identification: projection, modified projection, whole-machine (hkmu.statistics.identification)."""
 
 import json
 
@@ -6,9 +6,11 @@ import numpy as np
 import pytest
 
 from hkmu import paper
-from hkmu.cli import main
-from hkmu.errors import ErrorModel
-from hkmu.identification import (
+from hkmu.cli.app import main
+from hkmu.geometry.machine_file import load_machine
+from hkmu.model.errors import ErrorModel
+from hkmu.model.validation import terminal_error
+from hkmu.statistics.identification import (
     _maps,
     compare_with_paper,
     correction_tables,
@@ -19,8 +21,6 @@ from hkmu.identification import (
     sample_poses,
     typical_pose,
 )
-from hkmu.machine import load_machine
-from hkmu.validation import terminal_error
 
 _R = {}
 
@@ -149,7 +149,9 @@ def test_machine_method_spindle_roll_is_needed():
     A = mp.Jw[0]
     dd = -np.linalg.lstsq(A * w[:, None], t * w, rcond=None)[0]
     res = t + A @ dd
-    R = np.array(__import__("hkmu").kinematics.platform_rotation(pose[0], pose[1]))
+    from hkmu.geometry.poses import platform_rotation
+
+    R = np.array(platform_rotation(pose[0], pose[1]))
     spindle = R @ model.machine.spindle_axis
     res[:3] -= (res[:3] @ spindle) * spindle
     assert np.linalg.norm(res * w) > 1e-3 * np.linalg.norm(t * w)  # the naive split leaves |r| sin(theta)

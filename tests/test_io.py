@@ -1,4 +1,4 @@
-"""hkmu.files: CSV, JSON, matrices, atomic files and folders (the one home of the output)."""
+"""hkmu.core.files: CSV, JSON, matrices, atomic files and folders (the one home of the output)."""
 
 import csv
 import io
@@ -11,10 +11,10 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from hkmu import files
-from hkmu.exceptions import HkmuError
-from hkmu.measurement import write_commands
-from hkmu.tables import PAPER_COMPARISON_HEADER, paper_comparison_rows
+from hkmu.calibration.measurement import write_commands
+from hkmu.core import files
+from hkmu.core.exceptions import HkmuError
+from hkmu.io.tables import PAPER_COMPARISON_HEADER, paper_comparison_rows
 
 text_cells = st.text(alphabet=st.characters(blacklist_categories=("Cs",), blacklist_characters="\r\x00"), max_size=12)
 

@@ -1,4 +1,4 @@
-"""Kinematics: parasitic motion, IK, FK, reachability (hkmu.kinematics)."""
+"""Kinematics: parasitic motion, IK, FK, reachability (hkmu.geometry.kinematics)."""
 
 import numpy as np
 import pytest
@@ -6,8 +6,8 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from conftest import pose_strategy
-from hkmu import kinematics as K
 from hkmu import paper
+from hkmu.geometry import kinematics as K
 
 TYPICAL = np.array([np.radians(paper.TYPICAL_POSE["psi_deg"]), np.radians(paper.TYPICAL_POSE["theta_deg"]),
                     paper.TYPICAL_POSE["x_m"], paper.TYPICAL_POSE["y_m"], paper.TYPICAL_POSE["z_m"]])
@@ -27,7 +27,7 @@ _M = {}
 
 def K_machine():
     if "m" not in _M:
-        from hkmu.machine import load_machine
+        from hkmu.geometry.machine_file import load_machine
 
         _M["m"] = load_machine()
     return _M["m"]
@@ -181,7 +181,7 @@ def test_bad_pose_shape(machine):
 def test_bisection_ends_where_floats_are_coarser_than_the_tolerance():
     """The home pose's root finder stops at the spacing of floats (a root near 1e3 m cannot be
     located to 1e-14 m) and finds roots to the tolerance elsewhere."""
-    from hkmu.kinematics import _bisect
+    from hkmu.geometry.kinematics import _bisect
 
     root = 1000.0 + 1.0 / 3.0
     x = _bisect(lambda t: t - root, 999.0, 1001.0, xtol=1e-14)
@@ -207,7 +207,7 @@ def sequential_bisection(f, a, b, xtol):
 @given(st.floats(-50.0, 50.0), st.floats(1e-3, 10.0), st.floats(1e-3, 10.0), st.integers(1, 9))
 def test_tree_bisection_takes_the_steps_of_the_sequential_one(root, left, right, levels):
     """Several halvings per (batched) evaluation: the same float as one halving per scalar call."""
-    from hkmu.kinematics import _bisect
+    from hkmu.geometry.kinematics import _bisect
 
     def f(t):
         return (t - root) * (1.0 + 0.3 * np.sin(t))  # sign changes once in the bracket
@@ -221,7 +221,7 @@ def test_home_pose_equals_the_sequential_bisection(machine, prs3_machine):
     bisection finds (the tree evaluates the same midpoints in batches)."""
     import copy
 
-    from hkmu.machine import machine_from_dict
+    from hkmu.geometry.machine_file import machine_from_dict
 
     rng = np.random.default_rng(3)
     machines = [machine, prs3_machine]
@@ -253,8 +253,9 @@ def test_parasitic_numerical_stops_at_the_least_squares_point_of_an_inconsistent
     import copy
     from dataclasses import replace
 
-    import hkmu.kinematics as kinematics
-    from hkmu.machine import MachineFileError, load_machine, machine_from_dict
+    import hkmu.geometry.kinematics as kinematics
+    from hkmu.geometry.machine import MachineFileError
+    from hkmu.geometry.machine_file import load_machine, machine_from_dict
 
     m0 = load_machine()
     raw = copy.deepcopy(m0.raw)
@@ -278,8 +279,8 @@ def test_the_home_reference_is_computed_once_per_machine(monkeypatch):
     per machine (a root search of ~50 platform poses), not at each call."""
     import copy
 
-    import hkmu.kinematics as kinematics
-    from hkmu.machine import load_machine, machine_from_dict
+    import hkmu.geometry.kinematics as kinematics
+    from hkmu.geometry.machine_file import load_machine, machine_from_dict
 
     m = machine_from_dict(copy.deepcopy(load_machine().raw), "<fresh>")
     kinematics.home_pose(m)

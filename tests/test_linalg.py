@@ -1,4 +1,4 @@
-"""Shared small linear algebra (hkmu.linalg) against numpy's general routines."""
+"""Shared small linear algebra (hkmu.core.linalg) against numpy's general routines."""
 
 import os
 import subprocess
@@ -11,8 +11,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from hkmu import linalg
-from hkmu.linalg import (
+from hkmu.core import linalg
+from hkmu.core.linalg import (
     eliminate_batch_last,
     inv3,
     matvec,
@@ -107,7 +107,7 @@ def test_single_threaded_blas_limits_every_blas_and_restores_it():
     controller is found once and reused)."""
     from threadpoolctl import threadpool_info
 
-    from hkmu.linalg import single_threaded_blas
+    from hkmu.core.linalg import single_threaded_blas
 
     def blas_threads():
         return {d["filepath"]: d["num_threads"] for d in threadpool_info() if d["user_api"] == "blas"}
@@ -150,7 +150,8 @@ def test_run_chunks_covers_every_row_once_in_the_callers_errstate(workers):
 @pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="processor affinity (Linux)")
 def test_threads_follow_the_cores_the_process_may_use():
     code = ("import os; os.sched_setaffinity(0, {min(os.sched_getaffinity(0))}); "
-            "from hkmu import errors, linalg; print(linalg.usable_cores(), linalg.THREADS, errors.MAP_WORKERS)")
+            "from hkmu.core import linalg; from hkmu.model import errors; "
+            "print(linalg.usable_cores(), linalg.THREADS, errors.MAP_WORKERS)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
     assert out == ["1", "1", "1"]
     assert linalg.THREADS == min(2, len(os.sched_getaffinity(0)))

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from hkmu import paper
-from hkmu.machine import MachineFileError, load_machine, machine_from_dict, reference_machine_path
+from hkmu.geometry.machine import MachineFileError
+from hkmu.geometry.machine_file import load_machine, machine_from_dict, reference_machine_path
 
 
 @pytest.fixture()
@@ -155,8 +156,8 @@ def test_collinear_platform_points(raw):
 
 
 def test_tolerance_file_problems(tmp_path, machine):
-    from hkmu.errors import source_errors
-    from hkmu.machine import load_tolerances
+    from hkmu.geometry.machine_file import load_tolerances
+    from hkmu.model.errors import source_errors
 
     with pytest.raises(MachineFileError, match=r"cannot read"):
         load_tolerances(machine, tmp_path)  # a directory
@@ -187,7 +188,7 @@ def test_every_field_is_geometry_or_named_as_not(machine):
     """A field added to :class:`Machine` must be classified: part of the geometry key or not."""
     from dataclasses import fields
 
-    from hkmu.machine import GEOMETRY_FIELDS, Machine
+    from hkmu.geometry.machine import GEOMETRY_FIELDS, Machine
 
     not_geometry = {"name", "source", "notes", "tolerances", "raw", "study"}
     assert set(GEOMETRY_FIELDS) | not_geometry == {f.name for f in fields(Machine)}
@@ -207,7 +208,7 @@ GEOMETRY_EDITS = {
 
 
 def test_geometry_key_ignores_names_and_tolerances_and_sees_every_geometry_change(raw):
-    from hkmu.kinematics import _home_reference
+    from hkmu.geometry.kinematics import _home_reference
 
     base = machine_from_dict(copy.deepcopy(raw), "a.toml")
     same = _variant(raw, lambda r: (r["machine"].update(name="other", notes="n"),
@@ -225,7 +226,7 @@ def test_geometry_key_ignores_names_and_tolerances_and_sees_every_geometry_chang
 
 
 def test_the_geometry_cache_keeps_its_newest_entries_and_does_not_keep_failures():
-    from hkmu.machine import cached_per_geometry
+    from hkmu.geometry.machine import cached_per_geometry
 
     calls = []
 

@@ -1,4 +1,5 @@
-"""Measurements: models, noise, the CSV files and the commands fk / simulate / correct (hkmu.measurement)."""
+"""Measurements: models, noise, the CSV files and the commands fk / simulate / correct
+(hkmu.calibration.measurement)."""
 
 import json
 import math
@@ -7,11 +8,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from hkmu.built import draw, load_built_machine, nominal, write_built_machine
-from hkmu.cli import main
-from hkmu.exceptions import DataFileError
-from hkmu.kinematics import inverse_kinematics
-from hkmu.measurement import (
+from hkmu.calibration.built import draw, load_built_machine, nominal, write_built_machine
+from hkmu.calibration.measurement import (
     COMMAND_COLUMNS,
     model_jacobian,
     predict,
@@ -21,9 +19,12 @@ from hkmu.measurement import (
     simulate,
     write_measurements,
 )
-from hkmu.motion import forward_kinematics
-from hkmu.screws import so3_exp
-from hkmu.validation import random_reachable_poses
+from hkmu.calibration.motion import forward_kinematics
+from hkmu.cli.app import main
+from hkmu.core.exceptions import DataFileError
+from hkmu.core.screws import so3_exp
+from hkmu.geometry.kinematics import inverse_kinematics
+from hkmu.model.validation import random_reachable_poses
 
 FALSE_ALARM = 1e-6
 """Two-sided false-alarm rate of the statistical tests on the simulated noise."""

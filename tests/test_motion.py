@@ -1,4 +1,5 @@
-"""Motion of built machines: nominal and exact FK, corrected commands, the correction study (hkmu.motion)."""
+"""Motion of built machines: nominal and exact FK, corrected commands, the correction study
+(hkmu.calibration.motion)."""
 
 from dataclasses import replace
 
@@ -8,10 +9,8 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from conftest import pose_strategy
-from hkmu.built import draw, nominal
-from hkmu.errors import ErrorModel
-from hkmu.kinematics import inverse_kinematics
-from hkmu.motion import (
+from hkmu.calibration.built import draw, nominal
+from hkmu.calibration.motion import (
     REASON_TARGET,
     actuator_jacobian,
     correct,
@@ -21,7 +20,9 @@ from hkmu.motion import (
     targets_from_cl,
     targets_from_poses,
 )
-from hkmu.validation import exact_pose, random_reachable_poses, terminal_error
+from hkmu.geometry.kinematics import inverse_kinematics
+from hkmu.model.errors import ErrorModel
+from hkmu.model.validation import exact_pose, random_reachable_poses, terminal_error
 
 ROUND_TRIP = 1e-12
 """IK o FK and FK o IK agree to this (m, rad) on the nominal machine (the issue's figure)."""
@@ -53,7 +54,7 @@ def test_nominal_fk_round_trip(machine, prs3_machine, which):
 
 @given(pose_strategy(max_tilt_deg=35, z=(0.1, 0.5)))
 def test_nominal_fk_is_the_inverse_of_the_ik(pose):
-    from hkmu.kinematics import inverse_kinematics as ik
+    from hkmu.geometry.kinematics import inverse_kinematics as ik
 
     m = _machine()
     res = ik(m, pose)
@@ -68,7 +69,7 @@ _M = {}
 
 def _machine():
     if "m" not in _M:
-        from hkmu.machine import load_machine
+        from hkmu.geometry.machine_file import load_machine
 
         _M["m"] = load_machine()
     return _M["m"]
@@ -179,7 +180,7 @@ def test_correct_is_the_inverse_of_fk(seed, poses):
 
 
 def test_chunks_concatenate(machine):
-    from hkmu.motion import concatenate
+    from hkmu.calibration.motion import concatenate
 
     b = draw(machine, 1)
     P = random_reachable_poses(machine, 30, seed=12)
@@ -221,7 +222,7 @@ def test_cl_targets_are_the_pose_targets(machine):
 def test_cl_targets_for_a_general_spindle_axis(prs3_machine):
     import copy
 
-    from hkmu.machine import machine_from_dict
+    from hkmu.geometry.machine_file import machine_from_dict
 
     raw = copy.deepcopy(prs3_machine.raw)
     raw["platform"]["spindle_axis"] = [0.1, 0.05, -1.0]

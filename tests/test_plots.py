@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from matplotlib.font_manager import FontProperties
 
-from hkmu.errors import ErrorModel
-from hkmu.machine import load_machine
-from hkmu.plots import subplots, text_width
+from hkmu.geometry.machine_file import load_machine
+from hkmu.io.plots import subplots, text_width
+from hkmu.model.errors import ErrorModel
 
 
 def test_the_grid_has_the_margins_and_gaps_asked_for():
@@ -46,7 +46,7 @@ def test_the_calibration_figures_of_a_machine_without_errors(tmp_path):
     what they can show, without a warning (warnings fail the tests)."""
     from types import SimpleNamespace
 
-    from hkmu.plots import plot_calibration_errors, plot_calibration_study
+    from hkmu.io.plots import plot_calibration_errors, plot_calibration_study
 
     zeros = np.zeros((3, 40))
     result = SimpleNamespace(before_m=zeros, after_m=zeros, axis_before_rad=zeros, axis_after_rad=zeros,

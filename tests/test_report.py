@@ -15,9 +15,9 @@ from pathlib import Path
 import pytest
 
 from conftest import coarse_settings, three_prs_machine
-from hkmu import report
-from hkmu.cli import main
-from hkmu.report import CALIBRATION_TARGETS, STAGES
+from hkmu.cli.app import main
+from hkmu.io import report
+from hkmu.io.report import CALIBRATION_TARGETS, STAGES
 
 ROOT = Path(__file__).resolve().parents[1]
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -253,7 +253,7 @@ def prs3_study(out: Path) -> int:
 def test_reproduce_a_3prs_head(job, prs3_machine):
     """Machines of the same class work end to end, every stage: e.g. a 3-PRS head (no PRU limb, not
     overconstrained, none of the paper's error names after the first frames)."""
-    from hkmu.errors import source_errors
+    from hkmu.model.errors import source_errors
 
     n_source = sum(e.kind == "source" for e in source_errors(prs3_machine))
     assert n_source == 3 * 26 + 16  # the rules of Sec 2.2 keep dy after each slider
@@ -275,7 +275,7 @@ def perfect_machine_study(out: Path) -> int:
     job): ``out/perfect``."""
     import copy
 
-    from hkmu.machine import load_machine, machine_from_dict
+    from hkmu.geometry.machine_file import load_machine, machine_from_dict
 
     raw = copy.deepcopy(load_machine().raw)
     raw["tolerances"].update(position_m={"parallel": 0.0, "serial": 0.0}, angle_deg={"parallel": 0.0, "serial": 0.0},
@@ -297,7 +297,7 @@ def test_reproduce_a_machine_without_errors(job):
 
 
 def test_the_command_prints_the_newer_stages_from_the_summary(quick_study):
-    from hkmu.cli import _newer_stages_lines
+    from hkmu.cli.analysis import _newer_stages_lines
 
     s = _summary(quick_study)
     lines = _newer_stages_lines(s)

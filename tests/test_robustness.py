@@ -20,19 +20,21 @@ import warnings
 import numpy as np
 import pytest
 
-from hkmu import cli, report
-from hkmu.cli import main
-from hkmu.exceptions import HkmuError, UsageError
-from hkmu.forked import CAN_FORK
-from hkmu.machine import (
+from hkmu.cli import common as cli_common
+from hkmu.cli import geometry as cli_geometry
+from hkmu.cli.app import main
+from hkmu.core.exceptions import HkmuError, UsageError
+from hkmu.core.forked import CAN_FORK
+from hkmu.geometry.machine import MachineFileError
+from hkmu.geometry.machine_file import (
     MAX_FILE_BYTES,
-    MachineFileError,
     load_machine,
     load_tolerances,
     machine_from_dict,
     reference_machine_path,
 )
-from hkmu.workspace import scan_size
+from hkmu.geometry.workspace import scan_size
+from hkmu.io import report
 
 POSE = "10,20,0.05,0.07,0.26"
 
@@ -474,7 +476,7 @@ def test_ctrl_c_is_one_line_exit_130_and_removes_the_temporary_folder(capsys, tm
     out.mkdir()
     (out / "summary.json").write_text("previous")
     code, stdout, err = run(capsys, "reproduce", "--quiet", "--out", str(out))
-    assert code == cli.EXIT_INTERRUPTED == 130 and stdout == "" and err == "hkmu: interrupted\n"
+    assert code == cli_common.EXIT_INTERRUPTED == 130 and stdout == "" and err == "hkmu: interrupted\n"
     assert [p.name for p in tmp_path.iterdir()] == ["study"]
     assert (out / "summary.json").read_text() == "previous"
 
@@ -583,7 +585,7 @@ def test_signal_during_reproduce_in_a_real_process(reproduce_processes, sig, cod
 def test_the_command_leaves_with_mains_code(monkeypatch, code):
     """``hkmu`` (``cli.run``) exits with :func:`main`'s code; after an interruption by ``os._exit``, its
     streams flushed (the real processes above: with SIGINT's -2 otherwise, at times)."""
-    import hkmu.cli as cli
+    import hkmu.cli.app as cli
 
     def leave(c):
         raise SystemExit(f"os._exit({c})")
@@ -615,7 +617,7 @@ def _singular(*a, **k):
 
 
 def test_singular_pose_is_a_result_of_ik_and_one_line_elsewhere(capsys, tmp_path, monkeypatch):
-    from hkmu.errors import ErrorModel
+    from hkmu.model.errors import ErrorModel
 
     monkeypatch.setattr(ErrorModel, "_closure_solve", _singular)  # J_e not invertible at every pose
     code, out, err = run(capsys, "ik", "--pose", POSE, "--json")
@@ -689,7 +691,7 @@ def test_bounds_are_in_the_help(capsys):
     (["accuracy"], "--workspace: required (see hkmu accuracy --help)"),
     (["ik", "--pose", POSE, "--frobnicate"], "--frobnicate: unrecognized argument (see hkmu --help)"),
     (["frob"], "COMMAND: invalid choice: 'frob' (choose from "),
-    ([], "COMMAND: missing; one of info, ik, "),
+    ([], "COMMAND: missing; one of machines, info, ik, "),
     (["validate", "--seed", "-1"], "--seed: must be an integer in [0, 2^63), got -1"),
     (["identify", "--method", "best\nguess"], "--method: invalid choice: 'best\\nguess' (choose from "),
 ])
@@ -736,6 +738,6 @@ def test_genuine_bugs_keep_their_traceback(monkeypatch):
     def bug(args):
         raise ValueError("a bug, not bad input")
 
-    monkeypatch.setattr(cli, "cmd_info", bug)
+    monkeypatch.setattr(cli_geometry, "cmd_info", bug)
     with pytest.raises(ValueError, match="a bug, not bad input"):
         main(["info"])

@@ -1,11 +1,11 @@
-"""Screw algebra identities (hkmu.screws)."""
+"""Screw algebra identities (hkmu.core.screws)."""
 
 import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from hkmu import screws as S
+from hkmu.core import screws as S
 
 vec = st.tuples(*[st.floats(-2, 2)] * 3).map(np.array)
 small_vec = st.tuples(*[st.floats(-1.5, 1.5)] * 3).map(np.array)

@@ -11,12 +11,12 @@ from hypothesis import strategies as st
 from scipy.optimize import linprog, minimize
 
 from conftest import background_job
-from hkmu import tolerancing as tl
-from hkmu.accuracy import exact_norm_stats, exact_stats, monte_carlo, variance_shares
-from hkmu.cli import main
-from hkmu.errors import ErrorModel
-from hkmu.exceptions import DataFileError
-from hkmu.machine import load_machine, load_tolerances
+from hkmu.cli.app import main
+from hkmu.core.exceptions import DataFileError
+from hkmu.design import tolerancing as tl
+from hkmu.geometry.machine_file import load_machine, load_tolerances
+from hkmu.model.errors import ErrorModel
+from hkmu.statistics.accuracy import exact_norm_stats, exact_stats, monte_carlo, variance_shares
 
 GRID = 7
 """A coarse grid (7 x 7 per plane) keeps the tests fast; the benchmark runs the paper's 21 x 21."""
@@ -149,7 +149,7 @@ def test_convexity_claims_on_random_segments():
 def test_monte_carlo_by_workspace_is_the_monte_carlo_of_both_grids(model, tmap):
     """Sampled workspace by workspace on the same machines, the statistics are bit for bit those of
     one run over both grids, and the accuracy study's results of a grid are reused as they are."""
-    from hkmu.accuracy import _MEMO, monte_carlo
+    from hkmu.statistics.accuracy import _MEMO, monte_carlo
 
     _MEMO.clear()
     together = monte_carlo(tmap.M, model.sigmas, 3000, 4)
@@ -486,7 +486,7 @@ def test_after_calibration_columns_are_the_derivative_of_the_covariance(model, c
 def test_after_calibration_is_the_calibration_posterior(model, cal_map):
     """The map's RMS tool-point error is the calibration's predicted one for the same campaign, and
     it stays near the noise floor whatever the tolerances: the floor is set by the measurements."""
-    from hkmu.calibration import estimation_error_covariance, prediction_weights
+    from hkmu.calibration.fit import estimation_error_covariance, prediction_weights
 
     v = model.sigmas**2
     C = cal_map.covariance(v)
@@ -657,7 +657,7 @@ def test_more_starts_reach_the_same_optimum(job):
 def test_cli_fit_paper_needs_the_papers_error_names(capsys, tmp_path):
     """A machine without the paper's error names (here the serial frame 2 loses its dy, which
     Eq 26 lists) cannot be fitted to the paper's figures: one line, exit 2, nothing written."""
-    from hkmu.machine import reference_machine_path
+    from hkmu.geometry.machine_file import reference_machine_path
 
     text = reference_machine_path().read_text()
     serial = 'errors = ["x y z psi theta phi", "x y psi theta phi", "x y psi theta phi"]'
@@ -680,7 +680,7 @@ def zero_angle_model():
     """The shipped machine with its parallel angle tolerances at -0.0 (read as 0): 38 errors held exactly."""
     import copy
 
-    from hkmu.machine import machine_from_dict
+    from hkmu.geometry.machine_file import machine_from_dict
 
     raw = copy.deepcopy(load_machine().raw)
     raw["tolerances"]["angle_deg"]["parallel"] = -0.0
@@ -715,7 +715,7 @@ def test_allocation_and_paper_fit_of_a_machine_with_zero_tolerances(zero_angle_m
 
 
 def test_the_tolerance_check_skips_errors_held_at_zero(zero_angle_model):
-    from hkmu.validation import tolerance_check
+    from hkmu.model.validation import tolerance_check
 
     poses = np.array([[0.1, -0.1, 0.0, 0.0, 0.3], [0.0, 0.2, 0.02, 0.0, 0.28]])
     out = tolerance_check(zero_angle_model, poses, samples_per_pose=2)
@@ -724,7 +724,7 @@ def test_the_tolerance_check_skips_errors_held_at_zero(zero_angle_model):
 
 
 def test_the_allocation_prints_a_dash_for_the_cost_it_cannot_give(tmp_path, capsys):
-    from hkmu.machine import reference_machine_path
+    from hkmu.geometry.machine_file import reference_machine_path
 
     text = reference_machine_path().read_text()
     path = tmp_path / "zero.toml"
@@ -745,8 +745,8 @@ def subnormal_tolerance_job(out) -> int:
     import copy
     import warnings
 
-    from hkmu.machine import machine_from_dict
-    from hkmu.plots import plot_allocation
+    from hkmu.geometry.machine_file import machine_from_dict
+    from hkmu.io.plots import plot_allocation
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")

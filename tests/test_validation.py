@@ -1,4 +1,4 @@
-"""The linear error model against the exact nonlinear model (hkmu.validation)."""
+"""The linear error model against the exact nonlinear model (hkmu.model.validation)."""
 
 from itertools import pairwise
 
@@ -8,9 +8,9 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from conftest import pose_strategy
-from hkmu.errors import ErrorModel
-from hkmu.machine import load_machine
-from hkmu.validation import random_reachable_poses, terminal_error, tolerance_check, validate
+from hkmu.geometry.machine_file import load_machine
+from hkmu.model.errors import ErrorModel
+from hkmu.model.validation import random_reachable_poses, terminal_error, tolerance_check, validate
 
 _M = {}
 
@@ -91,7 +91,7 @@ def test_lstsq_closure_stops_at_round_off(monkeypatch):
     """Gauss-Newton of the lstsq closure stops once its steps are round-off: a handful of steps for
     tolerance-sized errors (waiting for every step to fall below 1e-15 took up to 17), and the
     pose it stops at is the one a further step would not move."""
-    import hkmu.validation as V
+    import hkmu.model.validation as V
 
     model = ErrorModel(load_machine(), "lstsq")
     poses = random_reachable_poses(model.machine, 200, seed=15)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from hkmu import paper
-from hkmu.workspace import orientation_slice, scan_workspace, serial_corners
+from hkmu.geometry.workspace import orientation_slice, scan_workspace, serial_corners
 
 RANGE_TOLERANCE = 0.10  # the acceptance: within 10 % of the paper's ranges
 

@@ -15,10 +15,11 @@ Quick API::
 
 __version__ = "0.1.0"
 
-from .errors import ErrorModel, source_errors  # noqa: E402
-from .kinematics import forward_kinematics_parallel, inverse_kinematics, platform_pose  # noqa: E402
-from .machine import Machine, MachineFileError, load_machine  # noqa: E402
-from .workspace import scan_workspace  # noqa: E402
+from hkmu.geometry.kinematics import forward_kinematics_parallel, inverse_kinematics, platform_pose  # noqa: E402
+from hkmu.geometry.machine import Machine, MachineFileError  # noqa: E402
+from hkmu.geometry.machine_file import load_machine
+from hkmu.geometry.workspace import scan_workspace  # noqa: E402
+from hkmu.model.errors import ErrorModel, source_errors  # noqa: E402
 
 __all__ = [
     "ErrorModel",

@@ -12,7 +12,7 @@ squares, rotations times ``L``):
 
 with ``A`` the actuators' terminal twists (6 x 5).  The residual map ``R`` (6 x n) is linear
 in the errors, so its composite indices have the same exact and Monte Carlo statistics as
-the uncompensated map (:mod:`hkmu.accuracy`); all methods are evaluated on the same sampled
+the uncompensated map (:mod:`hkmu.statistics.accuracy`); all methods are evaluated on the same sampled
 machines.  Methods:
 
 * ``none``: no compensation (``R = J``);
@@ -255,7 +255,7 @@ def exact_machine_compensation(model: ErrorModel, poses, n_machines: int = 20, s
     and after ``iterations`` Newton steps on the exact residual.  The roll about the spindle
     axis is discounted.  Returns the largest sigma_T (um) and sigma_R (deg) of each stage.
     """
-    from hkmu.validation import terminal_error
+    from hkmu.model.validation import terminal_error
 
     m = model.machine
     poses = np.atleast_2d(np.asarray(poses, float))

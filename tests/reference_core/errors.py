@@ -44,7 +44,8 @@ from .kinematics import (
     limb_wrenches,
     serial_joint_axes,
 )
-from hkmu.machine import COMPONENTS, Machine
+from hkmu.model.closure import closure_named
+from hkmu.geometry.machine import COMPONENTS, Machine
 from .screws import cross
 
 CLOSURES = ("paper", "lstsq")
@@ -332,7 +333,7 @@ def source_errors(machine: Machine) -> tuple[SourceError, ...]:
     known = {e.name for e in out}
     unknown = sorted(set(machine.tolerances.overrides) - known)
     if unknown:
-        from hkmu.machine import MachineFileError
+        from hkmu.geometry.machine import MachineFileError
 
         raise MachineFileError(machine.tolerances.source or machine.source, f"tolerances.errors.{unknown[0]}",
                                "not an error of this machine (hkmu errors lists them)")
@@ -469,6 +470,7 @@ class ErrorModel:
             raise ValueError(f"closure must be one of {', '.join(CLOSURES)}, got {closure!r}")
         self.machine = machine
         self.closure = closure
+        self.rule = closure_named(closure)  # what the current exact model (hkmu.model.validation) reads
         self.couple_length = float(couple_length if couple_length is not None else
                                    np.mean([np.linalg.norm(lb.platform_point) for lb in machine.limbs]))
         if self.couple_length <= 0:
@@ -523,7 +525,7 @@ class ErrorModel:
         return self.from_state(ik)
 
     def from_state(self, ik) -> ErrorMap:
-        """Error mapping from an :class:`~hkmu.kinematics.IKResult` (no reachability check)."""
+        """Error mapping from an :class:`~hkmu.geometry.poses.IKResult` (no reachability check)."""
         m = self.machine
         state = ik.state
         batch = state.p.shape[:-1]

@@ -17,7 +17,7 @@ Pose coordinates
 
 Sign conventions that differ from the printed equations
 -------------------------------------------------------
-The loop closure with the conventions of :mod:`hkmu.machine` gives (and the tests check)
+The loop closure with the conventions of :mod:`hkmu.geometry.machine_file` gives (and the tests check)
 
 * Eq (A5): ``x = 0``, ``phi = 0``, ``y = -r_b sin(psi) sin(theta)`` -- as printed.
 * Eq (1): ``d4 = y0 + r_b sin(theta) sin(psi)``, ``d5 = x0`` -- as printed, with the table
@@ -37,7 +37,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from hkmu.machine import Machine
+from hkmu.geometry.machine import Machine
 from .screws import couple_wrench, cross, force_wrench, prismatic_twist, revolute_twist, rotation_xyz
 
 # Reachability reasons, as bit flags so that a batch carries them in one int array.

@@ -6,7 +6,7 @@
 * :mod:`~hkmu.head.mobility`: the screw system of the head: mobility, wrenches, the checks on load.
 """
 
-from .joints import JOINT_TYPES, Joint
-from .topology import Head, Limb
+from hkmu.head.joints import JOINT_TYPES, Joint
+from hkmu.head.topology import Head, Limb
 
 __all__ = ["JOINT_TYPES", "Head", "Joint", "Limb"]

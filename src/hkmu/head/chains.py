@@ -27,10 +27,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..linalg import apply_last, mul_last, mul_t_last, orthonormal_columns_last, solve_small_batch_last
-from ..screws import cross, rotation_xyz, so3_exp_batch_last, so3_log_batch_last
-from .joints import JOINT_TYPES, REASON_PRISMATIC, REASON_STROKE
-from .topology import Head, Limb
+from hkmu.core.linalg import apply_last, mul_last, mul_t_last, orthonormal_columns_last, solve_small_batch_last
+from hkmu.core.screws import cross, rotation_xyz, so3_exp_batch_last, so3_log_batch_last
+from hkmu.head.joints import JOINT_TYPES, REASON_PRISMATIC, REASON_STROKE
+from hkmu.head.topology import Head, Limb
 
 CLOSURE_TOLERANCE = 1e-13
 """Largest loop residual (m, rad) of a converged pose."""
@@ -173,7 +173,7 @@ def _projected(J: np.ndarray, vectors: np.ndarray) -> tuple[tuple, np.ndarray]:
 
 def _joint_steps(basis: tuple, rhs: np.ndarray) -> np.ndarray:
     """``J^+ rhs`` (m, N) from the Gram-Schmidt ``J = Q U`` and rhs (6, N)."""
-    from ..linalg import back_substitute_last
+    from hkmu.core.linalg import back_substitute_last
 
     Q, U = basis
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):

@@ -2,7 +2,7 @@
 
 Such a limb -- an actuated slider at ``A`` along ``s``, an R joint on the carriage, a link of
 length ``a``, a U or S joint at the platform point ``B`` -- becomes the joints P, R, U (or S) at
-the home pose of the closed-form kinematics (:func:`hkmu.kinematics.home_pose`: no tilt, limb 1
+the home pose of the closed-form kinematics (:func:`hkmu.geometry.kinematics.home_pose`: no tilt, limb 1
 at mid stroke): P at ``A`` along ``s`` (its value the slider's ``d``), R at the carriage point
 ``M`` about ``s_R``, U at ``B`` about ``s_R`` then the platform axis ``R u``, or S at ``B`` split
 along the link, ``(R u) x link`` and ``R u`` -- the axes and frames of the closed-form path, so
@@ -15,16 +15,16 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .joints import Joint, spherical_axes
-from .topology import Head, Limb
+from hkmu.head.joints import Joint, spherical_axes
+from hkmu.head.topology import Head, Limb
 
 if TYPE_CHECKING:
-    from ..machine import Machine
+    from hkmu.geometry.machine import Machine
 
 
 def head_from_classic(machine: Machine) -> Head:
     """The head of a machine read from ``[[limbs]]`` (the closed-form class), as joint chains."""
-    from ..kinematics import LimbState, home_pose, inverse_kinematics
+    from hkmu.geometry.kinematics import LimbState, home_pose, inverse_kinematics
 
     ik = inverse_kinematics(machine, home_pose(machine), check=False)
     st = ik.state

@@ -14,13 +14,13 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..linalg import solve_small, sym_eig3
-from ..machine import cached_per_geometry
-from . import chains
+from hkmu.core.linalg import solve_small, sym_eig3
+from hkmu.geometry.machine import cached_per_geometry
+from hkmu.geometry.poses import NominalFK
+from hkmu.head import chains
 
 if TYPE_CHECKING:
-    from ..machine import Machine
-    from ..motion import NominalFK
+    from hkmu.geometry.machine import Machine
 
 START_TILT_DEG = 60.0
 START_STEP_DEG = 4.0
@@ -34,7 +34,9 @@ def start_table(machine: Machine):
     once per geometry."""
     from scipy.spatial import cKDTree
 
-    from ..kinematics import REASON_SERIAL_STROKE, REASON_STROKE, inverse_kinematics
+    from hkmu.geometry.kinematics import inverse_kinematics
+    from hkmu.geometry.poses import REASON_SERIAL_STROKE
+    from hkmu.head.joints import REASON_STROKE
 
     head = machine.head
     span = float(np.ptp(machine.strokes[:head.n_actuators]))
@@ -80,9 +82,8 @@ def _damped_step(machine: Machine, dp, c, step, cl, err):
 
 def nominal_fk(machine: Machine, d, guess=None, *, tol: float, polish: float, max_iter: int = 40) -> NominalFK:
     """Pose of the nominal machine for commands ``d`` (N, 5) (see the module docstring), as
-    :class:`hkmu.motion.NominalFK`."""
-    from ..kinematics import table_origin
-    from ..motion import NominalFK
+    :class:`hkmu.geometry.poses.NominalFK`."""
+    from hkmu.geometry.poses import table_origin
 
     head = machine.head
     n = head.n_actuators

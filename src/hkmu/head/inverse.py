@@ -2,9 +2,9 @@
 
 :func:`inverse_kinematics` assembles the head (:func:`hkmu.head.chains.close_head`) at poses
 ``(psi, theta, x0, y0, z0)`` and places the worktable with the serial module, returning the same
-:class:`~hkmu.kinematics.IKResult` as the closed-form path, whose ``state`` is a
+:class:`~hkmu.geometry.poses.IKResult` as the closed-form path, whose ``state`` is a
 :class:`HeadState`.  :func:`joint_axes` and :func:`wrenches` give what
-:func:`hkmu.kinematics.limb_joint_axes` and :func:`hkmu.kinematics.limb_wrenches` give for the
+:func:`hkmu.geometry.kinematics.limb_joint_axes` and :func:`hkmu.geometry.kinematics.limb_wrenches` give for the
 closed-form class.  Batch first at this level: poses (..., 5).
 """
 
@@ -15,12 +15,20 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from . import chains, mobility
-from .topology import Head
+from hkmu.core.linalg import sym_eig3
+from hkmu.geometry.poses import (
+    REASON_SERIAL_STROKE,
+    REASON_TEXT,
+    IKResult,
+    JointAxes,
+    joint_twists,
+    serial_displacements,
+)
+from hkmu.head import chains, mobility
+from hkmu.head.topology import Head
 
 if TYPE_CHECKING:
-    from ..kinematics import IKResult, JointAxes
-    from ..machine import Machine
+    from hkmu.geometry.machine import Machine
 
 
 @dataclass(frozen=True, eq=False)
@@ -77,7 +85,6 @@ def inverse_kinematics(machine: Machine, pose: np.ndarray, check: bool = True) -
     the serial module places the worktable.  With ``check``: reachability and its reasons (no
     closure, strokes, joint limits, singularity) and the joint deflections per limb.
     """
-    from ..kinematics import REASON_SERIAL_STROKE, IKResult, serial_displacements
 
     head = machine.head
     shape = pose.shape[:-1]
@@ -106,7 +113,6 @@ def inverse_kinematics(machine: Machine, pose: np.ndarray, check: bool = True) -
 def singular(head: Head, cl: chains.Closure, psi: np.ndarray) -> np.ndarray:
     """Poses (N,) whose actuators' Jacobian ``d(d) / d(z, L psi, L theta)`` has a condition number
     above :data:`hkmu.head.chains.SINGULAR_CONDITION` (or is not finite)."""
-    from ..linalg import sym_eig3
 
     ok = cl.residual < chains.REACHED
     out = ~ok
@@ -134,8 +140,7 @@ def _closure_of(head: Head, state: HeadState) -> chains.Closure:
 
 def joint_axes(machine: Machine, state) -> list[JointAxes]:
     """The one-DOF joints of every limb at the poses of ``state`` (batch (...)), as
-    :class:`~hkmu.kinematics.JointAxes` (the local frames of the error model sit on them)."""
-    from ..kinematics import JointAxes
+    :class:`~hkmu.geometry.poses.JointAxes` (the local frames of the error model sit on them)."""
 
     head = machine.head
     batch = state.p.shape[:-1]
@@ -152,8 +157,7 @@ def joint_axes(machine: Machine, state) -> list[JointAxes]:
 
 
 def twists_of(axes: JointAxes) -> np.ndarray:
-    """Unit joint twists (..., n, 6) of a limb's :class:`~hkmu.kinematics.JointAxes`."""
-    from ..kinematics import joint_twists
+    """Unit joint twists (..., n, 6) of a limb's :class:`~hkmu.geometry.poses.JointAxes`."""
 
     return joint_twists(axes)
 
@@ -189,7 +193,6 @@ def _limit_parts(lb, dev: np.ndarray, cones: dict) -> list[str]:
 
 def explain(machine: Machine, result: IKResult, index=()) -> str:
     """One-line reason for the pose at ``index`` of a head of joint chains ("" when reachable)."""
-    from ..kinematics import REASON_TEXT
 
     code = int(np.asarray(result.reasons)[index])
     if code == 0:

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 REASON_STROKE = 2
-"""Reachability bits (:mod:`hkmu.kinematics`), one per limit kind: an actuated joint outside its stroke;"""
+"""Reachability bits (:mod:`hkmu.geometry.kinematics`), one per limit kind: an actuated joint outside its stroke;"""
 REASON_REVOLUTE = 4
 REASON_UNIVERSAL = 8
 REASON_SPHERICAL = 16

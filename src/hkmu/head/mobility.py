@@ -1,7 +1,7 @@
 """The head's screw system: constraint and actuation wrenches of any limb, mobility, checks on load.
 
 With twists ``(omega, v)`` and wrenches ``(m, f)`` the reciprocal product is the dot product
-(:mod:`hkmu.screws`), so a limb's *constraint wrenches* are the null space of its joint twists
+(:mod:`hkmu.core.screws`), so a limb's *constraint wrenches* are the null space of its joint twists
 (paper Eqs 5, 8 by reciprocity) and its *actuation wrench* is reciprocal to its passive joints
 but not to the driven one (Eqs 6, 9).  Both are computed, never listed per limb type:
 
@@ -25,9 +25,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..screws import cross
-from .joints import JOINT_TYPES
-from .topology import Head, Limb
+from hkmu.core.screws import cross
+from hkmu.head.joints import JOINT_TYPES
+from hkmu.head.topology import Head, Limb
 
 RANK_TOLERANCE = 1e-9
 """Singular values below this (relative to the largest) count as zero in ranks and null spaces."""
@@ -221,7 +221,7 @@ def check_head(head: Head) -> tuple[str, str] | None:
     free, and with the actuators locked no motion left (not singular); then the head must assemble
     at the tilts of :data:`CHECK_TILTS_DEG` with the same mobility.
     """
-    from .chains import REACHED, close_head
+    from hkmu.head.chains import REACHED, close_head
 
     if head.n_actuators != 3:
         return "head.limbs", (f"a 1T2R head needs 3 actuated joints (one per limb, actuated = true), "

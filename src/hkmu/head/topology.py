@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from .joints import ACTUATED_TYPES, JOINT_TYPES, Joint, spherical_axes, unit
+from hkmu.head.joints import ACTUATED_TYPES, JOINT_TYPES, Joint, spherical_axes, unit
 
 
 @dataclass(frozen=True, eq=False)
@@ -274,7 +274,7 @@ def _stud(raw: list[dict], k: int, origin: np.ndarray) -> np.ndarray:
 
 
 def parse_limb(r: Any, index: int, origin: np.ndarray, limb_name: tuple[str, str], error_lists) -> Limb:
-    """One ``[[head.limbs]]`` table (``r`` a reader of :mod:`hkmu.machine`)."""
+    """One ``[[head.limbs]]`` table (``r`` a reader of :mod:`hkmu.geometry.machine_file`)."""
     name = r.name("name", str(index + 1), *limb_name)
     tables = r.array_of_tables("joints")
     if not tables:

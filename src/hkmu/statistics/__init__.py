@@ -1,0 +1,3 @@
+"""What the error model says over a workspace: composite error indices, compensability,
+residual errors after compensation, tolerance design.
+"""

@@ -1,0 +1,899 @@
+"""Composite error indices and their statistics over the workspaces (paper Sec 3, Eq 25).
+
+* :func:`cei`: ``sigma_T`` and ``sigma_R``, the norms of the linear and angular parts of
+  the terminal error twist (Eq 25).
+* Source errors are independent, ``N(0, sigma_k^2)`` with ``sigma_k = tol_k / 6``; a Monte
+  Carlo sample is one built machine, its error vector the same at every pose.
+* :func:`monte_carlo`: the samples are drawn once (fixed seed, in fixed blocks) and every
+  pose is evaluated against all of them with one matrix product per chunk of poses
+  (two worker threads with single-threaded BLAS); results do not depend on the chunking.
+* :func:`exact_norm_stats`: the twist is Gaussian with covariance ``J Sigma J^T``, so the
+  mean, RMS and percentiles of the norm of its 3-D parts follow without sampling (a
+  quadrature over the sphere in the eigenbasis of the 3 x 3 covariance).
+* :func:`variance_shares`: each error's, limb's and module's share of ``E sigma^2``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from hkmu import paper
+from hkmu.core.distributions import chi2_quantile, special
+from hkmu.core.linalg import THREADS, run_chunks, single_threaded_blas
+from hkmu.core.screws import ANGULAR, LINEAR
+from hkmu.geometry.kinematics import inverse_kinematics
+from hkmu.model.errors import ErrorModel
+
+PERCENTILE = 99.73
+"""The stable high percentile reported per pose (3 sigma of a normal variable)."""
+SAMPLE_BLOCK = 4096
+"""Samples are drawn in blocks of this size, block k from the seed (seed, k)."""
+MAX_SAMPLES = 2_000_000
+FULL_SORT_SAMPLES = 20_000
+"""Up to this many samples the percentile comes from a full partition of all values."""
+
+
+def cei(twist) -> tuple[np.ndarray, np.ndarray]:
+    r"""Composite error indices of Eq (25) of terminal twists ``(omega, v)`` (..., 6).
+
+    .. math:: \sigma_T = \lVert v \rVert,\qquad \sigma_R = \lVert \omega \rVert
+
+    Returns ``(sigma_T, sigma_R)`` in m and rad, each shape (...).
+    """
+    t = np.asarray(twist, float)
+    return np.linalg.norm(t[..., LINEAR], axis=-1), np.linalg.norm(t[..., ANGULAR], axis=-1)
+
+
+# ---------------------------------------------------------------------------------------
+# Grids
+# ---------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class Grid:
+    """A workspace study grid: one (a, b) plane per height z0.
+
+    Attributes
+    ----------
+    workspace : str
+        ``"orientation"`` (a = psi, b = theta, deg; x0 = y0 = 0) or ``"position"``
+        (a = x0, b = y0, m; psi = theta = 0).
+    planes : ndarray (n_planes,)   z0, m.
+    a, b : ndarray (n,), (m,)   the two grid coordinates (deg or m).
+    poses : ndarray (n_planes, n, m, 5)   (psi, theta, x0, y0, z0), rad and m.
+    reachable : ndarray of bool (n_planes, n, m)
+    """
+
+    workspace: str
+    planes: np.ndarray
+    a: np.ndarray
+    b: np.ndarray
+    poses: np.ndarray
+    reachable: np.ndarray
+    a_label: str
+    b_label: str
+
+    @property
+    def shape(self):
+        return self.reachable.shape
+
+    def fill(self, values) -> np.ndarray:
+        """Grid-shaped array from values at the reachable poses (in ``poses[reachable]`` order), NaN elsewhere."""
+        arr = np.full(self.shape, np.nan)
+        arr[self.reachable] = values
+        return arr
+
+
+def study_grid(machine, workspace: str, n: int = 21, planes=None) -> Grid:
+    """The study's grids, ``n x n`` points per plane: the machine file's ``[study]`` ranges, or for a
+    file without one the paper's, orientation psi, theta in [-40, 40] deg, or position x0 in
+    [-0.10, 0.10], y0 in [-0.17, 0.17] m, each at the planes z0 = 0.15, 0.25, 0.35 m.  ``planes``
+    (m) replaces the heights."""
+    if not 2 <= n <= 401:
+        raise ValueError(f"grid resolution must be in [2, 401] points per axis, got {n}")
+    study = getattr(machine, "study", None)
+    if workspace not in ("orientation", "position"):
+        raise ValueError(f"workspace must be orientation or position, got {workspace!r}")
+    if study is not None:
+        g = study.orientation if workspace == "orientation" else study.position
+        planes = np.asarray(g["z0"] if planes is None else planes, float)
+        if workspace == "orientation":
+            a, b = np.degrees(np.linspace(*g["psi"], n)), np.degrees(np.linspace(*g["theta"], n))
+        else:
+            a, b = np.linspace(*g["x0"], n), np.linspace(*g["y0"], n)
+    else:
+        planes = np.asarray(paper.WORKING_PLANES_M if planes is None else planes, float)
+        if workspace == "orientation":
+            a = b = np.linspace(-paper.ORIENTATION_GRID_DEG, paper.ORIENTATION_GRID_DEG, n)
+        else:
+            a, b = np.linspace(*paper.WORKSPACE_RANGES["x_m"], n), np.linspace(*paper.WORKSPACE_RANGES["y_m"], n)
+    if workspace == "orientation":
+        A, B, Z = np.meshgrid(np.radians(a), np.radians(b), planes, indexing="ij")
+        poses = np.stack([A, B, 0 * A, 0 * A, Z], -1)
+        labels = ("psi (deg)", "theta (deg)")
+    else:
+        A, B, Z = np.meshgrid(a, b, planes, indexing="ij")
+        tilt = (study.position["psi"], study.position["theta"]) if study is not None else (0.0, 0.0)
+        poses = np.stack([0 * A + tilt[0], 0 * A + tilt[1], A, B, Z], -1)
+        labels = ("x0 (m)", "y0 (m)")
+    poses = np.moveaxis(poses, 2, 0)  # (n_planes, n, n, 5)
+    reachable = inverse_kinematics(machine, poses).reachable
+    return Grid(workspace=workspace, planes=planes, a=a, b=b, poses=poses, reachable=reachable,
+                a_label=labels[0], b_label=labels[1])
+
+
+# ---------------------------------------------------------------------------------------
+# Results by the content of their inputs
+# ---------------------------------------------------------------------------------------
+
+
+class _Memo:
+    """The last results of an expensive statistic, by the content of its inputs.
+
+    A study evaluates the same maps more than once (no compensation is the accuracy study; a
+    method's compensated set is often the same in two comparisons), and the statistics are
+    pure functions of the maps, the sigmas and the settings: equal inputs give a copy of the
+    stored result.
+    """
+
+    def __init__(self, size: int = 32):
+        self.size = size
+        self._results: OrderedDict[bytes, dict] = OrderedDict()
+        self._lock = threading.Lock()
+
+    @staticmethod
+    def key(*arrays, **settings) -> bytes:
+        h = hashlib.blake2b(digest_size=20)
+        for a in arrays:
+            a = np.ascontiguousarray(a, dtype=float)
+            h.update(repr(a.shape).encode())
+            h.update(a.data)
+        h.update(repr(sorted(settings.items())).encode())
+        return h.digest()
+
+    def get(self, key: bytes, compute: Callable[[], dict]) -> dict:
+        with self._lock:
+            hit = self._results.get(key)
+            if hit is not None:
+                self._results.move_to_end(key)
+        if hit is None:
+            hit = compute()
+            with self._lock:
+                self._results[key] = hit
+                while len(self._results) > self.size:
+                    self._results.popitem(last=False)
+        return {name: {k: np.array(v) for k, v in d.items()} for name, d in hit.items()}
+
+
+    def clear(self) -> None:
+        with self._lock:
+            self._results.clear()
+
+
+_MEMO = _Memo()
+
+
+def clear_cache() -> None:
+    """Forget the stored statistics (see :class:`_Memo`) and the kept standard normal draws
+    (:func:`standard_normals`); for timing the computations themselves."""
+    _MEMO.clear()
+    with _NORMALS_LOCK:
+        _NORMALS.clear()
+
+
+# ---------------------------------------------------------------------------------------
+# Exact statistics of the norm of a 3-D Gaussian
+# ---------------------------------------------------------------------------------------
+
+
+def _sphere_rule(n: int = 20):
+    """Gauss-Legendre rule on one octant of the unit sphere, normalised to a mean over directions.
+
+    Returns the squared components of the nodes (k, 3) and weights (k,) summing to 1.
+    """
+    x, w = np.polynomial.legendre.leggauss(n)
+    t = (x + 1) * np.pi / 4  # [0, pi/2]
+    wt = w * np.pi / 4
+    th, ph = np.meshgrid(t, t, indexing="ij")
+    wth, wph = np.meshgrid(wt, wt, indexing="ij")
+    u = np.stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)], -1).reshape(-1, 3)
+    weights = (wth * wph * np.sin(th)).reshape(-1)
+    return u**2, weights / weights.sum()
+
+
+_U2, _W = _sphere_rule(20)
+_COARSE = (_sphere_rule(6), _sphere_rule(12))
+_SQRT_2_PI = math.sqrt(2.0 / math.pi)
+_SQRT_HALF = math.sqrt(0.5)
+
+
+def sphere_rule() -> tuple[np.ndarray, np.ndarray]:
+    """The rule of :func:`exact_norm_stats`: squared node components (k, 3) and weights (k,), for
+    code that differentiates the same quadrature (:mod:`hkmu.design.tolerancing`)."""
+    return _U2, _W
+
+
+def norm_mean(lam) -> np.ndarray:
+    r"""Exact :math:`E\lVert x\rVert` of :math:`x \sim N(0, \mathrm{diag}(\lambda))` from the eigenvalues
+    ``lam`` (..., 3) >= 0: :math:`2\sqrt{2/\pi}\,R_G(\lambda_1, \lambda_2, \lambda_3)`.
+
+    The mean over directions of :math:`b(w) = (\sum_i \lambda_i w_i^2)^{1/2}` is Carlson's symmetric
+    elliptic integral :math:`R_G` (the same integral gives the area of an ellipsoid), exact where
+    a quadrature on the sphere loses digits near a rank-1 covariance (a kink of ``b``).
+    """
+    lam = np.maximum(np.asarray(lam, float), 0.0)
+    return 2 * _SQRT_2_PI * special().elliprg(lam[..., 0], lam[..., 1], lam[..., 2])
+
+
+def norm_mean_gradient(lam) -> np.ndarray:
+    r"""Derivatives of :func:`norm_mean` with respect to the eigenvalues, (..., 3).
+
+    .. math:: \frac{\partial R_G(x, y, z)}{\partial z} = \tfrac14\big(R_F(x, y, z)
+              - \tfrac{z}{3} R_D(x, y, z)\big)
+
+    (and cyclically).  The derivative is infinite where the other two eigenvalues vanish (a
+    rank-1 covariance); they are floored at 1e-12 of the largest, which keeps it finite.  Where
+    all three vanish it is reported as infinite (computed at 1, without overflow).
+    """
+    lam = np.maximum(np.asarray(lam, float), 0.0)
+    zero = lam.max(axis=-1, keepdims=True) <= 0.0
+    lam = np.where(zero, 1.0, lam)
+    floor = 1e-12 * lam.max(axis=-1, keepdims=True)
+    lf = np.maximum(lam, floor)
+    out = np.empty_like(lf)
+    for i, (j, k) in enumerate(((1, 2), (0, 2), (0, 1))):
+        x, y, z = lf[..., j], lf[..., k], lf[..., i]
+        out[..., i] = 0.25 * (special().elliprf(x, y, z) - z * special().elliprd(x, y, z) / 3.0)
+    return np.where(zero, np.inf, 2 * _SQRT_2_PI * out)
+
+
+CHI3_PDF_ZERO_ABOVE = 40.0
+"""``x^2 exp(-x^2/2)`` is below the smallest double from about x = 38.9: :func:`chi3_pdf` evaluates
+larger arguments at this one (0.0) instead of overflowing ``x * x``."""
+
+
+def chi3_pdf(x) -> np.ndarray:
+    r"""Density of the :math:`\chi_3` law, :math:`\sqrt{2/\pi}\,x^2 e^{-x^2/2}`."""
+    x = np.minimum(np.asarray(x, float), CHI3_PDF_ZERO_ABOVE)  # beyond it the density is 0.0 in doubles
+    return _SQRT_2_PI * x * x * np.exp(-0.5 * x * x)
+
+
+def exact_norm_stats(C, percentile: float = PERCENTILE, rtol: float = 1e-12) -> dict[str, np.ndarray]:
+    r"""Mean, RMS and a percentile of :math:`\lVert x \rVert`, :math:`x \sim N(0, C)`, C (..., 3, 3).
+
+    Write :math:`x = \Lambda^{1/2} z` in the eigenbasis of C with :math:`z = \rho\,w`
+    standard normal (:math:`\rho \sim \chi_3`, direction :math:`w` uniform on the sphere).
+    Then :math:`\lVert x\rVert = \rho\,b(w)` with :math:`b(w)^2 = \sum_i \lambda_i w_i^2`, so
+
+    .. math::
+        P(\lVert x\rVert \le r) = \overline{F_{\chi_3}(r / b(w))},\qquad
+        E\lVert x\rVert = 2\sqrt{2/\pi}\;\overline{b(w)},
+
+    the mean exactly (:func:`norm_mean`, Carlson's :math:`R_G`), the distribution's mean
+    over directions by a Gauss rule on the sphere; smooth even for a singular C.  The
+    percentile by Halley's method (:func:`_norm_percentile`), started from the moment-matched
+    :math:`c\,\chi^2_\nu` approximation of :math:`\lVert x\rVert^2`, to the relative tolerance
+    ``rtol`` of the rule's equation; the rule itself is exact to round-off for an isotropic C and
+    within 1.2e-11 (rank 2) and 9.2e-10 (rank 1) of the closed forms of singular ones (tested).
+    ``RMS = sqrt(tr C)``.  The last results are kept by the content of ``C``
+    (:class:`_Memo`).
+
+    Returns
+    -------
+    dict with ``mean``, ``rms``, ``p`` (the percentile), each shape (...); same unit as sqrt(C).
+    """
+    C = np.asarray(C, float)
+
+    def compute() -> dict:
+        with single_threaded_blas():
+            lam = np.maximum(np.linalg.eigvalsh(C), 0.0)
+            batch = lam.shape[:-1]
+            lam = lam.reshape(-1, 3)
+            b = np.sqrt(lam @ _U2.T)  # (P, k): b(w) at the nodes
+            mean = norm_mean(lam)
+            p = _norm_percentile(lam, b, percentile / 100.0, rtol).reshape(batch)
+        return {"stats": {"mean": mean.reshape(batch), "rms": np.sqrt(np.trace(C, axis1=-2, axis2=-1)), "p": p}}
+
+    return _MEMO.get(_Memo.key(C, kind="exact", percentile=percentile, rtol=rtol), compute)["stats"]
+
+
+def _norm_percentile(lam: np.ndarray, b: np.ndarray, p: float, rtol: float, rules=None,
+                     weights: np.ndarray | None = None) -> np.ndarray:
+    r"""The root ``r`` of :math:`\overline{F_{\chi_3}(r / b)} = p` per row, by Halley's method.
+
+    ``lam`` (P, 3) ascending eigenvalues, ``b`` (P, k) the scale at the nodes of the rule
+    with ``weights`` (default the fine rule ``_W``); ``rules`` the coarser rules to start from.
+    The start: the moment-matched :math:`c\,\chi^2_\nu` quantile, refined on coarser rules
+    of the sphere (``_COARSE``: 36, then 144 nodes; their roots are within 2e-4 and 2e-6).
+    Halley's error falls as the cube of its step
+    (relative error after a step of relative size ``s`` below ``1000 s^3``, safely), so the
+    iteration stops for a pose once that bound is below ``rtol``.
+    """
+    s1, s2 = lam.sum(-1), (lam**2).sum(-1)
+    pos = s1 > 0
+    r = np.zeros(len(lam))
+    c = np.where(pos, s2 / np.where(pos, s1, 1.0), 1.0)
+    nu = np.where(pos, s1**2 / np.where(pos, s2, 1.0), 1.0)
+    r[pos] = np.sqrt(c[pos] * chi2_quantile(p, nu[pos]))
+    q3 = chi2_quantile(p, 3)
+    lo, hi = np.sqrt(lam[:, 0] * q3), np.sqrt(lam[:, 2] * q3)
+    active = np.flatnonzero(pos)
+    lam, lo, hi, ra = lam[active], lo[active], hi[active], r[active]
+    for u2, w in (_COARSE if rules is None else rules):  # each rule's root starts the next, finer one
+        ra = _halley(ra, 1.0 / np.maximum(np.sqrt(lam @ u2.T), 1e-300), w, p, lo, hi, 1e-6)
+    r[active] = _halley(ra, 1.0 / np.maximum(b[active], 1e-300), _W if weights is None else weights, p, lo, hi, rtol)
+    return r
+
+
+def _halley(r: np.ndarray, inv_b: np.ndarray, weights: np.ndarray, p: float, lo: np.ndarray, hi: np.ndarray,
+            rtol: float, max_iter: int = 30) -> np.ndarray:
+    r"""Halley's iteration for :math:`\sum_k w_k F_{\chi_3}(r\,/\,b_k) = p`, rows (A,), nodes (A, k).
+
+    With :math:`x = r/b`, :math:`e = \exp(-x^2/2)` and :math:`g = \sqrt{2/\pi}\,x\,e`:
+    :math:`F_{\chi_3}(x) = \mathrm{erf}(x/\sqrt 2) - g`, :math:`f_{\chi_3}(x) = g\,x` and
+    :math:`f_{\chi_3}'(x) = g\,(2 - x^2)`, all from one exponential; the iterates are kept in
+    ``[lo, hi]`` (the quantiles of :math:`\sqrt{\lambda_{min}}\,\chi_3` and
+    :math:`\sqrt{\lambda_{max}}\,\chi_3`, which bracket the root).
+    """
+    r = r.copy()
+    active = np.arange(len(r))
+    stop = (rtol / 1000.0) ** (1.0 / 3.0)
+    for _ in range(max_iter):
+        if active.size == 0:
+            break
+        rr, ib = r[active], inv_b[active]
+        x = rr[:, None] * ib
+        x2 = x * x
+        g = _SQRT_2_PI * x * np.exp(-0.5 * x2)
+        F = (special().erf(x * _SQRT_HALF) - g) @ weights - p
+        gx = g * ib
+        f = (gx * x) @ weights
+        fp = (gx * ib * (2.0 - x2)) @ weights
+        den = 2.0 * f * f - F * fp
+        step = np.where(den > 0, 2.0 * F * f / np.where(den > 0, den, 1.0), F / np.where(f > 0, f, np.inf))
+        new = np.clip(rr - step, lo[active], hi[active])
+        r[active] = new
+        active = active[np.abs(new - rr) > stop * rr]
+    return r
+
+
+def twist_covariance(J, sigmas) -> np.ndarray:
+    """Covariance ``J diag(sigma^2) J^T`` of the terminal twist, (..., 6, 6)."""
+    J = np.asarray(J, float)
+    return np.einsum("...ik,k,...jk->...ij", J, np.asarray(sigmas, float) ** 2, J)
+
+
+def exact_stats(J, sigmas, percentile: float = PERCENTILE, rtol: float = 1e-12) -> dict[str, dict[str, np.ndarray]]:
+    """Exact per-pose statistics of sigma_T (m) and sigma_R (rad) for maps J (..., 6, n)
+    (the percentile to the relative tolerance ``rtol``, see :func:`exact_norm_stats`)."""
+    C = twist_covariance(J, sigmas)
+    return {"sigma_T": exact_norm_stats(C[..., LINEAR, LINEAR], percentile, rtol),
+            "sigma_R": exact_norm_stats(C[..., ANGULAR, ANGULAR], percentile, rtol)}
+
+
+# ---------------------------------------------------------------------------------------
+# Monte Carlo
+# ---------------------------------------------------------------------------------------
+
+
+def draw_samples(sigmas, n_samples: int, seed: int = 0, *, workers: int = 1, order: np.ndarray | None = None
+                 ) -> np.ndarray:
+    """Error vectors, shape (n_samples, n_errors): block k of SAMPLE_BLOCK samples from seed (seed, k).
+
+    The same seed gives the same machines whatever is evaluated with them (and however many
+    ``workers`` threads draw the blocks): the standard normal draws scaled by ``sigmas``
+    (:func:`standard_normals`, kept for the next call with the same sizes and seed); with
+    ``order`` (n_errors,), their columns in that order (the same numbers).
+    """
+    sigmas = np.asarray(sigmas, float)
+    if not 1 <= n_samples <= MAX_SAMPLES:
+        raise ValueError(f"samples must be in [1, {MAX_SAMPLES}] (use the exact method for exact statistics), "
+                         f"got {n_samples}")
+    Z = standard_normals(n_samples, len(sigmas), seed, workers=workers)
+    if order is None:
+        return Z * sigmas
+    D = np.take(Z, order, axis=-1)  # one new array, scaled in place (np.take: 1.7x Z[:, order] here)
+    D *= sigmas[order]
+    return D
+
+
+NORMALS_KEPT_BYTES = 256 * 2**20
+"""The last standard normal draws are kept up to this size (10^5 machines x 94 errors: 75 MB): a
+study's Monte Carlo runs (both workspaces, the compensation's methods, the tolerance checks) draw
+the same machines from the same seed."""
+_NORMALS: dict = {}
+_NORMALS_LOCK = threading.Lock()
+
+
+def standard_normals(n_samples: int, n_errors: int, seed: int = 0, *, workers: int = 1) -> np.ndarray:
+    """Standard normal draws (n_samples, n_errors), block k of SAMPLE_BLOCK rows from the seed (seed, k);
+    read-only, the last ones kept (:data:`NORMALS_KEPT_BYTES`)."""
+    key = (int(n_samples), int(n_errors), seed)
+    with _NORMALS_LOCK:
+        hit = _NORMALS.get(key)
+    if hit is not None:
+        return hit
+    n_blocks = -(-n_samples // SAMPLE_BLOCK)
+    Z = np.empty((n_blocks * SAMPLE_BLOCK, n_errors))
+
+    def draw(rows: slice) -> None:
+        np.random.default_rng([seed, rows.start // SAMPLE_BLOCK]).standard_normal(out=Z[rows])
+
+    run_chunks(len(Z), SAMPLE_BLOCK, draw, workers)
+    Z = Z[:n_samples]
+    Z.flags.writeable = False
+    if Z.nbytes <= NORMALS_KEPT_BYTES:
+        with _NORMALS_LOCK:
+            _NORMALS.clear()
+            _NORMALS[key] = Z
+    return Z
+
+
+def monte_carlo(J, sigmas, n_samples: int = 100_000, seed: int = 0, *, percentile: float = PERCENTILE,
+                chunk: int = 32, workers: int = THREADS, progress: Callable[[int, int], None] | None = None,
+                support: np.ndarray | None = None) -> dict[str, dict[str, np.ndarray]]:
+    """Monte Carlo statistics of sigma_T and sigma_R at every pose against the same machines.
+
+    Every chunk of poses is multiplied with the samples block by block (one GEMM per block
+    of ``SAMPLE_BLOCK`` samples, then the squares and sums).  The percentile is the order
+    statistic of all samples (numpy's linear interpolation); to avoid sorting, only the
+    values above a threshold below it are kept (:class:`_Tally`).
+
+    Parameters
+    ----------
+    J : ndarray (P, 6, n)
+        Error maps of the poses.
+    sigmas : ndarray (n,)
+        Standard deviations of the errors, SI.
+    n_samples, seed : int
+        Number of machines and the seed (see :func:`draw_samples`).
+    chunk : int
+        Poses per matrix product; results do not depend on it.
+    workers : int
+        Threads, each with single-threaded BLAS.
+    support : ndarray (6, n) of bool, optional
+        The columns in which each row of the maps may be non-zero, the same at every pose (the
+        others are exactly 0 at every pose: checked).  Rows with fewer columns cost fewer
+        products when the supports are nested (:func:`row_plan`; :func:`concentrate_columns`
+        makes them so).  None: every column of every row, the products of the plain maps.
+
+    Returns
+    -------
+    dict
+        ``sigma_T``, ``sigma_R`` -> ``mean``, ``rms``, ``p``, ``max``, ``sem`` (standard error
+        of the mean), each (P,), in m and rad.  The last results are kept by the content of
+        ``J`` and ``sigmas`` and the settings (:class:`_Memo`).
+    """
+    J = np.ascontiguousarray(J, dtype=float)
+    plan = row_plan(np.ones(J.shape[-2:], bool) if support is None else support)
+    if support is not None and np.any(J[:, ~np.asarray(support, bool)]):
+        raise ValueError("the error maps are not zero outside the given support")
+    key = _Memo.key(J, sigmas, kind="mc", n_samples=n_samples, seed=seed, percentile=percentile,
+                    **({} if plan.dense else {"plan": repr(plan)}))
+
+    def compute() -> dict:
+        with single_threaded_blas():  # the workers are the threads
+            return _monte_carlo(J, sigmas, n_samples, seed, percentile, chunk, workers, progress, plan)
+
+    out = _MEMO.get(key, compute)
+    if progress is not None:
+        progress(J.shape[0], J.shape[0])
+    return out
+
+
+def _monte_carlo(J: np.ndarray, sigmas, n_samples: int, seed: int, percentile: float, chunk: int, workers: int,
+                 progress: Callable[[int, int], None] | None, plan: RowPlan) -> dict[str, dict[str, np.ndarray]]:
+    P = J.shape[0]
+    thresholds = _tail_thresholds(J, sigmas, percentile)
+    D = draw_samples(sigmas, n_samples, seed, workers=workers, order=plan.order)
+    if plan.order is not None:  # the columns that most rows use first
+        J = np.take(J, plan.order, axis=-1)
+    order = OrderStatistic.of(n_samples, percentile / 100.0)
+    out = {name: {k: np.empty(P) for k in ("mean", "rms", "p", "max", "sem")} for name in INDICES}
+    done = [0]
+
+    def run(rows: slice) -> None:
+        tallies = _sample_chunk(plan.split(J[rows]), D, {name: thresholds[name][rows] for name in INDICES}, plan)
+        for name, tally in tallies.items():
+            for key, value in tally.statistics(
+                    order, lambda i, name=name: _all_values(plan.split(J[rows][i:i + 1]), D, name, plan)).items():
+                out[name][key][rows] = value
+        done[0] += rows.stop - rows.start
+        if progress is not None:
+            progress(done[0], P)
+
+    run_chunks(P, chunk, run, workers)
+    return out
+
+
+INDICES = ("sigma_T", "sigma_R")
+
+
+@dataclass(frozen=True)
+class OrderStatistic:
+    """The sample percentile as numpy's linear interpolation between two order statistics."""
+
+    n: int
+    k_lo: int
+    k_hi: int
+    frac: float
+
+    @classmethod
+    def of(cls, n: int, p: float) -> OrderStatistic:
+        h = (n - 1) * p
+        k_lo = int(math.floor(h))
+        return cls(n=n, k_lo=k_lo, k_hi=min(k_lo + 1, n - 1), frac=h - k_lo)
+
+    def of_values(self, values: np.ndarray) -> np.ndarray:
+        """The percentile of ``values`` (..., n) along the last axis."""
+        part = np.partition(values, [self.k_lo, self.k_hi], axis=-1)
+        return part[..., self.k_lo] + self.frac * (part[..., self.k_hi] - part[..., self.k_lo])
+
+
+def _tail_thresholds(J, sigmas, percentile: float) -> dict[str, np.ndarray]:
+    """Per pose, a value below the percentile: the exact (Gaussian) quantile at the level that
+    leaves 4x the needed tail, on the coarsest rule of the sphere.  Only how many values are
+    kept depends on it, not the result, so an approximate quantile does."""
+    p = percentile / 100.0
+    level = max(1.0 - 4.0 * (1.0 - p), 0.5)
+    C = twist_covariance(J, sigmas)
+    out = {}
+    for name, part in (("sigma_T", LINEAR), ("sigma_R", ANGULAR)):
+        lam = np.maximum(np.linalg.eigvalsh(C[..., part, part]), 0.0)
+        u2, weights = _COARSE[0]
+        out[name] = _norm_percentile(lam, np.sqrt(lam @ u2.T), level, 1e-3, rules=(), weights=weights)
+    return out
+
+
+@dataclass(frozen=True)
+class RowPlan:
+    """How the rows of the error maps meet the samples: ``groups`` of (rows, columns), each
+    group's rows multiplied with the samples' first ``columns`` columns in one product, after
+    the maps' and the samples' columns are put in ``order`` (None: as they are)."""
+
+    order: np.ndarray | None
+    groups: tuple[tuple[tuple[int, ...], int], ...]
+
+    @property
+    def dense(self) -> bool:
+        return self.order is None
+
+    def split(self, Jc: np.ndarray) -> list[np.ndarray]:
+        """The groups' rows of the maps Jc (k, 6, n) (columns in ``order``): (k * rows, columns) each."""
+        if self.dense:
+            return [Jc.reshape(-1, Jc.shape[-1])]
+        return [np.ascontiguousarray(Jc[:, list(rows), :m]).reshape(len(Jc) * len(rows), m) for rows, m in self.groups]
+
+    def __repr__(self) -> str:
+        order = None if self.order is None else self.order.tolist()
+        return f"RowPlan(order={order}, groups={self.groups})"
+
+
+def row_plan(support: np.ndarray) -> RowPlan:
+    """The products of maps whose rows are non-zero only in ``support`` (6, n) bool.
+
+    When the supports are nested (each row's columns include those of every row with fewer),
+    putting the columns of more rows first makes every row's support a leading block; rows with
+    the same support then form one product over those columns.  Otherwise (or when every row
+    uses every column) one product of all rows and columns.
+    """
+    support = np.asarray(support, bool)
+    n = support.shape[-1]
+    dense = RowPlan(order=None, groups=((tuple(range(support.shape[0])), n),))
+    if support.all():
+        return dense
+    order = np.argsort(-support.sum(axis=0), kind="stable")
+    s = support[:, order]
+    lengths = s.sum(axis=1)
+    if not all(s[r, :m].all() for r, m in enumerate(lengths)):
+        return dense
+    groups = tuple((tuple(int(r) for r in np.flatnonzero(lengths == m)), int(m))
+                   for m in sorted(set(lengths.tolist()), reverse=True))
+    return RowPlan(order=order, groups=groups)
+
+
+def concentrate_columns(J: np.ndarray, columns: np.ndarray, atol: float) -> tuple[np.ndarray, np.ndarray | None]:
+    """The maps J (P, 6, n) with each 3-row block (omega, v) rotated so that the ``columns`` (n,)
+    bool fill its first rows, and the support of the result for :func:`monte_carlo`.
+
+    In each block, the left singular vectors of the ``columns`` part become the rows, so its
+    rank (at most 3; 1 for a residual map projected off five actuator directions) is the number
+    of rows that use those columns: the others' entries there (singular values at or below
+    ``atol``, round-off) are set to 0.  A rotation within a block keeps the norms of the block's
+    twist parts, sigma_R and sigma_T (Eq 25), so the statistics are those of J to round-off.
+
+    Returns
+    -------
+    J : ndarray (P, 6, n)
+        The rotated maps (J itself when no column is named or there is no pose).
+    support : ndarray (6, n) of bool or None
+        The columns each row may use; None when every row uses every column.
+    """
+    J, columns = np.asarray(J, float), np.asarray(columns, bool)
+    if not columns.any() or J.shape[0] == 0:
+        return J, None
+    out = np.empty_like(J)
+    support = np.ones(J.shape[-2:], bool)
+    for block in (ANGULAR, LINEAR):
+        U, s, _ = np.linalg.svd(J[:, block][..., columns])
+        rank = int((s > atol).sum(axis=-1).max())
+        out[:, block] = np.swapaxes(U, -1, -2) @ J[:, block]
+        below = slice(block.start + rank, block.stop)
+        out[:, below, :] *= ~columns  # round-off of the columns' rank, exactly 0
+        support[below] = ~columns
+    return out, None if support.all() else support
+
+
+def _squared_norms(parts: list[np.ndarray], D: np.ndarray, plan: RowPlan) -> dict[str, np.ndarray]:
+    """Squared norms of the linear and angular parts of the twists of k poses (the maps' groups
+    of rows, :meth:`RowPlan.split`) for samples D (m, n): ``{"sigma_T": (k, m), "sigma_R": (k, m)}``."""
+    rows: dict[int, np.ndarray] = {}
+    for A, (group, columns) in zip(parts, plan.groups, strict=True):
+        T = (A @ D[:, :columns].T).reshape(-1, len(group), D.shape[0])
+        T *= T
+        rows.update((r, T[:, j]) for j, r in enumerate(group))
+    sR = rows[0] + rows[1]
+    sR += rows[2]
+    sT = rows[3] + rows[4]
+    sT += rows[5]
+    return {"sigma_T": sT, "sigma_R": sR}
+
+
+def _sample_chunk(parts: list[np.ndarray], D: np.ndarray, thresholds: dict[str, np.ndarray], plan: RowPlan
+                  ) -> dict[str, _Tally]:
+    """Tallies of both indices over all samples for a chunk of poses (their groups of rows), block by block."""
+    N = D.shape[0]
+    tallies = {name: _Tally(len(thresholds[name]), N, thresholds[name]) for name in INDICES}
+    for b in range(0, N, SAMPLE_BLOCK):
+        for name, sq in _squared_norms(parts, D[b:b + SAMPLE_BLOCK], plan).items():
+            tallies[name].add(sq, b)
+    return tallies
+
+
+def _all_values(parts: list[np.ndarray], D: np.ndarray, name: str, plan: RowPlan) -> np.ndarray:
+    """All samples of one index at one pose (its groups of rows), block by block as in the tallies, (N,)."""
+    return np.sqrt(np.concatenate([_squared_norms(parts, D[b:b + SAMPLE_BLOCK], plan)[name][0]
+                                   for b in range(0, D.shape[0], SAMPLE_BLOCK)]))
+
+
+class _Tally:
+    """Running sums and upper tail of one index over the samples, for a chunk of poses.
+
+    Up to ``FULL_SORT_SAMPLES`` samples every value is kept; above, only those over
+    ``threshold`` (k,), with their count (the maximum is among them).
+    """
+
+    def __init__(self, k: int, n_samples: int, threshold: np.ndarray):
+        self.n = n_samples
+        self.sq, self.s = np.zeros(k), np.zeros(k)
+        self.count = np.zeros(k, dtype=int)
+        self.threshold = threshold[:, None]
+        self.full = np.empty((k, n_samples)) if n_samples <= FULL_SORT_SAMPLES else None
+        self.tail: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def add(self, sq: np.ndarray, offset: int) -> None:
+        """Squared values (k, m) of samples ``offset .. offset + m`` (overwritten by their roots)."""
+        self.sq += sq.sum(-1)
+        np.sqrt(sq, out=sq)
+        self.s += sq.sum(-1)
+        if self.full is not None:
+            self.full[:, offset:offset + sq.shape[1]] = sq
+        else:
+            idx = np.flatnonzero(sq > self.threshold)
+            r_idx = idx // sq.shape[1]
+            self.tail.append((r_idx, sq.ravel()[idx]))
+            self.count += np.bincount(r_idx, minlength=len(self.count))
+
+    def statistics(self, order: OrderStatistic, all_values: Callable[[int], np.ndarray]) -> dict[str, np.ndarray]:
+        """``mean``, ``rms``, ``max``, ``sem`` and ``p``; ``all_values(i)`` gives every sample of
+        pose ``i`` where too few values passed the threshold."""
+        N = self.n
+        mean_sq, mean = self.sq / N, self.s / N
+        var = np.maximum(mean_sq - mean**2, 0.0) * (N / (N - 1) if N > 1 else np.nan)
+        if self.full is not None:
+            p, top = order.of_values(self.full), self.full.max(axis=-1)
+        else:
+            p, top = self._tail_statistics(order, all_values)
+        return {"mean": mean, "rms": np.sqrt(mean_sq), "max": top, "sem": np.sqrt(var / N), "p": p}
+
+    def _tail_statistics(self, order: OrderStatistic, all_values: Callable[[int], np.ndarray]
+                         ) -> tuple[np.ndarray, np.ndarray]:
+        """The percentile and the maximum from the kept tail (the maximum is in it)."""
+        below = self.n - self.count
+        ok = below <= order.k_lo  # both order statistics lie above the threshold
+        r_idx = np.concatenate([t[0] for t in self.tail])
+        vals = np.concatenate([t[1] for t in self.tail])
+        vals = vals[np.lexsort((vals, r_idx))]  # by pose, ascending
+        ends = np.cumsum(self.count)
+        offsets = ends - self.count
+        p, top = np.empty(len(self.count)), np.empty(len(self.count))
+        lo = vals[np.minimum(offsets[ok] + (order.k_lo - below[ok]), len(vals) - 1)]
+        hi = vals[np.minimum(offsets[ok] + (order.k_hi - below[ok]), len(vals) - 1)]
+        p[ok] = lo + order.frac * (hi - lo)
+        top[ok] = vals[ends[ok] - 1]
+        for i in np.flatnonzero(~ok):  # rare: too few values above the threshold; all of this pose's
+            values = all_values(int(i))
+            p[i], top[i] = order.of_values(values), values.max()
+        return p, top
+
+
+# ---------------------------------------------------------------------------------------
+# Variance shares
+# ---------------------------------------------------------------------------------------
+
+
+def variance_shares(J, sigmas) -> dict[str, np.ndarray]:
+    r"""Each error's share of :math:`E\,\sigma_T^2` and :math:`E\,\sigma_R^2` at every pose.
+
+    With independent errors :math:`E\,\sigma_T^2 = \sum_k \sigma_k^2 \lVert J_{T,k}\rVert^2`,
+    so the shares add up to 1 exactly.
+
+    Returns ``{"sigma_T": (..., n), "sigma_R": (..., n)}`` (zeros where the total is zero)
+    and the totals ``"var_T"``, ``"var_R"`` (...), m^2 and rad^2.
+    """
+    J = np.asarray(J, float)
+    s2 = np.asarray(sigmas, float) ** 2
+    vT = np.einsum("...ik,...ik->...k", J[..., LINEAR, :], J[..., LINEAR, :]) * s2
+    vR = np.einsum("...ik,...ik->...k", J[..., ANGULAR, :], J[..., ANGULAR, :]) * s2
+    tT, tR = vT.sum(-1), vR.sum(-1)
+    return {"sigma_T": vT / np.where(tT > 0, tT, 1.0)[..., None], "sigma_R": vR / np.where(tR > 0, tR, 1.0)[..., None],
+            "var_T": tT, "var_R": tR}
+
+
+def _ranking(shares: np.ndarray) -> np.ndarray:
+    """Indices by descending share; shares equal to 1e-12 in the order of the errors (the
+    mirror-symmetric errors of limbs 1 and 2 have equal shares but for round-off, which must
+    not decide their order)."""
+    return np.lexsort((np.arange(len(shares)), -np.round(shares, 12)))
+
+
+def grouped_shares(errors, shares: np.ndarray) -> dict[str, dict[str, float]]:
+    """Shares (n,) summed by module and by limb: ``{"module": {...}, "limb": {...}}``."""
+    by_module: dict[str, float] = {}
+    by_limb: dict[str, float] = {}
+    for e, s in zip(errors, shares, strict=True):
+        by_module[e.module] = by_module.get(e.module, 0.0) + float(s)
+        by_limb[e.limb] = by_limb.get(e.limb, 0.0) + float(s)
+    return {"module": by_module, "limb": by_limb}
+
+
+# ---------------------------------------------------------------------------------------
+# The study
+# ---------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class AccuracyResult:
+    """Statistics of the composite error indices over one workspace grid.
+
+    ``stats[name][key]`` are arrays shaped like the grid (n_planes, n, m), NaN where the
+    pose is unreachable; ``name`` is ``sigma_T`` (m) or ``sigma_R`` (rad) and ``key``
+    ``mean``, ``rms``, ``p`` and, for Monte Carlo, ``max`` and ``sem``.
+    """
+
+    grid: Grid
+    method: str
+    samples: int | None
+    seed: int | None
+    stats: dict
+    shares: dict  # per-error shares of the grid's summed variance, (n,) for sigma_T and sigma_R
+    names: list
+    errors: tuple
+    closure: str
+    timings: dict = field(default_factory=dict)
+
+    def summary(self, top: int = 10) -> dict:
+        """JSON-ready summary (the output contract of ``hkmu accuracy --json``)."""
+        g = self.grid
+        st = self.stats
+
+        def block(mask):
+            T = st["sigma_T"]["mean"][mask]
+            R = st["sigma_R"]["mean"][mask]
+            T, R = T[np.isfinite(T)], R[np.isfinite(R)]
+            if T.size == 0:
+                return {"sigma_T_um": None, "sigma_R_deg": None}
+            out = {"sigma_T_um": {"mean": float(T.mean() * 1e6), "max": float(T.max() * 1e6)},
+                   "sigma_R_deg": {"mean": float(np.degrees(R.mean())), "max": float(np.degrees(R.max()))}}
+            pT, pR = st["sigma_T"]["p"][mask], st["sigma_R"]["p"][mask]
+            out["sigma_T_um"][f"p{PERCENTILE:g}_max"] = float(np.nanmax(pT) * 1e6)
+            out["sigma_R_deg"][f"p{PERCENTILE:g}_max"] = float(np.degrees(np.nanmax(pR)))
+            if "max" in st["sigma_T"]:
+                out["sigma_T_um"]["sample_max"] = float(np.nanmax(st["sigma_T"]["max"][mask]) * 1e6)
+                out["sigma_R_deg"]["sample_max"] = float(np.degrees(np.nanmax(st["sigma_R"]["max"][mask])))
+            return out
+
+        every = np.ones(g.shape, bool)
+        out = {"workspace": g.workspace, "method": self.method, "samples": self.samples, "seed": self.seed,
+               "closure": self.closure, "percentile": PERCENTILE, **block(every),
+               "planes": {f"{z:.2f}": block(np.broadcast_to(np.arange(len(g.planes))[:, None, None] == k, g.shape))
+                          for k, z in enumerate(g.planes)},
+               "masked": int((~g.reachable).sum()), "evaluated": int(g.reachable.sum()),
+               "grid": {"n": [len(g.a), len(g.b)], "a": g.a_label, "b": g.b_label,
+                        "a_range": [float(g.a[0]), float(g.a[-1])], "b_range": [float(g.b[0]), float(g.b[-1])]},
+               "paper": paper.CEI[g.workspace]}
+        contrib = {}
+        for name in ("sigma_T", "sigma_R"):
+            s = self.shares[name]
+            grouped = grouped_shares(self.errors, s)
+            order = _ranking(s)[:top]
+            contrib[name] = {"parallel": grouped["module"].get("parallel", 0.0),
+                             "serial": grouped["module"].get("serial", 0.0), "limbs": grouped["limb"],
+                             "top": [[self.names[k], float(s[k])] for k in order]}
+        out["contributions"] = {"parallel": contrib["sigma_T"]["parallel"], "serial": contrib["sigma_T"]["serial"],
+                                "top": contrib["sigma_T"]["top"], "sigma_T": contrib["sigma_T"],
+                                "sigma_R": contrib["sigma_R"]}
+        out["timings_s"] = dict(self.timings)
+        return out
+
+
+def accuracy_study(model: ErrorModel, workspace: str, *, method: str = "mc", samples: int = 100_000,
+                   seed: int = 0, n: int = 21, planes=None, chunk: int = 32, workers: int = THREADS,
+                   progress: Callable[[int, int], None] | None = None, grid: Grid | None = None) -> AccuracyResult:
+    """Statistics of the composite error indices (Eq 25) over the paper's orientation or position
+    workspace grid (Figures 4-5 analogues).
+
+    Parameters
+    ----------
+    model : ErrorModel
+        The error model (its machine's tolerances give the sigmas, tol/6 by default).
+    workspace : {"orientation", "position"}
+    method : {"mc", "exact"}
+        Monte Carlo over built machines (:func:`monte_carlo`) or exact Gaussian statistics
+        (:func:`exact_stats`).
+    samples, seed : int
+        Monte Carlo size and seed.
+    n : int
+        Grid points per axis and plane (the paper: 21).
+    planes : sequence of float
+        Heights z0, m (default: the study grid's, see :func:`study_grid`).
+    chunk, workers : int
+        Monte Carlo batching (results do not depend on them).
+    progress : callable(done, total), optional
+    grid : Grid, optional
+        A grid already built (to evaluate several methods on the same one).
+
+    Returns
+    -------
+    AccuracyResult
+        Per-pose statistics of sigma_T (m) and sigma_R (rad), grid-shaped ``(n_planes, n, n)``
+        with NaN at unreachable poses, and the variance shares.
+
+    Raises
+    ------
+    ValueError
+        When no pose of the grid is reachable.
+    """
+    if method not in ("mc", "exact"):
+        raise ValueError(f"method must be mc or exact, got {method!r}")
+    t0 = time.perf_counter()
+    g = grid if grid is not None else study_grid(model.machine, workspace, n, planes)
+    if not g.reachable.any():
+        raise ValueError(f"{model.machine.source}: no pose of the {workspace} grid is reachable")
+    poses = g.poses[g.reachable]
+    J = model(poses).J
+    t1 = time.perf_counter()
+    sig = model.sigmas
+    if method == "mc":
+        flat = monte_carlo(J, sig, samples, seed, chunk=chunk, workers=workers, progress=progress)
+    else:
+        flat = exact_stats(J, sig)
+        if progress is not None:
+            progress(len(poses), len(poses))
+    t2 = time.perf_counter()
+    stats = {name: {key: g.fill(vals) for key, vals in d.items()} for name, d in flat.items()}
+    sh = variance_shares(J, sig)
+    shares = {"sigma_T": (sh["sigma_T"] * sh["var_T"][:, None]).sum(0) / max(sh["var_T"].sum(), 1e-300),
+              "sigma_R": (sh["sigma_R"] * sh["var_R"][:, None]).sum(0) / max(sh["var_R"].sum(), 1e-300)}
+    return AccuracyResult(grid=g, method=method, samples=samples if method == "mc" else None,
+                          seed=seed if method == "mc" else None, stats=stats, shares=shares, names=model.names,
+                          errors=model.errors, closure=model.closure,
+                          timings={"model_s": t1 - t0, "statistics_s": t2 - t1})
