@@ -227,5 +227,21 @@ def _child(argv: list[str]) -> int:
     return 0
 
 
+LEGACY = {"calibration.fit": "calibration", "calibration.study": "calibration_study", "cli.app": "cli"}
+"""Modules whose name in the flat layout of earlier commits is not the last part of their path."""
+
+
+def hkmu_module(path: str):
+    """The module ``hkmu.<path>`` of the code this process runs (``"statistics.accuracy"``), or for a
+    baseline of the flat layout (before the sub-packages) ``hkmu.<last part>``: the measured functions
+    import through it, so that one benchmark times both layouts."""
+    import importlib
+
+    try:
+        return importlib.import_module(f"hkmu.{path}")
+    except ModuleNotFoundError:
+        return importlib.import_module(f"hkmu.{LEGACY.get(path, path.rsplit('.', 1)[-1])}")
+
+
 if __name__ == "__main__":
     sys.exit(_child(sys.argv[1:]))

@@ -29,10 +29,9 @@ ROUNDS = 2
 def save_study_maps(out: str) -> dict:
     """In the child process: the error maps of the 2646 poses of both study grids and the sigmas,
     saved as ``out/maps.npz``."""
-    from hkmu.geometry.machine_file import load_machine
-    from hkmu.model.errors import ErrorModel
-    from hkmu.statistics.accuracy import study_grid
+    from hkmu import ErrorModel, load_machine
 
+    study_grid = _worktree.hkmu_module("statistics.accuracy").study_grid
     machine = load_machine()
     model = ErrorModel(machine)
     grids = [study_grid(machine, ws, 21) for ws in ("orientation", "position")]
@@ -48,8 +47,7 @@ def _save_stats(path: Path, stats: dict) -> None:
 def measure(maps: str, samples: int, out: str) -> dict:
     """In the child process: the exact statistics (best of three, cache cleared) and one Monte
     Carlo study of the maps in ``maps``, both saved to ``out``."""
-    from hkmu.statistics import accuracy
-
+    accuracy = _worktree.hkmu_module("statistics.accuracy")
     with np.load(maps) as data:
         J, sig = data["J"], data["sigmas"]
     clear = getattr(accuracy, "clear_cache", lambda: None)

@@ -28,7 +28,7 @@ METHODS = ("projection", "modified", "machine")
 
 def identification_stage(model, grid: int = 7) -> dict:
     """The report's identification calls: the three methods, the rule variant, Tables V-VII."""
-    from hkmu.statistics import identification as ident
+    ident = _worktree.hkmu_module("statistics.identification")
 
     poses = ident.sample_poses(model.machine, grid)
     proj = ident.projection_method(model, poses)
@@ -41,8 +41,8 @@ def identification_stage(model, grid: int = 7) -> dict:
 
 def compensation_stage(model, ids: dict, samples: int, n: int = 21, seed: int = 0) -> dict:
     """The report's compensation calls for both workspaces and the exact nonlinear check."""
-    from hkmu.model.validation import random_reachable_poses
-    from hkmu.statistics import compensation as comp
+    random_reachable_poses = _worktree.hkmu_module("model.validation").random_reachable_poses
+    comp = _worktree.hkmu_module("statistics.compensation")
 
     ident = {"projection": ids["projection"], "modified": ids["modified"]}
     ident_a = {"projection": ids["projection"], "modified": ids["modified_actuators"]}
@@ -60,9 +60,10 @@ def compensation_stage(model, ids: dict, samples: int, n: int = 21, seed: int = 
 
 def measure(samples: int, out: str) -> dict:
     """In the child process: both stages timed, their results written to ``out/results.json``."""
-    from hkmu.geometry.machine_file import load_machine
-    from hkmu.model.errors import ErrorModel
-    from hkmu.statistics.accuracy import accuracy_study, clear_cache
+    from hkmu import ErrorModel, load_machine
+
+    accuracy = _worktree.hkmu_module("statistics.accuracy")
+    accuracy_study, clear_cache = accuracy.accuracy_study, accuracy.clear_cache
 
     model = ErrorModel(load_machine())
     t0 = time.perf_counter()

@@ -40,8 +40,7 @@ def random_poses(n: int, seed: int = 0) -> np.ndarray:
 def measure(n: int, repeat: int, out: str) -> dict:
     """In the child process: the best of ``repeat`` maps of ``n`` poses per closure; the maps of
     the first poses saved to ``out``."""
-    from hkmu.geometry.machine_file import load_machine
-    from hkmu.model.errors import ErrorModel
+    from hkmu import ErrorModel, load_machine
 
     machine = load_machine()
     poses = random_poses(n)

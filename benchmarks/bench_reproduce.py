@@ -37,11 +37,10 @@ STAGE = "stage: "
 def reproduce(out: str, quick: bool, stages: list[str] | None = None) -> dict:
     """In the child process: ``hkmu reproduce --out OUT --quiet [--quick]``, with only the stages
     named in ``stages`` (``None``: all); returns the summary and its stages' times."""
-    import hkmu.io.report
-    from hkmu.cli.app import main
-
+    report = _worktree.hkmu_module("io.report")
+    main = _worktree.hkmu_module("cli.app").main
     if stages is not None:
-        hkmu.io.report.STAGES = tuple(s for s in hkmu.io.report.STAGES if s.name in stages)
+        report.STAGES = tuple(s for s in report.STAGES if s.name in stages)
     folder = Path(out) / "report"
     code = main(["reproduce", "--out", str(folder), "--quiet"] + (["--quick"] if quick else []))
     if code:
