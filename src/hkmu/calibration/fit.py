@@ -29,6 +29,7 @@ Conventions: SI inside; rows and equations in the order of the campaign; residua
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -39,6 +40,9 @@ from hkmu.core.screws import skew, so3_exp, so3_log
 from hkmu.geometry.kinematics import inverse_kinematics
 from hkmu.model.errors import ErrorModel
 from hkmu.model.validation import NominalMachine, exact_pose, prepare_exact
+
+if TYPE_CHECKING:  # for the annotation only: the functions below import the module where they use it
+    from hkmu.calibration.identifiability import Identifiability
 
 KINDS = ("point", "pose", "distance")
 N_EQUATIONS = {"point": 3, "pose": 6, "distance": 1}
@@ -571,7 +575,7 @@ class Calibration:
     names: list
     theta: np.ndarray
     std: np.ndarray
-    identifiability: object
+    identifiability: Identifiability
     frame: np.ndarray
     frame_estimated: bool
     absorbed_by_frame: list

@@ -242,7 +242,7 @@ def simulate(motion, kind: str, offsets=(0.0,), pivots=(DEFAULT_PIVOT_M,), *, no
 # ---------------------------------------------------------------------------------------
 
 
-def _num(v: float) -> str:
+def _num(v: float | np.floating | np.integer) -> str:
     return repr(float(v))  # shortest text that reads back to the same float
 
 
@@ -259,12 +259,14 @@ def measurement_columns(meas: Measurements) -> tuple[list[str], list]:
     header = list(COMMAND_COLUMNS)
     cols = [meas.d[:, k] for k in range(5)]
     if meas.kind == "point":
+        assert meas.offset is not None  # a point file has its offsets
         header += ["offset_m", "x_m", "y_m", "z_m"]
         cols += [meas.offset] + [meas.values[:, k] for k in range(3)]
     elif meas.kind == "pose":
         header += list(VALUE_COLUMNS["pose"])
         cols += [meas.values[:, k] for k in range(6)]
     else:
+        assert meas.pivot is not None and meas.offset is not None  # a distance file has its pivots and offsets
         header += ["px_m", "py_m", "pz_m", "offset_m", "distance_m"]
         cols += [meas.pivot[:, k] for k in range(3)] + [meas.offset, meas.values[:, 0]]
     if meas.sigma_m is not None:
@@ -361,7 +363,10 @@ def read_table(path: str | Path) -> Table:
         wrong number of fields, no data rows.
     """
     source = str(path)
-    comments, header, rows, lines = [], None, [], []
+    comments: list[str] = []
+    header: list[str] | None = None
+    rows: list[list[str]] = []
+    lines: list[int] = []
     for lineno, line in enumerate(_read_text(path).splitlines(), start=1):
         s = line.strip()
         if s.startswith("#"):
@@ -369,6 +374,7 @@ def read_table(path: str | Path) -> Table:
         elif s and header is None:
             header = _header(source, next(csv.reader([line])), lineno)
         elif s:
+            assert header is not None  # the first non-comment line is the header
             cells = next(csv.reader([line]))
             if len(cells) != len(header):
                 raise DataFileError(source, f"row {len(rows) + 1} (line {lineno})",
@@ -399,7 +405,7 @@ def _commands(table: Table, machine=None) -> tuple[np.ndarray, np.ndarray]:
         for i in np.flatnonzero(~flagged):
             for k, c in enumerate(COMMAND_COLUMNS):
                 if not lo[k] - 1e-12 <= d[i, k] <= hi[k] + 1e-12:
-                    table.fail(i, c, f"{d[i, k]:g} m is outside the stroke [{lo[k]:g}, {hi[k]:g}] m of "
+                    table.fail(int(i), c, f"{d[i, k]:g} m is outside the stroke [{lo[k]:g}, {hi[k]:g}] m of "
                                      f"{machine.actuator_names[k]}")
     return d, flagged
 

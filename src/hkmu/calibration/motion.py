@@ -21,10 +21,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass, fields, replace
 from functools import partial
+from typing import Any
 
 import numpy as np
 
-from hkmu.calibration.built import draw, error_model
+from hkmu.calibration.built import BuiltMachine, draw, error_model
 from hkmu.core.linalg import inv3, matvec, solve_small, sym_eig3
 from hkmu.core.screws import angles_xyz, cross, so3_log
 from hkmu.geometry.kinematics import explain, inverse_kinematics, limb_state, platform_pose
@@ -249,6 +250,13 @@ class _Rows:
     """The rows ``rows`` of a :class:`~hkmu.geometry.kinematics.LimbState` (attributes R, p, B, d, M, link)."""
 
     FIELDS = ("R", "p", "B", "d", "M", "link", "closes")
+    R: np.ndarray
+    p: np.ndarray
+    B: np.ndarray
+    d: np.ndarray
+    M: np.ndarray
+    link: np.ndarray
+    closes: np.ndarray
 
     def __init__(self, state, rows):
         for k in self.FIELDS:
@@ -749,7 +757,7 @@ class CorrectionStudy:
         both grids: tool-point error (um) before and after, axis error after (deg).
     """
 
-    built: object
+    built: BuiltMachine
     seed: int
     grids: dict
     before_um: dict
@@ -791,7 +799,8 @@ class CorrectionStudy:
             return {"mean": float(a.mean()), "median": float(np.median(a)), "p99": float(np.percentile(a, 99)),
                     "max": float(a.max())}
 
-        out = {"seed": self.seed, "closure": self.built.closure, "workspaces": {}, "timings_s": self.timings_s}
+        out: dict[str, Any] = {"seed": self.seed, "closure": self.built.closure, "workspaces": {},
+                               "timings_s": self.timings_s}
         for ws in self.grids:
             out["workspaces"][ws] = {
                 "poses": int(self.grids[ws].reachable.sum()), "flagged_after_correction": int(self.flagged[ws]),
@@ -822,7 +831,8 @@ def correction_study(machine: Machine, seed: int = 1, n_machines: int = 20, grid
     built = draw(machine, seed, closure)
     L = machine.tool_offset if offset is None else float(offset)
     model = built.model_at(L)
-    times, out = {}, {k: {} for k in ("before", "after", "before_axis", "after_axis", "flagged")}
+    times: dict[str, float] = {}
+    out: dict[str, dict[str, Any]] = {k: {} for k in ("before", "after", "before_axis", "after_axis", "flagged")}
     grids = {}
     for k, ws in enumerate(("orientation", "position")):
         t0 = time.perf_counter()
@@ -878,7 +888,7 @@ def correction_study(machine: Machine, seed: int = 1, n_machines: int = 20, grid
 def concatenate(parts: list):
     """One :class:`Motion` or :class:`Correction` from those of consecutive chunks of rows."""
     first = parts[0]
-    out = {}
+    out: dict[str, Any] = {}
     for f in fields(first):
         values = [getattr(p, f.name) for p in parts]
         if isinstance(values[0], np.ndarray) and values[0].ndim and f.name != "spindle_axis":

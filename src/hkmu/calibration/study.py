@@ -156,8 +156,12 @@ class _Context:
         self.machine, self.s = machine, s
         self.poses = study_poses(machine, s.grid)
         self.candidates = candidate_poses(machine, s.candidates, s.seed)
-        self._models, self._maps, self._weights = {}, {}, {}
-        self._blocks, self._plans, self._states = {}, {}, {}
+        self._models: dict[tuple[str, float | None], ErrorModel] = {}
+        self._maps: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self._weights: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self._blocks: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+        self._plans: dict[tuple, np.ndarray] = {}
+        self._states: dict[tuple[str, bytes], NominalState] = {}
         model = self.model("paper", 0.0)
         self.thetas = draw_samples(model.sigmas, max(s.machines, s.sweep_machines), seed=s.seed + 12)
 

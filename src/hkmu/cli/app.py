@@ -167,7 +167,11 @@ def _run(argv: list[str]) -> int:
     parser = build_parser()
     args = parser.parse_args(_join_negative_values(argv))  # usage errors: one line, SystemExit(2)
     if args.command is None:
-        names = ", ".join(parser._subparsers._group_actions[0].choices)  # argparse has no public API for it
+        group = parser._subparsers  # argparse has no public API for the command names
+        assert group is not None  # build_parser adds the subcommands
+        commands = group._group_actions[0].choices
+        assert commands is not None
+        names = ", ".join(commands)
         raise UsageError("COMMAND", f"missing; one of {names} (see hkmu --help)")
     return int(args.func(args) or 0)
 

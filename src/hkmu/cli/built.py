@@ -288,6 +288,7 @@ def cmd_simulate(args) -> int:
     built = _built(args)
     noise_um = _nonnegative("--noise-um", args.noise_um, "um")
     noise_deg = _nonnegative("--noise-deg", args.noise_deg, "deg")
+    assert noise_um is not None and noise_deg is not None  # the options have defaults
     if args.measure == "pose" and (noise_um > 0) != (noise_deg > 0):
         raise UsageError("--noise-deg" if noise_deg == 0 else "--noise-um",
                          "pose measurements need both --noise-um and --noise-deg > 0 (the rows carry sigma_m and "

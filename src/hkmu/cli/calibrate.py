@@ -11,6 +11,7 @@ are read as the first positional word, so a machine file literally named ``plan`
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
@@ -298,7 +299,7 @@ def _study(args) -> int:
     png, errors_png, table_csv, table_json = (out_dir / f for f in STUDY_FILES)
     files = {"figure": plot_calibration_study(table, png), "errors": plot_calibration_errors(study.main, errors_png),
              "csv": atomic_write(table_csv, lambda f: f.write(study_csv(table)))}
-    doc = {"cases": table, "files": {k: str(v) for k, v in files.items()}}
+    doc: dict[str, Any] = {"cases": table, "files": {k: str(v) for k, v in files.items()}}
     write_json(table_json, doc)
     if args.json:
         _print_json(doc)

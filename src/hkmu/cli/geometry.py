@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -37,7 +38,7 @@ def cmd_machines(args) -> int:
     from hkmu.geometry.machine_file import shipped_machines
     from hkmu.head.mobility import released_couples
 
-    rows = []
+    rows: list[dict[str, Any]] = []
     for name in shipped_machines():
         m = load_machine(name)
         rows.append({"name": name, "machine": m.name, "head": m.head.letters, "limbs": len(m.head.limbs),
@@ -143,6 +144,7 @@ def cmd_ik(args) -> int:
     cond = condition_at(machine, res)
     near_singular = cond is not None and cond > SINGULAR_CONDITION
     if args.json:
+        angles: dict[str, list[float | None]] | list[dict]
         if machine.classic:
             angles = {k: [_finite_or_none(math.degrees(x)) if math.isfinite(x) else None for x in v]
                       for k, v in res.joint_angles.items()}

@@ -74,6 +74,7 @@ import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -273,10 +274,11 @@ class CalibrationErrorMap(ToolErrorMap):
     Carlo), not with the linearisation that is exact for the linear maps.
     """
 
-    F: np.ndarray = None  # (n, n) information of the campaign, SI
+    F: np.ndarray | None = None  # (n, n) information of the campaign, SI (always given)
     homogeneous = False  # the measurement noise sets a floor that no tolerance changes
 
     def _factors(self, v):
+        assert self.F is not None
         s = np.sqrt(np.clip(np.asarray(v, float), 1e-300, None))
         K = np.linalg.inv(s[:, None] * self.F * s[None, :] + np.eye(len(s)))
         return s, K
@@ -487,11 +489,11 @@ def index_statistics(tmap: ToolErrorMap, v, statistic: str = "mean", rows=None, 
     _check_statistic(statistic)
     C = tmap.covariance(v, rows)
     G = tmap.columns(v, rows) if grad else None
-    out = {}
+    out: dict[str, tuple[np.ndarray, np.ndarray | None]] = {}
     for name, sl in (("sigma_T", LINEAR), ("sigma_R", ANGULAR)):
         if name not in indices:
             continue
-        if grad:
+        if G is not None:  # grad
             out[name] = norm_stat_gradient(C[:, sl, sl], G[:, sl, :], statistic)
         else:
             out[name] = (norm_values(C[:, sl, sl], statistic, (threshold or {}).get(name)), None)
@@ -594,7 +596,9 @@ def _user_derivative(index: str, e, g: float) -> float:
 
 def _aggregate(tmap: ToolErrorMap, value, grad, tolerances, f):
     """avg and max over each scope of a per-pose statistic and its tolerance gradient."""
-    vals, grads, worst = {}, {}, {}
+    vals: dict[str, dict[str, float]] = {}
+    grads: dict[str, dict[str, np.ndarray]] = {}
+    worst: dict[str, int] = {}
     for scope, mask in tmap.scope_masks().items():
         idx = np.flatnonzero(mask)
         if idx.size == 0:
@@ -633,9 +637,9 @@ def sensitivities(model, tmap: ToolErrorMap, tolerances=None) -> Sensitivity:
     t = model.tolerances if tolerances is None else np.asarray(tolerances, float)
     f = model.machine.tolerances.sigma_fraction
     v = variances(t, f)
-    values = {s: {i: {} for i in INDICES} for s in SCOPES}
-    gradients = {s: {i: {} for i in INDICES} for s in SCOPES}
-    worst = {s: {i: {} for i in INDICES} for s in SCOPES}
+    values: dict[str, dict[str, dict[str, dict[str, float]]]] = {s: {i: {} for i in INDICES} for s in SCOPES}
+    gradients: dict[str, dict[str, dict[str, dict[str, np.ndarray]]]] = {s: {i: {} for i in INDICES} for s in SCOPES}
+    worst: dict[str, dict[str, dict[str, int]]] = {s: {i: {} for i in INDICES} for s in SCOPES}
     for stat in ("mean", P_KEY):
         for index, (val, grad) in index_statistics(tmap, v, stat).items():
             vals, grads, w = _aggregate(tmap, val, grad, t, f)
@@ -644,7 +648,7 @@ def sensitivities(model, tmap: ToolErrorMap, tolerances=None) -> Sensitivity:
                 gradients[scope][index][stat] = grads[scope]
                 worst[scope][index][stat] = w[scope]
     G = tmap.columns(v)
-    shares = {}
+    shares: dict[str, dict[str, np.ndarray]] = {}
     for scope, mask in tmap.scope_masks().items():
         shares[scope] = {}
         for index, sl in (("sigma_T", LINEAR), ("sigma_R", ANGULAR)):
@@ -1297,7 +1301,7 @@ def kkt_check(tmap: ToolErrorMap, costs: Costs, alloc: Allocation, sigma_fractio
     from scipy.optimize import nnls  # here: see _solve_rows
 
     y, _ = nnls(A, -gc, maxiter=50 * max(A.shape[1], 1)) if A.shape[1] else (np.zeros(0), 0.0)
-    residual = float(np.linalg.norm(A @ y + gc) / max(np.linalg.norm(gc), 1e-300))
+    residual = float(np.linalg.norm(A @ y + gc) / max(float(np.linalg.norm(gc)), 1e-300))
     mult, k = {}, 0
     for i in alloc.spec:
         m = len(active[i])
@@ -1568,7 +1572,8 @@ def design_tolerances(model, tmap: ToolErrorMap, costs: Costs, spec: dict, stati
     t0 = time.perf_counter()
     alloc = allocate(tmap, costs, spec, statistic, f, solver=solver)
     timings["allocation_s"] = time.perf_counter() - t0
-    target, mc = dict(spec), None
+    target = dict(spec)
+    mc: dict[str, Any] | None = None
 
     def stage(name):
         return None if progress is None else (lambda d, n: progress(name, d, n))
@@ -1684,11 +1689,11 @@ def paper_figures() -> list[PaperFigure]:
                 seen.add((ws, index, agg))
                 figs.append(PaperFigure(f"{ws} {index} improvement {name} (%)", "improvement", ws, index, agg,
                                         float(v), "Sec 4.3, Tables VIII-IX"))
-    for ws, d in paper.CONCLUSION_IMPROVEMENT_PCT.items():
-        for index, v in d.items():
+    for ws, means in paper.CONCLUSION_IMPROVEMENT_PCT.items():
+        for index, pct in means.items():
             if (ws, index, "avg") not in seen:
                 figs.append(PaperFigure(f"{ws} {index} improvement mean (%)", "improvement", ws, index, "avg",
-                                        float(v), "Sec 5, conclusions"))
+                                        float(pct), "Sec 5, conclusions"))
     return figs
 
 
@@ -1792,8 +1797,8 @@ class _PaperModel:
                 for ws, mask in (("orientation", workspace == 0), ("position", workspace == 1)):
                     idx = np.flatnonzero(mask)
                     k = idx[np.argmax(val[idx])]
-                    out[(name, index, ws, "avg")] = (val[idx].mean(), grad[idx].mean(0) if jac else None)
-                    out[(name, index, ws, "max")] = (val[k], grad[k] if jac else None)
+                    out[(name, index, ws, "avg")] = (val[idx].mean(), grad[idx].mean(0) if grad is not None else None)
+                    out[(name, index, ws, "max")] = (val[k], grad[k] if grad is not None else None)
         return out
 
     def evaluate(self, y, jac: bool = True):
@@ -1806,14 +1811,14 @@ class _PaperModel:
                 val, grad = agg[("none", fig.index, fig.workspace, fig.agg)]
                 unit = 1e6 if fig.index == "sigma_T" else 180.0 / math.pi
                 vals[r] = val * unit
-                if jac:
+                if J is not None:  # jac
                     J[r] = grad * unit
                 continue
             (a, da), (b, db) = (agg[(m, fig.index, fig.workspace, fig.agg)] for m in self.lists)
             vals[r] = 100.0 * (1.0 - b / a) if a > 0 else 0.0
-            if jac and a > 0:
+            if J is not None and a > 0:  # jac
                 J[r] = 100.0 * (b * da / a**2 - db / a)
-        if not jac:
+        if J is None:  # not jac
             return vals, None
         return vals, J * (2.0 * variances(self.ref * np.exp(y), self.f))  # v_g = (f ref_g e^y_g)^2
 
@@ -2007,6 +2012,7 @@ def fit_paper(model, grouping: str = "module", n: int = 21, starts: int = 4, see
                 done += 1
                 if progress is not None:
                     progress(done, total)
+            assert best is not None  # y_starts holds the shipped set at least
             results[bounds] = PaperFitResult(bounds, ref * np.exp(best.x), pm.evaluate(best.x, jac=False)[0],
                                              _our_improvements(pm, ours_model, best.x), float(2 * best.cost),
                                              int(best.nfev))

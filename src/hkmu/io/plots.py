@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING, cast
 
 import matplotlib
 
@@ -25,6 +26,9 @@ from hkmu.geometry.workspace import (  # noqa: E402
     orientation_slice,
     serial_corners,
 )
+
+if TYPE_CHECKING:
+    from mpl_toolkits.mplot3d.axes3d import Axes3D
 
 PNG_COMPRESS_LEVEL = 1
 """zlib level of the PNG files (1 fastest .. 9 smallest)."""
@@ -317,15 +321,16 @@ def plot_compensation(tables: dict, path: str | Path) -> Path:
 
 def plot_machine(machine, path: str | Path, pose=None) -> Path:
     """Figures 1-2 analogue: the unit at a pose with the local frames of limb 1, limb 3 and the gantries."""
-    from hkmu.geometry.kinematics import inverse_kinematics, limb_joint_axes
+    from hkmu.geometry.kinematics import LimbState, inverse_kinematics, limb_joint_axes
     from hkmu.geometry.poses import serial_joint_axes
     from hkmu.model.errors import chain_frames
 
     pose = np.array([0.0, 0.0, 0.0, 0.0, 0.3]) if pose is None else np.asarray(pose, float)
     ik = inverse_kinematics(machine, pose, check=False)
     st = ik.state
+    assert isinstance(st, LimbState)  # the figure draws a closed-form head (machine.limbs)
     fig = plt.figure(figsize=(9, 8))
-    ax = fig.add_axes((0.02, 0.06, 0.96, 0.84), projection="3d")
+    ax = cast("Axes3D", fig.add_axes((0.02, 0.06, 0.96, 0.84), projection="3d"))
     A = np.array([lb.base_point for lb in machine.limbs])
     B = st.B
     M = st.M

@@ -163,9 +163,10 @@ class _Nominal:
 
     limbs: list[_Chain]
     serial: _Chain
-    ik: IKResult
-    limb_axes: list[JointAxes]
-    limb_frames: list[tuple[np.ndarray, np.ndarray]]
+    # None in a nominal machine taken at rows of another one (NominalMachine.take)
+    ik: IKResult | None
+    limb_axes: list[JointAxes] | None
+    limb_frames: list[tuple[np.ndarray, np.ndarray]] | None
 
 
 def _chain(axes: JointAxes, frames, name: str, col: dict, zero: list, virtual: int | None,
@@ -347,6 +348,7 @@ def _newton_step(limbs: list[_Chain], twists: list[np.ndarray], res: list[np.nda
     bases, W_rows, rhs = [], [], []
     for c, tw, r in zip(limbs, twists, res, strict=True):
         Q, U = _orthonormal_columns(np.ascontiguousarray(np.swapaxes(tw, 0, 1)))  # (6, m, n)
+        assert c.wrenches is not None  # a limb's chain has its wrenches
         W0 = _take(c.wrenches, rows)  # (2, 6, n)
         W = W0 - np.einsum("amn,wmn->awn", np.einsum("awn,wmn->amn", W0, Q), Q)  # the span of Q projected out
         W_rows.append(W)
@@ -392,8 +394,10 @@ def close_parallel(limbs: list[_Chain], delta: np.ndarray, actuators: np.ndarray
         twists, res = [], []
         sel = _selection(act, N)
         for i, c in enumerate(limbs):
-            sub = [_take(f, sel) for f in frames[i]]
-            R_F, p_F, tw = _forward(c, *sub, _take(q[i], sel), None if qv[i] is None else qv[i][sel])
+            R_i, p_i = frames[i]
+            qv_i = qv[i]
+            R_F, p_F, tw = _forward(c, _take(R_i, sel), _take(p_i, sel), _take(q[i], sel),
+                                    None if qv_i is None else qv_i[sel])
             res.append(_pose_error(R_F, p_F, _take(R_X, sel), _take(p_X, sel)))
             twists.append(np.take(tw, c.passive, axis=0))  # the driven joint is locked
         worst[sel] = np.max([np.abs(r).max(axis=0) for r in res], axis=0)
@@ -417,21 +421,25 @@ def _lstsq_virtual_joints(model: ErrorModel, nom: _Nominal) -> list[tuple[np.nda
     """
     m = model.machine
     out = []
+    assert nom.ik is not None and nom.limb_axes is not None and nom.limb_frames is not None  # not a taken one
     wrenches = limb_wrenches(m, nom.ik.state, nom.limb_axes)
     for chain, c, (R, O), W in zip(nom.limb_axes, nom.limbs, nom.limb_frames, wrenches, strict=True):
-        rows = [W["constraint_forces"], W["constraint_couples"]]
+        forces, couples = W["constraint_forces"], W["constraint_couples"]
+        assert forces is not None and couples is not None
+        blocks = [forces, couples]
         if c.actuated is not None:
+            actuation = W["actuation"]
+            assert actuation is not None  # a limb with a driven joint has an actuation wrench
             xi = joint_twists(chain)[..., c.actuated, :]
-            wa = W["actuation"] / np.einsum("...i,...i->...", W["actuation"], xi)[..., None]
-            rows.insert(0, wa[..., None, :])
-        rows = np.concatenate(rows, axis=-2)
+            wa = actuation / np.einsum("...i,...i->...", actuation, xi)[..., None]
+            blocks.insert(0, wa[..., None, :])
+        rows = np.concatenate(blocks, axis=-2)
         dual = np.swapaxes(rows, -1, -2) @ np.linalg.inv(rows @ np.swapaxes(rows, -1, -2))  # (N, 6, r): W T = I
         n = len(chain.kinds)
         F_last = transform(R[..., n, :, :], O[..., n, :])
         first = 0 if c.actuated is None else 1  # the actuation's dual is the driven joint itself
         local = np.einsum("nij,njk->nki", adjoint(transform_inverse(F_last)), dual[..., first:])  # (N, r-1, 6)
-        weights = np.array([1.0] * (first + W["constraint_forces"].shape[-2])
-                           + [model.couple_length] * W["constraint_couples"].shape[-2])
+        weights = np.array([1.0] * (first + forces.shape[-2]) + [model.couple_length] * couples.shape[-2])
         out.append((_batch_last(local, 2), weights))
     return out
 
@@ -501,7 +509,8 @@ def close_parallel_lstsq(limbs: list[_Chain], virtual, delta: np.ndarray, actuat
         ix = _selection(act, N)
         blocks, worst = [], np.zeros(len(act))
         for i, (c, (loc, wts)) in enumerate(zip(limbs, virtual, strict=True)):
-            R_F, p_F, tw = _forward(c, *(_take(f, ix) for f in frames[i]), _take(q[i], ix), extra=_take(loc, ix),
+            R_i, p_i = frames[i]
+            R_F, p_F, tw = _forward(c, _take(R_i, ix), _take(p_i, ix), _take(q[i], ix), extra=_take(loc, ix),
                                     ve=_take(v[i], ix))
             r = _pose_error(R_F, p_F, _take(R_X, ix), _take(p_X, ix))
             worst = np.maximum(worst, np.abs(r).max(axis=0))
@@ -785,14 +794,18 @@ class _CommandSolve:
         """Loop and target residuals of the rows ``act``, with the twists of their joints."""
         twists, xis, res = [], [], []
         for i, ch in enumerate(self.limbs):
+            zero, qv = self.zero[i], self.qv[i]
             if ch.actuated is not None:
-                self.q[i][ch.actuated, act] = self.zero[i][act] + self.dd[act, ch.actuator]
-            R_F, p_F, tw = _forward(ch, *(_take(f, act) for f in self.frames[i]), _take(self.q[i], act),
-                                    None if self.qv[i] is None else self.qv[i][act])
+                assert zero is not None  # a driven limb has its zero offset
+                self.q[i][ch.actuated, act] = zero[act] + self.dd[act, ch.actuator]
+            R_i, p_i = self.frames[i]
+            R_F, p_F, tw = _forward(ch, _take(R_i, act), _take(p_i, act), _take(self.q[i], act),
+                                    None if qv is None else qv[act])
             res.append(_pose_error(R_F, p_F, _take(self.R_X, act), _take(self.p_X, act)))
             twists.append(np.take(tw, ch.passive, axis=0))
             xis.append(None if ch.driven is None else tw[ch.driven])
-        R_T, p_T, tw_s = _forward(self.serial, *(_take(f, act) for f in self.s_frames),
+        R_s, p_s = self.s_frames
+        R_T, p_T, tw_s = _forward(self.serial, _take(R_s, act), _take(p_s, act),
                                   _serial_actuated(self.serial, _take(self.qs0, act), self.dd[act]))
         self.R_T[..., act], self.p_T[..., act] = R_T, p_T
         r_t, D_X, D_g = _target_rows(self.serial, R_T, p_T, tw_s, _take(self.R_X, act), _take(self.p_X, act),
@@ -884,7 +897,7 @@ def terminal_error(model: ErrorModel, pose, delta) -> tuple[np.ndarray, np.ndarr
 
 
 def random_reachable_poses(machine: Machine, n: int, seed: int = 0, max_tilt_deg: float = 35.0,
-                           z0=(0.15, 0.40)) -> np.ndarray:
+                           z0: tuple[float, float] = (0.15, 0.40)) -> np.ndarray:
     """``n`` reachable poses drawn uniformly from a box of the workspace (fixed seed), (n, 5).
 
     Raises

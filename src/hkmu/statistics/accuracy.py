@@ -92,6 +92,12 @@ class Grid:
         return arr
 
 
+def _span(interval: tuple[float, float], n: int) -> np.ndarray:
+    """``n`` evenly spaced points over ``(min, max)``."""
+    low, high = interval
+    return np.linspace(low, high, n)
+
+
 def study_grid(machine, workspace: str, n: int = 21, planes=None) -> Grid:
     """The study's grids, ``n x n`` points per plane: the machine file's ``[study]`` ranges, or for a
     file without one the paper's, orientation psi, theta in [-40, 40] deg, or position x0 in
@@ -106,9 +112,9 @@ def study_grid(machine, workspace: str, n: int = 21, planes=None) -> Grid:
         g = study.orientation if workspace == "orientation" else study.position
         planes = np.asarray(g["z0"] if planes is None else planes, float)
         if workspace == "orientation":
-            a, b = np.degrees(np.linspace(*g["psi"], n)), np.degrees(np.linspace(*g["theta"], n))
+            a, b = np.degrees(_span(g["psi"], n)), np.degrees(_span(g["theta"], n))
         else:
-            a, b = np.linspace(*g["x0"], n), np.linspace(*g["y0"], n)
+            a, b = _span(g["x0"], n), _span(g["y0"], n)
     else:
         planes = np.asarray(paper.WORKING_PLANES_M if planes is None else planes, float)
         if workspace == "orientation":
@@ -503,8 +509,10 @@ def _monte_carlo(J: np.ndarray, sigmas, n_samples: int, seed: int, percentile: f
     def run(rows: slice) -> None:
         tallies = _sample_chunk(plan.split(J[rows]), D, {name: thresholds[name][rows] for name in INDICES}, plan)
         for name, tally in tallies.items():
-            for key, value in tally.statistics(
-                    order, lambda i, name=name: _all_values(plan.split(J[rows][i:i + 1]), D, name, plan)).items():
+            def all_values(i: int, name: str = name) -> np.ndarray:
+                return _all_values(plan.split(J[rows][i:i + 1]), D, name, plan)
+
+            for key, value in tally.statistics(order, all_values).items():
                 out[name][key][rows] = value
         done[0] += rows.stop - rows.start
         if progress is not None:

@@ -32,6 +32,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -43,6 +44,7 @@ from hkmu.model.errors import ErrorModel
 from hkmu.model.validation import terminal_error
 from hkmu.statistics.accuracy import (
     PERCENTILE,
+    Grid,
     concentrate_columns,
     exact_norm_stats,
     exact_stats,
@@ -174,7 +176,7 @@ class CompensationResult:
     workspace: str
     method: str
     samples: int | None
-    grid: object
+    grid: Grid
     stats: dict  # method -> {"sigma_T": {...}, "sigma_R": {...}, "sigma_R_cut": {...}} grid-shaped
     stroke_limited: dict  # method -> grid-shaped bool (reachable poses only)
     timings: dict = field(default_factory=dict)
@@ -184,7 +186,7 @@ class CompensationResult:
         out = {}
         reach = self.grid.reachable
         for method, st in self.stats.items():
-            row = {}
+            row: dict[str, Any] = {}
             for name, scale, unit in (("sigma_T", 1e6, "um"), ("sigma_R", 180 / math.pi, "deg")):
                 v = st[name]["mean"][reach]
                 row[f"{name}_{unit}"] = {"mean": float(v.mean() * scale), "max": float(v.max() * scale),

@@ -40,6 +40,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from itertools import permutations
+from typing import Any
 
 import numpy as np
 
@@ -85,7 +86,7 @@ def sample_poses(machine, n: int = 7) -> np.ndarray:
 # ---------------------------------------------------------------------------------------
 
 
-def own_module_projections(model: ErrorModel, poses) -> dict[str, dict[str, np.ndarray]]:
+def own_module_projections(model: ErrorModel, poses) -> dict[str, dict[str, Any]]:
     """Projections of every source error's twist on its own module's wrenches.
 
     Returns
@@ -97,16 +98,18 @@ def own_module_projections(model: ErrorModel, poses) -> dict[str, dict[str, np.n
     m = model.machine
     L = model.couple_length
     ik = inverse_kinematics(m, poses, check=False)
-    out = {}
+    out: dict[str, dict[str, Any]] = {}
     chains = limb_joint_axes(m, ik.state)
     wrenches = limb_wrenches(m, ik.state, chains)
     for k, (limb, chain, W) in enumerate(zip(m.head.limbs, chains, wrenches, strict=True)):
         R, O = chain_frames(chain)
         G = error_twists(R, O, model.components[k])  # (P, n_k, 6)
-        act = (np.einsum("pi,pei->pe", W["actuation"], G)[..., None] if W["actuation"] is not None
+        actuation, W_forces, W_couples = W["actuation"], W["constraint_forces"], W["constraint_couples"]
+        assert W_forces is not None and W_couples is not None  # every limb has its constraint wrenches
+        act = (np.einsum("pi,pei->pe", actuation, G)[..., None] if actuation is not None
                else np.zeros(G.shape[:2] + (0,)))
-        forces = [W["constraint_forces"][:, c] for c in range(W["constraint_forces"].shape[1])]
-        couples = [W["constraint_couples"][:, c] * L for c in range(W["constraint_couples"].shape[1])]
+        forces = [W_forces[:, c] for c in range(W_forces.shape[1])]
+        couples = [W_couples[:, c] * L for c in range(W_couples.shape[1])]
         cons = np.stack([np.einsum("pi,pei->pe", w, G) for w in forces + couples], axis=-1) if forces + couples \
             else np.zeros(G.shape[:2] + (0,))
         force_label = "force along the R axis through B" if m.classic else "constraint force"
@@ -118,9 +121,9 @@ def own_module_projections(model: ErrorModel, poses) -> dict[str, dict[str, np.n
     schain = serial_joint_axes(m, d_serial)
     R, O = chain_frames(schain)
     G = error_twists(R, O, model.components[len(m.head.limbs)])
-    W = serial_wrenches(m, d_serial)
-    act = np.einsum("pai,pei->pea", W["actuation"], G)
-    cons_rows = np.concatenate([W["constraint_forces"], W["constraint_couples"] * L], axis=1)
+    W_serial = serial_wrenches(m, d_serial)
+    act = np.einsum("pai,pei->pea", W_serial["actuation"], G)
+    cons_rows = np.concatenate([W_serial["constraint_forces"], W_serial["constraint_couples"] * L], axis=1)
     cons = np.einsum("pci,pei->pec", cons_rows, G)
     labels = ["vertical force"] + [f"couple about {a}" for a in "xyz"]
     serial_name = m.chain_names[-1]
@@ -179,7 +182,9 @@ def projection_method(model: ErrorModel, poses=None) -> Identification:
     """
     poses = sample_poses(model.machine) if poses is None else np.asarray(poses, float)
     proj = own_module_projections(model, poses)
-    comp, non, evidence = [], [], {}
+    comp: list[str] = []
+    non: list[str] = []
+    evidence: dict[str, dict[str, Any]] = {}
     for e in model.errors:
         if e.kind != "source":
             continue
@@ -189,7 +194,7 @@ def projection_method(model: ErrorModel, poses=None) -> Identification:
         act = np.abs(p["actuation"]) / s
         act_max = float(act.max()) if act.size else 0.0  # a passive limb has no actuation wrench
         if cons.shape[-1]:
-            k_pose, k_row = np.unravel_index(int(np.argmax(cons)), cons.shape)
+            k_pose, k_row = map(int, np.unravel_index(int(np.argmax(cons)), cons.shape))
             worst, label = float(cons[k_pose, k_row]), p["labels"][k_row]
         else:  # a limb that does not constrain the platform (six joint freedoms)
             k_pose, worst, label = 0, 0.0, "none (the limb does not constrain the platform)"
@@ -530,7 +535,8 @@ def machine_method(model: ErrorModel, poses=None) -> Identification:
     strain, spread, eff = _strain(model, ik, T, src)
     ident = _identifiable(model, mp.J)
     evidence, fraction, limited_frac, strain_list = {}, {}, {}, []
-    comp, non = [], []
+    comp: list[str] = []
+    non: list[str] = []
     names = [model.names[k] for k in src]
     for j, name in enumerate(names):
         scale = _scale(model, name)
@@ -585,6 +591,7 @@ def _identifiable(model: ErrorModel, J: np.ndarray) -> np.ndarray:
     norm = np.linalg.norm(B, axis=0)
     effect = norm > THRESHOLD * norm.max()
     _, sv, vt = stacked_rank(B, effect, rtol=1e-8, vectors=True)
+    assert vt is not None  # vectors=True
     null = vt[sv < 1e-8]
     ident = np.zeros(B.shape[1], bool)
     ident[np.flatnonzero(effect)] = np.abs(null).max(axis=0) < 1e-6 if len(null) else True
