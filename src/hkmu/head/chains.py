@@ -195,6 +195,8 @@ def close_head(head: Head, z, psi, theta, q_start: list | None = None, parasitic
     -------
     Closure
         Rows that do not converge (no assembly, or a singular one) keep a residual above ``tol``.
+        A row stops moving once its residual is below ``tol``, so that its result does not depend
+        on the other rows of the batch (nor on how a batch is cut into chunks).
     """
     z, psi, theta = (np.atleast_1d(np.asarray(v, float)) for v in (z, psi, theta))
     N = z.shape[0]
@@ -226,10 +228,11 @@ def close_head(head: Head, z, psi, theta, q_start: list | None = None, parasitic
             bases[i] = basis
         with np.errstate(invalid="ignore", over="ignore"):
             dc = solve_small_batch_last(M, b[:, None])[:, 0] if constraining else np.zeros((3, N))
-        dc = np.where(np.isfinite(dc), dc, 0.0)
+        move = residual >= tol  # a row stops once it has converged: its result is its own, whatever the batch
+        dc = np.where(np.isfinite(dc) & move, dc, 0.0)
         for i in range(len(limbs)):
             dq = _joint_steps(bases[i], e[i] + np.einsum("wkn,kn->wn", A, dc))
-            q[i] += np.where(np.isfinite(dq), dq, 0.0)
+            q[i] += np.where(np.isfinite(dq) & move, dq, 0.0)
         c += dc
     R_X, p_X = platform_frames(psi, theta, c[2], c[0], c[1], z)
     return Closure(R=R_X, p=p_X, parasitic=c, q=q, chains=chains, residual=residual, steps=steps)

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from hkmu.core.linalg import sym_eig3
+from hkmu.core.linalg import THREADS, run_chunks, sym_eig3
 from hkmu.geometry.poses import (
     REASON_SERIAL_STROKE,
     REASON_TEXT,
@@ -78,6 +78,37 @@ def head_state(head: Head, cl: chains.Closure, shape: tuple) -> HeadState:
                      closes=closes.reshape(shape), residual=cl.residual.reshape(shape))
 
 
+IK_CHUNK = 8192
+"""Poses per chunk of :func:`closure_of_poses` (working arrays of a few MB, in the processor's cache)."""
+
+
+def closure_of_poses(head: Head, z, psi, theta) -> chains.Closure:
+    """:func:`hkmu.head.chains.close_head` of (N,) poses in chunks of :data:`IK_CHUNK` on
+    :data:`hkmu.core.linalg.THREADS` threads; the same rows as one call, bit for bit (a row's
+    Newton steps are its own)."""
+    N = len(z)
+    if N <= IK_CHUNK:
+        return chains.close_head(head, z, psi, theta)
+    parts: dict[int, chains.Closure] = {}
+
+    def work(rows: slice) -> None:
+        parts[rows.start] = chains.close_head(head, z[rows], psi[rows], theta[rows])
+
+    run_chunks(N, IK_CHUNK, work, THREADS)
+    done = [parts[k] for k in sorted(parts)]
+
+    def cat(get, axis=-1):
+        return np.concatenate([get(c) for c in done], axis=axis)
+
+    n_limbs = len(head.limbs)
+    return chains.Closure(
+        R=cat(lambda c: c.R), p=cat(lambda c: c.p), parasitic=cat(lambda c: c.parasitic),
+        q=[cat(lambda c, i=i: c.q[i]) for i in range(n_limbs)],
+        chains=[chains.ChainPose(**{f: cat(lambda c, i=i, f=f: getattr(c.chains[i], f))
+                                    for f in ("axes", "points", "R", "p", "bodies")}) for i in range(n_limbs)],
+        residual=cat(lambda c: c.residual), steps=max(c.steps for c in done))
+
+
 def inverse_kinematics(machine: Machine, pose: np.ndarray, check: bool = True) -> IKResult:
     """Actuator values d1..d5 for poses ``(psi, theta, x0, y0, z0)`` (..., 5) of a head of joint chains.
 
@@ -89,7 +120,7 @@ def inverse_kinematics(machine: Machine, pose: np.ndarray, check: bool = True) -
     head = machine.head
     shape = pose.shape[:-1]
     flat = pose.reshape(-1, 5)
-    cl = chains.close_head(head, flat[:, 4] - machine.base_height, flat[:, 0], flat[:, 1])
+    cl = closure_of_poses(head, flat[:, 4] - machine.base_height, flat[:, 0], flat[:, 1])
     state = head_state(head, cl, shape)
     d = np.concatenate([state.d, serial_displacements(machine, state.p, pose[..., 2:5])], axis=-1)
     if not check:
