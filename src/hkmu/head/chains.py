@@ -195,8 +195,9 @@ def close_head(head: Head, z, psi, theta, q_start: list | None = None, parasitic
     -------
     Closure
         Rows that do not converge (no assembly, or a singular one) keep a residual above ``tol``.
-        A row stops moving once its residual is below ``tol``, so that its result does not depend
-        on the other rows of the batch (nor on how a batch is cut into chunks).
+        A row stops moving one Newton step after its residual falls below ``tol`` (that step takes
+        it to round-off), so that its result does not depend on the other rows of the batch (nor on
+        how a batch is cut into chunks).
     """
     z, psi, theta = (np.atleast_1d(np.asarray(v, float)) for v in (z, psi, theta))
     N = z.shape[0]
@@ -207,13 +208,18 @@ def close_head(head: Head, z, psi, theta, q_start: list | None = None, parasitic
                  parasitic_start, float)
     constraining = [i for i, lb in enumerate(limbs) if lb.n_dof < 6]
     residual = np.full(N, np.inf)
+    below = np.zeros(N, bool)  # the residual was below tol at the last check
     steps = 0
     for steps in range(max_steps + 1):  # noqa: B007 - the count is reported
         R_X, p_X = platform_frames(psi, theta, c[2], c[0], c[1], z)
         chains = [chain_forward(head, lb, q[i]) for i, lb in enumerate(limbs)]
         e = [_loop_residual(R_X, p_X, ch) for ch in chains]
         residual = np.max([np.abs(r).max(axis=0) for r in e], axis=0)
-        if not np.any(residual >= tol) or steps == max_steps:
+        # a row stops one step after its residual first falls below tol (that step reaches round-off),
+        # so that its result is its own, whatever the batch (or the chunks) it is solved in
+        move = ~(below & (residual < tol)) & np.isfinite(residual)
+        below = residual < tol
+        if not move.any() or steps == max_steps:
             break
         A = coordinate_twists(R_X, p_X, "xyc")
         M, b, bases = np.zeros((3, 3, N)), np.zeros((3, N)), {}
@@ -228,7 +234,6 @@ def close_head(head: Head, z, psi, theta, q_start: list | None = None, parasitic
             bases[i] = basis
         with np.errstate(invalid="ignore", over="ignore"):
             dc = solve_small_batch_last(M, b[:, None])[:, 0] if constraining else np.zeros((3, N))
-        move = residual >= tol  # a row stops once it has converged: its result is its own, whatever the batch
         dc = np.where(np.isfinite(dc) & move, dc, 0.0)
         for i in range(len(limbs)):
             dq = _joint_steps(bases[i], e[i] + np.einsum("wkn,kn->wn", A, dc))
