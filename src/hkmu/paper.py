@@ -117,3 +117,9 @@ KNOWN_INCONSISTENCIES = {
     ("modified", "dz_3_5"): "Sec 4.2 names dy_3_5, which Eq 14 does not have (dz_3_5 fits the count of 18)",
 }
 """Inconsistencies of the paper's own lists (docs/architecture.md, section 4), keyed by (method, error)."""
+
+
+def applies_to(machine) -> bool:
+    """Whether ``machine`` has the paper's 2PRU-PRS layout, so that the paper's values (its ranges,
+    indices, counts and lists of errors) can stand beside ours."""
+    return machine.classic and machine.reference_dimensions() is not None

@@ -230,12 +230,22 @@ def orientation_slice(machine: Machine, z0: float, *, limit_deg: float = 60.0, t
     return psi, theta, ok
 
 
-def plane_coverage(machine: Machine, planes=ORIENTATION_PLANES_M, limit_deg: float = 40.0,
+def plane_coverage(machine: Machine, planes=None, limit_deg: float | None = None,
                    step_deg: float = 1.0) -> dict[str, float]:
-    """Reachable fraction of the paper's orientation grid (|psi|, |theta| <= limit) per plane z0."""
+    """Reachable fraction of the study's orientation grid per plane z0: |psi|, |theta| <= the limits of
+    the machine file's ``[study]``, or the paper's (+-40 deg at z0 = 0.15, 0.25, 0.35 m)."""
+    study = machine.study
+    if study is not None:
+        o = study.orientation
+        planes = o["z0"] if planes is None else planes
+        psi_lim = float(np.degrees(max(abs(v) for v in o["psi"]))) if limit_deg is None else limit_deg
+        theta_lim = float(np.degrees(max(abs(v) for v in o["theta"]))) if limit_deg is None else limit_deg
+    else:
+        planes = ORIENTATION_PLANES_M if planes is None else planes
+        psi_lim = theta_lim = 40.0 if limit_deg is None else limit_deg
     out = {}
     for z in planes:
-        _, _, ok = orientation_slice(machine, z, limit_deg=limit_deg, theta_limit_deg=limit_deg, step_deg=step_deg)
+        _, _, ok = orientation_slice(machine, z, limit_deg=psi_lim, theta_limit_deg=theta_lim, step_deg=step_deg)
         out[f"{z:.2f}"] = float(ok.mean())
     return out
 

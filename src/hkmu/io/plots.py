@@ -320,46 +320,47 @@ def plot_compensation(tables: dict, path: str | Path) -> Path:
 
 
 def plot_machine(machine, path: str | Path, pose=None) -> Path:
-    """Figures 1-2 analogue: the unit at a pose with the local frames of limb 1, limb 3 and the gantries."""
-    from hkmu.geometry.kinematics import LimbState, inverse_kinematics, limb_joint_axes
+    """Figures 1-2 analogue: the unit at a pose -- every limb's joints from the base to the platform,
+    the worktable -- with the local frames of the first and last limbs and of the serial module."""
+    from hkmu.geometry.kinematics import inverse_kinematics, limb_joint_axes
     from hkmu.geometry.poses import serial_joint_axes
     from hkmu.model.errors import chain_frames
 
     pose = np.array([0.0, 0.0, 0.0, 0.0, 0.3]) if pose is None else np.asarray(pose, float)
     ik = inverse_kinematics(machine, pose, check=False)
     st = ik.state
-    assert isinstance(st, LimbState)  # the figure draws a closed-form head (machine.limbs)
     fig = plt.figure(figsize=(9, 8))
     ax = cast("Axes3D", fig.add_axes((0.02, 0.06, 0.96, 0.84), projection="3d"))
-    A = np.array([lb.base_point for lb in machine.limbs])
-    B = st.B
-    M = st.M
-    for k in range(len(machine.limbs)):
-        ax.plot(*np.c_[A[k], A[k] + machine.limbs[k].slider_axis * machine.limbs[k].stroke[1]], color="0.6", lw=3)
-        ax.plot(*np.c_[M[k], B[k]], color="C0", lw=3)
-        ax.text(*A[k], f" A{machine.limbs[k].name}", fontsize=8)
-        ax.text(*B[k], f" B{machine.limbs[k].name}", fontsize=8)
-    tri = np.vstack([B, B[:1]])
-    ax.plot(*tri.T, color="C1", lw=2)
+    chains = limb_joint_axes(machine, st)
+    ends = []
+    for lb, chain in zip(machine.head.limbs, chains, strict=True):
+        pts = np.array(chain.points)
+        centres = pts[np.r_[True, np.linalg.norm(np.diff(pts, axis=0), axis=-1) > 1e-9]]  # one per joint
+        ax.plot(*centres.T, color="C0", lw=3, marker="o", ms=3)
+        ax.text(*centres[0], f" {lb.name}: {lb.letters}", fontsize=8)
+        ends.append(centres[-1])
+    ring = np.array(ends + [ends[0]])
+    ax.plot(*ring.T, color="C1", lw=2)
     table = st.p - pose[2:5]
     sq = np.array([[-0.15, -0.2, 0], [0.15, -0.2, 0], [0.15, 0.2, 0], [-0.15, 0.2, 0], [-0.15, -0.2, 0]]) + table
     ax.plot(*sq.T, color="C2", lw=2)
     ax.text(*table, " P (worktable)", fontsize=8)
     colors = ("r", "g", "b")
-    chains = limb_joint_axes(machine, st)
     scale = 0.05
-    for k in (0, 2):
+    shown = sorted({0, len(chains) - 1})
+    for k in shown:
         R, O = chain_frames(chains[k])
         for j in range(1, R.shape[0] - 1):
             for a in range(3):
                 ax.quiver(*O[j], *(R[j][:, a] * scale), color=colors[a], lw=1)
-            ax.text(*(O[j] + 0.01), f"{machine.limbs[k].name},{j}", fontsize=6)
-    schain = serial_joint_axes(machine, ik.d[len(machine.limbs):])
+            ax.text(*(O[j] + 0.01), f"{machine.head.limbs[k].name},{j}", fontsize=6)
+    schain = serial_joint_axes(machine, ik.d[machine.n_head_actuators:])
     R, O = chain_frames(schain)
+    serial = machine.chain_names[-1]
     for j in range(1, R.shape[0]):
         for a in range(3):
             ax.quiver(*O[j], *(R[j][:, a] * scale), color=colors[a], lw=1)
-        ax.text(*(O[j] + 0.01), f"4,{j}", fontsize=6)
+        ax.text(*(O[j] + 0.01), f"{serial},{j}", fontsize=6)
     for a in range(3):
         ax.quiver(0, 0, 0, *(np.eye(3)[a] * 0.08), color=colors[a], lw=2)
     ax.text(0, 0, 0.02, " O", fontsize=9)

@@ -270,8 +270,10 @@ class StudyOutput:
     so that the report and its CSV files cannot disagree.
     """
 
-    def __init__(self, root: Path, doc: Report, draw_figures: bool = True, pool: ChildPool | None = None):
+    def __init__(self, root: Path, doc: Report, draw_figures: bool = True, pool: ChildPool | None = None,
+                 paper_values: bool = True):
         self.root, self.doc, self.draw_figures = root, doc, draw_figures
+        self.paper = paper_values  # the paper's values stand beside ours (its 2PRU-PRS unit only)
         self.figures, self.tables = root / "figures", root / "tables"
         self.pool = pool or ChildPool(0)
 
@@ -337,7 +339,7 @@ class WorkspaceSection:
     machine: Machine
     scan: WorkspaceScan
     coverage: dict
-    link_tilt_deg: float
+    link_tilt_deg: float | None  # the paper's layout only (the note on its grid's corners)
 
     def summary(self) -> dict:
         return {k: list(v) for k, v in self.scan.ranges.items()} | {"orientation_grid_coverage": self.coverage}
@@ -345,6 +347,8 @@ class WorkspaceSection:
     def table_I(self) -> list[list]:
         m = self.machine
         d = m.to_dict()
+        if "joint_limits" not in d:  # a head of joint chains: its topology, strokes and limits by joint
+            return _head_table_I(m)
         dims, jl = d.get("derived", {}), d["joint_limits"]
         return [["r_a (base radius)", dims.get("r_a_m"), "m"], ["r_b (platform radius)", dims.get("r_b_m"), "m"],
                 ["a (link length)", dims.get("a_m"), "m"], ["slider strokes d1..d3", str(m.limbs[0].stroke), "m"],
@@ -363,23 +367,48 @@ class WorkspaceSection:
         out.figure("fig1_2_machine_frames.png", lambda path: plots.plot_machine(m, path),
                    "Figures 1-2 analogue: the unit and the local frames that define the source errors")
         out.h(2, "Workspace (Figure 3)")
-        rows = [[k, scan.ranges[k][0], scan.ranges[k][1], v[0], v[1]] for k, v in paper.WORKSPACE_RANGES.items()]
-        out.table(["coordinate", "ours min", "ours max", "paper min", "paper max"], rows, "Reachable ranges",
-                  csv="workspace_ranges.csv", csv_headers=["coordinate", "ours_min", "ours_max", "paper_min",
-                                                           "paper_max"])
+        if paper.applies_to(m):
+            rows = [[k, scan.ranges[k][0], scan.ranges[k][1], v[0], v[1]] for k, v in paper.WORKSPACE_RANGES.items()]
+            out.table(["coordinate", "ours min", "ours max", "paper min", "paper max"], rows, "Reachable ranges",
+                      csv="workspace_ranges.csv", csv_headers=["coordinate", "ours_min", "ours_max", "paper_min",
+                                                               "paper_max"])
+        else:
+            rows = [[k, scan.ranges[k][0], scan.ranges[k][1]] for k in paper.WORKSPACE_RANGES]
+            out.table(["coordinate", "min", "max"], rows, "Reachable ranges", csv="workspace_ranges.csv",
+                      csv_headers=["coordinate", "min", "max"])
         out.figure("fig3_workspace.png", lambda path: plots.plot_workspace(m, scan, path),
                    "Figure 3 analogue: workspace")
+        share = ", ".join(f"z0 = {k} m: {100 * v:.0f}%" for k, v in self.coverage.items())
+        if self.link_tilt_deg is None:
+            out.note(f"Reachable share of the study's orientation grid per plane: {share}.")
+            return
         out.note(f"The orientation grid is not fully reachable: at psi = 40 deg the parasitic motion y = -r_b s(psi) "
                  f"s(theta) changes limb 1's link tilt by {self.link_tilt_deg:.1f} deg over theta in [-52, 52] deg, "
                  "so a U-joint limit that bounds psi near the paper's 40 deg also cuts corners of the +-40 x +-40 deg "
-                 "grid. Reachable share per plane: "
-                 + ", ".join(f"z0 = {k} m: {100 * v:.0f}%" for k, v in self.coverage.items()) + ".")
+                 f"grid. Reachable share per plane: {share}.")
 
 
 def stage_workspace(ctx: StudyContext) -> WorkspaceSection:
     s = ctx.settings
     scan = scan_workspace(ctx.machine, step_deg=s.workspace_step_deg, step_m=s.workspace_step_m)
-    return WorkspaceSection(ctx.machine, scan, plane_coverage(ctx.machine), _link_tilt_spread(ctx.machine))
+    tilt = _link_tilt_spread(ctx.machine) if paper.applies_to(ctx.machine) else None
+    return WorkspaceSection(ctx.machine, scan, plane_coverage(ctx.machine), tilt)
+
+
+def _head_table_I(m: Machine) -> list[list]:
+    """Table I of a head of joint chains: its topology, the strokes and the joint limits by limb."""
+    head = m.head_dict()
+    rows: list[list] = [["head", head["topology"], ""], ["home z0", head["home_z0_m"], "m"]]
+    for lb in head["limbs"]:
+        for k, j in enumerate(lb["chain"]):
+            what = f"limb {lb['name']}, joint {k + 1} ({j['type']}{', ' + lb['actuator'] if j['actuated'] else ''})"
+            if j["type"] == "P":
+                rows.append([what + " stroke", str(j["stroke_m"]), "m"])
+            else:
+                rows.append([what + " limit", "/".join(f"{x:g}" for x in j["limits_deg"]), "deg"])
+    rows += [["gantry strokes " + ", ".join(a.name for a in m.serial_axes), str([a.stroke for a in m.serial_axes]),
+              "m"], ["base height (Eq 2)", m.base_height, "m"]]
+    return rows
 
 
 def _link_tilt_spread(machine: Machine, psi_deg: float = 40.0, theta_deg: float = 52.0) -> float:
@@ -415,11 +444,17 @@ class ErrorModelSection:
 
     def render(self, out: StudyOutput) -> None:
         out.h(1, "Error model (Eqs 12-24)")
-        rows = [[f"limb {k}" if k != "4" else "gantries", self.per_limb.get(k, 0), v]
-                for k, v in paper.ERRORS_PER_LIMB.items()]
-        rows.append(["total", sum(self.per_limb.values()), paper.N_SOURCE_ERRORS])
-        out.table(["module", "source errors (ours)", "paper (Eqs 13-15)"], rows,
-                  "Source errors after redundancy elimination")
+        if out.paper:
+            rows = [[f"limb {k}" if k != "4" else "gantries", self.per_limb.get(k, 0), v]
+                    for k, v in paper.ERRORS_PER_LIMB.items()]
+            rows.append(["total", sum(self.per_limb.values()), paper.N_SOURCE_ERRORS])
+            out.table(["module", "source errors (ours)", "paper (Eqs 13-15)"], rows,
+                      "Source errors after redundancy elimination")
+        else:
+            serial = max(self.per_limb, key=lambda k: int(k) if k.isdigit() else 0)
+            rows = [[f"limb {k}" if k != serial else "gantries", v] for k, v in self.per_limb.items()]
+            rows.append(["total", sum(self.per_limb.values())])
+            out.table(["module", "source errors"], rows, "Source errors after redundancy elimination")
         if self.rules_only or self.file_only:
             dup = self.duplicates
             out.p("The elimination rules of Sec 2.2 applied literally also keep " + (", ".join(self.rules_only) or
@@ -549,12 +584,13 @@ class AccuracySection:
                                                           for k in ("sigma_T_um", "sigma_R_deg", "planes")}}
                 for ws in self.mc}
 
-    def rows(self) -> list[list]:
+    def rows(self, with_paper: bool = True) -> list[list]:
         rows = []
         for ws in self.mc:
             sm, se, ref = self.mc_summary[ws], self.exact_summary[ws], paper.CEI[ws]
-            rows += [[ws, label, sm[k]["mean"], sm[k]["max"], se[k]["mean"], se[k]["max"], ref[k]["mean"],
-                      ref[k]["max"]] for k, label in (("sigma_T_um", "sigma_T (um)"), ("sigma_R_deg", "sigma_R (deg)"))]
+            rows += [[ws, label, sm[k]["mean"], sm[k]["max"], se[k]["mean"], se[k]["max"]]
+                     + ([ref[k]["mean"], ref[k]["max"]] if with_paper else [])
+                     for k, label in (("sigma_T_um", "sigma_T (um)"), ("sigma_R_deg", "sigma_R (deg)"))]
         return rows
 
     def render(self, out: StudyOutput) -> None:
@@ -572,11 +608,16 @@ class AccuracySection:
                   f"sigma_T^2 and {100 * c['sigma_R']['parallel']:.0f}% of E sigma_R^2; largest contributors "
                   + ", ".join(f"{n} ({100 * v:.0f}%)" for n, v in c["top"][:4]) + f". {sm['masked']} of "
                   f"{sm['masked'] + sm['evaluated']} grid poses are unreachable and masked.")
-        out.table(["workspace", "index", "MC average", "MC maximum", "exact average", "exact maximum", "paper average",
-                   "paper maximum"], self.rows(),
-                  "Average and maximum over the grid of the per-pose mean (paper's values beside)",
-                  csv="cei_summary.csv")
-        out.note(self._paper_ratio_text() + "".join(_masked_text(ws, m) for ws, m in self.masked.items())
+        headers = ["workspace", "index", "MC average", "MC maximum", "exact average", "exact maximum"]
+        if out.paper:
+            out.table(headers + ["paper average", "paper maximum"], self.rows(),
+                      "Average and maximum over the grid of the per-pose mean (paper's values beside)",
+                      csv="cei_summary.csv")
+        else:
+            out.table(headers, self.rows(with_paper=False), "Average and maximum over the grid of the per-pose mean",
+                      csv="cei_summary.csv")
+        out.note((self._paper_ratio_text() if out.paper else "")
+                 + "".join(_masked_text(ws, m) for ws, m in self.masked.items())
                  + "The trends can be read in the figures: symmetry about psi = 0 and x = 0, change away from home "
                  "and with z, and the module shares above.")
 
@@ -655,7 +696,7 @@ class IdentificationSection:
     def render(self, out: StudyOutput) -> None:
         out.h(1, "Source error identification (Eqs 26-28, Figures 6-7, Tables V-VII)")
         self._render_counts(out)
-        for method, label in (("projection", "Eq 26"), ("modified", "Eq 28")):
+        for method, label in (("projection", "Eq 26"), ("modified", "Eq 28")) if out.paper else ():
             cmp = self.comparisons[method]
             rows = [[r["name"], r["ours"], r["paper"], r["reason"]] for r in cmp["rows"] if not r["agree"]]
             out.table(["error", "ours", "paper", "reason"], rows, f"{method}: {cmp['n_agree']} of {cmp['n_errors']} in "
@@ -664,7 +705,8 @@ class IdentificationSection:
         out.p("Transformable errors (modified method): " + ", ".join(
             f"{k} (via {v['via']}" + (f", leaves {v['combined_noncompensable']})" if v["via"] == "partner" else ")")
             for k, v in self.modified.extra["transformable"].items()) + ".")
-        out.note(self._against_paper_text())
+        if out.paper:
+            out.note(self._against_paper_text())
         self._render_tables(out)
         out.p(self._machine_text())
         for res in (self.projection, self.modified, self.machine):
@@ -677,14 +719,18 @@ class IdentificationSection:
             ("modified (Eq 28)", self.modified, (pm["compensable"], pm["noncompensable"])),
             ("modified, limb errors along all actuators", self.modified_actuators, ("-", "-")),
             ("whole machine (ours, first order)", self.machine, ("-", "-")))]
-        out.table(["method", "compensable", "noncompensable", "paper compensable", "paper noncompensable"], rows,
-                  csv="identification_counts.csv", csv_headers=["method", "compensable", "noncompensable",
-                                                                "paper_compensable", "paper_noncompensable"])
+        if out.paper:
+            out.table(["method", "compensable", "noncompensable", "paper compensable", "paper noncompensable"], rows,
+                      csv="identification_counts.csv", csv_headers=["method", "compensable", "noncompensable",
+                                                                    "paper_compensable", "paper_noncompensable"])
+        else:
+            out.table(["method", "compensable", "noncompensable"], [r[:3] for r in rows],
+                      csv="identification_counts.csv", csv_headers=["method", "compensable", "noncompensable"])
         c = self.summary()
         counts = {"projection": c["projection"], "modified": c["modified"],
                   "modified (all actuators)": c["modified_actuators"], "whole machine": c["machine"]}
-        out.figure("fig6_7_identification.png", lambda path: plots.plot_identification(
-            counts, path, {"projection": pc["compensable"], "modified": pm["compensable"]}),
+        marks = {"projection": pc["compensable"], "modified": pm["compensable"]} if out.paper else {}
+        out.figure("fig6_7_identification.png", lambda path: plots.plot_identification(counts, path, marks),
                    "Figures 6-7 analogue: what each identification step finds")
 
     def _against_paper_text(self) -> str:
@@ -740,7 +786,8 @@ def stage_identification(ctx: StudyContext) -> IdentificationSection:
     mod_a = modified_projection_method(model, poses, projection=proj, parallel_rule="actuators")
     return IdentificationSection(model=model, projection=proj, modified=mod, modified_actuators=mod_a,
                                  machine=machine_method(model, poses),
-                                 comparisons={r.method: compare_with_paper(model, r) for r in (proj, mod)},
+                                 comparisons={r.method: compare_with_paper(model, r) for r in (proj, mod)}
+                                 if paper.applies_to(ctx.machine) else {},
                                  tables=correction_tables(model, mod))
 
 
@@ -819,8 +866,9 @@ class CompensationSection:
                   csv="compensation_without_zero_offsets.csv")
         out.figure("tables_VIII_IX_compensation.png", lambda path: plots.plot_compensation(self.mc, path),
                    "Residual indices after compensating each method's compensable set")
-        out.table(["quantity", "paper", "ours (rule as stated)", "ours (all actuators)"], self._headline_rows(),
-                  "The paper's headline numbers next to ours")
+        if out.paper:
+            out.table(["quantity", "paper", "ours (rule as stated)", "ours (all actuators)"], self._headline_rows(),
+                      "The paper's headline numbers next to ours")
         nl = self.nonlinear
         out.p(f"Whole-machine compensation in the exact nonlinear model ({nl['n_cases']} machines x poses): max "
               f"sigma_T {nl['uncompensated'][0]:.1f} um uncompensated, {nl['first_order_correction'][0]:.3g} um after "
@@ -831,8 +879,9 @@ class CompensationSection:
         top = self.top_contributors[:3]
         out.note("The largest contributors to sigma_T over the orientation workspace are " + ", ".join(
             f"{n} ({100 * v:.0f}%, {'compensable' if n in self.modified_compensable else 'noncompensable'} for the "
-            "modified method)" for n, v in top) + ". What a method cannot compensate among these bounds its gain; the "
-            "paper's gains depend on its lost tolerances, which decide its dominant errors.")
+            "modified method)" for n, v in top) + ". What a method cannot compensate among these bounds its gain"
+            + ("; the paper's gains depend on its lost tolerances, which decide its dominant errors." if out.paper
+               else "."))
 
     def _headline_rows(self) -> list[list]:
         imp = paper.COMPENSATION_IMPROVEMENT_PCT
@@ -1099,12 +1148,12 @@ def _run_study(machine: Machine, out: Path, s: StudySettings, progress, processe
     (out / "figures").mkdir()
     (out / "tables").mkdir()
     doc = Report(f"Geometric accuracy study: {machine.name}", numbered=True)
-    _introduction(doc, s)
+    _introduction(doc, s, machine)
     summary: dict = {"machine": machine.name, "settings": s.to_dict()}
     timings: dict[str, float] = {}
     in_children: dict[str, float] = {}
     with ChildPool(processes) as pool:  # an exception kills the children before ``out`` is removed
-        output = StudyOutput(out, doc, s.figures, pool)
+        output = StudyOutput(out, doc, s.figures, pool, paper_values=paper.applies_to(machine))
         early = {st.name: pool.call(st.name, _timed, st.run, ctx) for st in STAGES if st.alone}
         for k, stage in enumerate(STAGES):
             report_progress(stage.name, k, n_steps)
@@ -1138,7 +1187,16 @@ def _timed(run: Callable[[StudyContext], StageResult], ctx: StudyContext) -> tup
     return run(ctx), time.perf_counter() - t
 
 
-def _introduction(doc: Report, s: StudySettings) -> None:
+def _introduction(doc: Report, s: StudySettings, machine: Machine) -> None:
+    if not paper.applies_to(machine):
+        doc.p(f"The geometric accuracy of {machine.name} ({machine.head.letters} head), studied with hkmu by the "
+              "method of Shen, Tang, Ye & Zhang (Robotica 2024) and what the paper does not have: exact nonlinear "
+              "validation, exact statistics, whole-machine compensability, corrected motion of built machines, "
+              "calibration and tolerance design. The paper's values (its ranges, indices, counts and lists of "
+              "errors) are those of its 2PRU-PRS unit: their columns are left out for this head.")
+        doc.p(f"Study sizes: {s.samples:,} Monte Carlo machines (seed {s.seed}), {s.grid} x {s.grid} points per "
+              "plane.")
+        return
     doc.p("Reproduction, with hkmu, of Shen, Tang, Ye & Zhang (Robotica 2024), 'Geometric error modeling and source "
           "error identification methodology for a serial-parallel hybrid kinematic machining unit with five axis', "
           "and what the paper does not have: exact nonlinear validation, exact statistics, whole-machine "

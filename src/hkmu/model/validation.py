@@ -361,8 +361,21 @@ def _newton_step(limbs: list[_Chain], twists: list[np.ndarray], res: list[np.nda
     return dX, steps
 
 
+def _passive_twists(chain: _Chain, tw: np.ndarray) -> np.ndarray:
+    """The twists (m, 6, n) of a chain's passive joints (and virtual rotation) among all its twists."""
+    return tw[1:] if chain.actuated == 0 else np.take(tw, chain.passive, axis=0)
+
+
 def _add_passive(chain: _Chain, q: np.ndarray, qv, rows, dq: np.ndarray) -> None:
     """Add a Newton step (m, n) to a limb's passive joints q (n_joints, N) (and its virtual rotation), in place."""
+    if chain.actuated == 0:  # the driven joint first (a slider at the base): slices, no index arrays
+        split = chain.virtual_after
+        if split is None:
+            q[1:, rows] += dq
+        else:  # free joints 1..n-1, the virtual one after joint index ``split``
+            q[1:, rows] += np.concatenate([dq[:split], dq[split + 1:]], axis=0)
+            qv[rows] += dq[split]
+        return
     targets = chain.stack[chain.passive]
     joints = targets >= 0
     q[np.ix_(targets[joints], np.asarray(rows))] += dq[joints]
@@ -399,7 +412,7 @@ def close_parallel(limbs: list[_Chain], delta: np.ndarray, actuators: np.ndarray
             R_F, p_F, tw = _forward(c, _take(R_i, sel), _take(p_i, sel), _take(q[i], sel),
                                     None if qv_i is None else qv_i[sel])
             res.append(_pose_error(R_F, p_F, _take(R_X, sel), _take(p_X, sel)))
-            twists.append(np.take(tw, c.passive, axis=0))  # the driven joint is locked
+            twists.append(_passive_twists(c, tw))  # the driven joint is locked
         worst[sel] = np.max([np.abs(r).max(axis=0) for r in res], axis=0)
         keep = worst[act] >= tol  # Newton steps only where the loops are still open (NaN: failed, stop)
         if not keep.any():
@@ -802,7 +815,7 @@ class _CommandSolve:
             R_F, p_F, tw = _forward(ch, _take(R_i, act), _take(p_i, act), _take(self.q[i], act),
                                     None if qv is None else qv[act])
             res.append(_pose_error(R_F, p_F, _take(self.R_X, act), _take(self.p_X, act)))
-            twists.append(np.take(tw, ch.passive, axis=0))
+            twists.append(_passive_twists(ch, tw))
             xis.append(None if ch.driven is None else tw[ch.driven])
         R_s, p_s = self.s_frames
         R_T, p_T, tw_s = _forward(self.serial, _take(R_s, act), _take(p_s, act),
