@@ -361,7 +361,9 @@ class WorkspaceSection:
         m, scan = self.machine, self.scan
         out.h(1, "The machine (Table I, Figures 1-2)")
         out.table(["parameter", "value", "unit"], self.table_I(),
-                  "Table I analogue (reconstructed: the paper's Table I is lost)", csv="table_I_machine.csv")
+                  "Table I analogue (reconstructed: the paper's Table I is lost)" if out.paper else
+                  "Table I analogue: the head's joints (strokes and limits from home) and the gantries",
+                  csv="table_I_machine.csv")
         if m.notes:
             out.note(m.notes)
         out.figure("fig1_2_machine_frames.png", lambda path: plots.plot_machine(m, path),
@@ -473,8 +475,9 @@ class ErrorModelSection:
                   [["position (mm)", tol.position["parallel"] * 1e3, tol.position["serial"] * 1e3],
                    ["orientation (deg)", math.degrees(tol.angle["parallel"]), math.degrees(tol.angle["serial"])],
                    ["zero offsets (mm)", tol.zero_offset * 1e3, tol.zero_offset * 1e3]],
-                  f"Tables II-IV analogue: tolerances (engineering defaults; the paper's are lost); sigma = tol x "
-                  f"{tol.sigma_fraction:.4g}")
+                  ("Tables II-IV analogue: tolerances (engineering defaults; the paper's are lost)" if out.paper
+                   else "Tables II-IV analogue: the machine file's tolerances")
+                  + f"; sigma = tol x {tol.sigma_fraction:.4g}")
         mm = self.minimality
         out.p(f"Minimality: J stacked over {mm['paper']['n_poses']} poses has rank {mm['paper']['rank']} of "
               f"{mm['paper']['n_errors']} (paper closure) and {mm['lstsq']['rank']} (lstsq closure); the gantries "
