@@ -24,16 +24,6 @@ from hkmu import __version__
 from hkmu.cli.common import EXIT_INTERRUPTED, EXIT_TERMINATED, EXIT_USAGE
 from hkmu.core.exceptions import HkmuError, UsageError, one_line
 
-"""Command line interface: ``hkmu <command> [MACHINE] [options]``.
-
-Every command reads the shipped reference machine unless a machine file is given.
-Angles on the command line are degrees, lengths metres.  ``--json`` prints one JSON
-document on stdout (progress and warnings go to stderr).  Bad input (a machine file, a
-pose, an option value, an output path) prints one line
-``hkmu: error: <file or argument>: <field>: <what is allowed>`` and exits with code 2, without
-writing any output file; Ctrl-C prints one line and exits with code 130.  Every size argument
-is bounded by what a 2-core machine does in minutes (the bounds are in ``--help``).
-"""
 
 def _join_negative_values(argv: list[str], options=("--pose",)) -> list[str]:
     """Let ``--pose -10,20,...`` work: argparse would take ``-10,...`` for an option."""

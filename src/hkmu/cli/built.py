@@ -25,12 +25,6 @@ from hkmu.cli.common import (
 )
 from hkmu.core.exceptions import DataFileError, UsageError
 
-"""Commands for built machines: ``hkmu draw``, ``fk``, ``simulate``, ``correct`` (registered by :func:`register`).
-
-A built machine is a machine file with an ``[actual_errors]`` table (:mod:`hkmu.calibration.built`); a
-file without one is the nominal machine.
-"""
-
 MAX_RANDOM = 1_000_000
 
 

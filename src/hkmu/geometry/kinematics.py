@@ -55,34 +55,6 @@ from hkmu.head.chains import REASON_CLOSURE
 from hkmu.head.inverse import HeadState
 from hkmu.head.joints import REASON_REVOLUTE, REASON_SPHERICAL, REASON_STROKE, REASON_UNIVERSAL
 
-"""Kinematics of the unit: parasitic motion, inverse and forward kinematics, reachability.
-
-Everything is batched over leading axes of poses and written with numpy; the iterative
-solvers loop over Newton iterations, never over poses.
-
-Pose coordinates
-----------------
-* The user-facing pose is ``(psi, theta, x0, y0, z0)``: orientation angles (rad inside,
-  degrees at the CLI) and the position of the platform centre ``O'`` in the worktable
-  frame ``P-x0y0z0`` (m), as in paper Eq (1).
-* The platform pose in the fixed frame is ``(x, y, z, psi, theta, phi)`` with
-  ``R = Rx(psi) Ry(theta) Rz(phi)`` (Eq A3); ``z`` is negative (the platform hangs below
-  the base) and ``z = z0 - base_height``.
-
-Sign conventions that differ from the printed equations
--------------------------------------------------------
-The loop closure with the conventions of :mod:`hkmu.geometry.machine_file` gives (and the tests check)
-
-* Eq (A5): ``x = 0``, ``phi = 0``, ``y = -r_b sin(psi) sin(theta)`` -- as printed.
-* Eq (1): ``d4 = y0 + r_b sin(theta) sin(psi)``, ``d5 = x0`` -- as printed, with the table
-  moving by ``-d`` (ISO 841 axis sense).
-* Eq (2): the printed horizontal offsets of limbs 1-2 carry ``-r_b s(psi) s(theta)`` and
-  the vertical offset of limb 3 ``0.85 - z0 - r_b s(theta) c(psi)``.  Both agree with
-  ``y = +r_b s(psi) s(theta)`` and ``theta`` of the opposite sense, not with Eq (A5).
-  We follow the derivation: horizontal offset of limb 1
-  ``r_a - r_b c(psi) + r_b s(psi) s(theta)`` and vertical offset of limb 3
-  ``0.85 - z0 + r_b s(theta) c(psi)`` (see :func:`inverse_kinematics_closed_form`).
-"""
 
 @lru_cache(maxsize=64)
 def _limb_arrays(machine: Machine) -> dict[str, np.ndarray]:

@@ -34,32 +34,6 @@ from hkmu.geometry.machine import (
 )
 from hkmu.head import Head
 
-"""Machine description: the TOML machine file, its validation, and the :class:`Machine` dataclass.
-
-The class of machines covered: a parallel module of three limbs, each "actuated slider
-(P), revolute joint (R), then a universal (U) or spherical (S) joint at the platform",
-with a link of fixed length between the R and the U/S joint (2PRU-PRS and 3PRS spindle
-heads), over a serial module of two horizontal prismatic axes that carry the worktable
-(XY sliding gantries).  The independent coordinates of the parallel module are
-``(z, psi, theta)``; ``(x, y, phi)`` are its parasitic motion.
-
-Frames and conventions (see the README, "Conventions"):
-
-* ``O-xyz`` is fixed to the base, ``z`` normal to the base plane and pointing **up**
-  (away from the worktable); the platform hangs below the base, so its ``z`` is negative.
-* ``O'-uvw`` is fixed to the platform; its orientation is
-  ``R = Rx(psi) Ry(theta) Rz(phi)`` (Eq A3).
-* ``P-x0y0z0`` is fixed to the worktable, parallel to ``O-xyz`` at every pose; at zero
-  gantry displacement ``P`` lies ``base_height_m`` straight below ``O`` (the constant
-  0.85 of Eq 2).
-* Serial axes follow ISO 841: ``+d`` moves the tool in ``+direction`` relative to the
-  workpiece, so the worktable itself moves by ``-d * direction``.  This is the reading
-  under which Eq (1) ``d4 = y0 + r_b sin(theta) sin(psi)``, ``d5 = x0`` holds.
-
-Units: every length in metres, every angle in the file in degrees (SI rad inside).
-Field names carry their unit (``_m``, ``_deg``).
-"""
-
 SUPPORTED_JOINTS = ("PRU", "PRS")
 JOINT_LETTERS = "PRUS"
 REFERENCE_MACHINE = "hkmu_2pru_prs_xy.toml"
