@@ -74,3 +74,49 @@ def test_the_loop_runs_on_a_tricept(capsys, tmp_path):
     got = np.array([r["actual"]["tool_point_m"] for r in rows])
     want = np.array([[0.0, 0.0, 0.30], [0.05, 0.07, 0.30]])
     assert np.abs(got - want).max() < 10e-6  # the calibration's floor (5 um noise, 40 points)
+
+
+def heads_study(out) -> int:
+    """The study of each joint-chain head with coarse settings, figures included (a background job):
+    ``out/<name>``."""
+    from dataclasses import replace
+
+    from conftest import coarse_settings
+    from hkmu.io import report
+
+    for name in HEADS:
+        report.reproduce(name, out / name, replace(coarse_settings(), figures=True))
+    return 0
+
+
+SECTIONS = ("The machine", "Error model", "Linear model against the exact", "Composite error indices",
+            "Source error identification", "Compensation and comparison", "Built machines", "Calibration of built",
+            "Tolerance design")
+
+
+def _numbers(obj):
+    if isinstance(obj, dict):
+        for v in obj.values():
+            yield from _numbers(v)
+    elif isinstance(obj, list):
+        for v in obj:
+            yield from _numbers(v)
+    elif isinstance(obj, float):
+        yield obj
+
+
+@pytest.mark.background("heads_study", "test_heads_cli:heads_study")
+def test_the_study_runs_on_every_head(job):
+    """Every section of the report, its figures and no NaN in summary.json (JSON null where a value is
+    undefined), the paper's columns left out and said so once."""
+    assert job.run()[0] == 0
+    for name in HEADS:
+        folder = job.out / name
+        md = (folder / "report.md").read_text()
+        for title in SECTIONS:
+            assert title in md, (name, title)
+        assert md.count("their columns are left out for this head") == 1
+        assert "paper average" not in md and "paper (Eqs 13-15)" not in md and "_vs_paper" not in md
+        summary = json.loads((folder / "summary.json").read_text())
+        assert all(np.isfinite(x) for x in _numbers(summary))
+        assert len(list((folder / "figures").glob("*.png"))) >= 10

@@ -492,9 +492,10 @@ def _heights(r: _Reader) -> tuple[float, ...]:
 def _parse_study(top: _Reader) -> StudyGrids:
     st = top.sub("study", STUDY_KEYS)
     o = st.sub("orientation", {"psi_deg", "theta_deg", "n", "z0_m"})
-    orientation = {"psi": tuple(np.radians(o.interval("psi_deg", unit="deg", low=-90, high=90))),
-                   "theta": tuple(np.radians(o.interval("theta_deg", unit="deg", low=-90, high=90))),
-                   "n": int(o.number("n", low=2, high=401, unit="")), "z0": _heights(o)}
+    psi_deg, theta_deg = o.interval("psi_deg", unit="deg", low=-90, high=90), o.interval("theta_deg", unit="deg",
+                                                                                      low=-90, high=90)
+    orientation = {"psi": tuple(np.radians(psi_deg)), "theta": tuple(np.radians(theta_deg)), "psi_deg": psi_deg,
+                   "theta_deg": theta_deg, "n": int(o.number("n", low=2, high=401, unit="")), "z0": _heights(o)}
     q = st.sub("position", {"x0_m", "y0_m", "n", "z0_m", "psi_deg", "theta_deg"})
     position = {"x0": q.stroke("x0_m"), "y0": q.stroke("y0_m"), "n": int(q.number("n", low=2, high=401, unit="")),
                 "z0": _heights(q),

@@ -238,8 +238,8 @@ def plane_coverage(machine: Machine, planes=None, limit_deg: float | None = None
     if study is not None:
         o = study.orientation
         planes = o["z0"] if planes is None else planes
-        psi_lim = float(np.degrees(max(abs(v) for v in o["psi"]))) if limit_deg is None else limit_deg
-        theta_lim = float(np.degrees(max(abs(v) for v in o["theta"]))) if limit_deg is None else limit_deg
+        psi_lim = max(abs(v) for v in o["psi_deg"]) if limit_deg is None else limit_deg
+        theta_lim = max(abs(v) for v in o["theta_deg"]) if limit_deg is None else limit_deg
     else:
         planes = ORIENTATION_PLANES_M if planes is None else planes
         psi_lim = theta_lim = 40.0 if limit_deg is None else limit_deg

@@ -112,7 +112,7 @@ def study_grid(machine, workspace: str, n: int = 21, planes=None) -> Grid:
         g = study.orientation if workspace == "orientation" else study.position
         planes = np.asarray(g["z0"] if planes is None else planes, float)
         if workspace == "orientation":
-            a, b = np.degrees(_span(g["psi"], n)), np.degrees(_span(g["theta"], n))
+            a, b = _span(g["psi_deg"], n), _span(g["theta_deg"], n)  # deg, as the paper's grid (same bits)
         else:
             a, b = _span(g["x0"], n), _span(g["y0"], n)
     else:
