@@ -20,7 +20,7 @@ def cmd_compare(args) -> int:
         check_range(args.spec_um, "--spec-um", 1e-3, 1e5, "um")
     if args.spec_deg is not None:
         check_range(args.spec_deg, "--spec-deg", 1e-6, 10.0, "deg")
-    out_dir = check_report_dir(_out_dir(args.out, DEFAULT_DIR), "--out")
+    out_dir = check_report_dir(_out_dir(args.out, DEFAULT_DIR), "--out", markers=("compare.json", "compare.html"))
     machines = [load_machine(m) for m in args.machines]
     settings = CompareSettings(grid=args.grid, spec_um=args.spec_um, spec_deg=args.spec_deg,
                                same_tolerances=args.same_tolerances)
@@ -35,8 +35,9 @@ def cmd_compare(args) -> int:
 
     header, rows = table_rows(result)
     t = Table(title="Heads compared (each on its own study grids)")
-    for h in header[1:]:
-        t.add_column(h.replace("<shipped>/", "").replace(".toml", ""))
+    t.add_column(header[1], no_wrap=True)
+    for h in header[2:]:
+        t.add_column(h, overflow="fold")
     for r in rows:
         t.add_row(r[1], *(_cell(v) for v in r[2:]))
     con = _stdout_console()

@@ -278,11 +278,11 @@ TMP_TAG = ".hkmu-tmp-"
 """Temporary report folders are named ``.<out>.hkmu-tmp-<pid>-<random>`` next to the output."""
 
 
-def check_report_dir(path: str | Path, argument: str) -> Path:
+def check_report_dir(path: str | Path, argument: str, markers: tuple[str, ...] = REPORT_MARKERS) -> Path:
     """:func:`check_output_dir` for a report that replaces the folder: an existing folder must
-    be empty or a previous report (it holds ``summary.json`` or ``report.html``)."""
+    be empty or a previous report (it holds one of ``markers``: ``summary.json`` or ``report.html``)."""
     path = check_output_dir(path, argument)
-    if path.is_dir() and any(path.iterdir()) and not any((path / m).is_file() for m in REPORT_MARKERS):
+    if path.is_dir() and any(path.iterdir()) and not any((path / m).is_file() for m in markers):
         raise UsageError(argument, f"{path}: exists and is not an hkmu report (it would be replaced); "
                                    "name a new or empty folder")
     return path

@@ -176,10 +176,15 @@ GROUP_TITLES = {"workspace": "Reachable workspace (%)", "accuracy": "Accuracy: p
                 "tolerances": "Tolerance design (least cost meeting the spec)"}
 
 
+def label(source: str) -> str:
+    """A machine's column name: a shipped machine's name, else its file."""
+    return source.removeprefix("<shipped>/").removesuffix(".toml") if source.startswith("<shipped>/") else source
+
+
 def table_rows(result: dict) -> tuple[list[str], list[list]]:
     """One row per quantity, one column per machine: ``(header, rows)``."""
     machines = result["machines"]
-    header = ["group", "quantity"] + [m["source"] for m in machines]
+    header = ["group", "quantity"] + [label(m["source"]) for m in machines]
     rows = []
     for group in GROUP_TITLES:
         keys = [k for k in machines[0].get(group, {}) if not isinstance(machines[0][group][k], list)]
@@ -198,7 +203,7 @@ def plot_group(result: dict, group: str, path: str | Path) -> Path:
     rows = max(1, math.ceil(len(keys) / cols))
     fig, axes = subplots(rows, cols, figsize=(3.2 * cols, 2.4 * rows + 0.6), squeeze=False, left=0.55, right=0.15,
                          bottom=0.55, top=0.55, wgap=0.6, hgap=0.75)
-    names = [m["source"].replace("<shipped>/", "").replace(".toml", "") for m in machines]
+    names = [label(m["source"]) for m in machines]
     for ax, key in zip(axes.ravel(), keys, strict=False):
         values = [m[group].get(key) for m in machines]
         ax.bar(range(len(values)), [np.nan if v is None else v for v in values], color=[f"C{i}" for i in
@@ -239,7 +244,7 @@ def write_comparison(out_dir: str | Path, result: dict) -> dict:
         for m in result["machines"]:
             b = m.get("tolerances", {}).get("binding_errors")
             if b:
-                doc.p(f"{m['source']}: errors held at a bound by the tolerance design: {', '.join(b)}.")
+                doc.p(f"{label(m['source'])}: errors held at a bound by the tolerance design: {', '.join(b)}.")
         write_text(tmp / "compare.html", doc.html())
         write_text(tmp / "compare.md", doc.markdown(tmp))
         write_csv(tmp / "compare.csv", header, rows)
