@@ -27,7 +27,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hkmu.core.linalg import apply_last, mul_last, mul_t_last, orthonormal_columns_last, solve_small_batch_last
+from hkmu.core.linalg import (
+    apply_last,
+    mul_last,
+    mul_t_last,
+    orthonormal_columns_last,
+    solve_small_batch_last,
+    take_last,
+)
 from hkmu.core.screws import cross, rotation_xyz, so3_exp_batch_last, so3_log_batch_last
 from hkmu.head.joints import JOINT_TYPES, REASON_PRISMATIC, REASON_STROKE
 from hkmu.head.topology import Head, Limb
@@ -37,6 +44,9 @@ CLOSURE_TOLERANCE = 1e-13
 REACHED = 1e-10
 """Largest loop residual (m, rad) of a pose that closes; above it the pose is unreachable (no closure)."""
 MAX_STEPS = 40
+STALLED_STEPS = 6
+"""Newton steps in a row that do not halve a row's loop residual before the row stops, unclosed: a pose
+the head does not reach (converging rows halve theirs at every step, quadratically near the end)."""
 SINGULAR_CONDITION = 1e3
 """Condition number of the actuators' Jacobian ``d(d) / d(z, psi L, theta L)`` (``L`` the couple length)
 above which a pose counts as singular: an actuator error then moves the platform 1000 times more
@@ -206,41 +216,70 @@ def close_head(head: Head, z, psi, theta, q_start: list | None = None, parasitic
          np.array(q_start[i], float) for i, lb in enumerate(limbs)]
     c = np.array(np.broadcast_to(head.home_parasitic[:, None], (3, N)) if parasitic_start is None else
                  parasitic_start, float)
-    constraining = [i for i, lb in enumerate(limbs) if lb.n_dof < 6]
     residual = np.full(N, np.inf)
     below = np.zeros(N, bool)  # the residual was below tol at the last check
+    stalled = np.zeros(N, int)  # steps in a row that did not halve the residual (a pose that does not assemble)
+    last = np.full(N, np.inf)
+    act = np.arange(N)  # the rows still moving: the only ones evaluated
     steps = 0
     for steps in range(max_steps + 1):  # noqa: B007 - the count is reported
-        R_X, p_X = platform_frames(psi, theta, c[2], c[0], c[1], z)
-        chains = [chain_forward(head, lb, q[i]) for i, lb in enumerate(limbs)]
+        sub = [take_last(qi, act) for qi in q]
+        c_a = take_last(c, act)
+        R_X, p_X = platform_frames(psi[act], theta[act], c_a[2], c_a[0], c_a[1], z[act])
+        chains = [chain_forward(head, lb, sub[i]) for i, lb in enumerate(limbs)]
         e = [_loop_residual(R_X, p_X, ch) for ch in chains]
-        residual = np.max([np.abs(r).max(axis=0) for r in e], axis=0)
+        res = np.max([np.abs(r).max(axis=0) for r in e], axis=0)
+        residual[act] = res
         # a row stops one step after its residual first falls below tol (that step reaches round-off),
-        # so that its result is its own, whatever the batch (or the chunks) it is solved in
-        move = ~(below & (residual < tol)) & np.isfinite(residual)
-        below = residual < tol
+        # or after STALLED_STEPS steps without progress; so its result is its own, whatever the batch
+        stalled[act] = np.where(res < 0.5 * last[act], 0, stalled[act] + 1)
+        last[act] = res
+        move = ~(below[act] & (res < tol)) & np.isfinite(res) & (stalled[act] < STALLED_STEPS)
+        below[act] = res < tol
         if not move.any() or steps == max_steps:
             break
-        A = coordinate_twists(R_X, p_X, "xyc")
-        M, b, bases = np.zeros((3, 3, N)), np.zeros((3, N)), {}
+        keep = np.flatnonzero(move)
+        act, e = act[keep], [take_last(r, keep) for r in e]
+        R_X, p_X = take_last(R_X, keep), take_last(p_X, keep)
+        dc, dq = _newton_step(limbs, [_take_chain(ch, keep) for ch in chains], e, R_X, p_X)
+        c[:, act] += dc
         for i in range(len(limbs)):
-            J = chains[i].twists(limbs[i].kinds)
-            if i in constraining:
-                basis, perp = _projected(J, np.concatenate([A, e[i][:, None]], axis=1))
-                M += np.einsum("wkn,wln->kln", perp[:, :3], perp[:, :3])
-                b -= np.einsum("wkn,wn->kn", perp[:, :3], perp[:, 3])
-            else:
-                basis, _ = _projected(J, A[:, :0])
-            bases[i] = basis
-        with np.errstate(invalid="ignore", over="ignore"):
-            dc = solve_small_batch_last(M, b[:, None])[:, 0] if constraining else np.zeros((3, N))
-        dc = np.where(np.isfinite(dc) & move, dc, 0.0)
-        for i in range(len(limbs)):
-            dq = _joint_steps(bases[i], e[i] + np.einsum("wkn,kn->wn", A, dc))
-            q[i] += np.where(np.isfinite(dq) & move, dq, 0.0)
-        c += dc
+            q[i][:, act] += dq[i]
     R_X, p_X = platform_frames(psi, theta, c[2], c[0], c[1], z)
+    chains = [chain_forward(head, lb, q[i]) for i, lb in enumerate(limbs)]
     return Closure(R=R_X, p=p_X, parasitic=c, q=q, chains=chains, residual=residual, steps=steps)
+
+
+def _take_chain(ch: ChainPose, rows) -> ChainPose:
+    return ChainPose(axes=take_last(ch.axes, rows), points=take_last(ch.points, rows), R=take_last(ch.R, rows),
+                     p=take_last(ch.p, rows), bodies=take_last(ch.bodies, rows))
+
+
+def _newton_step(limbs, chains: list[ChainPose], e: list, R_X, p_X) -> tuple[np.ndarray, list]:
+    """One Newton step of the rows given: the parasitic step ``dc`` (3, n) from the constraining limbs'
+    projected normal equations, then each limb's joint step (n_i, n); non-finite steps are 0."""
+    N = p_X.shape[-1]
+    A = coordinate_twists(R_X, p_X, "xyc")
+    M, b, bases = np.zeros((3, 3, N)), np.zeros((3, N)), []
+    constraining = False
+    for lb, ch, ei in zip(limbs, chains, e, strict=True):
+        J = ch.twists(lb.kinds)
+        if lb.n_dof < 6:
+            basis, perp = _projected(J, np.concatenate([A, ei[:, None]], axis=1))
+            M += np.einsum("wkn,wln->kln", perp[:, :3], perp[:, :3])
+            b -= np.einsum("wkn,wn->kn", perp[:, :3], perp[:, 3])
+            constraining = True
+        else:
+            basis, _ = _projected(J, A[:, :0])
+        bases.append(basis)
+    with np.errstate(invalid="ignore", over="ignore"):
+        dc = solve_small_batch_last(M, b[:, None])[:, 0] if constraining else np.zeros((3, N))
+    dc = np.where(np.isfinite(dc), dc, 0.0)
+    dq = []
+    for basis, ei in zip(bases, e, strict=True):
+        step = _joint_steps(basis, ei + np.einsum("wkn,kn->wn", A, dc))
+        dq.append(np.where(np.isfinite(step), step, 0.0))
+    return dc, dq
 
 
 def independent_rates(head: Head, cl: Closure, psi) -> tuple[np.ndarray, list]:
