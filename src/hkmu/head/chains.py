@@ -223,9 +223,11 @@ def close_head(head: Head, z, psi, theta, q_start: list | None = None, parasitic
     act = np.arange(N)  # the rows still moving: the only ones evaluated
     steps = 0
     for steps in range(max_steps + 1):  # noqa: B007 - the count is reported
-        sub = [take_last(qi, act) for qi in q]
-        c_a = take_last(c, act)
-        R_X, p_X = platform_frames(psi[act], theta[act], c_a[2], c_a[0], c_a[1], z[act])
+        every = len(act) == N  # every row still moves: no copies
+        sub = q if every else [take_last(qi, act) for qi in q]
+        c_a = c if every else take_last(c, act)
+        R_X, p_X = platform_frames(*((psi, theta) if every else (psi[act], theta[act])), c_a[2], c_a[0], c_a[1],
+                                   z if every else z[act])
         chains = [chain_forward(head, lb, sub[i]) for i, lb in enumerate(limbs)]
         e = [_loop_residual(R_X, p_X, ch) for ch in chains]
         res = np.max([np.abs(r).max(axis=0) for r in e], axis=0)
@@ -238,15 +240,22 @@ def close_head(head: Head, z, psi, theta, q_start: list | None = None, parasitic
         below[act] = res < tol
         if not move.any() or steps == max_steps:
             break
-        keep = np.flatnonzero(move)
-        act, e = act[keep], [take_last(r, keep) for r in e]
-        R_X, p_X = take_last(R_X, keep), take_last(p_X, keep)
-        dc, dq = _newton_step(limbs, [_take_chain(ch, keep) for ch in chains], e, R_X, p_X)
-        c[:, act] += dc
-        for i in range(len(limbs)):
-            q[i][:, act] += dq[i]
-    R_X, p_X = platform_frames(psi, theta, c[2], c[0], c[1], z)
-    chains = [chain_forward(head, lb, q[i]) for i, lb in enumerate(limbs)]
+        if not move.all():
+            keep = np.flatnonzero(move)
+            act, e = act[keep], [take_last(r, keep) for r in e]
+            R_X, p_X, chains = take_last(R_X, keep), take_last(p_X, keep), [_take_chain(ch, keep) for ch in chains]
+        dc, dq = _newton_step(limbs, chains, e, R_X, p_X)
+        if len(act) == N:
+            c += dc
+            for i in range(len(limbs)):
+                q[i] += dq[i]
+        else:
+            c[:, act] += dc
+            for i in range(len(limbs)):
+                q[i][:, act] += dq[i]
+    if len(act) != N:  # the last evaluation saw only some rows: the others' frames again
+        R_X, p_X = platform_frames(psi, theta, c[2], c[0], c[1], z)
+        chains = [chain_forward(head, lb, q[i]) for i, lb in enumerate(limbs)]
     return Closure(R=R_X, p=p_X, parasitic=c, q=q, chains=chains, residual=residual, steps=steps)
 
 
