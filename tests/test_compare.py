@@ -46,13 +46,16 @@ def test_one_tolerance_doubled_moves_exactly_the_rows_that_depend_on_it():
     assert wider["calibration"]["predicted_floor_um"] != first["calibration"]["predicted_floor_um"]
 
 
-@pytest.mark.background("compare_cli", ["compare", "hkmu_2pru_prs_xy", "prs3_xy", "--grid", "5", "--json", "--quiet",
-                                        "--out", "{out}/cmp"])
+@pytest.mark.background("compare_cli", ["compare", "hkmu_2pru_prs_xy", "prs3_xy", "--points", "5", "--grid", "prs3_xy",
+                                        "--json", "--quiet", "--out", "{out}/cmp"])
 def test_compare_writes_its_page_and_its_json(job):
     code, out, _ = job.run()
     assert code == 0
     data = json.loads(out)
     assert [m["head"] for m in data["machines"]] == ["PRU-PRU-PRS", "PRS-PRS-PRS"]
+    assert data["common_grid_of"] == "<shipped>/prs3_xy.toml"
+    assert data["machines"][1]["workspace"]["common_orientation_reachable_pct"] == \
+        data["machines"][1]["workspace"]["orientation_reachable_pct"]
     for m in data["machines"]:
         assert set(GROUP_TITLES) <= set(m)
         assert m["workspace"]["common_orientation_reachable_pct"] <= 100.0
@@ -64,6 +67,6 @@ def test_compare_writes_its_page_and_its_json(job):
 
 
 def test_compare_refuses_a_bad_grid_with_one_line(capsys):
-    assert main(["compare", "hkmu_2pru_prs_xy", "--grid", "1"]) == 2
-    assert capsys.readouterr().err == ("hkmu: error: --grid: must be in [3, 41], got 1 (points per axis of each grid "
-                                       "plane)\n")
+    assert main(["compare", "hkmu_2pru_prs_xy", "--points", "1"]) == 2
+    assert capsys.readouterr().err == ("hkmu: error: --points: must be in [3, 41], got 1 (points per axis of each "
+                                       "grid plane)\n")

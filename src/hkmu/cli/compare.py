@@ -15,17 +15,18 @@ def cmd_compare(args) -> int:
 
     if len(args.machines) < 1:
         raise UsageError("MACHINE", "give one or more machine files or shipped machines' names")
-    check_range(args.grid, "--grid", 3, 41, hint="points per axis of each grid plane")
+    check_range(args.points, "--points", 3, 41, hint="points per axis of each grid plane")
     if args.spec_um is not None:
         check_range(args.spec_um, "--spec-um", 1e-3, 1e5, "um")
     if args.spec_deg is not None:
         check_range(args.spec_deg, "--spec-deg", 1e-6, 10.0, "deg")
     out_dir = check_report_dir(_out_dir(args.out, DEFAULT_DIR), "--out", markers=("compare.json", "compare.html"))
     machines = [load_machine(m) for m in args.machines]
-    settings = CompareSettings(grid=args.grid, spec_um=args.spec_um, spec_deg=args.spec_deg,
+    common = load_machine(args.grid) if args.grid else None
+    settings = CompareSettings(grid=args.points, spec_um=args.spec_um, spec_deg=args.spec_deg,
                                same_tolerances=args.same_tolerances)
     with progress_bar("comparison", enabled=not args.quiet) as update:
-        result = compare(machines, settings, progress=lambda what, k, n: update(k, n))
+        result = compare(machines, settings, progress=lambda what, k, n: update(k, n), common_grid=common)
     files = write_comparison(out_dir, result)
     result["files"] = files
     if args.json:
@@ -66,6 +67,8 @@ def register(add) -> None:
                                                                 "(default 0.01)")
     p.add_argument("--same-tolerances", action="store_true",
                    help="every machine with the first machine's tolerance classes (else each file's own)")
-    p.add_argument("--grid", type=int, default=11, help="points per axis of each grid plane (default 11)")
+    p.add_argument("--grid", metavar="MACHINE", help="the machine (file or shipped name) whose study grids are the "
+                                                    "common grids (default: the first machine)")
+    p.add_argument("--points", type=int, default=11, help="points per axis of each grid plane (default 11)")
     p.add_argument("--out", help=f"output folder (default {DEFAULT_DIR})")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

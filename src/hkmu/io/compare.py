@@ -154,11 +154,12 @@ def _machine_row(m: Machine, common: Machine, settings: CompareSettings, report:
 
 
 def compare(machines: list[Machine], settings: CompareSettings = CompareSettings(),
-            progress: Callable[[str, int, int], None] | None = None) -> dict:
-    """The comparison of ``machines`` (the first one gives the common grids and, with
-    ``settings.same_tolerances``, the tolerance classes): ``{"machines": [...], "groups": {...}}``."""
+            progress: Callable[[str, int, int], None] | None = None, common_grid: Machine | None = None) -> dict:
+    """The comparison of ``machines``: ``{"machines": [row per machine], ...}``.  The common grids are the
+    study grids of ``common_grid`` (default the first machine), which with ``settings.same_tolerances``
+    also gives the tolerance classes."""
     report = progress or (lambda what, k, n: None)
-    common = machines[0]
+    common = machines[0] if common_grid is None else common_grid
     rows = []
     steps = len(machines) * 5
     for k, m in enumerate(machines):
