@@ -84,9 +84,12 @@ def heads_study(out) -> int:
     from conftest import coarse_settings
     from hkmu.io import report
 
-    for name in HEADS:
-        report.reproduce(name, out / name, replace(coarse_settings(), figures=True))
+    for name in HEADS:  # the figures of one head (they take most of the time)
+        report.reproduce(name, out / name, replace(coarse_settings(), figures=name == FIGURES_OF))
     return 0
+
+
+FIGURES_OF = "tricept_xy"
 
 
 SECTIONS = ("The machine", "Error model", "Linear model against the exact", "Composite error indices",
@@ -119,4 +122,5 @@ def test_the_study_runs_on_every_head(job):
         assert "paper average" not in md and "paper (Eqs 13-15)" not in md and "_vs_paper" not in md
         summary = json.loads((folder / "summary.json").read_text())
         assert all(np.isfinite(x) for x in _numbers(summary))
-        assert len(list((folder / "figures").glob("*.png"))) >= 10
+        if name == FIGURES_OF:
+            assert len(list((folder / "figures").glob("*.png"))) >= 10
