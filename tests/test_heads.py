@@ -228,3 +228,22 @@ def test_u_axes_that_are_not_normal_are_refused():
     msg = _refused(lambda r: r["head"]["limbs"][0]["joints"][0].update(axes=[[0.0, 1.0, 0.0], [0.1, 1.0, 0.0]]),
                    "exechon_xy")
     assert msg.startswith("<edited>: head.limbs[0].joints[0].axes: the two U axes must be normal to each other")
+
+
+def test_a_head_without_study_grids_gets_them_from_its_workspace():
+    """A [head] file without [study]: the largest +-5 deg multiple of tilt whose grid is reachable at the
+    home height, the gantry strokes for positions."""
+    from hkmu.statistics.accuracy import study_grid
+
+    raw = copy.deepcopy(head("exechon_xy").raw)
+    raw.pop("study")
+    m = machine_from_dict(raw, "<no study>")
+    a = m.study.orientation["psi_deg"][1]
+    assert a % 5 == 0 and 5 <= a <= 60
+    home = m.head.home_z + m.base_height
+    grid = study_grid(m, "orientation", 9, planes=[home])
+    assert grid.reachable.all()
+    wider = np.radians(np.linspace(-(a + 5), a + 5, 9))
+    P, T = (x.ravel() for x in np.meshgrid(wider, wider, indexing="ij"))
+    assert not inverse_kinematics(m, np.stack([P, T, 0 * P, 0 * P, home + 0 * P], -1)).reachable.all()
+    assert m.study.position["x0"] == (-0.40, 0.40) and m.study.position["y0"] == (-0.40, 0.40)

@@ -538,7 +538,56 @@ def _checked_head(machine: Machine) -> Machine:
     head, problem = _head_and_problem(machine)
     if problem is not None:
         raise MachineFileError(machine.source, *problem)
-    return machine if machine.head is head else replace(machine, head=head)
+    if machine.head is not head:
+        machine = replace(machine, head=head)
+    if machine.study is None and top_has_head(machine):
+        machine = replace(machine, study=derived_study(machine))
+    return machine
+
+
+def top_has_head(machine: Machine) -> bool:
+    """Whether the file described its head as ``[head]`` (format 2)."""
+    return "head" in machine.raw
+
+
+DERIVED_TILT_STEP_DEG = 5.0
+DERIVED_GRID_N = 21
+
+
+@cached_per_geometry(maxsize=32)
+def derived_study(machine: Machine) -> StudyGrids:
+    """Study grids for a ``[head]`` file without ``[study]``, from its reachable workspace at the home
+    height ``z0_h``: orientations psi, theta in +-a, ``a`` the largest multiple of 5 deg (up to 60)
+    whose whole grid is reachable at ``z0_h``, on the planes ``z0_h - 0.05``, ``z0_h``, ``z0_h + 0.05`` m;
+    positions over the gantry strokes at psi = theta = 0 on the same planes; the typical pose
+    ``(a/4, a/2, a quarter of each stroke, z0_h)``."""
+    from hkmu.geometry.kinematics import inverse_kinematics
+
+    z0 = machine.head.home_z + machine.base_height
+    best = 0.0
+    for a in np.arange(DERIVED_TILT_STEP_DEG, 60.0 + 1e-9, DERIVED_TILT_STEP_DEG):
+        g = np.radians(np.linspace(-a, a, 9))
+        P, T = (x.ravel() for x in np.meshgrid(g, g, indexing="ij"))
+        pose = np.stack([P, T, 0 * P, 0 * P, z0 + 0 * P], axis=-1)
+        if not inverse_kinematics(machine, pose).reachable.all():
+            break
+        best = float(a)
+    a = best or DERIVED_TILT_STEP_DEG
+    planes = (z0 - 0.05, z0, z0 + 0.05)
+    (x_lo, x_hi), (y_lo, y_hi) = _stroke_along(machine, 0), _stroke_along(machine, 1)
+    orientation = {"psi": (math.radians(-a), math.radians(a)), "theta": (math.radians(-a), math.radians(a)),
+                   "psi_deg": (-a, a), "theta_deg": (-a, a), "n": DERIVED_GRID_N, "z0": planes}
+    position = {"x0": (x_lo, x_hi), "y0": (y_lo, y_hi), "n": DERIVED_GRID_N, "z0": planes, "psi": 0.0, "theta": 0.0}
+    typical = np.array([math.radians(a / 4), math.radians(a / 2), 0.25 * x_hi, 0.25 * y_hi, z0])
+    return StudyGrids(orientation=orientation, position=position, typical_pose=typical)
+
+
+def _stroke_along(machine: Machine, k: int) -> tuple[float, float]:
+    """The worktable travel (m) along the fixed frame's axis ``k`` (0: x, 1: y): the stroke of the gantry
+    most nearly along it (ISO 841: x0 follows +d along +direction)."""
+    axis = max(machine.serial_axes, key=lambda a: abs(a.direction[k]))
+    lo, hi = sorted(v * float(axis.direction[k]) for v in axis.stroke)
+    return lo, hi
 
 
 @cached_per_geometry(maxsize=32)
