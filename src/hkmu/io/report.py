@@ -656,7 +656,8 @@ def _masked_comparison(model: ErrorModel, grid, exact_result: AccuracyResult) ->
     """How the masked (unreachable) poses of a grid compare: counts and exact mean sigma_T where the map exists."""
     masked = ~grid.reachable
     poses = grid.poses[masked]
-    stroke = model.machine.serial_axes[0].stroke if model.machine.serial_axes[0].name == "d4" else None
+    along_y = [a for a in model.machine.serial_axes if abs(a.direction[1]) > 1 - 1e-9]  # the y gantry, if any
+    stroke = along_y[0].stroke if along_y else None
     n_y = int((np.abs(poses[:, 3]) > max(abs(stroke[0]), abs(stroke[1])) + 1e-12).sum()) if stroke else 0
     out = {"n": int(grid.reachable.size), "n_masked": int(masked.sum()), "n_y_stroke": n_y, "masked_max_um": None,
            "reachable_max_um": float(np.nanmax(exact_result.stats["sigma_T"]["mean"]) * 1e6)}
