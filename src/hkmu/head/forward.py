@@ -60,22 +60,26 @@ def _evaluate(machine: Machine, c: np.ndarray, warm) -> tuple[chains.Closure, np
 
 def _damped_step(machine: Machine, dp, c, step, cl, err):
     """The full Newton step where it reduces the mismatch, else halved up to 12 times; rows without
-    any improvement stay.  Returns the coordinates, their closure, actuator values, mismatch and
-    whether any row moved."""
-    warm = (cl.q, cl.parasitic)
-    alpha = np.ones(len(c))
+    any improvement stay.  Only the rows still looking for a step are closed again at each halving;
+    when every row takes the full step its closure is the result.  Returns the coordinates, their
+    closure, actuator values, mismatch and whether any row moved."""
+    alpha = 1.0
     pending = np.ones(len(c), bool)
     new_c = c.copy()
-    for _ in range(13):
-        trial = np.where(pending[:, None], c + alpha[:, None] * step, new_c)
-        cl_t, dc_t = _evaluate(machine, trial, warm)
-        good = pending & (np.abs(dp - dc_t).max(axis=-1) < err)
-        new_c[good] = trial[good]
-        pending &= ~good
+    for k in range(13):
+        rows = np.flatnonzero(pending)
+        trial = c[rows] + alpha * step[rows]
+        cl_t, dc_t = _evaluate(machine, trial, ([q[:, rows] for q in cl.q], cl.parasitic[:, rows]))
+        err_t = np.abs(dp[rows] - dc_t).max(axis=-1)
+        good = err_t < err[rows]
+        if k == 0 and good.all():  # every row takes the full step: its closure is the result
+            return trial, cl_t, dc_t, err_t, True
+        new_c[rows[good]] = trial[good]
+        pending[rows[good]] = False
         if not pending.any():
             break
         alpha = alpha / 2
-    cl_n, dc_n = _evaluate(machine, new_c, (cl_t.q, cl_t.parasitic))
+    cl_n, dc_n = _evaluate(machine, new_c, (cl.q, cl.parasitic))
     err_n = np.abs(dp - dc_n).max(axis=-1)
     return new_c, cl_n, dc_n, np.where(err_n < err, err_n, err), bool((~pending).any())
 
