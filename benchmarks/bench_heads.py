@@ -1,6 +1,10 @@
-"""Benchmark: inverse kinematics of the heads solved from their joint chains (target: >= 50,000
-poses/s on 2 cores), against the same solver called one pose at a time (the plain baseline, in
-the same process, extrapolated from 200 poses).
+"""Benchmark: the heads solved from their joint chains.
+
+* Inverse kinematics (target: >= 50,000 poses/s on 2 cores), against the same solver called one pose
+  at a time (the plain baseline, in the same process, extrapolated from 200 poses).
+* The calibration study (``--quick`` sizes, in one process) and the tolerance allocation (40 um /
+  0.01 deg, the default Monte Carlo check) of each head against the paper machine's, in the same
+  process (target: within 2x).
 
 Poses: psi, theta uniform in +-25 deg, z0 in 0.25..0.40 m, x0 = y0 = 0 (the shipped heads' study
 box).  Run: ``python benchmarks/bench_heads.py [n_poses]``.
@@ -46,10 +50,38 @@ def run(n: int = 50_000) -> list[Row]:
     return out
 
 
+def studies() -> list[Row]:
+    """The calibration study and the tolerance allocation of each head against the paper machine's."""
+    import math
+
+    from hkmu import ErrorModel, load_machine
+    from hkmu.calibration.study import StudySettings, calibration_study
+    from hkmu.design.tolerancing import default_costs, design_tolerances, tool_error_map
+
+    spec = {"sigma_T": 40e-6, "sigma_R": math.radians(0.01)}
+
+    def calibration(name):
+        return best_time(lambda: calibration_study(load_machine(name), StudySettings.quick(), processes=0), repeat=1)
+
+    def allocation(name):
+        model = ErrorModel(load_machine(name))
+        tmap = tool_error_map(model, "none", n=21)
+        return best_time(lambda: design_tolerances(model, tmap, default_costs(model.errors), spec, "mean"), repeat=1)
+
+    out = []
+    for figure, work in (("calibration study --quick", calibration), ("tolerance allocation", allocation)):
+        base = work("hkmu_2pru_prs_xy")
+        for name in HEADS:
+            t = work(name)
+            out.append(Row(f"{figure}, {name}", t, base, "s", 2 * base,
+                           note="baseline: the paper machine's, in the same process; target: within 2x of it"))
+    return out
+
+
 def rows(opts) -> list[Row]:
     """The rows of ``run_all.py``."""
-    return run()
+    return run() + studies()
 
 
 if __name__ == "__main__":
-    print(table(run(int(sys.argv[1]) if len(sys.argv) > 1 else 50_000)))
+    print(table(run(int(sys.argv[1]) if len(sys.argv) > 1 else 50_000) + studies()))
