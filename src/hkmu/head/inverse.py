@@ -187,16 +187,10 @@ def joint_axes(machine: Machine, state) -> list[JointAxes]:
     return out
 
 
-def twists_of(axes: JointAxes) -> np.ndarray:
-    """Unit joint twists (..., n, 6) of a limb's :class:`~hkmu.geometry.poses.JointAxes`."""
-
-    return joint_twists(axes)
-
-
 def wrenches(machine: Machine, chains_: list[JointAxes]) -> list[mobility.LimbWrenches]:
     """Every limb's wrenches at the poses of its joint axes (:func:`joint_axes`)."""
     head = machine.head
-    return [mobility.limb_wrenches(lb, twists_of(ax), head.couple_length)
+    return [mobility.limb_wrenches(lb, joint_twists(ax), head.couple_length)
             for lb, ax in zip(head.limbs, chains_, strict=True)]
 
 
