@@ -189,12 +189,14 @@ class NominalState:
                             ok=self.ok[rows], exact=self.exact.take(rows))
 
 
-def nominal_state(model0: ErrorModel, d) -> NominalState:
+def nominal_state(model0: ErrorModel, d, guess=None) -> NominalState:
     """Nominal forward kinematics of commands ``d`` (N, 5) (:func:`hkmu.calibration.motion.nominal_fk`) and the
-    error map there at O' (``model0`` has tool offset 0)."""
+    error map there at O' (``model0`` has tool offset 0).  ``guess`` (N, 5): poses near the answer (the
+    poses the commands came from) to start a head of joint chains from; the closed-form class starts
+    from its table."""
     m = model0.machine
     d = np.asarray(d, float)
-    fk = nominal_fk(m, d)
+    fk = nominal_fk(m, d, None if m.classic else guess)
     poses = np.where(fk.converged[:, None], fk.pose, 0.0)
     ik = inverse_kinematics(m, poses)
     J0 = model0.from_state(ik).J

@@ -281,7 +281,7 @@ def candidate_blocks(model0, poses, kind: str, offsets, pivots=None, noise_m: fl
 
     d = inverse_kinematics(model0.machine, poses).d
     camp = command_campaign(d, kind, offsets, pivots, noise_m, noise_rad)
-    state = nominal_state(model0, camp.d)
+    state = nominal_state(model0, camp.d, np.repeat(poses, len(camp.d) // len(d), axis=0))  # grouped by command
     H, _ = measurement_jacobian(camp, state, model0.machine.spindle_axis)
     A = H / camp.slot_sigma[camp.mask][:, None] * model0.sigmas
     return A.reshape(len(d), -1, A.shape[1]), d
