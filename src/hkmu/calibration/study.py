@@ -201,20 +201,24 @@ class _Context:
             self._plans[key, case.n_commands] = plan(blocks, case.n_commands, "D", G).selected
         return self._plans[key, case.n_commands]
 
-    def state(self, closure, d) -> NominalState:
-        """The nominal state of the model of ``closure`` (tool offset 0) at commands ``d``."""
+    def state(self, closure, d, guess=None) -> NominalState:
+        """The nominal state of the model of ``closure`` (tool offset 0) at commands ``d`` (``guess``: the
+        poses they came from, where a head of joint chains starts its forward kinematics)."""
         key = (closure, np.asarray(d, float).tobytes())
         if key not in self._states:
-            self._states[key] = nominal_state(self.model(closure, 0.0), d)
+            self._states[key] = nominal_state(self.model(closure, 0.0), d, guess)
         return self._states[key]
 
 
-def _commands(ctx: _Context, case: Case) -> np.ndarray:
+def _commands(ctx: _Context, case: Case) -> tuple[np.ndarray, np.ndarray]:
+    """The commands of the campaign of ``case`` and the candidate poses they come from."""
     _, (_, d) = ctx.blocks(case)
     if case.planned:
-        return d[ctx.planned(case)]
-    rng = np.random.default_rng(ctx.s.seed + case.n_commands)
-    return d[rng.choice(len(d), case.n_commands, replace=False)]
+        rows = ctx.planned(case)
+    else:
+        rng = np.random.default_rng(ctx.s.seed + case.n_commands)
+        rows = rng.choice(len(d), case.n_commands, replace=False)
+    return d[rows], ctx.candidates[rows]
 
 
 def _twists(J: np.ndarray, errors: np.ndarray) -> np.ndarray:
@@ -233,13 +237,14 @@ def run_case(ctx: _Context, case: Case, n_machines: int) -> CaseResult:
     t0 = time.perf_counter()
     thetas = ctx.thetas[:n_machines]
     pivots = DISTANCE_PIVOTS if case.kind == "distance" else None
-    camp = command_campaign(_commands(ctx, case), case.kind, case.offsets, pivots, case.noise_um * 1e-6,
-                            np.radians(case.noise_deg))
+    d, poses = _commands(ctx, case)
+    camp = command_campaign(d, case.kind, case.offsets, pivots, case.noise_um * 1e-6, np.radians(case.noise_deg))
+    guess = np.repeat(poses, len(camp.d) // len(d), axis=0)  # the campaign's rows are grouped by command
     true0, model0 = ctx.model(case.true_closure, 0.0), ctx.model(case.model_closure, 0.0)
     rng = np.random.default_rng([ctx.s.seed, n_machines, case.n_commands, int(case.noise_um * 1000)])
-    values = simulate_values(true0, ctx.state(case.true_closure, camp.d), camp, thetas, rng)
+    values = simulate_values(true0, ctx.state(case.true_closure, camp.d, guess), camp, thetas, rng)
     problem = build_problem(model0, camp, frame=False, prior=case.prior == "tolerances",
-                            state=ctx.state(case.model_closure, camp.d))
+                            state=ctx.state(case.model_closure, camp.d, guess))
     if case.prior == "none":
         from hkmu.calibration.identifiability import identifiability
 
