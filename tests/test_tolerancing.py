@@ -775,3 +775,22 @@ def test_a_subnormal_tolerance_gives_no_infinite_number_and_no_warning(job):
     assert tiny and all(r["ratio"] is None for r in tiny) and d["shipped_cost"] is None
     assert np.isnan(design.ratios()[design.shipped < 1e-300]).all()
     assert (job.out / "allocation.png").stat().st_size > 10_000
+
+
+@pytest.mark.parametrize(("excesses", "rounds"), [((0.5,), 0), ((2.0, 0.5), 1), ((2.0, 3.0, 0.9), 2)])
+def test_monte_carlo_check_stops_within_the_spec_tolerance(model, tmap, costs, monkeypatch, excesses, rounds):
+    """The check tightens only while the estimate exceeds the spec by more than SPEC_RTOL (in units
+    of SPEC_RTOL here): a further round would chase the allocation's round-off."""
+    spec = {"sigma_T": SPEC_T}
+    estimates = iter([{"sigma_T": SPEC_T * (1 + e * tl.SPEC_RTOL), "sigma_R": 0.0} for e in excesses])
+    calls = []
+
+    def fake_worst(tmap_, t, f_, statistic, samples, seed, progress):
+        calls.append(progress)
+        return (next(estimates) if len(calls) <= len(excesses) else {"sigma_T": SPEC_T, "sigma_R": 0.0}), 1
+
+    monkeypatch.setattr(tl, "_mc_worst", fake_worst)
+    design = tl.design_tolerances(model, tmap, costs, spec, "mean", samples=8000, seed=3)
+    assert design.monte_carlo["rounds"] == rounds
+    assert len(calls) == rounds + 2  # the checks, then the uniform design's run
+    assert design.feasible

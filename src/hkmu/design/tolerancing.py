@@ -108,6 +108,10 @@ COMPENSATION_METHODS = ("projection", "modified", "machine")
 SCOPES = ("orientation", "position", "both")
 """The study grids, and both pooled."""
 WORKSPACES = ("orientation", "position")
+SPEC_RTOL = 1e-9
+"""Relative excess over a spec within which a design meets it: the allocation's active set
+counts a pose as violated above it, and the Monte Carlo check stops tightening below it (a
+further round would only chase the solver's round-off)."""
 _STAT_KEY = {"mean": "mean", P_KEY: "p", "rms": "rms"}  # keys of exact_norm_stats / monte_carlo
 _SQRT_2_PI = math.sqrt(2.0 / math.pi)
 _DEG = math.pi / 180.0
@@ -1177,7 +1181,7 @@ def _solve_slsqp(tmap, costs, spec, statistic, f, t0, rows_per_index: int = 40, 
         vals = _all_values(tmap, ref * np.exp(y), f, statistic, spec)
         new = set()
         for i, s in spec.items():
-            over = np.flatnonzero(vals[i] > s * (1 + 1e-9))
+            over = np.flatnonzero(vals[i] > s * (1 + SPEC_RTOL))
             new.update(over[np.argsort(-vals[i][over])][:rows_per_index].tolist())
         if not new - rows:
             break
@@ -1391,7 +1395,7 @@ class ToleranceDesign:
 
     @property
     def feasible(self) -> bool:
-        mc_ok = self.monte_carlo is None or all(self.monte_carlo["worst"][i] <= s * (1 + 1e-12)
+        mc_ok = self.monte_carlo is None or all(self.monte_carlo["worst"][i] <= s * (1 + SPEC_RTOL)
                                                  for i, s in self.spec.items())
         return self.allocation.feasible and mc_ok
 
@@ -1557,9 +1561,9 @@ def design_tolerances(model, tmap: ToolErrorMap, costs: Costs, spec: dict, stati
     2. Monte Carlo (``samples`` machines, fixed ``seed``) of the allocated set at every pose that
        can hold the largest estimate (:func:`mc_candidate_rows`: the others' estimates are those
        of a full run, and below the largest but with probability ~1e-12): if
-       its estimate exceeds the spec somewhere, the limits are tightened by spec / estimate and
-       the allocation solved again (at most ``max_rounds`` times), so that the exact statistic
-       and its Monte Carlo estimate both meet the spec.
+       its estimate exceeds the spec somewhere (by more than ``SPEC_RTOL``), the limits are
+       tightened by spec / estimate and the allocation solved again (at most ``max_rounds``
+       times), so that the exact statistic and its Monte Carlo estimate both meet the spec.
     3. The cheapest uniform scaling of the machine's tolerances meeting the same spec, by the
        exact statistic and by the same Monte Carlo machines (the statistics are 1-homogeneous,
        so one run at the shipped tolerances gives its scale exactly).
@@ -1584,7 +1588,7 @@ def design_tolerances(model, tmap: ToolErrorMap, costs: Costs, spec: dict, stati
         while True:
             worst, sampled["allocation"] = _mc_worst(tmap, alloc.tolerances, f, statistic, samples, seed,
                                                      stage("Monte Carlo check"))
-            over = {i: s / worst[i] for i, s in spec.items() if worst[i] > s}
+            over = {i: s / worst[i] for i, s in spec.items() if worst[i] > s * (1 + SPEC_RTOL)}
             if not over or rounds >= max_rounds:
                 break
             rounds += 1
