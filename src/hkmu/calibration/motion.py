@@ -229,7 +229,7 @@ def nominal_fk(machine: Machine, d, guess=None, *, tol: float = FK_TOLERANCE_M, 
         if rows.size == 0:
             break
         iterations += 1
-        sub = _Rows(st, rows)
+        sub = st.rows(rows)
         _, Jd = _independent_jacobian(geo, sub.R, sub.p, c[rows, 1], c[rows, 2], sub)
         inv, _ = inv3(Jd)
         step = matvec(inv, dp[rows] - sub.d)
@@ -239,36 +239,18 @@ def nominal_fk(machine: Machine, d, guess=None, *, tol: float = FK_TOLERANCE_M, 
         done[rows] = ~(new_err < err[rows]) | (new_err < POLISH_M)  # finished, or no more progress
         c[rows], err[rows], phi[rows] = new_c, new_err, new_phi
         R[rows], p[rows] = new_st.R, new_st.p
-        st = _Rows.merge(st, rows, new_st)
+        _set_rows(st, rows, new_st)
     converged = err < tol
     pose = np.concatenate([c[:, 1:3], p - table_origin(machine, d[:, n:])], axis=-1)
     pose[~converged] = np.nan
     return NominalFK(d=d, pose=pose, phi=phi, R=R, p=p, mismatch=err, converged=converged, iterations=iterations)
 
 
-class _Rows:
-    """The rows ``rows`` of a :class:`~hkmu.geometry.kinematics.LimbState` (attributes R, p, B, d, M, link)."""
-
-    FIELDS = ("R", "p", "B", "d", "M", "link", "closes")
-    R: np.ndarray
-    p: np.ndarray
-    B: np.ndarray
-    d: np.ndarray
-    M: np.ndarray
-    link: np.ndarray
-    closes: np.ndarray
-
-    def __init__(self, state, rows):
-        for k in self.FIELDS:
-            setattr(self, k, getattr(state, k)[rows])
-
-    @classmethod
-    def merge(cls, state, rows, new):
-        """``state`` with its rows ``rows`` replaced by those of ``new`` (in place where possible)."""
-        out = state if isinstance(state, cls) else cls(state, slice(None))
-        for k in cls.FIELDS:
-            getattr(out, k)[rows] = getattr(new, k)
-        return out
+def _set_rows(state, rows, new) -> None:
+    """Write the poses of ``new`` into the rows ``rows`` of the flat :class:`~hkmu.geometry.kinematics.LimbState`
+    ``state``, in place (its arrays are the caller's own)."""
+    for f in fields(state):
+        getattr(state, f.name)[rows] = getattr(new, f.name)
 
 
 def _damped(evaluate, c, step, err, halvings):

@@ -277,8 +277,8 @@ class LimbState:
                          d=self.d.reshape(P, -1), M=self.M.reshape(P, -1, 3), link=self.link.reshape(P, -1, 3),
                          closes=self.closes.reshape(P, -1))
 
-    def rows(self, index: slice) -> LimbState:
-        """The poses ``index`` of a flat state (see :meth:`flat`)."""
+    def rows(self, index: slice | np.ndarray) -> LimbState:
+        """The poses ``index`` (a slice or integer indices) of a flat state (see :meth:`flat`)."""
         return LimbState(R=self.R[index], p=self.p[index], B=self.B[index], d=self.d[index], M=self.M[index],
                          link=self.link[index], closes=self.closes[index])
 
