@@ -7,7 +7,7 @@ from pathlib import Path
 import hkmu
 
 SRC = Path(hkmu.__file__).resolve().parent
-LAYERS = ("core", "geometry", "head", "model", "statistics", "calibration", "design", "io", "cli")
+LAYERS = ("core", "geometry", "head", "model", "statistics", "calibration", "design", "post", "io", "cli")
 """Sub-packages from the bottom: each may import only itself and the ones before it (``paper``, the
 paper's reference values, and the package itself are below every layer but ``core``)."""
 LAYER_EXCEPTIONS = {("geometry", "head")}

@@ -114,6 +114,39 @@ def cross(a, b, axis: int = -1) -> np.ndarray:
     return out
 
 
+def slerp(a, b, u) -> tuple[np.ndarray, np.ndarray]:
+    """Spherical linear interpolation of unit vectors and its rate: ``a(u)`` and ``da/du``.
+
+    ``a(u) = (sin((1 - u) W) a + sin(u W) b) / sin W`` with ``W`` the angle between ``a`` and
+    ``b``: the great-circle arc from ``a`` (``u = 0``) to ``b`` (``u = 1``) at a constant angular
+    rate ``W`` per unit ``u``.  Below ``W = 1e-6`` rad the chord, normalised, is used.
+
+    Parameters
+    ----------
+    a, b : array_like (..., 3)
+        Unit vectors (not opposite: the arc between opposite vectors is not unique).
+    u : array_like (...)
+        Parameters, broadcast against ``a[..., 0]``.
+
+    Returns
+    -------
+    axis, rate : ndarray (..., 3)
+        The unit vectors and their derivatives with respect to ``u``.
+    """
+    a, b, u = np.asarray(a, float), np.asarray(b, float), np.asarray(u, float)[..., None]
+    cos_w = np.clip(np.einsum("...i,...i->...", a, b), -1.0, 1.0)[..., None]
+    w = np.arccos(cos_w)
+    small = w < 1e-6
+    sin_w = np.where(small, 1.0, np.sin(w))
+    wa, wb = np.where(small, 1.0 - u, np.sin((1.0 - u) * w) / sin_w), np.where(small, u, np.sin(u * w) / sin_w)
+    da = np.where(small, -1.0, -w * np.cos((1.0 - u) * w) / sin_w)
+    db = np.where(small, 1.0, w * np.cos(u * w) / sin_w)
+    axis, rate = wa * a + wb * b, da * a + db * b
+    n = np.linalg.norm(axis, axis=-1, keepdims=True)  # 1 on the arc; normalises the chord
+    return axis / n, np.where(small, (rate - np.einsum("...i,...i->...", rate, axis / n)[..., None] * axis / n) / n,
+                              rate)
+
+
 def skew(w) -> np.ndarray:
     r"""Skew-symmetric matrix of a 3-vector, :math:`[w]` with :math:`[w] x = w \times x`.
 

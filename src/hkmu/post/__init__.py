@@ -1,0 +1,1 @@
+"""Post-processing: CAM cutter-location programs to corrected, path-controlled machine programs."""
