@@ -25,8 +25,8 @@ from hkmu.cli.common import EXIT_INTERRUPTED, EXIT_TERMINATED, EXIT_USAGE
 from hkmu.core.exceptions import HkmuError, UsageError, one_line
 
 
-def _join_negative_values(argv: list[str], options=("--pose",)) -> list[str]:
-    """Let ``--pose -10,20,...`` work: argparse would take ``-10,...`` for an option."""
+def _join_negative_values(argv: list[str], options=("--pose", "--origin", "--pivot")) -> list[str]:
+    """Let ``--pose -10,20,...`` (and ``--origin``, ``--pivot``) work: argparse would take ``-10,...`` for an option."""
     out = []
     i = 0
     while i < len(argv):
@@ -98,7 +98,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-COMMAND_MODULES: tuple[str, ...] = ("geometry", "analysis", "built", "calibrate", "tolerances", "compare")
+COMMAND_MODULES: tuple[str, ...] = ("geometry", "analysis", "built", "calibrate", "tolerances", "compare", "post")
 """The modules of :mod:`hkmu.cli` that add commands, in the order of ``hkmu --help``: each has
 ``register(add)``, where ``add(name, func, help, machine=True) -> argparse.ArgumentParser``
 creates a command that takes the optional MACHINE (unless ``machine=False``) and ``--json`` (see

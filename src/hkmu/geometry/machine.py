@@ -176,6 +176,19 @@ class Tolerances:
     source: str = ""
 
 
+@dataclass(frozen=True)
+class PostTable:
+    """How ``hkmu post`` writes programs for a machine (the ``[post]`` table).
+
+    ``names``: the G-code words of the actuators d1..d5; ``decimals``: digits after the point of
+    their values in mm; ``max_speed_m_per_min``: per actuator, or ``None`` for no limit.
+    """
+
+    names: tuple[str, ...] = ("U", "V", "W", "Y", "X")
+    decimals: int = 4
+    max_speed_m_per_min: tuple[float, ...] | None = None
+
+
 @dataclass(frozen=True, eq=False)
 class Machine:
     """A hybrid kinematic machining unit: parallel head over an XY serial module.
@@ -199,6 +212,7 @@ class Machine:
     raw: dict = field(default_factory=dict, repr=False)
     head: Head = field(default=None, repr=False)  # type: ignore[assignment]  # set by machine_from_dict
     study: StudyGrids | None = None
+    post: PostTable = field(default_factory=PostTable)
 
     @functools.cached_property
     def geometry_key(self) -> bytes:

@@ -26,6 +26,7 @@ from hkmu.geometry.machine import (
     Limb,
     Machine,
     MachineFileError,
+    PostTable,
     SerialAxis,
     StudyGrids,
     Tolerances,
@@ -429,7 +430,7 @@ def machine_from_dict(data: dict, source: str = "<dict>") -> Machine:
         With one line naming ``source``, the field and the allowed values.
     """
     top = _Reader(source, data, "", {"machine", "platform", "limbs", "head", "joint_limits", "serial", "tolerances",
-                                     "actual_errors", "study"})  # [actual_errors]: hkmu.calibration.built
+                                     "actual_errors", "study", "post"})  # [actual_errors]: hkmu.calibration.built
     m = top.sub("machine", {"name", "notes", "format"})
     fmt = m.number("format", default=2 if top.has("head") else 1, unit="")
     if fmt not in (1, 2):
@@ -472,6 +473,7 @@ def machine_from_dict(data: dict, source: str = "<dict>") -> Machine:
         notes=notes,
         raw=data,
         study=_parse_study(top) if top.has("study") else None,
+        post=_parse_post(top, 5),
         head=head,  # type: ignore[arg-type]  # a file of [[limbs]] gets its head below
     )
     return _checked_head(machine)
@@ -507,6 +509,36 @@ def _parse_study(top: _Reader) -> StudyGrids:
                        + [t.number(k, low=-MAX_COORDINATE_M, high=MAX_COORDINATE_M, unit="m")
                           for k in ("x0_m", "y0_m", "z0_m")])
     return StudyGrids(orientation=orientation, position=position, typical_pose=typical)
+
+
+RESERVED_WORDS = frozenset("GMFSTNOP")
+"""G-code words an actuator cannot be named (motion, feed, spindle, tool, block number, program)."""
+
+
+def _parse_post(top: _Reader, n_actuators: int) -> PostTable:
+    """``[post]``: actuator words, decimals and speed limits of ``hkmu post`` (defaults without it)."""
+    if not top.has("post"):
+        return PostTable()
+    r = top.sub("post", {"names", "decimals", "max_speed_m_per_min"})
+    names = r.table.get("names", list(PostTable.names))
+    if (not isinstance(names, list) or len(names) != n_actuators
+            or not all(isinstance(w, str) and re.fullmatch(r"[A-Z][A-Z0-9]?", w) and w[0] not in RESERVED_WORDS
+                       for w in names) or len(set(names)) != len(names)):
+        r.fail("names", f"must be {n_actuators} different G-code words for d1..d{n_actuators} (a capital letter, "
+                        f"optionally a digit or letter; not G, M, F, S, T, N, O or P), got {_show(names)}")
+    decimals = r.number("decimals", default=PostTable.decimals, low=0, high=9, unit="")
+    if decimals != int(decimals):
+        r.fail("decimals", f"must be a whole number of digits in [0, 9], got {decimals:g}")
+    speed = None
+    if r.has("max_speed_m_per_min"):
+        v = r.table["max_speed_m_per_min"]
+        values = v if isinstance(v, list) else [v] * n_actuators
+        if len(values) != n_actuators:
+            r.fail("max_speed_m_per_min", f"must be one number or {n_actuators} (m/min, d1..d{n_actuators}), "
+                                          f"got {_show(v)}")
+        speed = tuple(r.number_value(f"max_speed_m_per_min[{k}]", x, positive=True, high=1e4, unit="m/min")
+                      for k, x in enumerate(values))
+    return PostTable(names=tuple(names), decimals=int(decimals), max_speed_m_per_min=speed)
 
 
 def _parse_head(top: _Reader, base_height: float) -> Head:

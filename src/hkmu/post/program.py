@@ -244,6 +244,23 @@ def _time_blocks(rows: dict, wp: Waypoints, settings: PostSettings) -> None:
     rows["length_m"] = length
 
 
+def program_from_targets(path, feed_m_per_min: float, origin=(0.0, 0.0, 0.0)):
+    """A CL CSV (``x_m,y_m,z_m,i,j,k``, as ``hkmu correct`` reads it) as a program: a rapid move to
+    the first row, then feed moves at ``feed_m_per_min``; ``line`` is the data row number."""
+    from hkmu.calibration.measurement import read_targets
+    from hkmu.post.apt import ClProgram
+
+    t = read_targets(path)
+    if t.kind != "cl" or t.point is None or t.cam_axis is None:
+        raise DataFileError(str(path), "header", "hkmu post reads CL rows x_m,y_m,z_m,i,j,k, not nominal poses")
+    N = len(t.point)
+    rapid = np.zeros(N, bool)
+    rapid[0] = True
+    return ClProgram(source=str(path), units="m", point=t.point + np.asarray(origin, float), axis=t.cam_axis,
+                     rapid=rapid, feed=np.where(rapid, np.nan, float(feed_m_per_min)), line=np.arange(1, N + 1),
+                     arc=np.zeros(N, bool), events=(), carried=(), unknown=(), skipped=(), notes=(), partno=None)
+
+
 def summary(posted: PostedProgram) -> dict:
     """Blocks read and written, points inserted, corrections, deviations, length, time, notes."""
     r, prog, s = posted.rows, posted.program, posted.settings
@@ -278,4 +295,4 @@ def summary(posted: PostedProgram) -> dict:
     }
 
 
-__all__ = ["PostSettings", "PostedProgram", "post", "summary", "block_deviation"]
+__all__ = ["PostSettings", "PostedProgram", "post", "program_from_targets", "summary", "block_deviation"]
