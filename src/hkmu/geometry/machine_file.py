@@ -522,10 +522,10 @@ def _parse_post(top: _Reader, n_actuators: int) -> PostTable:
     r = top.sub("post", {"names", "decimals", "max_speed_m_per_min"})
     names = r.table.get("names", list(PostTable.names))
     if (not isinstance(names, list) or len(names) != n_actuators
-            or not all(isinstance(w, str) and re.fullmatch(r"[A-Z][A-Z0-9]?", w) and w[0] not in RESERVED_WORDS
+            or not all(isinstance(w, str) and re.fullmatch(r"[A-Z]", w) and w[0] not in RESERVED_WORDS
                        for w in names) or len(set(names)) != len(names)):
-        r.fail("names", f"must be {n_actuators} different G-code words for d1..d{n_actuators} (a capital letter, "
-                        f"optionally a digit or letter; not G, M, F, S, T, N, O or P), got {_show(names)}")
+        r.fail("names", f"must be {n_actuators} different G-code words for d1..d{n_actuators} (a capital "
+                        f"letter, not G, M, F, S, T, N, O or P), got {_show(names)}")
     decimals = r.number("decimals", default=PostTable.decimals, low=0, high=9, unit="")
     if decimals != int(decimals):
         r.fail("decimals", f"must be a whole number of digits in [0, 9], got {decimals:g}")
