@@ -190,7 +190,7 @@ def test_every_field_is_geometry_or_named_as_not(machine):
 
     from hkmu.geometry.machine import GEOMETRY_FIELDS, Machine
 
-    not_geometry = {"name", "source", "notes", "tolerances", "raw", "study"}
+    not_geometry = {"name", "source", "notes", "tolerances", "raw", "study", "post"}
     assert set(GEOMETRY_FIELDS) | not_geometry == {f.name for f in fields(Machine)}
     assert len(set(GEOMETRY_FIELDS)) == len(GEOMETRY_FIELDS)
 
