@@ -3,8 +3,8 @@
 Two operations on a part whose zero is the worktable point given to ``hkmu post --origin``:
 
 1. a finishing raster over a plane tilted 15 deg about x (161 passes 80 mm long, 0.5 mm
-   apart, a point every 10 mm as CAM writes a plane), the tool axis along the plane's normal with a lead angle that swings +-10 deg
-   along each pass (a five-axis move on every block);
+   apart, a point every 10 mm as CAM writes a plane), the tool axis along the plane's normal
+   with a lead angle that swings +-10 deg along each pass (a five-axis move on every block);
 2. a circle of radius 30 mm at z = 12 mm: a point every 0.5 deg with the tool tilted away from
    the centre by 10..25 deg, changing around the circle, then the same circle once more as
    four ``CIRCLE`` records (the post linearises them) with the tilt changing per quarter.

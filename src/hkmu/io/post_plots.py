@@ -18,6 +18,7 @@ def _path_panel(ax, fig, xy: np.ndarray, value: np.ndarray, label: str, title: s
     v = value[1:]
     finite = np.isfinite(v)
     positive = v[finite & (v > 0)]
+    norm: Normalize
     if log and positive.size:
         lo = max(float(positive.min()), float(positive.max()) * 1e-4)
         norm = LogNorm(vmin=lo, vmax=max(float(positive.max()), lo * 10))
