@@ -98,7 +98,8 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-COMMAND_MODULES: tuple[str, ...] = ("geometry", "analysis", "built", "calibrate", "tolerances", "compare", "post")
+COMMAND_MODULES: tuple[str, ...] = ("geometry", "analysis", "built", "calibrate", "tolerances", "compare", "post",
+                                   "design")
 """The modules of :mod:`hkmu.cli` that add commands, in the order of ``hkmu --help``: each has
 ``register(add)``, where ``add(name, func, help, machine=True) -> argparse.ArgumentParser``
 creates a command that takes the optional MACHINE (unless ``machine=False``) and ``--json`` (see

@@ -9,6 +9,7 @@ found by name (:func:`shipped_machines`).
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import re
@@ -720,6 +721,52 @@ def parse_toml(text: str, source: str) -> dict:
         raise MachineFileError(source, "<toml>", f"not valid TOML ({exc})") from None
     except RecursionError:
         raise MachineFileError(source, "<toml>", "not valid TOML (arrays or tables nested too deeply)") from None
+
+
+def _toml_key(k: str) -> str:
+    return k if re.fullmatch(r"[A-Za-z0-9_-]+", k) else json.dumps(k)
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)  # a TOML basic string: JSON's escapes are TOML's
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{_toml_key(k)} = {_toml_value(x)}" for k, x in v.items()) + " }"
+    raise TypeError(f"no TOML form for {type(v).__name__}")
+
+
+def _is_table_array(v: Any) -> bool:
+    return isinstance(v, list) and bool(v) and all(isinstance(x, dict) for x in v)
+
+
+def _toml_table(prefix: str, table: dict, out: list[str]) -> None:
+    for k, v in table.items():
+        if not isinstance(v, dict) and not _is_table_array(v):
+            out.append(f"{_toml_key(k)} = {_toml_value(v)}")
+    for k, v in table.items():
+        name = f"{prefix}.{_toml_key(k)}" if prefix else _toml_key(k)
+        if isinstance(v, dict):
+            out += ["", f"[{name}]"]
+            _toml_table(name, v, out)
+        elif _is_table_array(v):
+            for item in v:
+                out += ["", f"[[{name}]]"]
+                _toml_table(name, item, out)
+
+
+def toml_text(data: dict) -> str:
+    """TOML text of a machine file's tables (what :func:`parse_toml` reads back to ``data``)."""
+    out: list[str] = []
+    _toml_table("", data, out)
+    return "\n".join(out).lstrip("\n") + "\n"
 
 
 def load_machine(path: str | Path | None = None) -> Machine:
