@@ -94,7 +94,7 @@ def _dask(tasks, scheduler: str | None, workers: int | None, on_done, say) -> No
         cluster = LocalCluster(n_workers=workers or 2, threads_per_worker=1, processes=True,
                                dashboard_address=":0", silence_logs=40)
     try:
-        with Client(scheduler or cluster, set_as_default=False) as client:
+        with Client(scheduler or cluster) as client:
             if client.dashboard_link:
                 say(f"Dask dashboard: {client.dashboard_link}")
             futures = client.map(run_task, tasks, key=[f"hkmu-design-task-{t.index}" for t in tasks], retries=3,
