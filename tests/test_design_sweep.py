@@ -194,3 +194,35 @@ def test_the_pareto_front_is_exactly_the_non_dominated_rows(points):
 
     for j, q in enumerate(points):
         assert (j in front) == (not any(dominates(p, q) for p in points))
+
+
+def test_the_optimum_over_one_field_matches_a_dense_scan(machine):
+    """Differential evolution over the platform radius lands within one step of a 13-point scan's best."""
+    from hkmu.design.optimise import Objective, optimise
+    from hkmu.design.sweep import parse_requirement
+
+    st_ = SweepSettings(requirement=parse_requirement("psi=+-20,theta=+-20,z=0.2:0.3", n=5))
+    varies = [parse_vary("platform_radius_m=0.08:0.20")]
+    f = Objective(machine.raw, str(machine.source), tuple(varies), st_, "accuracy", 100.0)
+    xs = np.linspace(0.08, 0.20, 13)
+    scan = np.array([f([x]) for x in xs])
+    assert scan.max() < 1e6  # every scanned design reaches the whole requirement
+    opt = optimise(machine.raw, str(machine.source), varies, st_, "accuracy", 100.0, maxiter=30, popsize=8)
+    assert opt.feasible and opt.row["reachable_pct"] == 100.0
+    assert abs(opt.x[0] - xs[np.argmin(scan)]) <= xs[1] - xs[0]
+    assert opt.score <= scan[np.argsort(scan)[1]]  # at least as good as the scan's second best
+
+
+def test_optimise_from_the_command_line_writes_the_optimum(capsys, tmp_path):
+    out = tmp_path / "opt"
+    code, stdout, err = run(capsys, "design", "--vary", "platform_radius_m=0.10:0.18", "--require",
+                            "psi=+-20,theta=+-20,z=0.2:0.3", "--grid", "3", "--optimise", "accuracy", "--maxiter",
+                            "2", "--out", str(out), "--json", "--quiet")
+    assert code == 0, err
+    result = json.loads(stdout)
+    assert result["feasible"] and 0.10 <= result["x"]["platform_radius_m"] <= 0.18
+    best = load_machine(out / "best.toml")
+    assert math.hypot(*best.limbs[0].platform_point[:2]) == pytest.approx(result["x"]["platform_radius_m"])
+    code, _, err = run(capsys, "design", "--vary", "platform_radius_m=0.10:0.18", "--optimise", "cost", "--out",
+                       str(tmp_path / "o2"), "--quiet")
+    assert code == 2 and "cost needs a spec" in err

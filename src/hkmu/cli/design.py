@@ -75,8 +75,10 @@ def cmd_design(args) -> int:
         check_range(args.processes, "--processes", 1, 64)
     if args.workers is not None:
         check_range(args.workers, "--workers", 1, 64)
-    values = candidate_values(varies, args.sample, args.n, args.seed)
     settings = _settings(args, machine)
+    if args.optimise is not None:
+        return _optimise(args, machine, varies, settings)
+    values = candidate_values(varies, args.sample, args.n, args.seed)
     out = Path(args.out)
     done = set(prepare_folder(out, _manifest(machine, varies, args, len(values), settings), args.restart))
     tasks = make_tasks(machine.raw, str(machine.source), varies, values, settings)
@@ -95,6 +97,43 @@ def cmd_design(args) -> int:
         _print_json(summary)
     else:
         _print_summary(summary)
+    return 0
+
+
+def _optimise(args, machine, varies, settings) -> int:
+    """``--optimise``: differential evolution on the engine; the optimum's machine file and row."""
+    from hkmu.core.files import check_output_dir, json_text, write_text
+    from hkmu.design.optimise import optimise
+    from hkmu.design.runs import engine_map
+    from hkmu.design.sweep import with_fields
+    from hkmu.geometry.machine_file import toml_text
+
+    if args.optimise == "cost" and settings.spec is None:
+        raise UsageError("--optimise", "cost needs a spec (--spec-um and/or --spec-deg)")
+    check_range(args.min_reach, "--min-reach", 0.0, 100.0, "%")
+    check_range(args.maxiter, "--maxiter", 1, 1000)
+    out = check_output_dir(args.out, "--out", ["optimum.json", "best.toml"])
+    say = (lambda text: None) if args.quiet else (lambda text: print(f"hkmu: {text}", file=sys.stderr))
+    say(f"optimising {args.optimise} over {', '.join(v.path for v in varies)} (differential evolution)")
+    with engine_map(args.engine, args.processes or 1, args.scheduler, args.workers, say) as workers:
+        opt = optimise(machine.raw, str(machine.source), varies, settings, args.optimise, args.min_reach,
+                       seed=args.seed, maxiter=args.maxiter, workers=workers)
+    fields = ", ".join(f"{v.path} = {float(x):g}" for v, x in zip(varies, opt.x, strict=True))
+    write_text(out / "best.toml", f"# The optimum ({args.optimise}) of hkmu design ({fields}) of {machine.source}\n"
+               + toml_text(with_fields(machine.raw, varies, opt.x)))
+    result = {"goal": args.optimise, "min_reach_pct": args.min_reach, "feasible": opt.feasible,
+              "x": {v.path: float(x) for v, x in zip(varies, opt.x, strict=True)}, "row": opt.row,
+              "score": opt.score, "evaluations": opt.evaluations, "iterations": opt.iterations,
+              "message": opt.message, "out": str(out)}
+    write_text(out / "optimum.json", json_text(result))
+    if args.json:
+        _print_json(result)
+        return 0
+    c = _console()
+    c.print(f"{'optimum' if opt.feasible else 'no design reaches --min-reach; the closest'}: {_m(fields)} "
+            f"({opt.evaluations} candidates, {opt.iterations} generations); written to {_m(out)}")
+    _print_summary({"out": str(out), "candidates": opt.evaluations, "refused": 0, "pareto": 0, "best": opt.row,
+                    "files": ["optimum.json", "best.toml"]}, brief=True)
     return 0
 
 
@@ -127,12 +166,13 @@ def _finish(out: Path, machine, varies, values, n_tasks: int, settings) -> dict:
     return summary
 
 
-def _print_summary(s: dict) -> None:
+def _print_summary(s: dict, brief: bool = False) -> None:
     from rich.table import Table
 
     c = _console()
-    c.print(f"{s['candidates']} candidates ({s['refused']} refused by the loader), {s['pareto']} on the Pareto front; "
-            f"written to {_m(s['out'])}: {', '.join(s['files'])}")
+    if not brief:
+        c.print(f"{s['candidates']} candidates ({s['refused']} refused by the loader), {s['pareto']} on the Pareto "
+                f"front; written to {_m(s['out'])}: {', '.join(s['files'])}")
     if s["best"] is None:
         c.print("no candidate reaches any of the required workspace")
         return
@@ -171,6 +211,12 @@ def register(add) -> None:
     p.add_argument("--scheduler", default=None, help="dask engine: address of a running dask.distributed scheduler")
     p.add_argument("--workers", type=int, default=None, help="dask engine without --scheduler: LocalCluster workers "
                                                              "(default 2)")
+    p.add_argument("--optimise", choices=("accuracy", "cost"), default=None,
+                   help="search the fields' ranges by differential evolution for the least mean sigma_T (accuracy) "
+                        "or tolerance cost (cost, needs a spec) instead of sweeping")
+    p.add_argument("--min-reach", type=float, default=100.0,
+                   help="--optimise: the share of the required workspace a design must reach, %% (default 100)")
+    p.add_argument("--maxiter", type=int, default=30, help="--optimise: most generations (default 30)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 

@@ -20,8 +20,9 @@ the finished tasks; a folder of another sweep is refused unless ``restart``.
 
 from __future__ import annotations
 
+import contextlib
 import json
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -85,8 +86,40 @@ def _local(tasks, processes: int, on_done) -> None:
 
 
 def _dask(tasks, scheduler: str | None, workers: int | None, on_done, say) -> None:
+    from distributed import as_completed
+
+    with _dask_client(scheduler, workers, say) as client:
+        futures = client.map(run_task, tasks, key=[f"hkmu-design-task-{t.index}" for t in tasks], retries=3,
+                             pure=False)
+        index = {f.key: t.index for f, t in zip(futures, tasks, strict=True)}
+        for f in as_completed(futures):
+            on_done(index[f.key], f.result())
+
+
+@contextlib.contextmanager
+def engine_map(engine: str = "local", processes: int = 1, scheduler: str | None = None, workers: int | None = None,
+               say: Callable[[str], None] = print) -> Iterator[Callable]:
+    """A ``map(f, items) -> list`` (in order) on an engine, for as long as the context lasts
+    (``differential_evolution(workers=...)``)."""
+    if engine not in ENGINES:
+        raise UsageError("--engine", f"must be one of {', '.join(ENGINES)}, got {engine!r}")
+    if engine == "local" and processes <= 1:
+        yield lambda f, items: list(map(f, items))
+    elif engine == "local":
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(processes, mp_context=multiprocessing.get_context("fork")) as pool:
+            yield lambda f, items: list(pool.map(f, items))
+    else:
+        with _dask_client(scheduler, workers, say) as client:
+            yield lambda f, items: client.gather(client.map(f, list(items), pure=False, retries=3))
+
+
+@contextlib.contextmanager
+def _dask_client(scheduler: str | None, workers: int | None, say: Callable[[str], None]):
     try:
-        from distributed import Client, LocalCluster, as_completed
+        from distributed import Client, LocalCluster
     except ImportError:
         raise UsageError("--engine", "dask is not installed (pip install '.[dask]')") from None
     cluster = None
@@ -97,11 +130,7 @@ def _dask(tasks, scheduler: str | None, workers: int | None, on_done, say) -> No
         with Client(scheduler or cluster) as client:
             if client.dashboard_link:
                 say(f"Dask dashboard: {client.dashboard_link}")
-            futures = client.map(run_task, tasks, key=[f"hkmu-design-task-{t.index}" for t in tasks], retries=3,
-                                 pure=False)
-            index = {f.key: t.index for f, t in zip(futures, tasks, strict=True)}
-            for f in as_completed(futures):
-                on_done(index[f.key], f.result())
+            yield client
     finally:
         if cluster is not None:
             cluster.close()
