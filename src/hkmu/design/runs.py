@@ -124,8 +124,11 @@ def _dask_client(scheduler: str | None, workers: int | None, say: Callable[[str]
         raise UsageError("--engine", "dask is not installed (pip install '.[dask]')") from None
     cluster = None
     if scheduler is None:
-        cluster = LocalCluster(n_workers=workers or 2, threads_per_worker=1, processes=True,
-                               dashboard_address=":0", silence_logs=40)
+        import dask
+
+        with dask.config.set({"distributed.worker.multiprocessing-method": "fork"}):  # workers start warm
+            cluster = LocalCluster(n_workers=workers or 2, threads_per_worker=1, processes=True,
+                                   dashboard_address=":0", silence_logs=40)
     try:
         with Client(scheduler or cluster) as client:
             if client.dashboard_link:
