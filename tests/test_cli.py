@@ -130,3 +130,26 @@ class _nullcontext:
 
     def __exit__(self, *exc):
         return False
+
+
+def test_the_parsers_choices_are_the_implementations_names():
+    """The command line offers its choices from hkmu.core.choices (light to import); they must be the
+    names the implementations register."""
+    from hkmu.core import choices
+    from hkmu.design import tolerancing
+    from hkmu.model.closure import CLOSURES
+
+    assert choices.CLOSURES == CLOSURES
+    assert choices.P_KEY == tolerancing.P_KEY
+
+
+def test_building_the_parser_imports_no_heavy_module():
+    """``hkmu --help`` starts fast: building the parser loads none of the numerical layers."""
+    import subprocess
+    import sys
+
+    code = ("import sys, hkmu.cli.app as a; a.build_parser(); "
+            "print(' '.join(m for m in sys.modules if m.startswith(('hkmu.model', 'hkmu.statistics', "
+            "'hkmu.design', 'hkmu.io', 'hkmu.calibration', 'hkmu.geometry.kinematics', 'scipy', 'matplotlib'))))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out == []

@@ -124,11 +124,11 @@ def test_missing_field(raw):
 
 
 def test_file_level_errors(tmp_path):
-    with pytest.raises(MachineFileError, match=r"nope\.toml: <file>: no such file"):
+    with pytest.raises(MachineFileError, match=r"nope\.toml: no such file"):
         load_machine(tmp_path / "nope.toml")
     bad = tmp_path / "broken.toml"
     bad.write_text("[machine\nname = 1")
-    with pytest.raises(MachineFileError, match=r"broken\.toml: <toml>: not valid TOML"):
+    with pytest.raises(MachineFileError, match=r"broken\.toml: not valid TOML"):
         load_machine(bad)
 
 
@@ -163,7 +163,7 @@ def test_tolerance_file_problems(tmp_path, machine):
         load_tolerances(machine, tmp_path)  # a directory
     f = tmp_path / "t.csv"
     f.write_bytes(b"dx_1_1,\xff\xfe\n")
-    with pytest.raises(MachineFileError, match=r"t\.csv: <file>: cannot read"):
+    with pytest.raises(MachineFileError, match=r"t\.csv: cannot read"):
         load_tolerances(machine, f)
     f.write_text("dx_9_9,1e-5\n")
     m = load_tolerances(machine, f)

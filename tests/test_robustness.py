@@ -273,7 +273,7 @@ def _load_fails(path, match):
 def test_deep_nesting_is_one_line(tmp_path):
     f = tmp_path / "deep.toml"
     f.write_text("x = " + "[" * 3000 + "]" * 3000 + "\n")
-    _load_fails(f, r"deep\.toml: <toml>: not valid TOML \(arrays or tables nested too deeply\)")
+    _load_fails(f, r"deep\.toml: not valid TOML \(arrays or tables nested too deeply\)")
 
 
 @pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="needs FIFOs")
@@ -292,9 +292,9 @@ def test_fifo_and_devices_are_refused_without_reading(tmp_path):
     t.start()
     t.join(10)
     assert not t.is_alive(), "load_machine blocked on a FIFO"
-    assert result["msg"] == f"{fifo}: <file>: cannot read: not a regular file (a FIFO, device or socket)"
-    _load_fails("/dev/zero", r"^/dev/zero: <file>: cannot read: not a regular file \(a FIFO, device or socket\)$")
-    _load_fails(tmp_path, r"<file>: cannot read: a directory, not a regular file")
+    assert result["msg"] == f"{fifo}: cannot read: not a regular file (a FIFO, device or socket)"
+    _load_fails("/dev/zero", r"^/dev/zero: cannot read: not a regular file \(a FIFO, device or socket\)$")
+    _load_fails(tmp_path, r": cannot read: a directory, not a regular file")
 
 
 def test_non_utf8_byte_names_file_offset_and_line(tmp_path):
@@ -303,7 +303,7 @@ def test_non_utf8_byte_names_file_offset_and_line(tmp_path):
     f = tmp_path / "latin1.toml"
     f.write_bytes(text[:offset] + b"\xe9" + text[offset:])
     line = text[:offset].count(b"\n") + 1
-    _load_fails(f, rf"latin1\.toml: <file>: cannot read: not UTF-8 text \(byte 0xe9 at offset {offset}, "
+    _load_fails(f, rf"latin1\.toml: cannot read: not UTF-8 text \(byte 0xe9 at offset {offset}, "
                    rf"line {line}\)")
 
 
@@ -313,14 +313,14 @@ def test_byte_order_mark_is_accepted_and_size_is_capped(tmp_path):
     assert load_machine(f).reference_dimensions() is not None
     big = tmp_path / "big.toml"
     big.write_bytes(reference_machine_path().read_bytes() + b"#" * MAX_FILE_BYTES)
-    _load_fails(big, r"big\.toml: <file>: cannot read: larger than 1,048,576 bytes \(not a machine or tolerance "
+    _load_fails(big, r"big\.toml: cannot read: larger than 1,048,576 bytes \(not a machine or tolerance "
                      r"file\)")
 
 
 def test_raw_newline_in_a_key_is_a_toml_error(tmp_path):
     f = tmp_path / "nl.toml"
     f.write_text(reference_machine_path().read_text().replace('name = "1"', 'na\nme = "1"', 1))
-    _load_fails(f, r"nl\.toml: <toml>: not valid TOML \(.*line \d+")
+    _load_fails(f, r"nl\.toml: not valid TOML \(.*line \d+")
 
 
 def test_machine_that_cannot_assemble_at_home(raw):

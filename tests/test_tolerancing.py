@@ -274,7 +274,7 @@ def test_bounds_file_overrides(model, tmp_path):
     ("[errors.dx_9_9]\ntightest_m = 1e-6\n", "errors.dx_9_9"),
     ("[classes.zero_offset]\nreciprocal = { a = 1 }\n", "classes.zero_offset.reciprocal"),
     ("[other]\n", "other"),
-    ("not toml [", "<toml>"),
+    ("not toml [", "not valid TOML"),
 ])
 def test_bad_bounds_files(model, tmp_path, text, field):
     p = tmp_path / "b.toml"
@@ -621,7 +621,7 @@ def test_cli_infeasible_exit_2_one_line(capsys, tmp_path):
     (("--sensitivity", "--method", "machine"), "--method: only with --after compensation"),
     (("--spec-um", "-3"), "--spec-um: must be a finite number > 0"),
     (("--spec-um", "20", "--out", "x.txt"), "--out: must be a .toml file"),
-    (("--spec-um", "20", "--bounds", "/nonexistent.toml"), "/nonexistent.toml: <file>: no such file"),
+    (("--spec-um", "20", "--bounds", "/nonexistent.toml"), "/nonexistent.toml: no such file"),
 ])
 def test_cli_bad_input(capsys, argv, msg):
     code, out, err = run(capsys, "tolerances", *argv, "--quiet", "--no-plot")

@@ -15,11 +15,25 @@ Quick API::
 
 __version__ = "0.1.0"
 
-from hkmu.geometry.kinematics import forward_kinematics_parallel, inverse_kinematics, platform_pose  # noqa: E402
-from hkmu.geometry.machine import Machine, MachineFileError  # noqa: E402
-from hkmu.geometry.machine_file import load_machine
-from hkmu.geometry.workspace import scan_workspace  # noqa: E402
-from hkmu.model.errors import ErrorModel, source_errors  # noqa: E402
+_EXPORTS = {
+    "forward_kinematics_parallel": "hkmu.geometry.kinematics", "inverse_kinematics": "hkmu.geometry.kinematics",
+    "platform_pose": "hkmu.geometry.kinematics", "Machine": "hkmu.geometry.machine",
+    "MachineFileError": "hkmu.geometry.machine", "load_machine": "hkmu.geometry.machine_file",
+    "scan_workspace": "hkmu.geometry.workspace", "ErrorModel": "hkmu.model.errors",
+    "source_errors": "hkmu.model.errors",
+}
+"""The quick API, imported on first use (``import hkmu`` alone loads nothing: the command line starts fast)."""
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        import importlib
+
+        value = getattr(importlib.import_module(_EXPORTS[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'hkmu' has no attribute {name!r}")
+
 
 __all__ = [
     "ErrorModel",

@@ -277,7 +277,7 @@ def with_actual_errors(text: str, built: BuiltMachine, comment: str = "", source
     try:
         before, after = tomllib.loads(text), tomllib.loads(stripped)
     except tomllib.TOMLDecodeError as exc:
-        raise MachineFileError(source, "<toml>", f"not valid TOML ({exc})") from None
+        raise MachineFileError(source, f"not valid TOML ({exc})") from None
     before.pop(TABLE, None)
     if TABLE in after or after != before:
         raise MachineFileError(source, TABLE, "cannot replace this table automatically (write it as an "

@@ -56,6 +56,8 @@ LENGTH_RANGE = (-MAX_COORDINATE_M, MAX_COORDINATE_M)
 """Measured positions, distances, target offsets and pivots, m (beyond, the products overflow)."""
 ROTATION_RANGE = (-10.0, 10.0)
 """Measured rotation-vector components, rad."""
+PLAUSIBLE_LENGTH_M = 10.0
+"""A target's coordinate beyond this (m) belongs to no machining unit: the file is read as in mm."""
 SIGMA_RANGES = {"m": (1e-12, MAX_COORDINATE_M), "rad": (1e-15, 10.0)}
 """Stated standard deviations: at least a picometre (or 1e-15 rad), so that the weights stay finite."""
 SIGMA_COLUMNS = {"point": ("sigma_m",), "pose": ("sigma_m", "sigma_rad"), "distance": ("sigma_m",)}
@@ -405,8 +407,11 @@ def _commands(table: Table, machine=None) -> tuple[np.ndarray, np.ndarray]:
         for i in np.flatnonzero(~flagged):
             for k, c in enumerate(COMMAND_COLUMNS):
                 if not lo[k] - 1e-12 <= d[i, k] <= hi[k] + 1e-12:
+                    mm = lo[k] <= d[i, k] / 1000 <= hi[k]
                     table.fail(int(i), c, f"{d[i, k]:g} m is outside the stroke [{lo[k]:g}, {hi[k]:g}] m of "
-                                     f"{machine.actuator_names[k]}")
+                                     f"{machine.actuator_names[k]}" + (f" (commands are in m: {d[i, k]:g} mm = "
+                                                                       f"{d[i, k] / 1000:g} m would be inside; is "
+                                                                       "the file in mm?)" if mm else ""))
     return d, flagged
 
 
@@ -498,6 +503,18 @@ class TargetRows:
     comments: tuple
 
 
+def _target_lengths(t: Table) -> np.ndarray:
+    """``x_m, y_m, z_m`` (N, 3), refusing values no machining unit has (a file in mm read as m) with that hint."""
+    pos = np.stack([t.numbers(c) for c in ("x_m", "y_m", "z_m")], axis=-1)
+    big = np.argwhere(np.abs(pos) > PLAUSIBLE_LENGTH_M)
+    if big.size:
+        i, k = (int(v) for v in big[0])
+        t.fail(i, ("x_m", "y_m", "z_m")[k], f"{pos[i, k]:g} m is beyond any machining unit (at most "
+                                            f"{PLAUSIBLE_LENGTH_M:g} m): lengths are in metres; in mm this is "
+                                            f"{pos[i, k] / 1000:g} m")
+    return pos
+
+
 def read_targets(path: str | Path) -> TargetRows:
     """Read a targets CSV: ``psi_deg,theta_deg,x_m,y_m,z_m`` or ``x_m,y_m,z_m,i,j,k``.
 
@@ -516,10 +533,10 @@ def read_targets(path: str | Path) -> TargetRows:
         for i, row in enumerate(ang):
             if np.any(np.abs(row) >= 90):
                 t.fail(i, "psi_deg" if abs(row[0]) >= 90 else "theta_deg", "|angle| must be below 90 deg")
-        pos = np.stack([t.numbers(c) for c in ("x_m", "y_m", "z_m")], axis=-1)
+        pos = _target_lengths(t)
         return TargetRows("pose", np.concatenate([np.radians(ang), pos], axis=-1), None, None, t.source, t.comments)
     t.require(CL_TARGET_COLUMNS, "targets: nominal poses psi_deg,theta_deg,x_m,y_m,z_m or CL data")
-    point = np.stack([t.numbers(c) for c in ("x_m", "y_m", "z_m")], axis=-1)
+    point = _target_lengths(t)
     ijk = np.stack([t.numbers(c) for c in ("i", "j", "k")], axis=-1)
     norm = np.linalg.norm(ijk, axis=-1)
     bad = np.flatnonzero(np.abs(norm - 1) > 1e-3)

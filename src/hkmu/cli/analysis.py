@@ -22,6 +22,7 @@ from hkmu.cli.common import (
     _stdout_console,
     _tool_offset,
     check_range,
+    load_machine,
     progress_bar,
     singular_as_error,
 )
@@ -34,16 +35,7 @@ from hkmu.core.files import (
     write_text,
 )
 from hkmu.core.forked import MAX_PROCESSES, default_processes
-from hkmu.geometry.machine_file import MAX_COORDINATE_M, load_machine
-from hkmu.io.tables import (
-    PAPER_COMPARISON_HEADER,
-    accuracy_table,
-    correction_table,
-    minimality_by_closure,
-    paper_comparison_rows,
-    tables_markdown,
-)
-from hkmu.statistics.accuracy import MAX_SAMPLES
+from hkmu.core.limits import MAX_COORDINATE_M, MAX_SAMPLES
 
 
 def _print_paper_comparison(con, out: dict) -> None:
@@ -68,6 +60,7 @@ def _print_paper_comparison(con, out: dict) -> None:
 
 
 def cmd_validate(args) -> int:
+    from hkmu.io.tables import minimality_by_closure
     from hkmu.model.errors import ErrorModel
     from hkmu.model.validation import random_reachable_poses, tolerance_check, validate
 
@@ -140,6 +133,7 @@ def _machine_with_tolerances(args):
 
 def cmd_accuracy(args) -> int:
     from hkmu.io.plots import plot_accuracy_maps, plot_contributions
+    from hkmu.io.tables import accuracy_table
     from hkmu.model.errors import ErrorModel
     from hkmu.statistics.accuracy import accuracy_study
 
@@ -202,6 +196,7 @@ def cmd_accuracy(args) -> int:
 
 
 def _write_identification(out_dir: Path, method: str, out: dict, tables: dict | None) -> None:
+    from hkmu.io.tables import PAPER_COMPARISON_HEADER, correction_table, paper_comparison_rows, tables_markdown
     """``identify --out/--tables`` files (the same tables as the report's); adds ``out["tables"]``
     (the paths) when there are tables."""
     write_json(out_dir / f"identify_{method}.json", out)

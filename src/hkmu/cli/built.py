@@ -20,8 +20,10 @@ from hkmu.cli.common import (
     _print_json,
     _progress,
     _seed,
+    check_cl_sense,
     measurement_geometry,
     parse_numbers,
+    say_if_nominal,
 )
 from hkmu.core.exceptions import DataFileError, UsageError
 
@@ -164,28 +166,71 @@ def fk_rows(motion, flagged=None) -> list[dict]:
     return rows
 
 
+def target_errors(motion, targets, flagged) -> dict:
+    """Actual tool point and axis against targets, row by row: ``tool_point_m`` (N, 3) actual - target,
+    ``distance_m`` (N,), ``axis_deg`` (N,) (NaN where a row has no pose or is flagged)."""
+    from hkmu.core.screws import cross
+
+    tool, axis = motion.tool_point(True), motion.tool_axis(True)
+    ok = ~flagged & np.isfinite(motion.p).all(axis=-1)
+    d = np.where(ok[:, None], tool - targets.point, np.nan)
+    ang = np.degrees(np.arctan2(np.linalg.norm(cross(axis, targets.axis), axis=-1),
+                                np.einsum("ni,ni->n", axis, targets.axis)))
+    return {"tool_point_m": d, "distance_m": np.linalg.norm(d, axis=-1), "axis_deg": np.where(ok, ang, np.nan)}
+
+
+def target_summary(te: dict) -> dict | None:
+    """``mean_m``, ``max_m``, ``rms_m`` of the distances and ``max_axis_deg`` over the rows that have them."""
+    dist, ang = te["distance_m"], te["axis_deg"]
+    ok = np.isfinite(dist)
+    if not ok.any():
+        return None
+    return {"rows": int(ok.sum()), "mean_m": float(dist[ok].mean()), "max_m": float(dist[ok].max()),
+            "rms_m": float(np.sqrt(np.mean(dist[ok] ** 2))), "max_axis_deg": float(np.nanmax(ang))}
+
+
+def _offset_source(args) -> str:
+    return "--offset" if args.offset is not None else "the machine file's platform.tool_offset_m"
+
+
 def cmd_fk(args) -> int:
     from hkmu.calibration.motion import forward_kinematics
 
     built = _built(args)
     offset = _nonnegative("--offset", args.offset, "m")
-    out = _check_out(args.out, [args.commands, _machine_file(args)]) if args.out else None
+    out = _check_out(args.out, [args.commands, args.targets, _machine_file(args)]) if args.out else None
     d, flagged = _commands_from_args(args, built.machine)
+    targets = None
+    if args.targets is not None:
+        targets = _targets(args, built.machine, offset)
+        if len(targets) != len(d):
+            raise UsageError("--targets", f"{args.targets}: {len(targets)} rows, the commands {len(d)}: one target "
+                                          "per command, in the same order")
+    say_if_nominal(built)
     d_run = np.where(flagged[:, None], built.machine.strokes.mean(axis=1), d)  # flagged rows: any valid command
     with _progress(args, f"exact forward kinematics of {len(d)} commands") as update:
         motion = _in_chunks(update, len(d), lambda rows: forward_kinematics(built, d_run[rows], offset))
     motion = replace(motion, d=d)
+    te = None if targets is None else target_errors(motion, targets, flagged)
     if out is not None:
-        _write_fk_csv(out, motion, flagged, built, args)
+        _write_fk_csv(out, motion, flagged, built, args, te)
     if args.json:
-        _print_json({"machine": built.machine.source, "closure": built.closure, "offset_m": motion.offset,
-                     "rows": fk_rows(motion, flagged)})
+        rows = fk_rows(motion, flagged)
+        doc = {"machine": built.machine.source, "closure": built.closure, "offset_m": motion.offset,
+               "offset_from": _offset_source(args), "error_is": "actual - nominal of the same commands"}
+        if te is not None:
+            for k, r in enumerate(rows):
+                r["target_error"] = None if not np.isfinite(te["distance_m"][k]) else {
+                    "tool_point_m": _vec(te["tool_point_m"][k]), "distance_m": _finite(te["distance_m"][k]),
+                    "axis_deg": _finite(te["axis_deg"][k])}
+            doc["target_error"] = target_summary(te)
+        _print_json(doc | {"rows": rows})
         return 0
-    _print_fk(motion, flagged)
+    _print_fk(motion, flagged, te, _offset_source(args))
     return 0
 
 
-def _write_fk_csv(out, motion, flagged, built, args):
+def _write_fk_csv(out, motion, flagged, built, args, te=None):
     from hkmu.calibration.measurement import write_commands
 
     ang_n, ang_a, err = motion.angles(False), motion.angles(True), motion.error()
@@ -199,25 +244,41 @@ def _write_fk_csv(out, motion, flagged, built, args):
             cols[f"{tag}_{c}_m"] = np.where(ok, p[:, k], np.nan)
         for k, c in enumerate("xyz"):
             cols[f"{tag}_tool_{c}_m"] = np.where(ok, tool[:, k], np.nan)
+    axis = motion.tool_axis(True)
+    for k, c in enumerate("xyz"):
+        cols[f"actual_axis_to_workpiece_{c}"] = np.where(ok, axis[:, k], np.nan)
+    for k, c in enumerate("ijk"):  # the CL sense: from the tool tip towards the spindle
+        cols[c] = np.where(ok, -axis[:, k], np.nan)
     for k, c in enumerate(("dx_m", "dy_m", "dz_m", "rx_rad", "ry_rad", "rz_rad")):
         cols[f"error_{c}"] = np.where(ok, err[:, k], np.nan)
+    if te is not None:
+        for k, c in enumerate("xyz"):
+            cols[f"target_error_d{c}_m"] = te["tool_point_m"][:, k]
+        cols["target_error_distance_m"] = te["distance_m"]
+        cols["target_error_axis_deg"] = te["axis_deg"]
     cols["reachable"] = [str(int(r and not f)) for r, f in zip(motion.reachable, flagged, strict=True)]
     cols["reason"] = ["flagged unreachable in the commands file" if f else r
                       for r, f in zip(motion.reason, flagged, strict=True)]
-    write_commands(out, motion.d, cols, _header_comments(built, [f"hkmu fk: offset_m {motion.offset:g}",
-                                                                 "units: m, deg, rad; worktable frame"]))
+    lines = [f"hkmu fk: offset_m {motion.offset:g} (from {_offset_source(args)})",
+             "units: m, deg, rad; worktable frame; error_*: actual - nominal of the same commands"
+             + ("; target_error_*: actual - target" if te is not None else "")]
+    write_commands(out, motion.d, cols, _header_comments(built, lines))
 
 
-def _print_fk(motion, flagged) -> None:
+def _print_fk(motion, flagged, te=None, offset_from: str = "") -> None:
     from rich.table import Table
 
     err = motion.error()
+    if te is not None:  # the error against the targets: tool point and axis (deg -> urad for the column)
+        err = np.concatenate([te["tool_point_m"], np.radians(te["axis_deg"])[:, None], np.zeros((len(err), 2))],
+                             axis=1)
+    what = "actual - target" if te is not None else "actual - nominal of the same commands (not the target error)"
     ang = np.degrees(motion.angles(False))
     con = _console()
-    t = Table(title=f"Exact forward kinematics: actual - nominal, tool point {motion.offset:g} m from O' "
-                    "(worktable frame)")
+    t = Table(title=f"Exact forward kinematics: {what}; tool point {motion.offset:g} m from O' ({offset_from}), "
+                    "worktable frame")
     for col in ("row", "nominal psi, theta (deg)", "nominal x, y, z (mm)", "tool point (um)", "|.| (um)",
-                "rotation (urad)", "reachable"):
+                "axis (urad)" if te is not None else "rotation (urad)", "reachable"):
         t.add_column(col, justify="right" if col.startswith(("row", "|")) else "left")
     for k in range(min(len(motion.d), 20)):
         ok = np.isfinite(motion.p[k]).all() and not flagged[k]
@@ -233,8 +294,10 @@ def _print_fk(motion, flagged) -> None:
     ok = np.isfinite(err).all(axis=-1) & ~flagged
     if ok.any():
         dist = np.linalg.norm(err[ok, :3], axis=-1) * 1e6
-        con.print(f"Tool-point error over {int(ok.sum())} rows: mean {dist.mean():.2f} um, max {dist.max():.2f} um; "
-                  f"{int((~motion.reachable | flagged).sum())} rows not reachable.")
+        con.print(f"Tool-point error ({what}) over {int(ok.sum())} rows: mean {dist.mean():.2f} um, max "
+                  f"{dist.max():.2f} um" + (f", largest axis error {np.nanmax(te['axis_deg']):.2g} deg"
+                                            if te is not None else "")
+                  + f"; {int((~motion.reachable | flagged).sum())} rows not reachable.")
 
 
 # ---------------------------------------------------------------------------------------
@@ -298,6 +361,7 @@ def cmd_simulate(args) -> int:
             raise DataFileError(src, f"row {bad[0] + 1}", f"commands not reachable: {motion.reason[bad[0]]}")
         meas = simulate(motion, args.measure, offsets, pivots, noise_m=noise_um / 1e6,
                         noise_rad=math.radians(noise_deg), seed=args.seed)
+    say_if_nominal(built, "the measurements are the nominal machine's")
     lines = [f"hkmu simulate: {args.measure} measurements, {len(meas)} rows", described,
              f"noise: Gaussian, {noise_um:g} um on lengths" + (f", {noise_deg:g} deg on angles" if args.measure ==
                                                                "pose" else "") + f", seed {args.seed}"]
@@ -328,6 +392,7 @@ def _targets(args, machine, offset):
     t = read_targets(args.targets)
     if t.kind == "pose":
         return targets_from_poses(machine, t.poses, offset)
+    check_cl_sense(args.targets, machine, t.cam_axis)
     return targets_from_cl(machine, t.point, t.cam_axis, offset)
 
 
@@ -344,6 +409,7 @@ def cmd_correct(args) -> int:
     bad = np.flatnonzero(~corr.reachable)
     if bad.size == len(corr.d):
         raise DataFileError(args.targets, f"row {bad[0] + 1}", f"no target is reachable ({corr.reason[bad[0]]})")
+    say_if_nominal(built, "the commands are its nominal inverse kinematics")
     extra = {f"nominal_d{k + 1}_m": corr.nominal_d[:, k] for k in range(5)}
     extra["residual_m"] = corr.residual_m
     extra["axis_residual_deg"] = np.degrees(corr.axis_residual_rad)
@@ -380,7 +446,7 @@ def cmd_correct(args) -> int:
 
 def register(add) -> None:
     """Add ``draw``, ``fk``, ``simulate`` and ``correct`` to the parser (see ``hkmu.cli.app.build_parser``)."""
-    from hkmu.model.closure import CLOSURES
+    from hkmu.core.choices import CLOSURES
 
     p = add("draw", cmd_draw, "write a built machine: the machine file with actual errors drawn from the tolerances")
     p.add_argument("--seed", type=_seed, default=0, help="seed (the same machine as Monte Carlo sample 0 of it)")
@@ -393,6 +459,8 @@ def register(add) -> None:
     g.add_argument("--commands", help="commands CSV with columns d1_m,d2_m,d3_m,d4_m,d5_m")
     p.add_argument("--offset", type=float, default=None, help="tool point at this distance from O' along the "
                                                               "spindle axis, m (default: the machine's tool offset)")
+    p.add_argument("--targets", default=None, help="the targets the commands were made for (as hkmu correct reads "
+                                                   "them, one per command row): the error against each target")
     p.add_argument("--closure", choices=CLOSURES, default=None, help="override the machine file's closure")
     p.add_argument("--out", help="also write all rows as CSV")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -19,7 +19,6 @@ from hkmu.cli.common import _check_out, _console, _print_json, _progress, _seed,
 from hkmu.core.exceptions import DataFileError, UsageError
 from hkmu.core.files import atomic_write, check_output_dir, csv_text, write_json
 from hkmu.core.forked import MAX_PROCESSES, default_processes
-from hkmu.io.tables import calibration_study_table
 
 MODES = ("identify", "plan", "study")
 STUDY_FILES = ("calibration_study.png", "calibration_errors.png", "calibration_study.csv", "calibration_study.json")
@@ -277,6 +276,8 @@ def _plan(args) -> int:
 def study_csv(table: list[dict]) -> str:
     """The study's table as CSV text (um, deg), one row per case (:func:`hkmu.io.tables.calibration_study_table`,
     as in the report)."""
+    from hkmu.io.tables import calibration_study_table
+
     return csv_text(*calibration_study_table(table))
 
 
@@ -325,7 +326,7 @@ def _study(args) -> int:
 
 def register(add) -> None:
     """Add ``calibrate`` (with its modes ``plan`` and ``study``) to the parser."""
-    from hkmu.model.closure import CLOSURES
+    from hkmu.core.choices import CLOSURES
 
     p = add("calibrate", cmd_calibrate,
             "identify a built machine's errors from measurements (hkmu calibrate), plan a campaign "

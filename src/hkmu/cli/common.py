@@ -16,7 +16,7 @@ from hkmu.core.files import (
     check_output_file,
     json_text,
 )
-from hkmu.geometry.machine_file import MAX_COORDINATE_M
+from hkmu.core.limits import MAX_COORDINATE_M
 
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
@@ -59,8 +59,9 @@ def _stdout_console():
 
 @contextlib.contextmanager
 def progress_bar(description: str, enabled: bool = True):
-    """Context manager yielding a callback ``update(done, total)`` drawing a bar on stderr."""
-    if not enabled:
+    """Context manager yielding a callback ``update(done, total)`` drawing a bar on stderr (only on a
+    terminal: piped or redirected, stderr gets nothing but the messages)."""
+    if not enabled or not sys.stderr.isatty():
         yield lambda done, total: None
         return
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
@@ -223,6 +224,36 @@ def pivot_points(texts) -> list:
             raise UsageError("--pivot", f"coordinates must be within {MAX_COORDINATE_M:g} m, got "
                                         f"{','.join(f'{v:g}' for v in p)}")
     return pivots
+
+
+def load_machine(path=None):
+    """:func:`hkmu.geometry.machine_file.load_machine`, imported when a command needs it (the parser starts fast)."""
+    from hkmu.geometry.machine_file import load_machine as load
+
+    return load(path)
+
+
+def check_cl_sense(source: str, machine, cam_axis, field=lambda k: f"row {k + 1}: i,j,k") -> None:
+    """Refuse CL axes ``(i, j, k)`` (N, 3) that point towards the workpiece: CL data gives the tool axis from
+    the tip towards the spindle (CAM's sense), opposite to the spindle axis of the machine file."""
+    from hkmu.core.exceptions import DataFileError
+
+    cam = np.asarray(cam_axis, float).reshape(-1, 3)
+    wrong = np.flatnonzero(cam @ np.asarray(machine.spindle_axis, float) > 0)
+    if wrong.size:
+        k = int(wrong[0])
+        up = ", ".join(f"{-v + 0.0:g}" for v in machine.spindle_axis)
+        raise DataFileError(source, field(k), f"the tool axis ({', '.join(f'{v:.4g}' for v in cam[k])}) points "
+                                              f"towards the workpiece; CL data gives it from the tool tip towards the "
+                                              f"spindle (CAM's sense): ({up}) for the tool at home")
+
+
+def say_if_nominal(built, consequence: str = "") -> None:
+    """One line on stderr when a built machine has no actual errors (its results are the nominal machine's)."""
+    if built.is_nominal:
+        print(f"hkmu: note: {built.machine.name} has no [actual_errors]: it is the nominal machine"
+              + (f"; {consequence}" if consequence else "")
+              + " (draw a built one with hkmu draw, or calibrate one with hkmu calibrate)", file=sys.stderr)
 
 
 def _machine_file(args) -> Path:

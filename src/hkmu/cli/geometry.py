@@ -20,7 +20,10 @@ from hkmu.cli.common import (
     _print_json,
     _stdout_console,
     _tool_offset,
+    check_cl_sense,
+    check_range,
     condition_at,
+    load_machine,
     parse_pose,
     progress_bar,
 )
@@ -31,7 +34,7 @@ from hkmu.core.files import (
     check_output_file,
     save_matrix,
 )
-from hkmu.geometry.machine_file import MAX_COORDINATE_M, load_machine
+from hkmu.core.limits import MAX_COORDINATE_M
 
 
 def cmd_machines(args) -> int:
@@ -61,12 +64,20 @@ def cmd_machines(args) -> int:
     return 0
 
 
+def _actual_errors(machine, lines: bool = False):
+    """A built machine's errors described (or its lines for the table); ``None`` / ``[]`` for a nominal
+    one, without importing the calibration layer (``hkmu info`` starts fast)."""
+    if "actual_errors" not in machine.raw:
+        return [] if lines else None
+    from hkmu.calibration.built import actual_errors_lines, describe_machine
+
+    return actual_errors_lines(machine) if lines else describe_machine(machine)
+
+
 def cmd_info(args) -> int:
     machine = load_machine(args.machine)
     data = machine.to_dict()
-    from hkmu.calibration.built import actual_errors_lines, describe_machine
-
-    data["actual_errors"] = describe_machine(machine)
+    data["actual_errors"] = _actual_errors(machine)
     if args.json:
         _print_json(data)
         return 0
@@ -104,7 +115,7 @@ def cmd_info(args) -> int:
     if "derived" in data:
         d = data["derived"]
         con.print(f"Paper layout: r_a = {d['r_a_m']:g} m, r_b = {d['r_b_m']:g} m, a = {d['a_m']:g} m")
-    for line in actual_errors_lines(machine):
+    for line in _actual_errors(machine, lines=True):
         con.print(line)
     return 0
 
@@ -131,9 +142,59 @@ def _vec(v) -> str:
     return "(" + ", ".join(f"{x:g}" for x in np.asarray(v)) + ")"
 
 
+def _ik_batch(args) -> int:
+    """``ik --poses F`` / ``ik --targets F``: the nominal commands of many rows, as ``hkmu correct`` writes them."""
+    from hkmu.calibration.measurement import read_targets, write_commands
+    from hkmu.calibration.motion import targets_from_cl, targets_from_poses
+    from hkmu.geometry.kinematics import explain, inverse_kinematics
+
+    if args.out is None:
+        raise UsageError("--out", "--poses and --targets write a commands CSV: give --out FILE.csv")
+    source = args.poses or args.targets
+    out = check_output_file(args.out, "--out")
+    if out.exists() and Path(source).exists() and out.resolve() == Path(source).resolve():
+        raise UsageError("--out", f"{args.out}: is the input file; write to another file")
+    machine = load_machine(args.machine)
+    t = read_targets(source)
+    if args.poses is not None and t.kind != "pose":
+        raise UsageError("--poses", f"{source}: needs psi_deg,theta_deg,x_m,y_m,z_m (CL rows go to --targets)")
+    offset = None if args.offset is None else check_range(args.offset, "--offset", 0.0, MAX_COORDINATE_M, "m")
+    if t.kind == "cl":
+        check_cl_sense(source, machine, t.cam_axis)
+    targets = (targets_from_poses(machine, t.poses, offset) if t.kind == "pose"
+               else targets_from_cl(machine, t.point, t.cam_axis, offset))
+    N = len(targets)
+    d = np.full((N, 5), np.nan)
+    reason = ["no nominal pose has this tool point and axis"] * N
+    has = np.isfinite(targets.pose).all(axis=-1)
+    with np.errstate(all="ignore"):
+        if has.any():
+            res = inverse_kinematics(machine, targets.pose[has])
+            d[has] = res.d
+            for j, k in enumerate(np.flatnonzero(has)):
+                reason[k] = explain(machine, res, j)
+    ok = np.array([r == "" for r in reason])
+    extra: dict[str, Any] = {f"nominal_d{k + 1}_m": d[:, k] for k in range(5)}
+    extra["residual_m"] = np.where(ok, 0.0, np.nan)
+    extra["axis_residual_deg"] = np.where(ok, 0.0, np.nan)
+    extra["reachable"] = [str(int(r)) for r in ok]
+    extra["reason"] = reason
+    lines = [f"hkmu ik: nominal commands for the targets in {source} ({targets.kind}), tool point at "
+             f"{targets.offset:g} m from O' along the spindle", "d1_m..d5_m = nominal_*: the nominal inverse "
+             "kinematics (what a controller without compensation sends); residual 0: the nominal machine's own"]
+    path = write_commands(out, d, extra, [f"machine: {machine.source} ({machine.name})"] + lines)
+    if args.json:
+        _print_json({"out": str(path), "rows": N, "reachable": int(ok.sum()), "offset_m": targets.offset})
+        return 0
+    _stdout_console().print(f"{int(ok.sum())} of {N} rows reachable; nominal commands written to {_m(path)}")
+    return 0
+
+
 def cmd_ik(args) -> int:
     from hkmu.geometry.kinematics import explain, inverse_kinematics
 
+    if args.pose is None:
+        return _ik_batch(args)
     pose = parse_pose(args.pose)
     machine = load_machine(args.machine)
     with np.errstate(all="ignore"):  # NaN where a link cannot close: reported as not reachable
@@ -359,9 +420,17 @@ def register(add) -> None:
     add("machines", cmd_machines, "the shipped machines (each name works where a machine file is taken)",
         machine=False)
     add("info", cmd_info, "summary of the machine's parameters")
-    p = add("ik", cmd_ik, "inverse kinematics d1..d5 of one pose")
-    p.add_argument("--pose", required=True,
-                   help="psi,theta,x,y,z in the worktable frame (deg, deg, m, m, m), e.g. 10,20,0.05,0.07,0.26")
+    p = add("ik", cmd_ik, "inverse kinematics d1..d5 of one pose, or the nominal commands of a CSV of poses or targets")
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--pose", help="psi,theta,x,y,z in the worktable frame (deg, deg, m, m, m), e.g. "
+                                  "10,20,0.05,0.07,0.26")
+    g.add_argument("--poses", help="CSV of nominal poses psi_deg,theta_deg,x_m,y_m,z_m (needs --out)")
+    g.add_argument("--targets", help="CSV of targets as hkmu correct reads them: poses or CL x_m,y_m,z_m,i,j,k "
+                                     "(needs --out)")
+    p.add_argument("--offset", type=float, default=None,
+                   help="CL targets: tool point at this distance from O' along the spindle, m (default: the "
+                        "machine's tool offset)")
+    p.add_argument("--out", help="commands CSV for --poses / --targets (the columns hkmu correct writes)")
     p = add("workspace", cmd_workspace, "reachable workspace: ranges of psi, theta, x, y, z and a figure")
     p.add_argument("--out", help="output folder for the figure (default: ./hkmu-out)")
     p.add_argument("--step-deg", type=float, default=1.0,

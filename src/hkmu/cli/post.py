@@ -3,12 +3,20 @@
 from __future__ import annotations
 
 import math
-import sys
 from pathlib import Path
 
-from hkmu.cli.common import _check_out, _console, _m, _print_json, _progress, parse_numbers
+from hkmu.cli.common import (
+    _check_out,
+    _console,
+    _m,
+    _print_json,
+    _progress,
+    check_cl_sense,
+    parse_numbers,
+    say_if_nominal,
+)
 from hkmu.core.exceptions import UsageError
-from hkmu.geometry.machine_file import MAX_COORDINATE_M
+from hkmu.core.limits import MAX_COORDINATE_M
 
 FORMATS = ("gcode", "cl", "csv")
 TOLERANCE_BOUNDS = {"--path-tol-um": (0.01, 1000.0), "--axis-tol-deg": (1e-5, 5.0)}
@@ -82,10 +90,10 @@ def cmd_post(args) -> int:
     if figure is not None and figure.resolve() == out.resolve():
         raise UsageError("--figure", "must differ from --out")
     program = _read_program(args, origin, tol)
+    if len(program):
+        lines = program.line
+        check_cl_sense(program.source, built.machine, program.axis, lambda k: f"line {lines[k]}")
     settings = _settings(args, built, tol)
-    if built.is_nominal:
-        print(f"hkmu: note: {built.machine.name} has no actual errors: posting nominal commands "
-              "(the nominal inverse kinematics, no correction)", file=sys.stderr)
     with _progress(args, f"posting {len(program)} CL points (exact model)") as update:
         done = [0]
 
@@ -94,6 +102,7 @@ def cmd_post(args) -> int:
             update(done[0], 2 * len(program))
 
         posted = post(built, program, settings, progress)
+    say_if_nominal(built, "posting its nominal inverse kinematics, no correction")
     _write(args, out, posted, origin)
     if figure is not None:
         from hkmu.io.post_plots import post_figure

@@ -302,7 +302,7 @@ def _fit(args, model) -> int:
 def register(add) -> None:
     """Add ``hkmu tolerances`` to the parser (see :func:`hkmu.cli.app.build_parser`)."""
     from hkmu.cli.common import _seed
-    from hkmu.design.tolerancing import AFTER, COMPENSATION_METHODS, COST_MODELS, GROUPINGS, STATISTICS
+    from hkmu.core.choices import AFTER, COMPENSATION_METHODS, COST_MODELS, GROUPINGS, STATISTICS
 
     p = add("tolerances", cmd_tolerances, "tolerance design: sensitivities, least-cost allocation for an accuracy "
                                           "spec, the tolerances the paper's figures imply")

@@ -25,15 +25,15 @@ from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
-from threadpoolctl import ThreadpoolController
 
 from hkmu.core.screws import cross
 
 
 @functools.cache
-def _blas_controller() -> ThreadpoolController:
+def _blas_controller():
     """The BLAS libraries of this process (numpy's and scipy's), found once: finding them scans
     every loaded library, 1-4 ms, which the statistics' inner calls must not pay each time."""
+    from threadpoolctl import ThreadpoolController  # on first use: the command line starts faster
 
     return ThreadpoolController()
 

@@ -80,6 +80,7 @@ import numpy as np
 
 from hkmu import paper
 from hkmu.core import distributions
+from hkmu.core.choices import AFTER, COMPENSATION_METHODS, COST_MODELS, GROUPINGS, STATISTICS
 from hkmu.core.exceptions import DataFileError, UsageError
 from hkmu.core.linalg import single_threaded_blas
 from hkmu.core.screws import ANGULAR, LINEAR
@@ -101,10 +102,6 @@ INDICES = ("sigma_T", "sigma_R")
 """The composite error indices of Eq 25: tool-point position (m) and tool orientation (rad)."""
 P_KEY = f"p{PERCENTILE:g}"
 """Name of the high percentile statistic (``p99.73``)."""
-STATISTICS = ("mean", P_KEY, "rms")
-"""Per-pose statistics of an index: the mean (Eq 25's CEI), the 99.73th percentile, the RMS."""
-AFTER = ("none", "compensation", "calibration")
-COMPENSATION_METHODS = ("projection", "modified", "machine")
 SCOPES = ("orientation", "position", "both")
 """The study grids, and both pooled."""
 WORKSPACES = ("orientation", "position")
@@ -667,7 +664,6 @@ def sensitivities(model, tmap: ToolErrorMap, tolerances=None) -> Sensitivity:
 # ---------------------------------------------------------------------------------------
 
 
-COST_MODELS = ("reciprocal", "exponential")
 
 
 @dataclass(frozen=True)
@@ -845,11 +841,11 @@ def load_costs(path, errors, model: str = "reciprocal") -> Costs:
     try:
         data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
     except FileNotFoundError:
-        raise DataFileError(source, "<file>", "no such file") from None
+        raise DataFileError(source, "no such file") from None
     except (OSError, UnicodeDecodeError) as exc:
-        raise DataFileError(source, "<file>", f"cannot read ({getattr(exc, 'strerror', None) or exc})") from None
+        raise DataFileError(source, f"cannot read ({getattr(exc, 'strerror', None) or exc})") from None
     except tomllib.TOMLDecodeError as exc:
-        raise DataFileError(source, "<toml>", f"not valid TOML ({exc})") from None
+        raise DataFileError(source, f"not valid TOML ({exc})") from None
     for key in data:
         if key not in ("classes", "errors"):
             raise DataFileError(source, key, "unknown table (allowed: classes, errors)")
@@ -1653,7 +1649,6 @@ def allocated_toml(design: ToleranceDesign, machine_source: str = "") -> str:
 # ---------------------------------------------------------------------------------------
 
 
-GROUPINGS = ("module", "frame")
 PLAUSIBLE = {"position": (1e-6, 5e-4), "angle": (0.001 * _DEG, 0.5 * _DEG), "zero_offset": (1e-6, 5e-4)}
 """Physically plausible full widths for a machine of this size (SI): 1 um to 0.5 mm, 0.001 to 0.5 deg
 (a judgement: tighter is not manufactured, looser is not assembled into a machining unit)."""

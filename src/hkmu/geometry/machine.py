@@ -63,10 +63,9 @@ class MachineFileError(HkmuError, ValueError):
         Dotted path of the offending field, e.g. ``"limbs[2].link_length_m"``.
     """
 
-    def __init__(self, source: str, field: str, message: str):
-        super().__init__(source, field, message)
-        self.source = source
-        self.field = field
+    def __init__(self, source: str, *parts: str):
+        """``source``, then the field and what is allowed, or only what is wrong for the whole file."""
+        super().__init__(source, *parts)
 
 
 @dataclass(frozen=True, eq=False)

@@ -21,6 +21,7 @@ from typing import Any, NoReturn
 
 import numpy as np
 
+from hkmu.core.limits import MAX_COORDINATE_M
 from hkmu.geometry.machine import (
     COMPONENTS,
     JointLimits,
@@ -43,8 +44,6 @@ MAX_FILE_BYTES = 1 << 20
 """Largest machine or tolerance file read (1 MiB; the shipped machine file has 7 kB)."""
 LENGTH_M = (1e-6, 1e3)
 """Allowed dimensions (link lengths, base height), m: 1 um to 1 km."""
-MAX_COORDINATE_M = 1e3
-"""Largest |point| component, stroke end and tool offset, m."""
 MAX_DIRECTION_COMPONENT = 1e3
 """Largest |component| of a direction before it is normalised (its norm cannot overflow)."""
 MAX_TOLERANCE = {"m": 1e-2, "deg": 5.0}
@@ -683,33 +682,33 @@ def read_text_file(path: str | Path, source: str, max_bytes: int = MAX_FILE_BYTE
     Raises
     ------
     MachineFileError
-        ``<source>: <file>: ...`` naming the problem (for a decoding error, the byte offset and line).
+        ``<source>: <what is wrong>`` naming the problem (for a decoding error, the byte offset and line).
     """
     try:
         st = os.stat(path)
     except FileNotFoundError:
-        raise MachineFileError(source, "<file>", "no such file") from None
+        raise MachineFileError(source, "no such file") from None
     except OSError as exc:
-        raise MachineFileError(source, "<file>", f"cannot read ({exc.strerror or exc})") from None
+        raise MachineFileError(source, f"cannot read ({exc.strerror or exc})") from None
     if stat.S_ISDIR(st.st_mode):
-        raise MachineFileError(source, "<file>", "cannot read: a directory, not a regular file")
+        raise MachineFileError(source, "cannot read: a directory, not a regular file")
     if not stat.S_ISREG(st.st_mode):
-        raise MachineFileError(source, "<file>", "cannot read: not a regular file (a FIFO, device or socket)")
+        raise MachineFileError(source, "cannot read: not a regular file (a FIFO, device or socket)")
     too_big = f"cannot read: larger than {max_bytes:,} bytes (not a machine or tolerance file)"
     if st.st_size > max_bytes:
-        raise MachineFileError(source, "<file>", too_big)
+        raise MachineFileError(source, too_big)
     try:
         with open(path, "rb") as f:
             data = f.read(max_bytes + 1)
     except OSError as exc:
-        raise MachineFileError(source, "<file>", f"cannot read ({exc.strerror or exc})") from None
+        raise MachineFileError(source, f"cannot read ({exc.strerror or exc})") from None
     if len(data) > max_bytes:
-        raise MachineFileError(source, "<file>", too_big)
+        raise MachineFileError(source, too_big)
     try:
         return data.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
         line = data.count(b"\n", 0, exc.start) + 1
-        raise MachineFileError(source, "<file>", f"cannot read: not UTF-8 text (byte 0x{data[exc.start]:02x} at "
+        raise MachineFileError(source, f"cannot read: not UTF-8 text (byte 0x{data[exc.start]:02x} at "
                                                  f"offset {exc.start}, line {line})") from None
 
 
@@ -718,9 +717,9 @@ def parse_toml(text: str, source: str) -> dict:
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise MachineFileError(source, "<toml>", f"not valid TOML ({exc})") from None
+        raise MachineFileError(source, f"not valid TOML ({exc})") from None
     except RecursionError:
-        raise MachineFileError(source, "<toml>", "not valid TOML (arrays or tables nested too deeply)") from None
+        raise MachineFileError(source, "not valid TOML (arrays or tables nested too deeply)") from None
 
 
 def _toml_key(k: str) -> str:

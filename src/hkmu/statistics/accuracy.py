@@ -27,6 +27,7 @@ import numpy as np
 
 from hkmu import paper
 from hkmu.core.distributions import chi2_quantile, special
+from hkmu.core.limits import MAX_SAMPLES  # noqa: F401  (re-exported: the bound of a study)
 from hkmu.core.linalg import THREADS, run_chunks, single_threaded_blas
 from hkmu.core.screws import ANGULAR, LINEAR
 from hkmu.geometry.kinematics import inverse_kinematics
@@ -36,7 +37,6 @@ PERCENTILE = 99.73
 """The stable high percentile reported per pose (3 sigma of a normal variable)."""
 SAMPLE_BLOCK = 4096
 """Samples are drawn in blocks of this size, block k from the seed (seed, k)."""
-MAX_SAMPLES = 2_000_000
 FULL_SORT_SAMPLES = 20_000
 """Up to this many samples the percentile comes from a full partition of all values."""
 
