@@ -25,14 +25,15 @@ from hkmu.cli.common import EXIT_INTERRUPTED, EXIT_TERMINATED, EXIT_USAGE
 from hkmu.core.exceptions import HkmuError, UsageError, one_line
 
 
-def _join_negative_values(argv: list[str], options=("--pose", "--origin", "--pivot")) -> list[str]:
-    """Let ``--pose -10,20,...`` (and ``--origin``, ``--pivot``) work: argparse would take ``-10,...`` for an option."""
+def _join_negative_values(argv: list[str]) -> list[str]:
+    """Let ``--pose -10,20,...`` (any option followed by a negative number) work: argparse would take
+    ``-10,...`` for an option."""
     out = []
     i = 0
     while i < len(argv):
         a = argv[i]
-        if a in options and i + 1 < len(argv) and argv[i + 1].startswith("-") and len(argv[i + 1]) > 1 \
-                and (argv[i + 1][1].isdigit() or argv[i + 1][1] == "."):
+        if a.startswith("--") and "=" not in a and i + 1 < len(argv) and argv[i + 1].startswith("-") \
+                and len(argv[i + 1]) > 1 and (argv[i + 1][1].isdigit() or argv[i + 1][1] == "."):
             out.append(f"{a}={argv[i + 1]}")
             i += 2
             continue
@@ -46,7 +47,20 @@ class OneLineParser(argparse.ArgumentParser):
     (exit 2); ``--help`` still prints the usage."""
 
     def error(self, message: str):
-        self.exit(EXIT_USAGE, f"hkmu: error: {usage_message(message)} (see {self.prog} --help)\n")
+        self.exit(EXIT_USAGE, f"hkmu: error: {usage_message(message)}{_nearest(message)} (see {self.prog} --help)\n")
+
+
+def _nearest(message: str) -> str:
+    """For argparse's ``invalid choice: 'x' (choose from ...)``: ``; did you mean 'y'?`` with the nearest choice."""
+    import difflib
+    import re
+
+    m = re.search(r"invalid choice: '([^']*)' \(choose from (.*)\)", message)
+    if not m:
+        return ""
+    choices = re.findall(r"'([^']*)'", m.group(2))
+    near = difflib.get_close_matches(m.group(1), choices, n=1, cutoff=0.6)
+    return f"; did you mean '{near[0]}'?" if near else ""
 
 
 def usage_message(message: str) -> str:

@@ -43,6 +43,7 @@ def _mode(args) -> str:
     if args.machine in ("plan", "study"):
         mode, args.machine = args.machine, args.second
     else:
+        _check_mode_word(args.machine)
         if args.second is not None:
             raise UsageError(args.second, "unexpected argument (give one machine file; the modes are "
                                           "'calibrate plan' and 'calibrate study')")
@@ -55,6 +56,21 @@ def _mode(args) -> str:
                 where = "hkmu calibrate" if other == "identify" else f"hkmu calibrate {other}"
                 raise UsageError(flag, f"belongs to '{where}', not to '{_name(mode)}'")
     return mode
+
+
+def _check_mode_word(word: str | None) -> None:
+    """A MACHINE that is no file, no shipped machine and close to ``plan`` or ``study``: a mistyped mode."""
+    import difflib
+    from pathlib import Path
+
+    from hkmu.geometry.machine_file import shipped_machines
+
+    if word is None or Path(word).exists() or word in shipped_machines() or "/" in word or "." in word:
+        return
+    near = difflib.get_close_matches(word, ("plan", "study"), n=1, cutoff=0.6)
+    if near:
+        raise UsageError(word, f"not a machine file or a shipped machine, and not a mode of hkmu calibrate "
+                               f"(plan, study): did you mean 'hkmu calibrate {near[0]}'?")
 
 
 def _name(mode: str) -> str:
@@ -174,19 +190,28 @@ def _comment(args, cal) -> str:
             f"{'estimated' if cal.frame_estimated else 'the worktable'}; rank {cal.identifiability.rank}")
 
 
+PLANNED_REFERENCE = {"commands": 40, "condition": 5.0e4}
+"""What a good campaign gives, for the summary's reading of the condition number: ``hkmu draw --seed 3``,
+``hkmu calibrate plan --n 40 --measure point`` (offsets 0, 0.1 m), ``hkmu simulate`` (5 um) and
+``hkmu calibrate`` of the shipped machine gave 5.0e4 (60 random commands: 1.3e5)."""
+
+
 def _print_calibration(doc: dict, out) -> None:
     con = _console()
     before, after = doc["residual_rms_m"]["before"], doc["residual_rms_m"]["after"]
     con.print(f"[bold]Calibrated machine written to {out}[/bold] ({doc['n_rows']} rows, {doc['n_equations']} "
               f"equations, {doc['closure']} closure, prior {doc['prior']}, loss {doc['loss']})")
-    con.print("Residual RMS before -> after: " + ", ".join(
-        f"{k} {1e6 * before[k]:.2f} -> {1e6 * after[k]:.2f} um" for k in before))
+    con.print("Residual RMS per measured point (the length of its residual, not per coordinate), before -> after "
+              "the fit: " + ", ".join(f"{k} {1e6 * before[k]:.2f} -> {1e6 * after[k]:.2f} um" for k in before))
     ident = doc["identified"]
     counts = {s: sum(v["status"] == s for v in ident.values()) for s in ("alone", "combination", "none")}
-    con.print(f"Identifiability: rank {doc['rank']} of {doc['n_parameters']}; {counts['alone']} errors identifiable "
-              f"alone, {counts['combination']} only in combination ({len(doc['base_groups'])} groups), "
-              f"{counts['none']} not seen by these measurements (left at the prior)")
-    con.print(f"Condition number (base parameters, scaled) {doc['condition_number']:.3g}; observability O1 "
+    con.print(f"Identifiability: rank {doc['rank']} of {doc['n_parameters']}: these measurements determine "
+              f"{doc['rank']} independent combinations of the {doc['n_parameters']} errors (what the corrected "
+              f"commands need); {counts['alone']} errors identifiable alone, {counts['combination']} only in "
+              f"combination ({len(doc['base_groups'])} groups), {counts['none']} not seen at all (left at the prior)")
+    con.print(f"Condition number {doc['condition_number']:.3g}: of the base parameters' Jacobian, each error "
+              f"scaled by its tolerance (1 is ideal; a {PLANNED_REFERENCE['commands']}-command planned point "
+              f"campaign on the shipped machine gives {PLANNED_REFERENCE['condition']:.2g}); observability O1 "
               f"{doc['observability']['O1']:.3g}, O4 {doc['observability']['O4']:.3g}; "
               f"{len(doc['correlations'])} pairs with |correlation| > 0.9")
     nf = doc["noise_factor"]
