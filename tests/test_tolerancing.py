@@ -794,3 +794,26 @@ def test_monte_carlo_check_stops_within_the_spec_tolerance(model, tmap, costs, m
     assert design.monte_carlo["rounds"] == rounds
     assert len(calls) == rounds + 2  # the checks, then the uniform design's run
     assert design.feasible
+
+
+def test_drawing_values_follow_the_1_2_5_rule_and_never_loosen():
+    from hkmu.design.drawing import drawing_values
+
+    errors = [type("E", (), {"unit": u})() for u in ("m", "m", "m", "m", "rad", "rad")]
+    t = np.array([31.4e-6, 20e-6, 4.99e-6, 0.7e-6, math.radians(0.0133), math.radians(0.005)])
+    d = drawing_values(t, errors)
+    np.testing.assert_allclose(d[:4] * 1e6, [20.0, 20.0, 2.0, 0.5], rtol=1e-12)
+    np.testing.assert_allclose(np.degrees(d[4:]) * 1e3, [10.0, 5.0], rtol=1e-12)
+    assert np.all(d <= t)
+
+
+def test_the_drawing_set_meets_the_spec_and_costs_more(capsys, tmp_path):
+    from hkmu.cli.app import main
+
+    assert main(["tolerances", "--spec-um", "40", "--spec-deg", "0.01", "--samples", "0", "--json", "--quiet",
+                 "--no-plot", "--out", str(tmp_path / "allocated.toml")]) == 0
+    out = json.loads(capsys.readouterr().out)
+    d = out["drawing"]
+    assert d["meets_spec"] and d["worst"]["sigma_T_um"] <= 40 * (1 + 1e-9) and d["cost"] >= out["cost"]
+    assert all(r["drawing"] <= r["allocated"] * (1 + 1e-12) for r in out["errors"])
+    assert "relative units" in out["cost_unit"]

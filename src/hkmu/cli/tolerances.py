@@ -209,6 +209,25 @@ def _shown(value: float | None, fmt: str) -> str:
     return "-" if value is None else format(value, fmt)
 
 
+def _class_table(out: dict, title: str):
+    """One row per error class: errors, range of the allocated and drawing values, errors at a bound, cost share."""
+    from rich.table import Table
+
+    t = Table(title=title)
+    for col in ("class", "errors", "allocated", "drawing", "at a bound", "cost", "share"):
+        t.add_column(col, justify="right")
+    total = sum(r["cost"] for r in out["errors"]) or 1.0
+    for c in dict.fromkeys(r["class"] for r in out["errors"]):
+        rows = [r for r in out["errors"] if r["class"] == c]
+        unit = rows[0]["unit"]
+        lo, hi = min(r["allocated"] for r in rows), max(r["allocated"] for r in rows)
+        dlo, dhi = min(r["drawing"] for r in rows), max(r["drawing"] for r in rows)
+        cost = sum(r["cost"] for r in rows)
+        t.add_row(c, str(len(rows)), f"{lo:.3g}-{hi:.3g} {unit}", f"{dlo:.3g}-{dhi:.3g} {unit}",
+                  str(sum(bool(r["bound"]) for r in rows)), f"{cost:.1f}", f"{100 * cost / total:.0f}%")
+    return t
+
+
 def _print_allocation(args, out) -> None:
     from rich.table import Table
 
@@ -216,14 +235,22 @@ def _print_allocation(args, out) -> None:
     spec = ", ".join(f"{k.replace('_um', '').replace('_deg', '')} <= {v:g} {'um' if k.endswith('um') else 'deg'}"
                      for k, v in out["spec"].items() if v is not None)
     after = out["after"] + (f", {out['method']}" if out["method"] else "")
-    t = Table(title=f"Allocated tolerances: per-pose {out['statistic']} {spec} at every pose of both grids "
-                    f"(after: {after}; {out['cost_model']} costs)")
-    for col in ("error", "class", "machine's", "allocated", "ratio", "bound", "cost"):
+    con.print(_class_table(out, f"By class: per-pose {out['statistic']} {spec} at every pose of both grids "
+                                f"(after: {after})"))
+    t = Table(title=f"Allocated tolerances, every error ({out['cost_model']} costs)")
+    for col in ("error", "class", "machine's", "allocated", "drawing", "ratio", "bound", "cost"):
         t.add_column(col, justify="right")
     for r in out["errors"]:
         t.add_row(r["name"], r["class"], f"{r['shipped']:.4g} {r['unit']}", f"{r['allocated']:.4g} {r['unit']}",
-                  "-" if r["ratio"] is None else f"{r['ratio']:.3f}", r["bound"], f"{r['cost']:.3g}")
+                  f"{r['drawing']:.4g} {r['unit']}", "-" if r["ratio"] is None else f"{r['ratio']:.3f}", r["bound"],
+                  f"{r['cost']:.3g}")
     con.print(t)
+    d = out["drawing"]
+    con.print(f"Drawing values: {d['rule']}; cost {d['cost']:.2f}, worst pose sigma_T {d['worst']['sigma_T_um']:.4g} "
+              f"um, sigma_R {d['worst']['sigma_R_deg']:.4g} deg: the spec is "
+              + ("met" if d["meets_spec"] else "[red]not met[/red]")
+              + (f"; {d['below_tightest']} below their class's tightest bound" if d["below_tightest"] else ""))
+    con.print(f"Cost: {out['cost_unit']}")
     mc = out["monte_carlo"]
     worst = ", ".join(f"{k} {v:.4g}" for k, v in out["worst"].items())
     con.print(f"[bold]cost {out['cost']:.2f}[/bold]; cheapest uniform scaling of the machine's tolerances meeting the "
@@ -266,6 +293,7 @@ def _fit(args, model) -> int:
     from rich.table import Table
 
     con = _console()
+    con.print(f"[bold]{out['verdict']}[/bold]")
     t = Table(title=f"The paper's figures with our model and its own lists (Eqs 26, 28); tolerance groups by "
                     f"{args.groups}")
     for col in ("figure", "paper", "shipped tolerances", "best fit", "best plausible fit", "plausible, our lists"):
@@ -288,7 +316,6 @@ def _fit(args, model) -> int:
             cells.append(f"{val:.4g} {unit}" + ("" if rec["plausible"] else " (implausible)"))
         g.add_row(name, *cells)
     con.print(g)
-    con.print(out["verdict"])
     if "figure" in out:
         con.print(f"Figure: {out['figure']}")
     return 0

@@ -1419,14 +1419,18 @@ class ToleranceDesign:
 
     def rows(self) -> list[dict]:
         """One row per error: shipped and allocated tolerance (um or deg), ratio, bound, cost."""
+        from hkmu.design.drawing import drawing_values
+
         a = self.allocation
         per = self.costs.per_error(a.tolerances)
         ratio = self.ratios()
+        drawn = drawing_values(a.tolerances, self.errors) if self.feasible else a.tolerances
         out = []
         for k, e in enumerate(self.errors):
             conv = math.degrees if e.unit == "rad" else (lambda x: x * 1e6)
             out.append({"name": e.name, "class": self.costs.classes[k], "unit": "deg" if e.unit == "rad" else "um",
                         "shipped": conv(self.shipped[k]), "allocated": conv(a.tolerances[k]),
+                        "drawing": conv(drawn[k]),
                         "ratio": _finite_or_none(ratio[k]),
                         "bound": {-1: "tightest", 1: "loosest"}.get(int(a.at_bound[k]), ""), "cost": float(per[k])})
         return out
@@ -1472,7 +1476,24 @@ class ToleranceDesign:
             "poses": {"orientation": int((self.tmap.workspace == 0).sum()),
                       "position": int((self.tmap.workspace == 1).sum())},
             "errors": self.rows(),
+            "drawing": self._drawing(),
+            "cost_unit": COST_UNIT,
         }
+
+    def _drawing(self) -> dict | None:
+        from hkmu.design.drawing import drawing_check
+
+        if not self.feasible:
+            return None
+        d = drawing_check(self)
+        d.pop("tolerances")
+        return d
+
+
+COST_UNIT = ("relative units: an error's cost is w (1 + t_ref / t) with its class's weight w and reference t_ref "
+             "(reciprocal model; exponential: 2 w e^(1/2 - t / (2 t_ref))), so an error at its class's reference "
+             "tolerance costs 2 w")
+"""What the tolerance cost's numbers are (the output says it)."""
 
 
 MC_SCREEN_EPS = 1e-15
