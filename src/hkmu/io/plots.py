@@ -102,7 +102,7 @@ def plot_workspace(machine: Machine, scan: WorkspaceScan, path: str | Path,
     and union over all reachable orientations.  The slices of (a) are sampled at half the
     scan's angular step, at least 0.5 deg (a coarse scan, ``--quick``, gets coarse slices).
     """
-    fig, axes = subplots(1, 3, figsize=(16, 5.2), left=0.75, right=0.25, bottom=0.6, top=0.75, wgap=0.9)
+    fig, axes = subplots(1, 3, figsize=(16, 6.2), left=0.75, right=0.25, bottom=1.6, top=0.75, wgap=0.9)
     ax = axes[0]
     cmap = plt.get_cmap("viridis")
     styles = ["-", "--", "-.", ":", (0, (1, 3))]
@@ -124,7 +124,7 @@ def plot_workspace(machine: Machine, scan: WorkspaceScan, path: str | Path,
     ax.set_ylabel("theta (deg)")
     ax.set_title("(a) reachable orientations (boundary)")
     ax.set_aspect("equal")
-    ax.legend(fontsize=8, loc="upper right")
+    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=2, frameon=False)
     ax.grid(alpha=0.3)
 
     ax = axes[1]
@@ -147,7 +147,7 @@ def plot_workspace(machine: Machine, scan: WorkspaceScan, path: str | Path,
     ax.set_xlabel("angle (deg); dashed: paper's ranges")
     ax.set_ylabel("z0 (m)")
     ax.set_title("(b) tilt extents against height")
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=2, frameon=False)
     ax.grid(alpha=0.3)
 
     ax = axes[2]
@@ -168,7 +168,7 @@ def plot_workspace(machine: Machine, scan: WorkspaceScan, path: str | Path,
     ax.set_ylabel("y0 (m)")
     ax.set_title(f"(c) position workspace, z0 {scan.ranges['z_m'][0]:.3f}..{scan.ranges['z_m'][1]:.3f} m")
     ax.set_aspect("equal")
-    ax.legend(fontsize=8, loc="upper right")
+    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=2, frameon=False)
     ax.grid(alpha=0.3)
     fig.suptitle(f"Workspace of {machine.name}", fontsize=11)
     return save_figure(fig, path)
@@ -313,8 +313,9 @@ def plot_compensation(tables: dict, path: str | Path) -> Path:
             ax.set_ylabel(f"{key.split('_')[0]}_{key.split('_')[1]} after compensation ({unit})")
             ax.set_title(f"{ws} workspace")
             ax.grid(axis="y", alpha=0.3)
+            ax.set_ylim(0, 1.3 * top)  # headroom: the bar labels and the legend stay above the bars
             if w == 0 and j == 0:
-                ax.legend(fontsize=8)
+                ax.legend(fontsize=8, loc="upper right", ncol=2)
     fig.suptitle("Residual composite error indices after compensating each method's compensable errors")
     return save_figure(fig, path)
 

@@ -131,7 +131,8 @@ class Report:
 
 
 _CSS = ("body{font-family:system-ui,sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}"
-        "table{border-collapse:collapse;margin:0.5em 0 1.5em}td,th{border:1px solid #bbb;padding:3px 8px;"
+        ".scroll{overflow-x:auto;max-width:100%;margin:0.5em 0 1.5em}table{border-collapse:collapse}"
+        "td,th{border:1px solid #bbb;padding:3px 8px;"
         "text-align:right}th{background:#eee}td:first-child{text-align:left}img{max-width:100%}"
         "blockquote{border-left:4px solid #e0a000;margin:0;padding:0.3em 1em;background:#fff8e6}"
         "figcaption{font-style:italic;color:#555;margin-bottom:1.5em}caption{font-style:italic;text-align:left}")
@@ -163,9 +164,10 @@ def _html_block(b: tuple) -> list[str]:
         return [f"<blockquote>{html.escape(b[1])}</blockquote>"]
     if kind == "table":
         _, headers, rows, caption = b
-        return (["<table>" + (f"<caption>{html.escape(caption)}</caption>" if caption else ""),
+        return (["<div class=\"scroll\"><table>" + (f"<caption>{html.escape(caption)}</caption>" if caption else ""),
                  "<tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in headers) + "</tr>"]
-                + ["<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in rows] + ["</table>"])
+                + ["<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in rows]
+                + ["</table></div>"])
     data = base64.b64encode(b[1].read_bytes()).decode("ascii")
     return [f"<figure><img alt=\"{html.escape(b[2])}\" src=\"data:image/png;base64,{data}\">"
             f"<figcaption>{html.escape(b[2])}</figcaption></figure>"]
@@ -1146,6 +1148,7 @@ def reproduce(machine_path=None, out_dir: str | Path = "hkmu-out/reproduce", set
 
 def _run_study(machine: Machine, out: Path, s: StudySettings, progress, processes=None) -> dict:
     """Run :data:`STAGES` into the folder ``out``, then write the report and ``summary.json``."""
+    started = time.perf_counter()
     ctx = StudyContext(machine, s)
     n_steps = len(STAGES) + 1
     report_progress: Callable[[str, int, int], Any] = progress or (lambda name, k, n: None)
@@ -1173,8 +1176,11 @@ def _run_study(machine: Machine, out: Path, s: StudySettings, progress, processe
         report_progress("report", len(STAGES), n_steps)
         t = time.perf_counter()
         pool.wait()
+    timings["report"] = time.perf_counter() - t  # the figures still drawing, then the pages (below)
     doc.h(1, "Run", number=False)
-    doc.table(["stage", "time (s)"], [[k, v] for k, v in timings.items()])
+    doc.table(["stage", "time (s)"], [[k, v] for k, v in timings.items()]
+              + [["total (wall time; stages run in child processes overlap the others)",
+                  time.perf_counter() - started]])
     write_text(out / "report.md", doc.markdown(out))
     write_text(out / "report.html", doc.html())
     timings["report"] = time.perf_counter() - t
