@@ -65,12 +65,28 @@ def text_width(labels, fontsize: float = 10.0) -> float:
     return max((len(str(t)) for t in labels), default=0) * CHAR_WIDTH_EM * fontsize / 72.0
 
 
+def plain_log_ticks(ax, axis: str = "both") -> None:
+    """Tick labels of a log axis as plain numbers (no mixed ``6 x 10^0`` and ``1.0``): at 1, 2, 5 x 10^k
+    over up to three decades, at the powers of ten beyond."""
+    fmt = matplotlib.ticker.FuncFormatter(lambda v, _: f"{v:g}")
+    for which in ("x", "y") if axis == "both" else (axis,):
+        a = ax.xaxis if which == "x" else ax.yaxis
+        if (ax.get_xscale() if which == "x" else ax.get_yscale()) != "log":
+            continue
+        lo, hi = sorted(ax.get_xlim() if which == "x" else ax.get_ylim())
+        decades = np.log10(hi / lo) if lo > 0 else np.inf
+        a.set_major_locator(matplotlib.ticker.LogLocator(base=10.0, subs=(1.0, 2.0, 5.0) if decades <= 3 else (1.0,)))
+        a.set_major_formatter(fmt)
+        a.set_minor_formatter(matplotlib.ticker.NullFormatter())
+
+
 def _log_scale_if_positive(ax, values) -> None:
     """A log y axis where the data (arrays, None for a missing value) have a positive finite value;
     else it stays linear (a machine without errors: every value 0, which a log axis cannot show)."""
     v = np.array([np.nan if x is None else x for a in values for x in np.ravel(a)], float)
     if np.any(np.isfinite(v) & (v > 0)):
         ax.set_yscale("log")
+        plain_log_ticks(ax, "y")
 
 
 def save_figure(fig, path: str | Path, dpi: int = 130) -> Path:
@@ -457,8 +473,9 @@ def plot_calibration_study(table: list[dict], path: str | Path) -> Path:
     main = table[0]
     designs = [main] + [r for r in table if not r["case"].startswith(("planned N=", "random N=", "noise "))][1:]
     design_labels = ["point (main)"] + [r["case"] for r in designs[1:]]
-    fig, axes = subplots(1, 3, figsize=(15, 4.4), left=0.85, right=0.2, top=0.75, wgap=1.1,
-                         bottom=0.5 + 0.45 * text_width(design_labels, 8))
+    fig, axes = subplots(1, 3, figsize=(15, 5.6), left=0.85, right=0.2, top=0.75, wgap=1.1,
+                         bottom=max(1.7, 0.5 + 0.45 * text_width(design_labels, 8)))
+    below = {"loc": "upper center", "bbox_to_anchor": (0.5, -0.17), "ncol": 2, "frameon": False}
 
     def series(rows, key):
         rows = sorted(rows, key=lambda r: r[key])
@@ -475,31 +492,31 @@ def plot_calibration_study(table: list[dict], path: str | Path) -> Path:
             ax.plot(n, rms, "s:", color=color, label=f"{label}: RMS")
             ax.plot(n, floor, "--", color=color, alpha=0.6, label=f"{label}: predicted floor (RMS)")
     ax.set(xscale="log", xlabel="commands (point targets at 2 offsets)",
-           ylabel="tool-point error after (um)", title=f"{main['noise_um']:g} um noise")
+           ylabel="tool-point error after calibration (um)",
+           title=f"(a) by commands, {main['noise_um']:g} um noise")
     _log_scale_if_positive(ax, [line.get_ydata() for line in ax.get_lines()])
-    ax.legend(fontsize=7)
-    ax.yaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
-    ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
+    ax.legend(fontsize=7, **below)
+    plain_log_ticks(ax)
     ax = axes[1]
     rows = [main] + [r for r in table if r["case"].startswith("noise ")]
     noise, med, rms, floor = series(rows, "noise_um")
     ax.plot(noise, med, "o-", label="median")
     ax.plot(noise, rms, "s:", label="RMS")
     ax.plot(noise, floor, "--", label="predicted floor (RMS)")
-    ax.set(xscale="log", xlabel="measurement noise (um)", ylabel="tool-point error after (um)",
-           title=f"{main['n_commands']} planned commands")
+    ax.set(xscale="log", xlabel="measurement noise (um)", ylabel="tool-point error after calibration (um)",
+           title=f"(b) by noise, {main['n_commands']} planned commands")
     _log_scale_if_positive(ax, [med, rms, floor])
-    ax.yaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
-    ax.xaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())
-    ax.legend(fontsize=8)
+    plain_log_ticks(ax)
+    ax.legend(fontsize=8, **below)
     ax = axes[2]
     x = np.arange(len(designs))
     ax.bar(x - 0.2, [r["tool_after_um"]["median"] for r in designs], 0.4, label="median after")
     ax.bar(x + 0.2, [r["predicted_floor_um"] for r in designs], 0.4, label="predicted floor (RMS)")
     ax.set_xticks(x, design_labels, rotation=25, ha="right", fontsize=8)
-    ax.set(ylabel="tool-point error after (um)",
-           title=f"before: median {main['tool_before_um']['median']:.0f} um")
-    ax.legend(fontsize=8)
+    ax.set(ylabel="tool-point error after calibration (um)", ylim=(0, 1.3 * max(
+        [r["tool_after_um"]["median"] for r in designs] + [r["predicted_floor_um"] for r in designs] + [1e-300])),
+           title=f"(c) by campaign; before: median {main['tool_before_um']['median']:.0f} um")
+    ax.legend(fontsize=8, loc="upper right", ncol=2)
     ax.grid(axis="y", alpha=0.3)
     fig.suptitle("Calibration and correction of machines drawn from the tolerances (both study workspaces)")
     return save_figure(fig, path)
@@ -521,7 +538,8 @@ def plot_calibration_errors(result, path: str | Path) -> Path:
         bins = np.geomspace(max(lo, 1e-6 * top), top, 60)
         ax.hist(b, bins=bins, alpha=0.6, label=f"before (median {np.median(b):.3g} {unit})")
         ax.hist(a, bins=bins, alpha=0.6, label=f"after (median {np.median(a):.3g} {unit})")
-        ax.set(xscale="log", xlabel=f"{name} error ({unit})", ylabel="machines x poses")
+        ax.set(xscale="log", xlabel=f"{name} error ({unit})", ylabel="machines x poses",
+               title=f"{name} error before and after calibration and correction")
         ax.legend(fontsize=8)
     fig.suptitle(f"{result.before_m.shape[0]} machines, {result.case.n_commands} planned commands, "
                  f"{result.case.noise_um:g} um noise: error over both study workspaces")
