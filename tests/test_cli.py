@@ -153,3 +153,14 @@ def test_building_the_parser_imports_no_heavy_module():
             "'hkmu.design', 'hkmu.io', 'hkmu.calibration', 'hkmu.geometry.kinematics', 'scipy', 'matplotlib'))))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
     assert out == []
+
+
+def test_each_command_is_registered_by_the_module_the_map_names():
+    from hkmu.cli.app import COMMAND_MODULES, COMMANDS, build_parser
+
+    def names(parser):
+        return set(parser._subparsers._group_actions[0].choices)
+
+    assert names(build_parser()) == set(COMMANDS)
+    for module in COMMAND_MODULES:
+        assert names(build_parser(module)) == {c for c, m in COMMANDS.items() if m == module}

@@ -87,8 +87,10 @@ def _late_bound(func):
 
 
 @functools.cache
-def build_parser() -> argparse.ArgumentParser:
-    """The command-line parser, built once per process (5 ms): parsing leaves it unchanged."""
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The command-line parser, built once per process: parsing leaves it unchanged.  ``only`` (a
+    module of :data:`COMMAND_MODULES`) registers that module's commands alone: a command starts
+    without importing the others (``hkmu ik`` needs none of the studies' modules)."""
     parser = OneLineParser(
         prog="hkmu",
         description="Geometric accuracy of serial-parallel hybrid kinematic machining units "
@@ -107,9 +109,27 @@ def build_parser() -> argparse.ArgumentParser:
         p.set_defaults(func=_late_bound(func))
         return p
 
-    for module in COMMAND_MODULES:
+    for module in COMMAND_MODULES if only is None else (only,):
         importlib.import_module(f".{module}", __package__).register(add)
     return parser
+
+
+COMMANDS = {
+    "machines": "geometry", "info": "geometry", "ik": "geometry", "workspace": "geometry", "errors": "geometry",
+    "model": "geometry", "validate": "analysis", "accuracy": "analysis", "identify": "analysis",
+    "compensate": "analysis", "reproduce": "analysis", "draw": "built", "fk": "built", "simulate": "built",
+    "correct": "built", "calibrate": "calibrate", "tolerances": "tolerances", "compare": "compare", "post": "post",
+    "design": "design",
+}
+"""Each command's module (``tests/test_cli.py`` checks it against the full parser)."""
+
+
+def _parser_for(argv: list[str]) -> argparse.ArgumentParser:
+    """The parser of the command ``argv`` names (its module alone), or the full one (help, a mistyped word)."""
+    word = next((a for a in argv if not a.startswith("-")), None)
+    if word in COMMANDS and not any(a in ("-h", "--help") for a in argv[:argv.index(word)]):
+        return build_parser(COMMANDS[word])
+    return build_parser()
 
 
 COMMAND_MODULES: tuple[str, ...] = ("geometry", "analysis", "built", "calibrate", "tolerances", "compare", "post",
@@ -169,7 +189,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(argv: list[str]) -> int:
-    parser = build_parser()
+    parser = _parser_for(argv)
     args = parser.parse_args(_join_negative_values(argv))  # usage errors: one line, SystemExit(2)
     if args.command is None:
         group = parser._subparsers  # argparse has no public API for the command names
