@@ -226,3 +226,25 @@ def test_optimise_from_the_command_line_writes_the_optimum(capsys, tmp_path):
     code, _, err = run(capsys, "design", "--vary", "platform_radius_m=0.10:0.18", "--optimise", "cost", "--out",
                        str(tmp_path / "o2"), "--quiet")
     assert code == 2 and "cost needs a spec" in err
+
+
+def test_the_monte_carlo_accuracy_study_on_dask_gives_the_same_grid(tmp_path):
+    pytest.importorskip("distributed")
+    base = ["accuracy", "--workspace", "position", "--samples", "5000", "--grid", "7", "--no-plot", "--quiet"]
+    assert main([*base, "--out", str(tmp_path / "local")]) == 0
+    assert main([*base, "--out", str(tmp_path / "dask"), "--engine", "dask", "--workers", "2"]) == 0
+    name = "position_grid.csv"
+    assert (tmp_path / "local" / name).read_bytes() == (tmp_path / "dask" / name).read_bytes()
+
+
+def test_the_calibration_study_on_dask_gives_the_same_cases(tmp_path):
+    pytest.importorskip("distributed")
+    base = ["calibrate", "study", "--quick", "--quiet"]
+    assert main([*base, "--processes", "0", "--out", str(tmp_path / "local")]) == 0
+    assert main([*base, "--out", str(tmp_path / "dask"), "--engine", "dask", "--workers", "2"]) == 0
+
+    def cases(folder):
+        doc = json.loads((folder / "calibration_study.json").read_text())
+        return [{k: v for k, v in c.items() if k != "seconds"} for c in doc["cases"]]
+
+    assert cases(tmp_path / "dask") == cases(tmp_path / "local")

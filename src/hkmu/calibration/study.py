@@ -280,22 +280,35 @@ class CalibrationStudy:
 
 
 def calibration_study(machine, settings: StudySettings | None = None,
-                      progress: Callable[[int, int], None] | None = None, processes: int = 0) -> CalibrationStudy:
+                      progress: Callable[[int, int], None] | None = None, processes: int = 0,
+                      mapper: Callable | None = None) -> CalibrationStudy:
     """Run the main case and the sweeps (module docstring); ``progress(done, total)`` per case.
 
     ``processes`` >= 2 (where :mod:`hkmu.core.forked` can fork): the cases shared among that many
-    forked children (:func:`_cases_in_children`); every case draws its own random numbers from
-    its parameters, so the results are those of one process.
+    forked children (:func:`_cases_in_children`); ``mapper`` (``mapper(f, tasks) -> list`` in order,
+    an engine's map such as Dask's): one task per case.  Every case draws its own random numbers
+    from its parameters, so the results are those of one process either way.
     """
     s = settings or StudySettings()
     with single_threaded_blas():
         ctx = _Context(machine, s)
         todo = cases(s)
-        if processes >= 2 and CAN_FORK and len(todo) > 1:
+        if mapper is not None:
+            results = mapper(_case_task, [(machine, s, case, n) for case, n in todo])
+            if progress:
+                progress(len(todo), len(todo))
+        elif processes >= 2 and CAN_FORK and len(todo) > 1:
             results = _cases_in_children(ctx, todo, processes, progress)
         else:
             results = _cases_here(ctx, todo, progress)
     return CalibrationStudy(results=results, settings=s)
+
+
+def _case_task(task: tuple) -> CaseResult:
+    """One case of a study on an engine's worker: ``(machine, settings, case, n_machines)``."""
+    machine, s, case, n = task
+    with single_threaded_blas():
+        return run_case(_Context(machine, s), case, n)
 
 
 def _cases_here(ctx: _Context, todo: list[tuple[Case, int]], progress) -> list[CaseResult]:

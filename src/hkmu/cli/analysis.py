@@ -21,7 +21,9 @@ from hkmu.cli.common import (
     _stderr_console,
     _stdout_console,
     _tool_offset,
+    add_engine_options,
     check_range,
+    engine_mapper,
     load_machine,
     progress_bar,
     singular_as_error,
@@ -152,9 +154,9 @@ def cmd_accuracy(args) -> int:
     model = ErrorModel(machine, closure=args.closure, tool_offset=args.tool_offset)
     grid = _reachable_grid(machine, args.workspace, args.grid)
     with progress_bar(f"{args.workspace} workspace, {args.method}", enabled=not args.quiet) as update, \
-            singular_as_error(machine.source, f"{args.workspace} grid"):
+            singular_as_error(machine.source, f"{args.workspace} grid"), engine_mapper(args) as mapper:
         result = accuracy_study(model, args.workspace, method=args.method, samples=args.samples, seed=args.seed,
-                                n=args.grid, chunk=args.chunk, progress=update, grid=grid)
+                                n=args.grid, chunk=args.chunk, progress=update, grid=grid, mapper=mapper)
     summary = result.summary()
     files = {} if args.no_plot else {
         "maps": plot_accuracy_maps(result, out_dir / f"{args.workspace}_cei_maps.png"),
@@ -447,6 +449,7 @@ def _add_accuracy_commands(add) -> None:
     p.add_argument("--closure", choices=("paper", "lstsq"), default="paper")
     p.add_argument("--tool-offset", type=float, default=None,
                    help=f"tool point below O' along the spindle, m (0..{MAX_COORDINATE_M:g})")
+    add_engine_options(p, "the Monte Carlo study (tasks of poses)")
     p.add_argument("--out", help="output folder (default ./hkmu-out/accuracy-WORKSPACE)")
     p.add_argument("--no-plot", action="store_true", help="do not write the figures (CSV and JSON only)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

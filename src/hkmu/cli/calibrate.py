@@ -15,7 +15,17 @@ from typing import Any
 
 import numpy as np
 
-from hkmu.cli.common import _check_out, _console, _print_json, _progress, _seed, check_range, measurement_geometry
+from hkmu.cli.common import (
+    _check_out,
+    _console,
+    _print_json,
+    _progress,
+    _seed,
+    add_engine_options,
+    check_range,
+    engine_mapper,
+    measurement_geometry,
+)
 from hkmu.core.exceptions import DataFileError, UsageError
 from hkmu.core.files import atomic_write, check_output_dir, csv_text, write_json
 from hkmu.core.forked import MAX_PROCESSES, default_processes
@@ -34,7 +44,7 @@ enough out that the fit could not bring it back within the limit."""
 OPTIONS = {
     "identify": ("measurements", "frame", "prior", "loss", "holdout", "sigma_um", "sigma_deg"),
     "plan": ("n", "measure", "offsets", "pivot", "candidates", "criterion", "noise_um", "noise_deg"),
-    "study": ("machines", "quick", "processes"),
+    "study": ("machines", "quick", "processes", "engine", "scheduler", "workers"),
 }
 """Options that belong to one mode only (the others are shared)."""
 
@@ -319,8 +329,8 @@ def _study(args) -> int:
     processes = default_processes() if args.processes is None else check_range(args.processes, "--processes", 0,
                                                                                    MAX_PROCESSES)
     out_dir = check_output_dir(args.out or "hkmu-out/calibration-study", "--out", STUDY_FILES)
-    with _progress(args, f"calibration study ({len(cases(s))} cases)") as update:
-        study = calibration_study(built.machine, s, progress=update, processes=processes)
+    with _progress(args, f"calibration study ({len(cases(s))} cases)") as update, engine_mapper(args) as mapper:
+        study = calibration_study(built.machine, s, progress=update, processes=processes, mapper=mapper)
     table = study.table()
     png, errors_png, table_csv, table_json = (out_dir / f for f in STUDY_FILES)
     files = {"figure": plot_calibration_study(table, png), "errors": plot_calibration_errors(study.main, errors_png),
@@ -398,6 +408,7 @@ def register(add) -> None:
     g.add_argument("--processes", type=int, default=None, metavar="N",
                    help="forked processes sharing the cases (default: $HKMU_PROCESSES, else one per usable core, "
                         f"on Linux; 0 or 1: this process only; 0..{MAX_PROCESSES})")
+    add_engine_options(g, "the study's cases (one task per case)", default=None)
 
 
 def argparse_suppress():

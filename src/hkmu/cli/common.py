@@ -248,6 +248,31 @@ def check_cl_sense(source: str, machine, cam_axis, field=lambda k: f"row {k + 1}
                                               f"spindle (CAM's sense): ({up}) for the tool at home")
 
 
+def add_engine_options(p, what: str, default: str | None = "local") -> None:
+    """``--engine local|dask``, ``--scheduler``, ``--workers`` (``what``: the work the engine runs)."""
+    p.add_argument("--engine", choices=("local", "dask"), default=default,
+                   help=f"where {what} runs: local (this process) or dask (a dask.distributed cluster; "
+                        "pip install '.[dask]'); the results are the same bit for bit")
+    p.add_argument("--scheduler", default=None, help="dask engine: address of a running dask.distributed scheduler")
+    p.add_argument("--workers", type=int, default=None,
+                   help="dask engine without --scheduler: LocalCluster workers started for the run (default 2)")
+
+
+@contextlib.contextmanager
+def engine_mapper(args):
+    """The ``map`` of ``--engine`` for as long as the command runs (``None`` for the local engine)."""
+    if getattr(args, "engine", None) in (None, "local"):
+        yield None
+        return
+    from hkmu.design.runs import engine_map
+
+    if args.workers is not None:
+        check_range(args.workers, "--workers", 1, 64)
+    with engine_map("dask", scheduler=args.scheduler, workers=args.workers,
+                    say=lambda text: print(f"hkmu: {text}", file=sys.stderr)) as mapper:
+        yield mapper
+
+
 def say_if_nominal(built, consequence: str = "") -> None:
     """One line on stderr when a built machine has no actual errors (its results are the nominal machine's)."""
     if built.is_nominal:

@@ -843,9 +843,33 @@ class AccuracyResult:
         return out
 
 
+MC_TASK_POSES = 256
+"""Poses per task of :func:`mapped_monte_carlo` (each task draws the machines again: it needs no state)."""
+
+
+def _monte_carlo_task(task: tuple) -> dict:
+    J, sigmas, n_samples, seed = task
+    return monte_carlo(J, sigmas, n_samples, seed, workers=1)
+
+
+def mapped_monte_carlo(J, sigmas, n_samples: int, seed: int, mapper: Callable,
+                       progress: Callable[[int, int], None] | None = None) -> dict[str, dict[str, np.ndarray]]:
+    """:func:`monte_carlo` with the poses cut into tasks of :data:`MC_TASK_POSES` run by ``mapper``
+    (``mapper(f, tasks) -> list`` in order: an engine's map, e.g. Dask's), the same statistics bit for
+    bit: a pose's statistics depend only on its map and the machines of ``seed``."""
+    J = np.ascontiguousarray(J, dtype=float)
+    tasks = [(J[lo:lo + MC_TASK_POSES], np.asarray(sigmas, float), n_samples, seed)
+             for lo in range(0, len(J), MC_TASK_POSES)]
+    parts = mapper(_monte_carlo_task, tasks)
+    if progress is not None:
+        progress(len(J), len(J))
+    return {i: {k: np.concatenate([p[i][k] for p in parts]) for k in parts[0][i]} for i in parts[0]}
+
+
 def accuracy_study(model: ErrorModel, workspace: str, *, method: str = "mc", samples: int = 100_000,
                    seed: int = 0, n: int = 21, planes=None, chunk: int = 32, workers: int = THREADS,
-                   progress: Callable[[int, int], None] | None = None, grid: Grid | None = None) -> AccuracyResult:
+                   progress: Callable[[int, int], None] | None = None, grid: Grid | None = None,
+                   mapper: Callable | None = None) -> AccuracyResult:
     """Statistics of the composite error indices (Eq 25) over the paper's orientation or position
     workspace grid (Figures 4-5 analogues).
 
@@ -890,7 +914,9 @@ def accuracy_study(model: ErrorModel, workspace: str, *, method: str = "mc", sam
     J = model(poses).J
     t1 = time.perf_counter()
     sig = model.sigmas
-    if method == "mc":
+    if method == "mc" and mapper is not None:
+        flat = mapped_monte_carlo(J, sig, samples, seed, mapper, progress=progress)
+    elif method == "mc":
         flat = monte_carlo(J, sig, samples, seed, chunk=chunk, workers=workers, progress=progress)
     else:
         flat = exact_stats(J, sig)
