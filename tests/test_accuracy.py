@@ -343,3 +343,64 @@ def test_monte_carlo_of_maps_with_rows_that_are_zero():
     for name in plain:
         for key in plain[name]:
             np.testing.assert_allclose(fast[name][key], plain[name][key], rtol=1e-12, atol=0)
+
+
+@pytest.mark.parametrize("samples", [3000, 30_000])  # full partition and tail-selection paths
+def test_monte_carlo_of_one_index_is_the_run_of_both_bit_for_bit(samples):
+    """Only the linear (sigma_T) or the angular (sigma_R) rows multiplied, at odd and even numbers of
+    poses and chunks (the products of 3 rows per pose are padded to an even number of rows): exactly
+    the floats of the run of both indices."""
+    import hkmu.statistics.accuracy as acc
+
+    J = small_maps()[1]
+    sig = model().sigmas
+    acc.clear_cache()
+    both = monte_carlo(J, sig, samples, seed=8)
+    for name in ("sigma_T", "sigma_R"):
+        for rows, chunk in ((slice(None), 32), (slice(0, 1), 32), (slice(1, 8), 3), (slice(2, 27), 5)):
+            acc.clear_cache()  # computed, not taken from the kept run of both
+            one = monte_carlo(J[rows], sig, samples, seed=8, indices=(name,), chunk=chunk)
+            assert list(one) == [name]
+            for key in both[name]:
+                assert np.array_equal(one[name][key], both[name][key][rows]), (name, rows, key)
+
+
+def test_monte_carlo_of_one_index_with_a_support_and_from_the_kept_run():
+    """With a row plan (concentrated maps) the groups of the other index's rows are left out, the
+    statistics unchanged; a kept run of both indices gives one index without a new run."""
+    import hkmu.statistics.accuracy as acc
+
+    J = small_maps()[1][::4]
+    columns = np.arange(J.shape[-1]) % 3 == 0
+    rotated, support = concentrate_columns(_residual_like(J, columns), columns, 1e-12 * np.abs(J).max())
+    plan = row_plan(support)  # (0, 3) and (1, 2, 4, 5): each group holds rows of both indices, all kept
+    assert plan.restricted(("sigma_T",)).groups == plan.groups == plan.restricted(("sigma_R",)).groups
+    assert row_plan(np.ones((6, 4), bool)).restricted(("sigma_T",)).groups == (((3, 4, 5), 4),)
+    linear_fewer = J.copy()
+    linear_fewer[:, 3:, columns] = 0.0
+    support_fewer = np.ones(J.shape[-2:], bool)
+    support_fewer[3:, columns] = False  # groups (0, 1, 2) and (3, 4, 5): each of one index
+    plan = row_plan(support_fewer)
+    for name, rows in (("sigma_T", {3, 4, 5}), ("sigma_R", {0, 1, 2})):
+        kept = plan.restricted((name,))
+        assert {r for group, _ in kept.groups for r in group} == rows
+    for maps, supp in ((rotated, support), (linear_fewer, support_fewer)):  # the same chunks: a group of 3 rows
+        acc.clear_cache()  # per pose makes odd products in both runs, whose last rows round by their count
+        both = monte_carlo(maps, model().sigmas, 3000, seed=4, support=supp, chunk=7)
+        for name in ("sigma_T", "sigma_R"):
+            acc.clear_cache()
+            one = monte_carlo(maps, model().sigmas, 3000, seed=4, support=supp, chunk=7, indices=(name,))
+            assert all(np.array_equal(one[name][k], both[name][k]) for k in both[name])
+    acc.clear_cache()
+    both = monte_carlo(J, model().sigmas, 3000, seed=4)
+    calls = []
+    original = acc._monte_carlo
+    try:
+        acc._monte_carlo = lambda *a: calls.append(1) or original(*a)
+        one = monte_carlo(J, model().sigmas, 3000, seed=4, indices=("sigma_R",))
+    finally:
+        acc._monte_carlo = original
+    assert not calls and all(np.array_equal(one["sigma_R"][k], both["sigma_R"][k]) for k in both["sigma_R"])
+    for bad in ((), ("sigma_X",)):
+        with pytest.raises(ValueError, match="indices must be"):
+            monte_carlo(J, model().sigmas, 100, indices=bad)

@@ -465,6 +465,27 @@ def test_the_monte_carlo_check_samples_only_poses_that_can_hold_the_largest_esti
     assert tl.mc_candidate_rows(tmap, (t * f) ** 2, "mean", tl.MC_SCREEN_MIN_SAMPLES - 1).size == tmap.n_poses
 
 
+def test_each_index_is_sampled_only_at_its_own_candidates(model, tmap, f):
+    """Each index's candidate set holds the pose of its largest estimate over every pose, the union is
+    :func:`mc_candidate_rows`, and one index sampled alone gives the full run's floats."""
+    t = model.tolerances * np.where(np.arange(len(model.tolerances)) % 3 == 0, 0.5, 1.0)
+    full = tmap.monte_carlo(t * f, 20_000, 5)
+    for statistic in tl.STATISTICS:
+        sets = tl.mc_candidate_sets(tmap, (t * f) ** 2, statistic, 20_000)
+        for i in tl.INDICES:
+            assert np.argmax(full[i][tl._STAT_KEY[statistic]]) in sets[i]
+            assert 0 < sets[i].size < tmap.n_poses
+        assert not np.array_equal(sets["sigma_T"], sets["sigma_R"])
+        assert np.array_equal(tl.mc_candidate_rows(tmap, (t * f) ** 2, statistic, 20_000),
+                              np.union1d(sets["sigma_T"], sets["sigma_R"]))
+    rows = np.array([0, 5, tmap.n_poses - 2])
+    for i in tl.INDICES:
+        one = tmap.monte_carlo(t * f, 20_000, 5, rows=rows, indices=(i,))
+        assert list(one) == [i] and all(np.array_equal(one[i][k][rows], full[i][k][rows]) for k in full[i])
+    every = tl.mc_candidate_sets(tmap, (t * f) ** 2, "mean", tl.MC_SCREEN_MIN_SAMPLES - 1)
+    assert all(np.array_equal(every[i], np.arange(tmap.n_poses)) for i in tl.INDICES)
+
+
 @pytest.fixture(scope="module")
 def cal_map(model):
     return tl.tool_error_map(model, "calibration", n=GRID)

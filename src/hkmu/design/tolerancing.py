@@ -168,26 +168,28 @@ class ToolErrorMap:
         return {"orientation": self.workspace == 0, "position": self.workspace == 1,
                 "both": np.ones(self.n_poses, bool)}
 
-    def monte_carlo(self, sigmas, samples: int, seed: int = 0, progress=None, rows=None) -> dict:
+    def monte_carlo(self, sigmas, samples: int, seed: int = 0, progress=None, rows=None, indices=INDICES) -> dict:
         """Monte Carlo statistics (:func:`hkmu.statistics.accuracy.monte_carlo`) of the linear map over built machines.
 
         Workspace by workspace, on the same machines: a pose's statistics do not depend on the
         other poses (bit for bit), and the maps are those of the accuracy study's grids, whose
         results :func:`hkmu.statistics.accuracy.monte_carlo` keeps (the shipped tolerances are not sampled
-        twice).  ``rows`` (indices): only those poses, NaN at the others.
+        twice).  ``rows`` (indices): only those poses, NaN at the others.  ``indices``: only those
+        of ``sigma_T``, ``sigma_R`` (only their rows of the maps multiplied; the same floats).
         """
-        return self._per_workspace(lambda M, sub: monte_carlo(M, sigmas, samples, seed, progress=sub), self.M,
-                                   progress, rows)
+        return self._per_workspace(lambda M, sub: monte_carlo(M, sigmas, samples, seed, progress=sub, indices=indices),
+                                   self.M, progress, rows, indices)
 
-    def _per_workspace(self, run, M, progress, rows) -> dict:
-        """``run(M[part], progress)`` for each workspace's part of ``rows`` (default all), gathered into (P,) arrays."""
+    def _per_workspace(self, run, M, progress, rows, indices=INDICES) -> dict:
+        """``run(M[part], progress)`` for each workspace's part of ``rows`` (default all), gathered into (P,)
+        arrays of each of ``indices``."""
         selected = np.arange(self.n_poses) if rows is None else np.asarray(rows, dtype=int)
         parts = [selected[self.workspace[selected] == k] for k in range(len(WORKSPACES))]
         parts = [part for part in parts if part.size]
         results = [run(M[part], None if progress is None else _progress_share(progress, parts, k))
                    for k, part in enumerate(parts)]
-        out: dict = {name: {} for name in INDICES}
-        for name in INDICES:
+        out: dict = {name: {} for name in indices}
+        for name in indices:
             for key in (results[0][name] if results else ()):
                 vals = np.full(self.n_poses, np.nan)
                 for part, res in zip(parts, results, strict=True):
@@ -301,15 +303,15 @@ class CalibrationErrorMap(ToolErrorMap):
         s, K = self._factors(v)
         return M @ (s[:, None] * K / s[None, :])  # M P diag(1/v) = M S K S^-1
 
-    def monte_carlo(self, sigmas, samples: int, seed: int = 0, progress=None, rows=None) -> dict:
-        """Monte Carlo over calibrated machines: estimation errors drawn from ``N(0, P)``; ``rows`` as
-        :meth:`ToolErrorMap.monte_carlo`."""
+    def monte_carlo(self, sigmas, samples: int, seed: int = 0, progress=None, rows=None, indices=INDICES) -> dict:
+        """Monte Carlo over calibrated machines: estimation errors drawn from ``N(0, P)``; ``rows`` and
+        ``indices`` as :meth:`ToolErrorMap.monte_carlo`."""
         P = self.posterior(np.asarray(sigmas, float) ** 2)
         w, U = np.linalg.eigh(P)
         L = U * np.sqrt(np.clip(w, 0.0, None))
         ones = np.ones(L.shape[1])
-        return self._per_workspace(lambda M, sub: monte_carlo(M @ L, ones, samples, seed, progress=sub), self.M,
-                                   progress, rows)
+        return self._per_workspace(lambda M, sub: monte_carlo(M @ L, ones, samples, seed, progress=sub,
+                                                              indices=indices), self.M, progress, rows, indices)
 
 
 def calibration_map(model, n: int = 21, campaign: dict | None = None) -> CalibrationErrorMap:
@@ -1523,19 +1525,34 @@ def mc_estimate_bounds(C, statistic: str, samples: int, eps: float = MC_SCREEN_E
     return lo, hi
 
 
-def mc_candidate_rows(tmap: ToolErrorMap, v, statistic: str, samples: int) -> np.ndarray:
-    """The poses (indices) whose Monte Carlo estimate of ``statistic`` can be the largest of its index
-    over all poses (:func:`mc_estimate_bounds`): the interval's top reaches the largest bottom."""
+def mc_candidate_sets(tmap: ToolErrorMap, v, statistic: str, samples: int) -> dict[str, np.ndarray]:
+    """Per index, the poses (ascending indices into the map's P poses) whose Monte Carlo estimate of
+    ``statistic`` can be the largest of that index over all poses (:func:`mc_estimate_bounds`): the
+    interval's top reaches the largest bottom.  Every pose for fewer than ``MC_SCREEN_MIN_SAMPLES``
+    machines, or for an index without finite bounds.  ``v`` (n,) the variances, SI.
+
+    Returns
+    -------
+    dict
+        ``sigma_T``, ``sigma_R`` -> ndarray of int (k,), the candidates of each index.
+    """
+    every = np.arange(tmap.n_poses)
     if samples < MC_SCREEN_MIN_SAMPLES:
-        return np.arange(tmap.n_poses)
+        return {name: every for name in INDICES}
     C = tmap.covariance(v)
-    keep = np.zeros(tmap.n_poses, bool)
-    for rows in (LINEAR, ANGULAR):
+    out = {}
+    for name, rows in (("sigma_T", LINEAR), ("sigma_R", ANGULAR)):
         lo, hi = mc_estimate_bounds(C[:, rows, rows], statistic, samples)
-        if not (np.isfinite(lo).all() and np.isfinite(hi).all()):  # no bound to screen with: every pose
-            return np.arange(tmap.n_poses)
-        keep |= hi >= np.max(lo)
-    return np.flatnonzero(keep)
+        finite = np.isfinite(lo).all() and np.isfinite(hi).all()  # else no bound to screen with: every pose
+        out[name] = np.flatnonzero(hi >= np.max(lo)) if finite else every
+    return out
+
+
+def mc_candidate_rows(tmap: ToolErrorMap, v, statistic: str, samples: int) -> np.ndarray:
+    """The poses (ascending indices) that can hold the largest Monte Carlo estimate of ``statistic`` of
+    either index: the union of :func:`mc_candidate_sets`."""
+    sets = mc_candidate_sets(tmap, v, statistic, samples)
+    return np.union1d(sets["sigma_T"], sets["sigma_R"])
 
 
 def _finite_or_none(x: float) -> float | None:
@@ -1545,11 +1562,23 @@ def _finite_or_none(x: float) -> float | None:
 
 
 def _mc_worst(tmap, t, f, statistic, samples, seed, progress) -> tuple[dict, int]:
-    """The largest Monte Carlo estimate of each index over all poses, sampling only the poses that can hold it
-    (:func:`mc_candidate_rows`), and how many poses that was."""
-    rows = mc_candidate_rows(tmap, (t * f) ** 2, statistic, samples)
-    mc = tmap.monte_carlo(t * f, samples, seed, progress=progress, rows=rows)
-    return {i: float(np.nanmax(mc[i][_STAT_KEY[statistic]])) for i in INDICES}, int(rows.size)
+    """The largest Monte Carlo estimate of each index over all poses, and how many poses were sampled.
+
+    Each index is sampled only at the poses that can hold its largest estimate
+    (:func:`mc_candidate_sets`), with only its rows of the maps (the same floats as a run of both
+    indices at every pose); both in one run where the two sets are the same.  The count is that of
+    the union of the sets.
+    """
+    sets = mc_candidate_sets(tmap, (t * f) ** 2, statistic, samples)
+    union = np.union1d(sets["sigma_T"], sets["sigma_R"])
+    runs = [INDICES] if np.array_equal(sets["sigma_T"], sets["sigma_R"]) else [(i,) for i in INDICES]
+    parts = [sets[run[0]] for run in runs]
+    worst = {}
+    for k, run in enumerate(runs):
+        sub = None if progress is None else _progress_share(progress, parts, k)
+        mc = tmap.monte_carlo(t * f, samples, seed, progress=sub, rows=parts[k], indices=run)
+        worst.update({i: float(np.nanmax(mc[i][_STAT_KEY[statistic]])) for i in run})
+    return worst, int(union.size)
 
 
 def design_tolerances(model, tmap: ToolErrorMap, costs: Costs, spec: dict, statistic: str = "mean", *,

@@ -178,6 +178,11 @@ class _Memo:
                     self._results.popitem(last=False)
         return {name: {k: np.array(v) for k, v in d.items()} for name, d in hit.items()}
 
+    def peek(self, key: bytes) -> dict | None:
+        """A copy of the stored result of ``key``, or None (nothing is computed)."""
+        with self._lock:
+            hit = self._results.get(key)
+        return None if hit is None else {name: {k: np.array(v) for k, v in d.items()} for name, d in hit.items()}
 
     def clear(self) -> None:
         with self._lock:
@@ -193,6 +198,7 @@ def clear_cache() -> None:
     _MEMO.clear()
     with _NORMALS_LOCK:
         _NORMALS.clear()
+        _SCALED.clear()
 
 
 # ---------------------------------------------------------------------------------------
@@ -416,6 +422,7 @@ NORMALS_KEPT_BYTES = 256 * 2**20
 study's Monte Carlo runs (both workspaces, the compensation's methods, the tolerance checks) draw
 the same machines from the same seed."""
 _NORMALS: dict = {}
+_SCALED: dict = {}
 _NORMALS_LOCK = threading.Lock()
 
 
@@ -443,9 +450,29 @@ def standard_normals(n_samples: int, n_errors: int, seed: int = 0, *, workers: i
     return Z
 
 
+def _kept_samples(sigmas, n_samples: int, seed: int, workers: int, order: np.ndarray | None) -> np.ndarray:
+    """:func:`draw_samples` (n_samples, n_errors), read-only, the last ones kept (up to
+    :data:`NORMALS_KEPT_BYTES`): the Monte Carlo runs of one design's check (each index, each
+    workspace) use the same sigmas, and scaling the draws is a pass over all of them."""
+    sigmas = np.asarray(sigmas, float)
+    key = (int(n_samples), seed, sigmas.tobytes(), None if order is None else np.asarray(order).tobytes())
+    with _NORMALS_LOCK:
+        hit = _SCALED.get(key)
+    if hit is not None:
+        return hit
+    D = draw_samples(sigmas, n_samples, seed, workers=workers, order=order)
+    D.flags.writeable = False
+    if D.nbytes <= NORMALS_KEPT_BYTES:
+        with _NORMALS_LOCK:
+            _SCALED.clear()
+            _SCALED[key] = D
+    return D
+
+
 def monte_carlo(J, sigmas, n_samples: int = 100_000, seed: int = 0, *, percentile: float = PERCENTILE,
                 chunk: int = 32, workers: int = THREADS, progress: Callable[[int, int], None] | None = None,
-                support: np.ndarray | None = None) -> dict[str, dict[str, np.ndarray]]:
+                support: np.ndarray | None = None, indices: tuple[str, ...] = ("sigma_T", "sigma_R")
+                ) -> dict[str, dict[str, np.ndarray]]:
     """Monte Carlo statistics of sigma_T and sigma_R at every pose against the same machines.
 
     Every chunk of poses is multiplied with the samples block by block (one GEMM per block
@@ -470,44 +497,63 @@ def monte_carlo(J, sigmas, n_samples: int = 100_000, seed: int = 0, *, percentil
         others are exactly 0 at every pose: checked).  Rows with fewer columns cost fewer
         products when the supports are nested (:func:`row_plan`; :func:`concentrate_columns`
         makes them so).  None: every column of every row, the products of the plain maps.
+    indices : tuple of str
+        The indices to compute, ``sigma_T`` (the linear rows 3-5) and/or ``sigma_R`` (the angular
+        rows 0-2): only their rows are multiplied (:meth:`RowPlan.restricted`), and each one's
+        statistics are those of the run of both, bit for bit.
 
     Returns
     -------
     dict
-        ``sigma_T``, ``sigma_R`` -> ``mean``, ``rms``, ``p``, ``max``, ``sem`` (standard error
-        of the mean), each (P,), in m and rad.  The last results are kept by the content of
-        ``J`` and ``sigmas`` and the settings (:class:`_Memo`).
+        ``indices`` -> ``mean``, ``rms``, ``p``, ``max``, ``sem`` (standard error of the mean),
+        each (P,), in m (``sigma_T``) and rad (``sigma_R``).  The last results are kept by the
+        content of ``J`` and ``sigmas`` and the settings (:class:`_Memo`); one index is also
+        taken from a kept run of both.
+
+    Raises
+    ------
+    ValueError
+        For maps not zero outside ``support``, or no or unknown ``indices``.
     """
     J = np.ascontiguousarray(J, dtype=float)
+    if not indices or not set(indices) <= set(INDICES):
+        raise ValueError(f"indices must be some of {', '.join(INDICES)}, got {indices!r}")
+    indices = tuple(name for name in INDICES if name in indices)
     plan = row_plan(np.ones(J.shape[-2:], bool) if support is None else support)
     if support is not None and np.any(J[:, ~np.asarray(support, bool)]):
         raise ValueError("the error maps are not zero outside the given support")
-    key = _Memo.key(J, sigmas, kind="mc", n_samples=n_samples, seed=seed, percentile=percentile,
+    settings = dict(kind="mc", n_samples=n_samples, seed=seed, percentile=percentile,
                     **({} if plan.dense else {"plan": repr(plan)}))
+    key = _Memo.key(J, sigmas, **settings)
+    both = _MEMO.peek(key) if indices != INDICES else None
+    if both is not None:  # a kept run of both indices
+        out = {name: both[name] for name in indices}
+    else:
+        def compute() -> dict:
+            with single_threaded_blas():  # the workers are the threads
+                return _monte_carlo(J, sigmas, n_samples, seed, percentile, chunk, workers, progress,
+                                    plan.restricted(indices), indices)
 
-    def compute() -> dict:
-        with single_threaded_blas():  # the workers are the threads
-            return _monte_carlo(J, sigmas, n_samples, seed, percentile, chunk, workers, progress, plan)
-
-    out = _MEMO.get(key, compute)
+        out = _MEMO.get(key if indices == INDICES else _Memo.key(J, sigmas, indices=indices, **settings), compute)
     if progress is not None:
         progress(J.shape[0], J.shape[0])
     return out
 
 
 def _monte_carlo(J: np.ndarray, sigmas, n_samples: int, seed: int, percentile: float, chunk: int, workers: int,
-                 progress: Callable[[int, int], None] | None, plan: RowPlan) -> dict[str, dict[str, np.ndarray]]:
+                 progress: Callable[[int, int], None] | None, plan: RowPlan, indices: tuple[str, ...]
+                 ) -> dict[str, dict[str, np.ndarray]]:
     P = J.shape[0]
-    thresholds = _tail_thresholds(J, sigmas, percentile)
-    D = draw_samples(sigmas, n_samples, seed, workers=workers, order=plan.order)
+    thresholds = _tail_thresholds(J, sigmas, percentile, indices)
+    D = _kept_samples(sigmas, n_samples, seed, workers, plan.order)
     if plan.order is not None:  # the columns that most rows use first
         J = np.take(J, plan.order, axis=-1)
     order = OrderStatistic.of(n_samples, percentile / 100.0)
-    out = {name: {k: np.empty(P) for k in ("mean", "rms", "p", "max", "sem")} for name in INDICES}
+    out = {name: {k: np.empty(P) for k in ("mean", "rms", "p", "max", "sem")} for name in indices}
     done = [0]
 
     def run(rows: slice) -> None:
-        tallies = _sample_chunk(plan.split(J[rows]), D, {name: thresholds[name][rows] for name in INDICES}, plan)
+        tallies = _sample_chunk(plan.split(J[rows]), D, {name: thresholds[name][rows] for name in indices}, plan)
         for name, tally in tallies.items():
             def all_values(i: int, name: str = name) -> np.ndarray:
                 return _all_values(plan.split(J[rows][i:i + 1]), D, name, plan)
@@ -523,6 +569,8 @@ def _monte_carlo(J: np.ndarray, sigmas, n_samples: int, seed: int, percentile: f
 
 
 INDICES = ("sigma_T", "sigma_R")
+INDEX_ROWS = {"sigma_T": (3, 4, 5), "sigma_R": (0, 1, 2)}
+"""The rows of the error maps (omega, v) whose twist part is each index's (Eq 25)."""
 
 
 @dataclass(frozen=True)
@@ -546,7 +594,7 @@ class OrderStatistic:
         return part[..., self.k_lo] + self.frac * (part[..., self.k_hi] - part[..., self.k_lo])
 
 
-def _tail_thresholds(J, sigmas, percentile: float) -> dict[str, np.ndarray]:
+def _tail_thresholds(J, sigmas, percentile: float, indices: tuple[str, ...] = INDICES) -> dict[str, np.ndarray]:
     """Per pose, a value below the percentile: the exact (Gaussian) quantile at the level that
     leaves 4x the needed tail, on the coarsest rule of the sphere.  Only how many values are
     kept depends on it, not the result, so an approximate quantile does."""
@@ -555,6 +603,8 @@ def _tail_thresholds(J, sigmas, percentile: float) -> dict[str, np.ndarray]:
     C = twist_covariance(J, sigmas)
     out = {}
     for name, part in (("sigma_T", LINEAR), ("sigma_R", ANGULAR)):
+        if name not in indices:
+            continue
         lam = np.maximum(np.linalg.eigvalsh(C[..., part, part]), 0.0)
         u2, weights = _COARSE[0]
         out[name] = _norm_percentile(lam, np.sqrt(lam @ u2.T), level, 1e-3, rules=(), weights=weights)
@@ -565,24 +615,47 @@ def _tail_thresholds(J, sigmas, percentile: float) -> dict[str, np.ndarray]:
 class RowPlan:
     """How the rows of the error maps meet the samples: ``groups`` of (rows, columns), each
     group's rows multiplied with the samples' first ``columns`` columns in one product, after
-    the maps' and the samples' columns are put in ``order`` (None: as they are)."""
+    the maps' and the samples' columns are put in ``order`` (None: as they are).  ``pad``: the
+    one product of the plain maps cut to some rows (:meth:`restricted`), padded with a zero row
+    to an even number of rows."""
 
     order: np.ndarray | None
     groups: tuple[tuple[tuple[int, ...], int], ...]
+    pad: bool = False
 
     @property
     def dense(self) -> bool:
-        return self.order is None
+        return self.order is None and not self.pad
 
     def split(self, Jc: np.ndarray) -> list[np.ndarray]:
-        """The groups' rows of the maps Jc (k, 6, n) (columns in ``order``): (k * rows, columns) each."""
+        """The groups' rows of the maps Jc (k, 6, n) (columns in ``order``): (k * rows, columns) each
+        (one more zero row where ``pad`` makes the count even)."""
         if self.dense:
             return [Jc.reshape(-1, Jc.shape[-1])]
-        return [np.ascontiguousarray(Jc[:, list(rows), :m]).reshape(len(Jc) * len(rows), m) for rows, m in self.groups]
+        parts = [np.ascontiguousarray(Jc[:, list(rows), :m]).reshape(len(Jc) * len(rows), m) for rows, m in self.groups]
+        if self.pad and len(parts[0]) % 2:
+            parts[0] = np.vstack([parts[0], np.zeros((1, parts[0].shape[1]))])
+        return parts
+
+    def restricted(self, indices: tuple[str, ...]) -> RowPlan:
+        """The products of the rows of ``indices`` only (:data:`INDEX_ROWS`), each row's products the same
+        floats as in this plan's.
+
+        The groups with none of those rows are left out (the others are the same products).  The one
+        product of all rows of the plain maps is cut to those rows, padded to an even number of rows:
+        every product of the full run has an even number (six per pose), and OpenBLAS rounds the last
+        row of an odd one differently (another kernel; seen up to 3e-14 relative), not an even one's.
+        """
+        wanted = {r for name in indices for r in INDEX_ROWS[name]}
+        if wanted >= {r for rows, _ in self.groups for r in rows}:
+            return self
+        if self.dense:
+            return RowPlan(order=None, groups=((tuple(sorted(wanted)), self.groups[0][1]),), pad=True)
+        return RowPlan(order=self.order, groups=tuple(g for g in self.groups if wanted & set(g[0])))
 
     def __repr__(self) -> str:
         order = None if self.order is None else self.order.tolist()
-        return f"RowPlan(order={order}, groups={self.groups})"
+        return f"RowPlan(order={order}, groups={self.groups}{', pad=True' if self.pad else ''})"
 
 
 def row_plan(support: np.ndarray) -> RowPlan:
@@ -640,35 +713,40 @@ def concentrate_columns(J: np.ndarray, columns: np.ndarray, atol: float) -> tupl
     return out, None if support.all() else support
 
 
-def _squared_norms(parts: list[np.ndarray], D: np.ndarray, plan: RowPlan) -> dict[str, np.ndarray]:
-    """Squared norms of the linear and angular parts of the twists of k poses (the maps' groups
-    of rows, :meth:`RowPlan.split`) for samples D (m, n): ``{"sigma_T": (k, m), "sigma_R": (k, m)}``."""
+def _squared_norms(parts: list[np.ndarray], D: np.ndarray, plan: RowPlan, k: int, indices: tuple[str, ...]
+                   ) -> dict[str, np.ndarray]:
+    """Squared norms of the linear and/or angular parts (``indices``) of the twists of k poses (the
+    maps' groups of rows, :meth:`RowPlan.split`) for samples D (m, n): ``{name: (k, m)}``."""
     rows: dict[int, np.ndarray] = {}
     for A, (group, columns) in zip(parts, plan.groups, strict=True):
-        T = (A @ D[:, :columns].T).reshape(-1, len(group), D.shape[0])
+        T = (A @ D[:, :columns].T)[:k * len(group)].reshape(k, len(group), D.shape[0])  # without a padding row
         T *= T
         rows.update((r, T[:, j]) for j, r in enumerate(group))
-    sR = rows[0] + rows[1]
-    sR += rows[2]
-    sT = rows[3] + rows[4]
-    sT += rows[5]
-    return {"sigma_T": sT, "sigma_R": sR}
+    out = {}
+    for name in indices:
+        a, b, c = (rows[r] for r in INDEX_ROWS[name])
+        s = a + b
+        s += c
+        out[name] = s
+    return out
 
 
 def _sample_chunk(parts: list[np.ndarray], D: np.ndarray, thresholds: dict[str, np.ndarray], plan: RowPlan
                   ) -> dict[str, _Tally]:
-    """Tallies of both indices over all samples for a chunk of poses (their groups of rows), block by block."""
-    N = D.shape[0]
-    tallies = {name: _Tally(len(thresholds[name]), N, thresholds[name]) for name in INDICES}
+    """Tallies of the indices of ``thresholds`` (k,) each over all samples for a chunk of k poses (their
+    groups of rows), block by block."""
+    N, indices = D.shape[0], tuple(thresholds)
+    k = len(thresholds[indices[0]])
+    tallies = {name: _Tally(k, N, thresholds[name]) for name in indices}
     for b in range(0, N, SAMPLE_BLOCK):
-        for name, sq in _squared_norms(parts, D[b:b + SAMPLE_BLOCK], plan).items():
+        for name, sq in _squared_norms(parts, D[b:b + SAMPLE_BLOCK], plan, k, indices).items():
             tallies[name].add(sq, b)
     return tallies
 
 
 def _all_values(parts: list[np.ndarray], D: np.ndarray, name: str, plan: RowPlan) -> np.ndarray:
     """All samples of one index at one pose (its groups of rows), block by block as in the tallies, (N,)."""
-    return np.sqrt(np.concatenate([_squared_norms(parts, D[b:b + SAMPLE_BLOCK], plan)[name][0]
+    return np.sqrt(np.concatenate([_squared_norms(parts, D[b:b + SAMPLE_BLOCK], plan, 1, (name,))[name][0]
                                    for b in range(0, D.shape[0], SAMPLE_BLOCK)]))
 
 
