@@ -486,6 +486,28 @@ def test_each_index_is_sampled_only_at_its_own_candidates(model, tmap, f):
     assert all(np.array_equal(every[i], np.arange(tmap.n_poses)) for i in tl.INDICES)
 
 
+@pytest.mark.parametrize("statistic", ["mean", "rms"])
+def test_the_largest_estimate_dropping_poses_block_by_block_is_the_full_maximum(model, tmap, f, statistic):
+    """Branch and bound over the sample blocks: the same float as the maximum over a full run at every
+    pose, with fewer products than every pose x every block; chunks and threads change nothing."""
+    from hkmu.statistics.accuracy import SAMPLE_BLOCK, largest_estimate
+
+    t = model.tolerances * np.where(np.arange(len(model.tolerances)) % 3 == 0, 0.5, 1.0)
+    n = 6 * SAMPLE_BLOCK + 123  # a short last block
+    full = tmap.monte_carlo(t * f, n, 9)
+    C = tmap.covariance((t * f) ** 2)
+    blocks = -(-n // SAMPLE_BLOCK)
+    for i, rows in (("sigma_T", slice(3, 6)), ("sigma_R", slice(0, 3))):
+        lam = np.linalg.eigvalsh(C[:, rows, rows])
+        largest, done = largest_estimate(tmap.M, t * f, n, 9, i, statistic, lam, eps=1e-15)
+        assert largest == np.max(full[i][tl._STAT_KEY[statistic]])
+        assert tmap.n_poses <= done < 0.5 * tmap.n_poses * blocks
+        again, _ = largest_estimate(tmap.M, t * f, n, 9, i, statistic, lam, eps=1e-15, chunk=3, workers=1)
+        assert again == largest
+    with pytest.raises(ValueError, match="mean or rms"):
+        largest_estimate(tmap.M, t * f, n, 9, "sigma_T", "p", lam, eps=1e-15)
+
+
 @pytest.fixture(scope="module")
 def cal_map(model):
     return tl.tool_error_map(model, "calibration", n=GRID)

@@ -85,9 +85,11 @@ from hkmu.core.linalg import single_threaded_blas
 from hkmu.core.screws import ANGULAR, LINEAR
 from hkmu.statistics.accuracy import (
     PERCENTILE,
+    SAMPLE_BLOCK,
     OrderStatistic,
     chi3_pdf,
     exact_norm_stats,
+    largest_estimate,
     monte_carlo,
     norm_mean,
     norm_mean_gradient,
@@ -149,6 +151,9 @@ class ToolErrorMap:
 
     homogeneous = True
     """Whether every statistic is 1-homogeneous in the tolerances (a map linear in the variances)."""
+    sampled_as_is = True
+    """Whether :meth:`monte_carlo` samples ``M`` itself with the sigmas (the check may then drop poses
+    block by block, :func:`hkmu.statistics.accuracy.largest_estimate`)."""
 
     @property
     def n_poses(self) -> int:
@@ -282,6 +287,7 @@ class CalibrationErrorMap(ToolErrorMap):
 
     F: np.ndarray | None = None  # (n, n) information of the campaign, SI (always given)
     homogeneous = False  # the measurement noise sets a floor that no tolerance changes
+    sampled_as_is = False  # the maps sampled are M L, workspace by workspace
 
     def _factors(self, v):
         assert self.F is not None
@@ -1536,16 +1542,22 @@ def mc_candidate_sets(tmap: ToolErrorMap, v, statistic: str, samples: int) -> di
     dict
         ``sigma_T``, ``sigma_R`` -> ndarray of int (k,), the candidates of each index.
     """
+    return _candidates(tmap, v, statistic, samples)[0]
+
+
+def _candidates(tmap: ToolErrorMap, v, statistic: str, samples: int) -> tuple[dict, dict | None]:
+    """:func:`mc_candidate_sets` and the covariances (P, 3, 3) of each index (None without screening)."""
     every = np.arange(tmap.n_poses)
     if samples < MC_SCREEN_MIN_SAMPLES:
-        return {name: every for name in INDICES}
+        return {name: every for name in INDICES}, None
     C = tmap.covariance(v)
-    out = {}
+    out, parts = {}, {}
     for name, rows in (("sigma_T", LINEAR), ("sigma_R", ANGULAR)):
-        lo, hi = mc_estimate_bounds(C[:, rows, rows], statistic, samples)
+        parts[name] = C[:, rows, rows]
+        lo, hi = mc_estimate_bounds(parts[name], statistic, samples)
         finite = np.isfinite(lo).all() and np.isfinite(hi).all()  # else no bound to screen with: every pose
         out[name] = np.flatnonzero(hi >= np.max(lo)) if finite else every
-    return out
+    return out, parts
 
 
 def mc_candidate_rows(tmap: ToolErrorMap, v, statistic: str, samples: int) -> np.ndarray:
@@ -1566,11 +1578,22 @@ def _mc_worst(tmap, t, f, statistic, samples, seed, progress) -> tuple[dict, int
 
     Each index is sampled only at the poses that can hold its largest estimate
     (:func:`mc_candidate_sets`), with only its rows of the maps (the same floats as a run of both
-    indices at every pose); both in one run where the two sets are the same.  The count is that of
-    the union of the sets.
+    indices at every pose); both in one run where the two sets are the same.  For the mean and the
+    RMS of a map sampled as it is, the poses are further dropped block by block of samples once they
+    cannot hold it (:func:`hkmu.statistics.accuracy.largest_estimate`, each block's bounds at
+    ``MC_SCREEN_EPS`` over the number of blocks).  The count is that of the union of the sets.
     """
-    sets = mc_candidate_sets(tmap, (t * f) ** 2, statistic, samples)
+    sets, C = _candidates(tmap, (t * f) ** 2, statistic, samples)
     union = np.union1d(sets["sigma_T"], sets["sigma_R"])
+    if C is not None and statistic in ("mean", "rms") and tmap.sampled_as_is and union.size < tmap.n_poses:
+        eps = MC_SCREEN_EPS / -(-samples // SAMPLE_BLOCK)
+        worst = {}
+        for k, i in enumerate(INDICES):
+            sub = None if progress is None else (lambda d, n, k=k: progress(k * n + d, 2 * n))
+            lam = np.linalg.eigvalsh(C[i][sets[i]])
+            worst[i], _ = largest_estimate(tmap.M[sets[i]], t * f, samples, seed, i, statistic, lam, eps=eps,
+                                           progress=sub)
+        return worst, int(union.size)
     runs = [INDICES] if np.array_equal(sets["sigma_T"], sets["sigma_R"]) else [(i,) for i in INDICES]
     parts = [sets[run[0]] for run in runs]
     worst = {}

@@ -568,6 +568,98 @@ def _monte_carlo(J: np.ndarray, sigmas, n_samples: int, seed: int, percentile: f
     return out
 
 
+def largest_estimate(J, sigmas, n_samples: int, seed: int, index: str, statistic: str, lam, *, eps: float,
+                     chunk: int = 32, workers: int = THREADS, progress: Callable[[int, int], None] | None = None
+                     ) -> tuple[float, int]:
+    r"""The largest Monte Carlo estimate of ``statistic`` of ``index`` over the poses of J: the same float as
+    the maximum of :func:`monte_carlo`'s, sampling the poses that can still hold it, block by block.
+
+    After the first ``r`` of the ``N`` samples (whole blocks of ``SAMPLE_BLOCK``) a pose's final
+    estimate is its sum so far and that of the other ``R = N - r`` samples, independent of them: their
+    mean of :math:`\lVert x\rVert` is :math:`\sqrt{\lambda_{max}/R}`-Lipschitz in the standard normal
+    draws behind them, so it leaves :math:`E\lVert x\rVert \pm t`, :math:`t = \sqrt{2\lambda_{max}
+    \ln(1/\epsilon) / R}`, with probability below :math:`\epsilon` on each side (their RMS, likewise
+    about :math:`[\sqrt{\operatorname{tr} C - \lambda_{max}/R}, \sqrt{\operatorname{tr} C}]`, as in
+    :func:`hkmu.design.tolerancing.mc_estimate_bounds`).  A pose whose final estimate is then bounded
+    below another's lower bound is dropped.  The others' sums are those of :func:`monte_carlo`'s tallies
+    (the same products, see :meth:`RowPlan.restricted`, and block sums), so the largest is the same float.
+
+    Parameters
+    ----------
+    J : ndarray (P, 6, n)
+        Error maps of the poses that can hold the largest estimate (P >= 1).
+    sigmas : ndarray (n,)
+        Standard deviations of the errors, SI.
+    n_samples, seed : int
+        As :func:`monte_carlo`.
+    index : {"sigma_T", "sigma_R"}
+    statistic : {"mean", "rms"}
+    lam : ndarray (P, 3)
+        Ascending eigenvalues of the index's 3 x 3 covariance at each pose, m^2 or rad^2.
+    eps : float
+        Probability per pose, side and block that a bound fails.
+    chunk, workers : int
+        Poses per product and threads (results do not depend on them).
+    progress : callable(done, total), optional
+        Blocks done of all.
+
+    Returns
+    -------
+    largest : float
+        The largest estimate, m (``sigma_T``) or rad (``sigma_R``).
+    pose_blocks : int
+        How many (pose, block) products were computed (of P x blocks).
+    """
+    if statistic not in ("mean", "rms") or index not in INDICES:
+        raise ValueError(f"the largest estimate is of the mean or rms of {', '.join(INDICES)}, got {statistic!r}, "
+                         f"{index!r}")
+    J = np.ascontiguousarray(J, dtype=float)
+    lam = np.maximum(np.asarray(lam, float), 0.0)
+    plan = row_plan(np.ones(J.shape[-2:], bool)).restricted((index,))
+    D = _kept_samples(sigmas, n_samples, seed, workers, None)
+    center = norm_mean(lam) if statistic == "mean" else lam.sum(-1)
+    active, total = np.arange(len(J)), np.zeros(len(J))
+    starts = range(0, n_samples, SAMPLE_BLOCK)
+    done = 0
+    with single_threaded_blas():
+        for k, b in enumerate(starts):
+            Ja, Db, part = J[active], D[b:b + SAMPLE_BLOCK], np.empty(len(active))
+
+            def run(rows: slice, Ja: np.ndarray = Ja, Db: np.ndarray = Db, part: np.ndarray = part) -> None:
+                sq = _squared_norms(plan.split(Ja[rows]), Db, plan, rows.stop - rows.start, (index,))[index]
+                if statistic == "mean":
+                    np.sqrt(sq, out=sq)
+                part[rows] = sq.sum(-1)
+
+            run_chunks(len(active), min(chunk, -(-len(active) // max(workers, 1))), run, workers)
+            total[active] += part
+            done += len(active)
+            lo, hi = _final_bounds(total[active], center[active], lam[active, -1], statistic, n_samples,
+                                   n_samples - min(b + SAMPLE_BLOCK, n_samples), eps)
+            best = lo.max()
+            active = active[hi >= best - 1e-12 * abs(best)]  # the slack: round-off of the bounds
+            if progress is not None:
+                progress(k + 1, len(starts))
+    final = total[active] / n_samples
+    return float((final if statistic == "mean" else np.sqrt(final)).max()), done
+
+
+def _final_bounds(total: np.ndarray, center: np.ndarray, lam_max: np.ndarray, statistic: str, n: int, rest: int,
+                  eps: float) -> tuple[np.ndarray, np.ndarray]:
+    """Bounds (lo, hi), each (k,), of the final estimates of ``statistic`` over ``n`` samples from the sums
+    ``total`` (k,) of the first ``n - rest`` (values for the mean, squares for the RMS) and the exact
+    ``center`` (k,) (mean; mean square); see :func:`largest_estimate`."""
+    if rest == 0:
+        final = total / n
+        final = final if statistic == "mean" else np.sqrt(final)
+        return final, final
+    t = np.sqrt(2.0 * lam_max * math.log(1.0 / eps) / rest)
+    if statistic == "mean":
+        return (total + rest * (center - t)) / n, (total + rest * (center + t)) / n
+    low = np.maximum(np.sqrt(np.maximum(center - lam_max / rest, 0.0)) - t, 0.0)
+    return np.sqrt((total + rest * low**2) / n), np.sqrt((total + rest * (np.sqrt(center) + t) ** 2) / n)
+
+
 INDICES = ("sigma_T", "sigma_R")
 INDEX_ROWS = {"sigma_T": (3, 4, 5), "sigma_R": (0, 1, 2)}
 """The rows of the error maps (omega, v) whose twist part is each index's (Eq 25)."""
