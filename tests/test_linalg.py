@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 
 from hkmu.core import linalg
 from hkmu.core.linalg import (
+    ChunkPool,
     eliminate_batch_last,
     inv3,
     matvec,
@@ -145,6 +146,32 @@ def test_run_chunks_covers_every_row_once_in_the_callers_errstate(workers):
 
     with pytest.raises(ValueError, match="chunk 3"):
         run_chunks(1000, 64, fail, workers)
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_chunk_pool_keeps_its_threads_over_calls(workers):
+    """Every row once per call, the same threads over many calls, BLAS on one thread while open,
+    exceptions raised to the caller."""
+    from threadpoolctl import threadpool_info
+
+    def blas_threads():
+        return {d["filepath"]: d["num_threads"] for d in threadpool_info() if d["user_api"] == "blas"}
+
+    seen = np.zeros(300, int)
+    threads = set()
+
+    def work(rows):
+        threads.add(threading.get_ident())
+        seen[rows] += 1
+
+    before = blas_threads()
+    with ChunkPool(workers) as pool:
+        assert set(blas_threads().values()) == {1}
+        for _ in range(20):
+            pool.run(300, 16, work)
+        with pytest.raises(ValueError, match="no"):
+            pool.run(300, 16, lambda rows: (_ for _ in ()).throw(ValueError("no")))
+    assert (seen == 20).all() and len(threads) <= workers and blas_threads() == before
 
 
 @pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="processor affinity (Linux)")

@@ -18,6 +18,7 @@ Every function takes leading batch axes and never loops over them in Python.
 
 from __future__ import annotations
 
+import contextlib
 import contextvars
 import functools
 import os
@@ -79,6 +80,39 @@ def run_chunks(n: int, chunk: int, work: Callable[[slice], object], workers: int
     contexts = [contextvars.copy_context() for _ in slices]  # one each: a context runs in one thread at a time
     with single_threaded_blas(), ThreadPoolExecutor(max_workers=min(workers, len(slices))) as ex:
         for _ in ex.map(lambda context, rows: context.run(work, rows), contexts, slices):
+            pass
+
+
+class ChunkPool:
+    """:func:`run_chunks` with one pool of ``workers`` threads kept over many calls (a loop of small
+    batches, where starting threads for each would cost more than the work); BLAS on one thread while
+    it is open.  Use as a context manager: ``with ChunkPool(2) as pool: pool.run(n, chunk, work)``."""
+
+    def __init__(self, workers: int = 1):
+        self.workers = max(int(workers), 1)
+        self._pool: ThreadPoolExecutor | None = None
+        self._stack = contextlib.ExitStack()
+
+    def __enter__(self) -> ChunkPool:
+        self._stack.enter_context(single_threaded_blas())
+        if self.workers > 1:
+            self._pool = self._stack.enter_context(ThreadPoolExecutor(max_workers=self.workers))
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._pool = None
+        self._stack.close()
+
+    def run(self, n: int, chunk: int, work: Callable[[slice], object]) -> None:
+        """``work(rows)`` for the consecutive slices of ``chunk`` items of ``range(n)``, as :func:`run_chunks`."""
+        chunk = max(int(chunk), 1)
+        slices = [slice(start, min(start + chunk, n)) for start in range(0, n, chunk)]
+        if self._pool is None or len(slices) <= 1:
+            for rows in slices:
+                work(rows)
+            return
+        contexts = [contextvars.copy_context() for _ in slices]
+        for _ in self._pool.map(lambda context, rows: context.run(work, rows), contexts, slices):
             pass
 
 

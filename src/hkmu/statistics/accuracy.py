@@ -27,7 +27,7 @@ import numpy as np
 
 from hkmu import paper
 from hkmu.core.distributions import chi2_quantile, special
-from hkmu.core.linalg import THREADS, run_chunks, single_threaded_blas
+from hkmu.core.linalg import THREADS, ChunkPool, run_chunks, single_threaded_blas
 from hkmu.core.screws import ANGULAR, LINEAR
 from hkmu.geometry.kinematics import inverse_kinematics
 from hkmu.model.errors import ErrorModel
@@ -616,14 +616,15 @@ def largest_estimate(J, sigmas, n_samples: int, seed: int, index: str, statistic
     J = np.ascontiguousarray(J, dtype=float)
     lam = np.maximum(np.asarray(lam, float), 0.0)
     plan = row_plan(np.ones(J.shape[-2:], bool)).restricted((index,))
-    D = _kept_samples(sigmas, n_samples, seed, workers, None)
+    Z, sigmas = standard_normals(n_samples, J.shape[-1], seed, workers=workers), np.asarray(sigmas, float)
     center = norm_mean(lam) if statistic == "mean" else lam.sum(-1)
     active, total = np.arange(len(J)), np.zeros(len(J))
     starts = range(0, n_samples, SAMPLE_BLOCK)
     done = 0
-    with single_threaded_blas():
+    with ChunkPool(workers) as pool:
         for k, b in enumerate(starts):
-            Ja, Db, part = J[active], D[b:b + SAMPLE_BLOCK], np.empty(len(active))
+            Db = Z[b:b + SAMPLE_BLOCK] * sigmas  # draw_samples' floats, one block at a time
+            Ja, part = J[active], np.empty(len(active))
 
             def run(rows: slice, Ja: np.ndarray = Ja, Db: np.ndarray = Db, part: np.ndarray = part) -> None:
                 sq = _squared_norms(plan.split(Ja[rows]), Db, plan, rows.stop - rows.start, (index,))[index]
@@ -631,7 +632,7 @@ def largest_estimate(J, sigmas, n_samples: int, seed: int, index: str, statistic
                     np.sqrt(sq, out=sq)
                 part[rows] = sq.sum(-1)
 
-            run_chunks(len(active), min(chunk, -(-len(active) // max(workers, 1))), run, workers)
+            pool.run(len(active), min(chunk, -(-len(active) // max(workers, 1))), run)
             total[active] += part
             done += len(active)
             lo, hi = _final_bounds(total[active], center[active], lam[active, -1], statistic, n_samples,
