@@ -6,7 +6,10 @@
   Carlo sample is one built machine, its error vector the same at every pose.
 * :func:`monte_carlo`: the samples are drawn once (fixed seed, in fixed blocks) and every
   pose is evaluated against all of them with one matrix product per chunk of poses
-  (two worker threads with single-threaded BLAS); results do not depend on the chunking.
+  (two worker threads with single-threaded BLAS); results do not depend on the chunking.  One
+  index alone multiplies only its rows of the maps (the same floats).
+* :func:`largest_estimate`: the largest estimate of the mean or RMS of one index over poses, the
+  poses that cannot hold it dropped block by block of samples (the same float as the full run's).
 * :func:`exact_norm_stats`: the twist is Gaussian with covariance ``J Sigma J^T``, so the
   mean, RMS and percentiles of the norm of its 3-D parts follow without sampling (a
   quadrature over the sphere in the eigenbasis of the 3 x 3 covariance).
@@ -420,7 +423,7 @@ def draw_samples(sigmas, n_samples: int, seed: int = 0, *, workers: int = 1, ord
 NORMALS_KEPT_BYTES = 256 * 2**20
 """The last standard normal draws are kept up to this size (10^5 machines x 94 errors: 75 MB): a
 study's Monte Carlo runs (both workspaces, the compensation's methods, the tolerance checks) draw
-the same machines from the same seed."""
+the same machines from the same seed.  So are the last scaled samples (:func:`_kept_samples`)."""
 _NORMALS: dict = {}
 _SCALED: dict = {}
 _NORMALS_LOCK = threading.Lock()
