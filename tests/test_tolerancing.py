@@ -501,7 +501,7 @@ def test_the_largest_estimate_dropping_poses_block_by_block_is_the_full_maximum(
         lam = np.linalg.eigvalsh(C[:, rows, rows])
         largest, done = largest_estimate(tmap.M, t * f, n, 9, i, statistic, lam, eps=1e-15)
         assert largest == np.max(full[i][tl._STAT_KEY[statistic]])
-        assert tmap.n_poses <= done < 0.5 * tmap.n_poses * blocks
+        assert 4 * blocks <= done < 0.5 * tmap.n_poses * blocks
         again, _ = largest_estimate(tmap.M, t * f, n, 9, i, statistic, lam, eps=1e-15, chunk=3, workers=1)
         assert again == largest
     with pytest.raises(ValueError, match="mean or rms"):

@@ -583,9 +583,11 @@ def largest_estimate(J, sigmas, n_samples: int, seed: int, index: str, statistic
     draws behind them, so it leaves :math:`E\lVert x\rVert \pm t`, :math:`t = \sqrt{2\lambda_{max}
     \ln(1/\epsilon) / R}`, with probability below :math:`\epsilon` on each side (their RMS, likewise
     about :math:`[\sqrt{\operatorname{tr} C - \lambda_{max}/R}, \sqrt{\operatorname{tr} C}]`, as in
-    :func:`hkmu.design.tolerancing.mc_estimate_bounds`).  A pose whose final estimate is then bounded
-    below another's lower bound is dropped.  The others' sums are those of :func:`monte_carlo`'s tallies
-    (the same products, see :meth:`RowPlan.restricted`, and block sums), so the largest is the same float.
+    :func:`hkmu.design.tolerancing.mc_estimate_bounds`).  Before each block, a pose whose final
+    estimate is then bounded below the largest final estimate of the ``LEADERS`` poses of the largest
+    exact statistic, sampled in full first, or below another pose's lower bound, is dropped.  The sums
+    are those of :func:`monte_carlo`'s tallies (the same products, see :meth:`RowPlan.restricted`, and
+    block sums), so the largest is the same float.
 
     Parameters
     ----------
@@ -621,31 +623,46 @@ def largest_estimate(J, sigmas, n_samples: int, seed: int, index: str, statistic
     plan = row_plan(np.ones(J.shape[-2:], bool)).restricted((index,))
     Z, sigmas = standard_normals(n_samples, J.shape[-1], seed, workers=workers), np.asarray(sigmas, float)
     center = norm_mean(lam) if statistic == "mean" else lam.sum(-1)
-    active, total = np.arange(len(J)), np.zeros(len(J))
-    starts = range(0, n_samples, SAMPLE_BLOCK)
-    done = 0
+    total, starts = np.zeros(len(J)), range(0, n_samples, SAMPLE_BLOCK)
+    leaders = np.argsort(-center, kind="stable")[:LEADERS]
+    active = np.setdiff1d(np.arange(len(J)), leaders)
     with ChunkPool(workers) as pool:
-        for k, b in enumerate(starts):
-            Db = Z[b:b + SAMPLE_BLOCK] * sigmas  # draw_samples' floats, one block at a time
-            Ja, part = J[active], np.empty(len(active))
 
-            def run(rows: slice, Ja: np.ndarray = Ja, Db: np.ndarray = Db, part: np.ndarray = part) -> None:
-                sq = _squared_norms(plan.split(Ja[rows]), Db, plan, rows.stop - rows.start, (index,))[index]
+        def block_sums(rows: np.ndarray, b: int) -> np.ndarray:
+            """Sums over block ``b`` of the values (mean) or squares (rms) at the poses ``rows``, (k,)."""
+            Ja, Db, part = J[rows], Z[b:b + SAMPLE_BLOCK] * sigmas, np.empty(len(rows))  # draw_samples' floats
+
+            def run(chunk_rows: slice) -> None:
+                sq = _squared_norms(plan.split(Ja[chunk_rows]), Db, plan, chunk_rows.stop - chunk_rows.start,
+                                    (index,))[index]
                 if statistic == "mean":
                     np.sqrt(sq, out=sq)
-                part[rows] = sq.sum(-1)
+                part[chunk_rows] = sq.sum(-1)
 
-            pool.run(len(active), min(chunk, -(-len(active) // max(workers, 1))), run)
-            total[active] += part
-            done += len(active)
+            pool.run(len(rows), min(chunk, -(-len(rows) // max(workers, 1))), run)
+            return part
+
+        for b in starts:  # the leaders in full: the largest of their estimates bounds the largest from below
+            total[leaders] += block_sums(leaders, b)
+        best = _final_bounds(total[leaders], center[leaders], lam[leaders, -1], statistic, n_samples, 0, eps)[0].max()
+        done = len(leaders) * len(starts)
+        for k, b in enumerate(starts):
             lo, hi = _final_bounds(total[active], center[active], lam[active, -1], statistic, n_samples,
-                                   n_samples - min(b + SAMPLE_BLOCK, n_samples), eps)
-            best = lo.max()
-            active = active[hi >= best - 1e-12 * abs(best)]  # the slack: round-off of the bounds
+                                   n_samples - b, eps)
+            top = max(best, lo.max(initial=-np.inf))
+            active = active[hi >= top - 1e-12 * abs(top)]  # the slack: round-off of the bounds
+            if active.size == 0:
+                break
+            total[active] += block_sums(active, b)
+            done += len(active)
             if progress is not None:
                 progress(k + 1, len(starts))
-    final = total[active] / n_samples
-    return float((final if statistic == "mean" else np.sqrt(final)).max()), done
+    final = _final_bounds(total[active], center[active], lam[active, -1], statistic, n_samples, 0, eps)[0]
+    return float(max(best, final.max(initial=-np.inf))), done
+
+
+LEADERS = 4
+"""Poses of the largest exact statistic that :func:`largest_estimate` samples in full first."""
 
 
 def _final_bounds(total: np.ndarray, center: np.ndarray, lam_max: np.ndarray, statistic: str, n: int, rest: int,
