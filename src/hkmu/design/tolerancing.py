@@ -1384,7 +1384,8 @@ class ToleranceDesign:
     monte_carlo : dict or None    ``samples``, ``seed``, ``worst`` and ``uniform_worst`` {index: SI} at the
                                   final designs, ``rounds`` of tightening, ``poses_sampled`` {run: count}
                                   of the ``poses`` (only those that can hold the largest estimate,
-                                  :func:`mc_candidate_rows`).
+                                  :func:`mc_candidate_rows`; for the mean and the RMS some of them are
+                                  dropped before any sample, :func:`_mc_worst`).
     """
 
     allocation: Allocation
@@ -1610,9 +1611,10 @@ def design_tolerances(model, tmap: ToolErrorMap, costs: Costs, spec: dict, stati
     """Allocate for a spec, check by Monte Carlo and tighten, and compare with uniform scaling.
 
     1. :func:`allocate` on the exact statistic.
-    2. Monte Carlo (``samples`` machines, fixed ``seed``) of the allocated set at every pose that
-       can hold the largest estimate (:func:`mc_candidate_rows`: the others' estimates are those
-       of a full run, and below the largest but with probability ~1e-12): if
+    2. Monte Carlo (``samples`` machines, fixed ``seed``) of the allocated set, each index at every
+       pose that can hold its largest estimate (:func:`mc_candidate_sets`, and for the mean and RMS
+       only as long as it can, :func:`_mc_worst`: the largest is that of a full run, the others
+       below it but with probability ~1e-12): if
        its estimate exceeds the spec somewhere (by more than ``SPEC_RTOL``), the limits are
        tightened by spec / estimate and the allocation solved again (at most ``max_rounds``
        times), so that the exact statistic and its Monte Carlo estimate both meet the spec.
