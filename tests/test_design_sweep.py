@@ -7,6 +7,7 @@ import math
 import os
 import signal
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -32,6 +33,16 @@ from hkmu.geometry.machine_file import load_machine, parse_toml, shipped_machine
 SWEEP = ["--vary", "base_radius_m=0.18:0.22:3", "--vary", "limbs.*.link_length_m=0.30:0.33:6",
          "--spec-um", "40", "--spec-deg", "0.01", "--grid", "5", "--quiet"]
 """A small sweep of the paper machine: 18 candidates (two tasks), with the tolerance cost."""
+
+
+def run_apart(*argv) -> int:
+    """``hkmu`` in a process of its own: Dask's clusters leave threads and signal state behind them that
+    would change how later tests in this process see their forked children."""
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "-m", "hkmu.cli", *argv], stdout=subprocess.DEVNULL,
+                          stderr=subprocess.PIPE, check=False).returncode
 
 
 def run(capsys, *argv):
@@ -129,7 +140,7 @@ def test_worker_processes_give_the_same_results_file(tmp_path, local_sweep):
 def test_dask_gives_the_same_results_files(tmp_path, local_sweep):
     pytest.importorskip("distributed")
     out = tmp_path / "dask"
-    assert main(["design", *SWEEP, "--out", str(out), "--engine", "dask", "--workers", "2"]) == 0
+    assert run_apart("design", *SWEEP, "--out", str(out), "--engine", "dask", "--workers", "2") == 0
     assert results(out) == results(local_sweep)
     if (local_sweep / "results.parquet").exists():
         assert (out / "results.parquet").read_bytes() == (local_sweep / "results.parquet").read_bytes()
@@ -156,16 +167,18 @@ def test_an_interrupted_sweep_resumes_to_the_same_results(tmp_path, local_sweep,
     assert code == 2 and "holds another sweep" in err and results(out) == results(local_sweep)
 
 
-def test_a_killed_dask_worker_loses_nothing(machine, tmp_path):
-    """Kill one of two LocalCluster workers after the first task: its tasks run again elsewhere,
-    every task's rows arrive once, and they are the rows of the local engine."""
-    distributed = pytest.importorskip("distributed")
+def killed_worker_run(out: str) -> None:
+    """Kill one of two LocalCluster workers after the first task's rows arrive; write every task's rows
+    as they arrived, and the local engine's, to ``out`` (JSON).  Run in a process of its own."""
+    import distributed
+
+    machine = load_machine(None)
     varies = [parse_vary("limbs.*.link_length_m=0.30:0.33:40")]
-    values = candidate_values(varies)
-    tasks = make_tasks(machine.raw, str(machine.source), varies, values,
+    tasks = make_tasks(machine.raw, str(machine.source), varies, candidate_values(varies),
                        SweepSettings(requirement=default_requirement(machine, 3)))
     expected = {t.index: run_task(t) for t in tasks}
     got: dict = {}
+    twice: list = []
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None,
                                   silence_logs=50) as cluster:
         pids = [w.process.pid for w in cluster.workers.values()]
@@ -173,14 +186,33 @@ def test_a_killed_dask_worker_loses_nothing(machine, tmp_path):
 
         def on_done(index, rows):
             with lock:
-                assert index not in got
+                if index in got:
+                    twice.append(index)
                 got[index] = rows
                 if len(got) == 1:
                     os.kill(pids[0], signal.SIGKILL)
 
         run_tasks(tasks, on_done, engine="dask", scheduler=cluster.scheduler_address, say=lambda t: None)
-    assert sorted(got) == sorted(expected)
-    assert json.dumps(got, sort_keys=True) == json.dumps(expected, sort_keys=True)
+    with open(out, "w") as f:
+        json.dump({"got": {str(k): v for k, v in got.items()}, "expected": {str(k): v for k, v in expected.items()},
+                   "twice": twice}, f, sort_keys=True)
+
+
+def test_a_killed_dask_worker_loses_nothing(tmp_path):
+    """Kill one of two LocalCluster workers after the first task: its tasks run again elsewhere,
+    every task's rows arrive once, and they are the rows of the local engine."""
+    import subprocess
+    import sys
+
+    pytest.importorskip("distributed")
+    out = tmp_path / "killed.json"
+    code = ("import sys; sys.path.insert(0, 'tests'); import test_design_sweep as t; "
+            f"t.killed_worker_run({str(out)!r})")
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=str(Path(__file__).resolve().parent.parent),
+                   capture_output=True)
+    doc = json.loads(out.read_text())
+    assert doc["twice"] == [] and sorted(doc["got"]) == sorted(doc["expected"])
+    assert json.dumps(doc["got"], sort_keys=True) == json.dumps(doc["expected"], sort_keys=True)
 
 
 @settings(max_examples=30, deadline=None)
@@ -232,7 +264,7 @@ def test_the_monte_carlo_accuracy_study_on_dask_gives_the_same_grid(tmp_path):
     pytest.importorskip("distributed")
     base = ["accuracy", "--workspace", "position", "--samples", "5000", "--grid", "7", "--no-plot", "--quiet"]
     assert main([*base, "--out", str(tmp_path / "local")]) == 0
-    assert main([*base, "--out", str(tmp_path / "dask"), "--engine", "dask", "--workers", "2"]) == 0
+    assert run_apart(*base, "--out", str(tmp_path / "dask"), "--engine", "dask", "--workers", "2") == 0
     name = "position_grid.csv"
     assert (tmp_path / "local" / name).read_bytes() == (tmp_path / "dask" / name).read_bytes()
 
@@ -241,7 +273,7 @@ def test_the_calibration_study_on_dask_gives_the_same_cases(tmp_path):
     pytest.importorskip("distributed")
     base = ["calibrate", "study", "--quick", "--quiet"]
     assert main([*base, "--processes", "0", "--out", str(tmp_path / "local")]) == 0
-    assert main([*base, "--out", str(tmp_path / "dask"), "--engine", "dask", "--workers", "2"]) == 0
+    assert run_apart(*base, "--out", str(tmp_path / "dask"), "--engine", "dask", "--workers", "2") == 0
 
     def cases(folder):
         doc = json.loads((folder / "calibration_study.json").read_text())

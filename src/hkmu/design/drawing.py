@@ -28,19 +28,3 @@ def drawing_values(t, errors) -> np.ndarray:
     mantissa = v / 10.0 ** k
     step = np.where(mantissa >= 5.0, 5.0, np.where(mantissa >= 2.0, 2.0, 1.0))
     return np.minimum(step * 10.0 ** k * unit, t)
-
-
-def drawing_check(design) -> dict:
-    """The drawing values of a :class:`hkmu.design.tolerancing.ToleranceDesign`: cost, worst statistics
-    (um, deg) over every pose of its grids, whether they meet the spec, and how many are below their
-    class's tightest bound."""
-    from hkmu.design.tolerancing import INDICES, SPEC_RTOL, _all_values, _user_key, _user_value
-
-    a = design.allocation
-    td = drawing_values(a.tolerances, design.errors)
-    values = _all_values(design.tmap, td, design.sigma_fraction, a.statistic)
-    worst = {i: float(np.max(values[i])) for i in INDICES}
-    meets = all(worst[i] <= s * (1 + SPEC_RTOL) for i, s in design.spec.items() if s is not None)
-    return {"rule": RULE, "tolerances": td, "cost": float(design.costs.value(td)),
-            "worst": {_user_key(i): _user_value(i, worst[i]) for i in INDICES}, "meets_spec": bool(meets),
-            "below_tightest": int(np.sum(td < design.costs.tightest * (1 - 1e-12)))}

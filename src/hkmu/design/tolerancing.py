@@ -84,6 +84,8 @@ from hkmu.core.choices import AFTER, COMPENSATION_METHODS, COST_MODELS, GROUPING
 from hkmu.core.exceptions import DataFileError, UsageError
 from hkmu.core.linalg import single_threaded_blas
 from hkmu.core.screws import ANGULAR, LINEAR
+from hkmu.design.drawing import RULE as DRAWING_RULE
+from hkmu.design.drawing import drawing_values
 from hkmu.statistics.accuracy import (
     PERCENTILE,
     SAMPLE_BLOCK,
@@ -1428,8 +1430,6 @@ class ToleranceDesign:
 
     def rows(self) -> list[dict]:
         """One row per error: shipped and allocated tolerance (um or deg), ratio, bound, cost."""
-        from hkmu.design.drawing import drawing_values
-
         a = self.allocation
         per = self.costs.per_error(a.tolerances)
         ratio = self.ratios()
@@ -1490,13 +1490,18 @@ class ToleranceDesign:
         }
 
     def _drawing(self) -> dict | None:
-        from hkmu.design.drawing import drawing_check
-
+        """The drawing values (:mod:`hkmu.design.drawing`): cost, worst statistics (um, deg) over every pose
+        of the grids, whether they meet the spec, how many are below their class's tightest bound."""
         if not self.feasible:
             return None
-        d = drawing_check(self)
-        d.pop("tolerances")
-        return d
+        a = self.allocation
+        td = drawing_values(a.tolerances, self.errors)
+        values = _all_values(self.tmap, td, self.sigma_fraction, a.statistic)
+        worst = {i: float(np.max(values[i])) for i in INDICES}
+        meets = all(worst[i] <= s * (1 + SPEC_RTOL) for i, s in self.spec.items() if s is not None)
+        return {"rule": DRAWING_RULE, "cost": float(self.costs.value(td)),
+                "worst": {_user_key(i): _user_value(i, worst[i]) for i in INDICES}, "meets_spec": bool(meets),
+                "below_tightest": int(np.sum(td < self.costs.tightest * (1 - 1e-12)))}
 
 
 COST_UNIT = ("relative units: an error's cost is w (1 + t_ref / t) with its class's weight w and reference t_ref "
