@@ -280,3 +280,11 @@ def test_the_calibration_study_on_dask_gives_the_same_cases(tmp_path):
         return [{k: v for k, v in c.items() if k != "seconds"} for c in doc["cases"]]
 
     assert cases(tmp_path / "dask") == cases(tmp_path / "local")
+
+
+def test_limbs_of_a_head_file_are_found_under_head():
+    tricept = load_machine("tricept_xy").raw
+    assert field_slots(tricept, "limbs.1.joints.0.point_m[1]") == field_slots(tricept,
+                                                                               "head.limbs.1.joints.0.point_m[1]")
+    new = with_fields(tricept, [parse_vary("limbs.*.joints.0.point_m[2]=-1:1")], [0.01])
+    assert {lb["joints"][0]["point_m"][2] for lb in new["head"]["limbs"]} == {0.01}

@@ -4,7 +4,8 @@ A **field** is a dotted path into the machine file (its TOML tables as read): ke
 indices (``limbs.0``), ``*`` for every item of a list (``limbs.*.link_length_m`` varies the same
 field of every limb together), an item of an array of tables by its ``name``
 (``serial.axes.d4.stroke_m``) and a component in brackets (``limbs.1.base_point_m[1]``,
-``stroke_m[1]``).  Two derived fields scale a file of ``[[limbs]]`` radially: ``base_radius_m``
+``stroke_m[1]``); in a file of ``[head]``, ``limbs...`` means ``head.limbs...``.  Two derived
+fields scale a file of ``[[limbs]]`` radially: ``base_radius_m``
 (every limb's ``base_point_m`` to that distance from the z axis) and ``platform_radius_m``
 (every ``platform_point_m``).
 
@@ -119,6 +120,8 @@ def field_slots(data: dict, path: str) -> list[tuple[Any, Any, int | None]]:
         return []
     slots: list = [(None, None, None)]
     steps = _steps(path)
+    if steps[0][0] not in data and isinstance(data.get("head"), dict) and steps[0][0] in data["head"]:
+        steps = [("head", None)] + steps  # limbs.1.joints.0.point_m[1] of a [head] file: head.limbs...
     nodes: list = [data]
     for i, (key, comp) in enumerate(steps):
         slots = [s for node in nodes for s in _children(node, key, path)]
