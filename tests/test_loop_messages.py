@@ -73,12 +73,12 @@ def test_fk_without_targets_says_actual_minus_nominal(capsys, loop, tmp_path):
     assert main(["fk", str(loop / "built.toml"), "--commands", str(loop / "corrected.csv"), "--targets",
                  str(loop / "targets.csv"), "--out", str(csv_out), "--quiet"]) == 0
     cols = header(csv_out)
-    for c in ("actual_axis_to_workpiece_x", "i", "j", "k", "target_error_distance_m", "target_error_axis_deg"):
+    for c in ("axis_to_workpiece_x", "i", "j", "k", "target_error_distance_m", "target_error_axis_deg"):
         assert c in cols
     with open(csv_out) as f:
         rows = list(csv.DictReader(line for line in f if not line.startswith("#")))
     for r in rows:  # the CL sense is the opposite of the axis towards the workpiece
-        assert float(r["k"]) == -float(r["actual_axis_to_workpiece_z"])
+        assert float(r["k"]) == -float(r["axis_to_workpiece_z"])
 
 
 def test_ik_batch_writes_the_columns_correct_writes(loop):
@@ -152,3 +152,11 @@ def test_negative_numbers_are_option_values(capsys, tmp_path):
     assert code == 0, err
     code, out, _ = run(capsys, "ik", "--pose", "-10,-20,-0.01,0,0.3", "--json")
     assert code == 0 and json.loads(out)["pose"]["psi_deg"] == -10
+
+
+def test_degrees_in_a_radian_column_are_named_as_such(capsys, tmp_path):
+    m = tmp_path / "pose.csv"
+    m.write_text("d1_m,d2_m,d3_m,d4_m,d5_m,x_m,y_m,z_m,rx_rad,ry_rad,rz_rad\n0.2,0.2,0.2,0,0,0,0,0.3,45,0,0\n")
+    code, _, err = run(capsys, "calibrate", "--measurements", str(m), "--out", str(tmp_path / "c.toml"))
+    assert code == 2 and err.strip() == (f"hkmu: error: {m}: row 1 (line 2): rx_rad: must be in [-10, 10], got 45 "
+                                         "(angles are in rad: 45 looks like degrees, 0.785398 rad)")

@@ -286,6 +286,15 @@ def write_measurements(path: str | Path, meas: Measurements, comments=()) -> Pat
     return _write_csv(path, header, cols, comments)
 
 
+def _unit_hint(column: str, value: float) -> str:
+    """A hint for a value out of range that looks like another unit: degrees in a ``_rad`` column, mm in ``_m``."""
+    if column.endswith("_rad") and abs(value) <= 360:
+        return f" (angles are in rad: {value:g} looks like degrees, {math.radians(value):.6g} rad)"
+    if column.endswith("_m") and abs(value / 1000) <= MAX_COORDINATE_M:
+        return f" (lengths are in m: {value:g} mm would be {value / 1000:g} m)"
+    return ""
+
+
 @dataclass(frozen=True, eq=False)
 class Table:
     """A parsed CSV: comments, header and the data rows as text, with their line numbers."""
@@ -322,7 +331,7 @@ class Table:
             if positive and not v > 0:
                 self.fail(i, name, f"must be > 0, got {t}")
             if within is not None and not within[0] <= v <= within[1]:
-                self.fail(i, name, f"must be in [{within[0]:g}, {within[1]:g}], got {t}")
+                self.fail(i, name, f"must be in [{within[0]:g}, {within[1]:g}], got {t}" + _unit_hint(name, v))
             out[i] = v
         return out
 

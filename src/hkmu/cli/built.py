@@ -246,7 +246,7 @@ def _write_fk_csv(out, motion, flagged, built, args, te=None):
             cols[f"{tag}_tool_{c}_m"] = np.where(ok, tool[:, k], np.nan)
     axis = motion.tool_axis(True)
     for k, c in enumerate("xyz"):
-        cols[f"actual_axis_to_workpiece_{c}"] = np.where(ok, axis[:, k], np.nan)
+        cols[f"axis_to_workpiece_{c}"] = np.where(ok, axis[:, k], np.nan)  # the actual one, as the JSON's
     for k, c in enumerate("ijk"):  # the CL sense: from the tool tip towards the spindle
         cols[c] = np.where(ok, -axis[:, k], np.nan)
     for k, c in enumerate(("dx_m", "dy_m", "dz_m", "rx_rad", "ry_rad", "rz_rad")):
