@@ -446,11 +446,16 @@ def standard_normals(n_samples: int, n_errors: int, seed: int = 0, *, workers: i
     run_chunks(len(Z), SAMPLE_BLOCK, draw, workers)
     Z = Z[:n_samples]
     Z.flags.writeable = False
-    if Z.nbytes <= NORMALS_KEPT_BYTES:
-        with _NORMALS_LOCK:
-            _NORMALS.clear()
-            _NORMALS[key] = Z
+    _keep(_NORMALS, key, Z)
     return Z
+
+
+def _keep(cache: dict, key, value: np.ndarray) -> None:
+    """Keep ``value`` (read-only) as the one entry of ``cache`` when it is at most :data:`NORMALS_KEPT_BYTES`."""
+    if value.nbytes <= NORMALS_KEPT_BYTES:
+        with _NORMALS_LOCK:
+            cache.clear()
+            cache[key] = value
 
 
 def _kept_samples(sigmas, n_samples: int, seed: int, workers: int, order: np.ndarray | None) -> np.ndarray:
@@ -465,10 +470,7 @@ def _kept_samples(sigmas, n_samples: int, seed: int, workers: int, order: np.nda
         return hit
     D = draw_samples(sigmas, n_samples, seed, workers=workers, order=order)
     D.flags.writeable = False
-    if D.nbytes <= NORMALS_KEPT_BYTES:
-        with _NORMALS_LOCK:
-            _SCALED.clear()
-            _SCALED[key] = D
+    _keep(_SCALED, key, D)
     return D
 
 
