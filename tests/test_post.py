@@ -307,3 +307,16 @@ def test_posted_program_without_errors_equals_nominal_inverse_kinematics(tilted_
     posted = post(nominal(m), program, PostSettings(offset=0.0))
     w = posted.rows["waypoint"]
     np.testing.assert_array_equal(posted.waypoints.d[w], posted.waypoints.nominal_d[w])
+
+
+@pytest.mark.parametrize("head", ["tricept_xy", "exechon_xy", "prs3_xy"])
+def test_every_shipped_head_posts_within_tolerance(head):
+    """A short five-axis pass on each head of joint chains (a drawn machine): within the tolerances."""
+    built = draw(load_machine(head), seed=1)
+    pts = [(-10, 0, 0), (10, 0, 0), (10, 4, 2)]
+    axes = [cam_axis(-8, -10), cam_axis(8, 10), cam_axis(0, 12)]
+    program = parse_cl(cl_program(pts, axes), "pass.cl", origin=(0, 0, 0.3))
+    posted = post(built, program, PostSettings(offset=0.0))
+    s = posted.summary()
+    assert s["corrected"] and s["blocks_written"] >= 3 and posted.stopped is None
+    assert s["deviation_after"]["max_um"] <= s["path_tol_um"] and s["deviation_after"]["max_axis_deg"] <= 0.01
