@@ -335,13 +335,6 @@ class ControlledPath:
     unresolved: np.ndarray
     rounds: int
 
-    def after(self, n_blocks: int) -> tuple[np.ndarray, np.ndarray]:
-        """Largest tool-point (m) and axis (rad) deviation per program block after subdivision, (N,) each."""
-        p, a = np.zeros(n_blocks), np.zeros(n_blocks)
-        np.maximum.at(p, self.block, self.point_m)
-        np.maximum.at(a, self.block, self.axis_rad)
-        return p, a
-
 
 def parts_needed(point_m, axis_rad, tol: Tolerance) -> np.ndarray:
     """Equal parts to cut a block into for its deviation to fall within ``tol`` (chord error ~ length^2), (N,)."""
@@ -350,7 +343,9 @@ def parts_needed(point_m, axis_rad, tol: Tolerance) -> np.ndarray:
 
 
 def _split(wp: Waypoints, ia, ib, u0, u1, n):
-    """New intended points cutting pieces ``ia -> ib`` into ``n`` equal parts; the parts' ends and ``u``."""
+    """New intended points cutting pieces ``ia -> ib`` into ``n`` equal parts: their points and axes, the
+    piece each belongs to, its position among the parts, each piece's first part, the part's piece, and
+    the parts' ``u`` on the program block."""
     total = int(n.sum())
     group = np.repeat(np.arange(len(n)), n - 1)
     offset = np.cumsum(n) - n
@@ -412,12 +407,11 @@ def control_path(built, wp: Waypoints, ia, ib, motion: Motion, tol: Tolerance, o
 
 def _cut_round(built, wp, pend, n, motion, tol, offset, reasons, reason, at):
     """One subdivision round: new corrected points, the new pieces and their deviations."""
-    point, axis, group, pos, _, whole, lo, hi = _split(wp, pend["ia"], pend["ib"], pend["u0"], pend["u1"], n)
+    point, axis, group, pos, first, whole, lo, hi = _split(wp, pend["ia"], pend["ib"], pend["u0"], pend["u1"], n)
     new, corr = corrected_waypoints(built, point, axis, offset)
     idx = wp.extend(new)
     total = int(n.sum())
     starts, ends = np.empty(total, int), np.empty(total, int)
-    first = np.cumsum(n) - n
     starts[first], ends[first + n - 1] = pend["ia"], pend["ib"]
     starts[pos], ends[pos - 1] = idx, idx
     for j in np.flatnonzero(~corr.reachable):  # an inserted point that cannot be reached
