@@ -288,3 +288,10 @@ def test_limbs_of_a_head_file_are_found_under_head():
                                                                                "head.limbs.1.joints.0.point_m[1]")
     new = with_fields(tricept, [parse_vary("limbs.*.joints.0.point_m[2]=-1:1")], [0.01])
     assert {lb["joints"][0]["point_m"][2] for lb in new["head"]["limbs"]} == {0.01}
+
+
+def test_an_output_that_is_a_file_is_refused(capsys, tmp_path):
+    f = tmp_path / "file"
+    f.write_text("x")
+    code, _, err = run(capsys, "design", "--vary", "base_radius_m=0.18:0.22:2", "--out", str(f), "--quiet")
+    assert code == 2 and err.startswith("hkmu: error: --out: ") and err.count("\n") == 1 and f.read_text() == "x"

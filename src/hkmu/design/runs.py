@@ -164,6 +164,10 @@ def task_path(out: Path, index: int) -> Path:
 
 def prepare_folder(out: Path, manifest: dict, restart: bool) -> list[int]:
     """Write the manifest, or check it against the folder's; the indices of the tasks already done."""
+    from hkmu.core.files import check_output_dir
+
+    out = check_output_dir(out, "--out", [MANIFEST, "results.csv", "results.parquet", "pareto.csv", "pareto.png",
+                                          "best.toml", "summary.json"])
     path = out / MANIFEST
     if path.exists():
         try:
