@@ -832,7 +832,7 @@ def test_monte_carlo_check_stops_within_the_spec_tolerance(model, tmap, costs, m
         calls.append(progress)
         return (next(estimates) if len(calls) <= len(excesses) else {"sigma_T": SPEC_T, "sigma_R": 0.0}), 1
 
-    monkeypatch.setattr(tl, "_mc_worst", fake_worst)
+    monkeypatch.setattr(tl.design, "_mc_worst", fake_worst)  # the module that calls it
     design = tl.design_tolerances(model, tmap, costs, spec, "mean", samples=8000, seed=3)
     assert design.monte_carlo["rounds"] == rounds
     assert len(calls) == rounds + 2  # the checks, then the uniform design's run
