@@ -11,6 +11,7 @@ import io
 import os
 import re
 import tempfile
+from pathlib import Path
 
 from hkmu.cli.app import main
 
@@ -82,5 +83,38 @@ def worked_loop() -> str:
     return "\n".join(lines + ["```"])
 
 
+POST_EXAMPLE = ("hkmu draw --seed 3 --out built.toml",
+                "hkmu post built.toml {example} --origin 0,0,0.2 --out sweep.nc --quiet")
+"""The README's post-processor example: a drawn machine posts the shipped CAM program."""
+
+
+def post_example() -> str:
+    """The README's block of ``hkmu post``: the summary table's title and rows."""
+    example = Path(__file__).resolve().parent.parent / "examples" / "tilted_sweep.cl"
+    with tempfile.TemporaryDirectory() as tmp:
+        here, columns = os.getcwd(), os.environ.get("COLUMNS")
+        os.environ["COLUMNS"] = "1000"
+        os.chdir(tmp)
+        try:
+            for command in POST_EXAMPLE:
+                code, text = _run(command.format(example=example))
+                if code != 0:
+                    raise RuntimeError(f"{command} failed ({code}): {text}")
+        finally:
+            os.chdir(here)
+            if columns is None:
+                os.environ.pop("COLUMNS")
+            else:
+                os.environ["COLUMNS"] = columns
+    lines = [line.rstrip() for line in text.splitlines()]
+    start = next(k for k, line in enumerate(lines) if line.strip().startswith("Posted "))
+    end = next(k for k, line in enumerate(lines) if line.startswith("┏"))
+    title = " ".join(line.strip() for line in lines[start:end])  # the table's title, wrapped to its width
+    rows = [line for line in lines if line.startswith("│")]
+    return "\n".join(["```text", title.replace(str(example), "examples/tilted_sweep.cl"), *rows, "```"])
+
+
 if __name__ == "__main__":
     print(worked_loop())
+    print()
+    print(post_example())
