@@ -1,7 +1,7 @@
 """The loop a machine builder runs, as the README shows it: draw, plan, simulate, calibrate, correct,
 verify.  ``python docs/worked_loop.py`` runs the commands in a temporary folder and prints the
-README's block (between its ``worked-loop`` markers); ``tests/test_docs.py`` runs it and checks
-that the README holds exactly this output, so the numbers cannot drift.
+README's blocks (between its ``worked-loop`` and ``post-example`` markers); ``tests/test_docs.py``
+runs it and checks that the README holds exactly this output, so the numbers cannot drift.
 """
 
 from __future__ import annotations
