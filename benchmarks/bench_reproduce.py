@@ -40,7 +40,8 @@ def reproduce(out: str, quick: bool, stages: list[str] | None = None) -> dict:
     report = _worktree.hkmu_module("io.report")
     main = _worktree.hkmu_module("cli.app").main
     if stages is not None:
-        report.STAGES = tuple(s for s in report.STAGES if s.name in stages)
+        study = getattr(report, "study", report)  # where the runner reads them (a module before the split)
+        study.STAGES = tuple(s for s in study.STAGES if s.name in stages)
     folder = Path(out) / "report"
     code = main(["reproduce", "--out", str(folder), "--quiet"] + (["--quick"] if quick else []))
     if code:

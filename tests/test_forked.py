@@ -234,7 +234,7 @@ def test_stages_that_need_nothing_run_alongside_with_the_same_report(tmp_path, m
     stages = (report.Stage("first", stage("first"), "first"),
               report.Stage("alone", stage("alone"), "alone", alone=True),
               report.Stage("last", stage("last"), "last"))
-    monkeypatch.setattr(report, "STAGES", stages)
+    monkeypatch.setattr(report.study, "STAGES", stages)
     s = report.reproduce(None, tmp_path / "r", coarse_settings(), processes=processes)
     assert [s[k] for k in ("first", "alone", "last")] == [{"name": k} for k in ("first", "alone", "last")]
     assert list(s["timings_s"]) == ["first", "alone", "last", "report"]

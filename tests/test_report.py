@@ -176,7 +176,7 @@ def test_a_failing_stage_fails_at_the_first_stage_and_leaves_the_previous_report
     def boom(ctx):
         raise RuntimeError("stage failed")
 
-    monkeypatch.setattr(report, "STAGES", (report.Stage("workspace", boom, "workspace"),) + STAGES[1:])
+    monkeypatch.setattr(report.study, "STAGES", (report.Stage("workspace", boom, "workspace"),) + STAGES[1:])
     with pytest.raises(RuntimeError, match="stage failed"):
         report.reproduce(None, out, coarse_settings(), progress=lambda name, k, n: seen.append(name))
     assert seen == ["workspace"]
@@ -200,7 +200,7 @@ def test_adding_a_stage_is_one_function_and_one_line(tmp_path, monkeypatch):
     def stage_extra(ctx):
         return _Extra(ctx.machine.name)
 
-    monkeypatch.setattr(report, "STAGES", (report.Stage("extra", stage_extra, "extra"),))
+    monkeypatch.setattr(report.study, "STAGES", (report.Stage("extra", stage_extra, "extra"),))
     steps = []
     s = report.reproduce(None, tmp_path / "r", coarse_settings(),
                          progress=lambda name, k, n: steps.append((name, k, n)))
@@ -223,7 +223,7 @@ def test_summary_json_is_strict_json(tmp_path, monkeypatch):
         def render(self, out):
             out.p("nothing")
 
-    monkeypatch.setattr(report, "STAGES", (report.Stage("undefined", lambda ctx: Undefined(), "undefined"),))
+    monkeypatch.setattr(report.study, "STAGES", (report.Stage("undefined", lambda ctx: Undefined(), "undefined"),))
     report.reproduce(None, tmp_path / "r", coarse_settings())
     text = (tmp_path / "r" / "summary.json").read_text()
     assert "NaN" not in text and "Infinity" not in text

@@ -434,7 +434,7 @@ def _fake_study(machine, out, settings, progress, paper):
 
 
 def test_reproduce_refuses_a_folder_that_is_not_a_report(capsys, tmp_path, monkeypatch):
-    monkeypatch.setattr(report, "_run_study", _fake_study)
+    monkeypatch.setattr(report.study, "_run_study", _fake_study)
     home = tmp_path / "home"
     home.mkdir()
     (home / "thesis.tex").write_text("years of work")
@@ -447,7 +447,7 @@ def test_reproduce_refuses_a_folder_that_is_not_a_report(capsys, tmp_path, monke
 
 
 def test_reproduce_replaces_only_its_own_report(capsys, tmp_path, monkeypatch):
-    monkeypatch.setattr(report, "_run_study", _fake_study)
+    monkeypatch.setattr(report.study, "_run_study", _fake_study)
     out = tmp_path / "study"
     out.mkdir()
     (out / "report.html").write_text("old")
@@ -471,7 +471,7 @@ def test_ctrl_c_is_one_line_exit_130_and_removes_the_temporary_folder(capsys, tm
         (out / "partial.png").write_bytes(b"half")
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(report, "_run_study", interrupted)
+    monkeypatch.setattr(report.study, "_run_study", interrupted)
     out = tmp_path / "study"
     out.mkdir()
     (out / "summary.json").write_text("previous")
@@ -488,7 +488,7 @@ def _dead_pid() -> int:
 
 
 def test_stale_temporary_folders_of_killed_runs_are_removed(capsys, tmp_path, monkeypatch):
-    monkeypatch.setattr(report, "_run_study", _fake_study)
+    monkeypatch.setattr(report.study, "_run_study", _fake_study)
     dead = tmp_path / f".study{report.TMP_TAG}{_dead_pid()}-abcd1234"
     live = tmp_path / f".study{report.TMP_TAG}{os.getppid()}-efgh5678"  # a running process (the parent)
     other = tmp_path / f".other{report.TMP_TAG}{_dead_pid()}-ijkl9012"  # another output's: not ours to judge
