@@ -55,31 +55,43 @@ def _shown(text: str) -> list[str]:
     return [_round_off(line.strip()) for line in text.splitlines() if line.strip().startswith(KEEP)]
 
 
-def worked_loop() -> str:
-    """The README's block: each command with the summary lines it printed."""
-    lines = ["```text"]
+@contextlib.contextmanager
+def _in_temporary_folder():
+    """Run in a new empty folder, with a console wide enough for one line per message."""
+    here, columns = os.getcwd(), os.environ.get("COLUMNS")
     with tempfile.TemporaryDirectory() as tmp:
-        here, columns = os.getcwd(), os.environ.get("COLUMNS")
-        os.environ["COLUMNS"] = "1000"  # no wrapping: one line per message
+        os.environ["COLUMNS"] = "1000"
         os.chdir(tmp)
         try:
-            with open("targets.csv", "w") as f:
-                f.write(TARGETS)
-            lines.append("$ printf '" + TARGETS.replace("\n", "\\n") + "' > targets.csv")
-            for what, command in STEPS:
-                code, text = _run(command)
-                if code != 0:
-                    raise RuntimeError(f"{command} failed ({code}): {text}")
-                if what:
-                    lines.append(f"# {what}")
-                lines.append(f"$ {command}")
-                lines += _shown(text)
+            yield
         finally:
             os.chdir(here)
             if columns is None:
                 os.environ.pop("COLUMNS")
             else:
                 os.environ["COLUMNS"] = columns
+
+
+def _checked(command: str) -> str:
+    code, text = _run(command)
+    if code != 0:
+        raise RuntimeError(f"{command} failed ({code}): {text}")
+    return text
+
+
+def worked_loop() -> str:
+    """The README's block: each command with the summary lines it printed."""
+    lines = ["```text"]
+    with _in_temporary_folder():
+        with open("targets.csv", "w") as f:
+            f.write(TARGETS)
+        lines.append("$ printf '" + TARGETS.replace("\n", "\\n") + "' > targets.csv")
+        for what, command in STEPS:
+            text = _checked(command)
+            if what:
+                lines.append(f"# {what}")
+            lines.append(f"$ {command}")
+            lines += _shown(text)
     return "\n".join(lines + ["```"])
 
 
@@ -91,21 +103,9 @@ POST_EXAMPLE = ("hkmu draw --seed 3 --out built.toml",
 def post_example() -> str:
     """The README's block of ``hkmu post``: the summary table's title and rows."""
     example = Path(__file__).resolve().parent.parent / "examples" / "tilted_sweep.cl"
-    with tempfile.TemporaryDirectory() as tmp:
-        here, columns = os.getcwd(), os.environ.get("COLUMNS")
-        os.environ["COLUMNS"] = "1000"
-        os.chdir(tmp)
-        try:
-            for command in POST_EXAMPLE:
-                code, text = _run(command.format(example=example))
-                if code != 0:
-                    raise RuntimeError(f"{command} failed ({code}): {text}")
-        finally:
-            os.chdir(here)
-            if columns is None:
-                os.environ.pop("COLUMNS")
-            else:
-                os.environ["COLUMNS"] = columns
+    with _in_temporary_folder():
+        for command in POST_EXAMPLE:
+            text = _checked(command.format(example=example))
     lines = [line.rstrip() for line in text.splitlines()]
     start = next(k for k, line in enumerate(lines) if line.strip().startswith("Posted "))
     end = next(k for k, line in enumerate(lines) if line.startswith("┏"))
