@@ -6,7 +6,7 @@ import pickle
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.optimize import linprog, minimize
 
@@ -306,6 +306,28 @@ def test_interior_point_against_slsqp():
                    options={"ftol": 1e-14, "maxiter": 1000})
     assert np.all(A @ x <= 1 + 1e-9) and np.all((x >= lo) & (x <= hi))
     assert fun(x)[0] == pytest.approx(ref.fun, rel=1e-8)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), m=st.integers(1, 400))
+def test_the_working_set_interior_point_solves_the_full_problem(seed, m):
+    """Started from the rows near active at x0 (possibly none), grown by the violated ones: the same
+    solution as the interior point on every row, and feasible for every row."""
+    rng = np.random.default_rng(seed)
+    n = 8
+    A = np.abs(rng.standard_normal((m, n))) * rng.uniform(0.02, 1.0, (m, 1)) / n
+    lo, hi = np.full(n, 0.05), np.full(n, 20.0)
+    w = np.exp(rng.normal(0, 1, n))
+
+    def fun(x):
+        return float((w / np.sqrt(x)).sum()), -0.5 * w / x**1.5, 0.75 * w / x**2.5
+
+    x0 = np.full(n, 0.1)
+    full = tl._interior_point(fun, A, lo, hi, x0)
+    x = tl._working_set_interior_point(fun, A, lo, hi, x0)
+    assert np.all(A @ x <= 1 + 1e-9) and np.all((x >= lo) & (x <= hi))
+    assert fun(x)[0] == pytest.approx(fun(full)[0], rel=1e-9)
+    np.testing.assert_allclose(x, full, rtol=1e-5)
 
 
 ALLOCATION_CASES = [("mean", "reciprocal"), (tl.P_KEY, "exponential"), ("rms", "reciprocal")]

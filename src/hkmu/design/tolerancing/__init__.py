@@ -73,6 +73,7 @@ from hkmu.design.tolerancing.allocation import _initial_rows as _initial_rows
 from hkmu.design.tolerancing.allocation import _interior_point as _interior_point
 from hkmu.design.tolerancing.allocation import _pull_inside as _pull_inside
 from hkmu.design.tolerancing.allocation import _start as _start
+from hkmu.design.tolerancing.allocation import _working_set_interior_point as _working_set_interior_point
 from hkmu.design.tolerancing.allocation import allocate as allocate
 from hkmu.design.tolerancing.allocation import kkt_check as kkt_check
 from hkmu.design.tolerancing.allocation import uniform_scale as uniform_scale

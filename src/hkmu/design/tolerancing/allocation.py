@@ -207,7 +207,7 @@ def _interior_point(fun, A, lo, hi, x0, tol: float = 1e-12, maxiter: int = 200) 
         mu = (s @ z + sl @ zl + su @ zu) / n_comp
         g, h = fun(x)[1:]
         rd, rp = g + A.T @ z - zl + zu, A @ x + s - 1.0
-        small = np.abs(rd).max() < 100 * tol * max(1.0, np.abs(g).max()) and np.abs(rp).max() < 100 * tol
+        small = np.abs(rd).max() < 100 * tol * max(1.0, np.abs(g).max()) and np.abs(rp).max(initial=0.0) < 100 * tol
         if (mu < tol and small) or alpha < 1e-10:  # converged, or stalled at the round-off floor
             break
         H = (A.T * (z / s)) @ A
@@ -229,6 +229,34 @@ def _interior_point(fun, A, lo, hi, x0, tol: float = 1e-12, maxiter: int = 200) 
             alpha *= 0.5
         point = tuple(p + alpha * d for p, d in zip(point, step, strict=True))
     return np.clip(point[0], lo, hi)
+
+
+WORKING_MARGIN = 0.1
+"""Rows of ``A x <= 1`` with ``A x > 1 - WORKING_MARGIN`` at the start make the first working set of
+:func:`_working_set_interior_point`."""
+
+
+def _working_set_interior_point(fun, A, lo, hi, x0, tol: float = 1e-12) -> np.ndarray:
+    """:func:`_interior_point` on a working set of the rows of ``A x <= 1``, grown until no row is violated.
+
+    The problem on a subset of the rows is a relaxation of the full one, so its solution, once it
+    meets every row (to the interior point's own feasibility tolerance ``100 tol``), is the full
+    problem's solution.  The first set holds the rows within ``WORKING_MARGIN`` of being active at
+    ``x0``; each round adds the ``2 n`` most violated rows.  Only the poses near the spec are ever
+    in the set, so each Newton step costs a small share of the full ``A^T D A``.
+
+    ``A`` (m, n), ``x0`` (n,) inside the box; returns ``x`` (n,).
+    """
+    m, n = A.shape
+    rows = np.flatnonzero(A @ np.clip(x0, lo, hi) > 1.0 - WORKING_MARGIN)
+    while True:
+        x = _interior_point(fun, A[rows], lo, hi, x0, tol=tol)
+        r = A @ x
+        r[rows] = -math.inf
+        over = np.flatnonzero(r > 1.0 + 100 * tol)
+        if not over.size:
+            return x
+        rows = np.union1d(rows, over[np.argsort(-r[over])[:2 * n]])
 
 
 def _tangent_rows(tmap, v, f, statistic, spec, vref):
@@ -256,7 +284,7 @@ def _solve_mm(tmap, costs, spec, statistic, f, t0, max_outer: int = 40, rtol: fl
     """Successive linearisation in the variances (majorise-minimise for the mean, exact for the RMS).
 
     Each step minimises the convex separable cost in ``v`` subject to the linear rows of
-    :func:`_tangent_rows` at the current point (:func:`_interior_point`), until the cost
+    :func:`_tangent_rows` at the current point (:func:`_working_set_interior_point`), until the cost
     changes by less than ``rtol``.  Returns ``(t, outer iterations)``.
     """
     vref = variances(costs.reference, f)
@@ -272,7 +300,7 @@ def _solve_mm(tmap, costs, spec, statistic, f, t0, max_outer: int = 40, rtol: fl
     while outer < max_outer:
         outer += 1
         A = _tangent_rows(tmap, x * vref, f, statistic, spec, vref)
-        x = _interior_point(fun, A, lo, hi, x)
+        x = _working_set_interior_point(fun, A, lo, hi, x)
         cost = fun(x)[0]
         if statistic == "rms" or abs(last - cost) <= rtol * cost:
             break
