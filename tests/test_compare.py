@@ -70,3 +70,44 @@ def test_compare_refuses_a_bad_grid_with_one_line(capsys):
     assert main(["compare", "hkmu_2pru_prs_xy", "--points", "1"]) == 2
     assert capsys.readouterr().err == ("hkmu: error: --points: must be in [3, 41], got 1 (points per axis of each "
                                        "grid plane)\n")
+
+
+def _study_only_file(tmp_path, machine_name: str):
+    """A file holding only the ``[study]`` table of a shipped machine."""
+    from hkmu.geometry.machine_file import toml_text
+
+    path = tmp_path / "grids.toml"
+    path.write_text(toml_text({"study": load_machine(machine_name).raw["study"]}))
+    return path
+
+
+def test_a_study_table_alone_gives_the_same_common_grids_as_its_machine(tmp_path):
+    from hkmu.geometry.machine_file import load_grids
+    from hkmu.io.compare import workspace_row
+
+    paper, prs3 = load_machine(), load_machine("prs3_xy")
+    common = load_grids(_study_only_file(tmp_path, "prs3_xy"), paper)
+    assert common.source == str(tmp_path / "grids.toml") and common.tolerances is paper.tolerances
+    for m in (paper, prs3):
+        by_file, by_machine = workspace_row(m, common, 5), workspace_row(m, prs3, 5)
+        assert by_file == by_machine
+    assert by_file["common_orientation_reachable_pct"] == by_file["orientation_reachable_pct"]
+
+
+def test_a_bad_study_table_is_refused_with_one_line(tmp_path, capsys):
+    path = _study_only_file(tmp_path, "prs3_xy")
+    path.write_text(path.read_text().replace("n = 21", "n = 1", 1))
+    assert main(["compare", "hkmu_2pru_prs_xy", "--grid", str(path), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"hkmu: error: {path}: study.orientation.n: ") and err.count("\n") == 1
+    assert not (tmp_path / "out").exists()
+
+
+def test_same_tolerances_are_the_first_machines_whatever_the_grid():
+    """The common grids change the workspace rows only: the tolerance classes stay the first machine's."""
+    settings = replace(SMALL, spec_um=None, spec_deg=None, same_tolerances=True)
+    paper, prs3 = load_machine(), load_machine("prs3_xy")
+    plain = compare([paper, prs3], settings)["machines"][1]
+    gridded = compare([paper, prs3], settings, common_grid=prs3)["machines"][1]
+    assert plain["accuracy"] == gridded["accuracy"] and plain["calibration"] == gridded["calibration"]
+    assert plain["workspace"] != gridded["workspace"]

@@ -10,7 +10,7 @@ DEFAULT_DIR = "hkmu-out/compare"
 
 def cmd_compare(args) -> int:
     from hkmu.core.files import check_report_dir
-    from hkmu.geometry.machine_file import load_machine
+    from hkmu.geometry.machine_file import load_grids, load_machine
     from hkmu.io.compare import CompareSettings, compare, table_rows, write_comparison
 
     if len(args.machines) < 1:
@@ -22,7 +22,7 @@ def cmd_compare(args) -> int:
         check_range(args.spec_deg, "--spec-deg", 1e-6, 10.0, "deg")
     out_dir = check_report_dir(_out_dir(args.out, DEFAULT_DIR), "--out", markers=("compare.json", "compare.html"))
     machines = [load_machine(m) for m in args.machines]
-    common = load_machine(args.grid) if args.grid else None
+    common = load_grids(args.grid, machines[0]) if args.grid else None
     settings = CompareSettings(grid=args.points, spec_um=args.spec_um, spec_deg=args.spec_deg,
                                same_tolerances=args.same_tolerances)
     with progress_bar("comparison", enabled=not args.quiet) as update:
@@ -67,8 +67,9 @@ def register(add) -> None:
                                                                 "(default 0.01)")
     p.add_argument("--same-tolerances", action="store_true",
                    help="every machine with the first machine's tolerance classes (else each file's own)")
-    p.add_argument("--grid", metavar="MACHINE", help="the machine (file or shipped name) whose study grids are the "
-                                                    "common grids (default: the first machine)")
+    p.add_argument("--grid", metavar="FILE", help="the common grids: a file holding a [study] table, or a machine "
+                                                 "(file or shipped name) whose study grids they are (default: the "
+                                                 "first machine's)")
     p.add_argument("--points", type=int, default=11, help="points per axis of each grid plane (default 11)")
     p.add_argument("--out", help=f"output folder (default {DEFAULT_DIR})")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -782,6 +782,25 @@ def load_machine(path: str | Path | None = None) -> Machine:
     return machine_from_dict(parse_toml(read_text_file(p, source), source), source)
 
 
+def load_grids(path: str | Path, machine: Machine) -> Machine:
+    """The study grids a file gives, as ``machine`` with them: a file holding only a ``[study]``
+    table (grids for comparing heads), or a machine file or shipped machine's name, whose study grids
+    (the ``[study]`` table, derived ones or the paper's) are taken whole.  ``source`` names the file.
+
+    Raises
+    ------
+    MachineFileError
+        As :func:`load_machine`, and for an invalid ``[study]`` table.
+    """
+    from dataclasses import replace
+
+    p, source = machine_path(path)
+    data = parse_toml(read_text_file(p, source), source)
+    if set(data) == {"study"}:
+        return replace(machine, study=_parse_study(_Reader(source, data, "", {"study"})), source=source)
+    return machine_from_dict(data, source)
+
+
 def _csv_overrides(text: str, source: str, overrides: dict[str, float]) -> dict[str, float]:
     """Rows ``name,tolerance`` (m or deg) of a tolerance CSV, merged into ``overrides`` (SI)."""
     import csv

@@ -136,9 +136,11 @@ def tolerance_row(model: ErrorModel, settings: CompareSettings) -> dict:
             "binding": len(d["binding"]), "binding_errors": sorted(d["binding"])}
 
 
-def _machine_row(m: Machine, common: Machine, settings: CompareSettings, report: Callable[[str, int], None]) -> dict:
-    """Every group of one machine (see the module docstring)."""
-    mt = _with_tolerances(m, common) if settings.same_tolerances else m
+def _machine_row(m: Machine, common: Machine, reference: Machine, settings: CompareSettings,
+                 report: Callable[[str, int], None]) -> dict:
+    """Every group of one machine (see the module docstring): ``common`` gives the common grids,
+    ``reference`` the tolerance classes of ``settings.same_tolerances``."""
+    mt = _with_tolerances(m, reference) if settings.same_tolerances else m
     model = ErrorModel(mt)
     row: dict = {"machine": m.name, "source": m.source, "head": m.head.letters}
     works = (("workspace", lambda: workspace_row(m, common, settings.grid)),
@@ -156,8 +158,8 @@ def _machine_row(m: Machine, common: Machine, settings: CompareSettings, report:
 def compare(machines: list[Machine], settings: CompareSettings = CompareSettings(),
             progress: Callable[[str, int, int], None] | None = None, common_grid: Machine | None = None) -> dict:
     """The comparison of ``machines``: ``{"machines": [row per machine], ...}``.  The common grids are the
-    study grids of ``common_grid`` (default the first machine), which with ``settings.same_tolerances``
-    also gives the tolerance classes."""
+    study grids of ``common_grid`` (default the first machine); with ``settings.same_tolerances`` every
+    machine gets the first machine's tolerance classes."""
     report = progress or (lambda what, k, n: None)
     common = machines[0] if common_grid is None else common_grid
     rows = []
@@ -166,7 +168,7 @@ def compare(machines: list[Machine], settings: CompareSettings = CompareSettings
         def step(group: str, j: int, k: int = k, m: Machine = m) -> None:
             report(f"{m.source}: {group}", 5 * k + j, steps)
 
-        rows.append(_machine_row(m, common, settings, step))
+        rows.append(_machine_row(m, common, machines[0], settings, step))
     report("done", steps, steps)
     return {"common_grid_of": common.source, "same_tolerances": settings.same_tolerances,
             "settings": settings.__dict__, "machines": rows}
