@@ -512,7 +512,8 @@ def test_each_index_is_sampled_only_at_its_own_candidates(model, tmap, f):
 def test_the_largest_estimate_dropping_poses_block_by_block_is_the_full_maximum(model, tmap, f, statistic):
     """Branch and bound over the sample blocks: the same float as the maximum over a full run at every
     pose, with fewer products than every pose x every block; chunks and threads change nothing."""
-    from hkmu.statistics.accuracy import SAMPLE_BLOCK, largest_estimate
+    from hkmu.statistics.accuracy import SAMPLE_BLOCK
+    from hkmu.statistics.largest import largest_estimate
 
     t = model.tolerances * np.where(np.arange(len(model.tolerances)) % 3 == 0, 0.5, 1.0)
     n = 6 * SAMPLE_BLOCK + 123  # a short last block

@@ -8,8 +8,9 @@
   pose is evaluated against all of them with one matrix product per chunk of poses
   (two worker threads with single-threaded BLAS); results do not depend on the chunking.  One
   index alone multiplies only its rows of the maps (the same floats).
-* :func:`largest_estimate`: the largest estimate of the mean or RMS of one index over poses, the
-  poses that cannot hold it dropped block by block of samples (the same float as the full run's).
+* :func:`hkmu.statistics.largest.largest_estimate` (its own module): the largest estimate of the
+  mean or RMS of one index over poses, the poses that cannot hold it dropped block by block of
+  samples (the same float as the full run's).
 * :func:`exact_norm_stats`: the twist is Gaussian with covariance ``J Sigma J^T``, so the
   mean, RMS and percentiles of the norm of its 3-D parts follow without sampling (a
   quadrature over the sphere in the eigenbasis of the 3 x 3 covariance).
@@ -31,7 +32,7 @@ import numpy as np
 from hkmu import paper
 from hkmu.core.distributions import chi2_quantile, special
 from hkmu.core.limits import MAX_SAMPLES  # noqa: F401  (re-exported: the bound of a study)
-from hkmu.core.linalg import THREADS, ChunkPool, run_chunks, single_threaded_blas
+from hkmu.core.linalg import THREADS, run_chunks, single_threaded_blas
 from hkmu.core.screws import ANGULAR, LINEAR
 from hkmu.geometry.kinematics import inverse_kinematics
 from hkmu.model.errors import ErrorModel
@@ -571,116 +572,6 @@ def _monte_carlo(J: np.ndarray, sigmas, n_samples: int, seed: int, percentile: f
 
     run_chunks(P, chunk, run, workers)
     return out
-
-
-def largest_estimate(J, sigmas, n_samples: int, seed: int, index: str, statistic: str, lam, *, eps: float,
-                     chunk: int = 32, workers: int = THREADS, progress: Callable[[int, int], None] | None = None
-                     ) -> tuple[float, int]:
-    r"""The largest Monte Carlo estimate of ``statistic`` of ``index`` over the poses of J: the same float as
-    the maximum of :func:`monte_carlo`'s, sampling the poses that can still hold it, block by block.
-
-    After the first ``r`` of the ``N`` samples (whole blocks of ``SAMPLE_BLOCK``) a pose's final
-    estimate is its sum so far and that of the other ``R = N - r`` samples, independent of them: their
-    mean of :math:`\lVert x\rVert` is :math:`\sqrt{\lambda_{max}/R}`-Lipschitz in the standard normal
-    draws behind them, so it leaves :math:`E\lVert x\rVert \pm t`, :math:`t = \sqrt{2\lambda_{max}
-    \ln(1/\epsilon) / R}`, with probability below :math:`\epsilon` on each side (their RMS, likewise
-    about :math:`[\sqrt{\operatorname{tr} C - \lambda_{max}/R}, \sqrt{\operatorname{tr} C}]`, as in
-    :func:`hkmu.design.tolerancing.mc_estimate_bounds`).  Before each block, a pose whose final
-    estimate is then bounded below the largest final estimate of the ``LEADERS`` poses of the largest
-    exact statistic, sampled in full first, or below another pose's lower bound, is dropped.  The sums
-    are those of :func:`monte_carlo`'s tallies (the same products, see :meth:`RowPlan.restricted`, and
-    block sums), so the largest is the same float.
-
-    Parameters
-    ----------
-    J : ndarray (P, 6, n)
-        Error maps of the poses that can hold the largest estimate (P >= 1).
-    sigmas : ndarray (n,)
-        Standard deviations of the errors, SI.
-    n_samples, seed : int
-        As :func:`monte_carlo`.
-    index : {"sigma_T", "sigma_R"}
-    statistic : {"mean", "rms"}
-    lam : ndarray (P, 3)
-        Ascending eigenvalues of the index's 3 x 3 covariance at each pose, m^2 or rad^2.
-    eps : float
-        Probability per pose, side and block that a bound fails.
-    chunk, workers : int
-        Poses per product and threads (results do not depend on them).
-    progress : callable(done, total), optional
-        Blocks done of all.
-
-    Returns
-    -------
-    largest : float
-        The largest estimate, m (``sigma_T``) or rad (``sigma_R``).
-    pose_blocks : int
-        How many (pose, block) products were computed (of P x blocks).
-    """
-    if statistic not in ("mean", "rms") or index not in INDICES:
-        raise ValueError(f"the largest estimate is of the mean or rms of {', '.join(INDICES)}, got {statistic!r}, "
-                         f"{index!r}")
-    J = np.ascontiguousarray(J, dtype=float)
-    lam = np.maximum(np.asarray(lam, float), 0.0)
-    plan = row_plan(np.ones(J.shape[-2:], bool)).restricted((index,))
-    Z, sigmas = standard_normals(n_samples, J.shape[-1], seed, workers=workers), np.asarray(sigmas, float)
-    center = norm_mean(lam) if statistic == "mean" else lam.sum(-1)
-    total, starts = np.zeros(len(J)), range(0, n_samples, SAMPLE_BLOCK)
-    leaders = np.argsort(-center, kind="stable")[:LEADERS]
-    active = np.setdiff1d(np.arange(len(J)), leaders)
-    with ChunkPool(workers) as pool:
-
-        def block_sums(rows: np.ndarray, b: int) -> np.ndarray:
-            """Sums over block ``b`` of the values (mean) or squares (rms) at the poses ``rows``, (k,)."""
-            Ja, Db, part = J[rows], Z[b:b + SAMPLE_BLOCK] * sigmas, np.empty(len(rows))  # draw_samples' floats
-
-            def run(chunk_rows: slice) -> None:
-                sq = _squared_norms(plan.split(Ja[chunk_rows]), Db, plan, chunk_rows.stop - chunk_rows.start,
-                                    (index,))[index]
-                if statistic == "mean":
-                    np.sqrt(sq, out=sq)
-                part[chunk_rows] = sq.sum(-1)
-
-            pool.run(len(rows), min(chunk, -(-len(rows) // max(workers, 1))), run)
-            return part
-
-        for b in starts:  # the leaders in full: the largest of their estimates bounds the largest from below
-            total[leaders] += block_sums(leaders, b)
-        best = _final_bounds(total[leaders], center[leaders], lam[leaders, -1], statistic, n_samples, 0, eps)[0].max()
-        done = len(leaders) * len(starts)
-        for k, b in enumerate(starts):
-            lo, hi = _final_bounds(total[active], center[active], lam[active, -1], statistic, n_samples,
-                                   n_samples - b, eps)
-            top = max(best, lo.max(initial=-np.inf))
-            active = active[hi >= top - 1e-12 * abs(top)]  # the slack: round-off of the bounds
-            if active.size == 0:
-                break
-            total[active] += block_sums(active, b)
-            done += len(active)
-            if progress is not None:
-                progress(k + 1, len(starts))
-    final = _final_bounds(total[active], center[active], lam[active, -1], statistic, n_samples, 0, eps)[0]
-    return float(max(best, final.max(initial=-np.inf))), done
-
-
-LEADERS = 4
-"""Poses of the largest exact statistic that :func:`largest_estimate` samples in full first."""
-
-
-def _final_bounds(total: np.ndarray, center: np.ndarray, lam_max: np.ndarray, statistic: str, n: int, rest: int,
-                  eps: float) -> tuple[np.ndarray, np.ndarray]:
-    """Bounds (lo, hi), each (k,), of the final estimates of ``statistic`` over ``n`` samples from the sums
-    ``total`` (k,) of the first ``n - rest`` (values for the mean, squares for the RMS) and the exact
-    ``center`` (k,) (mean; mean square); see :func:`largest_estimate`."""
-    if rest == 0:
-        final = total / n
-        final = final if statistic == "mean" else np.sqrt(final)
-        return final, final
-    t = np.sqrt(2.0 * lam_max * math.log(1.0 / eps) / rest)
-    if statistic == "mean":
-        return (total + rest * (center - t)) / n, (total + rest * (center + t)) / n
-    low = np.maximum(np.sqrt(np.maximum(center - lam_max / rest, 0.0)) - t, 0.0)
-    return np.sqrt((total + rest * low**2) / n), np.sqrt((total + rest * (np.sqrt(center) + t) ** 2) / n)
 
 
 INDICES = ("sigma_T", "sigma_R")

@@ -26,9 +26,9 @@ from hkmu.statistics.accuracy import (
     SAMPLE_BLOCK,
     OrderStatistic,
     exact_norm_stats,
-    largest_estimate,
     norm_mean,
 )
+from hkmu.statistics.largest import largest_estimate
 
 
 @dataclass(frozen=True, eq=False)
@@ -268,7 +268,7 @@ def _mc_worst(tmap, t, f, statistic, samples, seed, progress) -> tuple[dict, int
     (:func:`mc_candidate_sets`), with only its rows of the maps (the same floats as a run of both
     indices at every pose); both in one run where the two sets are the same.  For the mean and the
     RMS of a map sampled as it is, the poses are further dropped block by block of samples once they
-    cannot hold it (:func:`hkmu.statistics.accuracy.largest_estimate`, each block's bounds at
+    cannot hold it (:func:`hkmu.statistics.largest.largest_estimate`, each block's bounds at
     ``MC_SCREEN_EPS`` over the number of blocks).  The count is that of the union of the sets.
     """
     sets, C = _candidates(tmap, (t * f) ** 2, statistic, samples)

@@ -42,7 +42,7 @@ class ToolErrorMap:
     """Whether every statistic is 1-homogeneous in the tolerances (a map linear in the variances)."""
     sampled_as_is = True
     """Whether :meth:`monte_carlo` samples ``M`` itself with the sigmas (the check may then drop poses
-    block by block, :func:`hkmu.statistics.accuracy.largest_estimate`)."""
+    block by block, :func:`hkmu.statistics.largest.largest_estimate`)."""
 
     @property
     def n_poses(self) -> int:
