@@ -845,10 +845,10 @@ def test_a_subnormal_tolerance_gives_no_infinite_number_and_no_warning(job):
 
 @pytest.mark.parametrize(("excesses", "rounds"), [((0.5,), 0), ((2.0, 0.5), 1), ((2.0, 3.0, 0.9), 2)])
 def test_monte_carlo_check_stops_within_the_spec_tolerance(model, tmap, costs, monkeypatch, excesses, rounds):
-    """The check tightens only while the estimate exceeds the spec by more than SPEC_RTOL (in units
-    of SPEC_RTOL here): a further round would chase the allocation's round-off."""
+    """The check tightens only while the estimate exceeds the spec by more than MC_ACCEPT_RTOL (in
+    units of MC_ACCEPT_RTOL here)."""
     spec = {"sigma_T": SPEC_T}
-    estimates = iter([{"sigma_T": SPEC_T * (1 + e * tl.SPEC_RTOL), "sigma_R": 0.0} for e in excesses])
+    estimates = iter([{"sigma_T": SPEC_T * (1 + e * tl.MC_ACCEPT_RTOL), "sigma_R": 0.0} for e in excesses])
     calls = []
 
     def fake_worst(tmap_, t, f_, statistic, samples, seed, progress):

@@ -84,6 +84,7 @@ from hkmu.design.tolerancing.costs import default_costs as default_costs
 from hkmu.design.tolerancing.costs import error_class as error_class
 from hkmu.design.tolerancing.costs import load_costs as load_costs
 from hkmu.design.tolerancing.design import COST_UNIT as COST_UNIT
+from hkmu.design.tolerancing.design import MC_ACCEPT_RTOL as MC_ACCEPT_RTOL
 from hkmu.design.tolerancing.design import MC_SCREEN_EPS as MC_SCREEN_EPS
 from hkmu.design.tolerancing.design import MC_SCREEN_MIN_SAMPLES as MC_SCREEN_MIN_SAMPLES
 from hkmu.design.tolerancing.design import ToleranceDesign as ToleranceDesign

@@ -15,9 +15,9 @@ SCOPES = ("orientation", "position", "both")
 """The study grids, and both pooled."""
 WORKSPACES = ("orientation", "position")
 SPEC_RTOL = 1e-9
-"""Relative excess over a spec within which a design meets it: the allocation's active set
-counts a pose as violated above it, and the Monte Carlo check stops tightening below it (a
-further round would only chase the solver's round-off)."""
+"""Relative excess of an exact statistic over a spec within which a design meets it (the solver's
+round-off): the allocation's active set counts a pose as violated above it, and the drawing values
+are checked against it.  The Monte Carlo check has its own, ``MC_ACCEPT_RTOL``."""
 _STAT_KEY = {"mean": "mean", P_KEY: "p", "rms": "rms"}  # keys of exact_norm_stats / monte_carlo
 _SQRT_2_PI = math.sqrt(2.0 / math.pi)
 _DEG = math.pi / 180.0

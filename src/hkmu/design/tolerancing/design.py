@@ -67,7 +67,7 @@ class ToleranceDesign:
 
     @property
     def feasible(self) -> bool:
-        mc_ok = self.monte_carlo is None or all(self.monte_carlo["worst"][i] <= s * (1 + SPEC_RTOL)
+        mc_ok = self.monte_carlo is None or all(self.monte_carlo["worst"][i] <= s * (1 + MC_ACCEPT_RTOL)
                                                  for i, s in self.spec.items())
         return self.allocation.feasible and mc_ok
 
@@ -181,6 +181,12 @@ MC_SCREEN_EPS = 1e-15
 largest estimate with a probability below ``2 x poses x`` this)."""
 MC_SCREEN_MIN_SAMPLES = 1000
 """Fewer machines than this: every pose is sampled (the intervals would cover nearly everything)."""
+MC_ACCEPT_RTOL = 1e-6
+"""Relative excess of the Monte Carlo estimate over the spec within which the check accepts a design
+(and stops tightening): a thousandth of the estimate's own standard error at 10^5 machines (about
+1e-3 of the value).  Each round tightens by the excess; the round after one of 1e-3 is left an
+excess of about 1e-6 by the change in the allocation it causes, and a further round would only
+chase that."""
 
 
 def mc_estimate_bounds(C, statistic: str, samples: int, eps: float = MC_SCREEN_EPS) -> tuple[np.ndarray, np.ndarray]:
@@ -302,7 +308,7 @@ def design_tolerances(model, tmap: ToolErrorMap, costs: Costs, spec: dict, stati
        pose that can hold its largest estimate (:func:`mc_candidate_sets`, and for the mean and RMS
        only as long as it can, :func:`_mc_worst`: the largest is that of a full run, the others
        below it but with probability ~1e-12): if
-       its estimate exceeds the spec somewhere (by more than ``SPEC_RTOL``), the limits are
+       its estimate exceeds the spec somewhere (by more than ``MC_ACCEPT_RTOL``), the limits are
        tightened by spec / estimate and the allocation solved again (at most ``max_rounds``
        times), so that the exact statistic and its Monte Carlo estimate both meet the spec.
     3. The cheapest uniform scaling of the machine's tolerances meeting the same spec, by the
@@ -329,7 +335,7 @@ def design_tolerances(model, tmap: ToolErrorMap, costs: Costs, spec: dict, stati
         while True:
             worst, sampled["allocation"] = _mc_worst(tmap, alloc.tolerances, f, statistic, samples, seed,
                                                      stage("Monte Carlo check"))
-            over = {i: s / worst[i] for i, s in spec.items() if worst[i] > s * (1 + SPEC_RTOL)}
+            over = {i: s / worst[i] for i, s in spec.items() if worst[i] > s * (1 + MC_ACCEPT_RTOL)}
             if not over or rounds >= max_rounds:
                 break
             rounds += 1
