@@ -153,21 +153,28 @@ def scan_workspace(machine: Machine, *, psi_deg=(-60.0, 60.0), theta_deg=(-70.0,
 def _bisect_extremes(machine: Machine, extremes: list[tuple[np.ndarray, int, float]]) -> list[float]:
     """Largest reachable value of coordinate ``axis`` between ``start`` (reachable) and ``start + step``,
     for each ``(start, axis, step)`` of ``extremes``: ``start`` (k, 3) of (psi, theta, z0) candidates, all
-    reachable, ``step`` signed.  Every candidate of every extreme is halved 30 times in one batch (one
-    inverse kinematics per halving); each returns the extreme over its candidates."""
+    reachable, ``step`` signed.  The candidates of every extreme are halved 30 times in one batch (one
+    inverse kinematics per halving); each returns the extreme over its candidates.  The candidates of
+    an extreme share their start along ``axis``, so the extreme is that of the largest reached fraction
+    ``lo``: a candidate whose ``hi`` is no more than the best ``lo`` of its extreme cannot reach beyond
+    it and is dropped (the others' halvings are their own, so the result is that of halving all)."""
     starts = np.concatenate([start for start, _, _ in extremes])
     axis = np.concatenate([np.full(len(start), a) for start, a, _ in extremes])
     step = np.concatenate([np.full(len(start), st) for start, _, st in extremes])
-    rows = np.arange(len(starts))
+    group = np.concatenate([np.full(len(start), k) for k, (start, _, _) in enumerate(extremes)])
     lo, hi = np.zeros(len(starts)), np.ones(len(starts))
+    alive = np.arange(len(starts))
     for _ in range(30):
-        mid = 0.5 * (lo + hi)
-        pts = starts.copy()
-        pts[rows, axis] += mid * step
+        mid = 0.5 * (lo[alive] + hi[alive])
+        pts = starts[alive].copy()
+        pts[np.arange(alive.size), axis[alive]] += mid * step[alive]
         ok, _, _ = _parallel_reachable(machine, pts[:, 0], pts[:, 1], pts[:, 2])
-        lo = np.where(ok, mid, lo)
-        hi = np.where(ok, hi, mid)
-    reached = starts[rows, axis] + lo * step
+        lo[alive] = np.where(ok, mid, lo[alive])
+        hi[alive] = np.where(ok, hi[alive], mid)
+        best = np.full(len(extremes), -np.inf)
+        np.maximum.at(best, group[alive], lo[alive])
+        alive = alive[hi[alive] > best[group[alive]]]
+    reached = starts[np.arange(len(starts)), axis] + lo * step
     out, first = [], 0
     for start, _, st in extremes:
         part = reached[first:first + len(start)]
