@@ -65,3 +65,35 @@ def test_the_scan_does_not_depend_on_its_batches_or_threads(machine):
     n = one.reachable.size
     assert len(calls) == -(-n // 700) and [c[0] for c in calls] == sorted(c[0] for c in calls) and calls[-1] == (n, n)
     assert one.ranges == split.ranges
+
+
+@pytest.mark.parametrize("name", ["hkmu_2pru_prs_xy", "tricept_xy"])
+def test_the_pruned_bisection_gives_the_extremes_of_halving_every_candidate(name):
+    """Dropping the candidates that cannot beat their extreme's best changes no extreme, bit for bit."""
+    from hkmu.geometry.machine_file import load_machine
+    from hkmu.geometry.workspace import _bisect_extremes, _parallel_reachable
+
+    m = load_machine(name)
+    scan = scan_workspace(m, step_deg=6.0, step_m=0.06, refine=False)
+    grids = (scan.psi, scan.theta, scan.z0)
+    idx = np.argwhere(scan.reachable)
+    extremes = []
+    for axis in range(3):
+        for sign in (-1, 1):
+            k = idx[:, axis].min() if sign < 0 else idx[:, axis].max()
+            sel = idx[idx[:, axis] == k]
+            extremes.append((np.stack([grids[a][sel[:, a]] for a in range(3)], axis=-1), axis,
+                             sign * (grids[axis][1] - grids[axis][0])))
+    expected = []
+    for start, axis, step in extremes:  # every candidate halved 30 times
+        lo, hi = np.zeros(len(start)), np.ones(len(start))
+        for _ in range(30):
+            mid = 0.5 * (lo + hi)
+            pts = start.copy()
+            pts[:, axis] += mid * step
+            ok = _parallel_reachable(m, pts[:, 0], pts[:, 1], pts[:, 2])[0]
+            lo, hi = np.where(ok, mid, lo), np.where(ok, hi, mid)
+        reached = start[:, axis] + lo * step
+        expected.append(float(reached.max() if step > 0 else reached.min()))
+    assert _bisect_extremes(m, extremes) == expected
+    assert sum(len(s) for s, _, _ in extremes) > len(extremes)  # extremes of several candidates
