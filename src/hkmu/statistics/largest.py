@@ -202,7 +202,7 @@ class _Pairs:
             tau[sel] = T[ok, leader[sel]] / a[sel] ** 2
             beta = np.abs(mu[sel]) / a[sel]
             usable = beta <= PAIR_BETA_MAX
-            col[sel[usable]] = np.ceil(beta[usable] / PAIR_BETA_STEP - 1e-9).astype(int)
+            col[sel[usable]] = np.ceil(beta[usable] / PAIR_BETA_STEP).astype(int)  # rounded up: k grows with beta
         return cls(leader, mu, a, tau, col)
 
     def upper(self, poses: np.ndarray, total: np.ndarray, leader_rest: np.ndarray, n: int, rest: int,
@@ -234,7 +234,7 @@ def _pair_moments() -> np.ndarray:
     """``k(u, beta) = E[(G + beta)^2 (exp(u (G + beta)) - 1)]``, ``G ~ chi_3``, at ``PAIR_U`` x the
     ``beta`` grid (0 to ``PAIR_BETA_MAX`` by ``PAIR_BETA_STEP``): (U, B).  Simpson's rule on [0, 30]
     (beyond, the integrand is below 1e-170), raised by 1e-6 relative: an upper bound of the integral."""
-    g = np.linspace(0.0, 30.0, 3001)
+    g = np.linspace(0.0, 30.0, 1501)
     w = np.full(g.size, 2.0)
     w[1::2], w[0], w[-1] = 4.0, 1.0, 1.0
     w *= (g[1] - g[0]) / 3.0 * math.sqrt(2.0 / math.pi) * g**2 * np.exp(-0.5 * g**2)
