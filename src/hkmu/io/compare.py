@@ -3,8 +3,8 @@
 For each machine, on its own study grids (``[study]``, or the paper's) and with its own file's
 tolerances (or, with ``same_tolerances``, the first machine's tolerance classes):
 
-* **workspace**: the reachable share of its orientation and position grids, and of the first
-  machine's grids (the common grid);
+* **workspace**: the reachable share of its orientation and position grids, and of the common
+  grids (the first machine's, or those :func:`compare` is given);
 * **accuracy**: the grid average and maximum of the per-pose mean sigma_T (um) and sigma_R (deg),
   exact statistics (Eq 25);
 * **error model**: source errors, the rank of ``J`` over the grids, the errors without
