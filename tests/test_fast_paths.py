@@ -184,14 +184,25 @@ def test_exact_statistics_equal_the_baseline():
 
 @pytest.mark.parametrize("n_samples", [1, 4095, 20_000, 30_001])
 def test_monte_carlo_is_bit_for_bit_the_baseline(n_samples):
-    """Both percentile paths (every value kept; the tail only), a short last block, one sample."""
+    """Both percentile paths (every value kept; the tail only), a short last block, one sample.
+
+    One sample alone is now multiplied as two (``accuracy._squared_norms``): the baseline's
+    matrix-vector product rounded with the number of poses sharing it, so its values moved with the
+    chunking; they agree with the new ones to a few ulps (ONE_SAMPLE_RTOL)."""
     J, sig = study_maps(5)
     accuracy.clear_cache()
     new = accuracy.monte_carlo(J, sig, n_samples, seed=5)
     old = old_accuracy.monte_carlo(J, sig, n_samples, seed=5)
     for name in old:
         for key in old[name]:
-            np.testing.assert_array_equal(new[name][key], old[name][key])
+            if n_samples == 1:
+                np.testing.assert_allclose(new[name][key], old[name][key], rtol=ONE_SAMPLE_RTOL, atol=0)
+            else:
+                np.testing.assert_array_equal(new[name][key], old[name][key])
+
+
+ONE_SAMPLE_RTOL = 2.0**-50
+"""A few ulps: the rounding of one matrix-vector product against that of a matrix product."""
 
 
 def test_monte_carlo_fallback_is_bit_for_bit_the_baseline(monkeypatch):

@@ -89,3 +89,33 @@ def test_the_largest_estimate_over_a_flat_maximum_is_the_full_runs_with_few_prod
     assert largest == np.max(full)
     if spread == 0.01:
         assert done < 0.1 * P * 6
+
+
+def test_a_block_of_one_sample_gives_the_full_runs_float():
+    """One sample alone is multiplied as two: BLAS's matrix-vector product would round with the number
+    of poses sharing it, and the leaders are a product of their own."""
+    for seed in range(40):
+        rng = np.random.default_rng(seed)
+        P, n = 5 + seed % 7, 8 + seed % 13
+        J = rng.standard_normal((P, 6, n))
+        sigmas = rng.uniform(0.5, 1.5, n)
+        A = J[:, 3:6] * sigmas
+        lam = np.linalg.eigvalsh(A @ np.swapaxes(A, 1, 2))
+        full = monte_carlo(J, sigmas, 1, seed, indices=("sigma_T",))["sigma_T"]["mean"]
+        assert lg.largest_estimate(J, sigmas, 1, seed, "sigma_T", "mean", lam, eps=1e-15, chunk=3,
+                                   workers=1)[0] == full.max(), seed
+
+
+@pytest.mark.parametrize(("kwargs", "match"), [
+    ({"lam": np.full((4, 3), np.nan)}, "finite eigenvalues"),
+    ({"lam": np.ones((3, 3))}, "finite eigenvalues"),
+    ({"eps": 0.0}, "0 < eps < 1"),
+    ({"eps": 2.0}, "0 < eps < 1"),
+    ({"n_samples": 0}, "n_samples >= 1"),
+])
+def test_the_largest_estimate_refuses_what_would_give_a_wrong_maximum(kwargs, match):
+    rng = np.random.default_rng(0)
+    J, sigmas = rng.standard_normal((4, 6, 5)), np.ones(5)
+    args = {"n_samples": 100, "eps": 1e-12, "lam": np.ones((4, 3))} | kwargs
+    with pytest.raises(ValueError, match=match):
+        lg.largest_estimate(J, sigmas, args["n_samples"], 0, "sigma_T", "mean", args["lam"], eps=args["eps"])

@@ -722,7 +722,14 @@ def concentrate_columns(J: np.ndarray, columns: np.ndarray, atol: float) -> tupl
 def _squared_norms(parts: list[np.ndarray], D: np.ndarray, plan: RowPlan, k: int, indices: tuple[str, ...]
                    ) -> dict[str, np.ndarray]:
     """Squared norms of the linear and/or angular parts (``indices``) of the twists of k poses (the
-    maps' groups of rows, :meth:`RowPlan.split`) for samples D (m, n): ``{name: (k, m)}``."""
+    maps' groups of rows, :meth:`RowPlan.split`) for samples D (m, n): ``{name: (k, m)}``.
+
+    One sample is multiplied as two (the second dropped): BLAS's matrix-vector product rounds
+    differently with the number of rows, its matrix product does not, so a pose's values stay the
+    same whichever poses share the product."""
+    if D.shape[0] == 1:
+        twice = _squared_norms(parts, np.repeat(D, 2, axis=0), plan, k, indices)
+        return {name: v[:, :1] for name, v in twice.items()}
     rows: dict[int, np.ndarray] = {}
     for A, (group, columns) in zip(parts, plan.groups, strict=True):
         T = (A @ D[:, :columns].T)[:k * len(group)].reshape(k, len(group), D.shape[0])  # without a padding row

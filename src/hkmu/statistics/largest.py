@@ -106,7 +106,12 @@ def largest_estimate(J, sigmas, n_samples: int, seed: int, index: str, statistic
         raise ValueError(f"the largest estimate is of the mean or rms of {', '.join(INDICES)}, got {statistic!r}, "
                          f"{index!r}")
     J = np.ascontiguousarray(J, dtype=float)
-    lam = np.maximum(np.asarray(lam, float), 0.0)
+    lam = np.asarray(lam, float)
+    if J.ndim != 3 or J.shape[0] < 1 or lam.shape != (J.shape[0], 3) or not np.isfinite(lam).all():
+        raise ValueError(f"need maps (P >= 1, 6, n) and finite eigenvalues (P, 3), got {J.shape} and {lam.shape}")
+    if not (0.0 < eps < 1.0 and n_samples >= 1):
+        raise ValueError(f"need 0 < eps < 1 and n_samples >= 1, got {eps} and {n_samples}")
+    lam = np.maximum(lam, 0.0)
     plan = row_plan(np.ones(J.shape[-2:], bool)).restricted((index,))
     Z, sigmas = standard_normals(n_samples, J.shape[-1], seed, workers=workers), np.asarray(sigmas, float)
     center = norm_mean(lam) if statistic == "mean" else lam.sum(-1)
