@@ -40,6 +40,7 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -177,11 +178,26 @@ def _final_bounds(total: np.ndarray, center: np.ndarray, lam_max: np.ndarray, st
     return np.sqrt((total + rest * low**2) / n), np.sqrt((total + rest * (np.sqrt(center) + t) ** 2) / n)
 
 
+@dataclass(frozen=True, eq=False)
 class _Pairs:
-    """Each pose's nearest leader (least ``T``) and the constants of its pair bound, indexed by pose."""
+    """Each pose's nearest leader and the constants of its pair bound (see the module docstring),
+    every array (P,) indexed by pose.
 
-    def __init__(self, leader: np.ndarray, mu: np.ndarray, a: np.ndarray, tau: np.ndarray, beta_col: np.ndarray):
-        self.leader, self.mu, self.a, self.tau, self.beta_col = leader, mu, a, tau, beta_col
+    Attributes
+    ----------
+    leader : ndarray of int   the nearest leader (least ``T``), a position in the leaders.
+    mu : ndarray              the exact mean of the pose less the leader's, m or rad.
+    a : ndarray               ``sqrt`` of the largest eigenvalue of ``E E^T``, m or rad.
+    tau : ndarray             ``T / a^2``, in [1, 3].
+    beta_col : ndarray of int the column of :func:`_pair_moments` of ``beta = |mu| / a`` rounded up;
+                              -1 where the pair bound is not used.
+    """
+
+    leader: np.ndarray
+    mu: np.ndarray
+    a: np.ndarray
+    tau: np.ndarray
+    beta_col: np.ndarray
 
     @classmethod
     def of(cls, J: np.ndarray, sigmas: np.ndarray, index: str, center: np.ndarray, leaders: np.ndarray,
