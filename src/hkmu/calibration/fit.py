@@ -198,7 +198,12 @@ def nominal_state(model0: ErrorModel, d, guess=None) -> NominalState:
     d = np.asarray(d, float)
     fk = nominal_fk(m, d, None if m.classic else guess)
     poses = np.where(fk.converged[:, None], fk.pose, 0.0)
-    ik = inverse_kinematics(m, poses)
+    if fk.closure is not None and fk.converged.all():  # a head of joint chains: the closure is at hand
+        from hkmu.head.inverse import ik_of_closure
+
+        ik = ik_of_closure(m, poses, fk.closure)
+    else:
+        ik = inverse_kinematics(m, poses)
     J0 = model0.from_state(ik).J
     ok = fk.converged & ik.reachable
     return NominalState(poses=poses, R=ik.state.R, p=poses[:, 2:5], J0=J0, ok=ok,

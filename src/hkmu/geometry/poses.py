@@ -19,7 +19,7 @@ from hkmu.core.screws import cross, force_wrench, rotation_xyz
 # Reachability reasons, as bit flags so that a batch carries them in one int array (the joint
 # types' own in hkmu.head.joints, the assembly's in hkmu.head.chains).
 from hkmu.geometry.machine import Machine
-from hkmu.head.chains import REASON_CLOSURE
+from hkmu.head.chains import REASON_CLOSURE, Closure
 from hkmu.head.chains import REASON_SINGULAR as REASON_HEAD_SINGULAR
 
 if TYPE_CHECKING:
@@ -255,6 +255,10 @@ class NominalFK:
     converged : ndarray of bool (N,)
         ``mismatch`` below the tolerance.
     iterations : int
+    closure : hkmu.head.chains.Closure or None
+        A head of joint chains: its closure at the solution (batch last), the state an inverse
+        kinematics of ``pose`` would find (:func:`hkmu.head.inverse.ik_of_closure`); None for the
+        closed-form class.
     """
 
     d: np.ndarray
@@ -265,3 +269,4 @@ class NominalFK:
     mismatch: np.ndarray
     converged: np.ndarray
     iterations: int
+    closure: Closure | None = None

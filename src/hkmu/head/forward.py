@@ -120,7 +120,7 @@ def nominal_fk(machine: Machine, d, guess=None, *, tol: float, polish: float, ma
     pose = np.concatenate([c[:, 1:3], p - table_origin(machine, d[:, n:])], axis=-1)
     pose[~converged] = np.nan
     return NominalFK(d=d, pose=pose, phi=cl.parasitic[2].copy(), R=R, p=p, mismatch=err, converged=converged,
-                     iterations=iterations)
+                     iterations=iterations, closure=cl)
 
 
 def condition_number(machine: Machine, pose: np.ndarray) -> np.ndarray:

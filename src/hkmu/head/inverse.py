@@ -117,10 +117,17 @@ def inverse_kinematics(machine: Machine, pose: np.ndarray, check: bool = True) -
     closure, strokes, joint limits, singularity) and the joint deflections per limb.
     """
 
+    flat = pose.reshape(-1, 5)
+    cl = closure_of_poses(machine.head, flat[:, 4] - machine.base_height, flat[:, 0], flat[:, 1])
+    return ik_of_closure(machine, pose, cl, check)
+
+
+def ik_of_closure(machine: Machine, pose: np.ndarray, cl: chains.Closure, check: bool = True) -> IKResult:
+    """:func:`inverse_kinematics` of poses (..., 5) whose closure ``cl`` (batch last, the poses
+    flattened) is known, e.g. the one a forward kinematics ended on."""
     head = machine.head
     shape = pose.shape[:-1]
     flat = pose.reshape(-1, 5)
-    cl = closure_of_poses(head, flat[:, 4] - machine.base_height, flat[:, 0], flat[:, 1])
     state = head_state(head, cl, shape)
     d = np.concatenate([state.d, serial_displacements(machine, state.p, pose[..., 2:5])], axis=-1)
     if not check:
