@@ -299,16 +299,17 @@ EXACT_TOLERANCE = 1e-13
 """Newton's method on the exact model's loops stops on a row below this residual (m or rad)."""
 
 
-def condition_number(machine: Machine, R, p, psi, theta) -> np.ndarray:
+def condition_number(machine: Machine, R, p, psi, theta, closure=None) -> np.ndarray:
     """Condition number of ``d(d1..d3) / d(z, L psi, L theta)`` at nominal poses (N,); inf where singular.
 
-    ``L`` is the mean platform radius, so that both kinds of column are lengths.
+    ``L`` is the mean platform radius, so that both kinds of column are lengths.  ``closure``: a head
+    of joint chains' closure at the poses, when a forward kinematics found it.
     """
     if not machine.classic:
         from hkmu.head.forward import condition_number as chain_condition
 
         z = np.asarray(p)[:, 2] + machine.base_height
-        return chain_condition(machine, np.stack([psi, theta, 0 * z, 0 * z, z], axis=-1))
+        return chain_condition(machine, np.stack([psi, theta, 0 * z, 0 * z, z], axis=-1), closure)
     geo = _limb_geometry(machine)
     state = limb_state(machine, R, p)
     _, Jd = _independent_jacobian(geo, R, p, psi, theta, state)
@@ -444,26 +445,42 @@ def forward_kinematics(built, d, offset: float | None = None, *, nominal: Nomina
     p = np.full((N, 3), np.nan)
     residual = np.full(N, np.inf)
     cond = np.full(N, np.inf)
+    closure = _closure_rows(fk, ok) if ok.any() else None
     if ok.any():
         ex = exact_pose(built.model, fk.pose[ok], built.errors[None, :], tol=EXACT_TOLERANCE)
         R[ok], p[ok], residual[ok] = ex.R, ex.p, ex.residual
-        cond[ok] = condition_number(m, fk.R[ok], fk.p[ok], fk.pose[ok, 0], fk.pose[ok, 1])
+        cond[ok] = condition_number(m, fk.R[ok], fk.p[ok], fk.pose[ok, 0], fk.pose[ok, 1], closure)
     reasons = stroke_reasons(m, d)
     reasons |= np.where(ok, 0, REASON_NO_POSE | REASON_CLOSURE)
     reasons |= np.where(ok & (cond > SINGULAR_CONDITION), REASON_SINGULAR, 0)
     reasons |= np.where(ok & ~(residual <= CLOSURE_TOLERANCE), REASON_OPEN_LOOP, 0)
-    reasons |= _limit_reasons(m, fk.pose, ok)
+    reasons |= _limit_reasons(m, fk.pose, ok, closure)
     return Motion(d=d, nominal_R=fk.R, nominal_p=fk.pose[:, 2:5], R=R, p=p, spindle_axis=m.spindle_axis,
                   offset=m.tool_offset if offset is None else float(offset), reasons=reasons,
                   reason=explain_reasons(m, reasons, d, fk.pose, cond), residual=residual, condition=cond)
 
 
-def _limit_reasons(machine: Machine, pose: np.ndarray, ok: np.ndarray) -> np.ndarray:
-    """Joint-limit and link-closure flags of the nominal poses (0 where there is no pose)."""
+def _limit_reasons(machine: Machine, pose: np.ndarray, ok: np.ndarray, closure=None) -> np.ndarray:
+    """Joint-limit and link-closure flags of the nominal poses (0 where there is no pose); ``closure``:
+    a head of joint chains' closure at ``pose[ok]``, when a forward kinematics found it."""
     out = np.zeros(len(pose), int)
     if ok.any():
-        out[ok] = inverse_kinematics(machine, pose[ok]).reasons
+        if closure is None:
+            out[ok] = inverse_kinematics(machine, pose[ok]).reasons
+        else:
+            from hkmu.head.inverse import ik_of_closure
+
+            out[ok] = ik_of_closure(machine, pose[ok], closure).reasons
     return out
+
+
+def _closure_rows(fk: NominalFK, rows: np.ndarray):
+    """The forward kinematics' closure at ``rows`` (a mask of its commands), None for the closed-form class."""
+    if fk.closure is None:
+        return None
+    from hkmu.head.chains import take_closure
+
+    return take_closure(fk.closure, rows)
 
 
 # ---------------------------------------------------------------------------------------
@@ -693,16 +710,18 @@ def _checked_correction(m: Machine, targets: Targets, d, nominal_d, res_m, res_r
     pose = np.full((N, 5), np.nan)
     cond = np.full(N, np.inf)
     fk_ok = np.zeros(N, bool)
+    closure = None
     if has.any():
         fk = nominal_fk(m, d[has], targets.pose[has])
         pose[has], fk_ok[has] = fk.pose, fk.converged
         good = np.flatnonzero(has)[fk.converged]
+        closure = _closure_rows(fk, fk.converged) if fk.converged.any() else None
         cond[good] = condition_number(m, fk.R[fk.converged], fk.p[fk.converged], fk.pose[fk.converged, 0],
-                                      fk.pose[fk.converged, 1])
+                                      fk.pose[fk.converged, 1], closure)
     reasons = np.where(has, stroke_reasons(m, np.where(has[:, None], d, 0.0)), REASON_TARGET)
     reasons |= np.where(has & ~fk_ok, REASON_NO_POSE | REASON_CLOSURE, 0)
     reasons |= np.where(has & (cond > SINGULAR_CONDITION), REASON_SINGULAR, 0)
-    reasons |= _limit_reasons(m, pose, fk_ok)
+    reasons |= _limit_reasons(m, pose, fk_ok, closure)
     converged = (res_m <= CORRECTION_TOLERANCE) & (res_rad <= CORRECTION_TOLERANCE)
     reasons |= np.where(has & ~converged, REASON_NOT_CONVERGED, 0)
     reason = explain_reasons(m, reasons, np.where(has[:, None], d, nominal_d), pose, cond)

@@ -264,6 +264,13 @@ def _take_chain(ch: ChainPose, rows) -> ChainPose:
                      p=take_last(ch.p, rows), bodies=take_last(ch.bodies, rows))
 
 
+def take_closure(cl: Closure, rows) -> Closure:
+    """The rows ``rows`` (a mask or indices) of a closure's batch."""
+    return Closure(R=take_last(cl.R, rows), p=take_last(cl.p, rows), parasitic=take_last(cl.parasitic, rows),
+                   q=[take_last(q, rows) for q in cl.q], chains=[_take_chain(ch, rows) for ch in cl.chains],
+                   residual=np.asarray(cl.residual)[rows], steps=cl.steps)
+
+
 def _newton_step(limbs, chains: list[ChainPose], e: list, R_X, p_X) -> tuple[np.ndarray, list]:
     """One Newton step of the rows given: the parasitic step ``dc`` (3, n) from the constraining limbs'
     projected normal equations, then each limb's joint step (n_i, n); non-finite steps are 0."""

@@ -123,11 +123,13 @@ def nominal_fk(machine: Machine, d, guess=None, *, tol: float, polish: float, ma
                      iterations=iterations, closure=cl)
 
 
-def condition_number(machine: Machine, pose: np.ndarray) -> np.ndarray:
+def condition_number(machine: Machine, pose: np.ndarray, closure: chains.Closure | None = None) -> np.ndarray:
     """Condition number of ``d(d) / d(z, L psi, L theta)`` (``L`` the couple length) at poses (N, 5);
-    inf where the head does not assemble or is singular."""
+    inf where the head does not assemble or is singular.  ``closure``: the head's closure at the
+    poses when it is known (a forward kinematics' result), else closed here."""
     head = machine.head
-    cl = chains.close_head(head, pose[:, 4] - machine.base_height, pose[:, 0], pose[:, 1])
+    cl = closure if closure is not None else chains.close_head(head, pose[:, 4] - machine.base_height, pose[:, 0],
+                                                               pose[:, 1])
     _, rates = chains.independent_rates(head, cl, pose[:, 0])
     D = chains.actuator_rates(head, rates) / np.array([1.0, head.couple_length, head.couple_length])[None, :, None]
     S = np.einsum("akn,aln->nkl", D, D)
