@@ -7,6 +7,7 @@ that nothing is wider than the page, and that the console has no errors.
 
 from __future__ import annotations
 
+import re
 import shutil
 
 import pytest
@@ -15,6 +16,10 @@ CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 CHROMEDRIVER = shutil.which("chromedriver")
 WIDTH_PX = 1280
 """The window's width: a laptop screen."""
+LOAD_TIMEOUT_S = 120.0
+"""How long the page may take to be parsed whole and its images decoded (the report embeds its figures,
+a few MB of base64; a loaded CI machine has been seen returning from ``get`` before the parser finished)."""
+IMAGES = "return Array.from(document.images).map(i => [i.alt, i.complete, i.naturalWidth]);"
 
 
 @pytest.fixture(scope="module")
@@ -36,10 +41,25 @@ def browser():
 
 
 def test_the_report_renders_without_broken_images_overflow_or_console_errors(browser, quick_study):
-    browser.get((quick_study / "report.html").resolve().as_uri())
-    images = browser.execute_script(
-        "return Array.from(document.images).map(i => [i.alt, i.complete, i.naturalWidth]);")
-    assert len(images) >= 10
+    from selenium.common.exceptions import TimeoutException
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    html = quick_study / "report.html"
+    expected = len(re.findall(r"<img\b", html.read_text()))
+    assert expected >= 10  # the report's figures, each embedded once
+    browser.get(html.resolve().as_uri())
+
+    def loaded(driver):
+        done = driver.execute_script("return document.readyState;") == "complete"
+        images = driver.execute_script(IMAGES)
+        return images if done and len(images) == expected and all(c for _, c, _ in images) else False
+
+    try:
+        images = WebDriverWait(browser, LOAD_TIMEOUT_S, poll_frequency=0.2).until(loaded)
+    except TimeoutException:
+        seen = browser.execute_script(IMAGES)
+        pytest.fail(f"after {LOAD_TIMEOUT_S:.0f} s the browser shows {len(seen)} of the file's {expected} images "
+                    f"(readyState {browser.execute_script('return document.readyState;')!r})")
     broken = [alt for alt, complete, width in images if not (complete and width > 0)]
     assert broken == []
     page = browser.execute_script("return document.documentElement.clientWidth;")
