@@ -550,25 +550,22 @@ def _wait_inside_the_study(p, out, children: bool):
 SIGNALS = [(signal.SIGINT, 130, "hkmu: interrupted\n"), (signal.SIGTERM, 143, "hkmu: terminated\n")]
 
 
-@pytest.fixture(scope="module")
-def reproduce_processes(request, tmp_path_factory):
-    """One real ``hkmu reproduce --quick`` process per signal the selected tests send, started together
-    (their start-up overlaps) and each inside its study: {signal: (process, folder)}."""
-    wanted = {item.callspec.params["sig"] for item in request.session.items
-              if getattr(item, "originalname", None) == "test_signal_during_reproduce_in_a_real_process"}
-    outs = {sig: tmp_path_factory.mktemp(f"signal{int(sig)}") / "study" for sig in sorted(wanted)}
-    procs = {sig: _spawn_reproduce(out) for sig, out in outs.items()}
-    yield {sig: (p, outs[sig]) for sig, p in procs.items()}
-    for p in procs.values():
+@pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
+@pytest.mark.parametrize("sig,code,line", SIGNALS)
+def test_signal_during_reproduce_in_a_real_process(tmp_path, sig, code, line):
+    """A real ``hkmu reproduce --quick`` process, started here (one started beside the other signal's
+    test had at times finished its study by the time that test was done) and signalled inside its study."""
+    out = tmp_path / "study"
+    p = _spawn_reproduce(out)
+    try:
+        _signalled_inside_the_study(p, out, sig, code, line)
+    finally:
         if p.poll() is None:
             p.kill()
             p.communicate()
 
 
-@pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
-@pytest.mark.parametrize("sig,code,line", SIGNALS)
-def test_signal_during_reproduce_in_a_real_process(reproduce_processes, sig, code, line):
-    p, out = reproduce_processes[sig]
+def _signalled_inside_the_study(p, out, sig, code, line):
     pattern = _wait_inside_the_study(p, out, children=sig == signal.SIGINT)
     children = _children_of(p.pid)
     assert children or sig != signal.SIGINT or not CAN_FORK
