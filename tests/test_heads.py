@@ -18,6 +18,7 @@ from hkmu.core.screws import so3_log
 from hkmu.geometry.kinematics import inverse_kinematics
 from hkmu.geometry.machine import MachineFileError
 from hkmu.geometry.machine_file import load_machine, machine_from_dict, shipped_machines
+from hkmu.head import chains
 from hkmu.head.mobility import check_head, null_space, released_couples
 from hkmu.model.errors import ErrorModel
 from hkmu.model.validation import random_reachable_poses, validate
@@ -108,6 +109,33 @@ def test_the_actuators_columns_are_the_derivatives_of_forward_kinematics(name):
         omega = so3_log(Rp @ np.swapaxes(Rm, -1, -2)) / (2 * h)
         np.testing.assert_allclose(omega, Jw[:, :3, k], rtol=0, atol=1e-7)
         np.testing.assert_allclose((tp - tm) / (2 * h), Jw[:, 3:, k], rtol=0, atol=1e-7)
+
+
+def test_the_tricept_legs_in_closed_form_are_newtons_solution(monkeypatch):
+    """The UPS legs solved on the platform (chains.wrist_joints) against Newton's method on every limb,
+    over tilts to 50 deg and the strokes' heights, where the loops close."""
+    h = head("tricept_xy").head
+    assert [chains.wrist_of(lb) is not None for lb in h.limbs] == [True, True, True, False]
+    rng = np.random.default_rng(7)
+    n = 400
+    z = h.home_z + rng.uniform(-0.3, 0.2, n)
+    psi, theta = np.radians(rng.uniform(-50.0, 50.0, (2, n)))
+    fast = chains.close_head(h, z, psi, theta)
+    monkeypatch.setattr(chains, "wrist_of", lambda limb: None)
+    newton = chains.close_head(h, z, psi, theta)
+    closes = newton.residual < chains.CLOSURE_TOLERANCE
+    assert closes.mean() > 0.9
+    np.testing.assert_array_equal(fast.residual[closes] < chains.CLOSURE_TOLERANCE, True)
+    for a, b in zip(fast.q, newton.q, strict=True):
+        np.testing.assert_allclose(a[:, closes], b[:, closes], rtol=0, atol=IK_TOL)
+    np.testing.assert_allclose(fast.parasitic[:, closes], newton.parasitic[:, closes], rtol=0, atol=IK_TOL)
+
+
+def test_a_ups_leg_off_the_line_of_its_centres_is_left_to_newton():
+    lb = head("tricept_xy").head.limbs[0]
+    u, pj, s = lb.joints
+    tilted = replace(pj, axes=(pj.axes + np.array([[1e-6, 0.0, 0.0]])) / np.linalg.norm(pj.axes + [1e-6, 0.0, 0.0]))
+    assert chains.wrist_of(lb) is not None and chains.wrist_of(replace(lb, joints=(u, tilted, s))) is None
 
 
 @pytest.mark.parametrize("name", HEADS)

@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import assume, given
 from hypothesis import strategies as st
 
 from hkmu.core import screws as S
@@ -129,3 +129,39 @@ def test_validators_name_the_shape():
         S.check_rotation(np.zeros((2, 3)))
     with pytest.raises(ValueError, match="not a rotation matrix"):
         S.check_rotation(np.diag([1.0, 1.0, -1.0]))
+
+
+unit_vec = vec.filter(lambda v: np.linalg.norm(v) > 0.1).map(lambda v: v / np.linalg.norm(v))
+angle = st.floats(-3.0, 3.0)
+
+
+@given(unit_vec, unit_vec, angle)
+def test_angle_about_recovers_the_rotation_that_made_y(a, x, t):
+    x = x - (x @ a) * a
+    assume(np.linalg.norm(x) > 0.1)
+    y = S.so3_exp(a * t) @ x
+    np.testing.assert_allclose(S.angle_about(a, x[:, None], y[:, None]), [t], atol=1e-12)
+
+
+@given(unit_vec, unit_vec, unit_vec, angle, angle)
+def test_two_axis_angles_solve_subproblem_two(a1, a2, u0, t1, t2):
+    """Both branches carry u0 onto u; the one of the drawn angles' gamma sign is those angles."""
+    assume(np.linalg.norm(np.cross(a1, a2)) > 0.2)
+    u = S.so3_exp(a1 * t1) @ S.so3_exp(a2 * t2) @ u0
+    c = S.so3_exp(a2 * t2) @ u0
+    gamma = c @ np.cross(a1, a2)
+    assume(abs(gamma) > 1e-3)  # where the two branches meet, the angles are ill-conditioned
+    for branch in (1.0, -1.0):
+        s1, s2 = S.two_axis_angles(a1, a2, u0, u[:, None], branch)
+        np.testing.assert_allclose(S.so3_exp(a1 * s1[0]) @ S.so3_exp(a2 * s2[0]) @ u0, u, atol=1e-9)
+    s1, s2 = S.two_axis_angles(a1, a2, u0, u[:, None], gamma)
+    wrap = lambda d: (d + np.pi) % (2 * np.pi) - np.pi  # noqa: E731
+    np.testing.assert_allclose(wrap(np.array([s1[0] - t1, s2[0] - t2])), 0.0, atol=1e-7)
+
+
+def test_two_axis_angles_are_nan_where_no_rotation_reaches():
+    """``e_y`` turned about ``e_y`` stays ``e_y``, and turned then about ``e_x`` stays in the y-z plane:
+    ``e_x`` is out of reach."""
+    ex, ey = np.eye(3)[0], np.eye(3)[1]
+    t1, t2 = S.two_axis_angles(ex, ey, ey, ex[:, None], 1.0)
+    assert np.isnan(t1).all() and np.isnan(t2).all()

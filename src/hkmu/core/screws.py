@@ -339,6 +339,71 @@ def so3_log_batch_last(R) -> np.ndarray:
     return w_half * scale[..., None, :]
 
 
+def angle_about(a, x, y) -> np.ndarray:
+    r"""The rotation angle ``t`` about the unit axis ``a`` that carries ``x`` onto ``y`` as nearly as a
+    rotation about ``a`` can: their parts normal to ``a`` (Paden-Kahan subproblem 1),
+
+    .. math:: t = \operatorname{atan2}\big(a \cdot (x \times y),\; x \cdot y - (a \cdot x)(a \cdot y)\big),
+
+    in ``(-pi, pi]``, rad.
+
+    Parameters
+    ----------
+    a : array_like, shape (3,)
+    x, y : array_like, shape (3, N) (or broadcasting against it), batch last.
+
+    Returns
+    -------
+    ndarray, shape (N,)
+    """
+    a = np.asarray(a, dtype=float)
+    x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
+    ax, ay = np.einsum("i,i...->...", a, x), np.einsum("i,i...->...", a, y)
+    return np.arctan2(np.einsum("i,i...->...", a, cross(x, y, axis=0)), (x * y).sum(axis=0) - ax * ay)
+
+
+def two_axis_angles(a1, a2, u0, u, branch: float) -> tuple[np.ndarray, np.ndarray]:
+    r"""Angles ``(t1, t2)`` with :math:`e^{[a_1] t_1} e^{[a_2] t_2} u_0 = u` about two unit axes through
+    one point (Paden-Kahan subproblem 2), batch last.
+
+    The middle vector :math:`c = e^{[a_2] t_2} u_0 = e^{-[a_1] t_1} u` keeps ``a2 . u0`` and ``a1 . u``:
+    :math:`c = \alpha a_1 + \beta a_2 + \gamma\, a_1 \times a_2` with
+
+    .. math:: \alpha = \frac{a_1 \cdot u - \kappa\, a_2 \cdot u_0}{1 - \kappa^2},\quad
+              \beta = \frac{a_2 \cdot u_0 - \kappa\, a_1 \cdot u}{1 - \kappa^2},\quad
+              \gamma^2 = \frac{|u_0|^2 - \alpha^2 - \beta^2 - 2 \alpha \beta \kappa}{|a_1 \times a_2|^2},
+
+    ``kappa = a1 . a2``.  Of the two solutions, the one with ``gamma`` of the sign of ``branch``.
+
+    Parameters
+    ----------
+    a1, a2 : array_like, shape (3,)
+        Unit axes, not parallel; ``a1`` is applied last (the base side of a chain).
+    u0 : array_like, shape (3,)
+    u : array_like, shape (3, N)
+        Of the length of ``u0``.
+    branch : float
+        The sign of ``gamma`` to take (a configuration's, e.g. home's: ``u = u0`` has ``c = u0``).
+
+    Returns
+    -------
+    t1, t2 : ndarray, shape (N,)
+        rad, in ``(-pi, pi]``; NaN where no rotation about the two axes carries ``u0`` onto ``u``.
+    """
+    a1, a2, u0 = (np.asarray(v, dtype=float) for v in (a1, a2, u0))
+    u = np.asarray(u, dtype=float)
+    kappa = float(a1 @ a2)
+    n = np.cross(a1, a2)
+    a1u, a2u0 = np.einsum("i,in->n", a1, u), float(a2 @ u0)
+    alpha = (a1u - kappa * a2u0) / (1.0 - kappa * kappa)
+    beta = (a2u0 - kappa * a1u) / (1.0 - kappa * kappa)
+    gamma2 = (float(u0 @ u0) - alpha * alpha - beta * beta - 2.0 * alpha * beta * kappa) / float(n @ n)
+    with np.errstate(invalid="ignore"):
+        gamma = np.where(gamma2 >= -1e-14, np.sqrt(np.maximum(gamma2, 0.0)), np.nan) * (1.0 if branch >= 0 else -1.0)
+    c = alpha * a1[:, None] + beta * a2[:, None] + gamma * n[:, None]
+    return angle_about(a1, c, u), angle_about(a2, u0[:, None], c)
+
+
 def se3_exp(V) -> np.ndarray:
     r"""Homogeneous transform of a twist (screw motion) ``V = (omega, v)``, :math:`\exp([V])`.
 

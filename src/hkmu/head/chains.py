@@ -14,7 +14,10 @@ reduced to the platform: with ``J_i`` the current joint twists of limb ``i`` and
 platform twists of ``(x, y, phi)``, the part of ``e_i + A dc`` outside the span of ``J_i`` must
 vanish (``e_i`` the twist from limb ``i``'s end to ``T_X``), which gives three normal equations
 for ``dc``; then ``dq_i = J_i^+ (e_i + A dc)``.  A limb with six joints does not constrain the
-platform and only follows.  Converged to 1e-13 (m, rad) in 4-7 steps from home for tilts of
+platform and only follows: a UPS leg with its P on the line of its two centres (a Tricept's) is
+solved in closed form once the platform is found (:class:`Wrist`: the S's centre fixes the P and
+the U, two Paden-Kahan subproblems; the rotation left over fixes the S), any other such limb
+follows in Newton's steps.  Converged to 1e-13 (m, rad) in 4-7 steps from home for tilts of
 tens of degrees.
 
 Layout: the batch is the last axis inside (vectors (3, N), frames (3, 3, N), twists (6, N)),
@@ -23,6 +26,7 @@ as in the exact model; the public results have the batch first.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,7 +39,14 @@ from hkmu.core.linalg import (
     solve_small_batch_last,
     take_last,
 )
-from hkmu.core.screws import cross, rotation_xyz, so3_exp_batch_last, so3_log_batch_last
+from hkmu.core.screws import (
+    angle_about,
+    cross,
+    rotation_xyz,
+    so3_exp_batch_last,
+    so3_log_batch_last,
+    two_axis_angles,
+)
 from hkmu.head.joints import JOINT_TYPES, REASON_PRISMATIC, REASON_STROKE
 from hkmu.head.topology import Head, Limb
 
@@ -194,10 +205,14 @@ def close_head(head: Head, z, psi, theta, q_start: list | None = None, parasitic
                tol: float = CLOSURE_TOLERANCE, max_steps: int = MAX_STEPS) -> Closure:
     """Assemble the head at independent coordinates ``z, psi, theta`` (N,) (m, rad), by Newton's method.
 
+    The limbs that constrain the platform, and the followers with no closed form, take Newton's
+    steps together; the followers of a :class:`Wrist` shape are then solved in closed form on the
+    platform found (:func:`wrist_joints`), their loop residual counted with the others'.
+
     Parameters
     ----------
     q_start : list of (n_i, N), optional
-        Starting joint values per limb; default home.
+        Starting joint values per limb; default home (unused for the closed-form followers).
     parasitic_start : (3, N), optional
         Starting ``(x, y, phi)``; default 0.
 
@@ -216,15 +231,42 @@ def close_head(head: Head, z, psi, theta, q_start: list | None = None, parasitic
          np.array(q_start[i], float) for i, lb in enumerate(limbs)]
     c = np.array(np.broadcast_to(head.home_parasitic[:, None], (3, N)) if parasitic_start is None else
                  parasitic_start, float)
-    residual = np.full(N, np.inf)
+    wrists = [wrist_of(lb) for lb in limbs]
+    newton = [i for i, w in enumerate(wrists) if w is None]
+    residual, steps, last = _newton_close(head, newton, z, psi, theta, q, c, tol, max_steps)
+    R_X, p_X = last[0] if last is not None else platform_frames(psi, theta, c[2], c[0], c[1], z)
+    known = dict(zip(newton, last[1], strict=True)) if last is not None else {}
+    out = []
+    for i, (lb, w) in enumerate(zip(limbs, wrists, strict=True)):
+        if w is not None:
+            q[i] = wrist_joints(head, w, R_X, p_X)
+        out.append(known[i] if i in known else chain_forward(head, lb, q[i]))
+        if w is not None:
+            with np.errstate(invalid="ignore"):
+                r = np.abs(_loop_residual(R_X, p_X, out[i])).max(axis=0)
+            residual = np.maximum(residual, np.where(np.isfinite(r), r, np.inf))
+    return Closure(R=R_X, p=p_X, parasitic=c, q=q, chains=out, residual=residual, steps=steps)
+
+
+def _newton_close(head: Head, newton: list[int], z, psi, theta, q: list, c: np.ndarray, tol: float,
+                  max_steps: int) -> tuple[np.ndarray, int, tuple | None]:
+    """Newton's method on the loops of the limbs ``newton`` (indices into ``head.limbs``), moving ``q``
+    and the parasitic ``c`` (3, N) in place.  Returns the largest loop residual (N,), the steps taken,
+    and the last evaluation's platform frames and chains when it saw every row (else None)."""
+    N = z.shape[0]
+    limbs = [head.limbs[i] for i in newton]
+    qn = [q[i] for i in newton]
+    residual = np.full(N, np.inf) if limbs else np.zeros(N)
     below = np.zeros(N, bool)  # the residual was below tol at the last check
     stalled = np.zeros(N, int)  # steps in a row that did not halve the residual (a pose that does not assemble)
     last = np.full(N, np.inf)
-    act = np.arange(N)  # the rows still moving: the only ones evaluated
+    act = np.arange(N) if limbs else np.arange(0)  # the rows still moving: the only ones evaluated
     steps = 0
     for steps in range(max_steps + 1):  # noqa: B007 - the count is reported
+        if not len(act):
+            break
         every = len(act) == N  # every row still moves: no copies
-        sub = q if every else [take_last(qi, act) for qi in q]
+        sub = qn if every else [take_last(qi, act) for qi in qn]
         c_a = c if every else take_last(c, act)
         R_X, p_X = platform_frames(*((psi, theta) if every else (psi[act], theta[act])), c_a[2], c_a[0], c_a[1],
                                    z if every else z[act])
@@ -248,15 +290,80 @@ def close_head(head: Head, z, psi, theta, q_start: list | None = None, parasitic
         if len(act) == N:
             c += dc
             for i in range(len(limbs)):
-                q[i] += dq[i]
+                qn[i] += dq[i]
         else:
             c[:, act] += dc
             for i in range(len(limbs)):
-                q[i][:, act] += dq[i]
-    if len(act) != N:  # the last evaluation saw only some rows: the others' frames again
-        R_X, p_X = platform_frames(psi, theta, c[2], c[0], c[1], z)
-        chains = [chain_forward(head, lb, q[i]) for i, lb in enumerate(limbs)]
-    return Closure(R=R_X, p=p_X, parasitic=c, q=q, chains=chains, residual=residual, steps=steps)
+                qn[i][:, act] += dq[i]
+    full = bool(limbs) and len(act) == N  # the last evaluation saw every row: its frames are the result
+    return residual, steps, ((R_X, p_X), chains) if full else None
+
+
+@dataclass(frozen=True, eq=False)
+class Wrist:
+    """A follower limb with a closed-form solution: a U at the base, a P along the line from the U's
+    centre ``b`` to the centre ``s0`` of an S at the platform (a Tricept's or a hexapod's UPS leg).
+    Six one-DOF joints: it does not constrain the platform, and its joints follow from it.
+
+    Attributes
+    ----------
+    b, s0 : (3,)  the U's and the S's centres at home, fixed frame, m.
+    prismatic_axis : (3,)  the P's direction at home (along ``s0 - b``).
+    length_home : float  ``|s0 - b|``, m.
+    prismatic_home : float  the P's value at home, m.
+    u_axes, s_axes : (2, 3), (3, 3)  the one-DOF axes of the U and the S at home.
+    u_branch : float  the sign that picks home's assembly of the U (:func:`hkmu.core.screws.two_axis_angles`).
+    """
+
+    b: np.ndarray
+    s0: np.ndarray
+    prismatic_axis: np.ndarray
+    length_home: float
+    prismatic_home: float
+    u_axes: np.ndarray
+    s_axes: np.ndarray
+    u_branch: float
+
+
+WRIST_COLLINEAR = 1e-12
+"""Largest distance (relative to ``|s0 - b|``) of the S's centre from the P's line through the U's
+centre for a UPS limb to be solved in closed form."""
+
+
+@functools.lru_cache(maxsize=1024)
+def wrist_of(limb: Limb) -> Wrist | None:
+    """The limb's :class:`Wrist` when it is a UPS with its P on the line of the two centres, else None."""
+    if limb.letters != "UPS":
+        return None
+    u, pj, s = limb.joints
+    b, s0, axis = u.point, s.point, pj.axes[0]
+    span = s0 - b
+    length = float(np.linalg.norm(span))
+    if length == 0.0 or span @ axis <= 0 or np.linalg.norm(np.cross(span, axis)) > WRIST_COLLINEAR * length:
+        return None
+    return Wrist(b=b, s0=s0, prismatic_axis=axis, length_home=length, prismatic_home=pj.value_home,
+                 u_axes=u.axes, s_axes=s.axes,
+                 u_branch=float(np.sign(axis @ np.cross(u.axes[0], u.axes[1])) or 1.0))
+
+
+def wrist_joints(head: Head, w: Wrist, R_X: np.ndarray, p_X: np.ndarray) -> np.ndarray:
+    """Joint values (6, N) of a :class:`Wrist` limb reaching the platform frames ``R_X`` (3, 3, N),
+    ``p_X`` (3, N): the S's centre on the platform fixes the P's value and the U's two angles
+    (:func:`hkmu.core.screws.two_axis_angles`), the platform's rotation left over the S's three
+    (home's assembly: the branch that passes through home).  NaN where the U cannot point the leg."""
+    H = head.home_rotation
+    s = apply_last(R_X, np.broadcast_to((H.T @ (w.s0 - head.home_origin))[:, None], p_X.shape)) + p_X
+    span = s - w.b[:, None]
+    length = np.sqrt((span * span).sum(axis=0))
+    a1, a2 = w.u_axes
+    t1, t2 = two_axis_angles(a1, a2, w.prismatic_axis, span / length, w.u_branch)
+    R_U = mul_last(so3_exp_batch_last(a1[:, None] * t1), so3_exp_batch_last(a2[:, None] * t2))
+    G = np.einsum("jin,jkn,lk->iln", R_U, R_X, H)  # the S's rotation R_U^T R_X H^T
+    b1, b2, b3 = w.s_axes
+    t3, t4 = two_axis_angles(b1, b2, b3, apply_last(G, np.broadcast_to(b3[:, None], p_X.shape)), 1.0)
+    E = mul_last(so3_exp_batch_last(b1[:, None] * t3), so3_exp_batch_last(b2[:, None] * t4))
+    t5 = angle_about(b3, b2[:, None], np.einsum("jin,jkn,k->in", E, G, b2))
+    return np.stack([t1, t2, w.prismatic_home + length - w.length_home, t3, t4, t5])
 
 
 def _take_chain(ch: ChainPose, rows) -> ChainPose:
