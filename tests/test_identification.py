@@ -9,7 +9,7 @@ from hkmu import paper
 from hkmu.cli.app import main
 from hkmu.geometry.machine_file import load_machine
 from hkmu.model.errors import ErrorModel
-from hkmu.model.validation import terminal_error
+from hkmu.model.exact import terminal_error
 from hkmu.statistics.identification import (
     _maps,
     compare_with_paper,

@@ -102,7 +102,7 @@ def test_command_modules_share_only_the_common_helpers():
 
 def test_the_graph_sees_imports_inside_functions():
     """The reading of imports itself: a function-level import is an edge (the model's exact counterpart
-    is registered by hkmu.model.validation, which imports the closure at module level)."""
-    assert "hkmu.model.closure" in GRAPH["hkmu.model.validation"]
+    is registered by hkmu.model.exact, which imports the closure at module level)."""
+    assert "hkmu.model.closure" in GRAPH["hkmu.model.exact"]
     assert "hkmu.head.inverse" in GRAPH["hkmu.geometry.kinematics"]
     assert "hkmu.geometry.kinematics" not in GRAPH["hkmu.geometry.poses"]  # only for type checking

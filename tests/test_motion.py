@@ -22,7 +22,8 @@ from hkmu.calibration.motion import (
 )
 from hkmu.geometry.kinematics import inverse_kinematics
 from hkmu.model.errors import ErrorModel
-from hkmu.model.validation import exact_pose, random_reachable_poses, terminal_error
+from hkmu.model.exact import exact_pose, terminal_error
+from hkmu.model.validation import random_reachable_poses
 
 ROUND_TRIP = 1e-12
 """IK o FK and FK o IK agree to this (m, rad) on the nominal machine (the issue's figure)."""

@@ -1,4 +1,4 @@
-"""The linear error model against the exact nonlinear model (hkmu.model.validation)."""
+"""The linear error model against the exact nonlinear model (hkmu.model.exact, hkmu.model.validation)."""
 
 from itertools import pairwise
 
@@ -91,7 +91,7 @@ def test_lstsq_closure_stops_at_round_off(monkeypatch):
     """Gauss-Newton of the lstsq closure stops once its steps are round-off: a handful of steps for
     tolerance-sized errors (waiting for every step to fall below 1e-15 took up to 17), and the
     pose it stops at is the one a further step would not move."""
-    import hkmu.model.validation as V
+    import hkmu.model.exact as V
 
     model = ErrorModel(load_machine(), "lstsq")
     poses = random_reachable_poses(model.machine, 200, seed=15)

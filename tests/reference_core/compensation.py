@@ -255,7 +255,7 @@ def exact_machine_compensation(model: ErrorModel, poses, n_machines: int = 20, s
     and after ``iterations`` Newton steps on the exact residual.  The roll about the spindle
     axis is discounted.  Returns the largest sigma_T (um) and sigma_R (deg) of each stage.
     """
-    from hkmu.model.validation import terminal_error
+    from hkmu.model.exact import terminal_error
 
     m = model.machine
     poses = np.atleast_2d(np.asarray(poses, float))

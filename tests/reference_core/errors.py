@@ -470,7 +470,7 @@ class ErrorModel:
             raise ValueError(f"closure must be one of {', '.join(CLOSURES)}, got {closure!r}")
         self.machine = machine
         self.closure = closure
-        self.rule = closure_named(closure)  # what the current exact model (hkmu.model.validation) reads
+        self.rule = closure_named(closure)  # what the current exact model (hkmu.model.exact) reads
         self.couple_length = float(couple_length if couple_length is not None else
                                    np.mean([np.linalg.norm(lb.platform_point) for lb in machine.limbs]))
         if self.couple_length <= 0:

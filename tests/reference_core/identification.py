@@ -274,7 +274,7 @@ def corrections(model: ErrorModel, pose, delta) -> dict[str, np.ndarray]:
     dict with ``first_order`` (5,), ``corrected_pose`` (5,), ``phi_residual`` (rad),
     ``first_order_residual`` (relative), all in m.
     """
-    from hkmu.model.validation import terminal_error
+    from hkmu.model.exact import terminal_error
 
     pose = np.asarray(pose, float)
     mp = _maps(model, pose)
@@ -680,7 +680,7 @@ def correction_tables(model: ErrorModel, modified: Identification, levels=TOLERA
     Returns ``{"V": rows, "VI": rows, "VII": rows}``; the corrections are keyed
     ``dd_<actuator>_um`` (``dd_d1_um`` .. ``dd_d5_um``).
     """
-    from hkmu.model.validation import terminal_error
+    from hkmu.model.exact import terminal_error
 
     pose = typical_pose()
     col = {n: k for k, n in enumerate(model.names)}

@@ -3,7 +3,7 @@
 A :class:`BuiltMachine` is one physical unit: the nominal machine, one error vector (the 89
 source errors and 5 zero offsets of the paper's unit, in the order of
 ``ErrorModel(machine).errors``, SI: m and rad) and the closure that decides how its
-overconstrained head settles (``paper`` or ``lstsq``, :mod:`hkmu.model.validation`).  The nominal
+overconstrained head settles (``paper`` or ``lstsq``, :mod:`hkmu.model.exact`).  The nominal
 machine is the built machine with zeros; a Monte Carlo sample is a built machine; a
 calibrated machine is a built machine whose vector was estimated, possibly with standard
 deviations.

@@ -9,7 +9,7 @@ A *campaign* is a set of measurement rows, each keyed by the commanded actuator 
 * ``distance``: the distance between a pivot on the table and the target (1).
 
 Calibration estimates the error vector ``theta`` (89 source errors and 5 zero offsets, SI) by
-nonlinear least squares on the exact model (:mod:`hkmu.model.validation`), with the linear error
+nonlinear least squares on the exact model (:mod:`hkmu.model.exact`), with the linear error
 map chained with each measurement model as the Jacobian (:func:`measurement_jacobian`), rows
 weighted by their sigma, in scaled units ``u = theta / sigma_0`` (:mod:`hkmu.calibration.identifiability`).
 
@@ -39,7 +39,7 @@ from hkmu.core.linalg import single_threaded_blas
 from hkmu.core.screws import skew, so3_exp, so3_log
 from hkmu.geometry.kinematics import inverse_kinematics
 from hkmu.model.errors import ErrorModel
-from hkmu.model.validation import NominalMachine, exact_pose, prepare_exact
+from hkmu.model.exact import NominalMachine, exact_pose, prepare_exact
 
 if TYPE_CHECKING:  # for the annotation only: the functions below import the module where they use it
     from hkmu.calibration.identifiability import Identifiability
@@ -224,7 +224,7 @@ def actual_platform(model0: ErrorModel, state: NominalState, theta) -> tuple[np.
     -------
     R : (N, 3, 3), p : (N, 3)
         Orientation and O' position relative to the actual worktable (worktable axes, m), from
-        :func:`hkmu.model.validation.exact_pose`.
+        :func:`hkmu.model.exact.exact_pose`.
     """
     ep = exact_pose(model0, None, theta, prepared=state.exact)
     return ep.R, ep.p

@@ -6,7 +6,7 @@
   are the rows of ``d(d_i) / d(platform twist)``), the parasitic motion implied (Eq A5).
 * :func:`forward_kinematics`: the nominal pose, then the exact nonlinear model of the built
   machine at that pose with the actuators at their commanded values plus zero offsets
-  (:func:`hkmu.model.validation.exact_pose`): the actual pose relative to the actual worktable.
+  (:func:`hkmu.model.exact.exact_pose`): the actual pose relative to the actual worktable.
 * :func:`correct`: the commands that put the built machine's tool point and tool axis on
   targets (Newton on the five commands with the exact model).
 * :func:`correction_study`: a drawn machine's error over the study grids before and after
@@ -33,7 +33,8 @@ from hkmu.geometry.machine import Machine, cached_per_geometry
 from hkmu.geometry.poses import REASON_SERIAL_STROKE, REASON_TEXT, NominalFK, table_origin
 from hkmu.head.chains import REASON_CLOSURE
 from hkmu.head.joints import REASON_STROKE
-from hkmu.model.validation import exact_commands, exact_pose, tangent_basis
+from hkmu.model.exact import exact_pose
+from hkmu.model.exact_commands import exact_commands, tangent_basis
 from hkmu.statistics.accuracy import draw_samples, study_grid
 
 FK_TOLERANCE_M = 1e-13
@@ -425,7 +426,7 @@ def forward_kinematics(built, d, offset: float | None = None, *, nominal: Nomina
     """Exact forward kinematics of a built machine for commands ``d`` (N, 5), m.
 
     The nominal pose (:func:`nominal_fk`), then the exact model at it with the actuators at
-    their commands plus zero offsets (:func:`hkmu.model.validation.exact_pose`).  Rows without a
+    their commands plus zero offsets (:func:`hkmu.model.exact.exact_pose`).  Rows without a
     nominal pose, outside the strokes or the joint limits, or near a singularity are flagged.
 
     Parameters
@@ -640,7 +641,7 @@ def correct(built, targets: Targets, *, method: str = "auto") -> Correction:
     Five unknowns (the commands), five conditions (tool point, two tangent components of the
     axis; the roll about the spindle is free).  ``method``: ``"joint"`` (paper closure) solves
     the exact model's loops and the targets in one Newton loop
-    (:func:`hkmu.model.validation.exact_commands`); ``"iterate"`` (any closure; the lstsq closure's
+    (:func:`hkmu.model.exact_commands.exact_commands`); ``"iterate"`` (any closure; the lstsq closure's
     exact model depends on the nominal pose it is taken at) repeats exact forward kinematics
     at the nominal pose of the current commands and Newton steps on the commands with the
     actuator columns of the linear error map as the Jacobian.  ``"auto"``: ``joint`` for the

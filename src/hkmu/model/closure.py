@@ -8,7 +8,7 @@ which equations hold.  A :class:`Closure` is chosen once, by name, where a model
 * its wrench rows: which cross-pin couples it leaves out of ``J_e`` (:meth:`Closure.released`)
   and whether the rows are weighted least squares;
 * its solve of the stacked wrench equations (Eq 21 or least squares, :meth:`Closure.solve`);
-* its exact counterpart in the nonlinear model (:mod:`hkmu.model.validation` registers it:
+* its exact counterpart in the nonlinear model (:mod:`hkmu.model.exact` registers it:
   :attr:`Closure.prepare` and :attr:`Closure.close`), and whether the exact corrected commands
   solve it in one Newton loop (:attr:`Closure.solves_commands`).
 
@@ -37,11 +37,11 @@ class Closure:
     """Whether every cross-pin couple stays a row of ``J_e`` (weighted by the couple length)."""
     has_incompatibility = False
     solves_commands = False
-    """Whether :func:`hkmu.model.validation.exact_commands` solves this closure's corrected commands."""
+    """Whether :func:`hkmu.model.exact_commands.exact_commands` solves this closure's corrected commands."""
     prepare: Callable | None = None
-    """The exact model's preparation of the nominal machine (registered by :mod:`hkmu.model.validation`)."""
+    """The exact model's preparation of the nominal machine (registered by :mod:`hkmu.model.exact`)."""
     close: Callable | None = None
-    """The exact model's loop closure of displaced machines (registered by :mod:`hkmu.model.validation`)."""
+    """The exact model's loop closure of displaced machines (registered by :mod:`hkmu.model.exact`)."""
 
     def released(self, head) -> list[int]:
         """Per limb of ``head``, the cross-pin couples its rows leave out (in joint order)."""

@@ -41,7 +41,7 @@ from hkmu.core.linalg import weighted_pinv
 from hkmu.geometry.kinematics import inverse_kinematics
 from hkmu.geometry.poses import stroke_margin
 from hkmu.model.errors import ErrorModel
-from hkmu.model.validation import terminal_error
+from hkmu.model.exact import terminal_error
 from hkmu.statistics.accuracy import (
     PERCENTILE,
     Grid,
