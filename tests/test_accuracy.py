@@ -15,17 +15,15 @@ from hkmu.geometry.machine import MachineFileError
 from hkmu.geometry.machine_file import load_machine, load_tolerances, machine_from_dict
 from hkmu.model.errors import ErrorModel
 from hkmu.statistics.accuracy import (
-    PERCENTILE,
     accuracy_study,
     cei,
     concentrate_columns,
-    exact_norm_stats,
-    exact_stats,
     monte_carlo,
     row_plan,
     study_grid,
     variance_shares,
 )
+from hkmu.statistics.gaussian_norm import PERCENTILE, exact_norm_stats, exact_stats
 
 _M = {}
 
@@ -217,13 +215,13 @@ def test_accuracy_cli_bad_input(capsys, tmp_path):
 def test_exact_mean_is_exact_near_rank_one(lam):
     """Carlson's R_G gives the mean to the 1-D integral's accuracy where a sphere rule loses
     digits (2.9e-6 for the first case with the old 20 x 20 rule)."""
-    from hkmu.statistics.accuracy import norm_mean
+    from hkmu.statistics.gaussian_norm import norm_mean
 
     assert float(norm_mean(np.array(lam))) == pytest.approx(_mean_1d(lam), rel=1e-10)
 
 
 def test_exact_mean_gradient_against_finite_differences():
-    from hkmu.statistics.accuracy import norm_mean, norm_mean_gradient
+    from hkmu.statistics.gaussian_norm import norm_mean, norm_mean_gradient
 
     lam = np.array([[0.3, 0.2, 0.01], [1.0, 1e-3, 0.5], [2.0, 2.0, 2.0]])
     grad = norm_mean_gradient(lam)

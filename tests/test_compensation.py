@@ -7,13 +7,14 @@ from hkmu.geometry.kinematics import inverse_kinematics
 from hkmu.geometry.machine_file import load_machine
 from hkmu.model.errors import ErrorModel
 from hkmu.model.validation import random_reachable_poses
-from hkmu.statistics.accuracy import accuracy_study, twist_covariance
+from hkmu.statistics.accuracy import accuracy_study
 from hkmu.statistics.compensation import (
     compensated_sets,
     compensation_study,
     exact_machine_compensation,
     residual_maps,
 )
+from hkmu.statistics.gaussian_norm import twist_covariance
 from hkmu.statistics.identification import modified_projection_method, projection_method, sample_poses
 
 _S = {}

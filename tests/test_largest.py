@@ -9,7 +9,8 @@ from hypothesis import strategies as st
 from scipy.integrate import quad
 
 from hkmu.statistics import largest as lg
-from hkmu.statistics.accuracy import INDEX_ROWS, SAMPLE_BLOCK, monte_carlo, norm_mean
+from hkmu.statistics.accuracy import INDEX_ROWS, SAMPLE_BLOCK, monte_carlo
+from hkmu.statistics.gaussian_norm import norm_mean
 
 
 def chi3_moment(u: float, beta: float) -> float:

@@ -16,7 +16,8 @@ from hkmu.core.exceptions import DataFileError
 from hkmu.design import tolerancing as tl
 from hkmu.geometry.machine_file import load_machine, load_tolerances
 from hkmu.model.errors import ErrorModel
-from hkmu.statistics.accuracy import exact_norm_stats, exact_stats, monte_carlo, variance_shares
+from hkmu.statistics.accuracy import monte_carlo, variance_shares
+from hkmu.statistics.gaussian_norm import exact_norm_stats, exact_stats
 
 GRID = 7
 """A coarse grid (7 x 7 per plane) keeps the tests fast; the benchmark runs the paper's 21 x 21."""
@@ -149,9 +150,10 @@ def test_convexity_claims_on_random_segments():
 def test_monte_carlo_by_workspace_is_the_monte_carlo_of_both_grids(model, tmap):
     """Sampled workspace by workspace on the same machines, the statistics are bit for bit those of
     one run over both grids, and the accuracy study's results of a grid are reused as they are."""
-    from hkmu.statistics.accuracy import _MEMO, monte_carlo
+    from hkmu.statistics.accuracy import monte_carlo
+    from hkmu.statistics.memo import MEMO
 
-    _MEMO.clear()
+    MEMO.clear()
     together = monte_carlo(tmap.M, model.sigmas, 3000, 4)
     parts = tmap.monte_carlo(model.sigmas, 3000, 4)
     for name in tl.INDICES:

@@ -273,7 +273,7 @@ def candidate_figures(machine, settings: SweepSettings) -> dict:
     from hkmu.design.tolerancing import ToolErrorMap, allocate, default_costs
     from hkmu.geometry.kinematics import inverse_kinematics
     from hkmu.model.errors import ErrorModel
-    from hkmu.statistics.accuracy import exact_stats
+    from hkmu.statistics.gaussian_norm import exact_stats
     from hkmu.statistics.identification import identify, sample_poses
 
     out: dict = dict.fromkeys(FIGURES, math.nan)

@@ -18,7 +18,7 @@ from hkmu.core.files import csv_text
 from hkmu.geometry.machine import Machine
 from hkmu.model.errors import ErrorModel, minimality
 from hkmu.model.validation import random_reachable_poses
-from hkmu.statistics.accuracy import PERCENTILE
+from hkmu.statistics.gaussian_norm import PERCENTILE
 
 MINIMALITY_POSES = 200
 """Random reachable poses over which the error map is stacked for its rank."""

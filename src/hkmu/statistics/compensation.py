@@ -46,12 +46,10 @@ from hkmu.statistics.accuracy import (
     PERCENTILE,
     Grid,
     concentrate_columns,
-    exact_norm_stats,
-    exact_stats,
     monte_carlo,
     study_grid,
-    twist_covariance,
 )
+from hkmu.statistics.gaussian_norm import exact_norm_stats, exact_stats, twist_covariance
 from hkmu.statistics.identification import Identification
 
 METHODS = ("none", "projection", "modified", "machine")

@@ -50,10 +50,10 @@ from hkmu.statistics.accuracy import (
     INDICES,
     SAMPLE_BLOCK,
     _squared_norms,
-    norm_mean,
     row_plan,
     standard_normals,
 )
+from hkmu.statistics.gaussian_norm import norm_mean
 
 LEADERS = 4
 """Poses of the largest exact statistic that :func:`largest_estimate` samples in full first."""

@@ -14,7 +14,7 @@ left over *after* compensation or calibration is Gaussian with covariance
 where ``G`` is the error map ``J`` (nothing removed) or the residual map ``R`` of a
 compensation method (:func:`hkmu.statistics.compensation.residual_maps`).  So ``E sigma_T^2 = tr C_T`` is
 linear in ``v``, and every statistic of the composite indices (Eq 25) comes from the
-eigenvalues of the 3 x 3 blocks of ``C`` (:func:`hkmu.statistics.accuracy.exact_norm_stats`).  After
+eigenvalues of the 3 x 3 blocks of ``C`` (:func:`hkmu.statistics.gaussian_norm.exact_norm_stats`).  After
 calibration the covariance is ``M P(v) M^T`` with the posterior ``P(v)`` of a campaign, which
 is not linear in ``v`` (:class:`CalibrationErrorMap`).
 
@@ -122,6 +122,4 @@ from hkmu.design.tolerancing.report import ToleranceReport as ToleranceReport
 from hkmu.design.tolerancing.report import tolerance_report as tolerance_report
 from hkmu.design.tolerancing.sensitivity import Sensitivity as Sensitivity
 from hkmu.design.tolerancing.sensitivity import sensitivities as sensitivities
-from hkmu.statistics.accuracy import (
-    PERCENTILE as PERCENTILE,
-)
+from hkmu.statistics.gaussian_norm import PERCENTILE as PERCENTILE

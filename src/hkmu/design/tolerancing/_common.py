@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import math
 
-from hkmu.statistics.accuracy import PERCENTILE
+from hkmu.statistics.gaussian_norm import PERCENTILE
 
 INDICES = ("sigma_T", "sigma_R")
 """The composite error indices of Eq 25: tool-point position (m) and tool orientation (rad)."""

@@ -25,9 +25,8 @@ from hkmu.statistics.accuracy import (
     PERCENTILE,
     SAMPLE_BLOCK,
     OrderStatistic,
-    exact_norm_stats,
-    norm_mean,
 )
+from hkmu.statistics.gaussian_norm import exact_norm_stats, norm_mean
 from hkmu.statistics.largest import largest_estimate
 
 

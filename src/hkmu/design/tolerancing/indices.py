@@ -10,7 +10,7 @@ from hkmu.core.exceptions import UsageError
 from hkmu.core.screws import ANGULAR, LINEAR
 from hkmu.design.tolerancing._common import INDICES
 from hkmu.design.tolerancing.maps import ToolErrorMap
-from hkmu.statistics.accuracy import chi3_pdf, exact_norm_stats, norm_mean, norm_mean_gradient, sphere_rule
+from hkmu.statistics.gaussian_norm import chi3_pdf, exact_norm_stats, norm_mean, norm_mean_gradient, sphere_rule
 
 _U2, _W = sphere_rule()  # the quadrature of exact_norm_stats, differentiated here
 
@@ -29,7 +29,7 @@ cannot reach a limit."""
 
 def norm_values(C, statistic: str = "mean", threshold=None) -> np.ndarray:
     """The statistic of ``|x|``, ``x ~ N(0, C)``, C (P, 3, 3): the values of
-    :func:`hkmu.statistics.accuracy.exact_norm_stats` (the mean and the RMS without the percentile's
+    :func:`hkmu.statistics.gaussian_norm.exact_norm_stats` (the mean and the RMS without the percentile's
     Newton iteration).
 
     With ``threshold`` (scalar or (P,)) the percentile is computed only where its upper bound
@@ -57,8 +57,8 @@ def norm_stat_gradient(C, G, statistic: str = "mean") -> tuple[np.ndarray, np.nd
 
     ``C = sum_k v_k G_k G_k^T`` (P, 3, 3) with columns ``G`` (P, 3, n).  With the
     eigen-decomposition ``C = Q diag(lambda) Q^T`` and ``b(w)^2 = sum_i lambda_i w_i^2`` on the
-    sphere rule of :func:`hkmu.statistics.accuracy.exact_norm_stats` (the mean exactly,
-    :func:`hkmu.statistics.accuracy.norm_mean_gradient`):
+    sphere rule of :func:`hkmu.statistics.gaussian_norm.exact_norm_stats` (the mean exactly,
+    :func:`hkmu.statistics.gaussian_norm.norm_mean_gradient`):
 
     .. math::
         \frac{\partial\lambda_i}{\partial v_k} = (q_i\cdot G_k)^2,\qquad

@@ -18,7 +18,7 @@ from hkmu.core.screws import ANGULAR, LINEAR
 from hkmu.design.tolerancing._common import _DEG, INDICES
 from hkmu.design.tolerancing.indices import norm_stat_group_gradient, variances
 from hkmu.design.tolerancing.maps import _ident, compensation_maps
-from hkmu.statistics.accuracy import norm_mean
+from hkmu.statistics.gaussian_norm import norm_mean
 
 PLAUSIBLE = {"position": (1e-6, 5e-4), "angle": (0.001 * _DEG, 0.5 * _DEG), "zero_offset": (1e-6, 5e-4)}
 """Physically plausible full widths for a machine of this size (SI): 1 um to 0.5 mm, 0.001 to 0.5 deg

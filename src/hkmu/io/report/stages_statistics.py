@@ -23,8 +23,9 @@ from hkmu.io.tables import (
 )
 from hkmu.model.errors import ErrorModel
 from hkmu.model.validation import random_reachable_poses
-from hkmu.statistics.accuracy import AccuracyResult, accuracy_study, exact_stats
+from hkmu.statistics.accuracy import AccuracyResult, accuracy_study
 from hkmu.statistics.compensation import compensation_study, exact_machine_compensation
+from hkmu.statistics.gaussian_norm import exact_stats
 from hkmu.statistics.identification import (
     Identification,
     compare_with_paper,
