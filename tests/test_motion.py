@@ -10,11 +10,11 @@ from hypothesis import strategies as st
 
 from conftest import pose_strategy
 from hkmu.calibration.built import draw, nominal
+from hkmu.calibration.correction_study import correction_study
 from hkmu.calibration.motion import (
     REASON_TARGET,
     actuator_jacobian,
     correct,
-    correction_study,
     forward_kinematics,
     nominal_fk,
     targets_from_cl,

@@ -416,7 +416,7 @@ def plot_stroke_limited(result, path: str | Path, method: str = "machine") -> Pa
 
 
 # ---------------------------------------------------------------------------------------
-# built machines (hkmu.calibration.motion.correction_study)
+# built machines (hkmu.calibration.correction_study)
 # ---------------------------------------------------------------------------------------
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from hkmu.calibration.motion import CorrectionStudy, correction_study
+from hkmu.calibration.correction_study import CorrectionStudy, correction_study
 from hkmu.calibration.study import CalibrationStudy, calibration_study
 from hkmu.core.files import write_csv
 from hkmu.design.tolerancing import ToleranceReport, tolerance_report
@@ -21,7 +21,7 @@ from hkmu.io.tables import calibration_study_table
 @dataclass(frozen=True, eq=False)
 class CorrectionSection:
     """One drawn machine over both grids before and after ``correct`` (exact model), and machines
-    corrected with their own errors (:func:`hkmu.calibration.motion.correction_study`)."""
+    corrected with their own errors (:func:`hkmu.calibration.correction_study.correction_study`)."""
 
     study: CorrectionStudy
 
