@@ -1,4 +1,4 @@
-"""Benchmark: built machines (issue 11) -- exact forward kinematics and corrected commands.
+"""Benchmark: built machines -- exact forward kinematics and corrected commands.
 
 * ``fk``: 10,000 commands of a drawn machine (random reachable poses, tilts up to 35 deg):
   nominal forward kinematics plus the exact model.  Baseline: the same function called row by

@@ -1,4 +1,4 @@
-"""Benchmark: one calibration from 100 commands x 2 point targets (issue 12 target < 5 s).
+"""Benchmark: one calibration from 100 commands x 2 point targets (target < 5 s).
 
 Prints the time of ``hkmu.calibration.fit.calibrate`` (exact model, the linear error map chained
 with the measurement model as the Jacobian) and the ratio against a baseline run in the same
@@ -15,7 +15,8 @@ import numpy as np
 from scipy.optimize import least_squares
 from threadpoolctl import threadpool_limits
 
-from hkmu.calibration.fit import build_problem, calibrate, nominal_state, simulate_values, with_values
+from hkmu.calibration.fit import build_problem, calibrate, nominal_state
+from hkmu.calibration.fit_many import simulate_values, with_values
 from hkmu.calibration.planning import command_campaign
 from hkmu.geometry.kinematics import inverse_kinematics
 from hkmu.geometry.machine_file import load_machine

@@ -1,4 +1,4 @@
-"""Benchmark: tolerance design over both study grids (issue 13).
+"""Benchmark: tolerance design over both study grids.
 
 Both workspaces, 3 planes, 21 x 21 grids (the reachable poses of 2646), the shipped machine:
 

@@ -10,16 +10,14 @@ from hkmu.calibration.fit import (
     actual_platform,
     build_problem,
     calibrate,
-    fit_many,
     frame_from_twist,
     measurement_jacobian,
     nominal_state,
     predict,
     register_points,
-    simulate_values,
     study_poses,
-    with_values,
 )
+from hkmu.calibration.fit_many import fit_many, simulate_values, with_values
 from hkmu.calibration.identifiability import identifiability, posterior_covariance
 from hkmu.core.screws import so3_log
 from hkmu.geometry.kinematics import inverse_kinematics
@@ -69,8 +67,8 @@ def drawn(seed, n=1):
 def test_machines_platform_solves_each_command_once_and_equals_the_row_by_row_solve(monkeypatch):
     """Rows sharing a command (two offsets here) get the platform solved once per machine; the frames
     are those of solving every row of every machine on its own."""
-    import hkmu.calibration.fit as cal
-    from hkmu.calibration.fit import actual_platform, machines_platform
+    import hkmu.calibration.fit_many as cal
+    from hkmu.calibration.fit_many import machines_platform
 
     s = setup()
     camp = template("point", n_commands=5)
@@ -157,7 +155,7 @@ def test_batched_gauss_newton_reaches_the_least_squares_estimate():
 def test_a_machines_estimate_does_not_depend_on_its_batch(monkeypatch):
     """fit_many stops each machine on its own step: the batch gives each machine's fit alone (to
     round-off, far below ``tol``), and evaluates each machine only as often as its own fit needs."""
-    import hkmu.calibration.fit as calibration
+    import hkmu.calibration.fit_many as calibration
 
     s = setup()
     camp = template()
@@ -283,7 +281,7 @@ def test_implausible_measurements_are_refused_before_the_nonlinear_fit(monkeypat
 
     s = setup()
     good = measured(template(), drawn(13)[0], seed=14)
-    bad = calibration.with_values(good, good.values[None] * 1000.0)
+    bad = with_values(good, good.values[None] * 1000.0)
     fits = []
     monkeypatch.setattr(calibration, "fit", lambda *a, **k: fits.append(1) or pytest.fail("fitted"))
     with pytest.raises(calibration.ImplausibleMeasurements) as info:

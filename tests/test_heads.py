@@ -12,7 +12,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from hkmu.calibration.fit import Campaign, calibrate, nominal_state, simulate_values, study_poses, with_values
+from hkmu.calibration.fit import Campaign, calibrate, nominal_state, study_poses
+from hkmu.calibration.fit_many import simulate_values, with_values
 from hkmu.calibration.motion import nominal_fk
 from hkmu.core.screws import so3_log
 from hkmu.geometry.kinematics import inverse_kinematics

@@ -1,10 +1,10 @@
-"""Calibration study: many built machines, each measured, calibrated and corrected (issue 12).
+"""Calibration study: many built machines, each measured, calibrated and corrected.
 
 Machines are drawn from the tolerances (one Monte Carlo sample each).  Each is measured by a
-campaign (planned by :mod:`hkmu.calibration.planning` or random), calibrated (:func:`calibration.fit_many`:
-the exact model, all machines in one batch) and then corrected over both study grids with its
-calibrated errors.  After correction the tool of a machine with true errors ``theta`` and
-estimate ``theta_hat`` is off by
+campaign (planned by :mod:`hkmu.calibration.planning` or random), calibrated
+(:func:`hkmu.calibration.fit_many.fit_many`: the exact model, all machines in one batch) and then
+corrected over both study grids with its calibrated errors.  After correction the tool of a
+machine with true errors ``theta`` and estimate ``theta_hat`` is off by
 
 .. math:: e(q) = J_{true}(q)\\,\\theta - J_{model}(q)\\,\\hat\\theta
 
@@ -33,12 +33,11 @@ from hkmu.calibration.fit import (
     NominalState,
     build_problem,
     estimation_error_covariance,
-    fit_many,
     nominal_state,
     prediction_weights,
-    simulate_values,
     study_poses,
 )
+from hkmu.calibration.fit_many import fit_many, simulate_values
 from hkmu.calibration.planning import candidate_blocks, candidate_poses, command_campaign, plan
 from hkmu.core.forked import CAN_FORK, ChildPool
 from hkmu.core.linalg import single_threaded_blas

@@ -1,4 +1,4 @@
-"""``hkmu tolerances``: sensitivities, least-cost allocation for an accuracy spec, the paper fit (issue 13).
+"""``hkmu tolerances``: sensitivities, least-cost allocation for an accuracy spec, the paper fit.
 
 Three modes, one of which is required:
 

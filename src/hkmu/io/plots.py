@@ -547,7 +547,7 @@ def plot_calibration_errors(result, path: str | Path) -> Path:
 
 
 # ---------------------------------------------------------------------------------------
-# Tolerance design (issue 13)
+# Tolerance design
 # ---------------------------------------------------------------------------------------
 
 _CLASS_COLORS = {"joint_position": "C0", "joint_orientation": "C1", "gantry_straightness": "C2",

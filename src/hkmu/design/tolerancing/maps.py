@@ -152,7 +152,7 @@ def tool_error_map(model, after: str = "none", method: str | None = None, n: int
 
 
 CALIBRATION_CAMPAIGN = {"n_commands": 40, "kind": "point", "offsets": (0.0, 0.1), "noise_m": 5e-6}
-"""The campaign of ``--after calibration``: the main case of the calibration study (issue 12)."""
+"""The campaign of ``--after calibration``: the main case of the calibration study."""
 
 
 @dataclass(frozen=True, eq=False)

@@ -14,7 +14,7 @@ from hkmu.io.report.settings import StudyContext, StudyOutput
 from hkmu.io.tables import calibration_study_table
 
 # ---------------------------------------------------------------------------------------
-# 7. Built machines: the exact model corrected (issue 11)
+# 7. Built machines: the exact model corrected
 # ---------------------------------------------------------------------------------------
 
 
@@ -58,11 +58,11 @@ def stage_correction(ctx: StudyContext) -> CorrectionSection:
 
 
 # ---------------------------------------------------------------------------------------
-# 8. Calibration: plan, measure, identify, correct (issue 12)
+# 8. Calibration: plan, measure, identify, correct
 # ---------------------------------------------------------------------------------------
 
 CALIBRATION_TARGETS = {"median_after_um": 10.0, "after_over_floor": 1.5}
-"""Issue 12's targets for the main case: median tool-point error after calibration and correction at
+"""The calibration study's targets for the main case: median tool-point error after calibration and correction at
 most 10 um over both grids, and within 1.5x of the predicted floor; planned commands beat random ones."""
 
 
@@ -77,7 +77,7 @@ class CalibrationSection:
         return self.study.table()
 
     def targets(self) -> list[dict]:
-        """Issue 12's targets, computed: ``target``, ``required``, ``value``, ``met``."""
+        """The targets of :data:`CALIBRATION_TARGETS`, computed: ``target``, ``required``, ``value``, ``met``."""
         table = self.table()
         main = table[0]
         out = [{"target": "median tool-point error after, main case (um)",
@@ -119,7 +119,7 @@ class CalibrationSection:
                    "predicted floor: RMS (um)", "after RMS / floor"], rows,
                   "Tool-point error before and after calibration and correction (both study grids)")
         write_csv(out.tables / "calibration_study.csv", *calibration_study_table(table))  # as hkmu calibrate study
-        out.table(["target (issue 12)", "required", "ours", "met"],
+        out.table(["target", "required", "ours", "met"],
                   [[t["target"], t["required"], t["value"], "yes" if t["met"] else "no"] for t in self.targets()],
                   "The calibration targets, computed from the table", csv="calibration_targets.csv")
         out.figure("calibration_study.png", lambda path: plots.plot_calibration_study(table, path),
@@ -133,7 +133,7 @@ def stage_calibration(ctx: StudyContext) -> CalibrationSection:
 
 
 # ---------------------------------------------------------------------------------------
-# 9. Tolerance design (issue 13)
+# 9. Tolerance design
 # ---------------------------------------------------------------------------------------
 
 
