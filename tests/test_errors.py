@@ -14,14 +14,12 @@ from hkmu.geometry import poses
 from hkmu.geometry.machine_file import load_machine, machine_from_dict
 from hkmu.model.errors import (
     ErrorModel,
-    chain_frames,
-    common_normal,
-    eliminate_redundant,
     error_directions,
     minimality,
     rule_differences,
     source_errors,
 )
+from hkmu.model.frames import chain_frames, common_normal, eliminate_redundant
 from hkmu.model.validation import random_reachable_poses
 
 _CACHE = {}

@@ -21,7 +21,8 @@ from hkmu.core.linalg import stacked_rank, unit_normal, weighted_lstsq  # noqa: 
 from hkmu.geometry import kinematics as K  # noqa: E402
 from hkmu.geometry import poses as pose_types  # noqa: E402
 from hkmu.geometry.machine_file import load_machine  # noqa: E402
-from hkmu.model.errors import MAP_CHUNK, ErrorModel, chain_frames, error_twists  # noqa: E402
+from hkmu.model.errors import MAP_CHUNK, ErrorModel, error_twists  # noqa: E402
+from hkmu.model.frames import chain_frames  # noqa: E402
 from hkmu.statistics import accuracy, compensation, identification  # noqa: E402
 
 MAP_TOL = 1e-12

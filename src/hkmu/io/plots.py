@@ -341,7 +341,7 @@ def plot_machine(machine, path: str | Path, pose=None) -> Path:
     the worktable -- with the local frames of the first and last limbs and of the serial module."""
     from hkmu.geometry.kinematics import inverse_kinematics, limb_joint_axes
     from hkmu.geometry.poses import serial_joint_axes
-    from hkmu.model.errors import chain_frames
+    from hkmu.model.frames import chain_frames
 
     pose = np.array([0.0, 0.0, 0.0, 0.0, 0.3]) if pose is None else np.asarray(pose, float)
     ik = inverse_kinematics(machine, pose, check=False)

@@ -62,7 +62,8 @@ from hkmu.geometry.kinematics import inverse_kinematics, limb_joint_axes, limb_w
 from hkmu.geometry.machine import COMPONENTS, Machine
 from hkmu.geometry.poses import IKResult, JointAxes, check_poses, joint_twists, serial_joint_axes
 from hkmu.model.closure import RULES
-from hkmu.model.errors import ErrorModel, chain_frames
+from hkmu.model.errors import ErrorModel
+from hkmu.model.frames import chain_frames
 
 
 def _turned(R, q, first: int, second: int):

@@ -49,8 +49,9 @@ from hkmu.core.linalg import stacked_rank, weighted_lstsq, weighted_pinv
 from hkmu.core.screws import angles_xyz, so3_exp
 from hkmu.geometry.kinematics import inverse_kinematics, limb_joint_axes, limb_wrenches
 from hkmu.geometry.poses import serial_joint_axes, serial_wrenches, stroke_margin
-from hkmu.model.errors import ErrorModel, SourceError, chain_frames, error_directions, error_twists
+from hkmu.model.errors import ErrorModel, SourceError, error_directions, error_twists
 from hkmu.model.exact import terminal_error
+from hkmu.model.frames import chain_frames
 from hkmu.statistics.accuracy import study_grid
 
 THRESHOLD = 1e-9
