@@ -17,11 +17,12 @@ import stat
 import tomllib
 from importlib import resources
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any
 
 import numpy as np
 
 from hkmu.core.limits import MAX_COORDINATE_M
+from hkmu.geometry.fields import FieldReader, float_or_none, shown
 from hkmu.geometry.machine import (
     COMPONENTS,
     JointLimits,
@@ -42,191 +43,12 @@ JOINT_LETTERS = "PRUS"
 REFERENCE_MACHINE = "hkmu_2pru_prs_xy.toml"
 MAX_FILE_BYTES = 1 << 20
 """Largest machine or tolerance file read (1 MiB; the shipped machine file has 7 kB)."""
-LENGTH_M = (1e-6, 1e3)
-"""Allowed dimensions (link lengths, base height), m: 1 um to 1 km."""
-MAX_DIRECTION_COMPONENT = 1e3
-"""Largest |component| of a direction before it is normalised (its norm cannot overflow)."""
 MAX_TOLERANCE = {"m": 1e-2, "deg": 5.0}
 """Largest tolerance (full width) of one error: 10 mm for positions and zero offsets, 5 deg for
 orientations.  The error model is first order: tolerances are small against the machine."""
-_PLAIN_KEY = re.compile(r"[A-Za-z0-9_\-.*\[\]]+")  # also the paths built here: errors[2], limbs[*].x
 
 
-def _show(v: Any, limit: int = 60) -> str:
-    """``repr`` of a value from a file, shortened to one short line."""
-    text = repr(v)
-    return text if len(text) <= limit else text[:limit - 4] + " ..."
-
-
-def _key_text(key: Any) -> str:
-    """A key as it appears in a field path: bare when plain, else quoted with escapes."""
-    key = str(key)
-    return key if _PLAIN_KEY.fullmatch(key) else ascii(key)
-
-
-def _float_or_none(v: Any) -> float | None:
-    """``float(v)`` for an int or a float (not a bool) that fits a float, else ``None``."""
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        return None
-    try:
-        return float(v)
-    except OverflowError:  # an integer literal of hundreds of digits
-        return None
-
-
-def _has_control(text: str, allowed: str = "") -> bool:
-    return any(not ch.isprintable() and ch not in allowed for ch in text)
-
-
-class _Reader:
-    """Typed access to one TOML table with errors that name file and field."""
-
-    def __init__(self, source: str, table: Any, where: str, allowed: set[str]):
-        self.source = source
-        self.where = where
-        if not isinstance(table, dict):
-            self.fail("", f"must be a table, got {type(table).__name__}")
-        unknown = sorted(set(table) - allowed)
-        if unknown:
-            self.fail(unknown[0], f"unknown key (allowed: {', '.join(sorted(allowed))})")
-        self.table = table
-
-    def path(self, key: str) -> str:
-        if not key:
-            return self.where or "<top>"
-        return f"{self.where}.{_key_text(key)}" if self.where else _key_text(key)
-
-    def fail(self, key: str, message: str) -> NoReturn:
-        raise MachineFileError(self.source, self.path(key), message)
-
-    def has(self, key: str) -> bool:
-        return key in self.table
-
-    def string(self, key: str, default: str | None = None, *, allow: str = "") -> str:
-        """A string without control characters (except those in ``allow``)."""
-        if key not in self.table:
-            if default is None:
-                self.fail(key, "missing (a string)")
-            return default
-        v = self.table[key]
-        if not isinstance(v, str):
-            self.fail(key, f"must be a string, got {type(v).__name__} {_show(v)}")
-        if _has_control(v, allow):
-            self.fail(key, f"must not contain control characters, got {_show(v)}")
-        return v
-
-    def name(self, key: str, default: str, pattern: str, what: str) -> str:
-        """A name used in error or actuator names: ``pattern`` (a regular expression) in full."""
-        v = self.string(key, default)
-        if not re.fullmatch(pattern, v):
-            self.fail(key, f"must be {what}, got {_show(v)}")
-        return v
-
-    def number(self, key: str, default: float | None = None, *, positive: bool = False,
-               nonnegative: bool = False, low: float | None = None, high: float | None = None,
-               unit: str = "") -> float:
-        """A finite number; ``positive`` / ``nonnegative`` / ``[low, high]`` bound it."""
-        if key not in self.table:
-            if default is None:
-                self.fail(key, f"missing (a number{', ' + unit if unit else ''})")
-            return float(default)
-        raw = self.table[key]
-        v = _float_or_none(raw)
-        u = f" {unit}" if unit else ""
-        if v is None and isinstance(raw, int) and not isinstance(raw, bool):
-            self.fail(key, f"must be a finite number{' in ' + unit if unit else ''}, got an integer of about "
-                           f"{int(raw.bit_length() * math.log10(2)) + 1} digits (too large for a float)")
-        if v is None or not math.isfinite(v):
-            self.fail(key, f"must be a finite number{' in ' + unit if unit else ''}, got {_show(raw)}")
-        if positive and v <= 0:
-            self.fail(key, f"must be > 0{u}, got {v:g}")
-        if nonnegative and v < 0:
-            self.fail(key, f"must be >= 0{u}, got {v:g}")
-        if low is not None and high is not None and not (low <= v <= high):
-            self.fail(key, f"must be in [{low:g}, {high:g}]{u}, got {v:g}")
-        if low is not None and high is None and v < low:
-            self.fail(key, f"must be >= {low:g}{u}, got {v:g}")
-        if high is not None and low is None and v > high:
-            self.fail(key, f"must be <= {high:g}{u}, got {v:g}")
-        return v + 0.0 if nonnegative else v  # -0.0 is 0 (a cost 1/t of -inf otherwise)
-
-    def length(self, key: str, default: float | None = None) -> float:
-        """A dimension in m, within :data:`LENGTH_M`."""
-        v = self.number(key, default, positive=True, unit="m")
-        if not LENGTH_M[0] <= v <= LENGTH_M[1]:
-            self.fail(key, f"must be in [{LENGTH_M[0]:g}, {LENGTH_M[1]:g}] m, got {v:g}")
-        return v
-
-    def _numbers(self, key: str, v: Any, n: int, what: str) -> list[float]:
-        vals = [_float_or_none(c) for c in v] if isinstance(v, list) else []
-        if not isinstance(v, list) or len(v) != n or any(c is None or not math.isfinite(c) for c in vals):
-            self.fail(key, f"must be {what}, got {_show(v)}")
-        return [float(c) for c in vals if c is not None]  # all finite (checked above)
-
-    def vector(self, key: str, default=None, *, unit_length: bool = False) -> np.ndarray:
-        """A point (m, each component within :data:`MAX_COORDINATE_M`) or, with ``unit_length``,
-        a direction (components within :data:`MAX_DIRECTION_COMPONENT`), returned normalised."""
-        if key not in self.table:
-            if default is None:
-                self.fail(key, "missing (a list of 3 numbers)")
-            v = default
-        else:
-            v = self.table[key]
-        arr = np.array(self._numbers(key, v, 3, "a list of 3 finite numbers"), dtype=float)
-        bound = MAX_DIRECTION_COMPONENT if unit_length else MAX_COORDINATE_M
-        if np.abs(arr).max() > bound:
-            self.fail(key, f"components must be within +-{bound:g}{'' if unit_length else ' m'}, got {_show(v)}")
-        if unit_length:
-            scale = np.abs(arr).max()
-            n = scale * np.linalg.norm(arr / scale) if scale > 0 else 0.0
-            if n < 1e-12:
-                self.fail(key, f"must be a non-zero direction, got {_show(v)}")
-            arr = arr / n
-        return arr
-
-    def interval(self, key: str, *, unit: str, low: float | None = None, high: float | None = None
-                 ) -> tuple[float, float]:
-        """``[min, max]`` with min < max; ``low`` / ``high`` bound it."""
-        if key not in self.table:
-            self.fail(key, f"missing ([min, max] in {unit})")
-        lo, hi = self._numbers(key, self.table[key], 2, f"[min, max] in {unit}")
-        if not lo < hi:
-            self.fail(key, f"inverted or empty range [{lo:g}, {hi:g}] {unit}: min must be < max")
-        if low is not None and lo < low:
-            self.fail(key, f"min must be >= {low:g} {unit}, got {lo:g}")
-        if high is not None and hi > high:
-            self.fail(key, f"max must be <= {high:g} {unit}, got {hi:g}")
-        return lo, hi
-
-    def stroke(self, key: str) -> tuple[float, float]:
-        return self.interval(key, unit="m", low=-MAX_COORDINATE_M, high=MAX_COORDINATE_M)
-
-    def vector_value(self, key: str, value: Any, *, unit_length: bool = False) -> np.ndarray:
-        """:meth:`vector` of a value that is not a key of this table (an item of a list), named ``key``."""
-        return self.vector(key, default=value, unit_length=unit_length)
-
-    def number_value(self, key: str, value: Any, **bounds) -> float:
-        """:meth:`number` of a value that is not a key of this table (an item of a list), named ``key``."""
-        return _Reader(self.source, {key: value}, self.where, {key}).number(key, **bounds)
-
-    def sub_at(self, key: str, index: int, allowed: set[str]) -> _Reader:
-        """Table ``index`` of the array of tables ``key``, whose keys must be among ``allowed``."""
-        return _Reader(self.source, self.table[key][index], f"{self.path(key)}[{index}]", allowed)
-
-    def sub(self, key: str, allowed: set[str]) -> _Reader:
-        """The table ``key`` (required), whose keys must be among ``allowed``."""
-        if key not in self.table:
-            self.fail(key, "missing table")
-        return _Reader(self.source, self.table[key], self.path(key), allowed)
-
-    def array_of_tables(self, key: str) -> list:
-        v = self.table.get(key)
-        if not isinstance(v, list) or not all(isinstance(t, dict) for t in v):
-            self.fail(key, "missing or not an array of tables ([[...]])")
-        return v
-
-
-def _parse_error_lists(r: _Reader, key: str, n_frames: int) -> tuple[tuple[str, ...], ...] | None:
+def _parse_error_lists(r: FieldReader, key: str, n_frames: int) -> tuple[tuple[str, ...], ...] | None:
     """Per-frame lists of kept components; at least one component in the chain (the model needs one)."""
     if not r.has(key):
         return None
@@ -240,9 +62,9 @@ def _parse_error_lists(r: _Reader, key: str, n_frames: int) -> tuple[tuple[str, 
         comps = tuple(s.split())
         bad = [c for c in comps if c not in COMPONENTS]
         if bad:
-            r.fail(f"{key}[{k}]", f"unknown component {_show(bad[0])} (allowed: {' '.join(COMPONENTS)})")
+            r.fail(f"{key}[{k}]", f"unknown component {shown(bad[0])} (allowed: {' '.join(COMPONENTS)})")
         if len(set(comps)) != len(comps):
-            r.fail(f"{key}[{k}]", f"repeated component in {_show(s)}")
+            r.fail(f"{key}[{k}]", f"repeated component in {shown(s)}")
         out.append(tuple(c for c in COMPONENTS if c in comps))
     if not any(out):
         r.fail(key, "every frame is empty: keep at least one error component in the chain "
@@ -256,18 +78,18 @@ _LIMB_NAME = (r"[A-Za-z0-9]{1,16}", "1 to 16 letters and digits (it is part of e
 _AXIS_NAME = (r"[A-Za-z][A-Za-z0-9_]{0,15}", "a letter then up to 15 letters, digits or _ (an actuator name)")
 
 
-def _parse_joints(r: _Reader) -> str:
+def _parse_joints(r: FieldReader) -> str:
     joints = r.string("joints")
     bad = [c for c in joints if c not in JOINT_LETTERS]
     if bad:
-        r.fail("joints", f"unknown joint letter {_show(bad[0])} in {_show(joints)} (allowed letters: P, R, U, S)")
+        r.fail("joints", f"unknown joint letter {shown(bad[0])} in {shown(joints)} (allowed letters: P, R, U, S)")
     if joints not in SUPPORTED_JOINTS:
-        r.fail("joints", f"joint sequence {_show(joints)} is not supported (supported: {', '.join(SUPPORTED_JOINTS)})")
+        r.fail("joints", f"joint sequence {shown(joints)} is not supported (supported: {', '.join(SUPPORTED_JOINTS)})")
     return joints
 
 
 def _parse_limb(source: str, table: Any, index: int) -> Limb:
-    r = _Reader(source, table, f"limbs[{index}]", _LIMB_KEYS)
+    r = FieldReader(source, table, f"limbs[{index}]", _LIMB_KEYS)
     name = r.name("name", str(index + 1), *_LIMB_NAME)
     joints = _parse_joints(r)
     slider = r.vector("slider_axis", unit_length=True)
@@ -298,7 +120,7 @@ def _parse_limb(source: str, table: Any, index: int) -> Limb:
     return Limb(**{**limb.__dict__, "errors": errors})
 
 
-def _parse_limbs(source: str, top: _Reader) -> tuple[Limb, ...]:
+def _parse_limbs(source: str, top: FieldReader) -> tuple[Limb, ...]:
     limbs_t = top.array_of_tables("limbs")
     if len(limbs_t) != 3:
         top.fail("limbs", f"the parallel module must have exactly 3 limbs (z, psi, theta), got {len(limbs_t)}")
@@ -316,7 +138,7 @@ def _parse_limbs(source: str, top: _Reader) -> tuple[Limb, ...]:
 
 
 def _parse_axis(source: str, table: Any, k: int) -> SerialAxis:
-    a = _Reader(source, table, f"serial.axes[{k}]", {"name", "direction", "point_m", "stroke_m"})
+    a = FieldReader(source, table, f"serial.axes[{k}]", {"name", "direction", "point_m", "stroke_m"})
     name = a.name("name", f"d{4 + k}", *_AXIS_NAME)
     direction = a.vector("direction", unit_length=True)
     if abs(direction[2]) > 1e-9:
@@ -324,15 +146,15 @@ def _parse_axis(source: str, table: Any, k: int) -> SerialAxis:
     return SerialAxis(name=name, direction=direction, point=a.vector("point_m"), stroke=a.stroke("stroke_m"))
 
 
-def _parse_chain_order(s: _Reader, names: list[str]) -> tuple[int, ...]:
+def _parse_chain_order(s: FieldReader, names: list[str]) -> tuple[int, ...]:
     order = s.table.get("chain_order", names)
     if (not isinstance(order, list) or not all(isinstance(n, str) for n in order)
             or sorted(order) != sorted(names)):
-        s.fail("chain_order", f"must list the axis names {names} from the base up, each once, got {_show(order)}")
+        s.fail("chain_order", f"must list the axis names {names} from the base up, each once, got {shown(order)}")
     return tuple(names.index(n) for n in order)
 
 
-def _parse_serial(source: str, r: _Reader) -> tuple:
+def _parse_serial(source: str, r: FieldReader) -> tuple:
     s = r.sub("serial", {"base_height_m", "last_frame_x", "axes", "errors", "chain_order"})
     axes_t = s.array_of_tables("axes")
     if len(axes_t) != 2:
@@ -351,15 +173,15 @@ def _parse_serial(source: str, r: _Reader) -> tuple:
     return tuple(axes), chain, last_x, errors, s.length("base_height_m")
 
 
-def _parse_joint_limits(top: _Reader) -> JointLimits:
+def _parse_joint_limits(top: FieldReader) -> JointLimits:
     jl = top.sub("joint_limits", {"revolute_deg", "universal_deg", "spherical_deg"})
     u = jl.table.get("universal_deg")
-    if _float_or_none(u) is not None:
+    if float_or_none(u) is not None:
         u_lim = (jl.number("universal_deg", positive=True, low=0, high=180, unit="deg"),) * 2
     else:
-        vals = [_float_or_none(c) for c in u] if isinstance(u, list) else []
+        vals = [float_or_none(c) for c in u] if isinstance(u, list) else []
         if len(vals) != 2 or any(c is None or not (0 < c <= 180) for c in vals):
-            jl.fail("universal_deg", f"must be a number or [first_axis, second_axis] in (0, 180] deg, got {_show(u)}")
+            jl.fail("universal_deg", f"must be a number or [first_axis, second_axis] in (0, 180] deg, got {shown(u)}")
         first, second = (float(c) for c in vals if c is not None)  # both in (0, 180] (checked above)
         u_lim = (first, second)
     return JointLimits(
@@ -373,7 +195,7 @@ _ERROR_NAME = re.compile(r"d(x|y|z|psi|theta|phi)_[A-Za-z0-9]+_\d{1,3}|dw_[A-Za-
 """An error name, matched in full (``fullmatch``: a trailing newline is not part of a name)."""
 
 
-def _tolerance(r: _Reader, key: str, unit: str, default: float | None = None) -> float:
+def _tolerance(r: FieldReader, key: str, unit: str, default: float | None = None) -> float:
     """A tolerance (full width) in ``unit`` (m or deg), within ``[0, MAX_TOLERANCE[unit]]``."""
     v = r.number(key, default, nonnegative=True, unit=unit)
     if v > MAX_TOLERANCE[unit]:
@@ -381,13 +203,13 @@ def _tolerance(r: _Reader, key: str, unit: str, default: float | None = None) ->
     return v
 
 
-def _parse_tolerances(source: str, r: _Reader) -> Tolerances:
+def _parse_tolerances(source: str, r: FieldReader) -> Tolerances:
     t = r.sub("tolerances", {"position_m", "angle_deg", "zero_offset_m", "sigma_fraction", "errors"})
 
     def by_module(key: str, unit: str) -> dict[str, float]:
         v = t.table.get(key)
         if isinstance(v, dict):
-            sub = _Reader(source, v, t.path(key), {"parallel", "serial"})
+            sub = FieldReader(source, v, t.path(key), {"parallel", "serial"})
             return {m: _tolerance(sub, m, unit) for m in ("parallel", "serial")}
         x = _tolerance(t, key, unit)
         return {"parallel": x, "serial": x}
@@ -399,7 +221,7 @@ def _parse_tolerances(source: str, r: _Reader) -> Tolerances:
         e = t.table["errors"]
         if not isinstance(e, dict):
             t.fail("errors", "must be a table of error name = tolerance")
-        sub = _Reader(source, e, t.path("errors"), set(e))
+        sub = FieldReader(source, e, t.path("errors"), set(e))
         for name in e:
             if not _ERROR_NAME.fullmatch(name):
                 sub.fail(name, "not an error name (expected e.g. dx_1_1, dpsi_4_2, dw_3_1)")
@@ -420,7 +242,7 @@ def machine_from_dict(data: dict, source: str = "<dict>") -> Machine:
     """Build and validate a :class:`Machine` from the parsed TOML tables.
 
     Every field is checked where it is read: types, finiteness, magnitudes (dimensions in
-    :data:`LENGTH_M`, coordinates within :data:`MAX_COORDINATE_M`, tolerances below
+    :data:`hkmu.geometry.fields.LENGTH_M`, coordinates within :data:`MAX_COORDINATE_M`, tolerances below
     :data:`MAX_TOLERANCE`), names (unique across the limbs and the serial module, without
     control characters) and non-empty error lists.
 
@@ -429,7 +251,7 @@ def machine_from_dict(data: dict, source: str = "<dict>") -> Machine:
     MachineFileError
         With one line naming ``source``, the field and the allowed values.
     """
-    top = _Reader(source, data, "", {"machine", "platform", "limbs", "head", "joint_limits", "serial", "tolerances",
+    top = FieldReader(source, data, "", {"machine", "platform", "limbs", "head", "joint_limits", "serial", "tolerances",
                                      "actual_errors", "study", "post"})  # [actual_errors]: hkmu.calibration.built
     m = top.sub("machine", {"name", "notes", "format"})
     fmt = m.number("format", default=2 if top.has("head") else 1, unit="")
@@ -444,7 +266,7 @@ def machine_from_dict(data: dict, source: str = "<dict>") -> Machine:
                  "not with [head]: a file describes its head either as [head] (format 2) or as [[limbs]] (format 1)")
     name = m.string("name")
     if "$" in name:  # figure titles carry the name, and matplotlib reads $...$ as mathematics
-        m.fail("name", f"must not contain '$' (figure titles would read it as mathematics), got {_show(name)}")
+        m.fail("name", f"must not contain '$' (figure titles would read it as mathematics), got {shown(name)}")
     notes = m.string("notes", default="", allow="\n\t")
     p = top.sub("platform", {"spindle_axis", "tool_offset_m"})
     spindle = p.vector("spindle_axis", default=[0.0, 0.0, -1.0], unit_length=True)
@@ -482,16 +304,16 @@ def machine_from_dict(data: dict, source: str = "<dict>") -> Machine:
 STUDY_KEYS = {"orientation", "position", "typical_pose"}
 
 
-def _heights(r: _Reader) -> tuple[float, ...]:
+def _heights(r: FieldReader) -> tuple[float, ...]:
     """``z0_m``: the heights (working planes) of a study grid, m."""
     zs = r.table.get("z0_m")
     if not isinstance(zs, list) or not zs:
-        r.fail("z0_m", f"must be a list of heights (m), got {_show(zs)}")
+        r.fail("z0_m", f"must be a list of heights (m), got {shown(zs)}")
     return tuple(r.number_value(f"z0_m[{k}]", z, low=-MAX_COORDINATE_M, high=MAX_COORDINATE_M, unit="m")
                  for k, z in enumerate(zs))
 
 
-def _parse_study(top: _Reader) -> StudyGrids:
+def _parse_study(top: FieldReader) -> StudyGrids:
     st = top.sub("study", STUDY_KEYS)
     o = st.sub("orientation", {"psi_deg", "theta_deg", "n", "z0_m"})
     psi_deg, theta_deg = o.interval("psi_deg", unit="deg", low=-90, high=90), o.interval("theta_deg", unit="deg",
@@ -515,7 +337,7 @@ RESERVED_WORDS = frozenset("GMFSTNOP")
 """G-code words an actuator cannot be named (motion, feed, spindle, tool, block number, program)."""
 
 
-def _parse_post(top: _Reader, n_actuators: int) -> PostTable:
+def _parse_post(top: FieldReader, n_actuators: int) -> PostTable:
     """``[post]``: actuator words, decimals and speed limits of ``hkmu post`` (defaults without it)."""
     if not top.has("post"):
         return PostTable()
@@ -525,7 +347,7 @@ def _parse_post(top: _Reader, n_actuators: int) -> PostTable:
             or not all(isinstance(w, str) and re.fullmatch(r"[A-Z]", w) and w[0] not in RESERVED_WORDS
                        for w in names) or len(set(names)) != len(names)):
         r.fail("names", f"must be {n_actuators} different G-code words for d1..d{n_actuators} (a capital "
-                        f"letter, not G, M, F, S, T, N, O or P), got {_show(names)}")
+                        f"letter, not G, M, F, S, T, N, O or P), got {shown(names)}")
     decimals = r.number("decimals", default=PostTable.decimals, low=0, high=9, unit="")
     if decimals != int(decimals):
         r.fail("decimals", f"must be a whole number of digits in [0, 9], got {decimals:g}")
@@ -535,13 +357,13 @@ def _parse_post(top: _Reader, n_actuators: int) -> PostTable:
         values = v if isinstance(v, list) else [v] * n_actuators
         if len(values) != n_actuators:
             r.fail("max_speed_m_per_min", f"must be one number or {n_actuators} (m/min, d1..d{n_actuators}), "
-                                          f"got {_show(v)}")
+                                          f"got {shown(v)}")
         speed = tuple(r.number_value(f"max_speed_m_per_min[{k}]", x, positive=True, high=1e4, unit="m/min")
                       for k, x in enumerate(values))
     return PostTable(names=tuple(names), decimals=int(decimals), max_speed_m_per_min=speed)
 
 
-def _parse_head(top: _Reader, base_height: float) -> Head:
+def _parse_head(top: FieldReader, base_height: float) -> Head:
     """``[head]`` and its ``[[head.limbs]]`` of joints (:mod:`hkmu.head.topology`)."""
     from hkmu.head.topology import HEAD_KEYS, LIMB_KEYS, mean_platform_radius, parse_limb
 
@@ -797,7 +619,7 @@ def load_grids(path: str | Path, machine: Machine) -> Machine:
     p, source = machine_path(path)
     data = parse_toml(read_text_file(p, source), source)
     if set(data) == {"study"}:
-        return replace(machine, study=_parse_study(_Reader(source, data, "", {"study"})), source=source)
+        return replace(machine, study=_parse_study(FieldReader(source, data, "", {"study"})), source=source)
     return machine_from_dict(data, source)
 
 
@@ -820,18 +642,18 @@ def _csv_overrides(text: str, source: str, overrides: dict[str, float]) -> dict[
             continue
         where = f"line {lineno}"
         if len(row) != 2:
-            raise MachineFileError(source, where, f"expected 'name,tolerance', got {_show(','.join(row))}")
+            raise MachineFileError(source, where, f"expected 'name,tolerance', got {shown(','.join(row))}")
         name, val = row[0].strip(), row[1].strip()
         if not _ERROR_NAME.fullmatch(name):
-            raise MachineFileError(source, where, f"{_show(name)} is not an error name (e.g. dx_1_1, dw_4_1)")
+            raise MachineFileError(source, where, f"{shown(name)} is not an error name (e.g. dx_1_1, dw_4_1)")
         try:
             x = float(val)
         except ValueError:
-            raise MachineFileError(source, where, f"tolerance {_show(val)} is not a number") from None
+            raise MachineFileError(source, where, f"tolerance {shown(val)} is not a number") from None
         unit = "deg" if is_angle_error(name) else "m"
         if not (math.isfinite(x) and 0 <= x <= MAX_TOLERANCE[unit]):
             raise MachineFileError(source, where, f"tolerance must be in [0, {MAX_TOLERANCE[unit]:g}] {unit}, "
-                                                  f"got {_show(val)}")
+                                                  f"got {shown(val)}")
         overrides[name] = math.radians(x) if unit == "deg" else x
 
 
@@ -855,10 +677,10 @@ def load_tolerances(machine: Machine, path: str | Path) -> Machine:
     if Path(path).suffix.lower() == ".csv":
         overrides = _csv_overrides(text, source, machine.tolerances.overrides)
         return replace(machine, tolerances=replace(machine.tolerances, overrides=overrides, source=source))
-    top = _Reader(source, parse_toml(text, source), "", {"tolerances"})
+    top = FieldReader(source, parse_toml(text, source), "", {"tolerances"})
     merged = dict(machine.raw.get("tolerances", {}))
     if not isinstance(top.table.get("tolerances"), dict):
         top.fail("tolerances", "missing table")
     merged.update(top.table["tolerances"])
-    return replace(machine, tolerances=_parse_tolerances(source, _Reader(source, {"tolerances": merged}, "",
+    return replace(machine, tolerances=_parse_tolerances(source, FieldReader(source, {"tolerances": merged}, "",
                                                                            {"tolerances"})))

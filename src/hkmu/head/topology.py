@@ -274,7 +274,7 @@ def _stud(raw: list[dict], k: int, origin: np.ndarray) -> np.ndarray:
 
 
 def parse_limb(r: Any, index: int, origin: np.ndarray, limb_name: tuple[str, str], error_lists) -> Limb:
-    """One ``[[head.limbs]]`` table (``r`` a reader of :mod:`hkmu.geometry.machine_file`)."""
+    """One ``[[head.limbs]]`` table (``r`` a :class:`hkmu.geometry.fields.FieldReader`)."""
     name = r.name("name", str(index + 1), *limb_name)
     tables = r.array_of_tables("joints")
     if not tables:
