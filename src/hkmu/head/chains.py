@@ -43,6 +43,7 @@ from hkmu.core.screws import (
     angle_about,
     cross,
     rotation_xyz,
+    skew,
     so3_exp_batch_last,
     so3_log_batch_last,
     two_axis_angles,
@@ -93,24 +94,39 @@ class ChainPose:
 
 
 def chain_forward(head: Head, limb: Limb, q: np.ndarray) -> ChainPose:
-    """Product of exponentials of one limb at joint values ``q`` (n, N) (rad; m for P joints)."""
+    """Product of exponentials of one limb at joint values ``q`` (n, N) (rad; m for P joints).
+
+    Each R joint turns about its home axis ``a`` (a constant): ``e^{[a] t} = I + [a] sin t +
+    [a]^2 (1 - cos t)`` (Rodrigues), and about its point ``c`` the origin moves by
+    ``-([a] c sin t + [a]^2 c (1 - cos t))``; the bodies before the first R joint are not turned."""
     n, N = q.shape
-    R = np.broadcast_to(np.eye(3)[..., None], (3, 3, N))
+    R: np.ndarray | None = None  # the identity until the first R joint
     p = np.zeros((3, N))
     axes, points, bodies = np.empty((n, 3, N)), np.empty((n, 3, N)), np.empty((n + 1, 3, 3, N))
-    bodies[0] = R
+    eye = np.broadcast_to(np.eye(3)[..., None], (3, 3, N))
+    bodies[0] = eye
     a0, c0, t = limb.home_axes, limb.home_points, q - limb.q_home[:, None]
     for j, kind in enumerate(limb.kinds):
-        axes[j] = apply_last(R, np.broadcast_to(a0[j][:, None], (3, N)))
-        points[j] = apply_last(R, np.broadcast_to(c0[j][:, None], (3, N))) + p
+        if R is None:
+            axes[j] = a0[j][:, None]
+            points[j] = c0[j][:, None] + p
+        else:
+            axes[j] = apply_last(R, np.broadcast_to(a0[j][:, None], (3, N)))
+            points[j] = apply_last(R, np.broadcast_to(c0[j][:, None], (3, N))) + p
         if kind == "R":
-            E = so3_exp_batch_last(a0[j][:, None] * t[j])
-            shift = c0[j][:, None] - apply_last(E, np.broadcast_to(c0[j][:, None], (3, N)))
-            p = apply_last(R, shift) + p
-            R = mul_last(R, E)
+            K = skew(a0[j])
+            KK = K @ K
+            sin_t, versine = np.sin(t[j]), 2.0 * np.sin(0.5 * t[j]) ** 2
+            E = K[..., None] * sin_t + KK[..., None] * versine
+            for i in range(3):
+                E[i, i] += 1.0
+            shift = -(np.outer(K @ c0[j], sin_t) + np.outer(KK @ c0[j], versine))
+            p = shift + p if R is None else apply_last(R, shift) + p
+            R = E if R is None else mul_last(R, E)
         else:
             p = p + axes[j] * t[j]
-        bodies[j + 1] = R
+        bodies[j + 1] = eye if R is None else R
+    R = eye if R is None else R
     end = np.broadcast_to(head.home_rotation[..., None], (3, 3, N))
     return ChainPose(axes=axes, points=points, R=mul_last(R, end),
                      p=apply_last(R, np.broadcast_to(head.home_origin[:, None], (3, N))) + p, bodies=bodies)
