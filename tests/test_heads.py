@@ -20,6 +20,7 @@ from hkmu.geometry.kinematics import inverse_kinematics
 from hkmu.geometry.machine import MachineFileError
 from hkmu.geometry.machine_file import load_machine, machine_from_dict, shipped_machines
 from hkmu.head import chains
+from hkmu.head.joints import spherical_axes
 from hkmu.head.mobility import check_head, null_space, released_couples
 from hkmu.model.errors import ErrorModel
 from hkmu.model.validation import random_reachable_poses, validate
@@ -130,6 +131,39 @@ def test_the_tricept_legs_in_closed_form_are_newtons_solution(monkeypatch):
     for a, b in zip(fast.q, newton.q, strict=True):
         np.testing.assert_allclose(a[:, closes], b[:, closes], rtol=0, atol=IK_TOL)
     np.testing.assert_allclose(fast.parasitic[:, closes], newton.parasitic[:, closes], rtol=0, atol=IK_TOL)
+
+
+def _wrist_variants():
+    """The Tricept's leg 1 as shipped, with its P's point moved along the leg, and with its S's last axis
+    at 60 deg to the link; each on the head as shipped and on one whose home has a parasitic motion."""
+    h = head("tricept_xy").head
+    lb = h.limbs[0]
+    u, pj, s = lb.joints
+    axis = pj.axes[0]
+    moved = replace(pj, point=pj.point + 0.05 * axis, value_home=pj.value_home - 0.05)
+    last = np.cos(np.radians(60.0)) * s.stud + np.sin(np.radians(60.0)) * s.axes[1]
+    tilted_s = replace(s, axes=spherical_axes(s.stud, last / np.linalg.norm(last)))
+    limbs = {"shipped": lb, "P point moved": replace(lb, joints=(u, moved, s)),
+             "S axis at 60 deg": replace(lb, joints=(u, pj, tilted_s))}
+    heads = {"home": h, "parasitic home": replace(h, home_parasitic=np.array([0.013, -0.021, 0.3]))}
+    return [pytest.param(f"{ln}, {hn}", hh, limb, id=f"{ln}, {hn}") for ln, limb in limbs.items()
+            for hn, hh in heads.items()]
+
+
+@pytest.mark.parametrize("label,h,limb", _wrist_variants())
+def test_the_closed_form_leg_closes_its_own_loop(label, h, limb):
+    """chain_forward of wrist_joints reaches the platform frame (tilts to 50 deg, phi to 0.3 rad) to the
+    closure's tolerance, whatever the P's point, the S's axes or the home's parasitic motion."""
+    w = chains.wrist_of(limb)
+    assert w is not None, label
+    rng = np.random.default_rng(5)
+    n = 2000
+    psi, theta = np.radians(rng.uniform(-50.0, 50.0, (2, n)))
+    R, p = chains.platform_frames(psi, theta, rng.uniform(-0.3, 0.3, n), *rng.uniform(-0.05, 0.05, (2, n)),
+                                  h.home_z + rng.uniform(-0.25, 0.15, n))
+    ch = chains.chain_forward(h, limb, chains.wrist_joints(h, w, R, p))
+    residual = np.abs(chains._loop_residual(R, p, ch)).max(axis=0)
+    assert residual.max() < chains.CLOSURE_TOLERANCE, label
 
 
 def test_a_ups_leg_off_the_line_of_its_centres_is_left_to_newton():

@@ -165,3 +165,19 @@ def test_two_axis_angles_are_nan_where_no_rotation_reaches():
     ex, ey = np.eye(3)[0], np.eye(3)[1]
     t1, t2 = S.two_axis_angles(ex, ey, ey, ex[:, None], 1.0)
     assert np.isnan(t1).all() and np.isnan(t2).all()
+
+
+GAMMA_SMALL_TOL = 1e-15
+"""Largest miss of u by the angles found where the two branches nearly meet (gamma = 1e-6): round-off.
+The forms that cancel there missed by 1.5e-10 (gamma^2 from |u0|^2 - alpha^2 - ...) and by 3e-11
+(the angle from x . y - (a . x)(a . y))."""
+
+
+@given(angle)
+def test_two_axis_angles_keep_their_digits_where_the_branches_nearly_meet(t1):
+    """About e_x then e_y, e_z carried to a middle vector whose component along e_x x e_y is 1e-6."""
+    ex, ey, ez = np.eye(3)
+    c = S.so3_exp(ey * np.arccos(1e-6)) @ ez
+    u = S.so3_exp(ex * t1) @ c
+    s1, s2 = S.two_axis_angles(ex, ey, ez, u[:, None], 1.0)
+    np.testing.assert_allclose(S.so3_exp(ex * s1[0]) @ S.so3_exp(ey * s2[0]) @ ez, u, rtol=0, atol=GAMMA_SMALL_TOL)

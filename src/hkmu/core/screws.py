@@ -343,9 +343,10 @@ def angle_about(a, x, y) -> np.ndarray:
     r"""The rotation angle ``t`` about the unit axis ``a`` that carries ``x`` onto ``y`` as nearly as a
     rotation about ``a`` can: their parts normal to ``a`` (Paden-Kahan subproblem 1),
 
-    .. math:: t = \operatorname{atan2}\big(a \cdot (x \times y),\; x \cdot y - (a \cdot x)(a \cdot y)\big),
+    .. math:: t = \operatorname{atan2}\big(a \cdot (X \times Y),\; X \cdot Y\big),\quad X = a \times x,\; Y = a \times y
 
-    in ``(-pi, pi]``, rad.
+    (the parts normal to ``a`` turned a quarter: no cancellation where ``x`` and ``y`` lie near ``a``), in
+    ``[-pi, pi]``, rad.
 
     Parameters
     ----------
@@ -357,9 +358,10 @@ def angle_about(a, x, y) -> np.ndarray:
     ndarray, shape (N,)
     """
     a = np.asarray(a, dtype=float)
-    x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
-    ax, ay = np.einsum("i,i...->...", a, x), np.einsum("i,i...->...", a, y)
-    return np.arctan2(np.einsum("i,i...->...", a, cross(x, y, axis=0)), (x * y).sum(axis=0) - ax * ay)
+    x, y = np.broadcast_arrays(np.asarray(x, dtype=float), np.asarray(y, dtype=float))
+    a_col = np.broadcast_to(a.reshape((3,) + (1,) * (x.ndim - 1)), x.shape)
+    X, Y = cross(a_col, x, axis=0), cross(a_col, y, axis=0)
+    return np.arctan2(np.einsum("i,i...->...", a, cross(X, Y, axis=0)), (X * Y).sum(axis=0))
 
 
 def two_axis_angles(a1, a2, u0, u, branch: float) -> tuple[np.ndarray, np.ndarray]:
@@ -371,9 +373,11 @@ def two_axis_angles(a1, a2, u0, u, branch: float) -> tuple[np.ndarray, np.ndarra
 
     .. math:: \alpha = \frac{a_1 \cdot u - \kappa\, a_2 \cdot u_0}{1 - \kappa^2},\quad
               \beta = \frac{a_2 \cdot u_0 - \kappa\, a_1 \cdot u}{1 - \kappa^2},\quad
-              \gamma^2 = \frac{|u_0|^2 - \alpha^2 - \beta^2 - 2 \alpha \beta \kappa}{|a_1 \times a_2|^2},
+              \gamma^2 = \frac{|a_1 \times u|^2}{|a_1 \times a_2|^2} - \beta^2,
 
-    ``kappa = a1 . a2``.  Of the two solutions, the one with ``gamma`` of the sign of ``branch``.
+    ``kappa = a1 . a2`` (``|a1 x c| = |a1 x u|``: the rotation about ``a1`` keeps it; written so, ``gamma^2``
+    does not cancel where ``gamma`` is small and ``beta`` is 0, as for a U normal to its leg or an S).  Of
+    the two solutions, the one with ``gamma`` of the sign of ``branch``.
 
     Parameters
     ----------
@@ -397,9 +401,12 @@ def two_axis_angles(a1, a2, u0, u, branch: float) -> tuple[np.ndarray, np.ndarra
     a1u, a2u0 = np.einsum("i,in->n", a1, u), float(a2 @ u0)
     alpha = (a1u - kappa * a2u0) / (1.0 - kappa * kappa)
     beta = (a2u0 - kappa * a1u) / (1.0 - kappa * kappa)
-    gamma2 = (float(u0 @ u0) - alpha * alpha - beta * beta - 2.0 * alpha * beta * kappa) / float(n @ n)
+    w = cross(a1[:, None], u, axis=0)
+    nn = float(n @ n)
+    gamma2 = (w * w).sum(axis=0) / nn - beta * beta
+    reach = gamma2 >= -1e-14 * float(u0 @ u0) / nn  # round-off of a reachable u, relative to its length
     with np.errstate(invalid="ignore"):
-        gamma = np.where(gamma2 >= -1e-14, np.sqrt(np.maximum(gamma2, 0.0)), np.nan) * (1.0 if branch >= 0 else -1.0)
+        gamma = np.where(reach, np.sqrt(np.maximum(gamma2, 0.0)), np.nan) * (1.0 if branch >= 0 else -1.0)
     c = alpha * a1[:, None] + beta * a2[:, None] + gamma * n[:, None]
     return angle_about(a1, c, u), angle_about(a2, u0[:, None], c)
 

@@ -26,7 +26,7 @@ as in the exact model; the public results have the batch first.
 
 from __future__ import annotations
 
-import functools
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -250,6 +250,7 @@ def close_head(head: Head, z, psi, theta, q_start: list | None = None, parasitic
     wrists = [wrist_of(lb) for lb in limbs]
     newton = [i for i, w in enumerate(wrists) if w is None]
     residual, steps, last = _newton_close(head, newton, z, psi, theta, q, c, tol, max_steps)
+    residual = np.where(np.isfinite(residual), residual, np.inf)  # no number (a NaN coordinate): no closure
     R_X, p_X = last[0] if last is not None else platform_frames(psi, theta, c[2], c[0], c[1], z)
     known = dict(zip(newton, last[1], strict=True)) if last is not None else {}
     out = []
@@ -341,25 +342,44 @@ class Wrist:
     u_branch: float
 
 
-WRIST_COLLINEAR = 1e-12
-"""Largest distance (relative to ``|s0 - b|``) of the S's centre from the P's line through the U's
-centre for a UPS limb to be solved in closed form."""
+WRIST_OFF_LINE_M = 1e-2 * CLOSURE_TOLERANCE
+"""Largest distance (m) of the S's centre from the P's line through the U's centre for a UPS limb to be
+solved in closed form: the closed form's loop residual is that distance, so it stays far below
+:data:`CLOSURE_TOLERANCE` (the shipped Tricept's legs: 7e-18 m)."""
+WRIST_SINGULAR_HOME = 1e-9
+"""Smallest ``|d . (a1 x a2)|`` (the leg's direction ``d`` on the U's axes' normal) at home: below it home
+sits where the U's two assemblies meet, and the limb is left to Newton's method."""
+_WRISTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+""":func:`wrist_of` by limb, for as long as the limb lives."""
 
 
-@functools.lru_cache(maxsize=1024)
+def _frozen(a: np.ndarray) -> np.ndarray:
+    out = np.array(a, dtype=float)
+    out.setflags(write=False)
+    return out
+
+
 def wrist_of(limb: Limb) -> Wrist | None:
-    """The limb's :class:`Wrist` when it is a UPS with its P on the line of the two centres, else None."""
-    if limb.letters != "UPS":
-        return None
-    u, pj, s = limb.joints
-    b, s0, axis = u.point, s.point, pj.axes[0]
-    span = s0 - b
-    length = float(np.linalg.norm(span))
-    if length == 0.0 or span @ axis <= 0 or np.linalg.norm(np.cross(span, axis)) > WRIST_COLLINEAR * length:
-        return None
-    return Wrist(b=b, s0=s0, prismatic_axis=axis, length_home=length, prismatic_home=pj.value_home,
-                 u_axes=u.axes, s_axes=s.axes,
-                 u_branch=float(np.sign(axis @ np.cross(u.axes[0], u.axes[1])) or 1.0))
+    """The limb's :class:`Wrist` when it is a UPS with its P on the line of the two centres (and home is
+    not where its U's two assemblies meet), else None; kept per limb (read-only copies of its geometry)."""
+    try:
+        return _WRISTS[limb]
+    except KeyError:
+        pass
+    w = None
+    if limb.letters == "UPS":
+        u, pj, s = limb.joints
+        b, s0, axis = u.point, s.point, pj.axes[0]
+        span = s0 - b
+        length = float(np.linalg.norm(span))
+        normal = float(axis @ np.cross(u.axes[0], u.axes[1]))
+        if length > 0.0 and span @ axis > 0 and np.linalg.norm(np.cross(span, axis)) <= WRIST_OFF_LINE_M \
+                and abs(normal) >= WRIST_SINGULAR_HOME:
+            w = Wrist(b=_frozen(b), s0=_frozen(s0), prismatic_axis=_frozen(axis), length_home=length,
+                      prismatic_home=float(pj.value_home), u_axes=_frozen(u.axes), s_axes=_frozen(s.axes),
+                      u_branch=float(np.sign(normal)))
+    _WRISTS[limb] = w
+    return w
 
 
 def wrist_joints(head: Head, w: Wrist, R_X: np.ndarray, p_X: np.ndarray) -> np.ndarray:
@@ -372,7 +392,9 @@ def wrist_joints(head: Head, w: Wrist, R_X: np.ndarray, p_X: np.ndarray) -> np.n
     span = s - w.b[:, None]
     length = np.sqrt((span * span).sum(axis=0))
     a1, a2 = w.u_axes
-    t1, t2 = two_axis_angles(a1, a2, w.prismatic_axis, span / length, w.u_branch)
+    with np.errstate(invalid="ignore", divide="ignore"):  # the S's centre on the U's (or no frame): NaN
+        direction = span / length
+    t1, t2 = two_axis_angles(a1, a2, w.prismatic_axis, direction, w.u_branch)
     R_U = mul_last(so3_exp_batch_last(a1[:, None] * t1), so3_exp_batch_last(a2[:, None] * t2))
     G = np.einsum("jin,jkn,lk->iln", R_U, R_X, H)  # the S's rotation R_U^T R_X H^T
     b1, b2, b3 = w.s_axes
