@@ -46,8 +46,13 @@ def test_one_tolerance_doubled_moves_exactly_the_rows_that_depend_on_it():
     assert wider["calibration"]["predicted_floor_um"] != first["calibration"]["predicted_floor_um"]
 
 
-@pytest.mark.background("compare_cli", ["compare", "hkmu_2pru_prs_xy", "prs3_xy", "--points", "5", "--grid", "prs3_xy",
-                                        "--json", "--quiet", "--out", "{out}/cmp"])
+COMPARE_CLI = ["compare", "hkmu_2pru_prs_xy", "prs3_xy", "--points", "5", "--grid", "prs3_xy", "--json", "--quiet",
+               "--out", "{out}/cmp"]
+"""The background job ``compare_cli``: a comparison of two heads, its page in ``cmp/compare.html`` (also
+read by tests/test_report_browser.py)."""
+
+
+@pytest.mark.background("compare_cli", COMPARE_CLI)
 def test_compare_writes_its_page_and_its_json(job):
     code, out, _ = job.run()
     assert code == 0

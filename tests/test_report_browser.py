@@ -1,6 +1,7 @@
 """The report as a browser shows it: headless Chromium (Debian's ``chromium`` and ``chromium-driver``,
-driven by Selenium) opens ``report.html`` of the quick study and checks that every image loaded,
-that nothing is wider than the page, and that the console has no errors.
+driven by Selenium) opens ``report.html`` of the quick study, and ``compare.html`` of a comparison of
+two heads, and checks that every image loaded, that nothing is wider than the page, and that the
+console has no errors.
 
 ``.ci/run`` installs Chromium; where it cannot be installed the test is skipped with the reason.
 """
@@ -11,6 +12,9 @@ import re
 import shutil
 
 import pytest
+
+from hkmu.io.compare import GROUP_TITLES
+from test_compare import COMPARE_CLI
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 CHROMEDRIVER = shutil.which("chromedriver")
@@ -40,13 +44,13 @@ def browser():
     driver.quit()
 
 
-def test_the_report_renders_without_broken_images_overflow_or_console_errors(browser, quick_study):
+def _assert_renders(browser, html) -> None:
+    """The page ``html`` parsed whole with every image it embeds decoded, nothing wider than the window,
+    and no console error."""
     from selenium.common.exceptions import TimeoutException
     from selenium.webdriver.support.ui import WebDriverWait
 
-    html = quick_study / "report.html"
     expected = len(re.findall(r"<img\b", html.read_text()))
-    assert expected >= 10  # the report's figures, each embedded once
     browser.get(html.resolve().as_uri())
 
     def loaded(driver):
@@ -72,3 +76,18 @@ def test_the_report_renders_without_broken_images_overflow_or_console_errors(bro
     assert browser.execute_script("return document.documentElement.scrollWidth;") <= page + 1
     errors = [e for e in browser.get_log("browser") if e.get("level") == "SEVERE"]
     assert errors == []
+
+
+def test_the_report_renders_without_broken_images_overflow_or_console_errors(browser, quick_study):
+    html = quick_study / "report.html"
+    assert len(re.findall(r"<img\b", html.read_text())) >= 10  # the report's figures, each embedded once
+    _assert_renders(browser, html)
+
+
+@pytest.mark.background("compare_cli", COMPARE_CLI)
+def test_the_comparison_page_renders_without_broken_images_overflow_or_console_errors(browser, job):
+    code, _, _ = job.run()
+    assert code == 0
+    html = job.out / "cmp" / "compare.html"
+    assert len(re.findall(r"<img\b", html.read_text())) == len(GROUP_TITLES)  # a figure per row group
+    _assert_renders(browser, html)
