@@ -1,7 +1,7 @@
 """The report as a browser shows it: headless Chromium (Debian's ``chromium`` and ``chromium-driver``,
-driven by Selenium) opens ``report.html`` of the quick study, and ``compare.html`` of a comparison of
-two heads, and checks that every image loaded, that nothing is wider than the page, and that the
-console has no errors.
+driven by Selenium) opens ``report.html`` of the quick study, ``compare.html`` of a comparison of two
+heads and the report of a head of joint chains, and checks that every image loaded, that nothing is
+wider than the page, and that the console has no errors.
 
 ``.ci/run`` installs Chromium; where it cannot be installed the test is skipped with the reason.
 """
@@ -90,4 +90,15 @@ def test_the_comparison_page_renders_without_broken_images_overflow_or_console_e
     assert code == 0
     html = job.out / "cmp" / "compare.html"
     assert len(re.findall(r"<img\b", html.read_text())) == len(GROUP_TITLES)  # a figure per row group
+    _assert_renders(browser, html)
+
+
+@pytest.mark.background("heads_study", "test_heads_cli:heads_study")
+def test_a_heads_report_renders_without_broken_images_overflow_or_console_errors(browser, job):
+    """The report of a head of joint chains (the one the heads' study draws the figures of)."""
+    from test_heads_cli import FIGURES_OF
+
+    assert job.run()[0] == 0
+    html = job.out / FIGURES_OF / "report.html"
+    assert len(re.findall(r"<img\b", html.read_text())) >= 10
     _assert_renders(browser, html)
