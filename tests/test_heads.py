@@ -114,16 +114,16 @@ def test_the_actuators_columns_are_the_derivatives_of_forward_kinematics(name):
 
 
 def test_the_tricept_legs_in_closed_form_are_newtons_solution(monkeypatch):
-    """The UPS legs solved on the platform (chains.wrist_joints) against Newton's method on every limb,
+    """The UPS legs solved on the platform (chains.ups_leg_joints) against Newton's method on every limb,
     over tilts to 50 deg and the strokes' heights, where the loops close."""
     h = head("tricept_xy").head
-    assert [chains.wrist_of(lb) is not None for lb in h.limbs] == [True, True, True, False]
+    assert [chains.ups_leg_of(lb) is not None for lb in h.limbs] == [True, True, True, False]
     rng = np.random.default_rng(7)
     n = 400
     z = h.home_z + rng.uniform(-0.3, 0.2, n)
     psi, theta = np.radians(rng.uniform(-50.0, 50.0, (2, n)))
     fast = chains.close_head(h, z, psi, theta)
-    monkeypatch.setattr(chains, "wrist_of", lambda limb: None)
+    monkeypatch.setattr(chains, "ups_leg_of", lambda limb: None)
     newton = chains.close_head(h, z, psi, theta)
     closes = newton.residual < chains.CLOSURE_TOLERANCE
     assert closes.mean() > 0.9
@@ -133,7 +133,7 @@ def test_the_tricept_legs_in_closed_form_are_newtons_solution(monkeypatch):
     np.testing.assert_allclose(fast.parasitic[:, closes], newton.parasitic[:, closes], rtol=0, atol=IK_TOL)
 
 
-def _wrist_variants():
+def _ups_leg_variants():
     """The Tricept's leg 1 as shipped, with its P's point moved along the leg, and with its S's last axis
     at 60 deg to the link; each on the head as shipped and on one whose home has a parasitic motion."""
     h = head("tricept_xy").head
@@ -150,18 +150,18 @@ def _wrist_variants():
             for hn, hh in heads.items()]
 
 
-@pytest.mark.parametrize("label,h,limb", _wrist_variants())
+@pytest.mark.parametrize("label,h,limb", _ups_leg_variants())
 def test_the_closed_form_leg_closes_its_own_loop(label, h, limb):
-    """chain_forward of wrist_joints reaches the platform frame (tilts to 50 deg, phi to 0.3 rad) to the
+    """chain_forward of ups_leg_joints reaches the platform frame (tilts to 50 deg, phi to 0.3 rad) to the
     closure's tolerance, whatever the P's point, the S's axes or the home's parasitic motion."""
-    w = chains.wrist_of(limb)
+    w = chains.ups_leg_of(limb)
     assert w is not None, label
     rng = np.random.default_rng(5)
     n = 2000
     psi, theta = np.radians(rng.uniform(-50.0, 50.0, (2, n)))
     R, p = chains.platform_frames(psi, theta, rng.uniform(-0.3, 0.3, n), *rng.uniform(-0.05, 0.05, (2, n)),
                                   h.home_z + rng.uniform(-0.25, 0.15, n))
-    ch = chains.chain_forward(h, limb, chains.wrist_joints(h, w, R, p))
+    ch = chains.chain_forward(h, limb, chains.ups_leg_joints(h, w, R, p))
     residual = np.abs(chains._loop_residual(R, p, ch)).max(axis=0)
     assert residual.max() < chains.CLOSURE_TOLERANCE, label
 
@@ -170,7 +170,7 @@ def test_a_ups_leg_off_the_line_of_its_centres_is_left_to_newton():
     lb = head("tricept_xy").head.limbs[0]
     u, pj, s = lb.joints
     tilted = replace(pj, axes=(pj.axes + np.array([[1e-6, 0.0, 0.0]])) / np.linalg.norm(pj.axes + [1e-6, 0.0, 0.0]))
-    assert chains.wrist_of(lb) is not None and chains.wrist_of(replace(lb, joints=(u, tilted, s))) is None
+    assert chains.ups_leg_of(lb) is not None and chains.ups_leg_of(replace(lb, joints=(u, tilted, s))) is None
 
 
 @pytest.mark.parametrize("name", HEADS)

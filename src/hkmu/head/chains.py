@@ -15,7 +15,7 @@ platform twists of ``(x, y, phi)``, the part of ``e_i + A dc`` outside the span 
 vanish (``e_i`` the twist from limb ``i``'s end to ``T_X``), which gives three normal equations
 for ``dc``; then ``dq_i = J_i^+ (e_i + A dc)``.  A limb with six joints does not constrain the
 platform and only follows: a UPS leg with its P on the line of its two centres (a Tricept's) is
-solved in closed form once the platform is found (:class:`Wrist`: the S's centre fixes the P and
+solved in closed form once the platform is found (:class:`UpsLeg`: the S's centre fixes the P and
 the U, two Paden-Kahan subproblems; the rotation left over fixes the S), any other such limb
 follows in Newton's steps.  Converged to 1e-13 (m, rad) in 4-7 steps from home for tilts of
 tens of degrees.
@@ -222,8 +222,8 @@ def close_head(head: Head, z, psi, theta, q_start: list | None = None, parasitic
     """Assemble the head at independent coordinates ``z, psi, theta`` (N,) (m, rad), by Newton's method.
 
     The limbs that constrain the platform, and the followers with no closed form, take Newton's
-    steps together; the followers of a :class:`Wrist` shape are then solved in closed form on the
-    platform found (:func:`wrist_joints`), their loop residual counted with the others'.
+    steps together; the UPS legs that have a closed form (:class:`UpsLeg`) are then solved on the
+    platform found (:func:`ups_leg_joints`), their loop residual counted with the others'.
 
     Parameters
     ----------
@@ -247,16 +247,16 @@ def close_head(head: Head, z, psi, theta, q_start: list | None = None, parasitic
          np.array(q_start[i], float) for i, lb in enumerate(limbs)]
     c = np.array(np.broadcast_to(head.home_parasitic[:, None], (3, N)) if parasitic_start is None else
                  parasitic_start, float)
-    wrists = [wrist_of(lb) for lb in limbs]
-    newton = [i for i, w in enumerate(wrists) if w is None]
+    legs = [ups_leg_of(lb) for lb in limbs]
+    newton = [i for i, leg in enumerate(legs) if leg is None]
     residual, steps, last = _newton_close(head, newton, z, psi, theta, q, c, tol, max_steps)
     residual = np.where(np.isfinite(residual), residual, np.inf)  # no number (a NaN coordinate): no closure
     R_X, p_X = last[0] if last is not None else platform_frames(psi, theta, c[2], c[0], c[1], z)
     known = dict(zip(newton, last[1], strict=True)) if last is not None else {}
     out = []
-    for i, (lb, w) in enumerate(zip(limbs, wrists, strict=True)):
+    for i, (lb, w) in enumerate(zip(limbs, legs, strict=True)):
         if w is not None:
-            q[i] = wrist_joints(head, w, R_X, p_X)
+            q[i] = ups_leg_joints(head, w, R_X, p_X)
         out.append(known[i] if i in known else chain_forward(head, lb, q[i]))
         if w is not None:
             with np.errstate(invalid="ignore"):
@@ -317,7 +317,7 @@ def _newton_close(head: Head, newton: list[int], z, psi, theta, q: list, c: np.n
 
 
 @dataclass(frozen=True, eq=False)
-class Wrist:
+class UpsLeg:
     """A follower limb with a closed-form solution: a U at the base, a P along the line from the U's
     centre ``b`` to the centre ``s0`` of an S at the platform (a Tricept's or a hexapod's UPS leg).
     Six one-DOF joints: it does not constrain the platform, and its joints follow from it.
@@ -342,15 +342,15 @@ class Wrist:
     u_branch: float
 
 
-WRIST_OFF_LINE_M = 1e-2 * CLOSURE_TOLERANCE
+UPS_OFF_LINE_M = 1e-2 * CLOSURE_TOLERANCE
 """Largest distance (m) of the S's centre from the P's line through the U's centre for a UPS limb to be
 solved in closed form: the closed form's loop residual is that distance, so it stays far below
 :data:`CLOSURE_TOLERANCE` (the shipped Tricept's legs: 7e-18 m)."""
-WRIST_SINGULAR_HOME = 1e-9
+UPS_SINGULAR_HOME = 1e-9
 """Smallest ``|d . (a1 x a2)|`` (the leg's direction ``d`` on the U's axes' normal) at home: below it home
 sits where the U's two assemblies meet, and the limb is left to Newton's method."""
-_WRISTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
-""":func:`wrist_of` by limb, for as long as the limb lives."""
+_UPS_LEGS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+""":func:`ups_leg_of` by limb, for as long as the limb lives."""
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:
@@ -359,11 +359,11 @@ def _frozen(a: np.ndarray) -> np.ndarray:
     return out
 
 
-def wrist_of(limb: Limb) -> Wrist | None:
-    """The limb's :class:`Wrist` when it is a UPS with its P on the line of the two centres (and home is
+def ups_leg_of(limb: Limb) -> UpsLeg | None:
+    """The limb's :class:`UpsLeg` when it is a UPS with its P on the line of the two centres (and home is
     not where its U's two assemblies meet), else None; kept per limb (read-only copies of its geometry)."""
     try:
-        return _WRISTS[limb]
+        return _UPS_LEGS[limb]
     except KeyError:
         pass
     w = None
@@ -373,17 +373,17 @@ def wrist_of(limb: Limb) -> Wrist | None:
         span = s0 - b
         length = float(np.linalg.norm(span))
         normal = float(axis @ np.cross(u.axes[0], u.axes[1]))
-        if length > 0.0 and span @ axis > 0 and np.linalg.norm(np.cross(span, axis)) <= WRIST_OFF_LINE_M \
-                and abs(normal) >= WRIST_SINGULAR_HOME:
-            w = Wrist(b=_frozen(b), s0=_frozen(s0), prismatic_axis=_frozen(axis), length_home=length,
+        if length > 0.0 and span @ axis > 0 and np.linalg.norm(np.cross(span, axis)) <= UPS_OFF_LINE_M \
+                and abs(normal) >= UPS_SINGULAR_HOME:
+            w = UpsLeg(b=_frozen(b), s0=_frozen(s0), prismatic_axis=_frozen(axis), length_home=length,
                       prismatic_home=float(pj.value_home), u_axes=_frozen(u.axes), s_axes=_frozen(s.axes),
                       u_branch=float(np.sign(normal)))
-    _WRISTS[limb] = w
+    _UPS_LEGS[limb] = w
     return w
 
 
-def wrist_joints(head: Head, w: Wrist, R_X: np.ndarray, p_X: np.ndarray) -> np.ndarray:
-    """Joint values (6, N) of a :class:`Wrist` limb reaching the platform frames ``R_X`` (3, 3, N),
+def ups_leg_joints(head: Head, w: UpsLeg, R_X: np.ndarray, p_X: np.ndarray) -> np.ndarray:
+    """Joint values (6, N) of a :class:`UpsLeg` limb reaching the platform frames ``R_X`` (3, 3, N),
     ``p_X`` (3, N): the S's centre on the platform fixes the P's value and the U's two angles
     (:func:`hkmu.core.screws.two_axis_angles`), the platform's rotation left over the S's three
     (home's assembly: the branch that passes through home).  NaN where the U cannot point the leg."""
