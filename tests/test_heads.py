@@ -87,6 +87,17 @@ def test_inverse_then_forward_kinematics_is_the_identity(name):
     np.testing.assert_allclose(fk.pose, p, rtol=0, atol=IK_TOL)
 
 
+@pytest.mark.parametrize("name", HEADS)
+def test_forward_kinematics_finds_the_pose_over_the_whole_reachable_box(name):
+    """IK then FK over a thousand reachable poses to 40 deg of tilt and heights 0.15-0.45 m: the forward
+    kinematics' start table leads every command back to its own assembly."""
+    m = head(name)
+    p = random_reachable_poses(m, 1000, seed=5, max_tilt_deg=40.0, z0=(0.15, 0.45))
+    fk = nominal_fk(m, inverse_kinematics(m, p).d)
+    assert fk.converged.all()
+    np.testing.assert_allclose(fk.pose, p, rtol=0, atol=IK_TOL)
+
+
 def _tool(m, d):
     """Tool point (m) and platform orientation of the nominal machine for commands d, worktable frame."""
     fk = nominal_fk(m, d)
